@@ -1,0 +1,228 @@
+"""Skeleton: bone-tree topology (static, computed once in numpy) plus rest offsets (arrays)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+__all__ = ["Skeleton"]
+
+
+def _levels(parents: tuple[int, ...]) -> tuple[tuple[int, ...], ...]:
+    depth = [0] * len(parents)
+    for i, p in enumerate(parents):
+        depth[i] = 0 if p < 0 else depth[p] + 1
+    out: list[list[int]] = [[] for _ in range(max(depth, default=-1) + 1)]
+    for i, d in enumerate(depth):
+        out[d].append(i)
+    return tuple(tuple(level) for level in out)
+
+
+def _validate(names: tuple[str, ...], parents: tuple[int, ...]) -> None:
+    n = len(names)
+    if n == 0:
+        raise ValueError("a skeleton needs at least one bone")
+    if len(parents) != n:
+        raise ValueError(f"{n} bone names but {len(parents)} parent indices")
+    seen: dict[str, int] = {}
+    for i, name in enumerate(names):
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"bone {i} has an empty or non-string name {name!r}")
+        if name in seen:
+            raise ValueError(f"duplicate bone name {name!r} (bones {seen[name]} and {i})")
+        seen[name] = i
+    roots = [names[i] for i, p in enumerate(parents) if p < 0]
+    if len(roots) != 1:
+        if not roots:
+            raise ValueError("the skeleton has no root (every bone has a parent): a cycle")
+        raise ValueError(f"the skeleton has {len(roots)} roots ({', '.join(roots)}); it needs one")
+    if parents[0] >= 0:
+        raise ValueError(f"the root must be bone 0, but bone 0 {names[0]!r} has a parent")
+    for i, p in enumerate(parents):
+        if p >= n:
+            raise ValueError(f"bone {names[i]!r} has parent index {p}, out of range for {n} bones")
+        if p == i:
+            raise ValueError(f"bone {names[i]!r} is its own parent (a cycle)")
+        if p > i:
+            # A parent after its child is either a cycle or an unsorted tree; tell which.
+            j, hops = i, 0
+            while j >= 0 and hops <= n:
+                j, hops = parents[j], hops + 1
+            what = "is in a cycle" if hops > n else "comes before its parent"
+            raise ValueError(
+                f"bone {names[i]!r} {what} ({names[p]!r}, index {p}); "
+                "bones must be stored parents before children"
+            )
+
+
+class Skeleton(eqx.Module):
+    """A bone tree with rest offsets, stored parents before children.
+
+    Topology (names, parents, End Site flags, depth levels) is static Python data; `offsets`
+    and `rest_rotations` are arrays, so they can be differentiated (fit bone lengths) and
+    batched. `rest_rotations` are the local rotations of the rest (bind) pose; a `Pose` holds
+    full local rotations, so for BVH skeletons (identity rest) the two coincide.
+
+    **Arguments:**
+    - `names`: unique bone names.
+    - `parents`: parent index per bone, `-1` for the root (bone 0), each parent before its child.
+    - `offsets`: `(bones, 3)` translation of each bone from its parent, in the parent's frame.
+    - `rest_rotations`: optional `(bones, 4)` wxyz local rotations of the rest pose.
+    - `end_sites`: optional flags marking BVH End Sites (leaf bones with no channels).
+    - `channels`: optional per-bone BVH channel names as read from a file (e.g.
+      `("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xrotation")`, `()` for
+      End Sites), so that saving keeps the file's layout; `None` for skeletons built in code.
+    """
+
+    names: tuple[str, ...] = eqx.field(static=True)
+    parents: tuple[int, ...] = eqx.field(static=True)
+    offsets: Float[Array, "bones 3"]
+    rest_rotations: Float[Array, "bones 4"]
+    end_sites: tuple[bool, ...] = eqx.field(static=True)
+    levels: tuple[tuple[int, ...], ...] = eqx.field(static=True)
+    channels: tuple[tuple[str, ...], ...] | None = eqx.field(static=True)
+
+    def __init__(
+        self,
+        names: Sequence[str],
+        parents: Sequence[int],
+        offsets: Float[ArrayLike, "bones 3"],
+        rest_rotations: Float[ArrayLike, "bones 4"] | None = None,
+        end_sites: Sequence[bool] | None = None,
+        channels: Sequence[Sequence[str]] | None = None,
+    ):
+        names = tuple(str(n) for n in names)
+        parents = tuple(int(p) for p in parents)
+        _validate(names, parents)
+        n = len(names)
+        offsets = jnp.asarray(offsets)
+        if not jnp.issubdtype(offsets.dtype, jnp.floating):
+            offsets = offsets.astype(jnp.result_type(float))
+        if offsets.shape != (n, 3):
+            raise ValueError(f"offsets must have shape ({n}, 3), got {offsets.shape}")
+        if rest_rotations is None:
+            rest = np.zeros((n, 4), dtype=offsets.dtype)
+            rest[:, 0] = 1.0
+            rest_rotations = jnp.asarray(rest)
+        rest_rotations = jnp.asarray(rest_rotations, dtype=offsets.dtype)
+        if rest_rotations.shape != (n, 4):
+            raise ValueError(f"rest_rotations must have shape ({n}, 4), got {rest_rotations.shape}")
+        ends = tuple(bool(e) for e in end_sites) if end_sites is not None else (False,) * n
+        if len(ends) != n:
+            raise ValueError(f"end_sites has {len(ends)} flags for {n} bones")
+        self.names = names
+        self.parents = parents
+        self.offsets = offsets
+        self.rest_rotations = rest_rotations
+        self.end_sites = ends
+        self.levels = _levels(parents)
+        if channels is not None:
+            channels = tuple(tuple(str(c) for c in ch) for ch in channels)
+            if len(channels) != n:
+                raise ValueError(f"channels lists {len(channels)} bones for {n} bones")
+        self.channels = channels
+
+    @property
+    def num_bones(self) -> int:
+        return len(self.names)
+
+    @property
+    def depth_order(self) -> tuple[int, ...]:
+        """Bone indices sorted by depth (level by level)."""
+        return tuple(i for level in self.levels for i in level)
+
+    def index(self, bone: str | int) -> int:
+        """Index of a bone given by name or index; ValueError naming close matches otherwise."""
+        if isinstance(bone, int | np.integer):
+            i = int(bone)
+            if not -self.num_bones <= i < self.num_bones:
+                raise ValueError(f"bone index {i} is out of range for {self.num_bones} bones")
+            return i % self.num_bones
+        try:
+            return self.names.index(bone)
+        except ValueError:
+            import difflib
+
+            close = difflib.get_close_matches(str(bone), self.names, n=3)
+            hint = f"; did you mean {', '.join(close)}?" if close else ""
+            raise ValueError(f"no bone named {bone!r} in this skeleton{hint}") from None
+
+    def children(self, bone: str | int) -> tuple[int, ...]:
+        """Indices of the direct children of a bone."""
+        i = self.index(bone)
+        return tuple(j for j, p in enumerate(self.parents) if p == i)
+
+    def ancestors(self, bone: str | int) -> tuple[int, ...]:
+        """Indices from the bone's parent up to the root."""
+        out, j = [], self.parents[self.index(bone)]
+        while j >= 0:
+            out.append(j)
+            j = self.parents[j]
+        return tuple(out)
+
+    def chain(self, start: str | int, end: str | int) -> tuple[int, ...]:
+        """Bone indices from `start` down to its descendant `end`, both included."""
+        a, b = self.index(start), self.index(end)
+        path = [b]
+        while path[-1] != a:
+            p = self.parents[path[-1]]
+            if p < 0:
+                raise ValueError(f"bone {self.names[b]!r} is not a descendant of {self.names[a]!r}")
+            path.append(p)
+        return tuple(reversed(path))
+
+    def subtree(self, bone: str | int) -> tuple[int, ...]:
+        """Indices of a bone and all its descendants, in storage order."""
+        i = self.index(bone)
+        inside = np.zeros(self.num_bones, dtype=bool)
+        inside[i] = True
+        for j in range(i + 1, self.num_bones):
+            p = self.parents[j]
+            inside[j] = p >= 0 and inside[p]
+        return tuple(int(j) for j in np.flatnonzero(inside))
+
+    def rest_world_positions(self) -> np.ndarray:
+        """World positions `(bones, 3)` of the rest pose with the root at the origin (numpy)."""
+        off = np.asarray(self.offsets, dtype=np.float64)
+        rest = np.asarray(self.rest_rotations, dtype=np.float64)
+        rot = np.zeros_like(rest)
+        pos = np.zeros_like(off)
+        for i, p in enumerate(self.parents):
+            if p < 0:
+                rot[i] = rest[i]
+                continue
+            w1, v1 = rot[p][0], rot[p][1:]
+            t = 2.0 * np.cross(v1, off[i])
+            pos[i] = pos[p] + off[i] + w1 * t + np.cross(v1, t)
+            w2, v2 = rest[i][0], rest[i][1:]
+            rot[i] = np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+        return pos
+
+    def up_axis(self) -> int:
+        """Guess of the up axis (1 for Y, 2 for Z): the larger rest extent of the two."""
+        ext = np.ptp(self.rest_world_positions(), axis=0)
+        return 2 if ext[2] > 1.2 * ext[1] else 1
+
+    def height(self) -> float:
+        """Rest-pose extent along the guessed up axis, in the file's units."""
+        return float(np.ptp(self.rest_world_positions()[:, self.up_axis()]))
+
+    def tree(self) -> str:
+        """The bone tree as indented text, one bone a line."""
+        lines = []
+        depth = [0] * self.num_bones
+        for i, p in enumerate(self.parents):
+            depth[i] = 0 if p < 0 else depth[p] + 1
+
+        def visit(i: int) -> None:
+            tag = " (End Site)" if self.end_sites[i] else ""
+            lines.append(f"{'  ' * depth[i]}{self.names[i]}{tag}")
+            for c in self.children(i):
+                visit(c)
+
+        visit(0)
+        return "\n".join(lines)

@@ -1,0 +1,48 @@
+"""Shared fixtures: x64 for numerics, the shared real-data folder, random rotations."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+jax.config.update("jax_enable_x64", True)
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("JAXIK_SHARED_DATA", REPO.parent / "shared" / "data"))
+BVH_DIR = SHARED_DATA / "bvh"
+GLTF_DIR = SHARED_DATA / "gltf"
+
+
+def shared_file(*parts: str) -> Path:
+    """Path of a file in ../shared/data, skipping the test cleanly when it is absent."""
+    path = SHARED_DATA.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"shared data file {path} is absent")
+    return path
+
+
+def shared_bvh_files() -> list[Path]:
+    return sorted(BVH_DIR.glob("*.bvh")) if BVH_DIR.exists() else []
+
+
+def random_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Unit quaternions (wxyz) mixing uniform, near-identity and near-pi rotations."""
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    k = n // 3
+    small = rng.normal(size=(k, 3)) * 1e-4
+    q[:k] = np.concatenate([np.ones((k, 1)), small], axis=-1)
+    near_pi = rng.normal(size=(k, 3))
+    near_pi /= np.linalg.norm(near_pi, axis=-1, keepdims=True)
+    q[k : 2 * k] = np.concatenate([rng.normal(size=(k, 1)) * 1e-4, near_pi], axis=-1)
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return q
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(0)
