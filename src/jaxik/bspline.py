@@ -1,0 +1,806 @@
+"""Uniform cubic B-splines, BA and quasi-interpolant fitting, and multilevel fits.
+
+A `BSpline` on `[t0, t1]` with `m` cells has `m + 3` control points `phi_-1 .. phi_m+1`
+(stored at rows `0 .. m + 2`). Fitting takes scattered samples `(times, values, weights)`
+that need not be sorted, uniform or dense:
+
+- `fit_ba`: one level of multilevel B-spline approximation (Lee, Wolberg & Shin 1997).
+- `fit_quasi_interpolant`: for every control point, the weighted least-squares fit of the 7
+  B-splines that are non-zero on its window `[i - 2, i + 2]` (in cells), keeping the middle
+  coefficient (Lee, Yoo & Lee 2005). The 7x7 normal equations of every window are sums of
+  per-cell 4x4 Gram blocks, accumulated by one segment sum over the samples; the middle row
+  of each window's (regularised) inverse depends only on the sample times and weights, so
+  all channels share it and all windows are solved in one batched Cholesky.
+- `fit_multilevel`: level 0 on `base_cells` cells, then the residual on twice as many cells,
+  and so on. For the quasi-interpolant the per-cell moments are accumulated once on the
+  finest lattice and restricted exactly to coarser ones with the knot-halving rule; the
+  residual moments of each level come from the moments of the data minus the Gram blocks
+  times the (refined) sum of the previous levels, so the samples are touched once per
+  level only to report the residual.
+
+Rank-deficient windows (few samples, the ends of the clip, a handful of constrained frames)
+use iterated Tikhonov regularisation: with `G` the window's normal matrix, `s = tr(G) / 7`
+and `lam = ridge * s` (`ridge` defaults to `sqrt(eps)` of the dtype), the middle row is
+`e_3^T g(G)` with `g(x) = (1 - (lam / (x + lam))^3) / x`, i.e. a ridge solve followed by two
+steps of iterative refinement. On well-determined windows this is the least-squares solution
+to `O((lam / sigma_min)^3)`; along directions the samples do not determine it gives zero, as
+the minimum-norm solution does; an empty window gives a zero control point. No NaN.
+
+This module imports only jax, equinox, numpy and jaxtyping: it sits at the bottom of jaxik.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+__all__ = [
+    "BSpline",
+    "MultilevelBSpline",
+    "evaluate_displacement",
+    "fit_ba",
+    "fit_displacement",
+    "fit_displacement_multilevel",
+    "fit_multilevel",
+    "fit_quasi_interpolant",
+]
+
+Method = Literal["quasi_interpolant", "ba"]
+_METHODS = ("quasi_interpolant", "ba")
+
+# Iterative-refinement steps after the ridge solve (iterated Tikhonov of order 3).
+_REFINEMENT_STEPS = 2
+# With `levels=None` and a tolerance, never build more levels than this.
+_MAX_LEVELS = 16
+
+
+# ---------------------------------------------------------------------------------------------
+# Basis, location, refinement
+
+
+def _basis(u: Array, derivative: int = 0) -> Array:
+    """The 4 uniform cubic B-spline pieces (or their derivatives in `u`) at `u`, stacked last."""
+    v = 1 - u
+    if derivative == 0:
+        # B_1 and B_2 written symmetrically, so both are accurate near either end of the cell.
+        b = (v * v * v / 6, (3 * u * u * u - 6 * u * u + 4) / 6)
+        b += ((3 * v * v * v - 6 * v * v + 4) / 6, u * u * u / 6)
+    elif derivative == 1:
+        b = (-v * v / 2, (1.5 * u - 2) * u, -(1.5 * v - 2) * v, u * u / 2)
+    elif derivative == 2:
+        b = (v, 3 * u - 2, 3 * v - 2, u)
+    elif derivative == 3:
+        one = jnp.ones_like(u)
+        b = (-one, 3 * one, -3 * one, one)
+    else:
+        raise ValueError(f"derivative must be 0, 1, 2 or 3, got {derivative!r}")
+    return jnp.stack(b, axis=-1)
+
+
+def _locate(times: Array, t0: Array, t1: Array, cells: int, clamp: bool) -> tuple[Array, Array]:
+    """Cell index and local coordinate `u` in [0, 1] (outside the domain unless `clamp`)."""
+    span = t1 - t0
+    span = jnp.where(span > 0, span, 1)
+    s = (times - t0) * (cells / span)
+    if clamp:
+        s = jnp.clip(s, 0, cells)
+    c = jnp.clip(jnp.floor(s), 0, cells - 1)
+    return c.astype(jnp.int32), s - c
+
+
+def _evaluate_at(control_points: Array, c: Array, u: Array, derivative: int = 0) -> Array:
+    """Sum of the 4 control rows `c .. c + 3` weighted by the basis at `u`."""
+    b = _basis(u.astype(control_points.dtype), derivative)
+    out = b[..., 0, None] * jnp.take(control_points, c, axis=0)
+    for a in range(1, 4):
+        out = out + b[..., a, None] * jnp.take(control_points, c + a, axis=0)
+    return out
+
+
+def _refine(control_points: Array) -> Array:
+    """Exact knot halving: the same curve on twice as many cells.
+
+    `phi'_2i = (phi_i-1 + 6 phi_i + phi_i+1) / 8`, `phi'_2i+1 = (phi_i + phi_i+1) / 2`.
+    """
+    p = control_points
+    edge = (p[:-1] + p[1:]) / 2
+    vertex = (p[:-2] + 6 * p[1:-1] + p[2:]) / 8
+    inner = jnp.stack([edge[:-1], vertex], axis=1).reshape((-1, *p.shape[1:]))
+    return jnp.concatenate([inner, edge[-1:]], axis=0)
+
+
+def _subdivision_blocks() -> np.ndarray:
+    """`S[h, a, b]`: coarse piece `a` of a cell = sum_b S[h, a, b] fine piece `b` of half `h`."""
+    coarse = np.eye(4)
+    edge = (coarse[:-1] + coarse[1:]) / 2
+    vertex = (coarse[:-2] + 6 * coarse[1:-1] + coarse[2:]) / 8
+    fine = np.empty((5, 4))
+    fine[0::2] = edge
+    fine[1::2] = vertex
+    return np.stack([fine[h : h + 4].T for h in range(2)])
+
+
+_SUBDIVISION = _subdivision_blocks()
+
+
+# ---------------------------------------------------------------------------------------------
+# Curves
+
+
+class BSpline(eqx.Module):
+    """A uniform cubic B-spline curve with vector values on `[t0, t1]`.
+
+    With `m = control_points.shape[0] - 3` cells of width `h = (t1 - t0) / m`, the curve is
+    `f(t) = sum_j phi_j B((t - t0) / h - j)` for `j = -1 .. m + 1`, where `B` is the cubic
+    B-spline centred at 0 with support `[-2, 2]`; row `j + 1` of `control_points` is `phi_j`.
+    It is a pytree: jit, vmap and grad go through it.
+    """
+
+    control_points: Float[Array, "cells_plus_3 channels"]
+    t0: Float[Array, ""]
+    t1: Float[Array, ""]
+
+    def __init__(
+        self,
+        control_points: Float[ArrayLike, "cells_plus_3 channels"],
+        t0: Float[ArrayLike, ""],
+        t1: Float[ArrayLike, ""],
+    ):
+        """Build a curve from its control points and time domain.
+
+        **Arguments:**
+
+        - `control_points`: `(m + 3, channels)`, with `m >= 1` cells.
+        - `t0`, `t1`: start and end of the domain, `t0 < t1` (same units as the times).
+        """
+        cp = jnp.asarray(control_points)
+        if not jnp.issubdtype(cp.dtype, jnp.floating):
+            cp = cp.astype(jnp.result_type(float))
+        if cp.ndim != 2 or cp.shape[0] < 4:
+            raise ValueError(
+                "control_points must have shape (cells + 3, channels) with at least one cell, "
+                f"got shape {cp.shape}; use jax.vmap to work with several curves"
+            )
+        self.control_points = cp
+        self.t0 = jnp.asarray(t0, dtype=cp.dtype)
+        self.t1 = jnp.asarray(t1, dtype=cp.dtype)
+        if self.t0.shape != () or self.t1.shape != ():
+            raise ValueError(f"t0 and t1 must be scalars, got {self.t0.shape}, {self.t1.shape}")
+        if _is_concrete(self.t0, self.t1) and not bool(self.t0 < self.t1):
+            raise ValueError(f"t0 must be smaller than t1, got t0={self.t0}, t1={self.t1}")
+
+    @property
+    def cells(self) -> int:
+        """Number of cells `m`."""
+        return self.control_points.shape[0] - 3
+
+    @property
+    def channels(self) -> int:
+        """Number of channels (columns of the values)."""
+        return self.control_points.shape[1]
+
+    def evaluate(
+        self, times: Float[ArrayLike, "*times"], derivative: int = 0
+    ) -> Float[Array, "*times channels"]:
+        """Values (or time derivatives) of the curve at any array of times.
+
+        Times outside `[t0, t1]` extend the first or last polynomial piece.
+
+        **Arguments:**
+
+        - `times`: any shape, same units as `t0`, `t1`.
+        - `derivative`: 0 (values), 1, 2 (per unit time, squared) or 3 (piecewise constant).
+
+        **Returns:**
+
+        Array of shape `times.shape + (channels,)`.
+        """
+        times = jnp.asarray(times)
+        dtype = jnp.result_type(self.control_points, times)
+        c, u = _locate(times.astype(dtype), self.t0, self.t1, self.cells, clamp=False)
+        out = _evaluate_at(self.control_points.astype(dtype), c, u, derivative)
+        if derivative:
+            out = out * (self.cells / (self.t1 - self.t0)) ** derivative
+        return out
+
+    def __call__(self, times: Float[ArrayLike, "*times"]) -> Float[Array, "*times channels"]:
+        """Values of the curve at `times` (same as `evaluate(times)`)."""
+        return self.evaluate(times)
+
+    def refine(self) -> BSpline:
+        """The same curve on twice as many cells (exact knot halving).
+
+        **Returns:**
+
+        A `BSpline` with `2 m + 3` control points on the same domain.
+        """
+        return BSpline(_refine(self.control_points), self.t0, self.t1)
+
+
+class MultilevelBSpline(eqx.Module):
+    """A sum of B-spline levels on the same domain, level `l` with `base_cells * 2**l` cells."""
+
+    levels: tuple[BSpline, ...]
+    residuals: Float[Array, " levels"]
+
+    def __init__(self, levels: tuple[BSpline, ...], residuals: Float[ArrayLike, " levels"]):
+        """Group fitted levels.
+
+        **Arguments:**
+
+        - `levels`: the levels, coarse to fine; each has twice the cells of the one before.
+        - `residuals`: `(levels,)`, the largest absolute residual over the samples (with
+          positive weight) and channels after each level.
+        """
+        levels = tuple(levels)
+        if not levels:
+            raise ValueError("a MultilevelBSpline needs at least one level")
+        for coarse, fine in zip(levels[:-1], levels[1:], strict=True):
+            if fine.cells != 2 * coarse.cells or fine.channels != coarse.channels:
+                raise ValueError(
+                    "each level must have twice the cells and the same channels as the one "
+                    f"before, got {coarse.control_points.shape} then {fine.control_points.shape}"
+                )
+        self.levels = levels
+        self.residuals = jnp.asarray(residuals)
+
+    @property
+    def num_levels(self) -> int:
+        """Number of levels."""
+        return len(self.levels)
+
+    @property
+    def t0(self) -> Float[Array, ""]:
+        """Start of the domain."""
+        return self.levels[0].t0
+
+    @property
+    def t1(self) -> Float[Array, ""]:
+        """End of the domain."""
+        return self.levels[0].t1
+
+    def evaluate(
+        self, times: Float[ArrayLike, "*times"], derivative: int = 0
+    ) -> Float[Array, "*times channels"]:
+        """Sum of the levels (or of their derivatives) at any array of times.
+
+        **Arguments:**
+
+        - `times`: any shape.
+        - `derivative`: 0, 1, 2 or 3, as in `BSpline.evaluate`.
+
+        **Returns:**
+
+        Array of shape `times.shape + (channels,)`.
+        """
+        out = self.levels[0].evaluate(times, derivative)
+        for level in self.levels[1:]:
+            out = out + level.evaluate(times, derivative)
+        return out
+
+    def __call__(self, times: Float[ArrayLike, "*times"]) -> Float[Array, "*times channels"]:
+        """Values at `times` (same as `evaluate(times)`)."""
+        return self.evaluate(times)
+
+    def collapse(self) -> BSpline:
+        """One `BSpline` on the finest lattice equal to the sum of the levels.
+
+        Each level is refined by exact knot halving and added to the next (Horner-like), so the
+        result agrees with `evaluate` up to rounding.
+
+        **Returns:**
+
+        A `BSpline` with `base_cells * 2**(levels - 1) + 3` control points.
+        """
+        cp = self.levels[0].control_points
+        for level in self.levels[1:]:
+            cp = _refine(cp) + level.control_points
+        return BSpline(cp, self.levels[-1].t0, self.levels[-1].t1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Input checks (on concrete inputs only; under jit nothing can be checked)
+
+
+def _is_concrete(*xs) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def _prepare(times, values, weights, t0, t1, name: str = "values"):
+    """Convert and check the samples; return arrays of one floating dtype and `squeeze`."""
+    times = jnp.asarray(times)
+    values = jnp.asarray(values)
+    if times.ndim != 1:
+        raise ValueError(f"times must be one-dimensional (samples,), got shape {times.shape}")
+    if values.ndim not in (1, 2):
+        raise ValueError(f"{name} must have shape (samples, channels), got shape {values.shape}")
+    if values.shape[0] != times.shape[0]:
+        raise ValueError(
+            f"{name} has {values.shape[0]} samples but times has {times.shape[0]} "
+            f"(shapes {values.shape} and {times.shape})"
+        )
+    if times.shape[0] == 0:
+        raise ValueError("at least one sample is needed, got none")
+    if values.ndim == 1:
+        values = values[:, None]
+    if weights is not None:
+        weights = jnp.asarray(weights)
+        if weights.shape != times.shape:
+            raise ValueError(
+                f"weights must have shape (samples,) = {times.shape}, got {weights.shape}"
+            )
+    dtype = jnp.result_type(times, values, *([] if weights is None else [weights]), 1.0)
+    times = times.astype(dtype)
+    values = values.astype(dtype)
+    weights = jnp.ones_like(times) if weights is None else weights.astype(dtype)
+    auto_t0 = t0 is None
+    auto_t1 = t1 is None
+    t0 = jnp.min(times) if auto_t0 else jnp.asarray(t0, dtype=dtype)
+    t1 = jnp.max(times) if auto_t1 else jnp.asarray(t1, dtype=dtype)
+    if t0.shape != () or t1.shape != ():
+        raise ValueError(f"t0 and t1 must be scalars, got shapes {t0.shape} and {t1.shape}")
+    if _is_concrete(times, values, weights, t0, t1):
+        _check_finite("times", times)
+        _check_finite(name, values)
+        _check_finite("weights", weights)
+        if not bool(jnp.isfinite(t0) & jnp.isfinite(t1)):
+            raise ValueError(f"t0 and t1 must be finite, got t0={t0}, t1={t1}")
+        if not bool(t0 < t1):
+            hint = " (all sample times are equal: pass t0 and t1)" if auto_t0 and auto_t1 else ""
+            raise ValueError(f"t0 must be smaller than t1, got t0={t0}, t1={t1}{hint}")
+        t_np = np.asarray(times)
+        outside = np.flatnonzero((t_np < float(t0)) | (t_np > float(t1)))
+        if outside.size:
+            i = int(outside[0])
+            raise ValueError(
+                f"{outside.size} sample times lie outside [t0, t1] = [{float(t0)}, {float(t1)}], "
+                f"first times[{i}] = {t_np[i]}"
+            )
+        w_np = np.asarray(weights)
+        negative = np.flatnonzero(w_np < 0)
+        if negative.size:
+            i = int(negative[0])
+            raise ValueError(f"weights must be non-negative, got weights[{i}] = {w_np[i]}")
+    return times, values, weights, t0, t1
+
+
+def _check_finite(name: str, x: Array) -> None:
+    x_np = np.asarray(x)
+    bad = ~np.isfinite(x_np)
+    if bad.any():
+        index = tuple(int(i) for i in np.argwhere(bad)[0])
+        kind = "NaN" if np.isnan(x_np[index]) else "inf"
+        raise ValueError(
+            f"{name} contains {bad.sum()} non-finite entries, first {name}{list(index)} = {kind}"
+        )
+
+
+def _check_cells(name: str, cells) -> int:
+    if isinstance(cells, bool) or not isinstance(cells, int | np.integer) or cells < 1:
+        raise ValueError(f"{name} must be a positive int, got {cells!r}")
+    return int(cells)
+
+
+def _check_method(method) -> None:
+    if method not in _METHODS:
+        raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
+
+
+def _default_ridge(dtype) -> float:
+    return float(np.sqrt(np.finfo(dtype).eps))
+
+
+# ---------------------------------------------------------------------------------------------
+# Fitting kernels
+
+
+def _cell_gram(b: Array, weights: Array, c: Array, cells: int) -> Array:
+    """Per-cell weighted Gram blocks `sum w B_a B_b`: `(cells, 4, 4)`."""
+    wb = weights[:, None] * b
+    outer = wb[:, :, None] * b[:, None, :]
+    return jax.ops.segment_sum(outer, c, num_segments=cells)
+
+
+def _cell_moments(b: Array, weights: Array, values: Array, c: Array, cells: int) -> Array:
+    """Per-cell weighted moments `sum w B_a z`: `(cells, 4, channels)`."""
+    wb = weights[:, None] * b
+    terms = wb[:, :, None] * values[:, None, :]
+    return jax.ops.segment_sum(terms, c, num_segments=cells)
+
+
+def _restrict_gram(gram: Array) -> Array:
+    """Cell Gram blocks on half as many cells, exactly (the coarse pieces are fine combinations)."""
+    s = jnp.asarray(_SUBDIVISION, dtype=gram.dtype)
+    even, odd = gram[0::2], gram[1::2]
+    return jnp.einsum("ab,mbc,dc->mad", s[0], even, s[0]) + jnp.einsum(
+        "ab,mbc,dc->mad", s[1], odd, s[1]
+    )
+
+
+def _restrict_moments(moments: Array) -> Array:
+    """Cell moments on half as many cells, exactly."""
+    s = jnp.asarray(_SUBDIVISION, dtype=moments.dtype)
+    return jnp.einsum("ab,mbk->mak", s[0], moments[0::2]) + jnp.einsum(
+        "ab,mbk->mak", s[1], moments[1::2]
+    )
+
+
+def _window_grams(gram: Array) -> Array:
+    """The 7x7 normal matrix of every window from the cell blocks: `(cells + 3, 7, 7)`.
+
+    Window `j` (control row `j`) covers cells `j - 3 .. j`; cell `j - 3 + d` touches local
+    basis functions `d .. d + 3`. Cells outside the domain are zero, so basis functions that do
+    not exist at the ends of the clip get zero rows and columns.
+    """
+    m = gram.shape[0]
+    padded = jnp.pad(gram, ((3, 3), (0, 0), (0, 0)))
+    return sum(jnp.pad(padded[d : d + m + 3], ((0, 0), (d, 3 - d), (d, 3 - d))) for d in range(4))
+
+
+def _middle_rows(grams: Array, ridge: Array) -> Array:
+    """Middle row of the regularised pseudo-inverse of every window matrix: `(windows, 7)`."""
+    scale = jnp.trace(grams, axis1=-2, axis2=-1) / 7
+    scale = jnp.where(scale > 0, scale, 1)
+    eye = jnp.eye(7, dtype=grams.dtype)
+    system = grams / scale[:, None, None] + ridge * eye
+    chol = jnp.linalg.cholesky(system)
+    e3 = jnp.broadcast_to(eye[3], grams.shape[:-1])
+
+    def solve(rhs):
+        return jax.scipy.linalg.cho_solve((chol, True), rhs[..., None])[..., 0]
+
+    y = solve(e3)
+    row = y
+    for _ in range(_REFINEMENT_STEPS):
+        y = ridge * solve(y)
+        row = row + y
+    return row / scale[:, None]
+
+
+def _apply_rows(rows: Array, moments: Array) -> Array:
+    """Control points from window rows and cell moments: `(cells + 3, channels)`."""
+    m = moments.shape[0]
+    padded = jnp.pad(moments, ((3, 3), (0, 0), (0, 0)))
+    return sum(
+        jnp.einsum("ja,jak->jk", rows[:, d : d + 4], padded[d : d + m + 3]) for d in range(4)
+    )
+
+
+def _gram_times(gram: Array, control_points: Array) -> Array:
+    """Per-cell moments of a curve given by control points: `sum_b G[c, a, b] phi[c + b]`."""
+    m = gram.shape[0]
+    local = jnp.stack([control_points[b : b + m] for b in range(4)], axis=1)
+    return jnp.einsum("mab,mbk->mak", gram, local)
+
+
+def _ba_level(times, residual, weights, t0, t1, cells: int) -> Array:
+    c, u = _locate(times, t0, t1, cells, clamp=True)
+    b = _basis(u)
+    wb2 = weights[:, None] * b * b
+    proposal = (b / jnp.sum(b * b, axis=-1, keepdims=True))[:, :, None] * residual[:, None, :]
+    index = (c[:, None] + jnp.arange(4)).reshape(-1)
+    num = jax.ops.segment_sum(
+        (wb2[:, :, None] * proposal).reshape(-1, residual.shape[1]), index, cells + 3
+    )
+    den = jax.ops.segment_sum(wb2.reshape(-1), index, cells + 3)
+    return jnp.where(den[:, None] > 0, num / jnp.where(den > 0, den, 1)[:, None], 0)
+
+
+@functools.partial(jax.jit, static_argnames=("cells",))
+def _fit_ba_jit(times, values, weights, t0, t1, cells):
+    return _ba_level(times, values, weights, t0, t1, cells)
+
+
+@functools.partial(jax.jit, static_argnames=("cells",))
+def _fit_qi_jit(times, values, weights, t0, t1, ridge, cells):
+    c, u = _locate(times, t0, t1, cells, clamp=True)
+    b = _basis(u)
+    rows = _middle_rows(_window_grams(_cell_gram(b, weights, c, cells)), ridge)
+    return _apply_rows(rows, _cell_moments(b, weights, values, c, cells))
+
+
+def _max_residual(values, fitted, weights):
+    return jnp.max(jnp.where(weights[:, None] > 0, jnp.abs(values - fitted), 0))
+
+
+@functools.partial(jax.jit, static_argnames=("base_cells", "levels", "method"))
+def _fit_multilevel_jit(times, values, weights, t0, t1, ridge, tol, base_cells, levels, method):
+    cells = [base_cells * 2**level for level in range(levels)]
+    located = [_locate(times, t0, t1, m, clamp=True) for m in cells]
+    channels = values.shape[1]
+    if method == "quasi_interpolant":
+        c, u = located[-1]
+        b = _basis(u)
+        grams = [_cell_gram(b, weights, c, cells[-1])]
+        moments = [_cell_moments(b, weights, values, c, cells[-1])]
+        for _ in range(levels - 1):
+            grams.insert(0, _restrict_gram(grams[0]))
+            moments.insert(0, _restrict_moments(moments[0]))
+        # The window rows depend only on times and weights: one batched solve for all levels.
+        windows = jnp.concatenate([_window_grams(g) for g in grams], axis=0)
+        all_rows = _middle_rows(windows, ridge)
+        splits = np.cumsum([m + 3 for m in cells])[:-1]
+        rows = jnp.split(all_rows, splits, axis=0)
+
+    total = jnp.zeros((base_cells + 3, channels), values.dtype)
+    residual = values
+    done = jnp.asarray(False)
+    fitted_levels, residuals = [], []
+    for level, m in enumerate(cells):
+        if level:
+            total = _refine(total)
+        if method == "quasi_interpolant":
+            moments_l = moments[level]
+            if level:
+                moments_l = moments_l - _gram_times(grams[level], total)
+            phi = _apply_rows(rows[level], moments_l)
+        else:
+            phi = _ba_level(times, residual, weights, t0, t1, m)
+        phi = jnp.where(done, 0, phi)
+        total = total + phi
+        residual = values - _evaluate_at(total, *located[level])
+        err = _max_residual(residual, 0, weights)
+        fitted_levels.append(phi)
+        residuals.append(err)
+        if tol is not None:
+            done = done | (err <= tol)
+    return fitted_levels, jnp.stack(residuals)
+
+
+# ---------------------------------------------------------------------------------------------
+# Public fitting API
+
+
+def fit_ba(
+    times: Float[ArrayLike, " samples"],
+    values: Float[ArrayLike, "samples channels"],
+    cells: int,
+    weights: Float[ArrayLike, " samples"] | None = None,
+    *,
+    t0: Float[ArrayLike, ""] | None = None,
+    t1: Float[ArrayLike, ""] | None = None,
+) -> BSpline:
+    """Fit one level of multilevel B-spline approximation (BA of Lee, Wolberg & Shin 1997).
+
+    Each sample proposes `w_a z / sum_b w_b^2` to its 4 control points (`w_a` its basis
+    values) and each control point takes the `w_a^2`-weighted mean of its proposals; control
+    points without samples are 0. One BA level is a smoothing operator: it does not reproduce
+    constants, even on dense data (the multilevel sum corrects this).
+
+    **Arguments:**
+
+    - `times`: `(samples,)`, any order, inside `[t0, t1]`.
+    - `values`: `(samples, channels)` (or `(samples,)` for one channel).
+    - `cells`: number of cells `m` of the fitted curve.
+    - `weights`: optional `(samples,)` non-negative sample weights.
+    - `t0`, `t1`: the domain; default the smallest and largest sample time.
+
+    **Returns:**
+
+    A `BSpline` with `m + 3` control points.
+    """
+    cells = _check_cells("cells", cells)
+    times, values, weights, t0, t1 = _prepare(times, values, weights, t0, t1)
+    return BSpline(_fit_ba_jit(times, values, weights, t0, t1, cells), t0, t1)
+
+
+def fit_quasi_interpolant(
+    times: Float[ArrayLike, " samples"],
+    values: Float[ArrayLike, "samples channels"],
+    cells: int,
+    weights: Float[ArrayLike, " samples"] | None = None,
+    *,
+    t0: Float[ArrayLike, ""] | None = None,
+    t1: Float[ArrayLike, ""] | None = None,
+    ridge: float | None = None,
+) -> BSpline:
+    """Fit a cubic B-spline by local least-squares quasi-interpolation.
+
+    Control point `i` is the middle coefficient of the weighted least-squares fit of the 7
+    B-splines `B_i-3 .. B_i+3` to the samples in `[i - 2, i + 2]` (cell units). The result
+    reproduces any cubic spline on the lattice (so any cubic polynomial) when every window
+    determines its fit, and has error `O(h^4)` on smooth data. Under-determined windows follow
+    the rule in the module docstring (ridge plus two refinement steps: minimum norm in effect).
+
+    **Arguments:**
+
+    - `times`: `(samples,)`, any order, inside `[t0, t1]`.
+    - `values`: `(samples, channels)` (or `(samples,)` for one channel).
+    - `cells`: number of cells `m` of the fitted curve.
+    - `weights`: optional `(samples,)` non-negative sample weights.
+    - `t0`, `t1`: the domain; default the smallest and largest sample time.
+    - `ridge`: relative ridge of the local systems; default `sqrt(eps)` of the dtype.
+
+    **Returns:**
+
+    A `BSpline` with `m + 3` control points.
+    """
+    cells = _check_cells("cells", cells)
+    times, values, weights, t0, t1 = _prepare(times, values, weights, t0, t1)
+    ridge = jnp.asarray(_default_ridge(times.dtype) if ridge is None else ridge, times.dtype)
+    return BSpline(_fit_qi_jit(times, values, weights, t0, t1, ridge, cells), t0, t1)
+
+
+def fit_multilevel(
+    times: Float[ArrayLike, " samples"],
+    values: Float[ArrayLike, "samples channels"],
+    base_cells: int,
+    levels: int | None = None,
+    tol: float | None = None,
+    method: Method = "quasi_interpolant",
+    *,
+    weights: Float[ArrayLike, " samples"] | None = None,
+    t0: Float[ArrayLike, ""] | None = None,
+    t1: Float[ArrayLike, ""] | None = None,
+    ridge: float | None = None,
+) -> MultilevelBSpline:
+    """Fit a multilevel cubic B-spline: each level fits the residual of the levels before.
+
+    Level `l` has `base_cells * 2**l` cells. Fitting stops after `levels` levels, or after the
+    first level whose largest residual is `<= tol`. With `tol` and concrete inputs the levels
+    after that one are dropped; under `jax.jit` all levels are kept (fixed shapes) and the ones
+    after it are zero. With `tol` and no `levels`, at most as many levels are built as it takes
+    for the finest lattice to reach one cell per sample.
+
+    **Arguments:**
+
+    - `times`: `(samples,)`, any order, inside `[t0, t1]`.
+    - `values`: `(samples, channels)` (or `(samples,)` for one channel).
+    - `base_cells`: cells of level 0.
+    - `levels`: maximum number of levels (required if `tol` is None).
+    - `tol`: stop once the largest absolute residual (samples with positive weight, all
+      channels) is at most this.
+    - `method`: `"quasi_interpolant"` (default) or `"ba"`, the fit used for every level.
+    - `weights`: optional `(samples,)` non-negative sample weights.
+    - `t0`, `t1`: the domain; default the smallest and largest sample time.
+    - `ridge`: relative ridge of the quasi-interpolant's local systems (see
+      `fit_quasi_interpolant`).
+
+    **Returns:**
+
+    A `MultilevelBSpline`; its `residuals` field holds the largest residual after each level.
+    """
+    base_cells = _check_cells("base_cells", base_cells)
+    _check_method(method)
+    if levels is None and tol is None:
+        raise ValueError("give levels, tol or both")
+    times, values, weights, t0, t1 = _prepare(times, values, weights, t0, t1)
+    if levels is None:
+        levels = 1
+        while levels < _MAX_LEVELS and base_cells * 2 ** (levels - 1) < times.shape[0]:
+            levels += 1
+    levels = _check_cells("levels", levels)
+    ridge = jnp.asarray(_default_ridge(times.dtype) if ridge is None else ridge, times.dtype)
+    tol_array = None if tol is None else jnp.asarray(tol, times.dtype)
+    phis, residuals = _fit_multilevel_jit(
+        times, values, weights, t0, t1, ridge, tol_array, base_cells, levels, method
+    )
+    if tol is not None and _is_concrete(residuals, tol_array):
+        met = np.flatnonzero(np.asarray(residuals) <= float(tol))
+        if met.size:
+            keep = int(met[0]) + 1
+            phis, residuals = phis[:keep], residuals[:keep]
+    return MultilevelBSpline(tuple(BSpline(phi, t0, t1) for phi in phis), residuals)
+
+
+# ---------------------------------------------------------------------------------------------
+# Motion helpers: displacement curves for a whole pose (root translation + rotation vectors)
+
+
+def _flatten_pose(root, rotations, times_shape):
+    root = jnp.asarray(root)
+    rotations = jnp.asarray(rotations)
+    n = times_shape[0] if times_shape else None
+    if root.ndim != 2 or root.shape[1] != 3:
+        raise ValueError(f"root displacements must have shape (samples, 3), got {root.shape}")
+    if rotations.ndim != 3 or rotations.shape[2] != 3:
+        raise ValueError(
+            f"rotation displacements must have shape (samples, bones, 3), got {rotations.shape}"
+        )
+    if root.shape[0] != rotations.shape[0] or (n is not None and root.shape[0] != n):
+        raise ValueError(
+            f"root {root.shape}, rotations {rotations.shape} and times {times_shape} must have "
+            "the same number of samples"
+        )
+    flat = rotations.reshape(rotations.shape[0], -1)
+    return jnp.concatenate([root, flat], axis=1)
+
+
+def fit_displacement(
+    times: Float[ArrayLike, " samples"],
+    root: Float[ArrayLike, "samples 3"],
+    rotations: Float[ArrayLike, "samples bones 3"],
+    cells: int,
+    weights: Float[ArrayLike, " samples"] | None = None,
+    *,
+    t0: Float[ArrayLike, ""] | None = None,
+    t1: Float[ArrayLike, ""] | None = None,
+    method: Method = "quasi_interpolant",
+) -> BSpline:
+    """Fit one displacement level for a whole pose: root translation and rotation vectors.
+
+    All `3 + 3 * bones` channels are fitted at once (they share the local systems). Frames
+    without samples get no constraint; the displacement fades to zero away from the samples.
+
+    **Arguments:**
+
+    - `times`: `(samples,)` sample times (e.g. constrained frame indices).
+    - `root`: `(samples, 3)` root translation displacements.
+    - `rotations`: `(samples, bones, 3)` rotation-vector displacements per bone.
+    - `cells`: number of cells of the curve.
+    - `weights`: optional `(samples,)` non-negative sample weights.
+    - `t0`, `t1`: the domain (pass the clip's first and last frame times); default the
+      smallest and largest sample time.
+    - `method`: `"quasi_interpolant"` (default) or `"ba"`.
+
+    **Returns:**
+
+    A `BSpline` with `3 + 3 * bones` channels (root first, then bones in order); read it back
+    with `evaluate_displacement`.
+    """
+    _check_method(method)
+    flat = _flatten_pose(root, rotations, jnp.shape(times))
+    fit = fit_quasi_interpolant if method == "quasi_interpolant" else fit_ba
+    return fit(times, flat, cells, weights, t0=t0, t1=t1)
+
+
+def fit_displacement_multilevel(
+    times: Float[ArrayLike, " samples"],
+    root: Float[ArrayLike, "samples 3"],
+    rotations: Float[ArrayLike, "samples bones 3"],
+    base_cells: int,
+    levels: int | None = None,
+    tol: float | None = None,
+    method: Method = "quasi_interpolant",
+    *,
+    weights: Float[ArrayLike, " samples"] | None = None,
+    t0: Float[ArrayLike, ""] | None = None,
+    t1: Float[ArrayLike, ""] | None = None,
+) -> MultilevelBSpline:
+    """Fit a multilevel displacement curve for a whole pose (see `fit_multilevel`).
+
+    **Arguments:**
+
+    - `times`: `(samples,)` sample times.
+    - `root`: `(samples, 3)` root translation displacements.
+    - `rotations`: `(samples, bones, 3)` rotation-vector displacements per bone.
+    - `base_cells`, `levels`, `tol`, `method`, `weights`, `t0`, `t1`: as in `fit_multilevel`.
+
+    **Returns:**
+
+    A `MultilevelBSpline` with `3 + 3 * bones` channels; read it back with
+    `evaluate_displacement`.
+    """
+    flat = _flatten_pose(root, rotations, jnp.shape(times))
+    return fit_multilevel(
+        times, flat, base_cells, levels, tol, method, weights=weights, t0=t0, t1=t1
+    )
+
+
+def evaluate_displacement(
+    curve: BSpline | MultilevelBSpline, times: Float[ArrayLike, "*times"]
+) -> tuple[Float[Array, "*times 3"], Float[Array, "*times bones 3"]]:
+    """Evaluate a pose displacement curve back into root and per-bone parts.
+
+    **Arguments:**
+
+    - `curve`: a curve from `fit_displacement` or `fit_displacement_multilevel`
+      (`3 + 3 * bones` channels).
+    - `times`: any shape.
+
+    **Returns:**
+
+    `(root, rotations)` with shapes `times.shape + (3,)` and `times.shape + (bones, 3)`.
+    """
+    flat = curve.evaluate(times)
+    channels = flat.shape[-1]
+    if channels < 3 or channels % 3:
+        raise ValueError(f"a pose displacement curve has 3 + 3 * bones channels, got {channels}")
+    rotations = flat[..., 3:]
+    return flat[..., :3], rotations.reshape(*rotations.shape[:-1], -1, 3)

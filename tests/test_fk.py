@@ -1,0 +1,124 @@
+"""Level-parallel FK against the serial reference, an independent numpy matrix FK, and FD."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import random_quaternions
+from scipy.spatial.transform import Rotation
+
+from jaxik.fk import fk, fk_matrices, fk_serial
+from jaxik.pose import Pose
+from jaxik.skeleton import Skeleton
+
+
+def random_tree(rng, n):
+    """Random tree stored parents-before-children but not depth-sorted."""
+    parents = [-1] + [int(rng.integers(0, i)) for i in range(1, n)]
+    return Skeleton([f"b{i}" for i in range(n)], parents, rng.normal(size=(n, 3)))
+
+
+def numpy_matrix_fk(parents, offsets, root, quats, translations=None):
+    """Independent 4x4 homogeneous-matrix FK, bone by bone, with scipy rotations."""
+    batch = quats.shape[:-2]
+    q = quats.reshape(-1, len(parents), 4)
+    r = root.reshape(-1, 3)
+    t = None if translations is None else translations.reshape(-1, len(parents), 3)
+    out = np.zeros((q.shape[0], len(parents), 4, 4))
+    for f in range(q.shape[0]):
+        for i, p in enumerate(parents):
+            local = np.eye(4)
+            local[:3, :3] = Rotation.from_quat(np.roll(q[f, i], -1)).as_matrix()
+            if p < 0:
+                local[:3, 3] = r[f]
+                out[f, i] = local
+            else:
+                local[:3, 3] = offsets[i] if t is None else t[f, i]
+                out[f, i] = out[f, p] @ local
+    return out.reshape(*batch, len(parents), 4, 4)
+
+
+@pytest.fixture(scope="module")
+def tree():
+    return random_tree(np.random.default_rng(3), 23)
+
+
+@pytest.mark.parametrize("batch", [(), (7,), (2, 3)])
+def test_fk_matches_numpy_matrices_and_serial(tree, batch):
+    rng = np.random.default_rng(1)
+    n = tree.num_bones
+    q = random_quaternions(rng, int(np.prod(batch)) * n).reshape(*batch, n, 4)
+    root = rng.normal(size=(*batch, 3))
+    pose = Pose(root, q)
+    ref = numpy_matrix_fk(tree.parents, np.asarray(tree.offsets), root, q)
+    out = fk(tree, pose)
+    assert out.positions.shape == (*batch, n, 3) and out.rotations.shape == (*batch, n, 4)
+    np.testing.assert_allclose(out.positions, ref[..., :3, 3], atol=1e-10)
+    np.testing.assert_allclose(fk_matrices(tree, pose), ref, atol=1e-10)
+    ser = fk_serial(tree, pose)
+    np.testing.assert_allclose(out.positions, ser.positions, atol=1e-12)
+    np.testing.assert_allclose(out.rotations, ser.rotations, atol=1e-12)
+
+
+def test_fk_with_animated_translations(tree):
+    rng = np.random.default_rng(2)
+    n = tree.num_bones
+    q = random_quaternions(rng, 4 * n).reshape(4, n, 4)
+    root, tr = rng.normal(size=(4, 3)), rng.normal(size=(4, n, 3))
+    ref = numpy_matrix_fk(tree.parents, None, root, q, tr)
+    out = jax.jit(fk)(tree, Pose(root, q, tr))
+    np.testing.assert_allclose(out.positions, ref[..., :3, 3], atol=1e-10)
+    np.testing.assert_allclose(fk_serial(tree, Pose(root, q, tr)).positions, out.positions, atol=1e-12)
+
+
+def test_fk_float32_jit_vmap(tree):
+    rng = np.random.default_rng(4)
+    n = tree.num_bones
+    q = random_quaternions(rng, 6 * n).reshape(6, n, 4).astype(np.float32)
+    root = rng.normal(size=(6, 3)).astype(np.float32)
+    sk32 = Skeleton(tree.names, tree.parents, np.asarray(tree.offsets, np.float32))
+    out = jax.jit(fk)(sk32, Pose(root, q))
+    assert out.positions.dtype == jnp.float32
+    vm = jax.vmap(lambda r, qq: fk(sk32, Pose(r, qq)).positions)(root, q)
+    np.testing.assert_allclose(vm, out.positions, atol=1e-5)
+    ref = numpy_matrix_fk(tree.parents, np.asarray(tree.offsets), root, q.astype(np.float64))
+    np.testing.assert_allclose(out.positions, ref[..., :3, 3], atol=1e-4)
+
+
+def test_fk_rejects_wrong_bone_count(tree):
+    with pytest.raises(ValueError, match="pose has 3 bones but the skeleton has 23"):
+        fk(tree, Pose(np.zeros(3), np.tile([1.0, 0, 0, 0], (3, 1))))
+
+
+def _fd(f, x, h=1e-6):
+    g = np.zeros_like(x)
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e.flat[i] = h
+        g.flat[i] = (f(x + e) - f(x - e)) / (2 * h)
+    return g
+
+
+@pytest.mark.parametrize("at_identity", [True, False])
+def test_gradient_through_fk_matches_finite_differences(at_identity):
+    from jaxik import quat
+
+    rng = np.random.default_rng(5)
+    sk = random_tree(rng, 9)
+    base = quat.identity((9,)) if at_identity else random_quaternions(rng, 9)
+    root = rng.normal(size=3)
+    target = rng.normal(size=(9, 3))
+
+    def loss(params):
+        v, off = params[:27].reshape(9, 3), params[27:].reshape(9, 3)
+        skel = Skeleton(sk.names, sk.parents, off)
+        pose = Pose(root, quat.multiply(base, quat.exp(v)))
+        return jnp.sum((fk(skel, pose).positions - target) ** 2)
+
+    x0 = np.concatenate([np.zeros(27), np.asarray(sk.offsets).ravel()])
+    g = np.asarray(jax.grad(loss)(x0))
+    assert np.all(np.isfinite(g)) and np.abs(g[:27]).max() > 1e-3
+    jloss = jax.jit(loss)
+    np.testing.assert_allclose(g, _fd(lambda x: float(jloss(x)), x0), rtol=1e-6, atol=1e-6)
