@@ -1,0 +1,824 @@
+"""BVH motion capture files: read into `Skeleton` + `Motion`, write them back.
+
+Conventions (see docs/bvh.md):
+- Rotations compose intrinsically in the order the channels are listed:
+  `Zrotation Yrotation Xrotation` is `R_z R_y R_x`. Angles in the file are degrees; rotations
+  come back as wxyz quaternions.
+- Root position channels replace the root OFFSET (`root_offset="replace"`, the default: Blender,
+  bvhio, CMU, LAFAN1, Rokoko) or are added to it (`root_offset="add"`, some Rigify exports).
+  In both modes the OFFSET is kept in `skeleton.offsets[0]`, so saving can write it back.
+- Position channels on non-root joints replace that joint's OFFSET; they become
+  `Pose.translations` (`None` when the file has none).
+- End Sites become leaf bones with `end_sites=True`, identity rotations and channels `()`, named
+  `<Parent>_End` (`<Parent>_End2`, ... where that name is taken).
+
+Parsing and writing are plain numpy: nothing here is traced or jitted.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import re
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..pose import Motion, Pose
+from ..skeleton import Skeleton
+
+__all__ = [
+    "BVHError",
+    "load_bvh",
+    "save_bvh",
+    "parse_bvh_string",
+    "format_bvh_string",
+    "CHANNEL_NAMES",
+]
+
+CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
+_CANONICAL = {c.lower(): c for c in CHANNEL_NAMES}
+_AXIS = {"x": 0, "y": 1, "z": 2}
+_ROOT_MODES = ("replace", "add")
+_DEFAULT_ROOT_CHANNELS = ("Xposition", "Yposition", "Zposition") + ("Zrotation", "Yrotation")
+_DEFAULT_ROOT_CHANNELS += ("Xrotation",)
+_DEFAULT_JOINT_CHANNELS = ("Zrotation", "Yrotation", "Xrotation")
+_POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
+
+_TOKEN = re.compile(r"[{}]|[^\s{}]+")
+_BINARY = re.compile(r"[\x00-\x08\x0e-\x1f\x7f]")
+_FRAMES = re.compile(r"^\s*frames\s*:\s*(.*?)\s*$", re.IGNORECASE)
+_FRAME_TIME = re.compile(r"^\s*frame\s+time\s*:\s*(.*?)\s*$", re.IGNORECASE)
+_NAME_OK = re.compile(r"[^\s{}]+( [^\s{}]+)*")
+
+
+class BVHError(ValueError):
+    """A BVH file that cannot be read or a motion that cannot be written as BVH.
+
+    The message starts with `path:line:` where the line is known. `path`, `line` and `reason`
+    are also kept as attributes.
+    """
+
+    def __init__(self, reason: str, path: str | None = None, line: int | None = None):
+        self.reason = reason
+        self.path = path
+        self.line = line
+        where = path or ""
+        if line is not None:
+            where = f"{where}:{line}" if where else f"line {line}"
+        super().__init__(f"{where}: {reason}" if where else reason)
+
+
+def _show(token: str) -> str:
+    """A token quoted for an error message, shortened if long."""
+    return repr(token if len(token) <= 40 else token[:37] + "...")
+
+
+# ----------------------------------------------------------------------------------------------
+# reading
+
+
+@dataclass
+class _Node:
+    name: str
+    parent: int
+    line: int
+    end_site: bool = False
+    offset: tuple[float, float, float] | None = None
+    channels: tuple[str, ...] = ()
+    channels_line: int = 0
+    has_children: bool = False
+
+
+@dataclass
+class _Lexer:
+    """Tokens of the hierarchy, read line by line so the MOTION block is never tokenised."""
+
+    lines: list[str]
+    path: str
+    row: int = 0
+    buf: list[tuple[str, int]] = field(default_factory=list)
+
+    def error(self, reason: str, line: int | None = None) -> BVHError:
+        return BVHError(reason, self.path, line if line is not None else max(self.row, 1))
+
+    def peek(self) -> tuple[str, int] | None:
+        while not self.buf and self.row < len(self.lines):
+            self.row += 1
+            self.buf = [(t, self.row) for t in reversed(_TOKEN.findall(self.lines[self.row - 1]))]
+        return self.buf[-1] if self.buf else None
+
+    def next(self, expected: str) -> tuple[str, int]:
+        tok = self.peek()
+        if tok is None:
+            raise self.error(f"unexpected end of file, expected {expected}", len(self.lines))
+        return self.buf.pop()
+
+    def expect(self, word: str, after: str) -> int:
+        tok, line = self.next(f"{word!r} {after}")
+        if tok.lower() != word.lower():
+            raise self.error(f"expected {word!r} {after}, got {_show(tok)}", line)
+        return line
+
+    def number(self, what: str) -> float:
+        tok, line = self.next(what)
+        try:
+            value = float(tok)
+        except ValueError:
+            raise self.error(f"expected {what}, got {_show(tok)}", line) from None
+        if not np.isfinite(value):
+            raise self.error(f"expected {what}, got {_show(tok)} (not a finite number)", line)
+        return value
+
+    def name(self, keyword: str, line: int) -> str:
+        """The rest of the keyword's line up to an opening brace, spaces kept single."""
+        parts = []
+        while (tok := self.peek()) is not None and tok[1] == line and tok[0] != "{":
+            parts.append(self.buf.pop()[0])
+        if not parts:
+            raise self.error(f"expected a joint name after {keyword}", line)
+        return " ".join(parts)
+
+
+def _describe(node: _Node) -> str:
+    if node.end_site:
+        return f"End Site of {node.name}"
+    return f"{'ROOT' if node.parent < 0 else 'JOINT'} {node.name}"
+
+
+def _parse_channels(lex: _Lexer, node: _Node, line: int) -> None:
+    what = f"in {_describe(node)}"
+    if node.end_site:
+        raise lex.error(f"an End Site has no channels (CHANNELS {what})", line)
+    if node.channels_line:
+        raise lex.error(f"second CHANNELS {what} (first at line {node.channels_line})", line)
+    if node.has_children:
+        raise lex.error(f"CHANNELS {what} must come before its child joints", line)
+    tok, tline = lex.next("a channel count after CHANNELS")
+    if not tok.isdigit():
+        raise lex.error(f"expected a channel count after CHANNELS, got {_show(tok)}", tline)
+    count = int(tok)
+    if count > 6:
+        raise lex.error(f"CHANNELS {count} {what}: at most 6 channels are possible", tline)
+    names: list[str] = []
+    for k in range(count):
+        tok, tline = lex.next(f"{count} channel names after CHANNELS {count}")
+        canon = _CANONICAL.get(tok.lower())
+        if canon is None:
+            if tok.upper() in ("JOINT", "END", "OFFSET", "CHANNELS", "MOTION", "}", "{"):
+                raise lex.error(
+                    f"expected {count} channel names after CHANNELS {count} {what}, got only "
+                    f"{k} before {_show(tok)}",
+                    tline,
+                )
+            raise lex.error(
+                f"unknown channel name {_show(tok)} {what}; expected one of "
+                f"{', '.join(CHANNEL_NAMES)}",
+                tline,
+            )
+        if canon in names:
+            raise lex.error(f"channel {canon} is listed twice {what}", tline)
+        names.append(canon)
+    node.channels = tuple(names)
+    node.channels_line = line
+
+
+def _parse_hierarchy(lex: _Lexer) -> list[_Node]:
+    first = lex.peek()
+    if first is None:
+        raise lex.error("empty file, expected 'HIERARCHY'", 1)
+    lex.expect("HIERARCHY", "at the start of a BVH file")
+    line = lex.expect("ROOT", "after HIERARCHY")
+    nodes = [_Node(lex.name("ROOT", line), -1, line)]
+    lex.expect("{", f"after ROOT {nodes[0].name}")
+    stack = [0]
+    while stack:
+        cur = nodes[stack[-1]]
+        tok, line = lex.next(f"'}}' closing {_describe(cur)} (opened at line {cur.line})")
+        word = tok.upper()
+        if word == "OFFSET":
+            if cur.offset is not None:
+                raise lex.error(f"second OFFSET in {_describe(cur)}", line)
+            what = f"3 numbers after OFFSET in {_describe(cur)}"
+            cur.offset = (lex.number(what), lex.number(what), lex.number(what))
+        elif word == "CHANNELS":
+            _parse_channels(lex, cur, line)
+        elif word in ("JOINT", "END"):
+            if cur.end_site:
+                raise lex.error(
+                    f"an End Site cannot have children ({tok} in {_describe(cur)})", line
+                )
+            if word == "JOINT":
+                node = _Node(lex.name("JOINT", line), stack[-1], line)
+            else:
+                lex.expect("Site", "after 'End'")
+                node = _Node(cur.name, stack[-1], line, end_site=True)
+            lex.expect("{", f"after {_describe(node)}")
+            cur.has_children = True
+            nodes.append(node)
+            stack.append(len(nodes) - 1)
+        elif tok == "}":
+            if cur.offset is None:
+                raise lex.error(f"{_describe(cur)} (line {cur.line}) has no OFFSET", line)
+            stack.pop()
+        elif word in ("MOTION", "ROOT"):
+            raise lex.error(
+                f"expected '}}' closing {_describe(cur)} (opened at line {cur.line}) before {tok}",
+                line,
+            )
+        else:
+            expected = (
+                "OFFSET or '}'" if cur.end_site else "OFFSET, CHANNELS, JOINT, End Site or '}'"
+            )
+            raise lex.error(
+                f"expected {expected} in {_describe(cur)} (opened at line {cur.line}), "
+                f"got {_show(tok)}",
+                line,
+            )
+    tok, line = lex.next("'MOTION' after the hierarchy")
+    if tok.upper() == "ROOT":
+        raise lex.error("a second ROOT: files with several skeletons are not supported", line)
+    if tok.upper() != "MOTION":
+        raise lex.error(f"expected 'MOTION' after the hierarchy, got {_show(tok)}", line)
+    if lex.buf:  # the rest of the MOTION line; peek() would read on into the next one
+        raise lex.error(f"unexpected {_show(lex.buf[-1][0])} after MOTION", line)
+    return nodes
+
+
+def _name_bones(nodes: list[_Node], lex: _Lexer) -> list[str]:
+    seen: dict[str, int] = {}
+    for node in nodes:
+        if not node.end_site:
+            if node.name in seen:
+                raise lex.error(
+                    f"duplicate joint name {node.name!r} (first at line {seen[node.name]})",
+                    node.line,
+                )
+            seen[node.name] = node.line
+    names = []
+    for node in nodes:
+        if node.end_site:
+            base = f"{node.name}_End"
+            name, k = base, 1
+            while name in seen:
+                k += 1
+                name = f"{base}{k}"
+            seen[name] = node.line
+            names.append(name)
+        else:
+            names.append(node.name)
+    return names
+
+
+def _rotation_axes(node: _Node) -> str:
+    return "".join(c[0].lower() for c in node.channels if c.endswith("rotation"))
+
+
+def _next_content(lines: list[str], row: int) -> int:
+    while row < len(lines) and not lines[row].strip():
+        row += 1
+    return row
+
+
+def _parse_motion_header(lex: _Lexer) -> tuple[int, float, int]:
+    lines, path = lex.lines, lex.path
+    row = _next_content(lines, lex.row)
+    if row >= len(lines):
+        raise BVHError("unexpected end of file, expected 'Frames: <count>'", path, len(lines))
+    m = _FRAMES.match(lines[row])
+    if not m:
+        got = lines[row].strip()
+        raise BVHError(f"expected 'Frames: <count>', got {_show(got)}", path, row + 1)
+    try:
+        frames = int(m.group(1))
+    except ValueError:
+        raise BVHError(
+            f"expected an integer frame count after 'Frames:', got {_show(m.group(1))}",
+            path,
+            row + 1,
+        ) from None
+    if frames < 0:
+        raise BVHError(f"the frame count must be 0 or more, got {frames}", path, row + 1)
+    frames_line = row + 1
+    row = _next_content(lines, row + 1)
+    if row >= len(lines):
+        raise BVHError("unexpected end of file, expected 'Frame Time: <seconds>'", path, len(lines))
+    m = _FRAME_TIME.match(lines[row])
+    if not m:
+        got = lines[row].strip()
+        raise BVHError(f"expected 'Frame Time: <seconds>', got {_show(got)}", path, row + 1)
+    try:
+        dt = float(m.group(1))
+    except ValueError:
+        dt = float("nan")
+    if not (np.isfinite(dt) and dt > 0):
+        raise BVHError(
+            f"expected a positive number of seconds after 'Frame Time:', got {_show(m.group(1))}",
+            path,
+            row + 1,
+        )
+    lex.row = row + 1
+    return frames, dt, frames_line
+
+
+def _parse_motion_data(
+    lex: _Lexer, frames: int, frames_line: int, columns: list[str]
+) -> np.ndarray:
+    """The MOTION rows as a `(frames, channels)` float64 array, checked row by row."""
+    path, lines, start = lex.path, lex.lines, lex.row
+    nchan = len(columns)
+    rows: list[list[str]] = []
+    numbers: list[int] = []
+    for k in range(start, len(lines)):
+        toks = lines[k].split()
+        if toks:
+            rows.append(toks)
+            numbers.append(k + 1)
+    if nchan == 0 and not rows:
+        return np.zeros((frames, 0))
+    if len(rows) < frames:
+        raise BVHError(
+            f"expected {frames} frames ('Frames:' at line {frames_line}), but the file ends "
+            f"after {len(rows)}",
+            path,
+            len(lines),
+        )
+    if len(rows) > frames:
+        raise BVHError(
+            f"more data rows than the {frames} frames declared at line {frames_line}",
+            path,
+            numbers[frames],
+        )
+    counts = np.fromiter(map(len, rows), dtype=np.int64, count=len(rows))
+    bad = np.flatnonzero(counts != nchan)
+    if bad.size:
+        k = int(bad[0])
+        raise BVHError(
+            f"frame {k} has {counts[k]} values, expected {nchan} (one per channel)",
+            path,
+            numbers[k],
+        )
+    flat = list(itertools.chain.from_iterable(rows))
+    try:
+        data = np.array(flat, dtype=np.float64).reshape(frames, nchan)
+    except ValueError:
+        for k, toks in enumerate(rows):
+            for c, tok in enumerate(toks):
+                try:
+                    float(tok)
+                except ValueError:
+                    raise BVHError(
+                        f"frame {k}: expected a number for {columns[c]}, got {_show(tok)}",
+                        path,
+                        numbers[k],
+                    ) from None
+        raise  # pragma: no cover - numpy and float() agree on what a number is
+    finite = np.isfinite(data)
+    if not finite.all():
+        k, c = (int(i) for i in np.argwhere(~finite)[0])
+        raise BVHError(
+            f"frame {k}: {columns[c]} is {_show(rows[k][c])}, expected a finite number",
+            path,
+            numbers[k],
+        )
+    return data
+
+
+def _axis_quat(axis: int, angle: np.ndarray) -> np.ndarray:
+    q = np.zeros((*angle.shape, 4))
+    q[..., 0] = np.cos(0.5 * angle)
+    q[..., axis + 1] = np.sin(0.5 * angle)
+    return q
+
+
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def _euler_to_quat(degrees: np.ndarray, axes: str) -> np.ndarray:
+    """Intrinsic rotations about `axes` (one to three, in order) of angles `(..., len(axes))`."""
+    angles = np.deg2rad(degrees)
+    q = _axis_quat(_AXIS[axes[0]], angles[..., 0])
+    for k in range(1, len(axes)):
+        q = _qmul(q, _axis_quat(_AXIS[axes[k]], angles[..., k]))
+    return q
+
+
+def _check_root_mode(root_offset: str) -> str:
+    if root_offset not in _ROOT_MODES:
+        raise ValueError(f"root_offset must be 'replace' or 'add', got {root_offset!r}")
+    return root_offset
+
+
+def parse_bvh_string(
+    text: str, name: str = "<string>", root_offset: str = "replace"
+) -> tuple[Skeleton, Motion]:
+    """Parse the text of a BVH file; see `load_bvh`. `name` is used in error messages."""
+    _check_root_mode(root_offset)
+    if text.startswith("\ufeff"):
+        text = text[1:]
+    text = text.replace("\r\n", "\n").replace("\r", "\n")
+    lines = text.split("\n")
+    if lines and not lines[-1]:
+        lines.pop()
+    lex = _Lexer(lines, name)
+    binary = _BINARY.search(text, 0, 65536)
+    if binary:
+        line = text.count("\n", 0, binary.start()) + 1
+        byte = ord(binary.group())
+        raise BVHError(f"binary data (byte 0x{byte:02x}), this is not a text BVH file", name, line)
+    if not text.strip():
+        raise BVHError("empty file, expected 'HIERARCHY'", name, 1)
+
+    nodes = _parse_hierarchy(lex)
+    names = _name_bones(nodes, lex)
+    for node in nodes:
+        axes = _rotation_axes(node)
+        if len(set(axes)) != len(axes):
+            raise lex.error(
+                f"a rotation axis is listed twice in CHANNELS of {_describe(node)}; only "
+                "Tait-Bryan orders (three different axes) are supported",
+                node.channels_line,
+            )
+    frames, dt, frames_line = _parse_motion_header(lex)
+    columns = [f"{names[i]} {c}" for i, node in enumerate(nodes) for c in node.channels]
+    data = _parse_motion_data(lex, frames, frames_line, columns)
+
+    nb = len(nodes)
+    offsets = np.asarray([node.offset for node in nodes], dtype=np.float64)
+    root = np.repeat(offsets[:1], frames, axis=0)
+    rotations = np.zeros((frames, nb, 4))
+    rotations[..., 0] = 1.0
+    translations = None
+    groups: dict[str, tuple[list[int], list[list[int]]]] = {}
+    col = 0
+    for i, node in enumerate(nodes):
+        rot_cols = []
+        for c in node.channels:
+            axis = _AXIS[c[0].lower()]
+            if c.endswith("position"):
+                if i == 0:
+                    if root_offset == "add":
+                        root[:, axis] += data[:, col]
+                    else:
+                        root[:, axis] = data[:, col]
+                else:
+                    if translations is None:
+                        translations = np.repeat(offsets[None], frames, axis=0)
+                    translations[:, i, axis] = data[:, col]
+            else:
+                rot_cols.append(col)
+            col += 1
+        if rot_cols:
+            bones, cols = groups.setdefault(_rotation_axes(node), ([], []))
+            bones.append(i)
+            cols.append(rot_cols)
+    for axes, (bones, cols) in groups.items():
+        rotations[:, bones] = _euler_to_quat(data[:, np.asarray(cols)], axes)
+
+    skeleton = Skeleton(
+        names,
+        [node.parent for node in nodes],
+        offsets,
+        end_sites=[node.end_site for node in nodes],
+        channels=[node.channels for node in nodes],
+    )
+    return skeleton, Motion(Pose(root, rotations, translations), 1.0 / dt)
+
+
+def load_bvh(path: str | os.PathLike, root_offset: str = "replace") -> tuple[Skeleton, Motion]:
+    """Read a BVH file into a skeleton and a motion.
+
+    **Arguments:**
+    - `path`: the file.
+    - `root_offset`: `"replace"` (default) puts the root position channels in
+      `root_position` as they are; `"add"` adds the root OFFSET to them. Either way the OFFSET
+      stays in `skeleton.offsets[0]`.
+
+    **Returns:** `(skeleton, motion)`: End Sites are leaf bones (`end_sites=True`), each bone
+    keeps its channel names in `skeleton.channels`; `motion.pose` has `root_position`
+    `(frames, 3)`, `rotations` `(frames, bones, 4)` (wxyz) and `translations`
+    `(frames, bones, 3)` or `None`, float64 where x64 is enabled; `motion.fps` is
+    `1 / Frame Time`.
+
+    **Raises:** `BVHError` (a `ValueError`) naming the file, the line and what was expected;
+    `OSError` when the file cannot be read.
+    """
+    _check_root_mode(root_offset)
+    raw = Path(path).read_bytes()
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        # old exporters write Latin-1 names; binary data is caught by the parser
+        text = raw.decode("latin-1")
+    return parse_bvh_string(text, os.fspath(path), root_offset)
+
+
+# ----------------------------------------------------------------------------------------------
+# writing
+
+
+def _fmt(x) -> str:
+    """Shortest decimal that reads back as the same number, never in exponent notation."""
+    return np.format_float_positional(x + x.dtype.type(0), trim="-")
+
+
+def _layout(skeleton: Skeleton, translations: np.ndarray | None, where: str):
+    """Channel names per bone: the skeleton's own, or a default for skeletons built in code."""
+    nb = skeleton.num_bones
+    if skeleton.channels is not None:
+        layout = []
+        for i, chans in enumerate(skeleton.channels):
+            canon = []
+            for c in chans:
+                cc = _CANONICAL.get(c.lower())
+                if cc is None:
+                    raise BVHError(
+                        f"bone {skeleton.names[i]!r} has unknown channel {c!r}; expected one "
+                        f"of {', '.join(CHANNEL_NAMES)}",
+                        where,
+                    )
+                if cc in canon:
+                    raise BVHError(f"bone {skeleton.names[i]!r} lists {cc} twice", where)
+                canon.append(cc)
+            if skeleton.end_sites[i] and canon:
+                raise BVHError(f"End Site {skeleton.names[i]!r} has channels {chans}", where)
+            layout.append(tuple(canon))
+        return layout
+    offsets = np.asarray(skeleton.offsets, dtype=np.float64)
+    layout = []
+    for i in range(nb):
+        if skeleton.end_sites[i]:
+            layout.append(())
+        elif i == 0:
+            layout.append(_DEFAULT_ROOT_CHANNELS)
+        elif translations is not None and not np.allclose(
+            translations[:, i], offsets[i], rtol=1e-6, atol=1e-9
+        ):
+            layout.append(_POSITION_CHANNELS + _DEFAULT_JOINT_CHANNELS)
+        else:
+            layout.append(_DEFAULT_JOINT_CHANNELS)
+    return layout
+
+
+def _wrap(deg: np.ndarray) -> np.ndarray:
+    """Angles in degrees wrapped to (-180, 180]."""
+    return 180.0 - np.mod(180.0 - deg, 360.0)
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(n > 0, q / np.where(n > 0, n, 1.0), np.array([1.0, 0.0, 0.0, 0.0]))
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def _to_euler(q: np.ndarray, order: str) -> np.ndarray:
+    """Intrinsic Euler angles in degrees: numpy twin of `quat.to_euler(q, order, degrees=True)`.
+
+    Same formulas and gimbal-lock rule (middle angle in [-90, 90], at lock the last angle is 0);
+    numpy so that saving neither compiles nor depends on the x64 flag.
+    """
+    m = _quat_to_matrix(np.asarray(q, dtype=np.float64))
+    i, j, k = (_AXIS[c] for c in order)
+    s = 1.0 if (j - i) % 3 == 1 else -1.0
+    b = np.arctan2(s * m[..., i, k], np.sqrt(m[..., i, i] ** 2 + m[..., i, j] ** 2))
+    locked = np.sqrt(m[..., i, i] ** 2 + m[..., i, j] ** 2) < 1e-7
+    a = np.where(
+        locked,
+        np.arctan2(s * m[..., k, j], m[..., j, j]),
+        np.arctan2(-s * m[..., j, k], m[..., k, k]),
+    )
+    c = np.where(locked, 0.0, np.arctan2(-s * m[..., i, j], m[..., i, i]))
+    return np.rad2deg(np.stack([a, b, c], axis=-1))
+
+
+def _quat_to_angles(q: np.ndarray, axes: str) -> tuple[np.ndarray, np.ndarray]:
+    """Angles (degrees) about `axes` of rotations `q (frames, 4)`, and the largest residual
+    angle about the axes that have no channel (0 when all three are present)."""
+    full = axes + "".join(a for a in "xyz" if a not in axes)
+    ang = _to_euler(q, full)
+    if len(axes) == 3:
+        return ang, np.zeros(len(q))
+    if len(axes) == 2:
+        # R_i(a) R_j(b) with |b| > 90 comes back as (a + 180, 180 - b, 180): take the other
+        # of the two Euler solutions, the one with no rotation about the missing axis.
+        flip = np.abs(ang[:, 2]) > 90.0
+        alt = np.stack([ang[:, 0] + 180.0, 180.0 - ang[:, 1], ang[:, 2] + 180.0], axis=-1)
+        ang = np.where(flip[:, None], _wrap(alt), ang)
+    residual = np.abs(_wrap(ang[:, len(axes) :])).max(axis=-1, initial=0.0)
+    return ang[:, : len(axes)], residual
+
+
+def format_bvh_string(
+    skeleton: Skeleton, motion: Motion, root_offset: str = "replace", decimals: int = 6
+) -> str:
+    """The text of a BVH file for a skeleton and motion; see `save_bvh`."""
+    return _format(skeleton, motion, root_offset, decimals, "<string>")
+
+
+def _format(skeleton: Skeleton, motion: Motion, root_offset: str, decimals: int, where: str):
+    _check_root_mode(root_offset)
+    nb = skeleton.num_bones
+    pose = motion.pose
+    rot = np.asarray(pose.rotations)
+    if rot.ndim != 3 or rot.shape[1] != nb:
+        raise BVHError(
+            f"the motion's rotations have shape {rot.shape}, expected (frames, {nb}, 4) for "
+            "this skeleton",
+            where,
+        )
+    frames = rot.shape[0]
+    root = np.asarray(pose.root_position, dtype=np.float64)
+    trans = None if pose.translations is None else np.asarray(pose.translations, np.float64)
+    offsets_native = np.asarray(skeleton.offsets)
+    offsets = offsets_native.astype(np.float64)
+    for what, arr in (
+        ("rotations", rot),
+        ("root_position", root),
+        ("translations", trans),
+        ("offsets", offsets[None]),
+    ):
+        if arr is None:
+            continue
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            idx = np.argwhere(bad)[0]
+            if what == "root_position":
+                at = f"at frame {idx[0]}"
+            elif what == "offsets":
+                at = f"of bone {skeleton.names[idx[1]]!r}"
+            else:
+                at = f"of bone {skeleton.names[idx[1]]!r} at frame {idx[0]}"
+            raise BVHError(f"cannot save non-finite {what} (NaN or inf) {at}", where)
+    bad_names = [n for n in skeleton.names if not _NAME_OK.fullmatch(n)]
+    if bad_names:
+        raise BVHError(
+            f"bone name {bad_names[0]!r} cannot be written to BVH (braces, tabs, newlines or "
+            "repeated spaces)",
+            where,
+        )
+    layout = _layout(skeleton, trans, where)
+    children: list[list[int]] = [[] for _ in range(nb)]
+    for i, p in enumerate(skeleton.parents):
+        if p >= 0:
+            children[p].append(i)
+    for i in range(nb):
+        if skeleton.end_sites[i] and children[i]:
+            raise BVHError(f"End Site {skeleton.names[i]!r} has children", where)
+
+    scale = max(1.0, float(np.abs(offsets).max(initial=0.0)), float(np.abs(root).max(initial=0)))
+    pos_tol = 1e-5 * scale
+
+    def columns(i: int) -> list[np.ndarray]:
+        name = skeleton.names[i]
+        out = []
+        chans = layout[i]
+        present = {c[0].lower() for c in chans if c.endswith("position")}
+        if i == 0:
+            base = root
+            target = root - offsets[0] if root_offset == "add" else root
+        else:
+            base = trans[:, i] if trans is not None else np.broadcast_to(offsets[i], (frames, 3))
+            target = base
+        for a, axis in enumerate("xyz"):
+            if axis not in present:
+                dev = np.abs(base[:, a] - offsets[i, a]) if frames else np.zeros(0)
+                if dev.size and dev.max() > pos_tol:
+                    k = int(dev.argmax())
+                    what = "root_position" if i == 0 else "translation"
+                    raise BVHError(
+                        f"bone {name!r} has no {axis.upper()}position channel, but its "
+                        f"{what} differs from its OFFSET by {dev[k]:.6g} at frame {k}",
+                        where,
+                    )
+        axes = "".join(c[0].lower() for c in chans if c.endswith("rotation"))
+        if len(set(axes)) != len(axes):
+            raise BVHError(f"bone {name!r} lists a rotation axis twice in {chans}", where)
+        if axes:
+            angles, residual = _quat_to_angles(rot[:, i], axes)
+        else:
+            angles = np.zeros((frames, 0))
+            w = np.abs(rot[:, i, 0]) / np.maximum(np.linalg.norm(rot[:, i], axis=-1), 1e-300)
+            residual = np.rad2deg(2.0 * np.arccos(np.clip(w, 0.0, 1.0)))
+        if frames and not skeleton.end_sites[i] and residual.max() > 1e-3:
+            k = int(residual.argmax())
+            raise BVHError(
+                f"bone {name!r} has rotation channels only about {axes.upper() or 'no axes'}, "
+                f"but its rotation at frame {k} turns {residual[k]:.6g} degrees about another "
+                "axis",
+                where,
+            )
+        for c in chans:
+            a = _AXIS[c[0].lower()]
+            if c.endswith("position"):
+                out.append(target[:, a])
+            else:
+                out.append(angles[:, axes.index(c[0].lower())])
+        return out
+
+    lines = ["HIERARCHY"]
+    cols: list[np.ndarray] = []
+    stack: list[tuple[int, int, bool]] = [(0, 0, True)]
+    while stack:
+        i, depth, opening = stack.pop()
+        ind = "\t" * depth
+        if not opening:
+            lines.append(f"{ind}}}")
+            continue
+        off = " ".join(_fmt(v) for v in offsets_native[i])
+        if skeleton.end_sites[i]:
+            lines += [f"{ind}End Site", f"{ind}{{", f"{ind}\tOFFSET {off}", f"{ind}}}"]
+            continue
+        lines += [f"{ind}{'ROOT' if i == 0 else 'JOINT'} {skeleton.names[i]}", f"{ind}{{"]
+        lines.append(f"{ind}\tOFFSET {off}")
+        lines.append(" ".join([f"{ind}\tCHANNELS {len(layout[i])}", *layout[i]]).rstrip())
+        cols += columns(i)
+        stack.append((i, depth, False))
+        stack += [(c, depth + 1, True) for c in reversed(children[i])]
+    lines += ["MOTION", f"Frames: {frames}", f"Frame Time: {_fmt(np.float64(1.0 / motion.fps))}"]
+    if cols and frames:
+        data = np.round(np.stack(cols, axis=-1), decimals) + 0.0  # + 0.0 turns -0.0 into 0.0
+        row = " ".join([f"%.{decimals}f"] * data.shape[1])
+        lines += [row % tuple(r) for r in data.tolist()]
+    elif frames:
+        lines += [""] * frames
+    return "\n".join(lines) + "\n"
+
+
+def save_bvh(
+    path: str | os.PathLike,
+    skeleton: Skeleton,
+    motion: Motion,
+    *,
+    root_offset: str = "replace",
+    decimals: int = 6,
+) -> None:
+    """Write a skeleton and motion as a BVH file, atomically.
+
+    Each bone keeps the channel layout in `skeleton.channels` (as read by `load_bvh`); a
+    skeleton built in code gets `Xposition Yposition Zposition Zrotation Yrotation Xrotation`
+    on the root, `Zrotation Yrotation Xrotation` on other joints (plus position channels where
+    `motion.pose.translations` differ from the offsets), and End Sites for bones flagged
+    `end_sites`. Bones are written depth first, children in index order.
+
+    **Arguments:**
+    - `path`: the file to write; an existing file is replaced only once the new one is complete.
+    - `skeleton`, `motion`: rotations `(frames, bones, 4)` are written as Euler angles in
+      degrees in each joint's order (middle angle in [-90, 90], the others in (-180, 180]).
+    - `root_offset`: as in `load_bvh`; with `"add"` the root channels hold `root_position`
+      minus the root OFFSET, so the file loads back with `root_offset="add"`.
+    - `decimals`: digits after the decimal point in the MOTION block.
+
+    **Raises:** `BVHError` if the motion cannot be written (NaN or inf, a rotation or
+    translation a joint has no channel for, a name BVH cannot hold); `OSError` naming `path`
+    if the file cannot be written. In both cases an existing file is left untouched.
+    """
+    where = os.fspath(path)
+    text = _format(skeleton, motion, root_offset, decimals, where)
+    _atomic_write(Path(path), text.encode("utf-8"))
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """Write to a temporary file beside `path`, then rename it over `path`."""
+    try:
+        mode = path.stat().st_mode & 0o777
+    except OSError:
+        umask = os.umask(0)
+        os.umask(umask)
+        mode = 0o666 & ~umask
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, mode)
+        os.replace(tmp, path)
+        tmp = None
+    except OSError as e:
+        raise OSError(e.errno, f"cannot save BVH file: {e.strerror}", os.fspath(path)) from e
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
