@@ -105,7 +105,9 @@ def main(argv=None):
     err = float(np.abs(np.asarray(out.positions) - wp).max())
 
     fk_med, fk_min = timeit(lambda: fk_c(skel, pose), args.repeats)
-    g_med, _ = timeit(lambda: grad_c(skel.offsets, pose.rotations, pose.root_position), args.repeats)
+    g_med, _ = timeit(
+        lambda: grad_c(skel.offsets, pose.rotations, pose.root_position), args.repeats
+    )
     np_med, _ = timeit(lambda: numpy_fk(skel.parents, np.asarray(skel.offsets), root, rot), 3)
 
     res = {

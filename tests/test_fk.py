@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import random_quaternions
 from scipy.spatial.transform import Rotation
 
+from conftest import random_quaternions
 from jaxik.fk import fk, fk_matrices, fk_serial
 from jaxik.pose import Pose
 from jaxik.skeleton import Skeleton
@@ -70,7 +70,9 @@ def test_fk_with_animated_translations(tree):
     ref = numpy_matrix_fk(tree.parents, None, root, q, tr)
     out = jax.jit(fk)(tree, Pose(root, q, tr))
     np.testing.assert_allclose(out.positions, ref[..., :3, 3], atol=1e-10)
-    np.testing.assert_allclose(fk_serial(tree, Pose(root, q, tr)).positions, out.positions, atol=1e-12)
+    np.testing.assert_allclose(
+        fk_serial(tree, Pose(root, q, tr)).positions, out.positions, atol=1e-12
+    )
 
 
 def test_fk_float32_jit_vmap(tree):

@@ -6,12 +6,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import random_quaternions
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
 
+from conftest import random_quaternions
 from jaxik import quat
 
 finite = st.floats(-1.0, 1.0, allow_nan=False, width=64)

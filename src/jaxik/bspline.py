@@ -398,85 +398,216 @@ def _default_ridge(dtype) -> float:
 
 # ---------------------------------------------------------------------------------------------
 # Fitting kernels
+#
+# Quasi-interpolant bookkeeping on a lattice of m cells. A sample at cell coordinate s lies
+# either on a knot k (s == k up to rounding) or inside cell c with local coordinate u in (0, 1).
+# The window of control row j (paper index i = j - 1) is the open interval (i - 2, i + 2), where
+# B_i is non-zero: cells j - 3 .. j and knots j - 2 .. j. Knot samples are kept apart from the
+# cells because a knot on the window's boundary must not count in it; this is what makes data
+# at the knots give the classical (-f_i-1 + 8 f_i - f_i+1) / 6.
+#
+# "moments" are (gram (m, 4, 4), knot_weight (m + 1,), cell (m, 4, C), knot (m + 1, C)):
+# sums over the samples of w B_a B_b and w B_a z per cell, and of w and w z per knot.
+
+# Basis values at a knot (u = 0: B_3 vanishes) and at the middle of a cell.
+_KNOT_BASIS = np.array([1.0, 4.0, 1.0]) / 6
+_HALF_BASIS = np.array([1.0, 23.0, 23.0, 1.0]) / 48
 
 
-def _cell_gram(b: Array, weights: Array, c: Array, cells: int) -> Array:
-    """Per-cell weighted Gram blocks `sum w B_a B_b`: `(cells, 4, 4)`."""
-    wb = weights[:, None] * b
-    outer = wb[:, :, None] * b[:, None, :]
-    return jax.ops.segment_sum(outer, c, num_segments=cells)
+def _stage_bases() -> list[np.ndarray]:
+    """B-spline coefficients (7, d + 1) of (x/2)^e, e <= d, for d = 0..3, x = local index - 3.
+
+    The coefficient of a cubic polynomial p on B_j is p(j) - p''(j) / 6.
+    """
+    x = np.arange(7.0) - 3
+    monomials = [np.ones(7), x / 2, x**2 / 4 - 1 / 12, x**3 / 8 - x / 8]
+    return [np.stack(monomials[: d + 1], axis=1) for d in range(4)]
 
 
-def _cell_moments(b: Array, weights: Array, values: Array, c: Array, cells: int) -> Array:
-    """Per-cell weighted moments `sum w B_a z`: `(cells, 4, channels)`."""
-    wb = weights[:, None] * b
-    terms = wb[:, :, None] * values[:, None, :]
-    return jax.ops.segment_sum(terms, c, num_segments=cells)
+_STAGE_BASES = _stage_bases()
 
 
-def _restrict_gram(gram: Array) -> Array:
-    """Cell Gram blocks on half as many cells, exactly (the coarse pieces are fine combinations)."""
+def _snap(times: Array, t0: Array, t1: Array, cells: int) -> tuple[Array, Array, Array, Array]:
+    """Knot index, knot flag, cell index and local coordinate of every sample."""
+    span = t1 - t0
+    span = jnp.where(span > 0, span, 1)
+    s = jnp.clip((times - t0) * (cells / span), 0, cells)
+    k = jnp.round(s)
+    eps = jnp.finfo(times.dtype).eps
+    tol = 4 * eps * cells * (1 + jnp.maximum(jnp.abs(t0), jnp.abs(t1)) / span)
+    on_knot = jnp.abs(s - k) <= tol
+    c = jnp.clip(jnp.floor(s), 0, cells - 1)
+    return k.astype(jnp.int32), on_knot, c.astype(jnp.int32), s - c
+
+
+def _sample_moments(times, values, weights, t0, t1, cells: int):
+    k, on_knot, c, u = _snap(times, t0, t1, cells)
+    b = _basis(u)
+    w_cell = jnp.where(on_knot, 0, weights)
+    w_knot = weights - w_cell
+    wb = w_cell[:, None] * b
+    gram = (
+        jnp.zeros((cells, 4, 4), b.dtype)
+        .at[c]
+        .add(wb[:, :, None] * b[:, None, :], mode="promise_in_bounds")
+    )
+    knot_weight = jnp.zeros((cells + 1,), b.dtype).at[k].add(w_knot, mode="promise_in_bounds")
+    # One scatter for both: a knot sample has zero cell part and vice versa.
+    terms = jnp.concatenate([wb, w_knot[:, None]], axis=1)[:, :, None] * values[:, None, :]
+    row = jnp.where(on_knot, k, c)
+    both = (
+        jnp.zeros((cells + 1, 5, values.shape[1]), values.dtype)
+        .at[row]
+        .add(terms, mode="promise_in_bounds")
+    )
+    return gram, knot_weight, both[:cells, :4], both[:, 4]
+
+
+def _restrict(moments):
+    """The same sums on half as many cells, exactly.
+
+    A coarse cell is two fine cells and the fine knot between them (at u = 1/2); its pieces are
+    fixed combinations of the fine pieces (the subdivision blocks).
+    """
+    gram, knot_weight, cell, knot = moments
     s = jnp.asarray(_SUBDIVISION, dtype=gram.dtype)
-    even, odd = gram[0::2], gram[1::2]
-    return jnp.einsum("ab,mbc,dc->mad", s[0], even, s[0]) + jnp.einsum(
-        "ab,mbc,dc->mad", s[1], odd, s[1]
+    half = jnp.asarray(_HALF_BASIS, dtype=gram.dtype)
+    gram_c = (
+        jnp.einsum("ab,mbc,dc->mad", s[0], gram[0::2], s[0])
+        + jnp.einsum("ab,mbc,dc->mad", s[1], gram[1::2], s[1])
+        + knot_weight[1::2, None, None] * jnp.outer(half, half)
     )
-
-
-def _restrict_moments(moments: Array) -> Array:
-    """Cell moments on half as many cells, exactly."""
-    s = jnp.asarray(_SUBDIVISION, dtype=moments.dtype)
-    return jnp.einsum("ab,mbk->mak", s[0], moments[0::2]) + jnp.einsum(
-        "ab,mbk->mak", s[1], moments[1::2]
+    cell_c = (
+        jnp.einsum("ab,mbk->mak", s[0], cell[0::2])
+        + jnp.einsum("ab,mbk->mak", s[1], cell[1::2])
+        + half[None, :, None] * knot[1::2, None, :]
     )
+    return gram_c, knot_weight[0::2], cell_c, knot[0::2]
 
 
-def _window_grams(gram: Array) -> Array:
-    """The 7x7 normal matrix of every window from the cell blocks: `(cells + 3, 7, 7)`.
+def _curve_moments(gram, knot_weight, control_points):
+    """Cell and knot moments of the curve itself (as if it were the data)."""
+    m = gram.shape[0]
+    local = jnp.stack([control_points[b : b + m] for b in range(4)], axis=1)
+    cell = jnp.einsum("mab,mbk->mak", gram, local)
+    at_knots = (control_points[:-2] + 4 * control_points[1:-1] + control_points[2:]) / 6
+    return cell, knot_weight[:, None] * at_knots
 
-    Window `j` (control row `j`) covers cells `j - 3 .. j`; cell `j - 3 + d` touches local
-    basis functions `d .. d + 3`. Cells outside the domain are zero, so basis functions that do
+
+def _window_grams(gram, knot_weight) -> Array:
+    """The 7x7 normal matrix of every window: `(cells + 3, 7, 7)`.
+
+    Cell `j - 3 + d` touches local basis functions `d .. d + 3`, knot `j - 2 + e` touches
+    `e + 1 .. e + 3`. Cells and knots outside the domain are zero, so basis functions that do
     not exist at the ends of the clip get zero rows and columns.
     """
     m = gram.shape[0]
-    padded = jnp.pad(gram, ((3, 3), (0, 0), (0, 0)))
-    return sum(jnp.pad(padded[d : d + m + 3], ((0, 0), (d, 3 - d), (d, 3 - d))) for d in range(4))
+    gram_p = jnp.pad(gram, ((3, 3), (0, 0), (0, 0)))
+    knot_p = jnp.pad(knot_weight, (2, 2))
+    beta = jnp.asarray(_KNOT_BASIS, dtype=gram.dtype)
+    kk = jnp.outer(beta, beta)
+    out = sum(jnp.pad(gram_p[d : d + m + 3], ((0, 0), (d, 3 - d), (d, 3 - d))) for d in range(4))
+    for e in range(3):
+        block = knot_p[e : e + m + 3, None, None] * kk
+        out = out + jnp.pad(block, ((0, 0), (e + 1, 3 - e), (e + 1, 3 - e)))
+    return out
 
 
-def _middle_rows(grams: Array, ridge: Array) -> Array:
-    """Middle row of the regularised pseudo-inverse of every window matrix: `(windows, 7)`."""
-    scale = jnp.trace(grams, axis1=-2, axis2=-1) / 7
+def _apply_rows(rows: Array, cell: Array, knot: Array) -> Array:
+    """Control points from the window rows and the cell and knot moments: `(cells + 3, C)`."""
+    m = cell.shape[0]
+    cell_p = jnp.pad(cell, ((3, 3), (0, 0), (0, 0)))
+    knot_p = jnp.pad(knot, ((2, 2), (0, 0)))
+    beta = jnp.asarray(_KNOT_BASIS, dtype=rows.dtype)
+    out = sum(jnp.einsum("ja,jak->jk", rows[:, d : d + 4], cell_p[d : d + m + 3]) for d in range(4))
+    for e in range(3):
+        out = out + (rows[:, e + 1 : e + 4] @ beta)[:, None] * knot_p[e : e + m + 3]
+    return out
+
+
+def _matmul(a: Array, b: Array) -> Array:
+    """`(i, j, W) @ (j, k, W)`: small matrices with the batch last (contiguous on CPU)."""
+    return jnp.sum(a[:, :, None] * b[None], axis=1)
+
+
+def _matvec(a: Array, v: Array) -> Array:
+    """`(i, j, W) @ (j, W)`."""
+    return jnp.sum(a * v[None], axis=1)
+
+
+def _inverse_spd(a: Array) -> Array:
+    """Inverse of a batch `(k, k, W)` of SPD matrices by Gauss-Jordan without pivoting.
+
+    SPD pivots are Schur-complement diagonals, bounded below by the smallest eigenvalue. The
+    loop runs over the (static, at most 7) size with whole-batch operations, which is far
+    cheaper on XLA:CPU than a batched LAPACK call per 7x7 matrix or a fully unrolled
+    element-wise factorisation.
+    """
+    k = a.shape[0]
+    tiny = jnp.finfo(a.dtype).tiny
+    eye = jnp.broadcast_to(jnp.eye(k, dtype=a.dtype)[:, :, None], a.shape)
+    aug = jnp.concatenate([a, eye], axis=1)
+    for p in range(k):
+        row = aug[p] / jnp.maximum(aug[p, p], tiny)[None]
+        aug = aug - aug[:, p][:, None] * row[None]
+        aug = aug.at[p].set(row)
+    return aug[:, k:]
+
+
+def _regularised_inverse(h: Array, ridge: Array) -> Array:
+    """Regularised pseudo-inverse `g(H)` of a batch `(k, k, W)`, `g(x) = f(x)^2 x`.
+
+    `f(x) = (1 - (lam / (x + lam))^3) / x` is a ridge solve plus two refinement steps
+    (iterated Tikhonov) with `lam = ridge * tr(H) / k`, and `g(H) = f(H) H f(H)`. It equals
+    `H^-1` to `O((lam / sigma_min)^3)` when H is well conditioned and goes to zero along the
+    directions H does not determine (the minimum-norm solution), without amplifying rounding
+    there as a plain ridge would (by `1 / lam`). Finite whatever H (zero for an empty window).
+    """
+    k = h.shape[0]
+    scale = jnp.trace(h) / k
     scale = jnp.where(scale > 0, scale, 1)
-    eye = jnp.eye(7, dtype=grams.dtype)
-    system = grams / scale[:, None, None] + ridge * eye
-    chol = jnp.linalg.cholesky(system)
-    e3 = jnp.broadcast_to(eye[3], grams.shape[:-1])
-
-    def solve(rhs):
-        return jax.scipy.linalg.cho_solve((chol, True), rhs[..., None])[..., 0]
-
-    y = solve(e3)
-    row = y
+    system = h / scale
+    eye = jnp.eye(k, dtype=h.dtype)[:, :, None]
+    inv = _inverse_spd(system + ridge * eye)
+    f = inv
     for _ in range(_REFINEMENT_STEPS):
-        y = ridge * solve(y)
-        row = row + y
-    return row / scale[:, None]
+        f = inv + ridge * _matmul(inv, f)
+    return _matmul(_matmul(f, system), f) / scale
 
 
-def _apply_rows(rows: Array, moments: Array) -> Array:
-    """Control points from window rows and cell moments: `(cells + 3, channels)`."""
-    m = moments.shape[0]
-    padded = jnp.pad(moments, ((3, 3), (0, 0), (0, 0)))
-    return sum(
-        jnp.einsum("ja,jak->jk", rows[:, d : d + 4], padded[d : d + m + 3]) for d in range(4)
-    )
+def _window_rows(grams: Array, ridge: Array) -> Array:
+    """Middle row of every window's local fit: `(windows, 7)`.
 
-
-def _gram_times(gram: Array, control_points: Array) -> Array:
-    """Per-cell moments of a curve given by control points: `sum_b G[c, a, b] phi[c + b]`."""
-    m = gram.shape[0]
-    local = jnp.stack([control_points[b : b + m] for b in range(4)], axis=1)
-    return jnp.einsum("mab,mbk->mak", gram, local)
+    The local fit runs in stages, each a regularised least-squares fit of the residual left by
+    the stages before: polynomials of degree 0, 1, 2, 3 (as B-spline coefficient sequences),
+    then all 7 B-splines. When the window determines the 7 coefficients this is the plain local
+    least-squares fit (each stage is a projection and the last one is exact). When it does not,
+    the fit is the polynomial of the highest degree the samples determine (1 sample: constant,
+    2: line, 3: parabola, 4 or more: cubic) plus a minimum-norm spline correction.
+    The stages are composed backwards on the row vector `e_3^T x`, which is all we keep.
+    """
+    g = jnp.moveaxis(grams, 0, -1)  # (7, 7, W)
+    windows = g.shape[-1]
+    e3 = jnp.zeros((7, windows), g.dtype).at[3].set(1)
+    w = _regularised_inverse(g, ridge)[:, 3]
+    # The four polynomial stages as one batch of 4x4 systems (padded with identity).
+    bases = []
+    for basis in _STAGE_BASES:
+        pad = np.zeros((7, 4))
+        pad[:, : basis.shape[1]] = basis
+        bases.append(pad)
+    t = jnp.asarray(np.stack(bases), g.dtype)  # (stage, 7, 4)
+    h = jnp.einsum("sia,ijw,sjb->absw", t, g, t)
+    filler = np.zeros((4, 4, 4, 1))
+    for d in range(4):
+        filler[d + 1 :, d + 1 :, d] = np.eye(3 - d)[:, :, None]
+    h = h + jnp.asarray(filler, g.dtype)
+    inv = _regularised_inverse(h.reshape(4, 4, 4 * windows), ridge).reshape(4, 4, 4, windows)
+    inv = inv * jnp.asarray(filler == 0, g.dtype)
+    for d in reversed(range(4)):
+        v = jnp.einsum("ia,iw->aw", t[d], e3 - _matvec(g, w))
+        w = w + jnp.einsum("ia,aw->iw", t[d], _matvec(inv[:, :, d], v))
+    return w.T
 
 
 def _ba_level(times, residual, weights, t0, t1, cells: int) -> Array:
@@ -485,11 +616,23 @@ def _ba_level(times, residual, weights, t0, t1, cells: int) -> Array:
     wb2 = weights[:, None] * b * b
     proposal = (b / jnp.sum(b * b, axis=-1, keepdims=True))[:, :, None] * residual[:, None, :]
     index = (c[:, None] + jnp.arange(4)).reshape(-1)
-    num = jax.ops.segment_sum(
-        (wb2[:, :, None] * proposal).reshape(-1, residual.shape[1]), index, cells + 3
+    channels = residual.shape[1]
+    num = (
+        jnp.zeros((cells + 3, channels), residual.dtype)
+        .at[index]
+        .add((wb2[:, :, None] * proposal).reshape(-1, channels), mode="promise_in_bounds")
     )
-    den = jax.ops.segment_sum(wb2.reshape(-1), index, cells + 3)
+    den = (
+        jnp.zeros((cells + 3,), residual.dtype)
+        .at[index]
+        .add(wb2.reshape(-1), mode="promise_in_bounds")
+    )
     return jnp.where(den[:, None] > 0, num / jnp.where(den > 0, den, 1)[:, None], 0)
+
+
+def _evaluate_samples(times, t0, t1, control_points) -> Array:
+    c, u = _locate(times, t0, t1, control_points.shape[0] - 3, clamp=True)
+    return _evaluate_at(control_points, c, u)
 
 
 @functools.partial(jax.jit, static_argnames=("cells",))
@@ -499,58 +642,65 @@ def _fit_ba_jit(times, values, weights, t0, t1, cells):
 
 @functools.partial(jax.jit, static_argnames=("cells",))
 def _fit_qi_jit(times, values, weights, t0, t1, ridge, cells):
-    c, u = _locate(times, t0, t1, cells, clamp=True)
-    b = _basis(u)
-    rows = _middle_rows(_window_grams(_cell_gram(b, weights, c, cells)), ridge)
-    return _apply_rows(rows, _cell_moments(b, weights, values, c, cells))
+    gram, knot_weight, cell, knot = _sample_moments(times, values, weights, t0, t1, cells)
+    rows = _window_rows(_window_grams(gram, knot_weight), ridge)
+    return _apply_rows(rows, cell, knot)
 
 
-def _max_residual(values, fitted, weights):
-    return jnp.max(jnp.where(weights[:, None] > 0, jnp.abs(values - fitted), 0))
+def _qi_levels(times, values, weights, t0, t1, ridge, cells):
+    """Quasi-interpolant levels (coarse to fine), each fitted to the residual of the others."""
+    moments = [_sample_moments(times, values, weights, t0, t1, cells[-1])]
+    for _ in cells[1:]:
+        moments.insert(0, _restrict(moments[0]))
+    # The window rows depend only on times and weights: one batched solve for all levels.
+    windows = jnp.concatenate([_window_grams(g, kw) for g, kw, _, _ in moments], axis=0)
+    rows = jnp.split(_window_rows(windows, ridge), np.cumsum([m + 3 for m in cells])[:-1])
+    phis, totals = [], []
+    total = None
+    for level, (gram, knot_weight, cell, knot) in enumerate(moments):
+        if level:
+            total = _refine(total)
+            cell_fit, knot_fit = _curve_moments(gram, knot_weight, total)
+            cell, knot = cell - cell_fit, knot - knot_fit
+        phi = _apply_rows(rows[level], cell, knot)
+        total = phi if total is None else total + phi
+        phis.append(phi)
+        totals.append(total)
+    return phis, totals
+
+
+def _ba_levels(times, values, weights, t0, t1, cells):
+    phis, totals, residual, total = [], [], values, None
+    for m in cells:
+        phi = _ba_level(times, residual, weights, t0, t1, m)
+        total = phi if total is None else _refine(total) + phi
+        residual = values - _evaluate_samples(times, t0, t1, total)
+        phis.append(phi)
+        totals.append(total)
+    return phis, totals
 
 
 @functools.partial(jax.jit, static_argnames=("base_cells", "levels", "method"))
 def _fit_multilevel_jit(times, values, weights, t0, t1, ridge, tol, base_cells, levels, method):
     cells = [base_cells * 2**level for level in range(levels)]
-    located = [_locate(times, t0, t1, m, clamp=True) for m in cells]
-    channels = values.shape[1]
     if method == "quasi_interpolant":
-        c, u = located[-1]
-        b = _basis(u)
-        grams = [_cell_gram(b, weights, c, cells[-1])]
-        moments = [_cell_moments(b, weights, values, c, cells[-1])]
-        for _ in range(levels - 1):
-            grams.insert(0, _restrict_gram(grams[0]))
-            moments.insert(0, _restrict_moments(moments[0]))
-        # The window rows depend only on times and weights: one batched solve for all levels.
-        windows = jnp.concatenate([_window_grams(g) for g in grams], axis=0)
-        all_rows = _middle_rows(windows, ridge)
-        splits = np.cumsum([m + 3 for m in cells])[:-1]
-        rows = jnp.split(all_rows, splits, axis=0)
-
-    total = jnp.zeros((base_cells + 3, channels), values.dtype)
-    residual = values
-    done = jnp.asarray(False)
-    fitted_levels, residuals = [], []
-    for level, m in enumerate(cells):
-        if level:
-            total = _refine(total)
-        if method == "quasi_interpolant":
-            moments_l = moments[level]
-            if level:
-                moments_l = moments_l - _gram_times(grams[level], total)
-            phi = _apply_rows(rows[level], moments_l)
-        else:
-            phi = _ba_level(times, residual, weights, t0, t1, m)
-        phi = jnp.where(done, 0, phi)
-        total = total + phi
-        residual = values - _evaluate_at(total, *located[level])
-        err = _max_residual(residual, 0, weights)
-        fitted_levels.append(phi)
-        residuals.append(err)
-        if tol is not None:
-            done = done | (err <= tol)
-    return fitted_levels, jnp.stack(residuals)
+        phis, totals = _qi_levels(times, values, weights, t0, t1, ridge, cells)
+    else:
+        phis, totals = _ba_levels(times, values, weights, t0, t1, cells)
+    # All residuals in one pass: on XLA:CPU one stacked reduction is much faster than one
+    # reduction per level.
+    fitted = jnp.stack([_evaluate_samples(times, t0, t1, total) for total in totals])
+    mask = (weights > 0)[None, :, None]
+    residuals = jnp.max(jnp.where(mask, jnp.abs(values[None] - fitted), 0), axis=(1, 2))
+    if tol is not None:
+        # Levels after the first one within tolerance are zero (fixed shapes under jit).
+        met = residuals <= tol
+        done_before = jnp.concatenate([jnp.zeros((1,), bool), jnp.cumsum(met)[:-1] > 0])
+        phis = [jnp.where(done_before[level], 0, phi) for level, phi in enumerate(phis)]
+        first = jnp.argmax(met)
+        stop = jnp.where(jnp.any(met), first, levels - 1)
+        residuals = jnp.where(jnp.arange(levels) > stop, residuals[stop], residuals)
+    return phis, residuals
 
 
 # ---------------------------------------------------------------------------------------------

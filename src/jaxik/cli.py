@@ -2,7 +2,9 @@
 
     jaxik info FILE.bvh              bone tree, frames, fps, channel orders, height
     jaxik fk FILE.bvh --frame N      world positions of every bone (a table, or --json)
-    jaxik demo                       (not implemented yet)
+    jaxik edit IN.bvh -o OUT.bvh --reach RightHand@120=x,y,z [--pin LeftFoot@30:60]
+                                     [--keep-contacts] [--lock Spine] [--plot curves.png]
+    jaxik demo [--out DIR]           the main job on the built-in character
 
 Adding a command: write `_add_<name>(parser)` to declare its arguments and `_run_<name>(args)
 -> int` to run it, then list it in `COMMANDS`. A user error (bad file, bad option value) is
@@ -19,6 +21,8 @@ import sys
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+
+from . import _cli_edit
 
 __all__ = ["main", "CLIError", "COMMANDS"]
 
@@ -158,18 +162,6 @@ def _run_fk(args: argparse.Namespace) -> int:
     return 0
 
 
-# ---- demo (placeholder, to be filled in) -------------------------------------------------------
-
-
-def _add_demo(p: argparse.ArgumentParser) -> None:
-    pass
-
-
-def _run_demo(args: argparse.Namespace) -> int:
-    print("jaxik: demo not implemented yet", file=sys.stderr)
-    return 1
-
-
 # ---- the command table: add new commands here --------------------------------------------------
 
 COMMANDS: tuple[Command, ...] = (
@@ -177,7 +169,18 @@ COMMANDS: tuple[Command, ...] = (
         "info", "show a BVH file's skeleton, frames, fps, channel orders", _add_info, _run_info
     ),
     Command("fk", "print world positions of every bone at one frame", _add_fk, _run_fk),
-    Command("demo", "run the demo (not implemented yet)", _add_demo, _run_demo),
+    Command(
+        "edit",
+        "edit a BVH: reach targets, pinned bones, locked bones (displacement maps)",
+        _cli_edit.add_edit,
+        _cli_edit.run_edit,
+    ),
+    Command(
+        "demo",
+        "the main job: the built-in character's hand reaches mid-walk, feet planted",
+        _cli_edit.add_demo,
+        _cli_edit.run_demo_command,
+    ),
 )
 
 

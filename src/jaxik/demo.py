@@ -119,7 +119,11 @@ def _curves_figure(skeleton, before, after, edit_result, hand_chain, frame):
         for c in range(3):
             axes[0].plot(t, qb[:, c], style, color=colors[c], alpha=0.35, lw=1)
             axes[0].plot(
-                t, qa[:, c], style, color=colors[c], lw=1.6,
+                t,
+                qa[:, c],
+                style,
+                color=colors[c],
+                lw=1.6,
                 label=f"{skeleton.names[b]} {'ZYX'[c]}",
             )
     axes[0].set_ylabel("joint angle (deg)")
@@ -129,7 +133,9 @@ def _curves_figure(skeleton, before, after, edit_result, hand_chain, frame):
     total = np.zeros((n, 3))
     for k, (root, rot) in enumerate(layer.displacement(t)):
         mag = np.linalg.norm(np.asarray(rot[:, hand_chain[0]]), axis=-1)
-        axes[1].plot(t, np.rad2deg(2 * mag), lw=1.2, label=f"level {k} ({layer.levels[k].cells} cells)")
+        axes[1].plot(
+            t, np.rad2deg(2 * mag), lw=1.2, label=f"level {k} ({layer.levels[k].cells} cells)"
+        )
         total += np.asarray(root)
     axes[1].set_ylabel(f"{skeleton.names[hand_chain[0]]}\nrotation displacement (deg)")
     axes[1].set_title("Displacement by level (each level fits what the coarser ones left)")
@@ -166,7 +172,7 @@ def run_demo(
 
     from . import viz
     from .character import default_character
-    from .editing import Pin, Reach, detect_contacts, edit
+    from .editing import Reach, detect_contacts, edit
     from .fk import fk
     from .io import load_bvh, save_bvh
     from .pose import Motion
@@ -186,7 +192,9 @@ def run_demo(
         if frames is not None:
             motion = motion[: int(frames)]
         if motion.num_frames < 10:
-            raise ValueError(f"{source}: the demo needs at least 10 frames, got {motion.num_frames}")
+            raise ValueError(
+                f"{source}: the demo needs at least 10 frames, got {motion.num_frames}"
+            )
     timings["load"] = s.seconds
 
     feet, hand = _foot_bones(skeleton)
@@ -201,7 +209,9 @@ def run_demo(
     bar = _Progress(8, "  editing")
     with _step("edit (IK + B-spline levels)", log) as s:
         result = edit(
-            skeleton, motion, constraints,
+            skeleton,
+            motion,
+            constraints,
             progress=lambda r: bar.update(f"level {r.level}: max error {r.max_error:.2e}"),
         )
         bar.close()
@@ -231,8 +241,11 @@ def run_demo(
     if gif:
         with _step("before_after.gif", log) as s:
             viz.save_gif(
-                skeleton, [motion, edited], out / "before_after.gif",
-                labels=["original", "edited"], max_frames=60,
+                skeleton,
+                [motion, edited],
+                out / "before_after.gif",
+                labels=["original", "edited"],
+                max_frames=60,
             )
         timings["gif"] = s.seconds
 
@@ -245,8 +258,7 @@ def run_demo(
         pin_err.append(np.linalg.norm(pos_after[a:e, b] - goal, axis=-1).max())
     reach_err = float(np.linalg.norm(pos_after[frame, hi] - target))
     untouched = [
-        f for f in range(motion.num_frames)
-        if np.abs(pos_after[f] - pos_before[f]).max() == 0.0
+        f for f in range(motion.num_frames) if np.abs(pos_after[f] - pos_before[f]).max() == 0.0
     ]
     summary = {
         "source": source,
@@ -267,7 +279,8 @@ def run_demo(
     report = [
         "# jaxik demo report",
         "",
-        f"Source: {source}; {motion.num_frames} frames at {motion.fps:g} fps, {skeleton.num_bones} bones.",
+        f"Source: {source}; {motion.num_frames} frames at {motion.fps:g} fps, "
+        f"{skeleton.num_bones} bones.",
         "",
         f"Edit: {hand} reaches {np.round(target, 3).tolist()} at frame {frame}; "
         f"{len(pins)} foot pins from detected contacts ({', '.join(feet)}).",

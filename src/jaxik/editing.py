@@ -17,6 +17,7 @@ same skeleton.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -32,7 +33,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from . import quat
-from .bspline import BSpline, evaluate_displacement, fit_displacement
+from .bspline import BSpline, evaluate_displacement, fit_displacement, fit_quasi_interpolant
 from .fk import fk
 from .pose import Motion, Pose
 from .skeleton import Skeleton
@@ -409,7 +410,7 @@ class Edit:
 class _Constraints(eqx.Module):
     """All constraints as dense per-frame arrays over the constrained frames."""
 
-    frames: np.ndarray = eqx.field(static=True)  # (F,) sorted frame indices
+    frames: tuple[int, ...] = eqx.field(static=True)  # sorted constrained frame indices
     pos_bones: tuple[int, ...] = eqx.field(static=True)
     positions: Array  # (F, P, 3)
     pos_weights: Array  # (F, P) 1 where active
@@ -468,7 +469,7 @@ def _gather_constraints(
             rw[slot[c.frame], rot_bones.index(b)] = 1.0
     dtype = motion.pose.rotations.dtype
     cons = _Constraints(
-        np.asarray(frames),
+        tuple(int(f) for f in frames),
         pos_bones,
         jnp.asarray(positions, dtype),
         jnp.asarray(pw, dtype),
@@ -535,12 +536,13 @@ def edit(
             max_levels += 1
     solver = ik.LevenbergMarquardt() if solver is None else solver
 
-    frames = cons.frames
-    solve_frames = _frame_solver(skeleton, cons, locked, solver, ik_steps, rest_weight)
+    frames = np.asarray(cons.frames)
+    solve_frames = jax.jit(_frame_solver(skeleton, cons, locked, solver, ik_steps, rest_weight))
     errors = jax.jit(_constraint_errors)
     dtype = motion.pose.rotations.dtype
     times = jnp.asarray(frames, dtype)
-    all_frames = jnp.arange(n, dtype=dtype)
+    weights = jnp.asarray(_channel_weights(skeleton, cons, locked), dtype)
+    t_end = float(n - 1)
 
     current = motion
     err = np.asarray(errors(skeleton, current.pose[frames], cons))
@@ -556,18 +558,18 @@ def edit(
         solved = solve_frames(sub)
         jax.block_until_ready(solved.rotations)
         t_ik = time.perf_counter() - t0
-        d_root = solved.root_position - sub.root_position
-        d_rot = quat.difference(sub.rotations, solved.rotations)
-        curve = fit_displacement(times, d_root, d_rot, cells, t0=0.0, t1=float(n - 1))
-        root, rot = evaluate_displacement(curve, all_frames)
-        current = Motion(_displace(current.pose, root, rot), current.fps)
+        curve, current_pose = _fit_and_apply(
+            current.pose, sub, solved, times, weights, cells, t_end
+        )
+        current = Motion(current_pose, current.fps)
         levels.append(curve)
         err = np.asarray(errors(skeleton, current.pose[frames], cons))
+        active = np.asarray(cons.pos_weights) > 0
         rep = LevelReport(
             level,
             cells,
             float(err.max()),
-            float(err[np.asarray(cons.pos_weights) > 0].mean()),
+            float(err[active].mean()),
             time.perf_counter() - t0,
             t_ik,
         )
@@ -588,6 +590,43 @@ def edit(
         tuple(reports), initial, tol, converged, len(frames), time.perf_counter() - t_start
     )
     return Edit(current, layer, report)
+
+
+def _channel_weights(skeleton: Skeleton, cons: _Constraints, locked) -> np.ndarray:
+    """Per constrained frame and displacement channel, whether the IK there determines it.
+
+    A bone's rotation is determined at a frame only if it lies on the path from the root to a
+    bone constrained at that frame; elsewhere the IK leaves it alone (a zero that says
+    nothing), and counting that zero would fight the constraints of other frames (a foot pin
+    next to a hand reach would pull the arm back). So those samples get weight 0, and each
+    channel is fitted from the frames that constrain it. Root translation is determined at
+    every constrained frame.
+    """
+    active = np.zeros((len(cons.frames), skeleton.num_bones), bool)
+    pw, rw = np.asarray(cons.pos_weights) > 0, np.asarray(cons.rot_weights) > 0
+    for bones, w in ((cons.pos_bones, pw), (cons.rot_bones, rw)):
+        for k, b in enumerate(bones):
+            for j in (b, *skeleton.ancestors(b)):
+                active[:, j] |= w[:, k]
+    active[:, list(locked)] = False
+    root = np.ones((len(cons.frames), 3))
+    return np.concatenate([root, np.repeat(active, 3, axis=1).astype(float)], axis=1)
+
+
+@functools.partial(jax.jit, static_argnames=("cells", "t_end"))
+def _fit_and_apply(pose, sub, solved, times, weights, cells, t_end):
+    """One level: displacement samples, a per-channel-weighted fit, applied to every frame."""
+    d_root = solved.root_position - sub.root_position
+    d_rot = quat.difference(sub.rotations, solved.rotations)
+    values = jnp.concatenate([d_root, d_rot.reshape(d_rot.shape[0], -1)], axis=1)
+
+    def one(v, w):
+        return fit_quasi_interpolant(times, v, cells, w, t0=0.0, t1=t_end).control_points[:, 0]
+
+    cp = jax.vmap(one, in_axes=(1, 1), out_axes=1)(values, weights)
+    curve = BSpline(cp, 0.0, t_end)
+    root, rot = evaluate_displacement(curve, jnp.arange(pose.rotations.shape[0], dtype=cp.dtype))
+    return curve, _displace(pose, root, rot)
 
 
 def _frame_solver(skeleton, cons: _Constraints, locked, solver, steps, rest_weight):

@@ -95,7 +95,11 @@ def normalize_weights(weights: np.ndarray, name: str = "mesh", *, tol: float = 1
         warnings.warn(
             f"{name}: {int(off.sum())} of {len(w)} vertices have skin weights summing to "
             f"{float(s.min()):.4g}..{float(s.max()):.4g}, not 1"
-            + (f" ({int(zero.sum())} all zero, bound to their first influence)" if zero.any() else "")
+            + (
+                f" ({int(zero.sum())} all zero, bound to their first influence)"
+                if zero.any()
+                else ""
+            )
             + "; normalised them",
             UserWarning,
             stacklevel=3,
@@ -156,9 +160,7 @@ class Mesh(eqx.Module):
         if faces.ndim != 2 or faces.shape[1] != 3:
             raise ValueError(f"mesh {name!r}: faces must be (F, 3), got {faces.shape}")
         if influences.ndim != 2 or influences.shape[0] != nv:
-            raise ValueError(
-                f"mesh {name!r}: influences must be ({nv}, K), got {influences.shape}"
-            )
+            raise ValueError(f"mesh {name!r}: influences must be ({nv}, K), got {influences.shape}")
         if weights.shape != influences.shape:
             raise ValueError(
                 f"mesh {name!r}: weights {weights.shape} and influences {influences.shape} differ"
@@ -379,7 +381,11 @@ def capsules(
         length = float(np.linalg.norm(b - a))
         if length <= 1e-6 * height:
             continue
-        r = radius if radius is not None else float(np.clip(0.3 * length, 0.006 * height, 0.04 * height))
+        r = (
+            radius
+            if radius is not None
+            else float(np.clip(0.3 * length, 0.006 * height, 0.04 * height))
+        )
         v, n, f = _capsule(a, b, r, sections, rings)
         verts.append(v)
         norms.append(n)

@@ -222,7 +222,9 @@ def skin(
     if isinstance(pose, Motion):
         pose = pose.pose
     if pose.num_bones != skeleton.num_bones:
-        raise ValueError(f"pose has {pose.num_bones} bones but the skeleton has {skeleton.num_bones}")
+        raise ValueError(
+            f"pose has {pose.num_bones} bones but the skeleton has {skeleton.num_bones}"
+        )
     batch = pose.batch_shape
     if batch_size is None or not batch or batch[0] <= batch_size:
         return _skin_pose(skeleton, mesh, pose, method, normals, dense)

@@ -61,7 +61,11 @@ def _as_frames(pose_or_motion) -> Pose:
     if not isinstance(pose, Pose):
         raise TypeError(f"expected a Pose or a Motion, got {type(pose_or_motion).__name__}")
     if not pose.batch_shape:
-        return Pose(pose.root_position[None], pose.rotations[None], None if pose.translations is None else pose.translations[None])
+        return Pose(
+            pose.root_position[None],
+            pose.rotations[None],
+            None if pose.translations is None else pose.translations[None],
+        )
     if len(pose.batch_shape) > 1:
         raise ValueError(f"pose has batch shape {pose.batch_shape}; pass one frame axis")
     return pose
@@ -86,7 +90,9 @@ def select_frames(frames, num_frames: int, max_count: int | None = None) -> list
     else:
         idx = [int(f) for f in frames]
     if not idx:
-        raise ValueError(f"the frame selection {frames!r} is empty for a clip of {num_frames} frames")
+        raise ValueError(
+            f"the frame selection {frames!r} is empty for a clip of {num_frames} frames"
+        )
     for f in idx:
         if not -num_frames <= f < num_frames:
             raise ValueError(f"frame {f} is out of range for a clip of {num_frames} frames")
@@ -172,14 +178,18 @@ def _draw_frame(ax, scene: _Scene, k: int, cam: _Camera, color: str) -> None:
         shade = 0.3 + 0.7 * np.clip(n @ light, 0.0, 1.0)
         base = np.asarray(matplotlib.colors.to_rgb("#c9b8a6"))
         colors = np.clip(shade[:, None] * base, 0, 1)
-        poly = Poly3DCollection(tri[order], facecolors=colors[order], edgecolors="none", linewidths=0)
+        poly = Poly3DCollection(
+            tri[order], facecolors=colors[order], edgecolors="none", linewidths=0
+        )
         ax.add_collection3d(poly)
     p = scene.joints[k]
     segs = [(p[pa], p[i]) for i, pa in enumerate(scene.parents) if pa >= 0]
     width = 1.2 if scene.meshes else 2.0
     if segs:
         ax.add_collection3d(Line3DCollection(segs, colors=color, linewidths=width, zorder=3))
-    ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=4 if scene.meshes else 6, c=color, depthshade=False, zorder=4)
+    ax.scatter(
+        p[:, 0], p[:, 1], p[:, 2], s=4 if scene.meshes else 6, c=color, depthshade=False, zorder=4
+    )
 
 
 def _new_axes(fig: Figure, rows: int, cols: int, i: int):
@@ -271,7 +281,9 @@ def render_frames(
     row; the rest as in `plot_skeleton`.
     **Returns:** the `Figure`.
     """
-    motions, idx, scenes, cam = _prepare(skeleton, motions, frames, mesh, up_axis, method, max_panels)
+    motions, idx, scenes, cam = _prepare(
+        skeleton, motions, frames, mesh, up_axis, method, max_panels
+    )
     rows, cols = len(scenes), len(idx)
     fig = Figure(figsize=(panel_size * cols, panel_size * rows + 0.3), dpi=dpi)
     FigureCanvasAgg(fig)
@@ -334,7 +346,9 @@ def save_gif(
 
     from .io._binary import atomic_write
 
-    motions, idx, scenes, cam = _prepare(skeleton, motions, frames, mesh, up_axis, method, max_frames)
+    motions, idx, scenes, cam = _prepare(
+        skeleton, motions, frames, mesh, up_axis, method, max_frames
+    )
     if fps is None:
         base = next((m.fps for m in motions if isinstance(m, Motion)), 30.0)
         span = (idx[-1] - idx[0]) if len(idx) > 1 else 0
@@ -356,7 +370,9 @@ def save_gif(
         images.append(Image.fromarray(_rgb(fig)).quantize(colors=128, dither=Image.Dither.NONE))
     buf = io.BytesIO()
     duration = max(int(round(1000.0 / fps)), 20)
-    images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=duration, loop=0)
+    images[0].save(
+        buf, format="GIF", save_all=True, append_images=images[1:], duration=duration, loop=0
+    )
     return atomic_write(path, buf.getvalue())
 
 
@@ -388,11 +404,24 @@ def render(
     meshes = (character.meshes or True) if mesh else None
     if suffix == ".gif":
         return save_gif(
-            sk, [motion], path, frames=frames, mesh=meshes, up_axis=character.up_axis,
-            method=method, max_frames=max_frames,
+            sk,
+            [motion],
+            path,
+            frames=frames,
+            mesh=meshes,
+            up_axis=character.up_axis,
+            method=method,
+            max_frames=max_frames,
         )
     render_frames(
-        sk, [motion], frames, path, mesh=meshes, up_axis=character.up_axis, method=method,
-        max_panels=max_panels, labels=[character.name],
+        sk,
+        [motion],
+        frames,
+        path,
+        mesh=meshes,
+        up_axis=character.up_axis,
+        method=method,
+        max_panels=max_panels,
+        labels=[character.name],
     )
     return Path(path)

@@ -83,7 +83,9 @@ class Reader:
         return len(self.data) - self.pos
 
     def error(self, field: str, message: str, offset: int | None = None) -> FormatError:
-        return FormatError(message, path=self.path, field=field, offset=self.pos if offset is None else offset)
+        return FormatError(
+            message, path=self.path, field=field, offset=self.pos if offset is None else offset
+        )
 
     def need(self, nbytes: int, field: str) -> None:
         if nbytes < 0 or nbytes > self.remaining:
@@ -157,7 +159,9 @@ class Reader:
     def finite(self, arr: np.ndarray, field: str, offset: int) -> None:
         if not np.all(np.isfinite(arr)):
             bad = np.argwhere(~np.isfinite(arr))[0]
-            raise self.error(field, f"non-finite value at index {tuple(int(i) for i in bad)}", offset)
+            raise self.error(
+                field, f"non-finite value at index {tuple(int(i) for i in bad)}", offset
+            )
 
 
 class Writer:
@@ -188,7 +192,9 @@ class Writer:
         self.parts.append(bytes(b))
 
     def array(self, arr: np.ndarray, dtype) -> None:
-        self.parts.append(np.ascontiguousarray(arr, dtype=np.dtype(dtype).newbyteorder("<")).tobytes())
+        self.parts.append(
+            np.ascontiguousarray(arr, dtype=np.dtype(dtype).newbyteorder("<")).tobytes()
+        )
 
     def string(self, s: str) -> None:
         raw = s.encode("utf-8")
@@ -225,7 +231,12 @@ def quat_from_matrix(m: np.ndarray) -> np.ndarray:
     cands = np.stack(
         [
             np.stack(
-                [1 + tr, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]],
+                [
+                    1 + tr,
+                    m[..., 2, 1] - m[..., 1, 2],
+                    m[..., 0, 2] - m[..., 2, 0],
+                    m[..., 1, 0] - m[..., 0, 1],
+                ],
                 -1,
             ),
             np.stack(

@@ -42,10 +42,9 @@ CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation"
 _CANONICAL = {c.lower(): c for c in CHANNEL_NAMES}
 _AXIS = {"x": 0, "y": 1, "z": 2}
 _ROOT_MODES = ("replace", "add")
-_DEFAULT_ROOT_CHANNELS = ("Xposition", "Yposition", "Zposition") + ("Zrotation", "Yrotation")
-_DEFAULT_ROOT_CHANNELS += ("Xrotation",)
-_DEFAULT_JOINT_CHANNELS = ("Zrotation", "Yrotation", "Xrotation")
 _POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
+_DEFAULT_JOINT_CHANNELS = ("Zrotation", "Yrotation", "Xrotation")
+_DEFAULT_ROOT_CHANNELS = _POSITION_CHANNELS + _DEFAULT_JOINT_CHANNELS
 
 _TOKEN = re.compile(r"[{}]|[^\s{}]+")
 _BINARY = re.compile(r"[\x00-\x08\x0e-\x1f\x7f]")
@@ -157,7 +156,7 @@ def _parse_channels(lex: _Lexer, node: _Node, line: int) -> None:
     if node.has_children:
         raise lex.error(f"CHANNELS {what} must come before its child joints", line)
     tok, tline = lex.next("a channel count after CHANNELS")
-    if not tok.isdigit():
+    if not (tok.isascii() and tok.isdigit()):
         raise lex.error(f"expected a channel count after CHANNELS, got {_show(tok)}", tline)
     count = int(tok)
     if count > 6:
@@ -313,7 +312,7 @@ def _parse_motion_header(lex: _Lexer) -> tuple[int, float, int]:
         dt = float(m.group(1))
     except ValueError:
         dt = float("nan")
-    if not (np.isfinite(dt) and dt > 0):
+    if not (np.isfinite(dt) and dt > 0 and np.isfinite(1.0 / dt)):
         raise BVHError(
             f"expected a positive number of seconds after 'Frame Time:', got {_show(m.group(1))}",
             path,
@@ -336,8 +335,8 @@ def _parse_motion_data(
         if toks:
             rows.append(toks)
             numbers.append(k + 1)
-    if nchan == 0 and not rows:
-        return np.zeros((frames, 0))
+    if nchan == 0 and not rows and len(lines) - start >= frames:
+        return np.zeros((frames, 0))  # no channels: one (blank) line per frame
     if len(rows) < frames:
         raise BVHError(
             f"expected {frames} frames ('Frames:' at line {frames_line}), but the file ends "
@@ -364,17 +363,17 @@ def _parse_motion_data(
     try:
         data = np.array(flat, dtype=np.float64).reshape(frames, nchan)
     except ValueError:
+        data = np.empty((frames, nchan))  # the slow path, only to say where the bad token is
         for k, toks in enumerate(rows):
             for c, tok in enumerate(toks):
                 try:
-                    float(tok)
+                    data[k, c] = float(tok)
                 except ValueError:
                     raise BVHError(
                         f"frame {k}: expected a number for {columns[c]}, got {_show(tok)}",
                         path,
                         numbers[k],
                     ) from None
-        raise  # pragma: no cover - numpy and float() agree on what a number is
     finite = np.isfinite(data)
     if not finite.all():
         k, c = (int(i) for i in np.argwhere(~finite)[0])
@@ -444,14 +443,6 @@ def parse_bvh_string(
 
     nodes = _parse_hierarchy(lex)
     names = _name_bones(nodes, lex)
-    for node in nodes:
-        axes = _rotation_axes(node)
-        if len(set(axes)) != len(axes):
-            raise lex.error(
-                f"a rotation axis is listed twice in CHANNELS of {_describe(node)}; only "
-                "Tait-Bryan orders (three different axes) are supported",
-                node.channels_line,
-            )
     frames, dt, frames_line = _parse_motion_header(lex)
     columns = [f"{names[i]} {c}" for i, node in enumerate(nodes) for c in node.channels]
     data = _parse_motion_data(lex, frames, frames_line, columns)
@@ -636,6 +627,8 @@ def format_bvh_string(
 
 def _format(skeleton: Skeleton, motion: Motion, root_offset: str, decimals: int, where: str):
     _check_root_mode(root_offset)
+    if not isinstance(decimals, int) or not 0 <= decimals <= 17:
+        raise ValueError(f"decimals must be an integer from 0 to 17, got {decimals!r}")
     nb = skeleton.num_bones
     pose = motion.pose
     rot = np.asarray(pose.rotations)
@@ -710,8 +703,6 @@ def _format(skeleton: Skeleton, motion: Motion, root_offset: str, decimals: int,
                         where,
                     )
         axes = "".join(c[0].lower() for c in chans if c.endswith("rotation"))
-        if len(set(axes)) != len(axes):
-            raise BVHError(f"bone {name!r} lists a rotation axis twice in {chans}", where)
         if axes:
             angles, residual = _quat_to_angles(rot[:, i], axes)
         else:

@@ -93,7 +93,9 @@ class _AbstractParam(eqx.Module):
             if isinstance(target, PositionTarget):
                 out.append(quat.safe_norm(t.positions[bone] - target.position))
             else:
-                out.append(2.0 * quat.safe_norm(quat.difference(target.rotation, t.rotations[bone])))
+                out.append(
+                    2.0 * quat.safe_norm(quat.difference(target.rotation, t.rotations[bone]))
+                )
         return jnp.stack(out)
 
 
@@ -173,6 +175,76 @@ def _limit_rows(rest: Array, q: Array, axis: Array, cone, lo, hi, weight) -> Arr
 
 
 # ----------------------------------------------------------------------------------------------
+# A compact FK for the solvers' inner loop: one `lax.scan` step per depth level over padded
+# levels. The body is compiled once whatever the tree, so a solver loop (FK + Jacobian, twice:
+# init and step) compiles in about a second where the unrolled level-parallel `fk` takes
+# several; at run time it is within a factor of two of `fk` (measured, 1000 CMU frames).
+
+
+class _ScanPlan(eqx.Module):
+    """Static padded level layout of a tree stored parents-first (root = bone 0)."""
+
+    idx: tuple[tuple[int, ...], ...]  # (levels, width) bone per slot (0 where padding)
+    parent_slot: tuple[tuple[int, ...], ...]  # (levels, width) parent's slot one level up
+    valid: tuple[tuple[bool, ...], ...]
+    where: tuple[int, ...]  # flat slot of each bone
+
+    @staticmethod
+    def build(parents: tuple[int, ...]) -> _ScanPlan:
+        depth = [0] * len(parents)
+        for i, p in enumerate(parents):
+            depth[i] = 0 if p < 0 else depth[p] + 1
+        levels = [[i for i, d in enumerate(depth) if d == lv] for lv in range(max(depth) + 1)]
+        width = max(len(lv) for lv in levels)
+        idx = np.zeros((len(levels), width), np.int32)
+        par = np.zeros((len(levels), width), np.int32)
+        valid = np.zeros((len(levels), width), bool)
+        slot = {}
+        for d, lv in enumerate(levels):
+            for k, b in enumerate(lv):
+                slot[b] = (d, k)
+                idx[d, k], valid[d, k] = b, True
+                if d:
+                    par[d, k] = slot[parents[b]][1]
+        where = tuple(slot[b][0] * width + slot[b][1] for b in range(len(parents)))
+        return _ScanPlan(
+            tuple(map(tuple, idx.tolist())),
+            tuple(map(tuple, par.tolist())),
+            tuple(map(tuple, valid.tolist())),
+            where,
+        )
+
+
+def _scan_fk(plan: _ScanPlan, rot: Array, root: Array, off: Array) -> tuple[Array, Array]:
+    """World rotations `(bones, 4)` and positions `(bones, 3)` of one pose."""
+    idx = np.asarray(plan.idx, np.int32)
+    valid = np.asarray(plan.valid, bool)[..., None]
+    width = idx.shape[1]
+    q = jnp.where(valid, rot[idx], jnp.asarray([1.0, 0.0, 0.0, 0.0], rot.dtype))
+    o = jnp.where(valid, off[idx], 0.0)
+    r0 = q[0]
+    p0 = jnp.broadcast_to(root, (width, 3))
+
+    def level(carry, xs):
+        prev_r, prev_p = carry
+        q_l, o_l, parent = xs
+        pr = prev_r[parent]
+        r = quat.multiply(pr, q_l)
+        p = prev_p[parent] + quat.rotate(pr, o_l)
+        return (r, p), (r, p)
+
+    if idx.shape[0] == 1:
+        rs, ps = r0[None], p0[None]
+    else:
+        parent = jnp.asarray(np.asarray(plan.parent_slot, np.int32)[1:])
+        _, (rs, ps) = jax.lax.scan(level, (r0, p0), (q[1:], o[1:], parent))
+        rs = jnp.concatenate([r0[None], rs])
+        ps = jnp.concatenate([p0[None], ps])
+    where = np.asarray(plan.where, np.int32)
+    return rs.reshape(-1, 4)[where], ps.reshape(-1, 3)[where]
+
+
+# ----------------------------------------------------------------------------------------------
 
 
 class _FullBody(_AbstractParam):
@@ -195,6 +267,7 @@ class _FullBody(_AbstractParam):
     ori_mask: tuple[tuple[bool, ...], ...] = eqx.field(static=True)
     limit_slots: tuple[int, ...] = eqx.field(static=True)  # index into `free` per limit
     limit_data: tuple = eqx.field(static=True)
+    plan: _ScanPlan = eqx.field(static=True)
 
     def __init__(self, problem: Problem, pose0: Pose):
         sk = problem.skeleton
@@ -226,6 +299,9 @@ class _FullBody(_AbstractParam):
         free = tuple(sorted(b for b in movers if b not in locked and not sk.end_sites[b]))
         self.reduced = tuple(sorted(closure))
         slot = {b: k for k, b in enumerate(self.reduced)}
+        self.plan = _ScanPlan.build(
+            tuple(-1 if k == 0 else slot[sk.parents[b]] for k, b in enumerate(self.reduced))
+        )
         self.free = free
         self.free_slots = tuple(slot[b] for b in free)
         self.pos_targets = tuple(
@@ -277,7 +353,6 @@ class _FullBody(_AbstractParam):
 
     def _reduced_fk(self, x: Array):
         """World rotations/positions of the reduced tree, and the free bones' new rotations."""
-        sk = self.problem.skeleton
         t, v = self._split(x)
         red = np.asarray(self.reduced, dtype=np.int32)
         rot = self.pose0.rotations[red]
@@ -285,15 +360,13 @@ class _FullBody(_AbstractParam):
         if self.free:
             qf = self._free_rotations(v)
             rot = rot.at[np.asarray(self.free_slots, dtype=np.int32)].set(qf)
-        slot = {b: k for k, b in enumerate(self.reduced)}
-        parents = tuple(-1 if sk.parents[b] < 0 else slot[sk.parents[b]] for b in self.reduced)
-        sub = Skeleton(
-            tuple(sk.names[b] for b in self.reduced), parents, sk.offsets[red].astype(self.dtype)
-        )
-        tr = None if self.pose0.translations is None else self.pose0.translations[red]
+        if self.pose0.translations is None:
+            off = self.problem.skeleton.offsets[red].astype(self.dtype)
+        else:
+            off = self.pose0.translations[red]
         root = self.pose0.root_position + self.problem.scale * t
-        out = fk(sub, Pose(root, rot, tr))
-        return out.rotations, out.positions, qf
+        rot_w, pos_w = _scan_fk(self.plan, rot, root, off)
+        return rot_w, pos_w, qf
 
     # -- residuals -------------------------------------------------------------------------
 
@@ -331,7 +404,9 @@ class _FullBody(_AbstractParam):
         sl = np.asarray(self.limit_slots, dtype=np.int32)
         bones = np.asarray(self.free, dtype=np.int32)[sl]
         rest = self.problem.skeleton.rest_rotations[bones].astype(self.dtype)
-        axis, cone, lo, hi, wt = (np.asarray(c, dtype=np.float64) for c in zip(*self.limit_data))
+        axis, cone, lo, hi, wt = (
+            np.asarray(c, dtype=np.float64) for c in zip(*self.limit_data, strict=True)
+        )
         return _limit_rows(
             rest,
             qf[sl],
@@ -411,4 +486,3 @@ class _FullBody(_AbstractParam):
             lim = lambda x_: self._limit_residual(self._free_rotations(self._split(x_)[1]))  # noqa: E731
             blocks.append(jax.jacfwd(lim)(x))
         return r, jnp.concatenate(blocks, axis=0), err
-

@@ -18,8 +18,8 @@ class RESULTS(eqx.Enumeration):
         "the IK solve converged but some targets are not reached (unreachable or conflicting "
         "targets); the pose is the best compromise found"
     )
-    nonfinite = (
-        "a NaN or inf appeared during the IK solve; the pose is the best finite one found"
+    nonfinite = "a NaN or inf appeared during the IK solve; the pose is the best finite one found"
+    nonfinite_input = (
+        "NaN or inf in the IK targets, their weights, the skeleton or the initial pose"
     )
-    nonfinite_input = "NaN or inf in the IK targets, their weights, the skeleton or the initial pose"
     inner_solver_failed = "the wrapped optimistix solver reported a failure"

@@ -1,0 +1,297 @@
+"""The one IK driver loop, `solve`, `solve_clip` and implicit differentiation of solutions."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.tree_util as jtu
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from .. import quat
+from ..pose import Motion, Pose
+from ._param import _AbstractParam
+from ._problem import OrientationTarget, PositionTarget, Problem
+from ._results import RESULTS
+from ._solvers import AbstractIKSolver, LevenbergMarquardt
+
+__all__ = ["Solution", "solve", "solve_clip"]
+
+
+class Solution(eqx.Module):
+    """What every IK solve returns, whatever the solver.
+
+    - `pose`: the solved `Pose` (the best one found, finite whenever the inputs were).
+    - `residual`: `|[r; sqrt(rest_weight) x]|`, the norm of the weighted residual (position
+      errors divided by the problem's `scale`, rotation errors in radians, the rest term).
+    - `target_errors`: `(targets,)` per-target errors: distances in skeleton units for
+      position targets, angles in radians for orientation targets.
+    - `steps`: number of solver steps taken.
+    - `result`: a `RESULTS` item; `RESULTS[sol.result]` is its message.
+    - `history`: with `history=True`, `(max_steps + 1,)` residual norms after each step
+      (entry 0 is the initial pose), NaN after the last step; otherwise `None`.
+    """
+
+    pose: Pose
+    residual: Float[Array, "*frames"]
+    target_errors: Float[Array, "*frames targets"]
+    steps: Int[Array, "*frames"]
+    result: RESULTS
+    history: Float[Array, "*frames steps"] | None = None
+
+
+class _Carry(eqx.Module):
+    x: Array
+    state: object
+    steps: Array
+    done: Array
+    result: RESULTS
+    best_x: Array
+    best_cost: Array
+    history: Array | None
+
+
+def _run(param: _AbstractParam, solver: AbstractIKSolver, max_steps: int, history: bool):
+    """Drive `solver` on `param` with `lax.while_loop`; returns the best `x` found."""
+    x0 = param.zeros()
+    ok_in = param.inputs_finite()
+    state0 = solver.init(param, x0)
+    dyn0, static = eqx.partition(state0, eqx.is_array)
+    done0, result0 = solver.terminate(param, x0, state0)
+    result0 = RESULTS.where(ok_in, result0, RESULTS.nonfinite_input)
+    done0 = done0 | ~ok_in
+    if max_steps <= 0:
+        result0 = RESULTS.where(done0, result0, RESULTS.max_steps_reached)
+        done0 = jnp.asarray(True)
+    hist0 = None
+    if history:
+        hist0 = jnp.full((max_steps + 1,), jnp.nan, x0.dtype)
+        hist0 = hist0.at[0].set(jnp.sqrt(2.0 * state0.cost))
+    carry0 = _Carry(
+        x0,
+        dyn0,
+        jnp.asarray(0, jnp.int32),
+        done0,
+        result0,
+        x0,
+        jnp.where(ok_in, state0.cost, jnp.inf),
+        hist0,
+    )
+
+    def cond(c: _Carry):
+        return ~c.done
+
+    def body(c: _Carry):
+        state = eqx.combine(c.state, static)
+        x, state = solver.step(param, c.x, state)
+        dyn, _ = eqx.partition(state, eqx.is_array)
+        steps = c.steps + 1
+        cost = state.cost
+        finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(x))
+        better = finite & (cost < c.best_cost)
+        done, result = solver.terminate(param, x, state)
+        result = RESULTS.where(finite, result, RESULTS.nonfinite)
+        done = done | ~finite
+        out_of_steps = ~done & (steps >= max_steps)
+        result = RESULTS.where(out_of_steps, RESULTS.max_steps_reached, result)
+        hist = c.history
+        if hist is not None:
+            hist = hist.at[steps].set(jnp.sqrt(2.0 * cost))
+        return _Carry(
+            x,
+            dyn,
+            steps,
+            done | out_of_steps,
+            result,
+            jnp.where(better, x, c.best_x),
+            jnp.where(better, cost, c.best_cost),
+            hist,
+        )
+
+    final = jax.lax.while_loop(cond, body, carry0)
+    return final.best_x, final.steps, final.result, final.history
+
+
+# ----------------------------------------------------------------------------------------------
+# Implicit differentiation: the solution x* solves grad_x f(x*, theta) = 0, so
+# dx*/dtheta = -H^+ d(grad_x f)/dtheta with H the (exact) Hessian of the objective at x*.
+# The pseudo-inverse gives the minimum-norm change when the problem is under-determined.
+
+
+@eqx.filter_custom_vjp
+def _solve_x(vjp_arg, solver, max_steps, history):
+    problem, pose0 = vjp_arg
+    return _run(solver.parameterise(problem, pose0), solver, max_steps, history)
+
+
+def _objective_grad(vjp_arg, solver, x):
+    problem, pose0 = vjp_arg
+    return jax.grad(solver.parameterise(problem, pose0).objective)(x)
+
+
+@_solve_x.def_fwd
+def _solve_x_fwd(perturbed, vjp_arg, solver, max_steps, history):
+    del perturbed
+    out = _solve_x(vjp_arg, solver, max_steps, history)
+    return out, out[0]
+
+
+@_solve_x.def_bwd
+def _solve_x_bwd(x_star, grad_obj, perturbed, vjp_arg, solver, max_steps, history):
+    g = grad_obj[0]
+    if g is None:
+        return jtu.tree_map(lambda _: None, perturbed)
+    hess = jax.jacfwd(lambda x: _objective_grad(vjp_arg, solver, x))(x_star)
+    w = jnp.linalg.pinv(hess, hermitian=True) @ g
+    _, vjp = eqx.filter_vjp(lambda va: _objective_grad(va, solver, x_star), vjp_arg)
+    (ct,) = vjp(-w)
+    return jtu.tree_map(lambda p, c: c if p else None, perturbed, ct)
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def _check(problem, pose0, solver, max_steps):
+    if not isinstance(problem, Problem):
+        raise ValueError(f"problem must be a jaxik.solvers.Problem, got {type(problem).__name__}")
+    if not isinstance(pose0, Pose):
+        raise ValueError(f"pose0 must be a jaxik.Pose, got {type(pose0).__name__}")
+    if not isinstance(solver, AbstractIKSolver):
+        raise ValueError(f"solver must be an IK solver, got {solver!r}")
+    if int(max_steps) != max_steps or max_steps < 0:
+        raise ValueError(f"max_steps must be a non-negative integer, got {max_steps!r}")
+
+
+@eqx.filter_jit
+def solve(
+    problem: Problem,
+    pose0: Pose,
+    solver: AbstractIKSolver = LevenbergMarquardt(),
+    *,
+    max_steps: int = 100,
+    throw: bool = False,
+    history: bool = False,
+) -> Solution:
+    """Solve one IK problem from the initial pose `pose0`.
+
+    **Arguments:**
+    - `problem`: a `Problem` whose targets have no frame axis.
+    - `pose0`: the initial pose (unbatched); the rest term pulls towards it.
+    - `solver`: any IK solver (`LevenbergMarquardt()` by default).
+    - `max_steps`: the step budget.
+    - `throw`: raise (a runtime error carrying the `RESULTS` message) unless successful.
+    - `history`: record the residual norm after every step in `Solution.history`.
+
+    **Returns:** a `Solution`. Jittable, vmappable, and differentiable (reverse mode) with
+    respect to the targets, weights, skeleton offsets and `pose0` through the implicit
+    function theorem at the solution.
+    """
+    _check(problem, pose0, solver, max_steps)
+    max_steps = int(max_steps)
+    x, steps, result, hist = _solve_x((problem, pose0), solver, max_steps, bool(history))
+    param = solver.parameterise(problem, pose0)
+    pose = param.to_pose(x)
+    r, err = param.evaluate(x)
+    full = jnp.concatenate([r, jnp.sqrt(param.rest_weight) * x]) if param.has_rest else r
+    kinds = np.asarray([isinstance(t, PositionTarget) for t in problem.targets])
+    errors = jnp.where(kinds, err * problem.scale, err)
+    sol = Solution(pose, quat.safe_norm(full), errors, steps, result, hist)
+    if throw:
+        sol = result.error_if(sol, result != RESULTS.successful)
+    return sol
+
+
+def _per_frame(problem: Problem, frames: int) -> tuple:
+    """The problem's target arrays broadcast to a leading frame axis."""
+    fs = problem.frame_shape()
+    if fs not in ((), (frames,)):
+        raise ValueError(f"targets have frame shape {fs}, the clip has {frames} frames")
+    out = []
+    for t in problem.targets:
+        value = t.position if isinstance(t, PositionTarget) else t.rotation
+        value = jnp.broadcast_to(value, (frames, value.shape[-1]))
+        weight = jnp.broadcast_to(t.weight, (frames,))
+        out.append((value, weight))
+    return tuple(out)
+
+
+def _with_targets(problem: Problem, arrays) -> Problem:
+    targets = []
+    for t, (value, weight) in zip(problem.targets, arrays, strict=True):
+        if isinstance(t, PositionTarget):
+            targets.append(PositionTarget(t.bone, value, weight))
+        else:
+            targets.append(OrientationTarget(t.bone, value, weight))
+    return eqx.tree_at(lambda p: p.targets, problem, tuple(targets))
+
+
+@eqx.filter_jit
+def solve_clip(
+    problem: Problem,
+    motion: Motion | Pose,
+    solver: AbstractIKSolver = LevenbergMarquardt(),
+    *,
+    max_steps: int = 100,
+    throw: bool = False,
+    history: bool = False,
+) -> Solution:
+    """Solve every frame of a clip in one jitted call, each frame starting from its own pose.
+
+    Targets may carry a leading frame axis (`(frames, 3)` positions, `(frames,)` weights) or
+    none (the same target for every frame); a weight of 0 switches a target off for a frame.
+    With several JAX devices the frames are sharded across them (each device runs its own
+    loop, so a slow frame only holds up its own device).
+
+    **Returns:** a `Solution` whose fields have a leading frame axis.
+    """
+    pose = motion.pose if isinstance(motion, Motion) else motion
+    if len(pose.batch_shape) != 1:
+        raise ValueError(f"solve_clip needs poses with one frame axis, got {pose.batch_shape}")
+    _check(problem, pose[0], solver, max_steps)
+    frames = pose.batch_shape[0]
+    arrays = _per_frame(problem, frames)
+    base = _with_targets(problem, jtu.tree_map(lambda a: a[0], arrays))  # unbatched structure
+
+    def one(arr, p, base):
+        return solve(_with_targets(base, arr), p, solver, max_steps=max_steps, history=history)
+
+    devices = jax.devices()
+    if len(devices) > 1 and frames >= len(devices):
+        sol = _sharded(one, arrays, pose, base, devices)
+    else:
+        sol = jax.vmap(one, in_axes=(0, 0, None))(arrays, pose, base)
+    if throw:
+        bad = jnp.any(sol.result != RESULTS.successful)
+        sol = eqx.error_if(sol, bad, "IK failed on some frames (see Solution.result per frame)")
+    return sol
+
+
+def _sharded(one, arrays, pose, base, devices):
+    from jax.sharding import PartitionSpec as P
+
+    nd = len(devices)
+    frames = pose.batch_shape[0]
+    pad = (-frames) % nd
+    if pad:
+        # repeat the last frame; its solutions are dropped below
+        arrays, pose = jtu.tree_map(
+            lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), (arrays, pose)
+        )
+    mesh = jax.make_mesh((nd,), ("frames",), devices=devices)
+    dyn_base, static_base = eqx.partition(base, eqx.is_array)
+
+    def local(arr, p, db):
+        return jax.vmap(one, in_axes=(0, 0, None))(arr, p, eqx.combine(db, static_base))
+
+    fn = jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(P("frames"), P("frames"), P()),
+        out_specs=P("frames"),
+        check_vma=False,
+    )
+    sol = fn(arrays, pose, dyn_base)
+    if pad:
+        sol = jtu.tree_map(lambda a: a[:frames], sol)
+    return sol

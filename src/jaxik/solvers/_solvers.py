@@ -1,0 +1,338 @@
+"""Jacobian IK solvers: one `init / step / terminate` shape, driven by `_driver.run`.
+
+Every solver minimises `0.5 |r(x)|^2 + 0.5 lam |x|^2` (`lam` = the problem's `rest_weight`).
+The classic IK steps (Buss 2004; Buss & Kim 2005) are written for the residual stacked with
+the rest rows, `[r; sqrt(lam) x]` with Jacobian `[J; sqrt(lam) I]`, so that with `lam = 0`
+they are exactly the textbook formulas.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any
+
+import equinox as eqx
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from ._param import _AbstractParam, _FullBody, effective_atol
+from ._problem import Problem
+from ._results import RESULTS
+
+__all__ = [
+    "AbstractIKSolver",
+    "JacobianTranspose",
+    "PseudoInverse",
+    "DampedLeastSquares",
+    "SelectivelyDampedLeastSquares",
+    "GaussNewton",
+    "LevenbergMarquardt",
+]
+
+
+class AbstractIKSolver(eqx.Module):
+    """Base of all IK solvers: hyperparameters here, loop state in a separate Module.
+
+    `init(param, x0) -> state`, `step(param, x, state) -> (x, state)`,
+    `terminate(param, x, state) -> (done, result)`. Every state carries the residual `r`,
+    the scaled per-target errors `err` and the objective `cost` at the current `x`, and a
+    `stalled` flag (the last step was negligible).
+
+    Concrete solvers define the float fields `atol` (target tolerance: position error over
+    the problem's scale, or radians), `rtol` (a step below `rtol * (1 + |x|)` has stalled)
+    and `reach_tol` (see `terminate`) after their own hyperparameters, so that the main
+    hyperparameter can be given positionally (`DampedLeastSquares(0.1)`).
+    """
+
+    def parameterise(self, problem: Problem, pose0) -> _AbstractParam:
+        return _FullBody(problem, pose0)
+
+    @abc.abstractmethod
+    def init(self, param: _AbstractParam, x: Array) -> Any: ...
+
+    @abc.abstractmethod
+    def step(self, param: _AbstractParam, x: Array, state: Any) -> tuple[Array, Any]: ...
+
+    def terminate(self, param: _AbstractParam, x: Array, state: Any):
+        """Done when every active target is within `atol`, or when the steps have stalled.
+
+        A stalled solve is successful if every active target is within `reach_tol` (this
+        covers a rest term that keeps targets slightly off) and `unreachable` otherwise.
+        """
+        active = param.weights() > 0
+        atol = effective_atol(self.atol, param.dtype)
+        reached = jnp.all((state.err <= atol) | ~active)
+        close = jnp.all((state.err <= max(self.reach_tol, atol)) | ~active)
+        done = reached | state.stalled
+        result = RESULTS.where(reached | close, RESULTS.successful, RESULTS.unreachable)
+        return done, result
+
+
+def _cost(r: Array, x: Array, lam: Array) -> Array:
+    return 0.5 * (jnp.sum(r * r) + lam * jnp.sum(x * x))
+
+
+def _stalled(dx: Array, x: Array, rtol: float) -> Array:
+    return jnp.max(jnp.abs(dx)) <= rtol * (1.0 + jnp.max(jnp.abs(x)))
+
+
+def _clip_step(dx: Array, max_step: float | None) -> Array:
+    if max_step is None:
+        return dx
+    big = jnp.max(jnp.abs(dx))
+    return dx * jnp.minimum(1.0, max_step / jnp.where(big > 0, big, 1.0))
+
+
+def _gradient(param: _AbstractParam, r: Array, J: Array, x: Array) -> Array:
+    g = J.T @ r
+    return g + param.rest_weight * x if param.has_rest else g
+
+
+def _damped_step(param: _AbstractParam, r: Array, J: Array, x: Array, mu: Array) -> Array:
+    """`dx = -(J^T J + (lam + mu) I)^-1 (J^T r + lam x)`, in row space when `m <= n`.
+
+    Row space (`m x m` Cholesky): `dx = -J^T A^-1 (r - (lam/c) J x) - (lam/c) x` with
+    `A = J J^T + c I`, `c = lam + mu` (push-through identity). `mu > 0` keeps `A` definite.
+    """
+    m, n = J.shape
+    lam = param.rest_weight
+    if m <= n:
+        c = mu + lam if param.has_rest else mu
+        a = J @ J.T + c * jnp.eye(m, dtype=J.dtype)
+        rhs = r
+        if param.has_rest:
+            ratio = jnp.where(c > 0, lam / jnp.where(c > 0, c, 1.0), 0.0)
+            rhs = r - ratio * (J @ x)
+        y = jsl.cho_solve(jsl.cho_factor(a), rhs)
+        dx = -J.T @ y
+        if param.has_rest:
+            dx = dx - ratio * x
+        return dx
+    c = mu + lam if param.has_rest else mu
+    a = J.T @ J + c * jnp.eye(n, dtype=J.dtype)
+    return -jsl.cho_solve(jsl.cho_factor(a), _gradient(param, r, J, x))
+
+
+def _augmented(param: _AbstractParam, r: Array, J: Array, x: Array) -> tuple[Array, Array]:
+    """The residual and Jacobian with the rest rows stacked under them."""
+    if not param.has_rest:
+        return r, J
+    s = jnp.sqrt(param.rest_weight)
+    return (
+        jnp.concatenate([r, s * x]),
+        jnp.concatenate([J, s * jnp.eye(J.shape[1], dtype=J.dtype)], axis=0),
+    )
+
+
+class _LinState(eqx.Module):
+    r: Float[Array, " m"]
+    J: Float[Array, "m n"]
+    err: Float[Array, " targets"]
+    cost: Float[Array, ""]
+    stalled: Bool[Array, ""]
+
+
+class _AbstractLinearised(AbstractIKSolver):
+    """A solver whose step is a function of the linearisation `(r, J)` at the current `x`."""
+
+    @abc.abstractmethod
+    def direction(self, param: _AbstractParam, r: Array, J: Array, x: Array) -> Array:
+        """The step `dx` from the linearisation at `x`."""
+
+    def init(self, param, x):
+        r, J, err = param.linearise(x)
+        return _LinState(r, J, err, _cost(r, x, param.rest_weight), jnp.asarray(False))
+
+    def step(self, param, x, state):
+        dx = self.direction(param, state.r, state.J, x)
+        x_new = x + dx
+        r, J, err = param.linearise(x_new)
+        cost = _cost(r, x_new, param.rest_weight)
+        return x_new, _LinState(r, J, err, cost, _stalled(dx, x, self.rtol))
+
+
+class JacobianTranspose(_AbstractLinearised):
+    """Jacobian transpose with Buss's step size: `dx = -alpha J^T r`,
+    `alpha = <e, J J^T e> / |J J^T e|^2` (the exact line minimum of the linearised error, which
+    therefore never increases). Cheap per step but slow to converge: give it many steps.
+    """
+
+    atol: float = 1e-8
+    rtol: float = 1e-12
+    reach_tol: float = 1e-3
+
+    def direction(self, param, r, J, x):
+        g = _gradient(param, r, J, x)
+        jg = J @ g
+        den = jnp.sum(jg * jg)
+        if param.has_rest:
+            den = den + param.rest_weight * jnp.sum(g * g)
+        num = jnp.sum(g * g)
+        alpha = jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0)
+        return -alpha * g
+
+
+class PseudoInverse(_AbstractLinearised):
+    """Moore-Penrose pseudo-inverse step (paper eq. 3) by SVD: `dx = -J^+ r`, singular values
+    below `rcond * s_max` cut. `max_step` caps the largest parameter change of one step
+    (`None`: no cap).
+    """
+
+    rcond: float = 1e-6
+    max_step: float | None = 1.0
+    atol: float = 1e-8
+    rtol: float = 1e-10
+    reach_tol: float = 1e-3
+
+    def direction(self, param, r, J, x):
+        ra, ja = _augmented(param, r, J, x)
+        u, s, vt = jnp.linalg.svd(ja, full_matrices=False)
+        keep = s > self.rcond * s[0]
+        inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
+        dx = -(vt.T @ (inv * (u.T @ ra)))
+        return _clip_step(dx, self.max_step)
+
+
+class DampedLeastSquares(_AbstractLinearised):
+    """Damped least squares: `dx = -J^T (J J^T + damping^2 I)^-1 r`.
+
+    Bounded at singular poses: `|dx| <= |r| / (2 damping)`. Tends to the pseudo-inverse as
+    `damping -> 0`. `damping` is in the residual's units (position error / scale, radians).
+    """
+
+    damping: float = 1e-2
+    atol: float = 1e-8
+    rtol: float = 1e-10
+    reach_tol: float = 1e-3
+
+    def __check_init__(self):
+        if not self.damping > 0:
+            raise ValueError(f"DampedLeastSquares damping must be positive, got {self.damping}")
+
+    def direction(self, param, r, J, x):
+        return _damped_step(param, r, J, x, jnp.asarray(self.damping**2, J.dtype))
+
+
+class SelectivelyDampedLeastSquares(_AbstractLinearised):
+    """Buss & Kim (2005) selectively damped least squares.
+
+    Each singular direction `i` of `J` gets its own clamp `gamma_i = min(1, N_i / M_i)
+    gamma_max`, with `N_i` the summed effector norms of `u_i` and `M_i` the effector motion
+    one unit along `v_i` would cause; the total step is clamped to `gamma_max` too (in
+    parameter units: `gamma_max = pi/8` is a rotation of up to pi/4).
+    """
+
+    gamma_max: float = float(np.pi / 8)
+    rcond: float = 1e-10
+    atol: float = 1e-8
+    rtol: float = 1e-10
+    reach_tol: float = 1e-3
+
+    def direction(self, param, r, J, x):
+        ra, ja = _augmented(param, r, J, x)
+        m, n = ja.shape
+        u, s, vt = jnp.linalg.svd(ja, full_matrices=False)
+        # effector blocks: 3 rows each (targets, then rest rows per parameter triple);
+        # an odd tail (joint-limit rows) forms blocks of its own
+        pad = (-m) % 3
+        u_p = jnp.pad(u, ((0, pad), (0, 0)))
+        j_p = jnp.pad(ja, ((0, pad), (0, 0)))
+        blocks_u = jnp.sqrt(jnp.sum(u_p.reshape(-1, 3, u.shape[1]) ** 2, axis=1))  # (E, k)
+        rho = jnp.sqrt(jnp.sum(j_p.reshape(-1, 3, n) ** 2, axis=1))  # (E, n)
+        n_i = jnp.sum(blocks_u, axis=0)  # (k,)
+        keep = s > self.rcond * s[0]
+        s_safe = jnp.where(keep, s, 1.0)
+        m_i = jnp.sum(jnp.abs(vt) * jnp.sum(rho, axis=0)[None, :], axis=1) / s_safe  # (k,)
+        gamma = jnp.minimum(1.0, n_i / jnp.where(m_i > 0, m_i, 1.0)) * self.gamma_max
+        alpha = u.T @ (-ra)
+        phi = (alpha / s_safe)[:, None] * vt  # (k, n)
+        phi = jnp.where(keep[:, None], phi, 0.0)
+        phi = _clamp_max_abs(phi, gamma[:, None])
+        return _clamp_max_abs(jnp.sum(phi, axis=0), self.gamma_max)
+
+
+def _clamp_max_abs(w: Array, d) -> Array:
+    """Buss & Kim's ClampMaxAbs: scale `w` so its largest entry (last axis) is at most `d`."""
+    big = jnp.max(jnp.abs(w), axis=-1, keepdims=True)
+    return w * jnp.minimum(1.0, d / jnp.where(big > 0, big, 1.0))
+
+
+class GaussNewton(_AbstractLinearised):
+    """Gauss-Newton: `dx = -(J^T J + lam I)^+ (J^T r + lam x)`, the minimum-norm step when
+    the problem is under-determined (row-space Cholesky with a `ridge * mean(diag J J^T)`
+    regulariser). `max_step` caps the largest parameter change of one step.
+    """
+
+    ridge: float = 1e-12
+    max_step: float | None = 1.0
+    atol: float = 1e-8
+    rtol: float = 1e-10
+    reach_tol: float = 1e-3
+
+    def direction(self, param, r, J, x):
+        scale = jnp.sum(J * J) / J.shape[0]
+        mu = self.ridge * scale + jnp.finfo(J.dtype).tiny
+        return _clip_step(_damped_step(param, r, J, x, mu), self.max_step)
+
+
+class _LMState(eqx.Module):
+    r: Float[Array, " m"]
+    J: Float[Array, "m n"]
+    err: Float[Array, " targets"]
+    cost: Float[Array, ""]
+    stalled: Bool[Array, ""]
+    mu: Float[Array, ""]
+    nu: Float[Array, ""]
+
+
+class LevenbergMarquardt(AbstractIKSolver):
+    """Levenberg-Marquardt with Nielsen's damping update (accept/reject by gain ratio).
+
+    `dx = -(J^T J + (lam + mu) I)^-1 (J^T r + lam x)`; `mu` starts at
+    `damping * max(diag(J^T J))`; a step is accepted when it lowers the objective. Robust at
+    singular poses and unreachable targets; as fast as Gauss-Newton near a solution.
+    """
+
+    damping: float = 1e-3
+    atol: float = 1e-8
+    rtol: float = 1e-10
+    reach_tol: float = 1e-3
+
+    def init(self, param, x):
+        r, J, err = param.linearise(x)
+        diag = jnp.sum(J * J, axis=0)
+        mu = self.damping * jnp.maximum(jnp.max(diag, initial=0.0), jnp.finfo(J.dtype).eps)
+        cost = _cost(r, x, param.rest_weight)
+        two = jnp.asarray(2.0, J.dtype)
+        return _LMState(r, J, err, cost, jnp.asarray(False), mu, two)
+
+    def step(self, param, x, state):
+        lam = param.rest_weight
+        g = _gradient(param, state.r, state.J, x)
+        dx = _damped_step(param, state.r, state.J, x, state.mu)
+        pred = 0.5 * (state.mu * jnp.sum(dx * dx) - jnp.sum(g * dx))
+        xc = x + dx
+        rc, jc, errc = param.linearise(xc)
+        cost_c = _cost(rc, xc, lam)
+        gain = (state.cost - cost_c) / jnp.where(pred > 0, pred, 1.0)
+        accept = (pred > 0) & (cost_c < state.cost) & jnp.isfinite(cost_c)
+        tiny = jnp.finfo(state.mu.dtype).tiny
+        mu_acc = state.mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
+        mu = jnp.where(accept, jnp.maximum(mu_acc, tiny), state.mu * state.nu)
+        nu = jnp.where(accept, 2.0, 2.0 * state.nu)
+
+        def pick(a, b):
+            return jnp.where(accept, a, b)
+
+        new = _LMState(
+            pick(rc, state.r),
+            pick(jc, state.J),
+            pick(errc, state.err),
+            pick(cost_c, state.cost),
+            _stalled(dx, x, self.rtol) | ~jnp.isfinite(mu),
+            mu,
+            nu,
+        )
+        return pick(xc, x), new
