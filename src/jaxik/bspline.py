@@ -20,8 +20,8 @@ that need not be sorted, uniform or dense:
 
 Rank-deficient windows (few samples, the ends of the clip, a handful of constrained frames)
 use iterated Tikhonov regularisation: with `G` the window's normal matrix, `s = tr(G) / 7`
-and `lam = ridge * s` (`ridge` defaults to `sqrt(eps)` of the dtype), the middle row is
-`e_3^T g(G)` with `g(x) = (1 - (lam / (x + lam))^3) / x`, i.e. a ridge solve followed by two
+and `lam = rcond * s` (`rcond` defaults to `sqrt(eps)` of the dtype), the middle row is
+`e_3^T g(G)` with `g(x) = (1 - (lam / (x + lam))^3) / x`, i.e. a rcond solve followed by two
 steps of iterative refinement. On well-determined windows this is the least-squares solution
 to `O((lam / sigma_min)^3)`; along directions the samples do not determine it gives zero, as
 the minimum-norm solution does; an empty window gives a zero control point. No NaN.
@@ -54,8 +54,6 @@ __all__ = [
 Method = Literal["quasi_interpolant", "ba"]
 _METHODS = ("quasi_interpolant", "ba")
 
-# Iterative-refinement steps after the ridge solve (iterated Tikhonov of order 3).
-_REFINEMENT_STEPS = 2
 # With `levels=None` and a tolerance, never build more levels than this.
 _MAX_LEVELS = 16
 
@@ -392,8 +390,11 @@ def _check_method(method) -> None:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
 
 
-def _default_ridge(dtype) -> float:
-    return float(np.sqrt(np.finfo(dtype).eps))
+def _default_rcond(dtype) -> float:
+    # Rounding leaves dependent directions with relative pivots of a few hundred eps at most;
+    # real data in a window give pivots far above this in float64 (the smallest in a dense
+    # window at the clip's end is about 1e-5).
+    return float(1000 * np.finfo(dtype).eps)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -414,17 +415,29 @@ _KNOT_BASIS = np.array([1.0, 4.0, 1.0]) / 6
 _HALF_BASIS = np.array([1.0, 23.0, 23.0, 1.0]) / 48
 
 
-def _stage_bases() -> list[np.ndarray]:
-    """B-spline coefficients (7, d + 1) of (x/2)^e, e <= d, for d = 0..3, x = local index - 3.
+def _local_basis(lo: int, hi: int) -> np.ndarray:
+    """Basis (columns) of a window's 7 local coefficients, of which `lo .. hi` exist.
 
-    The coefficient of a cubic polynomial p on B_j is p(j) - p''(j) / 6.
+    Discrete orthonormal polynomials of degree 0, 1, ... on the existing coefficients (nested:
+    the first `d + 1` span the coefficient sequences of the polynomials of degree `<= d`),
+    then unit vectors on the coefficients beyond the ends of the clip (never determined).
     """
-    x = np.arange(7.0) - 3
-    monomials = [np.ones(7), x / 2, x**2 / 4 - 1 / 12, x**3 / 8 - x / 8]
-    return [np.stack(monomials[: d + 1], axis=1) for d in range(4)]
+    k = np.arange(lo, hi + 1)
+    vander = np.vander((k - 3.0) / 3, hi - lo + 1, increasing=True)
+    q, r = np.linalg.qr(vander)
+    basis = np.zeros((7, 7))
+    basis[lo : hi + 1, : hi - lo + 1] = q * np.sign(np.diag(r))
+    for col, missing in enumerate([*range(lo), *range(hi + 1, 7)]):
+        basis[missing, hi - lo + 1 + col] = 1
+    return basis
 
 
-_STAGE_BASES = _stage_bases()
+def _window_extents(cells: int) -> list[tuple[int, int]]:
+    """`(lo, hi)` existing local coefficients of every window of a lattice."""
+    return [(max(0, 3 - j), min(6, cells + 5 - j)) for j in range(cells + 3)]
+
+
+_INTERIOR_BASIS = _local_basis(0, 6)
 
 
 def _snap(times: Array, t0: Array, t1: Array, cells: int) -> tuple[Array, Array, Array, Array]:
@@ -525,89 +538,71 @@ def _apply_rows(rows: Array, cell: Array, knot: Array) -> Array:
     return out
 
 
-def _matmul(a: Array, b: Array) -> Array:
-    """`(i, j, W) @ (j, k, W)`: small matrices with the batch last (contiguous on CPU)."""
-    return jnp.sum(a[:, :, None] * b[None], axis=1)
+def _ldl_solve(h: Array, b: Array, rcond: Array) -> Array:
+    """Solve `H x = b` for a batch `(k, k, W)` of PSD matrices, dropping weak directions.
 
-
-def _matvec(a: Array, v: Array) -> Array:
-    """`(i, j, W) @ (j, W)`."""
-    return jnp.sum(a * v[None], axis=1)
-
-
-def _inverse_spd(a: Array) -> Array:
-    """Inverse of a batch `(k, k, W)` of SPD matrices by Gauss-Jordan without pivoting.
-
-    SPD pivots are Schur-complement diagonals, bounded below by the smallest eigenvalue. The
-    loop runs over the (static, at most 7) size with whole-batch operations, which is far
-    cheaper on XLA:CPU than a batched LAPACK call per 7x7 matrix or a fully unrolled
-    element-wise factorisation.
-    """
-    k = a.shape[0]
-    tiny = jnp.finfo(a.dtype).tiny
-    eye = jnp.broadcast_to(jnp.eye(k, dtype=a.dtype)[:, :, None], a.shape)
-    aug = jnp.concatenate([a, eye], axis=1)
-    for p in range(k):
-        row = aug[p] / jnp.maximum(aug[p, p], tiny)[None]
-        aug = aug - aug[:, p][:, None] * row[None]
-        aug = aug.at[p].set(row)
-    return aug[:, k:]
-
-
-def _regularised_inverse(h: Array, ridge: Array) -> Array:
-    """Regularised pseudo-inverse `g(H)` of a batch `(k, k, W)`, `g(x) = f(x)^2 x`.
-
-    `f(x) = (1 - (lam / (x + lam))^3) / x` is a ridge solve plus two refinement steps
-    (iterated Tikhonov) with `lam = ridge * tr(H) / k`, and `g(H) = f(H) H f(H)`. It equals
-    `H^-1` to `O((lam / sigma_min)^3)` when H is well conditioned and goes to zero along the
-    directions H does not determine (the minimum-norm solution), without amplifying rounding
-    there as a plain ridge would (by `1 / lam`). Finite whatever H (zero for an empty window).
+    LDL^T without pivoting, in the order of the basis. A direction whose pivot (the part of its
+    diagonal not explained by the earlier directions) is `<= rcond * H_jj` is dropped: its
+    coefficient is zero and the solve continues on the others, so the result is the least-
+    squares solution over the earliest directions the data determine. The loops run over the
+    (static) size with whole-batch vector ops on the last axis: on XLA:CPU this is far cheaper
+    than one LAPACK call per small matrix. No division by a dropped pivot, so no NaN.
     """
     k = h.shape[0]
-    scale = jnp.trace(h) / k
-    scale = jnp.where(scale > 0, scale, 1)
-    system = h / scale
-    eye = jnp.eye(k, dtype=h.dtype)[:, :, None]
-    inv = _inverse_spd(system + ridge * eye)
-    f = inv
-    for _ in range(_REFINEMENT_STEPS):
-        f = inv + ridge * _matmul(inv, f)
-    return _matmul(_matmul(f, system), f) / scale
+    zero = jnp.zeros_like(h[0, 0])
+    low = [[zero] * k for _ in range(k)]
+    pivots, inv_pivots = [], []
+    for j in range(k):
+        d = h[j, j] - sum((low[j][i] ** 2 * pivots[i] for i in range(j)), zero)
+        keep = d > rcond * h[j, j]
+        pivots.append(jnp.where(keep, d, 0))
+        inv_pivots.append(jnp.where(keep, 1 / jnp.where(keep, d, 1), 0))
+        for r in range(j + 1, k):
+            off = h[r, j] - sum((low[r][i] * low[j][i] * pivots[i] for i in range(j)), zero)
+            low[r][j] = off * inv_pivots[j]
+    y = []
+    for j in range(k):
+        y.append(b[j] - sum((low[j][i] * y[i] for i in range(j)), zero))
+    x = [zero] * k
+    for j in reversed(range(k)):
+        x[j] = y[j] * inv_pivots[j] - sum((low[r][j] * x[r] for r in range(j + 1, k)), zero)
+    return jnp.stack(x)
 
 
-def _window_rows(grams: Array, ridge: Array) -> Array:
-    """Middle row of every window's local fit: `(windows, 7)`.
+def _window_rows(grams: Array, extents: list[tuple[int, int]], rcond: Array) -> Array:
+    """Middle row of every window's local least-squares fit: `(windows, 7)`.
 
-    The local fit runs in stages, each a regularised least-squares fit of the residual left by
-    the stages before: polynomials of degree 0, 1, 2, 3 (as B-spline coefficient sequences),
-    then all 7 B-splines. When the window determines the 7 coefficients this is the plain local
-    least-squares fit (each stage is a projection and the last one is exact). When it does not,
-    the fit is the polynomial of the highest degree the samples determine (1 sample: constant,
-    2: line, 3: parabola, 4 or more: cubic) plus a minimum-norm spline correction.
-    The stages are composed backwards on the row vector `e_3^T x`, which is all we keep.
+    The fit is solved in the polynomial basis of `_local_basis`, dropping the directions the
+    samples do not determine (`_ldl_solve`). When the window determines all its B-spline
+    coefficients this is the plain local least-squares fit; when it does not, the fit is the
+    lowest-degree one the samples determine: 1 sample gives a constant, 2 a line, 3 a parabola
+    (so data at the knots give `(-f_i-1 + 8 f_i - f_i+1) / 6`), 4 a cubic. B-splines beyond the
+    ends of the clip are never determined and get no weight.
+
+    **Arguments:**
+
+    - `grams`: `(windows, 7, 7)` normal matrices.
+    - `extents`: `(lo, hi)` of every window (static).
+    - `rcond`: relative pivot below which a direction counts as undetermined.
     """
-    g = jnp.moveaxis(grams, 0, -1)  # (7, 7, W)
-    windows = g.shape[-1]
-    e3 = jnp.zeros((7, windows), g.dtype).at[3].set(1)
-    w = _regularised_inverse(g, ridge)[:, 3]
-    # The four polynomial stages as one batch of 4x4 systems (padded with identity).
-    bases = []
-    for basis in _STAGE_BASES:
-        pad = np.zeros((7, 4))
-        pad[:, : basis.shape[1]] = basis
-        bases.append(pad)
-    t = jnp.asarray(np.stack(bases), g.dtype)  # (stage, 7, 4)
-    h = jnp.einsum("sia,ijw,sjb->absw", t, g, t)
-    filler = np.zeros((4, 4, 4, 1))
-    for d in range(4):
-        filler[d + 1 :, d + 1 :, d] = np.eye(3 - d)[:, :, None]
-    h = h + jnp.asarray(filler, g.dtype)
-    inv = _regularised_inverse(h.reshape(4, 4, 4 * windows), ridge).reshape(4, 4, 4, windows)
-    inv = inv * jnp.asarray(filler == 0, g.dtype)
-    for d in reversed(range(4)):
-        v = jnp.einsum("ia,iw->aw", t[d], e3 - _matvec(g, w))
-        w = w + jnp.einsum("ia,aw->iw", t[d], _matvec(inv[:, :, d], v))
-    return w.T
+    g = jnp.moveaxis(grams, 0, -1)  # (7, 7, W): batch last, contiguous vector ops
+    q = jnp.asarray(_INTERIOR_BASIS, dtype=g.dtype)
+    # Interior windows share one basis (two small GEMMs); the few windows at the ends of each
+    # lattice get their own.
+    h = jnp.einsum("ia,ibw->abw", q, jnp.einsum("ijw,jb->ibw", g, q))
+    ends = [w for w, e in enumerate(extents) if e != (0, 6)]
+    q_ends = jnp.asarray(np.stack([_local_basis(*extents[w]) for w in ends], -1), g.dtype)
+    if ends:
+        h_ends = jnp.einsum("iaw,ijw,jbw->abw", q_ends, g[:, :, ends], q_ends)
+        h = h.at[:, :, ends].set(h_ends)
+    rhs = jnp.broadcast_to(q[3][:, None], (7, g.shape[-1]))
+    if ends:
+        rhs = rhs.at[:, ends].set(q_ends[3])
+    x = _ldl_solve(h, rhs, rcond)
+    rows = q @ x
+    if ends:
+        rows = rows.at[:, ends].set(jnp.einsum("iaw,aw->iw", q_ends, x[:, ends]))
+    return rows.T
 
 
 def _ba_level(times, residual, weights, t0, t1, cells: int) -> Array:
@@ -641,20 +636,22 @@ def _fit_ba_jit(times, values, weights, t0, t1, cells):
 
 
 @functools.partial(jax.jit, static_argnames=("cells",))
-def _fit_qi_jit(times, values, weights, t0, t1, ridge, cells):
+def _fit_qi_jit(times, values, weights, t0, t1, rcond, cells):
     gram, knot_weight, cell, knot = _sample_moments(times, values, weights, t0, t1, cells)
-    rows = _window_rows(_window_grams(gram, knot_weight), ridge)
+    rows = _window_rows(_window_grams(gram, knot_weight), _window_extents(cells), rcond)
     return _apply_rows(rows, cell, knot)
 
 
-def _qi_levels(times, values, weights, t0, t1, ridge, cells):
+def _qi_levels(times, values, weights, t0, t1, rcond, cells):
     """Quasi-interpolant levels (coarse to fine), each fitted to the residual of the others."""
     moments = [_sample_moments(times, values, weights, t0, t1, cells[-1])]
     for _ in cells[1:]:
         moments.insert(0, _restrict(moments[0]))
     # The window rows depend only on times and weights: one batched solve for all levels.
     windows = jnp.concatenate([_window_grams(g, kw) for g, kw, _, _ in moments], axis=0)
-    rows = jnp.split(_window_rows(windows, ridge), np.cumsum([m + 3 for m in cells])[:-1])
+    extents = [e for m in cells for e in _window_extents(m)]
+    rows = _window_rows(windows, extents, rcond)
+    rows = jnp.split(rows, np.cumsum([m + 3 for m in cells])[:-1])
     phis, totals = [], []
     total = None
     for level, (gram, knot_weight, cell, knot) in enumerate(moments):
@@ -681,10 +678,10 @@ def _ba_levels(times, values, weights, t0, t1, cells):
 
 
 @functools.partial(jax.jit, static_argnames=("base_cells", "levels", "method"))
-def _fit_multilevel_jit(times, values, weights, t0, t1, ridge, tol, base_cells, levels, method):
+def _fit_multilevel_jit(times, values, weights, t0, t1, rcond, tol, base_cells, levels, method):
     cells = [base_cells * 2**level for level in range(levels)]
     if method == "quasi_interpolant":
-        phis, totals = _qi_levels(times, values, weights, t0, t1, ridge, cells)
+        phis, totals = _qi_levels(times, values, weights, t0, t1, rcond, cells)
     else:
         phis, totals = _ba_levels(times, values, weights, t0, t1, cells)
     # All residuals in one pass: on XLA:CPU one stacked reduction is much faster than one
@@ -748,7 +745,7 @@ def fit_quasi_interpolant(
     *,
     t0: Float[ArrayLike, ""] | None = None,
     t1: Float[ArrayLike, ""] | None = None,
-    ridge: float | None = None,
+    rcond: float | None = None,
 ) -> BSpline:
     """Fit a cubic B-spline by local least-squares quasi-interpolation.
 
@@ -756,7 +753,7 @@ def fit_quasi_interpolant(
     B-splines `B_i-3 .. B_i+3` to the samples in `[i - 2, i + 2]` (cell units). The result
     reproduces any cubic spline on the lattice (so any cubic polynomial) when every window
     determines its fit, and has error `O(h^4)` on smooth data. Under-determined windows follow
-    the rule in the module docstring (ridge plus two refinement steps: minimum norm in effect).
+    the rule in the module docstring (rcond plus two refinement steps: minimum norm in effect).
 
     **Arguments:**
 
@@ -765,7 +762,7 @@ def fit_quasi_interpolant(
     - `cells`: number of cells `m` of the fitted curve.
     - `weights`: optional `(samples,)` non-negative sample weights.
     - `t0`, `t1`: the domain; default the smallest and largest sample time.
-    - `ridge`: relative ridge of the local systems; default `sqrt(eps)` of the dtype.
+    - `rcond`: relative rcond of the local systems; default `sqrt(eps)` of the dtype.
 
     **Returns:**
 
@@ -773,8 +770,8 @@ def fit_quasi_interpolant(
     """
     cells = _check_cells("cells", cells)
     times, values, weights, t0, t1 = _prepare(times, values, weights, t0, t1)
-    ridge = jnp.asarray(_default_ridge(times.dtype) if ridge is None else ridge, times.dtype)
-    return BSpline(_fit_qi_jit(times, values, weights, t0, t1, ridge, cells), t0, t1)
+    rcond = jnp.asarray(_default_rcond(times.dtype) if rcond is None else rcond, times.dtype)
+    return BSpline(_fit_qi_jit(times, values, weights, t0, t1, rcond, cells), t0, t1)
 
 
 def fit_multilevel(
@@ -788,7 +785,7 @@ def fit_multilevel(
     weights: Float[ArrayLike, " samples"] | None = None,
     t0: Float[ArrayLike, ""] | None = None,
     t1: Float[ArrayLike, ""] | None = None,
-    ridge: float | None = None,
+    rcond: float | None = None,
 ) -> MultilevelBSpline:
     """Fit a multilevel cubic B-spline: each level fits the residual of the levels before.
 
@@ -809,7 +806,7 @@ def fit_multilevel(
     - `method`: `"quasi_interpolant"` (default) or `"ba"`, the fit used for every level.
     - `weights`: optional `(samples,)` non-negative sample weights.
     - `t0`, `t1`: the domain; default the smallest and largest sample time.
-    - `ridge`: relative ridge of the quasi-interpolant's local systems (see
+    - `rcond`: relative rcond of the quasi-interpolant's local systems (see
       `fit_quasi_interpolant`).
 
     **Returns:**
@@ -826,10 +823,10 @@ def fit_multilevel(
         while levels < _MAX_LEVELS and base_cells * 2 ** (levels - 1) < times.shape[0]:
             levels += 1
     levels = _check_cells("levels", levels)
-    ridge = jnp.asarray(_default_ridge(times.dtype) if ridge is None else ridge, times.dtype)
+    rcond = jnp.asarray(_default_rcond(times.dtype) if rcond is None else rcond, times.dtype)
     tol_array = None if tol is None else jnp.asarray(tol, times.dtype)
     phis, residuals = _fit_multilevel_jit(
-        times, values, weights, t0, t1, ridge, tol_array, base_cells, levels, method
+        times, values, weights, t0, t1, rcond, tol_array, base_cells, levels, method
     )
     if tol is not None and _is_concrete(residuals, tol_array):
         met = np.flatnonzero(np.asarray(residuals) <= float(tol))

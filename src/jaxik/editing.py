@@ -371,6 +371,7 @@ class LevelReport:
     mean_error: float
     seconds: float
     ik_seconds: float
+    step: float = 1.0  # 1 = the level as fitted; < 1 = damped by the safeguard; 0 = dropped
 
 
 @dataclasses.dataclass(frozen=True)
@@ -386,13 +387,14 @@ class EditReport:
 
     def table(self) -> str:
         rows = [
-            "| level | cells | max error | mean error | IK s | level s |",
-            "|---:|---:|---:|---:|---:|---:|",
-            f"| start | - | {self.initial_max_error:.3g} | - | - | - |",
+            "| level | cells | step | max error | mean error | IK s | level s |",
+            "|---:|---:|---:|---:|---:|---:|---:|",
+            f"| start | - | - | {self.initial_max_error:.3g} | - | - | - |",
         ]
         for lv in self.levels:
             rows.append(
-                f"| {lv.level} | {lv.cells} | {lv.max_error:.3g} | {lv.mean_error:.3g} | "
+                f"| {lv.level} | {lv.cells} | {lv.step:g} | {lv.max_error:.3g} | "
+                f"{lv.mean_error:.3g} | "
                 f"{lv.ik_seconds:.3f} | {lv.seconds:.3f} |"
             )
         return "\n".join(rows)
@@ -507,7 +509,9 @@ def edit(
     - `skeleton`, `motion`: the base motion.
     - `constraints`: `Reach`, `Pin` and `Lock` objects.
     - `base_cells`: cells of the coarsest level; default one cell per second of motion.
-    - `max_levels`: default enough levels for the finest cell to be about two frames.
+    - `max_levels`: most levels to fit. Cells double per level up to about one cell per frame;
+      levels past that refit the remaining error at that finest size. Default: up to 4 such
+      extra passes.
     - `tol`: stop once every constraint is within this distance; default `1e-3` of the
       skeleton's height.
     - `solver`: the IK solver for the constrained frames (default Levenberg-Marquardt).
@@ -530,10 +534,14 @@ def edit(
         base_cells = max(1, round((n - 1) / motion.fps))
     if base_cells < 1:
         raise ValueError(f"base_cells must be at least 1, got {base_cells}")
+    finest = base_cells
+    while finest < n - 1:
+        finest *= 2
     if max_levels is None:
-        max_levels = 1
-        while base_cells * 2 ** (max_levels - 1) < (n - 1) / 2:
-            max_levels += 1
+        # double up to about one cell per frame, then up to 4 more passes at that finest level
+        max_levels = int(round(math.log2(finest / base_cells))) + 5
+    if max_levels < 1:
+        raise ValueError(f"max_levels must be at least 1, got {max_levels}")
     solver = ik.LevenbergMarquardt() if solver is None else solver
 
     frames = np.asarray(cons.frames)
@@ -541,8 +549,11 @@ def edit(
     errors = jax.jit(_constraint_errors)
     dtype = motion.pose.rotations.dtype
     times = jnp.asarray(frames, dtype)
-    weights = jnp.asarray(_channel_weights(skeleton, cons, locked), dtype)
+    w_np = _channel_weights(skeleton, cons, locked)
+    groups = _channel_groups(w_np)
+    weights = jnp.asarray(w_np, dtype)
     t_end = float(n - 1)
+    all_frames = jnp.arange(n, dtype=dtype)
 
     current = motion
     err = np.asarray(errors(skeleton, current.pose[frames], cons))
@@ -553,17 +564,28 @@ def edit(
     level = 0
     while not converged and level < max_levels:
         t0 = time.perf_counter()
-        cells = base_cells * 2**level
+        cells = min(base_cells * 2**level, finest)
         sub = current.pose[frames]
         solved = solve_frames(sub)
         jax.block_until_ready(solved.rotations)
         t_ik = time.perf_counter() - t0
-        curve, current_pose = _fit_and_apply(
-            current.pose, sub, solved, times, weights, cells, t_end
-        )
-        current = Motion(current_pose, current.fps)
-        levels.append(curve)
-        err = np.asarray(errors(skeleton, current.pose[frames], cons))
+        cp = _fit_level(sub, solved, times, weights, groups, cells, t_end)
+        # Safeguard: a level may overshoot where constraints of different frames compete;
+        # halve it until the worst error does not grow (or drop it), so levels never hurt.
+        prev = reports[-1].max_error if reports else initial
+        for scale in (1.0, 0.5, 0.25, 0.0):
+            trial = _apply_curve(sub, cp * scale, times, t_end)
+            err = np.asarray(errors(skeleton, trial, cons))
+            if err.max() <= prev or scale == 0.0:
+                break
+        if scale > 0.0:
+            curve = BSpline(cp * scale, 0.0, t_end)
+            levels.append(curve)
+            current = Motion(
+                _apply_curve(current.pose, curve.control_points, all_frames, t_end), current.fps
+            )
+        else:
+            err = np.asarray(errors(skeleton, sub, cons))
         active = np.asarray(cons.pos_weights) > 0
         rep = LevelReport(
             level,
@@ -572,6 +594,7 @@ def edit(
             float(err[active].mean()),
             time.perf_counter() - t0,
             t_ik,
+            scale,
         )
         reports.append(rep)
         if progress is not None:
@@ -613,20 +636,34 @@ def _channel_weights(skeleton: Skeleton, cons: _Constraints, locked) -> np.ndarr
     return np.concatenate([root, np.repeat(active, 3, axis=1).astype(float)], axis=1)
 
 
-@functools.partial(jax.jit, static_argnames=("cells", "t_end"))
-def _fit_and_apply(pose, sub, solved, times, weights, cells, t_end):
-    """One level: displacement samples, a per-channel-weighted fit, applied to every frame."""
+def _channel_groups(weights: np.ndarray) -> tuple[tuple[int, ...], ...]:
+    """Channels sharing one sample-weight pattern, fitted together (they share the systems)."""
+    groups: dict[bytes, list[int]] = {}
+    for c in range(weights.shape[1]):
+        groups.setdefault(weights[:, c].tobytes(), []).append(c)
+    return tuple(tuple(g) for g in groups.values())
+
+
+@functools.partial(jax.jit, static_argnames=("groups", "cells", "t_end"))
+def _fit_level(sub, solved, times, weights, groups, cells, t_end):
+    """One level's control points from the IK displacement samples, channel groups apart."""
     d_root = solved.root_position - sub.root_position
     d_rot = quat.difference(sub.rotations, solved.rotations)
     values = jnp.concatenate([d_root, d_rot.reshape(d_rot.shape[0], -1)], axis=1)
+    cp = jnp.zeros((cells + 3, values.shape[1]), values.dtype)
+    for cols in groups:
+        w = weights[:, cols[0]]
+        fit = fit_quasi_interpolant(times, values[:, cols], cells, w, t0=0.0, t1=t_end)
+        # a channel no frame constrains stays exactly zero
+        cp = cp.at[:, cols].set(jnp.where(jnp.any(w > 0), fit.control_points, 0.0))
+    return cp
 
-    def one(v, w):
-        return fit_quasi_interpolant(times, v, cells, w, t0=0.0, t1=t_end).control_points[:, 0]
 
-    cp = jax.vmap(one, in_axes=(1, 1), out_axes=1)(values, weights)
-    curve = BSpline(cp, 0.0, t_end)
-    root, rot = evaluate_displacement(curve, jnp.arange(pose.rotations.shape[0], dtype=cp.dtype))
-    return curve, _displace(pose, root, rot)
+@functools.partial(jax.jit, static_argnames=("t_end",))
+def _apply_curve(pose, control_points, frames, t_end):
+    """`pose (+) curve(frames)` for poses with a leading frame axis matching `frames`."""
+    root, rot = evaluate_displacement(BSpline(control_points, 0.0, t_end), frames)
+    return _displace(pose, root, rot)
 
 
 def _frame_solver(skeleton, cons: _Constraints, locked, solver, steps, rest_weight):

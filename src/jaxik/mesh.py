@@ -83,27 +83,25 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def normalize_weights(weights: np.ndarray, name: str = "mesh", *, tol: float = 1e-3) -> np.ndarray:
-    """Weights scaled to sum to one per vertex, warning when some sums were off by more than `tol`.
+    """Weights scaled to sum to one per vertex, with a warning, when some sums are off by more
+    than `tol`; otherwise the weights unchanged (so files round-trip bit for bit).
 
     A vertex whose weights are all zero gets its whole weight on its first influence.
     """
     w = np.asarray(weights, dtype=np.float64)
     s = w.sum(axis=-1, keepdims=True)
     off = np.abs(s[:, 0] - 1.0) > tol
+    if not off.any():
+        return np.asarray(weights)
     zero = s[:, 0] <= 0
-    if off.any():
-        warnings.warn(
-            f"{name}: {int(off.sum())} of {len(w)} vertices have skin weights summing to "
-            f"{float(s.min()):.4g}..{float(s.max()):.4g}, not 1"
-            + (
-                f" ({int(zero.sum())} all zero, bound to their first influence)"
-                if zero.any()
-                else ""
-            )
-            + "; normalised them",
-            UserWarning,
-            stacklevel=3,
-        )
+    warnings.warn(
+        f"{name}: {int(off.sum())} of {len(w)} vertices have skin weights summing to "
+        f"{float(s.min()):.4g}..{float(s.max()):.4g}, not 1"
+        + (f" ({int(zero.sum())} all zero, bound to their first influence)" if zero.any() else "")
+        + "; normalised them",
+        UserWarning,
+        stacklevel=3,
+    )
     out = w / np.where(zero[:, None], 1.0, s)
     if zero.any():
         out[zero] = 0.0

@@ -171,8 +171,7 @@ def _draw_frame(ax, scene: _Scene, k: int, cam: _Camera, color: str) -> None:
         tri = v[faces]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
-        facing = tri.mean(axis=1) @ toward_camera
-        order = np.argsort(facing)  # far faces first (painter's order)
+        order = np.argsort(tri.mean(axis=1) @ toward_camera)  # far faces first
         light = _LIGHT + 0.6 * toward_camera
         light /= np.linalg.norm(light)
         shade = 0.3 + 0.7 * np.clip(n @ light, 0.0, 1.0)
@@ -184,9 +183,10 @@ def _draw_frame(ax, scene: _Scene, k: int, cam: _Camera, color: str) -> None:
         ax.add_collection3d(poly)
     p = scene.joints[k]
     segs = [(p[pa], p[i]) for i, pa in enumerate(scene.parents) if pa >= 0]
-    width = 1.2 if scene.meshes else 2.0
+    width, alpha = (0.9, 0.7) if scene.meshes else (2.0, 1.0)
     if segs:
-        ax.add_collection3d(Line3DCollection(segs, colors=color, linewidths=width, zorder=3))
+        lines = Line3DCollection(segs, colors=color, linewidths=width, alpha=alpha, zorder=3)
+        ax.add_collection3d(lines)
     ax.scatter(
         p[:, 0], p[:, 1], p[:, 2], s=4 if scene.meshes else 6, c=color, depthshade=False, zorder=4
     )
@@ -293,9 +293,7 @@ def render_frames(
             ax = _new_axes(fig, rows, cols, r * cols + c + 1)
             _draw_frame(ax, scene, c, cam, colors[r % len(colors)])
             cam.apply(ax)
-            head = f"frame {f}"
-            if labels is not None and c == 0:
-                head = f"{labels[r]}\n{head}"
+            head = f"frame {f}" if labels is None else f"{labels[r]}: frame {f}"
             ax.set_title(head, fontsize=8)
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92, wspace=0, hspace=0.08)
     if path is not None:

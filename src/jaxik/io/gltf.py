@@ -51,8 +51,9 @@ from ._binary import (
 
 __all__ = ["load_gltf", "save_gltf", "FPS_CANDIDATES"]
 
-# Frame rates tried, in order, when load_gltf is given no fps: the first on which every key
-# time lands (within 1e-3 frame) wins; 30 otherwise.
+# Frame rates tried, in order, when load_gltf is given no fps (and the file's animation has no
+# `extras.fps`, which save_gltf writes): the first on which every key time lands (within 1e-3
+# frame) wins; otherwise the rate of the median key spacing.
 FPS_CANDIDATES = (24.0, 25.0, 30.0, 60.0, 50.0, 48.0, 120.0, 100.0)
 
 _GLB_MAGIC = b"glTF"
@@ -665,12 +666,23 @@ def _channels(f: _File, a: int):
     return out
 
 
-def _infer_fps(all_times: list[np.ndarray]) -> float:
-    t = np.concatenate(all_times) if all_times else np.zeros(1)
+def _aligned(t: np.ndarray, fps: float) -> bool:
+    x = t * fps
+    return bool(np.abs(x - np.round(x)).max() < 1e-3)
+
+
+def _infer_fps(all_times: list[np.ndarray], hint=None) -> float:
+    """The animation's frame rate: the writer's `extras.fps`, a common rate on which every
+    key lands, or else the rate of the median key spacing."""
+    t = np.unique(np.concatenate(all_times)) if all_times else np.zeros(1)
+    if isinstance(hint, int | float) and not isinstance(hint, bool) and 0 < hint < 1e5:
+        if _aligned(t, float(hint)):
+            return float(hint)
     for fps in FPS_CANDIDATES:
-        x = t * fps
-        if np.abs(x - np.round(x)).max() < 1e-3:
+        if _aligned(t, fps):
             return fps
+    if len(t) > 1:
+        return float(np.clip(1.0 / np.median(np.diff(t)), 1.0, 1000.0))
     return 30.0
 
 
@@ -892,7 +904,8 @@ def load_gltf(
     **Arguments:**
     - `path`: the file.
     - `fps`: frame rate the animations are resampled at; `None` picks, per animation, the
-      first of `FPS_CANDIDATES` on which every key lands (30 if none does). Frame k is at time k / fps
+      animation's `extras.fps` (written by `save_gltf`) or the first of `FPS_CANDIDATES` on
+      which every key lands, else the median key spacing. Frame k is at time k / fps
       from 0 to the last key (values hold before the first key and after the last).
     - `scene`: scene index (default: the file's `scene`, else 0).
 
@@ -941,7 +954,9 @@ def load_gltf(
     for a, chans in enumerate(channels):
         if not chans:
             continue
-        rate = float(fps) if fps is not None else _infer_fps([c[3] for c in chans])
+        extras = anims[a].get("extras")
+        hint = extras.get("fps") if isinstance(extras, dict) else None
+        rate = float(fps) if fps is not None else _infer_fps([c[3] for c in chans], hint)
         t_end = max(c[3][-1] for c in chans)
         count = int(math.ceil(t_end * rate - 1e-3)) + 1
         times = np.arange(count) / rate
@@ -1187,7 +1202,14 @@ def save_gltf(
             tr = np.asarray(pose.translations, dtype=np.float64)
             for i in range(1, nb):
                 channel(i, "translation", tr[:, i], "VEC3")
-        gl_anims.append({"name": str(name), "samplers": samplers, "channels": channels})
+        gl_anims.append(
+            {
+                "name": str(name),
+                "samplers": samplers,
+                "channels": channels,
+                "extras": {"fps": float(motion.fps)},
+            }
+        )
     doc: dict = {
         "asset": {"version": "2.0", "generator": "jaxik"},
         "scene": 0,

@@ -3,6 +3,7 @@
 from ._driver import Solution as Solution
 from ._driver import solve as solve
 from ._driver import solve_clip as solve_clip
+from ._optimistix import Optimistix as Optimistix
 from ._problem import JointLimit as JointLimit
 from ._problem import OrientationTarget as OrientationTarget
 from ._problem import PositionTarget as PositionTarget

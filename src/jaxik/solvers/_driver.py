@@ -142,11 +142,19 @@ def _solve_x_bwd(x_star, grad_obj, perturbed, vjp_arg, solver, max_steps, histor
     g = grad_obj[0]
     if g is None:
         return jtu.tree_map(lambda _: None, perturbed)
+    ct = _implicit_cotangent(x_star, g, vjp_arg, solver)
+    return jtu.tree_map(lambda p, c: c if p else None, perturbed, ct)
+
+
+@eqx.filter_jit
+def _implicit_cotangent(x_star, g, vjp_arg, solver):
+    """`-(d grad_x f / d theta)^T H^+ g`: the cotangent of `theta = vjp_arg` (jitted, so an
+    eager `jax.grad` of a solve does not run the Hessian op by op)."""
     hess = jax.jacfwd(lambda x: _objective_grad(vjp_arg, solver, x))(x_star)
     w = jnp.linalg.pinv(hess, hermitian=True) @ g
     _, vjp = eqx.filter_vjp(lambda va: _objective_grad(va, solver, x_star), vjp_arg)
     (ct,) = vjp(-w)
-    return jtu.tree_map(lambda p, c: c if p else None, perturbed, ct)
+    return ct
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,175 @@
+"""The `jaxik convert` and `jaxik render` commands.
+
+    jaxik convert IN OUT [--animation NAME] [--fps F] [--mesh]
+        between .bvh, .ikf (+ .ikm beside it) and .gltf/.glb, chosen by suffix
+    jaxik render IN -o OUT.png|.gif [--frames a:b] [--mesh] [--animation NAME] [--dqs]
+        a filmstrip (PNG) or an animation (GIF) of the skeleton, with --mesh the skinned mesh
+
+`register(subparsers)` adds both to an argparse subparsers object; each sets `func` to a
+handler taking the parsed arguments and returning an exit code. A user error (missing file,
+malformed file, bad option) prints one line `jaxik: error: ...` on stderr and returns 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+__all__ = ["register", "add_convert", "run_convert", "add_render", "run_render", "parse_frames"]
+
+
+class _UserError(ValueError):
+    pass
+
+
+def parse_frames(text: str | None):
+    """`a:b`, `a:b:step`, `a:` or `:b` -> a slice (b exclusive); `n` -> frame n; None -> None."""
+    if text is None:
+        return None
+    parts = text.split(":")
+    try:
+        nums = [int(p) if p.strip() else None for p in parts]
+    except ValueError:
+        raise _UserError(f"--frames {text!r}: expected a:b, a:b:step or a frame number") from None
+    if len(nums) == 1:
+        if nums[0] is None:
+            raise _UserError(f"--frames {text!r}: expected a:b, a:b:step or a frame number")
+        return nums[0]
+    if len(nums) > 3:
+        raise _UserError(f"--frames {text!r}: expected a:b, a:b:step or a frame number")
+    if len(nums) == 3 and nums[2] is not None and nums[2] <= 0:
+        raise _UserError(f"--frames {text!r}: the step must be positive")
+    return slice(*nums)
+
+
+def _guard(run):
+    """Turn user errors into one line on stderr and exit code 2."""
+
+    def handler(args: argparse.Namespace) -> int:
+        from .io._binary import FormatError
+
+        try:
+            return run(args)
+        except FileNotFoundError as e:
+            msg = f"no such file: {e.filename}" if e.filename else str(e)
+        except IsADirectoryError as e:
+            msg = f"{e.filename} is a folder, not a file"
+        except (_UserError, FormatError, ValueError) as e:
+            msg = str(e)
+        except OSError as e:
+            msg = f"{e.filename or ''}: {e.strerror or e}".lstrip(": ")
+        print(f"jaxik: error: {msg.splitlines()[0] if msg else 'failed'}", file=sys.stderr)
+        return 2
+
+    handler.__name__ = run.__name__
+    return handler
+
+
+def _x64():
+    import jax
+
+    return jax.enable_x64(True)
+
+
+def _load(path: str, fps: float | None = None):
+    from .io.mesh import load_character
+
+    return load_character(path, fps=fps)
+
+
+# ---- convert ---------------------------------------------------------------------------------
+
+
+def add_convert(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", help="a .bvh, .ikf, .gltf or .glb file")
+    p.add_argument("output", help="the file to write: .bvh, .ikf (+ .ikm), .gltf or .glb")
+    p.add_argument("--animation", help="which animation to write to .bvh/.ikf (default: first)")
+    p.add_argument("--fps", type=float, help="frame rate for glTF animations (default: from keys)")
+    p.add_argument(
+        "--mesh", action="store_true", help="add a capsule body when the input has no mesh"
+    )
+
+
+def run_convert(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .io.mesh import CHARACTER_SUFFIXES, save_character
+
+    out = Path(args.output)
+    if out.suffix.lower() not in CHARACTER_SUFFIXES:
+        raise _UserError(
+            f"cannot write {args.output}: use one of {', '.join(CHARACTER_SUFFIXES)}"
+        )
+    if args.fps is not None and not args.fps > 0:
+        raise _UserError(f"--fps {args.fps}: must be positive")
+    with _x64():
+        char = _load(args.input, args.fps)
+        if args.animation is not None:
+            char.animation(args.animation)  # raises, listing the names
+        if args.mesh:
+            char = char.with_body()
+        written = save_character(out, char, animation=args.animation)
+    m = char.motion if args.animation is None else char.animation(args.animation)
+    frames = f"{m.num_frames} frames at {m.fps:g} fps" if m is not None else "rest pose"
+    extra = f", {len(char.meshes)} mesh{'es' * (len(char.meshes) != 1)}" if char.meshes else ""
+    print(
+        f"wrote {', '.join(map(str, written))} ({char.skeleton.num_bones} bones, {frames}{extra})"
+    )
+    return 0
+
+
+# ---- render ----------------------------------------------------------------------------------
+
+
+def add_render(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", help="a .bvh, .ikf, .gltf or .glb file")
+    p.add_argument("-o", "--output", required=True, help="OUT.png (filmstrip) or OUT.gif")
+    p.add_argument(
+        "--frames", help="frames a:b (b exclusive), a:b:step or one frame n (default: all)"
+    )
+    p.add_argument(
+        "--mesh", action="store_true", help="draw the skinned mesh (a capsule body if none)"
+    )
+    p.add_argument("--animation", help="which animation (default: the first)")
+    p.add_argument("--dqs", action="store_true", help="dual-quaternion skinning for --mesh")
+
+
+def run_render(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    suffix = Path(args.output).suffix.lower()
+    if suffix not in (".png", ".gif"):
+        raise _UserError(f"cannot write {args.output}: render writes .png or .gif")
+    frames = parse_frames(args.frames)
+    char = _load(args.input)
+    from .viz import render
+
+    path = render(
+        char,
+        args.output,
+        animation=args.animation,
+        frames=frames,
+        mesh=args.mesh,
+        method="dqs" if args.dqs else "lbs",
+    )
+    print(f"wrote {path}")
+    return 0
+
+
+# ---- wiring ----------------------------------------------------------------------------------
+
+
+def register(subparsers) -> None:
+    """Add `convert` and `render` to an argparse subparsers object (`func` = handler)."""
+    p = subparsers.add_parser(
+        "convert", help="convert between BVH, .ikf/.ikm and glTF", description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_convert(p)
+    p.set_defaults(func=_guard(run_convert))
+    p = subparsers.add_parser(
+        "render", help="draw a skeleton (and mesh) to PNG or GIF", description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_render(p)
+    p.set_defaults(func=_guard(run_render))

@@ -1,0 +1,136 @@
+"""Hierarchical displacement-map editing: constraints hold, locks hold, the edit is local."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import shared_file
+
+from jaxik.character import default_character
+from jaxik.editing import Lock, Pin, Reach, detect_contacts, edit
+from jaxik.fk import fk_serial
+from jaxik.io import load_bvh, parse_bvh_string
+from jaxik.io.bvh import format_bvh_string
+
+FEET = ["LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase"]
+
+
+def _positions(sk, motion):
+    return np.asarray(fk_serial(sk, motion.pose).positions)
+
+
+@pytest.fixture(scope="module")
+def walk_edit():
+    """Two reaches (one with the spine locked nowhere) and planted feet on the built-in walk."""
+    sk, m = default_character(120, 30.0)
+    before = _positions(sk, m)
+    hand = sk.index("RightHand")
+    up = np.array([0.0, 0.3, 0.25])
+    reaches = [
+        Reach("RightHand", 40, tuple(before[40, hand] + up)),
+        Reach("LeftHand", 80, tuple(before[80, sk.index("LeftHand")] + [0.1, 0.35, 0.2])),
+    ]
+    pins = detect_contacts(sk, m, FEET)
+    locks = [Lock("Neck"), Lock("Head")]
+    result = edit(sk, m, [*reaches, *pins, *locks])
+    return sk, m, before, _positions(sk, result.motion), reaches, pins, result
+
+
+def test_constraints_hold_within_tol(walk_edit):
+    sk, m, before, after, reaches, pins, result = walk_edit
+    rep = result.report
+    assert rep.converged and rep.tol == pytest.approx(1e-3 * sk.height())
+    for r in reaches:
+        err = np.linalg.norm(after[r.frame, sk.index(r.bone)] - np.asarray(r.position))
+        assert err <= rep.tol, (r.bone, err)
+    for p in pins:
+        b, (a, e) = sk.index(p.bone), p.frames
+        goal = before[a:e, b].mean(axis=0)
+        assert np.linalg.norm(after[a:e, b] - goal, axis=-1).max() <= rep.tol
+    # the reaches really moved the hands (the edit is not a no-op)
+    assert rep.initial_max_error > 100 * rep.tol
+
+
+def test_error_never_grows_from_level_to_level(walk_edit):
+    rep = walk_edit[-1].report
+    errs = [rep.initial_max_error] + [lv.max_error for lv in rep.levels]
+    assert all(b <= a * (1 + 1e-9) for a, b in zip(errs, errs[1:], strict=False)), errs
+    cells = [lv.cells for lv in rep.levels]
+    assert all(b in (a, 2 * a) for a, b in zip(cells, cells[1:], strict=False))
+
+
+def test_locked_bones_bit_identical(walk_edit):
+    sk, m, *_, result = walk_edit
+    for name in ("Neck", "Head"):
+        b = sk.index(name)
+        np.testing.assert_array_equal(result.motion.pose.rotations[:, b], m.pose.rotations[:, b])
+    # a bone that the edit does use did change
+    arm = sk.index("RightArm")
+    assert np.abs(np.asarray(result.motion.pose.rotations[:, arm] - m.pose.rotations[:, arm])).max() > 0.05
+
+
+def test_displacement_is_smooth(walk_edit):
+    sk, m, before, after, *_ = walk_edit
+    d = after - before  # world displacement of every bone
+    scale = np.abs(d).max()
+    jumps = np.abs(np.diff(d, axis=0)).max()
+    # 120 frames; a smooth displacement of size `scale` changes by far less than it per frame
+    assert jumps < 0.25 * scale, (jumps, scale)
+    second = np.abs(np.diff(d, n=2, axis=0)).max()
+    assert second < 0.1 * scale
+
+
+def test_layer_reproduces_the_edit_and_saves_as_bvh(walk_edit, tmp_path):
+    sk, m, *_, result = walk_edit
+    again = result.layer.apply(m, sk)
+    np.testing.assert_allclose(again.pose.rotations, result.motion.pose.rotations, atol=1e-12)
+    np.testing.assert_allclose(again.pose.root_position, result.motion.pose.root_position, atol=1e-12)
+    sk2, m2 = parse_bvh_string(format_bvh_string(sk, result.motion))
+    np.testing.assert_allclose(_positions(sk2, m2), _positions(sk, result.motion), atol=1e-5)
+
+
+def test_edit_is_exactly_zero_far_from_a_single_reach():
+    sk, m = default_character(241, 30.0)
+    before = _positions(sk, m)
+    base_cells = 16  # coarsest cell: 15 frames
+    target = before[60, sk.index("RightHand")] + [0.0, 0.2, 0.2]
+    result = edit(sk, m, [Reach("RightHand", 60, tuple(target))], base_cells=base_cells)
+    after = _positions(sk, result.motion)
+    assert result.report.converged
+    changed = np.flatnonzero(np.abs(after - before).max(axis=(1, 2)) > 0)
+    h0 = (m.num_frames - 1) / base_cells
+    # a level's curve is zero more than 4 of its cells from every sample; the coarsest wins
+    assert changed.min() > 60 - 4 * h0 and changed.max() < 60 + 4 * h0
+    np.testing.assert_array_equal(result.motion.pose.rotations[130:], m.pose.rotations[130:])
+    assert len(changed) > 30
+
+
+def test_bad_constraints_name_the_problem():
+    sk, m = default_character(30, 30.0)
+    with pytest.raises(ValueError, match="frame 40 is outside the motion's 0..29"):
+        edit(sk, m, [Reach("RightHand", 40, (0, 1, 0))])
+    with pytest.raises(ValueError, match="no bone named 'RightHnad'"):
+        edit(sk, m, [Reach("RightHnad", 4, (0, 1, 0))])
+    with pytest.raises(ValueError, match="Pin\\('LeftFoot'\\) frames 20:40 are outside"):
+        edit(sk, m, [Pin("LeftFoot", (20, 40))])
+    with pytest.raises(ValueError, match="at least one Reach or Pin"):
+        edit(sk, m, [Lock("Spine")])
+
+
+@pytest.mark.slow
+def test_edit_on_cmu_clip():
+    sk, m = load_bvh(shared_file("bvh", "cmu_01_01.bvh"))
+    m = m[:400]
+    before = _positions(sk, m)
+    pins = detect_contacts(sk, m, FEET)
+    assert pins, "the CMU walk has foot contacts"
+    f = 200
+    target = before[f, sk.index("RightHand")] + np.array([0.0, 3.0, 2.0])  # CMU units
+    result = edit(sk, m, [Reach("RightHand", f, tuple(target)), *pins])
+    after = _positions(sk, result.motion)
+    tol = result.report.tol
+    assert result.report.converged
+    assert np.linalg.norm(after[f, sk.index("RightHand")] - target) <= tol
+    for p in pins:
+        b, (a, e) = sk.index(p.bone), p.frames
+        assert np.linalg.norm(after[a:e, b] - before[a:e, b].mean(0), axis=-1).max() <= tol

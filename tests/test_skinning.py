@@ -1,0 +1,328 @@
+"""LBS and DQS against independent numpy implementations, rigidity, batching, gradients."""
+
+from __future__ import annotations
+
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from conftest import random_quaternions
+from jaxik import quat
+from jaxik.fk import fk
+from jaxik.mesh import Mesh, capsules, normalize_weights, rest_pose, rest_world_transforms
+from jaxik.pose import Motion, Pose
+from jaxik.skeleton import Skeleton
+from jaxik.skinning import skin
+
+# ----------------------------------------------------------------------------------------------
+# independent references (scipy rotations, 4x4 matrices, explicit loops over influences)
+
+
+def np_world(skeleton: Skeleton, root: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """World matrices (frames, bones, 4, 4) for root (frames, 3) and rotations (frames, B, 4)."""
+    off = np.asarray(skeleton.offsets, dtype=np.float64)
+    f, nb = rot.shape[:2]
+    out = np.zeros((f, nb, 4, 4))
+    for i, p in enumerate(skeleton.parents):
+        local = np.zeros((f, 4, 4))
+        local[:, :3, :3] = Rotation.from_quat(rot[:, i][:, [1, 2, 3, 0]]).as_matrix()
+        local[:, :3, 3] = root if p < 0 else off[i]
+        local[:, 3, 3] = 1.0
+        out[:, i] = local if p < 0 else out[:, p] @ local
+    return out
+
+
+def np_lbs(mesh: Mesh, world: np.ndarray) -> np.ndarray:
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    infl, w = np.asarray(mesh.influences), np.asarray(mesh.weights, dtype=np.float64)
+    mats = world[:, list(mesh.bones)] @ np.asarray(mesh.inverse_bind, dtype=np.float64)
+    out = np.zeros((world.shape[0], len(v), 3))
+    for k in range(infl.shape[1]):
+        m = mats[:, infl[:, k]]  # (F, V, 4, 4)
+        out += w[None, :, k, None] * (np.einsum("fvij,vj->fvi", m[..., :3, :3], v) + m[..., :3, 3])
+    return out
+
+
+def _dq(m: np.ndarray):
+    """Unit dual quaternion (real, dual), both xyzw, of a rigid 4x4 matrix."""
+    r = Rotation.from_matrix(m[:3, :3]).as_quat()  # xyzw
+    t = np.array([*m[:3, 3], 0.0])
+
+    def mul(a, b):  # xyzw Hamilton product
+        ax, ay, az, aw = a
+        bx, by, bz, bw = b
+        return np.array(
+            [
+                aw * bx + ax * bw + ay * bz - az * by,
+                aw * by - ax * bz + ay * bw + az * bx,
+                aw * bz + ax * by - ay * bx + az * bw,
+                aw * bw - ax * bx - ay * by - az * bz,
+            ]
+        )
+
+    return r, 0.5 * mul(t, r)
+
+
+def np_dqs(mesh: Mesh, world: np.ndarray) -> np.ndarray:
+    """Kavan's DQS, one vertex at a time, hemisphere of the heaviest influence."""
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    infl, w = np.asarray(mesh.influences), np.asarray(mesh.weights, dtype=np.float64)
+    mats = world[:, list(mesh.bones)] @ np.asarray(mesh.inverse_bind, dtype=np.float64)
+    out = np.zeros((world.shape[0], len(v), 3))
+    for f in range(world.shape[0]):
+        dqs = [_dq(m) for m in mats[f]]
+        for i in range(len(v)):
+            piv = dqs[infl[i, np.argmax(w[i])]][0]
+            b0, be = np.zeros(4), np.zeros(4)
+            for k in range(infl.shape[1]):
+                r, d = dqs[infl[i, k]]
+                s = -1.0 if np.dot(r, piv) < 0 else 1.0
+                b0 += w[i, k] * s * r
+                be += w[i, k] * s * d
+            n = np.linalg.norm(b0)
+            b0, be = b0 / n, be / n
+            # translation 2 * dual * conj(real), rotation from the real part
+            x0, y0, z0, w0 = b0
+            xe, ye, ze, we = be
+            t = 2 * np.array(
+                [
+                    -we * x0 + xe * w0 - ye * z0 + ze * y0,
+                    -we * y0 + xe * z0 + ye * w0 - ze * x0,
+                    -we * z0 - xe * y0 + ye * x0 + ze * w0,
+                ]
+            )
+            out[f, i] = Rotation.from_quat(b0).apply(v[i].copy()) + t
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# fixtures: a small glTF-like rig (non-identity rest rotations) and a random 4-influence mesh
+
+
+@pytest.fixture(scope="module")
+def rig():
+    rng = np.random.default_rng(1)
+    parents = [-1, 0, 1, 2, 1, 4, 1, 6, 0, 8]
+    nb = len(parents)
+    offsets = rng.normal(size=(nb, 3))
+    offsets[0] = (0.1, 0.9, -0.2)
+    rest = random_quaternions(rng, nb)
+    sk = Skeleton([f"b{i}" for i in range(nb)], parents, offsets, rest)
+    world = rest_world_transforms(sk)
+    nv, k = 60, 4
+    bones = (0, 1, 2, 3, 4, 5, 6, 7, 8, 9)
+    infl = np.stack([rng.choice(nb, size=k, replace=False) for _ in range(nv)])
+    w = rng.random((nv, k)) ** 2
+    w[:10, 1:] = 0.0  # rigid vertices
+    w /= w.sum(axis=1, keepdims=True)
+    verts = world[infl[:, 0], :3, 3] + 0.3 * rng.normal(size=(nv, 3))
+    faces = rng.integers(0, nv, size=(40, 3))
+    mesh = Mesh(verts, faces, infl, w, bones, np.linalg.inv(world), name="random")
+    frames = 5
+    rot = random_quaternions(rng, frames * nb).reshape(frames, nb, 4)
+    root = rng.normal(size=(frames, 3))
+    return sk, mesh, Pose(root, rot)
+
+
+@pytest.fixture(scope="module")
+def reference_world(rig):
+    sk, _, pose = rig
+    return np_world(sk, np.asarray(pose.root_position), np.asarray(pose.rotations))
+
+
+@pytest.mark.parametrize("dense", [True, False])
+def test_lbs_matches_numpy(rig, reference_world, dense):
+    sk, mesh, pose = rig
+    got = np.asarray(skin(sk, mesh, pose, dense=dense))
+    np.testing.assert_allclose(got, np_lbs(mesh, reference_world), atol=1e-12)
+
+
+def test_dqs_matches_numpy(rig, reference_world):
+    sk, mesh, pose = rig
+    got = np.asarray(skin(sk, mesh, pose, method="dqs"))
+    np.testing.assert_allclose(got, np_dqs(mesh, reference_world), atol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["lbs", "dqs"])
+def test_rigid_vertices_move_rigidly(rig, reference_world, method):
+    sk, mesh, pose = rig
+    got = np.asarray(skin(sk, mesh, pose, method=method))[:, :10]
+    infl = np.asarray(mesh.influences)[:10, 0]
+    mats = reference_world[:, infl] @ np.asarray(mesh.inverse_bind)[infl]
+    v = np.asarray(mesh.vertices)[:10]
+    expected = np.einsum("fvij,vj->fvi", mats[..., :3, :3], v) + mats[..., :3, 3]
+    np.testing.assert_allclose(got, expected, atol=1e-12)
+    # and distances between rigid vertices of one bone are preserved
+    same = np.flatnonzero(infl == infl[0])
+    if len(same) > 1:
+        d0 = np.linalg.norm(v[same[0]] - v[same[1]])
+        np.testing.assert_allclose(
+            np.linalg.norm(got[:, same[0]] - got[:, same[1]], axis=-1), d0, atol=1e-12
+        )
+
+
+@pytest.mark.parametrize("method", ["lbs", "dqs"])
+def test_bind_pose_is_identity(rig, method):
+    sk, mesh, _ = rig
+    got = np.asarray(skin(sk, mesh, rest_pose(sk), method=method))
+    np.testing.assert_allclose(got, np.asarray(mesh.vertices), atol=1e-12)
+
+
+def test_dqs_differs_from_lbs_where_it_should(rig):
+    """A blended vertex: DQS keeps the volume LBS loses (not identical, same order)."""
+    sk, mesh, pose = rig
+    a = np.asarray(skin(sk, mesh, pose))
+    b = np.asarray(skin(sk, mesh, pose, method="dqs"))
+    assert np.abs(a[:, 10:] - b[:, 10:]).max() > 1e-3
+
+
+def test_motion_batch_and_chunks(rig):
+    sk, mesh, pose = rig
+    motion = Motion(pose, 30.0)
+    full = np.asarray(skin(sk, mesh, motion))
+    for method in ("lbs", "dqs"):
+        ref = np.asarray(skin(sk, mesh, motion, method=method))
+        np.testing.assert_allclose(
+            np.asarray(skin(sk, mesh, motion, method=method, batch_size=2)), ref, atol=1e-13
+        )
+    per = np.stack([np.asarray(skin(sk, mesh, pose[i])) for i in range(2)])
+    np.testing.assert_allclose(full[:2], per, atol=1e-13)
+    vm = jax.vmap(lambda p: skin(sk, mesh, p))(pose)
+    np.testing.assert_allclose(np.asarray(vm), full, atol=1e-13)
+    # a (2, 5) batch of poses
+    two = Pose(jnp.stack([pose.root_position] * 2), jnp.stack([pose.rotations] * 2))
+    assert skin(sk, mesh, two).shape == (2, 5, mesh.num_vertices, 3)
+
+
+@pytest.mark.parametrize("method", ["lbs", "dqs"])
+def test_normals_are_unit_and_rotate_rigidly(rig, reference_world, method):
+    sk, mesh, pose = rig
+    _, n = skin(sk, mesh, pose, method=method, normals=True)
+    n = np.asarray(n)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-12)
+    infl = np.asarray(mesh.influences)[:10, 0]
+    mats = reference_world[:, infl] @ np.asarray(mesh.inverse_bind)[infl]
+    expected = np.einsum("fvij,vj->fvi", mats[..., :3, :3], np.asarray(mesh.normals)[:10])
+    np.testing.assert_allclose(n[:, :10], expected, atol=1e-12)
+
+
+def test_float32(rig):
+    sk, mesh, pose = rig
+    sk32 = Skeleton(
+        sk.names,
+        sk.parents,
+        np.asarray(sk.offsets, np.float32),
+        np.asarray(sk.rest_rotations, np.float32),
+    )
+    out = skin(sk32, mesh.astype(jnp.float32), pose.astype(jnp.float32))
+    assert out.dtype == jnp.float32
+    ref = np.asarray(skin(sk, mesh, pose))
+    np.testing.assert_allclose(np.asarray(out), ref, atol=1e-4 * np.abs(ref).max())
+
+
+# ----------------------------------------------------------------------------------------------
+# gradients against central finite differences
+
+
+@pytest.mark.parametrize("method, dense", [("lbs", True), ("lbs", False), ("dqs", None)])
+def test_gradients_match_finite_differences(rig, method, dense):
+    sk, mesh, pose = rig
+    rng = np.random.default_rng(7)
+    rot0 = pose.rotations[:2]
+    target = jnp.asarray(rng.normal(size=(2, mesh.num_vertices, 3)))
+
+    def loss(params):
+        v, root, offsets, verts, weights = params
+        rot = quat.multiply(rot0, quat.exp(v))
+        s = Skeleton(sk.names, sk.parents, offsets, sk.rest_rotations)
+        m = eqx.tree_at(lambda x: (x.vertices, x.weights), mesh, (verts, weights))
+        out = skin(s, m, Pose(root, rot), method=method, dense=dense)
+        return jnp.sum((out - target) ** 2)
+
+    # at v = 0 (the identity displacement) gradients must be finite too
+    params = (
+        jnp.zeros((2, sk.num_bones, 3)),
+        pose.root_position[:2],
+        sk.offsets,
+        mesh.vertices,
+        mesh.weights,
+    )
+    grads = jax.grad(loss)(params)
+    for g in jax.tree.leaves(grads):
+        assert np.all(np.isfinite(np.asarray(g)))
+    params = jax.tree.map(lambda x: x + 0.05 * jnp.asarray(rng.normal(size=x.shape)), params)
+    grads = jax.grad(loss)(params)
+    f = jax.jit(loss)
+    for i, g in enumerate(grads):
+        d = jnp.asarray(rng.normal(size=g.shape))
+
+        def shifted(sign, i=i, d=d, h=1e-6):
+            p = list(params)
+            p[i] = p[i] + sign * h * d
+            return f(tuple(p))
+
+        fd = (shifted(1.0) - shifted(-1.0)) / 2e-6
+        analytic = jnp.sum(g * d)
+        np.testing.assert_allclose(float(analytic), float(fd), rtol=1e-5, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------
+# weights and the capsule body
+
+
+def test_normalize_weights_warns_and_fixes():
+    w = np.array([[0.5, 0.5], [0.2, 0.3], [0.0, 0.0]])
+    with pytest.warns(UserWarning, match=r"2 of 3 vertices .* \(1 all zero"):
+        out = normalize_weights(w, "m")
+    np.testing.assert_allclose(out, [[0.5, 0.5], [0.4, 0.6], [1.0, 0.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        same = normalize_weights(w[:1], "m")
+    assert same is not None and np.array_equal(same, w[:1])
+
+
+def test_capsules_wrap_the_bones():
+    from jaxik.character import default_skeleton
+
+    sk = default_skeleton()
+    mesh = capsules(sk, radius=0.03)
+    world = rest_world_transforms(sk)
+    pos = world[:, :3, 3]
+    v = np.asarray(mesh.vertices)
+    bone = np.asarray(mesh.influences)[:, 0]
+    assert mesh.num_influences == 1 and np.all(np.asarray(mesh.weights) == 1)
+    # every vertex is 0.03 from a segment from its bone to one of its children
+    dist = np.full(len(v), np.inf)
+    for c, p in enumerate(sk.parents):
+        if p < 0:
+            continue
+        a, b = pos[p], pos[c]
+        ab = b - a
+        t = np.clip(((v - a) @ ab) / max(ab @ ab, 1e-30), 0, 1)
+        d = np.linalg.norm(v - (a + t[:, None] * ab), axis=-1)
+        dist = np.where(bone == p, np.minimum(dist, d), dist)
+    np.testing.assert_allclose(dist, 0.03, atol=1e-9)
+    # outward faces: the face normal points away from the bone segment
+    f = np.asarray(mesh.faces)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    nrm = np.asarray(mesh.normals)[f].mean(axis=1)
+    assert np.all(np.sum(n * nrm, axis=-1) > 0)
+    # at the rest pose, skinning is the identity; in a walk the capsules follow their bones
+    from jaxik.character import walk_cycle
+
+    motion = walk_cycle(4)
+    moved = np.asarray(skin(sk, mesh, motion))
+    tr = fk(sk, motion.pose)
+    w_rot = np.asarray(quat.to_matrix(tr.rotations))
+    w_pos = np.asarray(tr.positions)
+    local = (
+        np.einsum("vij,vj->vi", np.linalg.inv(world)[bone][:, :3, :3], v)
+        + np.linalg.inv(world)[bone][:, :3, 3]
+    )
+    expected = np.einsum("fvij,vj->fvi", w_rot[:, bone], local) + w_pos[:, bone]
+    np.testing.assert_allclose(moved, expected, atol=1e-12)

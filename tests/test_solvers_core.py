@@ -1,0 +1,511 @@
+"""IK core: Problem, the Jacobians, every Jacobian solver, the driver and its result codes.
+
+References: autodiff Jacobians (for the closed-form one), optimistix's Levenberg-Marquardt
+run by `optimistix.least_squares` itself (for the solved residual), the textbook properties of
+each step (Buss 2004), finite differences (for the implicit gradients).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+
+from jaxik import quat
+from jaxik.fk import fk_serial as fk
+from jaxik.pose import Pose
+from jaxik.skeleton import Skeleton
+from jaxik.solvers import (
+    RESULTS,
+    DampedLeastSquares,
+    GaussNewton,
+    JacobianTranspose,
+    JointLimit,
+    LevenbergMarquardt,
+    Optimistix,
+    OrientationTarget,
+    PositionTarget,
+    Problem,
+    PseudoInverse,
+    SelectivelyDampedLeastSquares,
+    solve,
+    solve_clip,
+)
+from jaxik.solvers._param import _FullBody
+from jaxik.solvers._solvers import _damped_step
+from jaxik.solvers._synthetic import chain, humanoid
+
+SOLVERS = {
+    "transpose": JacobianTranspose(atol=1e-6),
+    "pinv": PseudoInverse(),
+    "dls": DampedLeastSquares(1e-3),
+    "sdls": SelectivelyDampedLeastSquares(),
+    "gn": GaussNewton(),
+    "lm": LevenbergMarquardt(),
+    "optx": Optimistix(optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12)),
+}
+STEPS = {"transpose": 20000}
+# the reference FK is the plain serial one, run eagerly (cheaper than compiling `fk` per shape)
+
+
+def _random_pose(rng, skeleton, scale=0.3, base=None):
+    n = skeleton.num_bones
+    v = jnp.asarray(rng.normal(size=(n, 3)) * scale)
+    q0 = skeleton.rest_rotations if base is None else base.rotations
+    root = jnp.zeros(3) if base is None else base.root_position
+    return Pose(root + jnp.asarray(rng.normal(size=3)) * 0.1, quat.multiply(q0, quat.exp(v)))
+
+
+def _stack(poses):
+    return jax.tree.map(lambda *a: jnp.stack(a), *poses)
+
+
+@pytest.fixture(scope="module")
+def chain_skel():
+    return chain(6)
+
+
+@pytest.fixture(scope="module")
+def chain_batch(chain_skel):
+    """8 random reachable chain problems: a start pose and targets from a perturbed pose."""
+    rng = np.random.default_rng(1)
+    sk = chain_skel
+    starts, goals = [], []
+    for _ in range(8):
+        a = _random_pose(rng, sk, 0.3)
+        b = _random_pose(rng, sk, 0.25, base=a)
+        starts.append(a)
+        goals.append(fk(sk, b))
+    start = _stack(starts)
+    goal = _stack(goals)
+    targets = [
+        PositionTarget("b5_End", goal.positions[:, 6]),
+        PositionTarget("b3", goal.positions[:, 3]),
+    ]
+    return sk, start, targets
+
+
+@pytest.fixture(scope="module")
+def chain_solutions(chain_batch):
+    sk, start, targets = chain_batch
+    problem = Problem(sk, targets, free_root=False)
+    out = {}
+    for name, solver in SOLVERS.items():
+        out[name] = solve_clip(problem, start, solver, max_steps=STEPS.get(name, 200))
+    return problem, out
+
+
+def _optx_reference(problem, pose0):
+    """Minimise the same objective with optimistix.least_squares (its own loop)."""
+    param = _FullBody(problem, pose0)
+
+    def fn(x, _):
+        r = param.residual_rows(x)
+        if problem.has_rest:
+            r = jnp.concatenate([r, jnp.sqrt(problem.rest_weight) * x])
+        return r
+
+    sol = optx.least_squares(
+        fn,
+        optx.LevenbergMarquardt(rtol=1e-13, atol=1e-13),
+        param.zeros(),
+        max_steps=500,
+        throw=False,
+    )
+    return jnp.sqrt(jnp.sum(fn(sol.value, None) ** 2)), param.to_pose(sol.value)
+
+
+# ----------------------------------------------------------------------------------------------
+# Problem construction
+
+
+def test_problem_validation(chain_skel):
+    t = PositionTarget("b5_End", jnp.zeros(3))
+    with pytest.raises(ValueError, match="did you mean"):
+        Problem(chain_skel, [PositionTarget("b5_end", jnp.zeros(3))])
+    with pytest.raises(ValueError, match="at least one target"):
+        Problem(chain_skel, [])
+    with pytest.raises(ValueError, match="jacobian"):
+        Problem(chain_skel, [t], jacobian="numeric")
+    with pytest.raises(ValueError, match="last axis of 3"):
+        PositionTarget("b1", jnp.zeros(4))
+    with pytest.raises(ValueError, match="rest_weight"):
+        Problem(chain_skel, [t], rest_weight=-1.0)
+    with pytest.raises(ValueError, match="solve_clip"):
+        solve(Problem(chain_skel, [PositionTarget("b1", jnp.zeros((2, 3)))]), Pose.rest(chain_skel))
+
+
+def test_free_parameters_are_the_target_paths():
+    sk = humanoid("cmu")
+    problem = Problem(
+        sk,
+        [
+            PositionTarget("LeftHand", jnp.zeros(3)),
+            OrientationTarget("Head", quat.identity()),
+        ],
+        locked=["Spine"],
+    )
+    param = _FullBody(problem, Pose.rest(sk))
+    names = {sk.names[b] for b in param.free}
+    # the hand's position depends on its ancestors only; the head's orientation on itself too
+    assert names == {
+        "Hips",
+        "LowerBack",
+        "Spine1",
+        "LeftShoulder",
+        "LeftArm",
+        "LeftForeArm",
+        "Neck",
+        "Neck1",
+        "Head",
+    }
+    assert param.n == 3 + 3 * len(names)
+
+
+# ----------------------------------------------------------------------------------------------
+# Jacobians
+
+
+def test_geometric_jacobian_equals_autodiff():
+    sk = humanoid("cmu")
+    rng = np.random.default_rng(3)
+    pose = _random_pose(rng, sk, 0.5)
+    # animated local translations (BVH position channels) replace the offsets
+    tr = sk.offsets * (1.0 + 0.1 * jnp.asarray(rng.normal(size=(sk.num_bones, 1))))
+    pose = Pose(pose.root_position, pose.rotations, tr)
+    goal = fk(sk, _random_pose(rng, sk, 0.5))
+    targets = [
+        PositionTarget("LeftHand", goal.positions[sk.index("LeftHand")], 2.0),
+        PositionTarget("RightToeBase_End", goal.positions[sk.index("RightToeBase_End")]),
+        OrientationTarget("Head", goal.rotations[sk.index("Head")], 0.5),
+        OrientationTarget("LeftFoot", goal.rotations[sk.index("LeftFoot")]),
+    ]
+    problem = Problem(sk, targets, locked=["Spine1"])
+    param = _FullBody(problem, pose)
+
+    @eqx.filter_jit
+    def jacobians(param, x):
+        r, jg, _ = param.linearise(x)
+        rows = param.residual_rows
+        return r, rows(x), jg, jax.jacrev(rows)(x), jax.jacfwd(rows)(x)
+
+    for _ in range(3):
+        x = jnp.asarray(rng.normal(size=param.n) * 0.4)
+        r, r2, jg, jr, jf = jacobians(param, x)
+        np.testing.assert_allclose(jr, jf, atol=1e-12)
+        np.testing.assert_allclose(jg, jr, atol=1e-11)
+        np.testing.assert_allclose(r, r2, atol=0)
+
+
+def test_gradient_at_zero_displacement_is_finite():
+    sk = chain(4)
+    pose = Pose.rest(sk)
+    goal = fk(sk, pose)
+    # targets met exactly at x = 0: every norm in the objective is at zero
+    problem = Problem(
+        sk,
+        [
+            PositionTarget("b3_End", goal.positions[-1]),
+            OrientationTarget("b2", goal.rotations[2]),
+        ],
+        rest_weight=0.1,
+    )
+    param = _FullBody(problem, pose)
+    g = eqx.filter_jit(jax.grad(lambda x, p: p.objective(x)))(param.zeros(), param)
+    assert np.all(np.isfinite(g)) and np.allclose(g, 0.0)
+    # and through the whole solve (implicit gradient at a zero-displacement solution)
+    gp = eqx.filter_jit(jax.grad(lambda p: solve(p, pose).residual))(problem)
+    assert np.all(np.isfinite(gp.targets[0].position))
+
+
+# ----------------------------------------------------------------------------------------------
+# Step properties (on random linearisations)
+
+
+@pytest.mark.parametrize("rest", [0.0, 0.3])
+def test_step_properties(chain_skel, rest):
+    rng = np.random.default_rng(5)
+    problem = Problem(
+        chain_skel, [PositionTarget("b5_End", jnp.zeros(3))], free_root=False, rest_weight=rest
+    )
+    param = _FullBody(problem, Pose.rest(chain_skel))
+    for m, n in [(6, 18), (18, 6), (9, 9)]:
+        for _ in range(5):
+            r = jnp.asarray(rng.normal(size=m))
+            J = jnp.asarray(rng.normal(size=(m, n)) * rng.random(n) * 2)
+            x = jnp.asarray(rng.normal(size=n)) if rest else jnp.zeros(n)
+            lam = rest
+            ra = jnp.concatenate([r, np.sqrt(lam) * x])
+            ja = jnp.concatenate([J, np.sqrt(lam) * jnp.eye(n)])
+
+            def lin_err(dx, ra=ra, ja=ja):
+                return float(jnp.sum((ra + ja @ dx) ** 2))
+
+            # the transpose step never increases the linearised error
+            dx = JacobianTranspose().direction(param, r, J, x)
+            assert lin_err(dx) <= lin_err(0 * dx) + 1e-12
+            # Buss's step size is the exact line minimum along J^T e
+            for t in (0.9, 1.1):
+                assert lin_err(dx) <= lin_err(t * dx) + 1e-12
+            # DLS: |dx| <= |e| / (2 lambda); row and column forms agree
+            for damping in (0.05, 0.5, 2.0):
+                dx = DampedLeastSquares(damping).direction(param, r, J, x)
+                assert float(jnp.linalg.norm(dx)) <= float(jnp.linalg.norm(ra)) / (2 * damping)
+                ref = -np.linalg.solve(
+                    np.asarray(ja.T @ ja) + damping**2 * np.eye(n), np.asarray(ja.T @ ra)
+                )
+                np.testing.assert_allclose(dx, ref, rtol=1e-9, atol=1e-9)
+            # Gauss-Newton and the pseudo-inverse are the (minimum-norm) least-squares step
+            ref = -np.linalg.lstsq(np.asarray(ja), np.asarray(ra), rcond=None)[0]
+            np.testing.assert_allclose(
+                PseudoInverse(max_step=None).direction(param, r, J, x), ref, atol=1e-8
+            )
+            np.testing.assert_allclose(
+                GaussNewton(max_step=None).direction(param, r, J, x), ref, rtol=1e-5, atol=1e-6
+            )
+            # DLS tends to the pseudo-inverse as the damping goes to zero (full rank here)
+            tiny = DampedLeastSquares(1e-7).direction(param, r, J, x)
+            np.testing.assert_allclose(tiny, ref, atol=1e-5)
+
+
+def test_damped_step_row_and_column_forms_agree(chain_skel):
+    rng = np.random.default_rng(6)
+    problem = Problem(chain_skel, [PositionTarget("b5_End", jnp.zeros(3))], rest_weight=0.2)
+    param = _FullBody(problem, Pose.rest(chain_skel))
+    r = jnp.asarray(rng.normal(size=6))
+    J = jnp.asarray(rng.normal(size=(6, 12)))
+    x = jnp.asarray(rng.normal(size=12))
+    mu = jnp.asarray(0.3)
+    row = _damped_step(param, r, J, x, mu)  # m <= n: row space
+    # the same system with zero rows padded to m > n takes the column-space branch
+    col = _damped_step(
+        param, jnp.concatenate([r, jnp.zeros(8)]), jnp.pad(J, ((0, 8), (0, 0))), x, mu
+    )
+    ref = -np.linalg.solve(J.T @ J + 0.5 * np.eye(12), J.T @ r + 0.2 * x)
+    np.testing.assert_allclose(row, ref, rtol=1e-10)
+    np.testing.assert_allclose(col, ref, rtol=1e-10)
+
+
+# ----------------------------------------------------------------------------------------------
+# Solvers reach random reachable problems and agree with optimistix
+
+
+@pytest.mark.parametrize("name", list(SOLVERS))
+def test_solvers_reach_chain_targets(chain_solutions, chain_batch, name):
+    sk, start, targets = chain_batch
+    problem, sols = chain_solutions
+    sol = sols[name]
+    assert np.all(np.asarray(sol.result == RESULTS.successful)), sol.result
+    err = np.asarray(sol.target_errors)
+    assert err.max() < 1e-5 * sk.height(), err.max()
+    # independent check of the reported errors: FK of the returned pose
+    t = fk(sk, sol.pose)
+    direct = np.linalg.norm(np.asarray(t.positions[:, 6] - targets[0].position), axis=-1)
+    np.testing.assert_allclose(direct, err[:, 0], atol=1e-10)
+    if name not in ("transpose",):
+        assert np.median(np.asarray(sol.steps)) < 40
+
+
+def test_steps_ranking(chain_solutions):
+    """Indicative iteration counts (ALGORITHMS.md 3): transpose >> pseudo-inverse, SDLS, GN."""
+    _, sols = chain_solutions
+    med = {k: float(np.median(np.asarray(s.steps))) for k, s in sols.items()}
+    assert med["transpose"] > 3 * med["gn"]
+    assert med["lm"] <= 20 and med["gn"] <= 20
+
+
+@pytest.mark.parametrize("name", ["gn", "lm", "dls", "pinv", "sdls", "optx"])
+def test_rest_weight_agrees_with_optimistix(chain_batch, name):
+    """With a rest term the optimum is a compromise: every solver finds optimistix's residual."""
+    sk, start, targets = chain_batch
+    problem = Problem(sk, targets, free_root=False, rest_weight=1e-2)
+    pose0 = start[0]
+    ref_res, ref_pose = _optx_reference(problem, pose0)
+    sol = solve(problem, pose0, SOLVERS[name], max_steps=500)
+    assert sol.result == RESULTS.successful
+    assert float(ref_res) > 1e-4  # not a zero-residual problem
+    np.testing.assert_allclose(float(sol.residual), float(ref_res), rtol=1e-7)
+    np.testing.assert_allclose(
+        fk(sk, sol.pose).positions, fk(sk, ref_pose).positions, atol=1e-5 * sk.height()
+    )
+
+
+def test_history_and_lm_monotone(chain_batch):
+    sk, start, targets = chain_batch
+    problem = Problem(sk, [PositionTarget(t.bone, t.position[0]) for t in targets])
+    sol = solve(problem, start[0], LevenbergMarquardt(), max_steps=50, history=True)
+    h = np.asarray(sol.history)
+    k = int(sol.steps)
+    assert h.shape == (51,)
+    assert np.all(np.isfinite(h[: k + 1])) and np.all(np.isnan(h[k + 1 :]))
+    assert np.all(np.diff(h[: k + 1]) <= 1e-15)  # LM only accepts decreasing steps
+    np.testing.assert_allclose(h[k], float(sol.residual), rtol=1e-6, atol=1e-14)
+    assert solve(problem, start[0], LevenbergMarquardt()).history is None
+
+
+# ----------------------------------------------------------------------------------------------
+# Locked bones, orientation targets, limits
+
+
+def test_locked_bones_are_bit_identical(chain_batch):
+    sk, start, targets = chain_batch
+    pose0 = start[2]
+    problem = Problem(
+        sk, [PositionTarget(t.bone, t.position[2]) for t in targets], locked=["b1", "b4"]
+    )
+    sol = solve(problem, pose0, LevenbergMarquardt(), max_steps=100)
+    for b in (1, 4):
+        assert np.array_equal(np.asarray(sol.pose.rotations[b]), np.asarray(pose0.rotations[b]))
+    moved = np.abs(np.asarray(sol.pose.rotations - pose0.rotations)).max(-1)
+    assert moved[[0, 2, 3]].max() > 1e-3  # the free ones did move
+
+
+def test_orientation_targets_reach_1e6_rad():
+    sk = chain(5)
+    rng = np.random.default_rng(8)
+    a = _random_pose(rng, sk, 0.3)
+    goal = fk(sk, _random_pose(rng, sk, 0.3, base=a))
+    problem = Problem(
+        sk,
+        [
+            OrientationTarget("b4", goal.rotations[4]),
+            OrientationTarget("b2", goal.rotations[2]),
+            PositionTarget("b4_End", goal.positions[5]),
+        ],
+    )
+    for solver in (LevenbergMarquardt(), GaussNewton(), PseudoInverse()):
+        sol = solve(problem, a, solver)
+        assert sol.result == RESULTS.successful
+        got = fk(sk, sol.pose).rotations
+        for k, b in ((0, 4), (1, 2)):
+            ang = float(quat.angle_between(got[b], goal.rotations[b]))
+            assert ang < 1e-6
+            np.testing.assert_allclose(float(sol.target_errors[k]), ang, atol=1e-9)
+
+
+def test_joint_limit_is_respected():
+    sk = chain(3)
+    goal = jnp.asarray([2.0, 0.5, 0.0])  # far to the side: needs a big bend at b0
+    free = Problem(sk, [PositionTarget("b2_End", goal)], free_root=False)
+    lim = Problem(
+        sk,
+        [PositionTarget("b2_End", goal)],
+        free_root=False,
+        limits={"b0": JointLimit(cone=0.3, weight=1e4)},
+    )
+    pose0 = Pose.rest(sk)
+    a = solve(free, pose0)
+    b = solve(lim, pose0, max_steps=300)
+
+    def swing(pose):
+        d = quat.multiply(quat.conjugate(sk.rest_rotations[0]), pose.rotations[0])
+        axis = sk.offsets[1] / jnp.linalg.norm(sk.offsets[1])
+        twist = jnp.concatenate([d[:1], jnp.dot(d[1:], axis) * axis])
+        sw = quat.multiply(d, quat.conjugate(quat.normalize(twist)))
+        return float(quat.angle_between(quat.identity(), sw))
+
+    assert swing(a.pose) > 0.5
+    assert swing(b.pose) < 0.3 + 1e-3
+    # autodiff and closed-form Jacobians agree with limit rows too
+    param = _FullBody(lim, pose0)
+    x = jnp.asarray(np.random.default_rng(0).normal(size=param.n))
+    np.testing.assert_allclose(
+        param.linearise(x)[1], jax.jacrev(param.residual_rows)(x), atol=1e-10
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Failures are values
+
+
+def test_unreachable_target_is_finite_and_reported():
+    sk = chain(4)
+    far = jnp.asarray([0.0, 100.0, 0.0])
+    problem = Problem(sk, [PositionTarget("b3_End", far)], free_root=False)
+    pose0 = Pose.rest(sk)
+    for name in ("lm", "dls", "gn", "pinv", "sdls", "transpose"):
+        sol = solve(problem, pose0, SOLVERS[name], max_steps=300)
+        assert np.all(np.isfinite(np.asarray(sol.pose.rotations))), name
+        assert sol.result != RESULTS.successful, name
+        # the best effort points the chain at the target: error = distance - chain length
+        reach = float(np.sum(np.linalg.norm(np.asarray(sk.offsets), axis=-1)))
+        assert float(sol.target_errors[0]) == pytest.approx(100.0 - reach, rel=1e-3), name
+    assert solve(problem, pose0, LevenbergMarquardt()).result == RESULTS.unreachable
+    with pytest.raises(Exception, match="not reached"):
+        solve(problem, pose0, LevenbergMarquardt(), throw=True)
+
+
+def test_straight_chain_singularity_stays_finite():
+    # a straight chain: targets on its line (at, inside and beyond full reach) make the
+    # Jacobian rank-deficient
+    base = chain(4)
+    off = jnp.asarray([[0, 0, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0]], float)
+    sk = Skeleton(base.names, base.parents, off, end_sites=base.end_sites)
+    pose0 = Pose.rest(sk)
+    tip = fk(sk, pose0).positions[-1]
+    for goal in (tip * 1.0, tip * 0.9, tip + jnp.asarray([0.0, 0.5, 0.0])):
+        problem = Problem(sk, [PositionTarget("b3_End", goal)], free_root=False)
+        for name in ("lm", "gn", "dls", "pinv", "sdls", "transpose"):
+            sol = solve(problem, pose0, SOLVERS[name], max_steps=200)
+            assert np.all(np.isfinite(np.asarray(sol.pose.rotations))), name
+            assert np.isfinite(float(sol.residual)), name
+
+
+def test_nonfinite_inputs_are_reported(chain_skel):
+    pose0 = Pose.rest(chain_skel)
+    bad = Problem(chain_skel, [PositionTarget("b5_End", jnp.asarray([0.0, jnp.nan, 0.0]))])
+    sol = solve(bad, pose0)
+    assert sol.result == RESULTS.nonfinite_input and int(sol.steps) == 0
+    with pytest.raises(Exception, match="NaN or inf"):
+        solve(bad, pose0, throw=True)
+    good = Problem(chain_skel, [PositionTarget("b5_End", jnp.asarray([0.0, 1.0, 0.0]))])
+    nan_pose = Pose(pose0.root_position.at[0].set(jnp.inf), pose0.rotations)
+    assert solve(good, nan_pose).result == RESULTS.nonfinite_input
+    assert solve(good, pose0, max_steps=0).result == RESULTS.max_steps_reached
+
+
+# ----------------------------------------------------------------------------------------------
+# Clips, vmap, gradients
+
+
+def test_solve_clip_equals_a_loop_of_solve(chain_batch, chain_solutions):
+    sk, start, targets = chain_batch
+    problem, sols = chain_solutions
+    clip = sols["lm"]
+    for i in range(3):
+        p = Problem(sk, [PositionTarget(t.bone, t.position[i]) for t in targets], free_root=False)
+        one = solve(p, start[i], LevenbergMarquardt(), max_steps=200)
+        np.testing.assert_allclose(one.pose.rotations, clip.pose.rotations[i], atol=1e-12)
+        assert int(one.steps) == int(clip.steps[i])
+        np.testing.assert_allclose(one.target_errors, clip.target_errors[i], atol=1e-12)
+
+
+def test_implicit_gradient_matches_finite_differences(chain_batch):
+    sk, start, targets = chain_batch
+    pose0 = start[0]
+    base_pos = targets[0].position[0]
+    w = jnp.asarray(0.7)
+
+    def loss(goal, weight):
+        problem = Problem(
+            sk,
+            [PositionTarget("b5_End", goal, weight), PositionTarget("b3", targets[1].position[0])],
+            rest_weight=0.05,
+        )
+        sol = solve(problem, pose0, LevenbergMarquardt(rtol=1e-14, atol=1e-14), max_steps=500)
+        p = fk(sk, sol.pose).positions
+        return jnp.sum(p[2] * jnp.asarray([1.0, -2.0, 0.5])) + jnp.sum(sol.pose.rotations[1] ** 3)
+
+    loss = jax.jit(loss)
+    g_goal, g_w = jax.jit(jax.grad(loss, argnums=(0, 1)))(base_pos, w)
+    eps = 1e-5
+    fd = []
+    for k in range(3):
+        e = jnp.zeros(3).at[k].set(eps)
+        fd.append((loss(base_pos + e, w) - loss(base_pos - e, w)) / (2 * eps))
+    np.testing.assert_allclose(g_goal, np.asarray(fd), rtol=1e-5, atol=1e-7)
+    fd_w = (loss(base_pos, w + eps) - loss(base_pos, w - eps)) / (2 * eps)
+    np.testing.assert_allclose(g_w, fd_w, rtol=1e-5, atol=1e-7)
