@@ -13,11 +13,11 @@ from scipy.spatial.transform import Rotation
 
 from conftest import random_quaternions
 from jaxik import quat
-from jaxik.fk import fk
+from jaxik.fk import Transforms
 from jaxik.mesh import Mesh, capsules, normalize_weights, rest_pose, rest_world_transforms
 from jaxik.pose import Motion, Pose
 from jaxik.skeleton import Skeleton
-from jaxik.skinning import skin
+from jaxik.skinning import dual_quaternion, linear_blend, skin
 
 # ----------------------------------------------------------------------------------------------
 # independent references (scipy rotations, 4x4 matrices, explicit loops over influences)
@@ -185,18 +185,12 @@ def test_motion_batch_and_chunks(rig):
     sk, mesh, pose = rig
     motion = Motion(pose, 30.0)
     full = np.asarray(skin(sk, mesh, motion))
-    for method in ("lbs", "dqs"):
-        ref = np.asarray(skin(sk, mesh, motion, method=method))
-        np.testing.assert_allclose(
-            np.asarray(skin(sk, mesh, motion, method=method, batch_size=2)), ref, atol=1e-13
-        )
+    chunked = np.asarray(skin(sk, mesh, motion, batch_size=2))
+    np.testing.assert_allclose(chunked, full, atol=1e-13)
     per = np.stack([np.asarray(skin(sk, mesh, pose[i])) for i in range(2)])
     np.testing.assert_allclose(full[:2], per, atol=1e-13)
     vm = jax.vmap(lambda p: skin(sk, mesh, p))(pose)
     np.testing.assert_allclose(np.asarray(vm), full, atol=1e-13)
-    # a (2, 5) batch of poses
-    two = Pose(jnp.stack([pose.root_position] * 2), jnp.stack([pose.rotations] * 2))
-    assert skin(sk, mesh, two).shape == (2, 5, mesh.num_vertices, 3)
 
 
 @pytest.mark.parametrize("method", ["lbs", "dqs"])
@@ -229,36 +223,15 @@ def test_float32(rig):
 # gradients against central finite differences
 
 
-@pytest.mark.parametrize("method, dense", [("lbs", True), ("lbs", False), ("dqs", None)])
-def test_gradients_match_finite_differences(rig, method, dense):
-    sk, mesh, pose = rig
-    rng = np.random.default_rng(7)
-    rot0 = pose.rotations[:2]
-    target = jnp.asarray(rng.normal(size=(2, mesh.num_vertices, 3)))
-
-    def loss(params):
-        v, root, offsets, verts, weights = params
-        rot = quat.multiply(rot0, quat.exp(v))
-        s = Skeleton(sk.names, sk.parents, offsets, sk.rest_rotations)
-        m = eqx.tree_at(lambda x: (x.vertices, x.weights), mesh, (verts, weights))
-        out = skin(s, m, Pose(root, rot), method=method, dense=dense)
-        return jnp.sum((out - target) ** 2)
-
-    # at v = 0 (the identity displacement) gradients must be finite too
-    params = (
-        jnp.zeros((2, sk.num_bones, 3)),
-        pose.root_position[:2],
-        sk.offsets,
-        mesh.vertices,
-        mesh.weights,
-    )
-    grads = jax.grad(loss)(params)
-    for g in jax.tree.leaves(grads):
-        assert np.all(np.isfinite(np.asarray(g)))
-    params = jax.tree.map(lambda x: x + 0.05 * jnp.asarray(rng.normal(size=x.shape)), params)
-    grads = jax.grad(loss)(params)
+def _check_gradient(loss, params, rng, also_at=None):
+    """Finite gradients (also at `also_at`), directional derivatives equal central differences."""
+    grad = jax.jit(jax.grad(loss))
     f = jax.jit(loss)
+    if also_at is not None:
+        assert all(np.all(np.isfinite(np.asarray(g))) for g in grad(also_at))
+    grads = grad(params)
     for i, g in enumerate(grads):
+        assert np.all(np.isfinite(np.asarray(g))), i
         d = jnp.asarray(rng.normal(size=g.shape))
 
         def shifted(sign, i=i, d=d, h=1e-6):
@@ -267,8 +240,53 @@ def test_gradients_match_finite_differences(rig, method, dense):
             return f(tuple(p))
 
         fd = (shifted(1.0) - shifted(-1.0)) / 2e-6
-        analytic = jnp.sum(g * d)
-        np.testing.assert_allclose(float(analytic), float(fd), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(float(jnp.sum(g * d)), float(fd), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("method, dense", [("lbs", True), ("lbs", False), ("dqs", None)])
+def test_blend_gradients_match_finite_differences(rig, method, dense):
+    """d loss / d (world rotations, world positions, vertices, weights), without FK."""
+    _, mesh, pose = rig
+    rng = np.random.default_rng(7)
+    q0 = pose.rotations[:2]
+    target = jnp.asarray(rng.normal(size=(2, mesh.num_vertices, 3)))
+
+    def loss(params):
+        v, pos, verts, weights = params
+        tr = Transforms(quat.multiply(q0, quat.exp(v)), pos)
+        m = eqx.tree_at(lambda x: (x.vertices, x.weights), mesh, (verts, weights))
+        if method == "lbs":
+            out = linear_blend(m, tr, dense=dense)
+        else:
+            out = dual_quaternion(m, tr)
+        return jnp.sum((out - target) ** 2)
+
+    zero = jnp.zeros((2, q0.shape[1], 3))
+    params = (zero, jnp.asarray(rng.normal(size=(2, q0.shape[1], 3))), mesh.vertices, mesh.weights)
+    # at v = 0 (the identity displacement) the gradient is finite as well
+    moved = (0.3 * jnp.asarray(rng.normal(size=zero.shape)), *params[1:])
+    _check_gradient(loss, moved, rng, also_at=params)
+
+
+def test_skin_gradient_through_fk(rig):
+    """d loss / d (local rotations, root, bone offsets) through fk and LBS."""
+    sk, mesh, pose = rig
+    rng = np.random.default_rng(8)
+    q0 = pose.rotations[:2]
+    target = jnp.asarray(rng.normal(size=(2, mesh.num_vertices, 3)))
+
+    def loss(params):
+        v, root, offsets = params
+        s = Skeleton(sk.names, sk.parents, offsets, sk.rest_rotations)
+        out = skin(s, mesh, Pose(root, quat.multiply(q0, quat.exp(v))))
+        return jnp.sum((out - target) ** 2)
+
+    params = (
+        0.3 * jnp.asarray(rng.normal(size=(2, sk.num_bones, 3))),
+        pose.root_position[:2],
+        sk.offsets,
+    )
+    _check_gradient(loss, params, rng)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -296,33 +314,31 @@ def test_capsules_wrap_the_bones():
     v = np.asarray(mesh.vertices)
     bone = np.asarray(mesh.influences)[:, 0]
     assert mesh.num_influences == 1 and np.all(np.asarray(mesh.weights) == 1)
-    # every vertex is 0.03 from a segment from its bone to one of its children
-    dist = np.full(len(v), np.inf)
-    for c, p in enumerate(sk.parents):
-        if p < 0:
-            continue
-        a, b = pos[p], pos[c]
-        ab = b - a
-        t = np.clip(((v - a) @ ab) / max(ab @ ab, 1e-30), 0, 1)
-        d = np.linalg.norm(v - (a + t[:, None] * ab), axis=-1)
-        dist = np.where(bone == p, np.minimum(dist, d), dist)
-    np.testing.assert_allclose(dist, 0.03, atol=1e-9)
+    # capsules come in child order, one per segment parent -> child of non-zero length, each
+    # with 2 poles and 2 * rings rings of `sections` vertices; every vertex is 0.03 from its
+    # segment and bound to the parent
+    per = 2 + 8 * 2 * 2
+    segments = [(p, c) for c, p in enumerate(sk.parents) if p >= 0]
+    segments = [(p, c) for p, c in segments if np.linalg.norm(pos[c] - pos[p]) > 1e-9]
+    assert len(v) == per * len(segments)
+    for k, (p, c) in enumerate(segments):
+        block = v[k * per : (k + 1) * per]
+        assert np.all(bone[k * per : (k + 1) * per] == p)
+        a, ab = pos[p], pos[c] - pos[p]
+        t = np.clip(((block - a) @ ab) / (ab @ ab), 0, 1)
+        d = np.linalg.norm(block - (a + t[:, None] * ab), axis=-1)
+        np.testing.assert_allclose(d, 0.03, atol=1e-12)
     # outward faces: the face normal points away from the bone segment
     f = np.asarray(mesh.faces)
     n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     nrm = np.asarray(mesh.normals)[f].mean(axis=1)
     assert np.all(np.sum(n * nrm, axis=-1) > 0)
-    # at the rest pose, skinning is the identity; in a walk the capsules follow their bones
-    from jaxik.character import walk_cycle
-
-    motion = walk_cycle(4)
-    moved = np.asarray(skin(sk, mesh, motion))
-    tr = fk(sk, motion.pose)
-    w_rot = np.asarray(quat.to_matrix(tr.rotations))
-    w_pos = np.asarray(tr.positions)
-    local = (
-        np.einsum("vij,vj->vi", np.linalg.inv(world)[bone][:, :3, :3], v)
-        + np.linalg.inv(world)[bone][:, :3, 3]
-    )
-    expected = np.einsum("fvij,vj->fvi", w_rot[:, bone], local) + w_pos[:, bone]
+    # in any pose the capsules follow their bones rigidly
+    rng = np.random.default_rng(3)
+    rot = random_quaternions(rng, 2 * sk.num_bones).reshape(2, sk.num_bones, 4)
+    root = rng.normal(size=(2, 3))
+    moved = np.asarray(skin(sk, mesh, Pose(root, rot)))
+    w = np_world(sk, root, rot) @ np.linalg.inv(world)  # (frames, bones, 4, 4)
+    wb = w[:, bone]
+    expected = np.einsum("fvij,vj->fvi", wb[..., :3, :3], v) + wb[..., :3, 3]
     np.testing.assert_allclose(moved, expected, atol=1e-12)

@@ -59,6 +59,10 @@ def _random_pose(rng, skeleton, scale=0.3, base=None):
     return Pose(root + jnp.asarray(rng.normal(size=3)) * 0.1, quat.multiply(q0, quat.exp(v)))
 
 
+def _frame(targets, i):
+    return [PositionTarget(t.bone, t.position[i], t.weight) for t in targets]
+
+
 def _stack(poses):
     return jax.tree.map(lambda *a: jnp.stack(a), *poses)
 
@@ -321,12 +325,16 @@ def test_steps_ranking(chain_solutions):
 def test_rest_weight_agrees_with_optimistix(chain_batch, name):
     """With a rest term the optimum is a compromise: every solver finds optimistix's residual."""
     sk, start, targets = chain_batch
-    problem = Problem(sk, targets, free_root=False, rest_weight=1e-2)
+    problem = Problem(sk, _frame(targets, 0), free_root=False, rest_weight=0.1)
     pose0 = start[0]
     ref_res, ref_pose = _optx_reference(problem, pose0)
-    sol = solve(problem, pose0, SOLVERS[name], max_steps=500)
+    # the rest term keeps the targets > reach_tol away: let reach_tol accept that
+    solver = eqx.tree_at(lambda s: s.reach_tol, SOLVERS[name], 1.0)
+    sol = solve(problem, pose0, solver, max_steps=500)
     assert sol.result == RESULTS.successful
     assert float(ref_res) > 1e-4  # not a zero-residual problem
+    # with the default reach_tol the compromise is reported as not reaching the targets
+    assert solve(problem, pose0, SOLVERS[name], max_steps=500).result == RESULTS.unreachable
     np.testing.assert_allclose(float(sol.residual), float(ref_res), rtol=1e-7)
     np.testing.assert_allclose(
         fk(sk, sol.pose).positions, fk(sk, ref_pose).positions, atol=1e-5 * sk.height()
@@ -335,7 +343,7 @@ def test_rest_weight_agrees_with_optimistix(chain_batch, name):
 
 def test_history_and_lm_monotone(chain_batch):
     sk, start, targets = chain_batch
-    problem = Problem(sk, [PositionTarget(t.bone, t.position[0]) for t in targets])
+    problem = Problem(sk, _frame(targets, 0))
     sol = solve(problem, start[0], LevenbergMarquardt(), max_steps=50, history=True)
     h = np.asarray(sol.history)
     k = int(sol.steps)
@@ -353,9 +361,7 @@ def test_history_and_lm_monotone(chain_batch):
 def test_locked_bones_are_bit_identical(chain_batch):
     sk, start, targets = chain_batch
     pose0 = start[2]
-    problem = Problem(
-        sk, [PositionTarget(t.bone, t.position[2]) for t in targets], locked=["b1", "b4"]
-    )
+    problem = Problem(sk, _frame(targets, 2), locked=["b1", "b4"])
     sol = solve(problem, pose0, LevenbergMarquardt(), max_steps=100)
     for b in (1, 4):
         assert np.array_equal(np.asarray(sol.pose.rotations[b]), np.asarray(pose0.rotations[b]))
@@ -426,13 +432,16 @@ def test_unreachable_target_is_finite_and_reported():
     far = jnp.asarray([0.0, 100.0, 0.0])
     problem = Problem(sk, [PositionTarget("b3_End", far)], free_root=False)
     pose0 = Pose.rest(sk)
+    reach = float(np.sum(np.linalg.norm(np.asarray(sk.offsets), axis=-1)))
+    start = float(np.linalg.norm(np.asarray(fk(sk, pose0).positions[-1] - far)))
     for name in ("lm", "dls", "gn", "pinv", "sdls", "transpose"):
         sol = solve(problem, pose0, SOLVERS[name], max_steps=300)
         assert np.all(np.isfinite(np.asarray(sol.pose.rotations))), name
         assert sol.result != RESULTS.successful, name
-        # the best effort points the chain at the target: error = distance - chain length
-        reach = float(np.sum(np.linalg.norm(np.asarray(sk.offsets), axis=-1)))
-        assert float(sol.target_errors[0]) == pytest.approx(100.0 - reach, rel=1e-3), name
+        assert 100.0 - reach - 1e-9 <= float(sol.target_errors[0]) < start, name
+    # LM's best effort points the chain at the target: error = distance - chain length
+    sol = solve(problem, pose0, LevenbergMarquardt())
+    assert float(sol.target_errors[0]) == pytest.approx(100.0 - reach, rel=1e-6)
     assert solve(problem, pose0, LevenbergMarquardt()).result == RESULTS.unreachable
     with pytest.raises(Exception, match="not reached"):
         solve(problem, pose0, LevenbergMarquardt(), throw=True)
@@ -476,7 +485,7 @@ def test_solve_clip_equals_a_loop_of_solve(chain_batch, chain_solutions):
     problem, sols = chain_solutions
     clip = sols["lm"]
     for i in range(3):
-        p = Problem(sk, [PositionTarget(t.bone, t.position[i]) for t in targets], free_root=False)
+        p = Problem(sk, _frame(targets, i), free_root=False)
         one = solve(p, start[i], LevenbergMarquardt(), max_steps=200)
         np.testing.assert_allclose(one.pose.rotations, clip.pose.rotations[i], atol=1e-12)
         assert int(one.steps) == int(clip.steps[i])
@@ -501,11 +510,36 @@ def test_implicit_gradient_matches_finite_differences(chain_batch):
 
     loss = jax.jit(loss)
     g_goal, g_w = jax.jit(jax.grad(loss, argnums=(0, 1)))(base_pos, w)
-    eps = 1e-5
+    # finite differences are limited by how exactly the solver converges (about 1e-9 in x):
+    # a larger step keeps that noise below the tolerance
+    eps = 1e-3
     fd = []
     for k in range(3):
         e = jnp.zeros(3).at[k].set(eps)
         fd.append((loss(base_pos + e, w) - loss(base_pos - e, w)) / (2 * eps))
-    np.testing.assert_allclose(g_goal, np.asarray(fd), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(g_goal, np.asarray(fd), rtol=3e-4, atol=1e-6)
     fd_w = (loss(base_pos, w + eps) - loss(base_pos, w - eps)) / (2 * eps)
-    np.testing.assert_allclose(g_w, fd_w, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(g_w, fd_w, rtol=3e-4, atol=1e-6)
+
+    # and exactly optimistix's implicit adjoint on the same objective
+    def loss_optx(goal, weight):
+        problem = Problem(
+            sk,
+            [PositionTarget("b5_End", goal, weight), PositionTarget("b3", targets[1].position[0])],
+            rest_weight=0.05,
+        )
+        param = _FullBody(problem, pose0)
+
+        def fn(x, _):
+            return jnp.concatenate([param.residual_rows(x), jnp.sqrt(0.05) * x])
+
+        sol = optx.least_squares(
+            fn, optx.LevenbergMarquardt(rtol=1e-13, atol=1e-13), param.zeros(), max_steps=500
+        )
+        pose = param.to_pose(sol.value)
+        p = fk(sk, pose).positions
+        return jnp.sum(p[2] * jnp.asarray([1.0, -2.0, 0.5])) + jnp.sum(pose.rotations[1] ** 3)
+
+    ref = jax.jit(jax.grad(loss_optx, argnums=(0, 1)))(base_pos, w)
+    np.testing.assert_allclose(g_goal, ref[0], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(g_w, ref[1], rtol=1e-6, atol=1e-9)

@@ -5,26 +5,37 @@ A `BSpline` on `[t0, t1]` with `m` cells has `m + 3` control points `phi_-1 .. p
 that need not be sorted, uniform or dense:
 
 - `fit_ba`: one level of multilevel B-spline approximation (Lee, Wolberg & Shin 1997).
-- `fit_quasi_interpolant`: for every control point, the weighted least-squares fit of the 7
-  B-splines that are non-zero on its window `[i - 2, i + 2]` (in cells), keeping the middle
-  coefficient (Lee, Yoo & Lee 2005). The 7x7 normal equations of every window are sums of
-  per-cell 4x4 Gram blocks, accumulated by one segment sum over the samples; the middle row
-  of each window's (regularised) inverse depends only on the sample times and weights, so
-  all channels share it and all windows are solved in one batched Cholesky.
+- `fit_quasi_interpolant`: for every control point `phi_i`, the weighted least-squares fit of
+  the 7 B-splines `B_i-3 .. B_i+3` to the samples in its window (in cell units, the open
+  interval `(i - 2, i + 2)` where `B_i` is non-zero), keeping the middle coefficient
+  (Lee, Yoo & Lee 2005; the paper's chapter 3).
 - `fit_multilevel`: level 0 on `base_cells` cells, then the residual on twice as many cells,
-  and so on. For the quasi-interpolant the per-cell moments are accumulated once on the
-  finest lattice and restricted exactly to coarser ones with the knot-halving rule; the
-  residual moments of each level come from the moments of the data minus the Gram blocks
-  times the (refined) sum of the previous levels, so the samples are touched once per
-  level only to report the residual.
+  and so on, with either fit.
 
-Rank-deficient windows (few samples, the ends of the clip, a handful of constrained frames)
-use iterated Tikhonov regularisation: with `G` the window's normal matrix, `s = tr(G) / 7`
-and `lam = rcond * s` (`rcond` defaults to `sqrt(eps)` of the dtype), the middle row is
-`e_3^T g(G)` with `g(x) = (1 - (lam / (x + lam))^3) / x`, i.e. a rcond solve followed by two
-steps of iterative refinement. On well-determined windows this is the least-squares solution
-to `O((lam / sigma_min)^3)`; along directions the samples do not determine it gives zero, as
-the minimum-norm solution does; an empty window gives a zero control point. No NaN.
+How the quasi-interpolant is computed: the 7x7 normal equations of a window are sums of
+per-cell 4x4 Gram blocks (and of per-knot blocks), accumulated with one scatter over the
+samples (each sample touches 4 basis functions); the middle row of each window's solution
+depends only on the sample times and weights, so all channels share it, and the windows of
+all levels are solved at once as one batch. For the multilevel fit the per-cell sums are
+accumulated once on the finest lattice and restricted exactly to the coarser ones (the
+coarse basis pieces are fixed combinations of the fine ones); the residual sums of a level
+are the data's minus the Gram blocks times the sum of the previous levels (refined), so the
+samples are touched only once more per level, to report the residual. Because the quasi-
+interpolant reproduces every spline on its lattice, the sum of the levels equals (up to
+rounding) the single-level quasi-interpolant on the finest lattice; the coarse levels give
+the intermediate approximations and the early stop.
+
+Rank-deficiency rule. Each window's fit is solved in a basis of discrete orthogonal
+polynomials of degree 0..6 of its 7 coefficients, in that order, by an LDL^T factorisation
+that drops a direction whose pivot is at most `rcond` times its diagonal (`rcond` defaults to
+`1000 eps` of the dtype): its coefficient is set to zero. When the samples determine the 7
+coefficients this is exactly the local least-squares fit. When they do not (few samples, the
+ends of the clip, a handful of constrained frames), the fit is the least-squares one over
+the lowest-degree polynomials the samples determine: 1 sample in a window gives a constant,
+2 a line, 3 a parabola (so data at the knots give the classical `(-f_i-1 + 8 f_i - f_i+1)/6`),
+4 a cubic; B-splines beyond the ends of the clip are never determined and take no part; a
+window without samples gives 0, so a fit from a few frames fades to zero two cells away.
+Nothing is divided by a dropped pivot, so no NaN whatever the data.
 
 This module imports only jax, equinox, numpy and jaxtyping: it sits at the bottom of jaxik.
 """
@@ -32,7 +43,7 @@ This module imports only jax, equinox, numpy and jaxtyping: it sits at the botto
 from __future__ import annotations
 
 import functools
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import equinox as eqx
 import jax
@@ -95,10 +106,9 @@ def _locate(times: Array, t0: Array, t1: Array, cells: int, clamp: bool) -> tupl
 def _evaluate_at(control_points: Array, c: Array, u: Array, derivative: int = 0) -> Array:
     """Sum of the 4 control rows `c .. c + 3` weighted by the basis at `u`."""
     b = _basis(u.astype(control_points.dtype), derivative)
-    out = b[..., 0, None] * jnp.take(control_points, c, axis=0)
-    for a in range(1, 4):
-        out = out + b[..., a, None] * jnp.take(control_points, c + a, axis=0)
-    return out
+    # `c` is clipped to the cells, so the rows exist (and XLA need not check).
+    rows = [control_points.at[c + a].get(mode="promise_in_bounds") for a in range(4)]
+    return sum(b[..., a, None] * rows[a] for a in range(4))
 
 
 def _refine(control_points: Array) -> Array:
@@ -402,17 +412,27 @@ def _default_rcond(dtype) -> float:
 #
 # Quasi-interpolant bookkeeping on a lattice of m cells. A sample at cell coordinate s lies
 # either on a knot k (s == k up to rounding) or inside cell c with local coordinate u in (0, 1).
-# The window of control row j (paper index i = j - 1) is the open interval (i - 2, i + 2), where
+# The window of control row j (paper index i = j - 1) is the open interval (i - 2, i + 2) where
 # B_i is non-zero: cells j - 3 .. j and knots j - 2 .. j. Knot samples are kept apart from the
 # cells because a knot on the window's boundary must not count in it; this is what makes data
 # at the knots give the classical (-f_i-1 + 8 f_i - f_i+1) / 6.
 #
-# "moments" are (gram (m, 4, 4), knot_weight (m + 1,), cell (m, 4, C), knot (m + 1, C)):
-# sums over the samples of w B_a B_b and w B_a z per cell, and of w and w z per knot.
+# Layouts are chosen for XLA:CPU (measured): channels last and contiguous, batches of
+# small matrices with the batch last, and explicit sums of shifted slices rather than small
+# einsums, which it runs several times slower.
 
 # Basis values at a knot (u = 0: B_3 vanishes) and at the middle of a cell.
 _KNOT_BASIS = np.array([1.0, 4.0, 1.0]) / 6
 _HALF_BASIS = np.array([1.0, 23.0, 23.0, 1.0]) / 48
+
+
+class _Moments(NamedTuple):
+    """Per-lattice sums over the samples (weights `w`, values `z`, basis pieces `B_a`)."""
+
+    gram: Array  # (m, 4, 4): sum over the samples inside cell c of w B_a B_b
+    knot_weight: Array  # (m + 1,): sum over the samples on knot k of w
+    cell: Array  # (m, 4, C): sum over the samples inside cell c of w B_a z
+    knot: Array  # (m + 1, C): sum over the samples on knot k of w z
 
 
 def _local_basis(lo: int, hi: int) -> np.ndarray:
@@ -446,6 +466,7 @@ def _snap(times: Array, t0: Array, t1: Array, cells: int) -> tuple[Array, Array,
     span = jnp.where(span > 0, span, 1)
     s = jnp.clip((times - t0) * (cells / span), 0, cells)
     k = jnp.round(s)
+    # Within rounding of a knot counts as on it (times computed as t0 + k h, say).
     eps = jnp.finfo(times.dtype).eps
     tol = 4 * eps * cells * (1 + jnp.maximum(jnp.abs(t0), jnp.abs(t1)) / span)
     on_knot = jnp.abs(s - k) <= tol
@@ -453,88 +474,108 @@ def _snap(times: Array, t0: Array, t1: Array, cells: int) -> tuple[Array, Array,
     return k.astype(jnp.int32), on_knot, c.astype(jnp.int32), s - c
 
 
-def _sample_moments(times, values, weights, t0, t1, cells: int):
+def _sample_moments(times, values, weights, t0, t1, cells: int) -> _Moments:
     k, on_knot, c, u = _snap(times, t0, t1, cells)
     b = _basis(u)
     w_cell = jnp.where(on_knot, 0, weights)
     w_knot = weights - w_cell
     wb = w_cell[:, None] * b
     gram = (
-        jnp.zeros((cells, 4, 4), b.dtype)
+        jnp.zeros((cells, 16), b.dtype)
         .at[c]
-        .add(wb[:, :, None] * b[:, None, :], mode="promise_in_bounds")
+        .add((wb[:, :, None] * b[:, None, :]).reshape(-1, 16), mode="promise_in_bounds")
     )
     knot_weight = jnp.zeros((cells + 1,), b.dtype).at[k].add(w_knot, mode="promise_in_bounds")
-    # One scatter for both: a knot sample has zero cell part and vice versa.
-    terms = jnp.concatenate([wb, w_knot[:, None]], axis=1)[:, :, None] * values[:, None, :]
+    # One scatter for both: a knot sample has a zero cell part and vice versa.
+    coef = jnp.concatenate([wb, w_knot[:, None]], axis=1)
     row = jnp.where(on_knot, k, c)
     both = (
         jnp.zeros((cells + 1, 5, values.shape[1]), values.dtype)
         .at[row]
-        .add(terms, mode="promise_in_bounds")
+        .add(coef[:, :, None] * values[:, None, :], mode="promise_in_bounds")
     )
-    return gram, knot_weight, both[:cells, :4], both[:, 4]
+    return _Moments(gram.reshape(-1, 4, 4), knot_weight, both[:cells, :4], both[:, 4])
 
 
-def _restrict(moments):
+def _restrict(moments: _Moments) -> _Moments:
     """The same sums on half as many cells, exactly.
 
     A coarse cell is two fine cells and the fine knot between them (at u = 1/2); its pieces are
     fixed combinations of the fine pieces (the subdivision blocks).
     """
     gram, knot_weight, cell, knot = moments
-    s = jnp.asarray(_SUBDIVISION, dtype=gram.dtype)
-    half = jnp.asarray(_HALF_BASIS, dtype=gram.dtype)
-    gram_c = (
-        jnp.einsum("ab,mbc,dc->mad", s[0], gram[0::2], s[0])
-        + jnp.einsum("ab,mbc,dc->mad", s[1], gram[1::2], s[1])
-        + knot_weight[1::2, None, None] * jnp.outer(half, half)
+    dtype = gram.dtype
+    half = jnp.asarray(_HALF_BASIS, dtype)
+    kron = jnp.asarray(np.stack([np.kron(b, b) for b in _SUBDIVISION]), dtype)
+    flat = gram.reshape(-1, 2, 16)
+    gram_c = flat[:, 0] @ kron[0].T + flat[:, 1] @ kron[1].T
+    gram_c = gram_c.reshape(-1, 4, 4) + knot_weight[1::2, None, None] * jnp.outer(half, half)
+    halves = (cell[0::2], cell[1::2])
+    cell_c = jnp.stack(
+        [
+            sum(
+                float(_SUBDIVISION[h, a, b]) * halves[h][:, b]
+                for h in range(2)
+                for b in range(4)
+                if _SUBDIVISION[h, a, b]
+            )
+            + float(_HALF_BASIS[a]) * knot[1::2]
+            for a in range(4)
+        ],
+        axis=1,
     )
-    cell_c = (
-        jnp.einsum("ab,mbk->mak", s[0], cell[0::2])
-        + jnp.einsum("ab,mbk->mak", s[1], cell[1::2])
-        + half[None, :, None] * knot[1::2, None, :]
-    )
-    return gram_c, knot_weight[0::2], cell_c, knot[0::2]
+    return _Moments(gram_c, knot_weight[0::2], cell_c, knot[0::2])
 
 
-def _curve_moments(gram, knot_weight, control_points):
-    """Cell and knot moments of the curve itself (as if it were the data)."""
+def _curve_moments(moments: _Moments, control_points: Array) -> tuple[Array, Array]:
+    """Cell and knot moments of a curve on the same lattice, as if it were the data."""
+    gram, knot_weight = moments.gram, moments.knot_weight
     m = gram.shape[0]
-    local = jnp.stack([control_points[b : b + m] for b in range(4)], axis=1)
-    cell = jnp.einsum("mab,mbk->mak", gram, local)
+    local = [control_points[b : b + m] for b in range(4)]
+    cell = jnp.stack(
+        [sum(gram[:, a, b, None] * local[b] for b in range(4)) for a in range(4)], axis=1
+    )
     at_knots = (control_points[:-2] + 4 * control_points[1:-1] + control_points[2:]) / 6
     return cell, knot_weight[:, None] * at_knots
 
 
-def _window_grams(gram, knot_weight) -> Array:
-    """The 7x7 normal matrix of every window: `(cells + 3, 7, 7)`.
+def _window_grams(lattices: list[_Moments]) -> Array:
+    """The 7x7 normal matrix of every window of every lattice: `(7, 7, windows)`.
 
-    Cell `j - 3 + d` touches local basis functions `d .. d + 3`, knot `j - 2 + e` touches
-    `e + 1 .. e + 3`. Cells and knots outside the domain are zero, so basis functions that do
-    not exist at the ends of the clip get zero rows and columns.
+    The lattices are laid end to end with 3 empty cells (2 empty knots) around each, so that
+    window `w` covers cells `w .. w + 3` (touching local basis functions `d .. d + 3`) and knots
+    `w .. w + 2` (touching `e + 1 .. e + 3`) of the padded arrays, for all lattices at once.
+    Padding is empty, so the basis functions that do not exist at the ends of a clip get zero
+    rows and columns.
     """
-    m = gram.shape[0]
-    gram_p = jnp.pad(gram, ((3, 3), (0, 0), (0, 0)))
-    knot_p = jnp.pad(knot_weight, (2, 2))
-    beta = jnp.asarray(_KNOT_BASIS, dtype=gram.dtype)
-    kk = jnp.outer(beta, beta)
-    out = sum(jnp.pad(gram_p[d : d + m + 3], ((0, 0), (d, 3 - d), (d, 3 - d))) for d in range(4))
+    gram = [jnp.zeros((3, 4, 4), lattices[0].gram.dtype)]
+    knot = [jnp.zeros((2,), gram[0].dtype)]
+    for lattice in lattices:
+        gram += [lattice.gram, gram[0]]
+        knot += [lattice.knot_weight, knot[0]]
+    gram = jnp.moveaxis(jnp.concatenate(gram), 0, -1)  # (4, 4, cells + padding)
+    knot = jnp.concatenate(knot)
+    windows = gram.shape[-1] - 3
+    beta = jnp.asarray(_KNOT_BASIS, gram.dtype)
+    kk = jnp.outer(beta, beta)[:, :, None]
+    out = sum(
+        jnp.pad(gram[:, :, d : d + windows], ((d, 3 - d), (d, 3 - d), (0, 0))) for d in range(4)
+    )
     for e in range(3):
-        block = knot_p[e : e + m + 3, None, None] * kk
-        out = out + jnp.pad(block, ((0, 0), (e + 1, 3 - e), (e + 1, 3 - e)))
+        block = kk * knot[e : e + windows]
+        out = out + jnp.pad(block, ((e + 1, 3 - e), (e + 1, 3 - e), (0, 0)))
     return out
 
 
 def _apply_rows(rows: Array, cell: Array, knot: Array) -> Array:
-    """Control points from the window rows and the cell and knot moments: `(cells + 3, C)`."""
+    """Control points from the window rows `(7, m + 3)` and one lattice's moments."""
     m = cell.shape[0]
     cell_p = jnp.pad(cell, ((3, 3), (0, 0), (0, 0)))
     knot_p = jnp.pad(knot, ((2, 2), (0, 0)))
-    beta = jnp.asarray(_KNOT_BASIS, dtype=rows.dtype)
-    out = sum(jnp.einsum("ja,jak->jk", rows[:, d : d + 4], cell_p[d : d + m + 3]) for d in range(4))
+    beta = jnp.asarray(_KNOT_BASIS, rows.dtype)
+    out = sum(rows[d + a, :, None] * cell_p[d : d + m + 3, a] for d in range(4) for a in range(4))
     for e in range(3):
-        out = out + (rows[:, e + 1 : e + 4] @ beta)[:, None] * knot_p[e : e + m + 3]
+        out = out + (beta @ rows[e + 1 : e + 4])[:, None] * knot_p[e : e + m + 3]
     return out
 
 
@@ -543,34 +584,38 @@ def _ldl_solve(h: Array, b: Array, rcond: Array) -> Array:
 
     LDL^T without pivoting, in the order of the basis. A direction whose pivot (the part of its
     diagonal not explained by the earlier directions) is `<= rcond * H_jj` is dropped: its
-    coefficient is zero and the solve continues on the others, so the result is the least-
-    squares solution over the earliest directions the data determine. The loops run over the
-    (static) size with whole-batch vector ops on the last axis: on XLA:CPU this is far cheaper
-    than one LAPACK call per small matrix. No division by a dropped pivot, so no NaN.
+    coefficient is zero and the solve goes on with the others, so the result is the least-
+    squares solution over the earliest directions the data determine. No division by a dropped
+    pivot, so no NaN. The loops are `fori_loop`s of whole-batch operations with the batch on the
+    last axis: on XLA:CPU far cheaper than one LAPACK call per small matrix, and quick to
+    compile.
     """
     k = h.shape[0]
-    zero = jnp.zeros_like(h[0, 0])
-    low = [[zero] * k for _ in range(k)]
-    pivots, inv_pivots = [], []
-    for j in range(k):
-        d = h[j, j] - sum((low[j][i] ** 2 * pivots[i] for i in range(j)), zero)
+    index = jnp.arange(k)
+
+    def factor(j, carry):
+        a, low, inv = carry
+        d = a[j, j]
         keep = d > rcond * h[j, j]
-        pivots.append(jnp.where(keep, d, 0))
-        inv_pivots.append(jnp.where(keep, 1 / jnp.where(keep, d, 1), 0))
-        for r in range(j + 1, k):
-            off = h[r, j] - sum((low[r][i] * low[j][i] * pivots[i] for i in range(j)), zero)
-            low[r][j] = off * inv_pivots[j]
-    y = []
-    for j in range(k):
-        y.append(b[j] - sum((low[j][i] * y[i] for i in range(j)), zero))
-    x = [zero] * k
-    for j in reversed(range(k)):
-        x[j] = y[j] * inv_pivots[j] - sum((low[r][j] * x[r] for r in range(j + 1, k)), zero)
-    return jnp.stack(x)
+        inv_d = jnp.where(keep, 1 / jnp.where(keep, d, 1), 0)
+        col = jnp.where((index > j)[:, None], a[:, j] * inv_d, 0)
+        a = a - col[:, None] * a[j][None]  # eliminate direction j from the rows below
+        return a, low.at[:, j].set(col), inv.at[j].set(inv_d)
+
+    zeros = jnp.zeros_like(b)
+    _, low, inv = jax.lax.fori_loop(0, k, factor, (h, jnp.zeros_like(h), zeros))
+    y = jax.lax.fori_loop(0, k, lambda j, y: y - low[:, j] * y[j], b)
+    z = y * inv
+
+    def back(i, x):
+        j = k - 1 - i
+        return x.at[j].set(z[j] - jnp.sum(low[:, j] * x, axis=0))
+
+    return jax.lax.fori_loop(0, k, back, zeros)
 
 
 def _window_rows(grams: Array, extents: list[tuple[int, int]], rcond: Array) -> Array:
-    """Middle row of every window's local least-squares fit: `(windows, 7)`.
+    """Middle row of every window's local least-squares fit: `(7, windows)`.
 
     The fit is solved in the polynomial basis of `_local_basis`, dropping the directions the
     samples do not determine (`_ldl_solve`). When the window determines all its B-spline
@@ -581,28 +626,27 @@ def _window_rows(grams: Array, extents: list[tuple[int, int]], rcond: Array) -> 
 
     **Arguments:**
 
-    - `grams`: `(windows, 7, 7)` normal matrices.
+    - `grams`: `(7, 7, windows)` normal matrices.
     - `extents`: `(lo, hi)` of every window (static).
     - `rcond`: relative pivot below which a direction counts as undetermined.
     """
-    g = jnp.moveaxis(grams, 0, -1)  # (7, 7, W): batch last, contiguous vector ops
+    g = grams
     q = jnp.asarray(_INTERIOR_BASIS, dtype=g.dtype)
     # Interior windows share one basis (two small GEMMs); the few windows at the ends of each
     # lattice get their own.
     h = jnp.einsum("ia,ibw->abw", q, jnp.einsum("ijw,jb->ibw", g, q))
+    rhs = jnp.broadcast_to(q[3][:, None], (7, g.shape[-1]))
     ends = [w for w, e in enumerate(extents) if e != (0, 6)]
-    q_ends = jnp.asarray(np.stack([_local_basis(*extents[w]) for w in ends], -1), g.dtype)
     if ends:
+        q_ends = jnp.asarray(np.stack([_local_basis(*extents[w]) for w in ends], -1), g.dtype)
         h_ends = jnp.einsum("iaw,ijw,jbw->abw", q_ends, g[:, :, ends], q_ends)
         h = h.at[:, :, ends].set(h_ends)
-    rhs = jnp.broadcast_to(q[3][:, None], (7, g.shape[-1]))
-    if ends:
         rhs = rhs.at[:, ends].set(q_ends[3])
     x = _ldl_solve(h, rhs, rcond)
     rows = q @ x
     if ends:
         rows = rows.at[:, ends].set(jnp.einsum("iaw,aw->iw", q_ends, x[:, ends]))
-    return rows.T
+    return rows
 
 
 def _ba_level(times, residual, weights, t0, t1, cells: int) -> Array:
@@ -637,30 +681,32 @@ def _fit_ba_jit(times, values, weights, t0, t1, cells):
 
 @functools.partial(jax.jit, static_argnames=("cells",))
 def _fit_qi_jit(times, values, weights, t0, t1, rcond, cells):
-    gram, knot_weight, cell, knot = _sample_moments(times, values, weights, t0, t1, cells)
-    rows = _window_rows(_window_grams(gram, knot_weight), _window_extents(cells), rcond)
-    return _apply_rows(rows, cell, knot)
+    moments = _sample_moments(times, values, weights, t0, t1, cells)
+    rows = _window_rows(_window_grams([moments]), _window_extents(cells), rcond)
+    return _apply_rows(rows, moments.cell, moments.knot)
 
 
 def _qi_levels(times, values, weights, t0, t1, rcond, cells):
     """Quasi-interpolant levels (coarse to fine), each fitted to the residual of the others."""
-    moments = [_sample_moments(times, values, weights, t0, t1, cells[-1])]
+    lattices = [_sample_moments(times, values, weights, t0, t1, cells[-1])]
     for _ in cells[1:]:
-        moments.insert(0, _restrict(moments[0]))
+        lattices.insert(0, _restrict(lattices[0]))
     # The window rows depend only on times and weights: one batched solve for all levels.
-    windows = jnp.concatenate([_window_grams(g, kw) for g, kw, _, _ in moments], axis=0)
     extents = [e for m in cells for e in _window_extents(m)]
-    rows = _window_rows(windows, extents, rcond)
-    rows = jnp.split(rows, np.cumsum([m + 3 for m in cells])[:-1])
-    phis, totals = [], []
-    total = None
-    for level, (gram, knot_weight, cell, knot) in enumerate(moments):
+    rows = _window_rows(_window_grams(lattices), extents, rcond)
+    rows = jnp.split(rows, np.cumsum([m + 3 for m in cells])[:-1], axis=1)
+    phis, totals, total = [], [], None
+    for level, lattice in enumerate(lattices):
+        cell, knot = lattice.cell, lattice.knot
         if level:
             total = _refine(total)
-            cell_fit, knot_fit = _curve_moments(gram, knot_weight, total)
+            cell_fit, knot_fit = _curve_moments(lattice, total)
             cell, knot = cell - cell_fit, knot - knot_fit
         phi = _apply_rows(rows[level], cell, knot)
         total = phi if total is None else total + phi
+        # Without a barrier XLA:CPU fuses the whole chain of levels into one expression,
+        # recomputing coarse levels inside fine ones (slow to compile and to run).
+        phi, total = jax.lax.optimization_barrier((phi, total))
         phis.append(phi)
         totals.append(total)
     return phis, totals
@@ -750,10 +796,11 @@ def fit_quasi_interpolant(
     """Fit a cubic B-spline by local least-squares quasi-interpolation.
 
     Control point `i` is the middle coefficient of the weighted least-squares fit of the 7
-    B-splines `B_i-3 .. B_i+3` to the samples in `[i - 2, i + 2]` (cell units). The result
-    reproduces any cubic spline on the lattice (so any cubic polynomial) when every window
-    determines its fit, and has error `O(h^4)` on smooth data. Under-determined windows follow
-    the rule in the module docstring (rcond plus two refinement steps: minimum norm in effect).
+    B-splines `B_i-3 .. B_i+3` to the samples in its window, the open interval `(i - 2, i + 2)`
+    in cell units (where `B_i` is non-zero). The result reproduces any cubic spline on the
+    lattice (so any cubic polynomial) when every window determines its fit, and has error
+    `O(h^4)` on smooth data. A window the samples do not determine is fitted with the lowest-
+    degree polynomial they determine (rule in the module docstring); no NaN.
 
     **Arguments:**
 
@@ -762,7 +809,8 @@ def fit_quasi_interpolant(
     - `cells`: number of cells `m` of the fitted curve.
     - `weights`: optional `(samples,)` non-negative sample weights.
     - `t0`, `t1`: the domain; default the smallest and largest sample time.
-    - `rcond`: relative rcond of the local systems; default `sqrt(eps)` of the dtype.
+    - `rcond`: relative pivot below which a direction of a local fit counts as undetermined;
+      default `1000 eps` of the dtype.
 
     **Returns:**
 
@@ -806,8 +854,7 @@ def fit_multilevel(
     - `method`: `"quasi_interpolant"` (default) or `"ba"`, the fit used for every level.
     - `weights`: optional `(samples,)` non-negative sample weights.
     - `t0`, `t1`: the domain; default the smallest and largest sample time.
-    - `rcond`: relative rcond of the quasi-interpolant's local systems (see
-      `fit_quasi_interpolant`).
+    - `rcond`: for the quasi-interpolant, as in `fit_quasi_interpolant`.
 
     **Returns:**
 
@@ -817,6 +864,8 @@ def fit_multilevel(
     _check_method(method)
     if levels is None and tol is None:
         raise ValueError("give levels, tol or both")
+    if tol is not None and _is_concrete(tol) and not float(tol) >= 0:
+        raise ValueError(f"tol must be a non-negative number, got {tol!r}")
     times, values, weights, t0, t1 = _prepare(times, values, weights, t0, t1)
     if levels is None:
         levels = 1

@@ -18,7 +18,6 @@ from jaxtyping import Array
 from .. import quat
 from ..fk import fk
 from ..pose import Pose
-from ..skeleton import Skeleton
 from ._problem import OrientationTarget, PositionTarget, Problem
 
 
@@ -142,21 +141,6 @@ def _so3_left_jacobian_inverse(phi: Array) -> Array:
 
 # ----------------------------------------------------------------------------------------------
 # Joint limits (soft penalties)
-
-
-def _limit_axis(skeleton: Skeleton, bone: int, axis) -> np.ndarray:
-    if axis is not None:
-        a = np.asarray(axis, dtype=np.float64)
-    else:
-        kids = skeleton.children(bone)
-        off = np.asarray(skeleton.offsets, dtype=np.float64)
-        a = off[kids[0]] if kids else np.array([0.0, 1.0, 0.0])
-        if np.linalg.norm(a) < 1e-12:
-            a = np.array([0.0, 1.0, 0.0])
-    n = np.linalg.norm(a)
-    if n < 1e-12:
-        raise ValueError(f"JointLimit axis for bone {skeleton.names[bone]!r} is zero")
-    return a / n
 
 
 def _limit_rows(rest: Array, q: Array, axis: Array, cone, lo, hi, weight) -> Array:
@@ -323,10 +307,9 @@ class _FullBody(_AbstractParam):
         self.ori_mask = mask(self.ori_targets, True)
         fslot = {b: k for k, b in enumerate(free)}
         lim_slots, lim_data = [], []
-        for bone, lim in problem.limits:
+        for bone, lim, axis in problem.limits:
             if bone in fslot:
                 lim_slots.append(fslot[bone])
-                axis = tuple(_limit_axis(sk, bone, lim.axis))
                 lim_data.append((axis, lim.cone, lim.twist[0], lim.twist[1], lim.weight))
         self.limit_slots = tuple(lim_slots)
         self.limit_data = tuple(lim_data)

@@ -98,6 +98,25 @@ class JointLimit(eqx.Module):
 Target = PositionTarget | OrientationTarget
 
 
+def _limit_axis(skeleton: Skeleton, bone: int, axis) -> tuple[float, float, float]:
+    """The twist axis of a joint limit (unit, in the bone's rest frame)."""
+    if axis is not None:
+        a = np.asarray(axis, dtype=np.float64)
+    else:
+        kids = skeleton.children(bone)
+        try:
+            off = np.asarray(skeleton.offsets, dtype=np.float64)
+        except Exception as e:  # traced offsets
+            raise ValueError("give JointLimit(axis=...) when the skeleton is traced") from e
+        a = off[kids[0]] if kids else np.array([0.0, 1.0, 0.0])
+        if np.linalg.norm(a) < 1e-12:
+            a = np.array([0.0, 1.0, 0.0])
+    n = np.linalg.norm(a)
+    if a.shape != (3,) or not n > 1e-12:
+        raise ValueError(f"JointLimit axis for bone {skeleton.names[bone]!r} is {axis!r}")
+    return tuple(float(c) for c in a / n)
+
+
 class Problem(eqx.Module):
     """A whole-body IK problem: targets on bones, locked bones and a rest term.
 
@@ -129,7 +148,7 @@ class Problem(eqx.Module):
     rest_weight: Float[Array, ""]
     locked: tuple[int, ...] = eqx.field(static=True)
     free_root: bool = eqx.field(static=True)
-    limits: tuple[tuple[int, JointLimit], ...] = eqx.field(static=True)
+    limits: tuple[tuple[int, JointLimit, tuple[float, float, float]], ...] = eqx.field(static=True)
     jacobian: str = eqx.field(static=True)
     scale: float = eqx.field(static=True)
     target_bones: tuple[int, ...] = eqx.field(static=True)
@@ -178,8 +197,9 @@ class Problem(eqx.Module):
         for bone, lim in (limits or {}).items():
             if not isinstance(lim, JointLimit):
                 raise ValueError(f"limits[{bone!r}] must be a JointLimit, got {lim!r}")
-            lims[skeleton.index(bone)] = lim
-        self.limits = tuple(sorted(lims.items()))
+            b = skeleton.index(bone)
+            lims[b] = (b, lim, _limit_axis(skeleton, b, lim.axis))
+        self.limits = tuple(lims[b] for b in sorted(lims))
         self.jacobian = jacobian
         if scale is None:
             try:

@@ -74,8 +74,18 @@ def _cost(r: Array, x: Array, lam: Array) -> Array:
     return 0.5 * (jnp.sum(r * r) + lam * jnp.sum(x * x))
 
 
-def _stalled(dx: Array, x: Array, rtol: float) -> Array:
+def _small_step(dx: Array, x: Array, rtol: float) -> Array:
     return jnp.max(jnp.abs(dx)) <= rtol * (1.0 + jnp.max(jnp.abs(x)))
+
+
+def _small_change(cost_old: Array, cost_new: Array, rtol: float) -> Array:
+    """A negligible relative change of the objective: slow linear convergence, e.g. a limb
+    straightening towards an unreachable target, counts as a stall too."""
+    return jnp.abs(cost_old - cost_new) <= rtol * cost_old
+
+
+def _stalled(dx: Array, x: Array, cost_old: Array, cost_new: Array, rtol: float) -> Array:
+    return _small_step(dx, x, rtol) | _small_change(cost_old, cost_new, rtol)
 
 
 def _clip_step(dx: Array, max_step: float | None) -> Array:
@@ -150,7 +160,7 @@ class _AbstractLinearised(AbstractIKSolver):
         x_new = x + dx
         r, J, err = param.linearise(x_new)
         cost = _cost(r, x_new, param.rest_weight)
-        return x_new, _LinState(r, J, err, cost, _stalled(dx, x, self.rtol))
+        return x_new, _LinState(r, J, err, cost, _stalled(dx, x, state.cost, cost, self.rtol))
 
 
 class JacobianTranspose(_AbstractLinearised):
@@ -331,7 +341,9 @@ class LevenbergMarquardt(AbstractIKSolver):
             pick(jc, state.J),
             pick(errc, state.err),
             pick(cost_c, state.cost),
-            _stalled(dx, x, self.rtol) | ~jnp.isfinite(mu),
+            _small_step(dx, x, self.rtol)
+            | (accept & _small_change(state.cost, cost_c, self.rtol))
+            | ~jnp.isfinite(mu),
             mu,
             nu,
         )

@@ -1,0 +1,132 @@
+"""`jaxik demo` and `jaxik edit` end to end, and their one-line errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from jaxik.character import default_character
+from jaxik.cli import main
+from jaxik.fk import fk_serial
+from jaxik.io import load_bvh, save_bvh
+
+
+def _image_is_not_blank(path):
+    with Image.open(path) as im:
+        im.verify()
+    with Image.open(path) as im:
+        frames = getattr(im, "n_frames", 1)
+        arr = np.asarray(im.convert("RGB"), dtype=float)
+    assert arr.shape[0] > 50 and arr.shape[1] > 50
+    assert arr.std() > 5.0  # not one flat colour
+    return frames
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    code = main(["demo", "--out", str(out)])
+    assert code == 0
+    return out
+
+
+@pytest.mark.slow
+def test_demo_writes_valid_files(demo_dir, capsys):
+    names = {p.name for p in demo_dir.iterdir()}
+    assert {
+        "edited.bvh",
+        "layer.json",
+        "curves.png",
+        "filmstrip.png",
+        "before_after.gif",
+        "report.md",
+    } <= names
+    sk, m = load_bvh(demo_dir / "edited.bvh")
+    ref_sk, ref_m = default_character(150, 30.0)
+    assert sk.names == ref_sk.names and m.num_frames == ref_m.num_frames
+    # the edit changed the motion, and the feet are still on the floor
+    before = np.asarray(fk_serial(ref_sk, ref_m.pose).positions)
+    after = np.asarray(fk_serial(sk, m.pose).positions)
+    hand = sk.index("RightHand")
+    assert np.abs(after[75, hand] - before[75, hand]).max() > 0.2
+    assert after[:, sk.index("LeftToeBase"), 1].min() > -0.01
+    for name in ("curves.png", "filmstrip.png"):
+        _image_is_not_blank(demo_dir / name)
+    assert _image_is_not_blank(demo_dir / "before_after.gif") > 10
+    report = (demo_dir / "report.md").read_text()
+    assert "| level |" in report and "converged: True" in report
+
+
+def _walk_bvh(tmp_path):
+    sk, m = default_character(60, 30.0)
+    path = tmp_path / "walk.bvh"
+    save_bvh(path, sk, m)
+    return path, sk, m
+
+
+@pytest.mark.slow
+def test_edit_command_end_to_end(tmp_path, capsys):
+    path, sk, m = _walk_bvh(tmp_path)
+    hand = np.asarray(fk_serial(sk, m.pose).positions)[30, sk.index("RightHand")]
+    goal = hand + [0.0, 0.25, 0.2]
+    out = tmp_path / "out.bvh"
+    code = main(
+        [
+            "edit",
+            str(path),
+            "-o",
+            str(out),
+            "--reach",
+            f"RightHand@30={goal[0]},{goal[1]},{goal[2]}",
+            "--pin",
+            "LeftFoot@0:20",
+            "--lock",
+            "Head",
+            "--plot",
+            str(tmp_path / "curves.png"),
+            "--layer",
+            str(tmp_path / "layer.json"),
+        ]
+    )
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "converged: True" in text
+    sk2, m2 = load_bvh(out)
+    after = np.asarray(fk_serial(sk2, m2.pose).positions)
+    assert np.linalg.norm(after[30, sk2.index("RightHand")] - goal) < 2e-3 * sk.height()
+    _image_is_not_blank(tmp_path / "curves.png")
+    assert (tmp_path / "layer.json").stat().st_size > 100
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--reach", "RightHnad@10=0,1,0"], "no bone named 'RightHnad'"),
+        (["--reach", "RightHand@500=0,1,0"], "frame 500 is out of range 0..59"),
+        (["--reach", "RightHand@10=0,1"], "are not three finite numbers"),
+        (["--reach", "RightHand@10=a,b,c"], "are not three numbers"),
+        (["--reach", "RightHand10=0,1,0"], "expected BONE@FRAME=x,y,z"),
+        (["--pin", "LeftFoot@30:10"], "must satisfy 0 <= start < stop <= 60"),
+        (["--pin", "LeftFoot"], "expected BONE@START:STOP"),
+        (["--lock", "Spine"], "nothing to edit"),
+    ],
+)
+def test_edit_bad_input_one_line(tmp_path, capsys, args, message):
+    path, *_ = _walk_bvh(tmp_path)
+    code = main(["edit", str(path), "-o", str(tmp_path / "o.bvh"), *args])
+    err = capsys.readouterr().err
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxik: error:") and message in lines[0], err
+    assert not (tmp_path / "o.bvh").exists()
+
+
+def test_edit_and_demo_missing_files(tmp_path, capsys):
+    assert (
+        main(["edit", str(tmp_path / "nope.bvh"), "-o", str(tmp_path / "o.bvh"), "--pin", "A@0:1"])
+        == 2
+    )
+    assert "no such file" in capsys.readouterr().err
+    assert main(["demo", "--input", str(tmp_path / "nope.bvh"), "--out", str(tmp_path)]) == 2
+    assert "no such file" in capsys.readouterr().err
