@@ -75,10 +75,11 @@ def np_lbs_gather(m: np.ndarray, verts, infl, weights) -> np.ndarray:
 
 
 def np_lbs_dense(m: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """numpy LBS as one BLAS product (V, 4J) @ (4J, F*3), the JAX dense layout."""
+    """numpy LBS as one BLAS product (V, 4J) @ (4J, F*3), the JAX dense layout, written out
+    as (F, V, 3) like the JAX result."""
     f, j = m.shape[:2]
     mt = np.transpose(m, (1, 3, 0, 2)).reshape(j * 4, f * 3)
-    return (x @ mt).reshape(-1, f, 3).transpose(1, 0, 2)
+    return np.ascontiguousarray((x @ mt).reshape(-1, f, 3).transpose(1, 0, 2))
 
 
 def _dense_x(mesh: Mesh) -> np.ndarray:
@@ -142,7 +143,8 @@ def bench_fox(frames: int, quick: bool) -> None:
     motion = Motion(motion, 24.0)
     nv = mesh.num_vertices
     print(
-        f"\nFox.glb: {nv} vertices, {len(mesh.bones)} bones, {mesh.num_influences} influences, {frames} frames"
+        f"\nFox.glb: {nv} vertices, {len(mesh.bones)} bones, "
+        f"{mesh.num_influences} influences, {frames} frames"
     )
     tr = eqx.filter_jit(fk)(sk, motion.pose)
     jax.block_until_ready(tr)
@@ -243,7 +245,8 @@ def bench_cmu(frames: int, quick: bool, nv: int = 50_000, chunk: int = 256) -> N
     motion = _tile(motion, frames)
     pose = motion.pose.astype(jnp.float32)
     print(
-        f"\n{what}: {nv} vertices, {len(mesh.bones)} bones, 4 influences, {frames} frames in chunks of {chunk}"
+        f"\n{what}: {nv} vertices, {len(mesh.bones)} bones, 4 influences, "
+        f"{frames} frames in chunks of {chunk}"
     )
     n_chunks = -(-frames // chunk)
     fk_j = eqx.filter_jit(fk)
@@ -300,7 +303,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer repeats and chunks")
     args = ap.parse_args()
     print(
-        f"jax {jax.__version__}, backend {jax.default_backend()}, {os.cpu_count()} CPU cores, float32"
+        f"jax {jax.__version__}, backend {jax.default_backend()}, "
+        f"{os.cpu_count()} CPU cores, float32"
     )
     bench_fox(args.frames, args.quick)
     bench_cmu(args.frames, args.quick)

@@ -822,22 +822,36 @@ BLENDER_SCRIPT = r"""
 import sys, json, bpy
 bpy.ops.wm.read_factory_settings(use_empty=True)
 bpy.ops.import_scene.gltf(filepath=sys.argv[-2])
-out = {}
-for ob in bpy.data.objects:
-    if ob.type == "ARMATURE":
-        for b in ob.data.bones:
-            out[b.name] = list(ob.matrix_world @ b.head_local)
+out = {"rest": {}, "frames": {}}
+arms = [ob for ob in bpy.data.objects if ob.type == "ARMATURE"]
+for ob in arms:
+    for b in ob.data.bones:
+        out["rest"][b.name] = list(ob.matrix_world @ b.head_local)
+for f in (0, 5, 10):
+    bpy.context.scene.frame_set(f)
+    out["frames"][f] = {
+        pb.name: list(ob.matrix_world @ pb.head) for ob in arms for pb in ob.pose.bones
+    }
 json.dump(out, open(sys.argv[-1], "w"))
 """
+
+
+def _blender_frame(p: np.ndarray) -> np.ndarray:
+    """glTF is Y up, Blender Z up: (x, y, z) -> (x, -z, y)."""
+    return np.stack([p[..., 0], -p[..., 2], p[..., 1]], axis=-1)
 
 
 @pytest.mark.external
 def test_blender_imports_same_joint_positions(tmp_path, loaded):
     if not BPY_PYTHON.exists():
         pytest.skip("bpy is not installed in /tmp/bpyenv (see docs/formats.md)")
+    from jaxik.character import default_skeleton, walk_cycle
+
     script = tmp_path / "probe.py"
     script.write_text(BLENDER_SCRIPT)
-    for path in _exported(tmp_path, loaded):
+    # at 24 fps (Blender's default scene rate) glTF key k is Blender frame k
+    walk24 = save_gltf(tmp_path / "walk24.glb", default_skeleton(), walk_cycle(12, 24.0))
+    for path in [*_exported(tmp_path, loaded), walk24]:
         back = load_gltf(path)
         out = tmp_path / f"{path.stem}.json"
         res = subprocess.run(
@@ -847,16 +861,20 @@ def test_blender_imports_same_joint_positions(tmp_path, loaded):
             timeout=300,
         )
         assert res.returncode == 0, res.stderr[-2000:]
-        heads = json.loads(out.read_text())
+        got = json.loads(out.read_text())
         pos = np.asarray(fk(back.skeleton, rest_pose(back.skeleton)).positions)
         size = _size(pos)
-        # Blender is Z up: glTF (x, y, z) -> Blender (x, -z, y)
-        expected = {
-            n: np.array([p[0], -p[2], p[1]]) for n, p in zip(back.skeleton.names, pos, strict=True)
-        }
-        common = [n for n in heads if n in expected]
-        assert len(common) >= 0.9 * len(expected), (path.name, sorted(heads)[:5])
-        for n in common:
+        names = back.skeleton.names
+        expected = dict(zip(names, _blender_frame(pos), strict=True))
+        assert set(got["rest"]) == set(names), (path.name, sorted(got["rest"])[:5])
+        for n in names:
             np.testing.assert_allclose(
-                heads[n], expected[n], atol=1e-4 * size, err_msg=f"{path.name}: {n}"
+                got["rest"][n], expected[n], atol=1e-4 * size, err_msg=f"{path.name}: {n}"
             )
+        if path == walk24:
+            frames = _blender_frame(np.asarray(fk(back.skeleton, back.motion.pose).positions))
+            for f, heads in got["frames"].items():
+                for b, n in enumerate(names):
+                    np.testing.assert_allclose(
+                        heads[n], frames[int(f), b], atol=1e-5, err_msg=f"frame {f}: {n}"
+                    )

@@ -193,6 +193,22 @@ def test_motion_batch_and_chunks(rig):
     np.testing.assert_allclose(np.asarray(vm), full, atol=1e-13)
 
 
+@pytest.mark.parametrize("method, dense", [("lbs", True), ("lbs", False), ("dqs", None)])
+def test_long_clips_go_in_chunks(rig, method, dense):
+    """More frames than CHUNK_FRAMES (70 = 64 + a padded 6): the same as the reference."""
+    from jaxik.skinning import CHUNK_FRAMES
+
+    sk, mesh, _ = rig
+    rng = np.random.default_rng(5)
+    frames = CHUNK_FRAMES + 6
+    rot = random_quaternions(rng, frames * sk.num_bones).reshape(frames, sk.num_bones, 4)
+    root = rng.normal(size=(frames, 3))
+    got = np.asarray(skin(sk, mesh, Pose(root, rot), method=method, dense=dense))
+    world = np_world(sk, root, rot)
+    ref = np_lbs(mesh, world) if method == "lbs" else np_dqs(mesh, world)
+    np.testing.assert_allclose(got, ref, atol=1e-12)
+
+
 @pytest.mark.parametrize("method", ["lbs", "dqs"])
 def test_normals_are_unit_and_rotate_rigidly(rig, reference_world, method):
     sk, mesh, pose = rig

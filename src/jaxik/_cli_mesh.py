@@ -97,9 +97,7 @@ def run_convert(args: argparse.Namespace) -> int:
 
     out = Path(args.output)
     if out.suffix.lower() not in CHARACTER_SUFFIXES:
-        raise _UserError(
-            f"cannot write {args.output}: use one of {', '.join(CHARACTER_SUFFIXES)}"
-        )
+        raise _UserError(f"cannot write {args.output}: use one of {', '.join(CHARACTER_SUFFIXES)}")
     if args.fps is not None and not args.fps > 0:
         raise _UserError(f"--fps {args.fps}: must be positive")
     with _x64():
@@ -162,13 +160,17 @@ def run_render(args: argparse.Namespace) -> int:
 def register(subparsers) -> None:
     """Add `convert` and `render` to an argparse subparsers object (`func` = handler)."""
     p = subparsers.add_parser(
-        "convert", help="convert between BVH, .ikf/.ikm and glTF", description=__doc__,
+        "convert",
+        help="convert between BVH, .ikf/.ikm and glTF",
+        description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_convert(p)
     p.set_defaults(func=_guard(run_convert))
     p = subparsers.add_parser(
-        "render", help="draw a skeleton (and mesh) to PNG or GIF", description=__doc__,
+        "render",
+        help="draw a skeleton (and mesh) to PNG or GIF",
+        description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_render(p)

@@ -34,7 +34,8 @@ ends of the clip, a handful of constrained frames), the fit is the least-squares
 the lowest-degree polynomials the samples determine: 1 sample in a window gives a constant,
 2 a line, 3 a parabola (so data at the knots give the classical `(-f_i-1 + 8 f_i - f_i+1)/6`),
 4 a cubic; B-splines beyond the ends of the clip are never determined and take no part; a
-window without samples gives 0, so a fit from a few frames fades to zero two cells away.
+window without samples gives 0, so a fit from a few frames is exactly zero 4 cells away
+from them.
 Nothing is divided by a dropped pivot, so no NaN whatever the data.
 
 This module imports only jax, equinox, numpy and jaxtyping: it sits at the bottom of jaxik.
@@ -137,6 +138,39 @@ def _subdivision_blocks() -> np.ndarray:
 _SUBDIVISION = _subdivision_blocks()
 
 
+@functools.partial(jax.jit, static_argnames=("derivative",))
+def _evaluate_curve(control_points, t0, t1, times, derivative: int):
+    times = jnp.asarray(times)
+    dtype = jnp.result_type(control_points, times)
+    cells = control_points.shape[0] - 3
+    c, u = _locate(times.astype(dtype), t0, t1, cells, clamp=False)
+    out = _evaluate_at(control_points.astype(dtype), c, u, derivative)
+    if derivative:
+        out = out * (cells / (t1 - t0)) ** derivative
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("derivative",))
+def _evaluate_levels(control_points, t0, t1, times, derivative: int):
+    return sum(_evaluate_curve(cp, t0, t1, times, derivative) for cp in control_points)
+
+
+_refine_jit = jax.jit(_refine)
+
+
+def _check_derivative(derivative) -> None:
+    if derivative not in (0, 1, 2, 3) or isinstance(derivative, bool):
+        raise ValueError(f"derivative must be 0, 1, 2 or 3, got {derivative!r}")
+
+
+@jax.jit
+def _collapse(control_points):
+    out = control_points[0]
+    for cp in control_points[1:]:
+        out = _refine(out) + cp
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # Curves
 
@@ -209,13 +243,8 @@ class BSpline(eqx.Module):
 
         Array of shape `times.shape + (channels,)`.
         """
-        times = jnp.asarray(times)
-        dtype = jnp.result_type(self.control_points, times)
-        c, u = _locate(times.astype(dtype), self.t0, self.t1, self.cells, clamp=False)
-        out = _evaluate_at(self.control_points.astype(dtype), c, u, derivative)
-        if derivative:
-            out = out * (self.cells / (self.t1 - self.t0)) ** derivative
-        return out
+        _check_derivative(derivative)
+        return _evaluate_curve(self.control_points, self.t0, self.t1, times, derivative)
 
     def __call__(self, times: Float[ArrayLike, "*times"]) -> Float[Array, "*times channels"]:
         """Values of the curve at `times` (same as `evaluate(times)`)."""
@@ -228,7 +257,7 @@ class BSpline(eqx.Module):
 
         A `BSpline` with `2 m + 3` control points on the same domain.
         """
-        return BSpline(_refine(self.control_points), self.t0, self.t1)
+        return BSpline(_refine_jit(self.control_points), self.t0, self.t1)
 
 
 class MultilevelBSpline(eqx.Module):
@@ -287,10 +316,9 @@ class MultilevelBSpline(eqx.Module):
 
         Array of shape `times.shape + (channels,)`.
         """
-        out = self.levels[0].evaluate(times, derivative)
-        for level in self.levels[1:]:
-            out = out + level.evaluate(times, derivative)
-        return out
+        _check_derivative(derivative)
+        cps = tuple(level.control_points for level in self.levels)
+        return _evaluate_levels(cps, self.t0, self.t1, times, derivative)
 
     def __call__(self, times: Float[ArrayLike, "*times"]) -> Float[Array, "*times channels"]:
         """Values at `times` (same as `evaluate(times)`)."""
@@ -306,10 +334,8 @@ class MultilevelBSpline(eqx.Module):
 
         A `BSpline` with `base_cells * 2**(levels - 1) + 3` control points.
         """
-        cp = self.levels[0].control_points
-        for level in self.levels[1:]:
-            cp = _refine(cp) + level.control_points
-        return BSpline(cp, self.levels[-1].t0, self.levels[-1].t1)
+        cps = tuple(level.control_points for level in self.levels)
+        return BSpline(_collapse(cps), self.levels[-1].t0, self.levels[-1].t1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -321,9 +347,15 @@ def _is_concrete(*xs) -> bool:
 
 
 def _prepare(times, values, weights, t0, t1, name: str = "values"):
-    """Convert and check the samples; return arrays of one floating dtype and `squeeze`."""
-    times = jnp.asarray(times)
-    values = jnp.asarray(values)
+    """Convert and check the samples: arrays of one floating dtype, values `(samples, C)`.
+
+    Concrete inputs are checked (and converted with numpy, which costs no compilation);
+    traced ones (under jit) can only have their shapes checked.
+    """
+    concrete = _is_concrete(times, values, weights, t0, t1)
+    xp = np if concrete else jnp
+    times = xp.asarray(times)
+    values = xp.asarray(values)
     if times.ndim != 1:
         raise ValueError(f"times must be one-dimensional (samples,), got shape {times.shape}")
     if values.ndim not in (1, 2):
@@ -338,7 +370,7 @@ def _prepare(times, values, weights, t0, t1, name: str = "values"):
     if values.ndim == 1:
         values = values[:, None]
     if weights is not None:
-        weights = jnp.asarray(weights)
+        weights = xp.asarray(weights)
         if weights.shape != times.shape:
             raise ValueError(
                 f"weights must have shape (samples,) = {times.shape}, got {weights.shape}"
@@ -346,35 +378,32 @@ def _prepare(times, values, weights, t0, t1, name: str = "values"):
     dtype = jnp.result_type(times, values, *([] if weights is None else [weights]), 1.0)
     times = times.astype(dtype)
     values = values.astype(dtype)
-    weights = jnp.ones_like(times) if weights is None else weights.astype(dtype)
-    auto_t0 = t0 is None
-    auto_t1 = t1 is None
-    t0 = jnp.min(times) if auto_t0 else jnp.asarray(t0, dtype=dtype)
-    t1 = jnp.max(times) if auto_t1 else jnp.asarray(t1, dtype=dtype)
+    weights = xp.ones_like(times) if weights is None else weights.astype(dtype)
+    auto = t0 is None and t1 is None
+    t0 = xp.min(times) if t0 is None else xp.asarray(t0, dtype=dtype)
+    t1 = xp.max(times) if t1 is None else xp.asarray(t1, dtype=dtype)
     if t0.shape != () or t1.shape != ():
         raise ValueError(f"t0 and t1 must be scalars, got shapes {t0.shape} and {t1.shape}")
-    if _is_concrete(times, values, weights, t0, t1):
+    if concrete:
         _check_finite("times", times)
         _check_finite(name, values)
         _check_finite("weights", weights)
-        if not bool(jnp.isfinite(t0) & jnp.isfinite(t1)):
+        if not (np.isfinite(t0) and np.isfinite(t1)):
             raise ValueError(f"t0 and t1 must be finite, got t0={t0}, t1={t1}")
-        if not bool(t0 < t1):
-            hint = " (all sample times are equal: pass t0 and t1)" if auto_t0 and auto_t1 else ""
+        if not t0 < t1:
+            hint = " (all sample times are equal: pass t0 and t1)" if auto else ""
             raise ValueError(f"t0 must be smaller than t1, got t0={t0}, t1={t1}{hint}")
-        t_np = np.asarray(times)
-        outside = np.flatnonzero((t_np < float(t0)) | (t_np > float(t1)))
+        outside = np.flatnonzero((times < t0) | (times > t1))
         if outside.size:
             i = int(outside[0])
             raise ValueError(
-                f"{outside.size} sample times lie outside [t0, t1] = [{float(t0)}, {float(t1)}], "
-                f"first times[{i}] = {t_np[i]}"
+                f"{outside.size} sample times lie outside [t0, t1] = [{t0}, {t1}], "
+                f"first times[{i}] = {times[i]}"
             )
-        w_np = np.asarray(weights)
-        negative = np.flatnonzero(w_np < 0)
+        negative = np.flatnonzero(weights < 0)
         if negative.size:
             i = int(negative[0])
-            raise ValueError(f"weights must be non-negative, got weights[{i}] = {w_np[i]}")
+            raise ValueError(f"weights must be non-negative, got weights[{i}] = {weights[i]}")
     return times, values, weights, t0, t1
 
 

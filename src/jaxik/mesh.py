@@ -291,7 +291,8 @@ class Character(eqx.Module):
             return next(iter(self.animations.values()))
         if name not in self.animations:
             raise ValueError(
-                f"{self.name} has no animation {name!r}; it has {', '.join(map(repr, self.animations))}"
+                f"{self.name} has no animation {name!r}; it has "
+                f"{', '.join(map(repr, self.animations))}"
             )
         return self.animations[name]
 

@@ -6,10 +6,13 @@ the `M_j` as unit dual quaternions, blended on the hemisphere of each vertex's h
 influence, normalised, applied; a vertex bound to one bone moves exactly rigidly. DQS uses
 only the rotation of `inverse_bind` (meshes from the loaders have rigid inverse binds).
 
-Two LBS layouts, both differentiable (see benchmarks/bench_skinning.py for the numbers):
-- dense: the weights as a `(V, J)` matrix, so all frames are one matrix product
-  `(V, 4J) @ (4J, frames * 3)` with no gathers; fastest on XLA:CPU for a few dozen bones;
-- sparse: per-vertex gathers of the K influence matrices; less arithmetic for many bones.
+Two LBS layouts, both differentiable (benchmarks/bench_skinning.py has the numbers):
+- dense (default up to `DENSE_MAX_BONES` linked bones): the weights as a `(V, J)` matrix, so a
+  chunk of frames is one matrix product `(V, 4J) @ (4J, frames * 3)`, no gathers;
+- sparse: per-vertex gathers of the K influence matrices; less arithmetic, but XLA:CPU gathers
+  are slow, so it only pays (in memory) for very many bones.
+Long clips are processed `CHUNK_FRAMES` frames at a time (`lax.map`), which keeps the final
+transposes in cache; `skin(..., batch_size=...)` bounds memory further for huge meshes.
 """
 
 from __future__ import annotations
@@ -34,11 +37,18 @@ __all__ = [
     "dual_quaternion",
     "skin",
     "DENSE_MAX_BONES",
+    "CHUNK_FRAMES",
 ]
 
-# Above this many linked bones LBS switches to the sparse (gather) layout by default: the dense
-# product costs 24 J flops per vertex and frame against about 100 for the gathers.
-DENSE_MAX_BONES = 64
+# Above this many linked bones LBS switches to the sparse (gather) layout by default. The dense
+# product costs 24 J flops per vertex and frame against about 100 for the gathers, but XLA:CPU
+# gathers run at a few M vertex-frames/s while the product runs at 40+ (24-38 bones, measured
+# in benchmarks/bench_skinning.py), so dense wins far beyond human rigs; the bound keeps the
+# (V, 4J) weight matrix small.
+DENSE_MAX_BONES = 256
+
+# Frames per lax.map step inside the blends (see _by_chunks).
+CHUNK_FRAMES = 64
 
 _HIGHEST = jax.lax.Precision.HIGHEST
 
@@ -55,8 +65,9 @@ def _rigid(mesh: Mesh, transforms: Transforms):
     r_world = quat.to_matrix(transforms.rotations[..., idx, :])
     p_world = transforms.positions[..., idx, :]
     ib = mesh.inverse_bind.astype(r_world.dtype)
-    a = jnp.matmul(r_world, ib[:, :3, :3], precision=_HIGHEST)
-    t = jnp.einsum("...ij,...j->...i", r_world, ib[:, :3, 3], precision=_HIGHEST) + p_world
+    # 3x3 products written out: XLA:CPU runs batched tiny dots far slower than fused loops
+    a = jnp.sum(r_world[..., :, :, None] * ib[:, None, :3, :3], axis=-2)
+    t = jnp.sum(r_world * ib[:, None, :3, 3], axis=-1) + p_world
     return a, t
 
 
@@ -78,46 +89,79 @@ def _dense_weights(mesh: Mesh, dtype) -> Array:
     return jnp.zeros((nv, nj), dtype).at[rows, mesh.influences].add(mesh.weights.astype(dtype))
 
 
-def _flatten(a, t):
-    batch = a.shape[:-3]
+def _by_chunks(fn, *arrays):
+    """`fn` over the leading (frame) axis in chunks of `CHUNK_FRAMES` (lax.map), then joined.
+
+    Each chunk's intermediates stay in cache; without this the final (V, frames, 3) ->
+    (frames, V, 3) transposes of a long clip run at memory speed and dominate.
+    """
+    n = arrays[0].shape[0]
+    if n <= CHUNK_FRAMES:
+        return fn(*arrays)
+    c = -(-n // CHUNK_FRAMES)
+    pad = c * CHUNK_FRAMES - n
+
+    def split(x):
+        if pad:
+            x = jnp.concatenate([x, jnp.broadcast_to(x[-1:], (pad, *x.shape[1:]))], axis=0)
+        return x.reshape(c, CHUNK_FRAMES, *x.shape[1:])
+
+    out = jax.lax.map(lambda xs: fn(*xs), tuple(split(x) for x in arrays))
+    return jax.tree.map(lambda y: y.reshape(c * CHUNK_FRAMES, *y.shape[2:])[:n], out)
+
+
+def _flatten(*xs):
+    batch = xs[0].shape[:-3]
     n = math.prod(batch)
-    return batch, a.reshape(n, *a.shape[-3:]), t.reshape(n, *t.shape[-2:])
+    return batch, [x.reshape(n, *x.shape[len(batch) :]) for x in xs]
 
 
 def _lbs_dense(mesh: Mesh, a, t, normals: bool):
-    batch, a, t = _flatten(a, t)
-    n, nj = a.shape[0], a.shape[1]
+    batch, (a, t) = _flatten(a, t)
+    nj = a.shape[1]
     dtype = a.dtype
     w = _dense_weights(mesh, dtype)  # (V, J)
     v = mesh.vertices.astype(dtype)
-    vh = jnp.concatenate([v, jnp.ones((v.shape[0], 1), dtype)], axis=-1)
-    x = (w[:, :, None] * vh[:, None, :]).reshape(v.shape[0], nj * 4)  # (V, 4J)
-    m = jnp.concatenate([a, t[..., None]], axis=-1)  # (n, J, 3, 4): rows r, columns c
-    m = jnp.transpose(m, (1, 3, 0, 2)).reshape(nj * 4, n * 3)  # (J c, n r)
-    out = jnp.matmul(x, m, precision=_HIGHEST).reshape(-1, n, 3).transpose(1, 0, 2)
-    out = out.reshape(*batch, -1, 3)
-    if not normals:
-        return out
-    xn = (w[:, :, None] * mesh.normals.astype(dtype)[:, None, :]).reshape(v.shape[0], nj * 3)
-    mn = jnp.transpose(a, (1, 3, 0, 2)).reshape(nj * 3, n * 3)
-    nrm = jnp.matmul(xn, mn, precision=_HIGHEST).reshape(-1, n, 3).transpose(1, 0, 2)
-    return out, _unit(nrm.reshape(*batch, -1, 3))
+    nv = v.shape[0]
+    vh = jnp.concatenate([v, jnp.ones((nv, 1), dtype)], axis=-1)
+    x = (w[:, :, None] * vh[:, None, :]).reshape(nv, nj * 4)  # (V, 4J)
+    xn = (w[:, :, None] * mesh.normals.astype(dtype)[:, None, :]).reshape(nv, nj * 3)
+
+    def blend(a, t):
+        b = a.shape[0]
+        m = jnp.concatenate([a, t[..., None]], axis=-1)  # (b, J, 3, 4): rows r, columns c
+        m = jnp.transpose(m, (1, 3, 0, 2)).reshape(nj * 4, b * 3)  # (J c, b r)
+        out = jnp.matmul(x, m, precision=_HIGHEST).reshape(nv, b, 3).transpose(1, 0, 2)
+        if not normals:
+            return out
+        mn = jnp.transpose(a, (1, 3, 0, 2)).reshape(nj * 3, b * 3)
+        nrm = jnp.matmul(xn, mn, precision=_HIGHEST).reshape(nv, b, 3).transpose(1, 0, 2)
+        return out, _unit(nrm)
+
+    out = _by_chunks(blend, a, t)
+    return jax.tree.map(lambda y: y.reshape(*batch, nv, 3), out)
 
 
 def _lbs_sparse(mesh: Mesh, a, t, normals: bool):
-    batch, a, t = _flatten(a, t)
+    batch, (a, t) = _flatten(a, t)
     dtype = a.dtype
-    m = jnp.concatenate([a, t[..., None]], axis=-1).reshape(a.shape[0], a.shape[1], 12)
-    g = m[:, mesh.influences]  # (n, V, K, 12)
-    blend = jnp.einsum("vk,nvkc->nvc", mesh.weights.astype(dtype), g, precision=_HIGHEST)
-    blend = blend.reshape(*blend.shape[:-1], 3, 4)
-    v = mesh.vertices.astype(dtype)
-    out = jnp.einsum("nvij,vj->nvi", blend[..., :3], v, precision=_HIGHEST) + blend[..., 3]
-    out = out.reshape(*batch, -1, 3)
-    if not normals:
-        return out
-    nrm = jnp.einsum("nvij,vj->nvi", blend[..., :3], mesh.normals.astype(dtype), precision=_HIGHEST)
-    return out, _unit(nrm.reshape(*batch, -1, 3))
+    nv, nj = mesh.num_vertices, a.shape[1]
+    w = mesh.weights.astype(dtype)[:, :, None, None]  # (V, K, 1, 1)
+    vh = jnp.concatenate([mesh.vertices.astype(dtype), jnp.ones((nv, 1), dtype)], axis=-1)
+    nrm0 = mesh.normals.astype(dtype)
+
+    def blend(a, t):
+        # frames last, so each gathered row (one bone's 12 numbers over the chunk) is contiguous
+        m = jnp.concatenate([a, t[..., None]], axis=-1).reshape(-1, nj, 12).transpose(1, 2, 0)
+        g = jnp.sum(w * m[mesh.influences], axis=1).reshape(nv, 3, 4, -1)  # (V, 3, 4, b)
+        out = jnp.sum(g * vh[:, None, :, None], axis=2).transpose(2, 0, 1)  # (b, V, 3)
+        if not normals:
+            return out
+        n = jnp.sum(g[:, :, :3] * nrm0[:, None, :, None], axis=2).transpose(2, 0, 1)
+        return out, _unit(n)
+
+    out = _by_chunks(blend, a, t)
+    return jax.tree.map(lambda y: y.reshape(*batch, nv, 3), out)
 
 
 def _unit(v):
@@ -142,6 +186,17 @@ def linear_blend(
     return (_lbs_dense if dense else _lbs_sparse)(mesh, a, t, normals)
 
 
+def _qmul_planes(a, b):
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
 def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False):
     """Dual-quaternion skinning of `mesh` by world `transforms` (any batch shape).
 
@@ -152,34 +207,70 @@ def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False
     qw = transforms.rotations[..., idx, :]
     pw = transforms.positions[..., idx, :]
     dtype = qw.dtype
-    ib = mesh.inverse_bind.astype(dtype)
-    qi = quat.from_matrix(ib[:, :3, :3])
-    q = quat.multiply(qw, jnp.broadcast_to(qi, qw.shape))
-    t = quat.rotate(qw, jnp.broadcast_to(ib[:, :3, 3], pw.shape)) + pw
-    qe = 0.5 * quat.multiply(jnp.concatenate([jnp.zeros_like(t[..., :1]), t], -1), q)
-    batch = q.shape[:-2]
+    batch = qw.shape[:-2]
     n = math.prod(batch)
-    q = q.reshape(n, -1, 4)[:, mesh.influences]  # (n, V, K, 4)
-    qe = qe.reshape(n, -1, 4)[:, mesh.influences]
+    nv = mesh.num_vertices
+    ib = mesh.inverse_bind.astype(dtype)
+    qi = quat.from_matrix(ib[:, :3, :3])  # (J, 4)
     w = mesh.weights.astype(dtype)
     pivot = jnp.argmax(w, axis=-1)  # the heaviest influence sets the hemisphere
-    q_piv = jnp.take_along_axis(q, pivot[None, :, None, None], axis=2)
-    sign = jnp.where(jnp.sum(q * q_piv, -1) < 0, -1.0, 1.0).astype(dtype)
-    ws = w * sign  # (n, V, K)
-    b0 = jnp.einsum("nvk,nvkc->nvc", ws, q, precision=_HIGHEST)
-    be = jnp.einsum("nvk,nvkc->nvc", ws, qe, precision=_HIGHEST)
-    n2 = jnp.sum(b0 * b0, -1, keepdims=True)
-    inv = 1.0 / jnp.sqrt(jnp.where(n2 > jnp.finfo(dtype).tiny, n2, 1.0))
-    c0, ce = b0 * inv, be * inv
-    w0, v0 = c0[..., :1], c0[..., 1:]
-    we, ve = ce[..., :1], ce[..., 1:]
-    trans = 2.0 * (w0 * ve - we * v0 + jnp.cross(v0, ve))
-    out = quat.rotate(c0, mesh.vertices.astype(dtype)) + trans
-    out = out.reshape(*batch, -1, 3)
-    if not normals:
-        return out
-    nrm = quat.rotate(c0, mesh.normals.astype(dtype))
-    return out, nrm.reshape(*batch, -1, 3)
+    piv_bone = jnp.take_along_axis(mesh.influences, pivot[:, None], axis=1)[:, 0]
+    v = mesh.vertices.astype(dtype).T[:, :, None]  # (3, V, 1)
+    nrm0 = mesh.normals.astype(dtype).T[:, :, None]
+    w = w[:, :, None]  # (V, K, 1)
+
+    def blend(qw, pw):
+        # components first, frames last: planes (J, b)
+        qwp = tuple(qw[..., c].T for c in range(4))
+        pwp = tuple(pw[..., c].T for c in range(3))
+        qip = tuple(qi[:, c][:, None] for c in range(4))
+        r = _qmul_planes(qwp, qip)  # skinning rotation, (J, b) planes
+        ti = tuple(ib[:, c, 3][:, None] for c in range(3))
+        rot_ti = _rotate_planes(qwp, ti)
+        t = tuple(pwp[c] + rot_ti[c] for c in range(3))
+        d = _qmul_planes((jnp.zeros_like(t[0]), *t), r)
+        d = tuple(0.5 * x for x in d)
+        piv = tuple(x[piv_bone][:, None, :] for x in r)  # (V, 1, b)
+        rg = tuple(x[mesh.influences] for x in r)  # (V, K, b)
+        dg = tuple(x[mesh.influences] for x in d)
+        dot = sum(rg[c] * piv[c] for c in range(4))
+        ws = jnp.where(dot < 0, -w, w)
+        b0 = tuple(jnp.sum(ws * x, axis=1) for x in rg)  # (V, b)
+        be = tuple(jnp.sum(ws * x, axis=1) for x in dg)
+        n2 = sum(x * x for x in b0)
+        inv = 1.0 / jnp.sqrt(jnp.where(n2 > jnp.finfo(dtype).tiny, n2, 1.0))
+        c0 = tuple(x * inv for x in b0)
+        ce = tuple(x * inv for x in be)
+        w0, v0 = c0[0], c0[1:]
+        we, ve = ce[0], ce[1:]
+        cr = (
+            v0[1] * ve[2] - v0[2] * ve[1],
+            v0[2] * ve[0] - v0[0] * ve[2],
+            v0[0] * ve[1] - v0[1] * ve[0],
+        )
+        trans = tuple(2.0 * (w0 * ve[c] - we * v0[c] + cr[c]) for c in range(3))
+        p = _rotate_planes(c0, tuple(v[c] for c in range(3)))
+        out = jnp.stack([p[c] + trans[c] for c in range(3)], axis=-1).transpose(1, 0, 2)
+        if not normals:
+            return out
+        nr = _rotate_planes(c0, tuple(nrm0[c] for c in range(3)))
+        return out, jnp.stack(nr, axis=-1).transpose(1, 0, 2)
+
+    out = _by_chunks(blend, qw.reshape(n, -1, 4), pw.reshape(n, -1, 3))
+    return jax.tree.map(lambda y: y.reshape(*batch, nv, 3), out)
+
+
+def _rotate_planes(q, v):
+    w, x, y, z = q
+    vx, vy, vz = v
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
+    return (
+        vx + w * tx + (y * tz - z * ty),
+        vy + w * ty + (z * tx - x * tz),
+        vz + w * tz + (x * ty - y * tx),
+    )
 
 
 _METHODS = ("lbs", "dqs")

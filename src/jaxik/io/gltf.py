@@ -525,7 +525,7 @@ class _Rig:
         nodes, nb = self.nodes, len(self.names)
         k = np.ones((nb, 3))
         has_kids = [False] * nb
-        for b, p in enumerate(self.parents):
+        for p in self.parents:
             if p >= 0:
                 has_kids[p] = True
         top = self._above_matrix()
@@ -544,8 +544,8 @@ class _Rig:
             k[b] = parent_k * nodes.s[n]
             if has_kids[b] and not _uniform(k[b]):
                 raise self.f.error(
-                    f"non-uniform scale {nodes.s[n].tolist()} on node {nodes.names[n]!r}, which has "
-                    "child bones, cannot be represented by a rigid skeleton",
+                    f"non-uniform scale {nodes.s[n].tolist()} on node {nodes.names[n]!r}, "
+                    "which has child bones, cannot be represented by a rigid skeleton",
                     f"nodes[{n}].scale",
                 )
         self.k = k
@@ -764,7 +764,8 @@ def _read_mesh(f: _File, m: int, n_joints: int | None):
             if bad.any():
                 v, c = np.argwhere(bad)[0]
                 raise f.error(
-                    f"joint index {int(j[v, c])} at vertex {v} out of range for a skin of {n_joints} joints",
+                    f"joint index {int(j[v, c])} at vertex {v} out of range for a skin of "
+                    f"{n_joints} joints",
                     f"accessors[{ja}]",
                 )
             if np.any(w < 0):
@@ -1184,9 +1185,10 @@ def save_gltf(
         frames = rot.shape[0]
         times = (np.arange(frames) / motion.fps).astype(np.float32)
         t_acc = buf.add(times, 5126, "SCALAR", minmax=True)
-        samplers, channels = [], []
+        samplers: list[dict] = []
+        channels: list[dict] = []
 
-        def channel(node: int, what: str, values: np.ndarray, atype: str) -> None:
+        def channel(node, what, values, atype, samplers=samplers, channels=channels, t_acc=t_acc):
             out = buf.add(values.astype(np.float32), 5126, atype)
             samplers.append({"input": t_acc, "output": out, "interpolation": "LINEAR"})
             channels.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": what}})

@@ -292,14 +292,16 @@ def load_ikf(path: str | os.PathLike) -> Character:
             bad_at = at_list + 4 * firsts[i]
             raise r.error(
                 f"children.indices[{firsts[i]}]",
-                f"children of bone {names[i]!r} are listed as {got} but the parent indices say {want}",
+                f"children of bone {names[i]!r} are listed as {got} but the parent indices "
+                f"say {want}",
                 bad_at,
             )
     key_size = (1 + 7 * nb) * size
     if keys * key_size > r.remaining:
         raise r.error(
             "header.key_count",
-            f"{keys} keys of {key_size} bytes need {keys * key_size} bytes but {r.remaining} remain",
+            f"{keys} keys of {key_size} bytes need {keys * key_size} bytes but "
+            f"{r.remaining} remain",
             at_keys,
         )
     at = r.pos
@@ -313,11 +315,7 @@ def load_ikf(path: str | os.PathLike) -> Character:
         times = block[:, 0].astype(np.float64)
         disp = block[:, 1:].reshape(keys, nb, 7)[..., :3]
         rot = block[:, 1:].reshape(keys, nb, 7)[..., 3:]
-        for what, arr, width in (
-            ("time", block[:, :1], 1),
-            ("displacement", disp, 3),
-            ("rotation", rot, 4),
-        ):
+        for what, arr in (("time", block[:, :1]), ("displacement", disp), ("rotation", rot)):
             bad = ~np.isfinite(arr)
             if bad.any():
                 k = int(np.argwhere(bad)[0][0])

@@ -127,7 +127,9 @@ def load_character(path: str | os.PathLike, *, fps: float | None = None) -> Char
         mesh_path = _ikm_beside(path)
         if mesh_path.exists():
             meshes = load_ikm(mesh_path, char.skeleton)
-            return Character(char.skeleton, meshes, char.animations, char.up_axis, char.unit, char.name)
+            return Character(
+                char.skeleton, meshes, char.animations, char.up_axis, char.unit, char.name
+            )
         return char
     from .gltf import load_gltf
 
@@ -175,11 +177,15 @@ def save_character(
 
     out = [
         save_ikf(
-            path, sk, motion, up_axis=character.up_axis, unit=character.unit,
-            name=character.name, animation_name=name,
+            path,
+            sk,
+            motion,
+            up_axis=character.up_axis,
+            unit=character.unit,
+            name=character.name,
+            animation_name=name,
         )
     ]
     if character.meshes:
         out.append(save_ikm(_ikm_beside(path), character.meshes, sk))
     return out
-

@@ -1,8 +1,14 @@
-"""Whole-body inverse kinematics: one `solve` interface, many solvers."""
+"""Whole-body inverse kinematics: one `solve` interface, many solvers.
+
+`Problem` (targets, locked bones, rest term) + a solver -> `solve(problem, pose0, solver)`
+or `solve_clip(problem, motion, solver)` -> `Solution`. See docs/ik.md.
+"""
 
 from ._driver import Solution as Solution
 from ._driver import solve as solve
 from ._driver import solve_clip as solve_clip
+from ._limb import AnalyticLimb as AnalyticLimb
+from ._limb import solve_limb as solve_limb
 from ._optimistix import Optimistix as Optimistix
 from ._problem import JointLimit as JointLimit
 from ._problem import OrientationTarget as OrientationTarget
@@ -16,3 +22,6 @@ from ._solvers import JacobianTranspose as JacobianTranspose
 from ._solvers import LevenbergMarquardt as LevenbergMarquardt
 from ._solvers import PseudoInverse as PseudoInverse
 from ._solvers import SelectivelyDampedLeastSquares as SelectivelyDampedLeastSquares
+from ._wholebody import LimbMap as LimbMap
+from ._wholebody import WholeBody as WholeBody
+from ._wholebody import guess_limbs as guess_limbs

@@ -53,7 +53,11 @@ class _Carry(eqx.Module):
 
 
 def _run(param: _AbstractParam, solver: AbstractIKSolver, max_steps: int, history: bool):
-    """Drive `solver` on `param` with `lax.while_loop`; returns the best `x` found."""
+    """Drive `solver` on `param` with `lax.while_loop`; returns the best `x` found.
+
+    A solver may return a `fresh` (unevaluated) state from `init`: the loop's first pass then
+    only evaluates `x0` and is not counted as a step, so FK and the Jacobian are compiled once.
+    """
     x0 = param.zeros()
     ok_in = param.inputs_finite()
     state0 = solver.init(param, x0)
@@ -63,11 +67,11 @@ def _run(param: _AbstractParam, solver: AbstractIKSolver, max_steps: int, histor
     done0 = done0 | ~ok_in
     if max_steps <= 0:
         result0 = RESULTS.where(done0, result0, RESULTS.max_steps_reached)
-        done0 = jnp.asarray(True)
+        done0 = done0 | ~state0.fresh
     hist0 = None
     if history:
         hist0 = jnp.full((max_steps + 1,), jnp.nan, x0.dtype)
-        hist0 = hist0.at[0].set(jnp.sqrt(2.0 * state0.cost))
+        hist0 = hist0.at[0].set(jnp.where(state0.fresh, jnp.nan, jnp.sqrt(2.0 * state0.cost)))
     carry0 = _Carry(
         x0,
         dyn0,
@@ -75,7 +79,7 @@ def _run(param: _AbstractParam, solver: AbstractIKSolver, max_steps: int, histor
         done0,
         result0,
         x0,
-        jnp.where(ok_in, state0.cost, jnp.inf),
+        jnp.where(ok_in & ~state0.fresh, state0.cost, jnp.inf),
         hist0,
     )
 
@@ -84,9 +88,10 @@ def _run(param: _AbstractParam, solver: AbstractIKSolver, max_steps: int, histor
 
     def body(c: _Carry):
         state = eqx.combine(c.state, static)
+        counted = ~state.fresh
         x, state = solver.step(param, c.x, state)
         dyn, _ = eqx.partition(state, eqx.is_array)
-        steps = c.steps + 1
+        steps = c.steps + counted.astype(jnp.int32)
         cost = state.cost
         finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(x))
         better = finite & (cost < c.best_cost)

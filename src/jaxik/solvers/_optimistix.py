@@ -40,6 +40,7 @@ class _OptxState(eqx.Module):
     cost: Float[Array, ""]
     stalled: Bool[Array, ""]
     failed: Bool[Array, ""]
+    fresh: Bool[Array, ""] = eqx.field(default_factory=lambda: jnp.asarray(False))
 
 
 class Optimistix(AbstractIKSolver):

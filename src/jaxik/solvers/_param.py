@@ -8,6 +8,7 @@ the `_AbstractParam` interface.
 from __future__ import annotations
 
 import abc
+import functools
 
 import equinox as eqx
 import jax
@@ -18,6 +19,7 @@ from jaxtyping import Array
 from .. import quat
 from ..fk import fk
 from ..pose import Pose
+from ..skeleton import Skeleton
 from ._problem import OrientationTarget, PositionTarget, Problem
 
 
@@ -228,6 +230,20 @@ def _scan_fk(plan: _ScanPlan, rot: Array, root: Array, off: Array) -> tuple[Arra
     return rs.reshape(-1, 4)[where], ps.reshape(-1, 3)[where]
 
 
+@functools.lru_cache(maxsize=64)
+def _plan_for(parents: tuple[int, ...]) -> _ScanPlan:
+    return _ScanPlan.build(parents)
+
+
+def world_transforms(skeleton: Skeleton, pose: Pose) -> tuple[Array, Array]:
+    """World rotations and positions of every bone of one pose, by the scan FK."""
+    off = skeleton.offsets if pose.translations is None else pose.translations
+    dt = pose.rotations.dtype
+    return _scan_fk(
+        _plan_for(skeleton.parents), pose.rotations, pose.root_position.astype(dt), off.astype(dt)
+    )
+
+
 # ----------------------------------------------------------------------------------------------
 
 
@@ -322,8 +338,9 @@ class _FullBody(_AbstractParam):
             return x[:3], x[3:].reshape(-1, 3)
         return jnp.zeros((3,), x.dtype), x.reshape(-1, 3)
 
-    def _free_rotations(self, v: Array) -> Array:
-        q0 = self.pose0.rotations[np.asarray(self.free, dtype=np.int32)]
+    def _free_rotations(self, v: Array, base: Pose | None = None) -> Array:
+        base = self.pose0 if base is None else base
+        q0 = base.rotations[np.asarray(self.free, dtype=np.int32)]
         return quat.multiply(q0, quat.exp(v))
 
     def to_pose(self, x: Array) -> Pose:
@@ -334,20 +351,22 @@ class _FullBody(_AbstractParam):
             rot = rot.at[np.asarray(self.free, dtype=np.int32)].set(self._free_rotations(v))
         return Pose(root, rot, self.pose0.translations)
 
-    def _reduced_fk(self, x: Array):
-        """World rotations/positions of the reduced tree, and the free bones' new rotations."""
+    def _reduced_fk(self, x: Array, base: Pose | None = None):
+        """World rotations/positions of the reduced tree, and the free bones' new rotations
+        (displacements `x` from `base`, by default `pose0`)."""
+        base = self.pose0 if base is None else base
         t, v = self._split(x)
         red = np.asarray(self.reduced, dtype=np.int32)
-        rot = self.pose0.rotations[red]
+        rot = base.rotations[red]
         qf = None
         if self.free:
-            qf = self._free_rotations(v)
+            qf = self._free_rotations(v, base)
             rot = rot.at[np.asarray(self.free_slots, dtype=np.int32)].set(qf)
-        if self.pose0.translations is None:
+        if base.translations is None:
             off = self.problem.skeleton.offsets[red].astype(self.dtype)
         else:
-            off = self.pose0.translations[red]
-        root = self.pose0.root_position + self.problem.scale * t
+            off = base.translations[red]
+        root = base.root_position + self.problem.scale * t
         rot_w, pos_w = _scan_fk(self.plan, rot, root, off)
         return rot_w, pos_w, qf
 
@@ -357,8 +376,8 @@ class _FullBody(_AbstractParam):
         slot = {b: k for k, b in enumerate(self.reduced)}
         return np.asarray([slot[self.problem.target_bones[k]] for k in targets], dtype=np.int32)
 
-    def _residual(self, x: Array):
-        rot_w, pos_w, qf = self._reduced_fk(x)
+    def _residual(self, x: Array, base: Pose | None = None):
+        rot_w, pos_w, qf = self._reduced_fk(x, base)
         tg = self.problem.targets
         s = self.problem.scale
         rows, errs = [], []
@@ -406,6 +425,11 @@ class _FullBody(_AbstractParam):
 
     def residual_rows(self, x: Array) -> Array:
         return self.evaluate(x)[0]
+
+    def evaluate_pose(self, pose: Pose) -> tuple[Array, Array]:
+        """Residual rows and scaled per-target errors of any pose (same skeleton)."""
+        r, err, _ = self._residual(jnp.zeros((self.n,), self.dtype), pose)
+        return r, err
 
     @property
     def m(self) -> int:

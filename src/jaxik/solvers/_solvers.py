@@ -12,6 +12,7 @@ import abc
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
@@ -37,8 +38,10 @@ class AbstractIKSolver(eqx.Module):
 
     `init(param, x0) -> state`, `step(param, x, state) -> (x, state)`,
     `terminate(param, x, state) -> (done, result)`. Every state carries the residual `r`,
-    the scaled per-target errors `err` and the objective `cost` at the current `x`, and a
-    `stalled` flag (the last step was negligible).
+    the scaled per-target errors `err` and the objective `cost` at the current `x`, a
+    `stalled` flag (the last step was negligible) and a `fresh` flag: `init` may return an
+    unevaluated state, and the first `step` then only evaluates `x0` (the driver does not
+    count it). That keeps a single copy of FK + Jacobian in the compiled loop.
 
     Concrete solvers define the float fields `atol` (target tolerance: position error over
     the problem's scale, or radians), `rtol` (a step below `rtol * (1 + |x|)` has stalled)
@@ -59,13 +62,14 @@ class AbstractIKSolver(eqx.Module):
         """Done when every active target is within `atol`, or when the steps have stalled.
 
         A stalled solve is successful if every active target is within `reach_tol` (this
-        covers a rest term that keeps targets slightly off) and `unreachable` otherwise.
+        covers a small rest term that keeps targets slightly off) and `unreachable` otherwise.
+        A `fresh` state (not evaluated yet) is never done.
         """
         active = param.weights() > 0
         atol = effective_atol(self.atol, param.dtype)
         reached = jnp.all((state.err <= atol) | ~active)
         close = jnp.all((state.err <= max(self.reach_tol, atol)) | ~active)
-        done = reached | state.stalled
+        done = (reached | state.stalled) & ~state.fresh
         result = RESULTS.where(reached | close, RESULTS.successful, RESULTS.unreachable)
         return done, result
 
@@ -142,6 +146,22 @@ class _LinState(eqx.Module):
     err: Float[Array, " targets"]
     cost: Float[Array, ""]
     stalled: Bool[Array, ""]
+    fresh: Bool[Array, ""]
+
+
+def _fresh_state(param: _AbstractParam, x: Array, cls=None, **extra):
+    """An unevaluated state of the right shapes (the first step evaluates `x0`)."""
+    r, err = jax.eval_shape(param.evaluate, x)
+    z = jnp.zeros((), x.dtype)
+    return (cls or _LinState)(
+        jnp.zeros(r.shape, r.dtype),
+        jnp.zeros((r.shape[0], x.shape[0]), r.dtype),
+        jnp.zeros(err.shape, err.dtype),
+        z + jnp.inf,
+        jnp.asarray(False),
+        jnp.asarray(True),
+        **extra,
+    )
 
 
 class _AbstractLinearised(AbstractIKSolver):
@@ -152,15 +172,15 @@ class _AbstractLinearised(AbstractIKSolver):
         """The step `dx` from the linearisation at `x`."""
 
     def init(self, param, x):
-        r, J, err = param.linearise(x)
-        return _LinState(r, J, err, _cost(r, x, param.rest_weight), jnp.asarray(False))
+        return _fresh_state(param, x)
 
     def step(self, param, x, state):
-        dx = self.direction(param, state.r, state.J, x)
+        dx = jnp.where(state.fresh, 0.0, self.direction(param, state.r, state.J, x))
         x_new = x + dx
         r, J, err = param.linearise(x_new)
         cost = _cost(r, x_new, param.rest_weight)
-        return x_new, _LinState(r, J, err, cost, _stalled(dx, x, state.cost, cost, self.rtol))
+        stalled = _stalled(dx, x, state.cost, cost, self.rtol) & ~state.fresh
+        return x_new, _LinState(r, J, err, cost, stalled, jnp.asarray(False))
 
 
 class JacobianTranspose(_AbstractLinearised):
@@ -293,6 +313,7 @@ class _LMState(eqx.Module):
     err: Float[Array, " targets"]
     cost: Float[Array, ""]
     stalled: Bool[Array, ""]
+    fresh: Bool[Array, ""]
     mu: Float[Array, ""]
     nu: Float[Array, ""]
 
@@ -311,39 +332,43 @@ class LevenbergMarquardt(AbstractIKSolver):
     reach_tol: float = 1e-3
 
     def init(self, param, x):
-        r, J, err = param.linearise(x)
-        diag = jnp.sum(J * J, axis=0)
-        mu = self.damping * jnp.maximum(jnp.max(diag, initial=0.0), jnp.finfo(J.dtype).eps)
-        cost = _cost(r, x, param.rest_weight)
-        two = jnp.asarray(2.0, J.dtype)
-        return _LMState(r, J, err, cost, jnp.asarray(False), mu, two)
+        one = jnp.ones((), x.dtype)
+        return _fresh_state(param, x, _LMState, mu=one, nu=2 * one)
 
     def step(self, param, x, state):
         lam = param.rest_weight
+        fresh = state.fresh
         g = _gradient(param, state.r, state.J, x)
-        dx = _damped_step(param, state.r, state.J, x, state.mu)
+        dx = jnp.where(fresh, 0.0, _damped_step(param, state.r, state.J, x, state.mu))
         pred = 0.5 * (state.mu * jnp.sum(dx * dx) - jnp.sum(g * dx))
         xc = x + dx
         rc, jc, errc = param.linearise(xc)
         cost_c = _cost(rc, xc, lam)
         gain = (state.cost - cost_c) / jnp.where(pred > 0, pred, 1.0)
-        accept = (pred > 0) & (cost_c < state.cost) & jnp.isfinite(cost_c)
+        accept = fresh | ((pred > 0) & (cost_c < state.cost) & jnp.isfinite(cost_c))
         tiny = jnp.finfo(state.mu.dtype).tiny
         mu_acc = state.mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
         mu = jnp.where(accept, jnp.maximum(mu_acc, tiny), state.mu * state.nu)
+        diag = jnp.max(jnp.sum(jc * jc, axis=0), initial=0.0)
+        mu0 = self.damping * jnp.maximum(diag, jnp.finfo(jc.dtype).eps)
+        mu = jnp.where(fresh, mu0, mu)
         nu = jnp.where(accept, 2.0, 2.0 * state.nu)
 
         def pick(a, b):
             return jnp.where(accept, a, b)
 
+        stalled = (
+            _small_step(dx, x, self.rtol)
+            | (accept & _small_change(state.cost, cost_c, self.rtol))
+            | ~jnp.isfinite(mu)
+        ) & ~fresh
         new = _LMState(
             pick(rc, state.r),
             pick(jc, state.J),
             pick(errc, state.err),
             pick(cost_c, state.cost),
-            _small_step(dx, x, self.rtol)
-            | (accept & _small_change(state.cost, cost_c, self.rtol))
-            | ~jnp.isfinite(mu),
+            stalled,
+            jnp.asarray(False),
             mu,
             nu,
         )

@@ -1,0 +1,279 @@
+"""Closed-form two-bone limb IK (paper eq. 4; Tolani, Goswami & Badler 2000; Lee & Shin 1999).
+
+A limb is three bones `upper -> lower -> end` (hip, knee, ankle). The lower joint is a hinge
+about an axis `h` fixed in the upper bone's frame. Splitting both link vectors into their
+parts along `h` (signed `a_h`, `b_h`) and across it (lengths `r1`, `r2`), the distance from
+the upper joint to the end joint is
+
+    L^2 = l1^2 + l2^2 + 2 a_h b_h + 2 r1 r2 cos(beta),
+
+with `beta` the hinge angle between the two across-axis parts (the paper's interior angle is
+`pi - beta`; with `h` perpendicular to both links `r = l` and this is the law of cosines).
+Solving for `beta` places the end at the right distance; one rotation of the upper bone then
+aims it at the target, and a swivel angle turns the limb about the upper-joint-to-target axis.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float
+
+from .. import quat
+from ..pose import Pose
+from ..skeleton import Skeleton
+from ._param import _AbstractParam, world_transforms
+from ._problem import OrientationTarget, PositionTarget
+from ._solvers import AbstractIKSolver, _cost
+
+__all__ = ["AnalyticLimb", "solve_limb"]
+
+
+def _unit(v: Array) -> Array:
+    n2 = jnp.sum(v * v, -1, keepdims=True)
+    tiny = jnp.finfo(v.dtype).tiny
+    return v / jnp.sqrt(jnp.where(n2 > tiny, n2, 1.0))
+
+
+def _perpendicular(a: Array) -> Array:
+    """A unit vector perpendicular to `a` (crossed with its least aligned coordinate axis)."""
+    k = jnp.argmin(jnp.abs(a))
+    e = jnp.zeros_like(a).at[k].set(1.0)
+    return _unit(jnp.cross(a, e))
+
+
+def _shortest_arc(u: Array, v: Array) -> Array:
+    """The smallest rotation taking unit `u` to unit `v` (any half turn when opposite)."""
+    d = jnp.sum(u * v)
+    c = jnp.cross(u, v)
+    opposite = d < -1.0 + 1e3 * jnp.finfo(u.dtype).eps
+    q = jnp.concatenate([(1.0 + d)[None], c])
+    q_opp = jnp.concatenate([jnp.zeros((1,), u.dtype), _perpendicular(u)])
+    return quat.normalize(jnp.where(opposite, q_opp, q))
+
+
+def _hinge_axis(a: Array, b: Array, fallback: Array | None) -> Array:
+    """The bend plane's normal `a x b` (upper frame) or, for a straight limb, `fallback`."""
+    c = jnp.cross(a, b)
+    straight = jnp.sum(c * c) <= (1e-6 * jnp.sum(a * a) * jnp.sum(b * b))
+    if fallback is None:
+        fb = _perpendicular(a)
+    else:
+        f = jnp.asarray(fallback, a.dtype)
+        f = f - jnp.sum(f * _unit(a)) * _unit(a)  # keep it a true hinge when it is usable
+        fb = jnp.where(jnp.sum(f * f) > 1e-12, _unit(f), _perpendicular(a))
+    return jnp.where(straight, fb, _unit(c))
+
+
+def two_bone(
+    parent_rotation: Float[Array, " 4"],
+    upper_position: Float[Array, " 3"],
+    q_upper: Float[Array, " 4"],
+    q_lower: Float[Array, " 4"],
+    upper_link: Float[Array, " 3"],
+    lower_link: Float[Array, " 3"],
+    target: Float[Array, " 3"],
+    swivel: Float[Array, ""],
+    hinge: Float[Array, " 3"],
+) -> tuple[Array, Array, Array]:
+    """New local rotations of the upper and lower bones putting the end joint at `target`.
+
+    **Arguments:** the upper bone's parent world rotation and the upper joint's world
+    position; the current local rotations; the link vectors (upper->lower in the upper frame,
+    lower->end in the lower frame); the world target; the swivel angle (radians, about the
+    upper-joint-to-target axis, 0 = the smallest change); the unit hinge axis in the upper
+    bone's frame.
+
+    **Returns:** `(q_upper, q_lower, reachable)`; unreachable targets get the limb fully
+    extended (or folded) and aimed at the target.
+    """
+    dt = target.dtype
+    a = upper_link
+    b = quat.rotate(q_lower, lower_link)  # lower link in the upper frame
+    a_h, b_h = jnp.sum(a * hinge), jnp.sum(b * hinge)
+    a_p, b_p = a - a_h * hinge, b - b_h * hinge
+    r1, r2 = quat.safe_norm(a_p), quat.safe_norm(b_p)
+    to_target = target - upper_position
+    ll = jnp.sum(to_target * to_target)
+    base = jnp.sum(a * a) + jnp.sum(b * b) + 2.0 * a_h * b_h
+    den = 2.0 * r1 * r2
+    cos_raw = (ll - base) / jnp.where(den > 0, den, 1.0)
+    reachable = (jnp.abs(cos_raw) <= 1.0 + 1e3 * jnp.finfo(dt).eps) | (den <= 0)
+    cos_b = jnp.clip(cos_raw, -1.0, 1.0)
+    s2 = 1.0 - cos_b * cos_b
+    tiny = jnp.finfo(dt).tiny
+    sin_b = jnp.where(s2 > tiny, jnp.sqrt(jnp.where(s2 > tiny, s2, 1.0)), 0.0)
+    beta0 = jnp.arctan2(jnp.sum(hinge * jnp.cross(a_p, b_p)), jnp.sum(a_p * b_p))
+    side = jnp.where(beta0 < 0, -1.0, 1.0)  # keep the limb bending the way it bends now
+    beta = side * jnp.arctan2(sin_b, cos_b)
+    bend = quat.from_axis_angle(hinge, jnp.where(den > 0, beta - beta0, 0.0))
+    new_lower = quat.multiply(bend, q_lower)
+    reach_local = a + quat.rotate(bend, b)  # upper joint -> end joint, upper frame
+    r_upper = quat.multiply(parent_rotation, q_upper)
+    aim = _shortest_arc(_unit(quat.rotate(r_upper, reach_local)), _unit(to_target))
+    turn = quat.from_axis_angle(_unit(to_target), swivel)
+    r_upper_new = quat.multiply(quat.multiply(turn, aim), r_upper)
+    new_upper = quat.multiply(quat.conjugate(parent_rotation), r_upper_new)
+    return new_upper, new_lower, reachable
+
+
+def _chain(skeleton: Skeleton, limb: Sequence[str | int]) -> tuple[int, int, int]:
+    if len(limb) != 3:
+        raise ValueError(f"a limb is three bones (upper, lower, end), got {limb!r}")
+    u, m, e = (skeleton.index(b) for b in limb)
+    if skeleton.parents[m] != u or skeleton.parents[e] != m:
+        names = [skeleton.names[i] for i in (u, m, e)]
+        raise ValueError(f"limb {names} is not a parent-child chain upper -> lower -> end")
+    return u, m, e
+
+
+def _limb_pose(
+    skeleton: Skeleton,
+    pose: Pose,
+    pose_for_axis: Pose,
+    limb: tuple[int, int, int],
+    target: Array,
+    swivel,
+    hinge,
+    world: tuple[Array, Array],
+    end_rotation: Array | None = None,
+) -> tuple[Pose, Array]:
+    """Solve one limb of `pose`, given world rotations/positions `world` of `pose`."""
+    u, m, e = limb
+    rot_w, pos_w = world
+    off = skeleton.offsets if pose.translations is None else pose.translations
+    dt = pose.rotations.dtype
+    p = skeleton.parents[u]
+    parent_rot = rot_w[p] if p >= 0 else quat.identity((), dt)
+    a = off[m].astype(dt)
+    # the hinge comes from the bend of `pose_for_axis` (the initial pose), so that it stays
+    # fixed while an outer solver moves the rest of the body
+    b_axis = quat.rotate(pose_for_axis.rotations[m], off[e].astype(dt))
+    h = _hinge_axis(a, b_axis, hinge)
+    qu, ql, ok = two_bone(
+        parent_rot,
+        pos_w[u],
+        pose.rotations[u],
+        pose.rotations[m],
+        a,
+        off[e].astype(dt),
+        jnp.asarray(target, dt),
+        jnp.asarray(swivel, dt),
+        h,
+    )
+    rot = pose.rotations.at[u].set(qu).at[m].set(ql)
+    if end_rotation is not None:
+        lower_world = quat.multiply(quat.multiply(parent_rot, qu), ql)
+        rot = rot.at[e].set(quat.multiply(quat.conjugate(lower_world), end_rotation))
+    return Pose(pose.root_position, rot, pose.translations), ok
+
+
+def solve_limb(
+    skeleton: Skeleton,
+    pose: Pose,
+    limb: Sequence[str | int],
+    target: Float[ArrayLike, " 3"],
+    swivel: Float[ArrayLike, ""] = 0.0,
+    hinge: Float[ArrayLike, " 3"] | None = None,
+    end_rotation: Float[ArrayLike, " 4"] | None = None,
+) -> tuple[Pose, Bool[Array, ""]]:
+    """Place the end joint of a two-bone limb exactly on `target` (closed form).
+
+    **Arguments:**
+    - `skeleton`, `pose`: an unbatched pose (vmap for many).
+    - `limb`: `(upper, lower, end)` bones, e.g. `("LeftUpLeg", "LeftLeg", "LeftFoot")`.
+    - `target`: world position for the end joint.
+    - `swivel`: radians about the upper-joint-to-target axis; 0 keeps the limb's plane as
+      close as possible to where it is.
+    - `hinge`: the hinge axis in the upper bone's frame, used when the limb is straight (the
+      bend plane's normal is used otherwise); `None` picks a perpendicular.
+    - `end_rotation`: optional world rotation for the end bone (wxyz); otherwise its local
+      rotation is kept.
+
+    **Returns:** `(pose, reachable)`; only the limb's local rotations change.
+    """
+    limb = _chain(skeleton, limb)
+    er = None if end_rotation is None else jnp.asarray(end_rotation)
+    world = world_transforms(skeleton, pose)
+    return _limb_pose(skeleton, pose, pose, limb, target, swivel, hinge, world, er)
+
+
+class _EvalState(eqx.Module):
+    r: Float[Array, " m"]
+    err: Float[Array, " targets"]
+    cost: Float[Array, ""]
+    stalled: Bool[Array, ""]
+    fresh: Bool[Array, ""]
+
+
+class AnalyticLimb(AbstractIKSolver):
+    """The closed-form limb solve as an IK solver: `solve(problem, pose0, AnalyticLimb(limb))`.
+
+    The problem must hold one `PositionTarget` on the limb's end bone (and optionally one
+    `OrientationTarget` on it, met exactly too). One step; an unreachable target ends
+    `unreachable` with the limb stretched towards it.
+    """
+
+    limb: tuple[str | int, str | int, str | int] = eqx.field(static=True)
+    swivel: float = 0.0
+    hinge: tuple[float, float, float] | None = eqx.field(static=True, default=None)
+    atol: float = 1e-8
+    rtol: float = 0.0
+    reach_tol: float = 1e-3
+
+    def _targets(self, param: _AbstractParam):
+        problem = param.problem
+        sk = problem.skeleton
+        u, m, e = _chain(sk, self.limb)
+        pos = ori = None
+        for bone, t in zip(problem.target_bones, problem.targets, strict=True):
+            if bone == e and isinstance(t, PositionTarget) and pos is None:
+                pos = t
+            elif bone == e and isinstance(t, OrientationTarget) and ori is None:
+                ori = t
+            else:
+                raise ValueError(
+                    f"AnalyticLimb solves one limb: target on {sk.names[bone]!r} is not one "
+                    f"position (and one orientation) target on {sk.names[e]!r}; use WholeBody "
+                    "or a Jacobian solver"
+                )
+        if pos is None:
+            raise ValueError(f"AnalyticLimb needs a PositionTarget on {sk.names[e]!r}")
+        moved = (u, m, e) if ori is not None else (u, m)
+        for b in moved:
+            if b in problem.locked:
+                raise ValueError(f"AnalyticLimb cannot move locked bone {sk.names[b]!r}")
+        return (u, m, e), pos, ori
+
+    def init(self, param, x):
+        self._targets(param)  # static checks at trace time
+        r, err = jax.eval_shape(param.evaluate, x)
+        z = jnp.zeros((), x.dtype)
+        false = jnp.asarray(False)
+        return _EvalState(
+            jnp.zeros(r.shape, r.dtype), jnp.zeros(err.shape, err.dtype), z, false, ~false
+        )
+
+    def step(self, param, x, state):
+        limb, pos, ori = self._targets(param)
+        pose0 = param.pose0
+        sk = param.problem.skeleton
+        er = None if ori is None else ori.rotation
+        world = world_transforms(sk, pose0)
+        pose, _ = _limb_pose(
+            sk, pose0, pose0, limb, pos.position, self.swivel, self.hinge, world, er
+        )
+        slot = {b: k for k, b in enumerate(param.free)}
+        off = 3 if param.problem.free_root else 0
+        x_new = x
+        for b in limb:
+            if b in slot:
+                v = quat.difference(pose0.rotations[b], pose.rotations[b])
+                x_new = x_new.at[off + 3 * slot[b] : off + 3 * slot[b] + 3].set(v)
+        x_new = jnp.where(state.fresh, x, x_new)
+        r, err = param.evaluate(x_new)
+        cost = _cost(r, x_new, param.rest_weight)
+        return x_new, _EvalState(r, err, cost, ~state.fresh, jnp.asarray(False))

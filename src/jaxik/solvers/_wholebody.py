@@ -1,0 +1,363 @@
+"""`WholeBody`: the paper's hybrid IK (limbs in closed form inside the residual, few DOFs left).
+
+Parameters: pelvis translation (3) and rotation (3), one chest rotation (3, shared evenly by
+the spine bones), and a swivel angle per solved limb: 13 for four limbs instead of the 37+
+of the full body. For any value of them the limbs with a position target on their end bone
+are placed by `two_bone` (exactly, when reachable); the residual is then that of the whole
+`Problem` at the resulting pose, so unreachable limbs pull the pelvis, and other targets
+(the head, a toe) are met by the pelvis and chest. An inner Jacobian solver (Gauss-Newton by
+default; the paper uses the transpose or the pseudo-inverse) optimises these parameters, with
+an autodiff Jacobian (forward mode: few parameters).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+
+from .. import quat
+from ..pose import Pose
+from ..skeleton import Skeleton
+from ._limb import _chain, _limb_pose
+from ._param import _AbstractParam, _FullBody, world_transforms
+from ._problem import OrientationTarget, PositionTarget, Problem
+from ._solvers import AbstractIKSolver, GaussNewton
+
+__all__ = ["LimbMap", "guess_limbs", "WholeBody"]
+
+_LIMBS = ("left_leg", "right_leg", "left_arm", "right_arm")
+
+
+class LimbMap(eqx.Module):
+    """Which bones are the pelvis, the spine and the four limbs of a skeleton.
+
+    **Arguments:**
+    - `pelvis`: the bone whose rotation is the pelvis rotation (usually the root).
+    - `spine`: bones sharing the chest rotation (e.g. `("LowerBack", "Spine", "Spine1")`);
+      may be empty.
+    - `left_leg`, `right_leg`, `left_arm`, `right_arm`: `(upper, lower, end)` chains such as
+      `("LeftUpLeg", "LeftLeg", "LeftFoot")`, or `None`.
+    - `hinges`: optional `{limb name: axis}`, the hinge axis in the upper bone's frame used when
+      the limb is straight in the initial pose (a bent limb keeps its own bend plane). By
+      default it comes from the rest pose: knees bend backwards, elbows forwards.
+    """
+
+    pelvis: str | int = eqx.field(static=True)
+    spine: tuple[str | int, ...] = eqx.field(static=True)
+    left_leg: tuple[str | int, str | int, str | int] | None = eqx.field(static=True)
+    right_leg: tuple[str | int, str | int, str | int] | None = eqx.field(static=True)
+    left_arm: tuple[str | int, str | int, str | int] | None = eqx.field(static=True)
+    right_arm: tuple[str | int, str | int, str | int] | None = eqx.field(static=True)
+    hinges: tuple[tuple[str, tuple[float, float, float]], ...] = eqx.field(static=True)
+
+    def __init__(
+        self,
+        pelvis: str | int,
+        spine: Sequence[str | int] = (),
+        left_leg: Sequence[str | int] | None = None,
+        right_leg: Sequence[str | int] | None = None,
+        left_arm: Sequence[str | int] | None = None,
+        right_arm: Sequence[str | int] | None = None,
+        hinges: Mapping[str, Sequence[float]] | None = None,
+    ):
+        self.pelvis = pelvis
+        self.spine = tuple(spine)
+        for name, limb in zip(_LIMBS, (left_leg, right_leg, left_arm, right_arm), strict=True):
+            if limb is not None and len(tuple(limb)) != 3:
+                raise ValueError(f"LimbMap {name} must be (upper, lower, end), got {limb!r}")
+            setattr(self, name, None if limb is None else tuple(limb))
+        hinges = dict(hinges or {})
+        for name in hinges:
+            if name not in _LIMBS:
+                raise ValueError(f"LimbMap hinges: unknown limb {name!r}; one of {_LIMBS}")
+        self.hinges = tuple(
+            (k, tuple(float(c) for c in np.asarray(v, float).reshape(3)))
+            for k, v in sorted(hinges.items())
+        )
+
+    def limbs(self) -> dict[str, tuple]:
+        """The limbs that are set, by name."""
+        return {n: getattr(self, n) for n in _LIMBS if getattr(self, n) is not None}
+
+    def hinge(self, name: str) -> tuple[float, float, float] | None:
+        return dict(self.hinges).get(name)
+
+
+# ----------------------------------------------------------------------------------------------
+# Guessing a limb map from bone names
+
+
+def _norm(name: str) -> str:
+    return re.sub(r"[^a-z0-9]", "", name.split(":")[-1].lower())
+
+
+_ENDS = {"leg": ("foot", "ankle"), "arm": ("hand", "wrist")}
+_LOWERS = {
+    "leg": ("leg", "lowleg", "lowerleg", "shin", "calf", "knee"),
+    "arm": ("forearm", "lowarm", "lowerarm", "elbow"),
+}
+
+
+def _side_forms(keys: Sequence[str], side: str) -> set[str]:
+    tags = ("left", "l") if side == "left" else ("right", "r")
+    return {t + k for t in tags for k in keys} | {k + t for t in tags for k in keys}
+
+
+def _find(skeleton: Skeleton, keys: Sequence[str], side: str) -> int | None:
+    forms = _side_forms(keys, side)
+    hits = [i for i, n in enumerate(skeleton.names) if _norm(n) in forms]
+    return hits[0] if hits else None
+
+
+def _guess_limb(skeleton: Skeleton, kind: str, side: str) -> tuple[int, int, int] | None:
+    end = _find(skeleton, _ENDS[kind], side)
+    if end is not None:
+        lower = skeleton.parents[end]
+    else:  # no hand bone (e.g. some Rigify exports): the forearm's only child is the wrist
+        lower = _find(skeleton, _LOWERS[kind], side)
+        if lower is None or len(skeleton.children(lower)) != 1:
+            return None
+        end = skeleton.children(lower)[0]
+    if lower < 0 or skeleton.parents[lower] < 0:
+        return None
+    upper = skeleton.parents[lower]
+    try:
+        off = np.asarray(skeleton.offsets, dtype=np.float64)
+    except Exception:  # traced offsets (inside jit): trust the names
+        return upper, lower, end
+    if np.linalg.norm(off[lower]) < 1e-9 or np.linalg.norm(off[end]) < 1e-9:
+        return None
+    return upper, lower, end
+
+
+def guess_limbs(skeleton: Skeleton) -> LimbMap:
+    """Guess the `LimbMap` from bone names: CMU, Mixamo (`mixamorig:` prefixes), LAFAN1,
+    Biovision, Rigify-style `thigh.L` / `shin.L` / `foot.L`, SMPL-style `L_Knee`.
+
+    Limbs are found from their end bones (`*Foot`/`*Ankle`, `*Hand`/`*Wrist`) with the
+    parent and grand-parent as the lower and upper bones; the pelvis is the root; the spine is
+    the path from the root to the bone the arms hang from. (Hinge axes for straight limbs are
+    derived from the rest pose by `WholeBody` unless the map gives them.) Raises `ValueError`
+    when no limb is found; check the result on an unusual rig.
+    """
+    found = {}
+    for name in _LIMBS:
+        side, kind = name.split("_")
+        limb = _guess_limb(skeleton, kind, side)
+        if limb is not None:
+            found[name] = limb
+    if not found:
+        raise ValueError(
+            "guess_limbs found no limbs (no bones named like LeftFoot / foot.L / L_Ankle or "
+            "LeftHand / hand.L / L_Wrist); give a LimbMap"
+        )
+    # spine: from the root to the bone the arms hang from (the root itself excluded)
+    arms = [found[n][0] for n in ("left_arm", "right_arm") if n in found]
+    spine: tuple[int, ...] = ()
+    if len(arms) == 2:
+        paths = [(*reversed(skeleton.ancestors(a)), a) for a in arms]
+        spine = tuple(p[0] for p in zip(*paths, strict=False) if len(set(p)) == 1)[1:]
+    elif arms:  # one arm: up to its clavicle's parent
+        spine = tuple(reversed(skeleton.ancestors(arms[0])))[1:-1]
+    names = skeleton.names
+    return LimbMap(
+        names[0],
+        tuple(names[b] for b in spine),
+        **{k: tuple(names[b] for b in v) for k, v in found.items()},
+    )
+
+
+def _default_hinges(skeleton: Skeleton, limbs: dict[str, tuple[int, int, int]]) -> dict:
+    """Hinge axes (upper-bone frame) for straight limbs, from the rest pose (traceable).
+
+    Knees bend so the foot moves backwards, elbows so the hand moves forwards; forward is
+    lateral x up, flipped to the toes' side when the feet have toes.
+    """
+    dt = skeleton.offsets.dtype
+    rot, pos = world_transforms(skeleton, Pose(jnp.zeros(3, dt), skeleton.rest_rotations))
+    up = jnp.zeros(3, dt).at[_up_axis(skeleton)].set(1.0)
+    lateral = jnp.asarray([1.0, 0.0, 0.0], dt)
+    for left, right in (("left_leg", "right_leg"), ("left_arm", "right_arm")):
+        if left in limbs and right in limbs:
+            lateral = pos[limbs[left][0]] - pos[limbs[right][0]]
+            break
+    lateral = lateral - jnp.dot(lateral, up) * up
+    lateral = lateral / jnp.maximum(quat.safe_norm(lateral), jnp.finfo(dt).tiny)
+    forward = jnp.cross(lateral, up)
+    for name in ("left_leg", "right_leg"):
+        if name in limbs and skeleton.children(limbs[name][2]):
+            end = limbs[name][2]
+            toe = pos[skeleton.children(end)[0]] - pos[end]
+            forward = jnp.where(jnp.dot(toe, forward) < 0, -forward, forward)
+            break
+    out = {}
+    for name, (u, m, _) in limbs.items():
+        link = pos[m] - pos[u]
+        bend = -forward if name.endswith("leg") else forward  # where the end moves
+        h = jnp.cross(link, bend)
+        h = jnp.where(quat.safe_norm(h) > 1e-9 * quat.safe_norm(link), h, jnp.cross(link, up))
+        h = h / jnp.maximum(quat.safe_norm(h), jnp.finfo(dt).tiny)
+        out[name] = quat.rotate(quat.conjugate(rot[u]), h)  # into the upper bone's frame
+    return out
+
+
+def _up_axis(skeleton: Skeleton) -> int:
+    try:
+        return skeleton.up_axis()
+    except Exception:  # traced offsets: BVH's usual Y-up
+        return 1
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+class _WholeBodyParam(_AbstractParam):
+    problem: Problem
+    pose0: Pose
+    full: _FullBody
+    n: int = eqx.field(static=True)
+    pelvis: int = eqx.field(static=True)  # -1 when not a parameter
+    spine: tuple[int, ...] = eqx.field(static=True)
+    limbs: tuple = eqx.field(static=True)  # (name, (u, m, e), pos target k, ori target k|None)
+    hinges: tuple  # arrays: axes in the upper bones' frames
+
+    def __init__(self, problem: Problem, pose0: Pose, limbmap: LimbMap):
+        self.full = _FullBody(problem, pose0)
+        self.problem = problem
+        self.pose0 = self.full.pose0
+        sk = problem.skeleton
+        locked = set(problem.locked)
+        pelvis = sk.index(limbmap.pelvis)
+        self.pelvis = -1 if pelvis in locked else pelvis
+        spine = tuple(sk.index(b) for b in limbmap.spine)
+        self.spine = tuple(b for b in spine if b not in locked and b != pelvis)
+        limbs, hinges = [], []
+        chains = {name: _chain(sk, chain) for name, chain in limbmap.limbs().items()}
+        defaults = _default_hinges(sk, chains)
+        for name, chain in limbmap.limbs().items():
+            u, m, e = _chain(sk, chain)
+            pos = [
+                k
+                for k, (b, t) in enumerate(zip(problem.target_bones, problem.targets, strict=True))
+                if b == e and isinstance(t, PositionTarget)
+            ]
+            ori = [
+                k
+                for k, (b, t) in enumerate(zip(problem.target_bones, problem.targets, strict=True))
+                if b == e and isinstance(t, OrientationTarget)
+            ]
+            moved = (u, m, e) if ori else (u, m)
+            if not pos or any(b in locked for b in moved):
+                continue  # nothing to place, or not allowed to: the limb keeps its rotations
+            limbs.append((name, (u, m, e), pos[0], ori[0] if ori else None))
+            given = limbmap.hinge(name)
+            hinges.append(defaults[name] if given is None else jnp.asarray(given))
+        self.limbs = tuple(limbs)
+        self.hinges = tuple(hinges)
+        n = 3 if problem.free_root else 0
+        n += 3 if self.pelvis >= 0 else 0
+        n += 3 if self.spine else 0
+        self.n = n + len(self.limbs)
+
+    def _split(self, x):
+        k = 0
+        out = {}
+        for key, size, on in (
+            ("t", 3, self.problem.free_root),
+            ("pelvis", 3, self.pelvis >= 0),
+            ("chest", 3, bool(self.spine)),
+            ("swivel", len(self.limbs), True),
+        ):
+            if on:
+                out[key] = x[k : k + size]
+                k += size
+        return out
+
+    def to_pose(self, x: Array) -> Pose:
+        p = self._split(x)
+        pose0 = self.pose0
+        root = pose0.root_position
+        if "t" in p:
+            root = root + self.problem.scale * p["t"]
+        rot = pose0.rotations
+        if "pelvis" in p:
+            rot = rot.at[self.pelvis].set(quat.multiply(rot[self.pelvis], quat.exp(p["pelvis"])))
+        if "chest" in p:
+            idx = np.asarray(self.spine, np.int32)
+            share = quat.exp(p["chest"] / len(self.spine))
+            rot = rot.at[idx].set(quat.multiply(rot[idx], share))
+        pose = Pose(root, rot, pose0.translations)
+        if not self.limbs:
+            return pose
+        world = world_transforms(self.problem.skeleton, pose)
+        tg = self.problem.targets
+        for i, ((_, limb, kp, ko), hinge) in enumerate(zip(self.limbs, self.hinges, strict=True)):
+            end_rot = None if ko is None else tg[ko].rotation
+            pose, _ = _limb_pose(
+                self.problem.skeleton,
+                pose,
+                pose0,
+                limb,
+                tg[kp].position,
+                p["swivel"][i],
+                hinge,
+                world,
+                end_rot,
+            )
+        return pose
+
+    def evaluate(self, x):
+        return self.full.evaluate_pose(self.to_pose(x))
+
+    def linearise(self, x):
+        r, err = self.evaluate(x)
+        jac = jax.jacfwd(lambda y: self.evaluate(y)[0])(x)
+        return r, jac, err
+
+
+class WholeBody(AbstractIKSolver):
+    """The paper's whole-body IK: limbs in closed form, 13 parameters left to `solver`.
+
+    **Arguments:**
+    - `limbs`: a `LimbMap`; `None` guesses it from the bone names (`guess_limbs`).
+    - `solver`: the inner step (`GaussNewton()` by default; `JacobianTranspose()` or
+      `PseudoInverse()` as in the paper, or `LevenbergMarquardt()`); its tolerances apply.
+
+    A limb is solved in closed form when its end bone has a `PositionTarget` and its bones
+    are not locked; an `OrientationTarget` on the end bone is then met exactly too. Limbs
+    without a target keep their local rotations.
+    """
+
+    limbs: LimbMap | None = None
+    solver: AbstractIKSolver = GaussNewton()
+
+    @property
+    def atol(self):
+        return self.solver.atol
+
+    @property
+    def rtol(self):
+        return self.solver.rtol
+
+    @property
+    def reach_tol(self):
+        return self.solver.reach_tol
+
+    def parameterise(self, problem, pose0):
+        limbs = self.limbs if self.limbs is not None else guess_limbs(problem.skeleton)
+        return _WholeBodyParam(problem, pose0, limbs)
+
+    def init(self, param, x):
+        return self.solver.init(param, x)
+
+    def step(self, param, x, state):
+        return self.solver.step(param, x, state)
+
+    def terminate(self, param, x, state):
+        return self.solver.terminate(param, x, state)

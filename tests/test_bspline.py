@@ -1,0 +1,520 @@
+"""Cubic B-splines, BA, the quasi-interpolant and multilevel fits (jaxik.bspline).
+
+References are independent of the code under test: scipy's BSpline and make_lsq_spline on the
+same knots, closed forms, analytic derivatives of polynomials and finite differences. Most
+tests share one data set and one lattice, so each jitted kernel compiles only a few times.
+"""
+
+from __future__ import annotations
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.interpolate import BSpline as ScipyBSpline
+from scipy.interpolate import make_lsq_spline
+
+from conftest import shared_file
+from jaxik.bspline import (
+    BSpline,
+    MultilevelBSpline,
+    evaluate_displacement,
+    fit_ba,
+    fit_displacement,
+    fit_displacement_multilevel,
+    fit_multilevel,
+    fit_quasi_interpolant,
+)
+
+T0, T1, CELLS = 0.5, 2.5, 16  # the lattice most tests share
+H = (T1 - T0) / CELLS
+GRID = np.linspace(T0, T1, 501)
+
+
+def knots(t0: float, t1: float, cells: int) -> np.ndarray:
+    """Knot vector of the uniform cubic B-spline on [t0, t1] with `cells` cells (scipy)."""
+    return t0 + (t1 - t0) * np.arange(-3, cells + 4) / cells
+
+
+def scipy_curve(control_points, t0, t1) -> ScipyBSpline:
+    cp = np.asarray(control_points)
+    return ScipyBSpline(knots(float(t0), float(t1), cp.shape[0] - 3), cp, 3, extrapolate=True)
+
+
+COEFFS = np.array([[1.0, -2.0, 0.5, 0.3], [0.2, 1.5, -1.0, 2.0], [-3.0, 0.0, 0.0, -0.7]])
+
+
+def cubic(t: np.ndarray, order: int = 0) -> np.ndarray:
+    """Three cubic polynomials (or a derivative), as channels: the analytic reference."""
+    return np.stack([np.polynomial.Polynomial(c).deriv(order)(t) for c in COEFFS], axis=-1)
+
+
+def smooth(t: np.ndarray) -> np.ndarray:
+    """Three smooth channels that no spline reproduces."""
+    return np.stack([np.sin(3 * t), np.exp(t) * np.cos(5 * t), 1 / (1 + t**2)], axis=-1)
+
+
+def add(a: BSpline, b: BSpline) -> BSpline:
+    return BSpline(a.control_points + b.control_points, a.t0, a.t1)
+
+
+def partial_sums(ml: MultilevelBSpline) -> list[BSpline]:
+    """Sum of the first l + 1 levels, on lattice l, for every l."""
+    out = [ml.levels[0]]
+    for level in ml.levels[1:]:
+        out.append(add(out[-1].refine(), level))
+    return out
+
+
+@pytest.fixture(scope="module")
+def dense() -> np.ndarray:
+    """Dense scattered times on [T0, T1]: unsorted, non-uniform, with both ends."""
+    rng = np.random.default_rng(7)
+    t = np.concatenate([[T0, T1], T0 + (T1 - T0) * rng.beta(0.8, 1.2, 3998)])
+    return rng.permutation(t)
+
+
+@pytest.fixture(scope="module")
+def random_spline() -> BSpline:
+    return BSpline(np.random.default_rng(3).normal(size=(CELLS + 3, 3)), T0, T1)
+
+
+@pytest.fixture(scope="module")
+def fitted_cubic(dense) -> BSpline:
+    weights = np.random.default_rng(1).uniform(0.1, 2.0, dense.shape)
+    return fit_quasi_interpolant(dense, cubic(dense), CELLS, weights)
+
+
+# ---------------------------------------------------------------------------------------------
+# Curves
+
+
+def test_evaluate_matches_scipy_bspline(random_spline):
+    ref = scipy_curve(random_spline.control_points, T0, T1)
+    for order in range(4):
+        got = np.asarray(random_spline.evaluate(GRID, derivative=order))
+        np.testing.assert_allclose(got, ref(GRID, nu=order), rtol=1e-11, atol=1e-11 * 10**order)
+    # any array of times; outside the domain the end pieces extend
+    grid = np.array([[T0 - 0.1, T0], [1.3, T1 + 0.2]])
+    assert random_spline(grid).shape == (2, 2, 3)
+    np.testing.assert_allclose(np.asarray(random_spline(grid)), ref(grid), rtol=1e-11, atol=1e-11)
+
+
+def test_derivatives_against_finite_differences(random_spline):
+    t = GRID + 0.3 * H  # off the knots, where the third derivative jumps
+    step = 1e-5
+    for order in (1, 2):
+        ahead = random_spline.evaluate(t + step, order - 1)
+        behind = random_spline.evaluate(t - step, order - 1)
+        fd = np.asarray(ahead - behind) / (2 * step)
+        got = np.asarray(random_spline.evaluate(t, order))
+        np.testing.assert_allclose(got, fd, rtol=1e-6, atol=1e-5 * 10**order)
+
+
+def test_derivatives_of_a_fitted_cubic_are_analytic(fitted_cubic):
+    for order in range(4):
+        np.testing.assert_allclose(
+            np.asarray(fitted_cubic.evaluate(GRID, order)), cubic(GRID, order), atol=1e-9
+        )
+
+
+def test_grad_with_respect_to_control_points_and_times(random_spline):
+    # times on knots and at both ends are included: gradients stay finite there
+    t = jnp.asarray(np.concatenate([np.linspace(T0, T1, 33), [T0 + 5 * H]]))
+
+    def loss(cp, times):
+        return jnp.sum(BSpline(cp, T0, T1).evaluate(times) ** 2)
+
+    g_cp, g_t = jax.grad(loss, argnums=(0, 1))(random_spline.control_points, t)
+    assert np.all(np.isfinite(g_cp)) and np.all(np.isfinite(g_t))
+    # d/dcp sum f^2 = 2 B^T f with B the design matrix (scipy)
+    design = ScipyBSpline.design_matrix(np.asarray(t), knots(T0, T1, CELLS), 3).toarray()
+    f = design @ np.asarray(random_spline.control_points)
+    np.testing.assert_allclose(np.asarray(g_cp), 2 * design.T @ f, rtol=1e-10, atol=1e-10)
+    df = scipy_curve(random_spline.control_points, T0, T1)(np.asarray(t), nu=1)
+    np.testing.assert_allclose(np.asarray(g_t), 2 * np.sum(f * df, axis=1), rtol=1e-9, atol=1e-9)
+
+
+def test_vmap_over_curves_and_jit():
+    cps = jnp.asarray(np.random.default_rng(0).normal(size=(5, CELLS + 3, 3)))
+    batched = jax.vmap(lambda cp: BSpline(cp, T0, T1).evaluate(GRID, 1))(cps)
+    assert batched.shape == (5, GRID.size, 3)
+    curves = jax.vmap(lambda cp: BSpline(cp, T0, T1))(cps)
+    again = jax.jit(jax.vmap(lambda c: c.evaluate(GRID, 1)))(curves)
+    for k in range(5):
+        ref = scipy_curve(cps[k], T0, T1)(GRID, nu=1)
+        np.testing.assert_allclose(np.asarray(batched[k]), ref, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(np.asarray(again[k]), ref, rtol=1e-10, atol=1e-10)
+
+
+def test_float32_fit_and_evaluate(dense):
+    t32 = jnp.asarray(dense, jnp.float32)
+    curve = fit_quasi_interpolant(t32, jnp.asarray(smooth(dense), jnp.float32), CELLS)
+    assert curve.control_points.dtype == jnp.float32
+    out = curve.evaluate(jnp.asarray(GRID, jnp.float32), 1)
+    assert out.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(out)))
+    in64 = fit_quasi_interpolant(dense, smooth(dense), CELLS)
+    np.testing.assert_allclose(
+        np.asarray(curve(GRID)), np.asarray(in64(GRID)), atol=3e-5 * np.abs(smooth(GRID)).max()
+    )
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    cells=st.sampled_from([1, 2, 3, 7]),
+    seed=st.integers(0, 2**32 - 1),
+    span=st.floats(0.1, 100.0),
+)
+def test_refinement_leaves_the_curve_unchanged(cells, seed, span):
+    rng = np.random.default_rng(seed)
+    curve = BSpline(rng.normal(size=(cells + 3, 2)), -1.0, -1.0 + span)
+    fine = curve.refine()
+    assert fine.cells == 2 * cells
+    t = np.linspace(-1.0, -1.0 + span, 41)
+    ref = scipy_curve(curve.control_points, -1.0, -1.0 + span)
+    got = scipy_curve(fine.control_points, -1.0, -1.0 + span)  # on the halved knots
+    for order in range(3):
+        np.testing.assert_allclose(
+            got(t, nu=order), ref(t, nu=order), rtol=1e-10, atol=1e-10 / span**order
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# The quasi-interpolant
+
+
+def test_quasi_interpolant_reproduces_cubic_polynomials(fitted_cubic):
+    np.testing.assert_allclose(np.asarray(fitted_cubic(GRID)), cubic(GRID), atol=1e-10)
+
+
+def test_quasi_interpolant_reproduces_splines_on_its_lattice(dense, random_spline):
+    values = scipy_curve(random_spline.control_points, T0, T1)(dense)
+    curve = fit_quasi_interpolant(dense, values, CELLS)
+    np.testing.assert_allclose(
+        np.asarray(curve.control_points), np.asarray(random_spline.control_points), atol=1e-10
+    )
+    np.testing.assert_allclose(
+        np.asarray(curve(GRID)), np.asarray(random_spline(GRID)), rtol=1e-10, atol=1e-10
+    )
+
+
+def test_closed_form_for_data_at_the_knots():
+    m = 20
+    k = np.arange(m + 1.0)  # the knots of [0, m] with m cells
+    f = np.stack([np.sin(0.7 * k) + 0.1 * k**2, np.exp(-0.2 * k)], axis=-1)
+    phi = np.asarray(fit_quasi_interpolant(k, f, m, t0=0.0, t1=float(m)).control_points)
+    # rows 2 .. m hold phi_1 .. phi_m-1, whose windows hold the knots i - 1, i, i + 1
+    np.testing.assert_allclose(phi[2 : m + 1], (-f[:-2] + 8 * f[1:-1] - f[2:]) / 6, atol=1e-12)
+    # the ends follow the rank rule: phi_-1 sees f_0 alone (a constant), phi_0 sees f_0 and
+    # f_1 (a line, whose coefficient at knot 0 is f_0); the same at the other end
+    for row, value in [(0, f[0]), (1, f[0]), (m + 1, f[m]), (m + 2, f[m])]:
+        np.testing.assert_allclose(phi[row], value, atol=1e-12)
+
+
+def test_convergence_order_about_four():
+    # ALGORITHMS.md section 5: sin(2 pi t), 8000 samples, 8/16/32/64 cells
+    t = np.random.default_rng(0).uniform(0, 1, 8000)
+    ml = fit_multilevel(t, np.sin(2 * np.pi * t), 8, levels=4, t0=0.0, t1=1.0)
+    # The quasi-interpolant reproduces every spline on its lattice, so the sum of the first
+    # l + 1 levels is the single-level fit on lattice l (checked on `dense` below): one fit
+    # gives the four errors.
+    grid = np.linspace(0, 1, 20001)
+    truth = np.sin(2 * np.pi * grid)
+    errors = np.array([np.abs(np.asarray(s(grid))[:, 0] - truth).max() for s in partial_sums(ml)])
+    assert errors[0] < 2e-3 and errors[-1] < 5e-7, errors
+    assert np.all(errors[:-1] / errors[1:] > 12), errors
+
+
+def test_agrees_with_scipy_make_lsq_spline(dense, random_spline):
+    x = np.sort(dense)
+    t = knots(T0, T1, CELLS)
+    weights = np.random.default_rng(5).uniform(0.5, 2.0, x.shape)
+    # spline data: both are exact (scipy's weights multiply the residuals, ours their squares)
+    y = scipy_curve(random_spline.control_points, T0, T1)(x)
+    lsq = make_lsq_spline(x, y, t, k=3, w=np.sqrt(weights))
+    qi = fit_quasi_interpolant(x, y, CELLS, weights)
+    np.testing.assert_allclose(np.asarray(qi.control_points), lsq.c, atol=1e-10)
+    # smooth data: both are O(h^4) approximations and agree to that order
+    lsq = make_lsq_spline(x, smooth(x), t, k=3)
+    qi = fit_quasi_interpolant(x, smooth(x), CELLS)
+    lsq_err = np.abs(lsq(GRID) - smooth(GRID)).max()
+    diff = np.abs(np.asarray(qi(GRID)) - lsq(GRID)).max()
+    assert lsq_err < 1e-2 and diff < 3 * lsq_err
+
+
+def test_locality(dense):
+    z = smooth(dense)
+    base = fit_quasi_interpolant(dense, z, CELLS)
+    lo, hi = T0 + 7 * H, T0 + 9 * H  # change the samples in cells 7 and 8
+    inside = (dense >= lo) & (dense <= hi)
+    changed = fit_quasi_interpolant(dense, np.where(inside[:, None], z + 1.0, z), CELLS)
+    diff = np.abs(np.asarray(changed(GRID) - base(GRID))).max(axis=1)
+    # a sample at s moves the control points i whose window (i - 2, i + 2) holds it, and those
+    # move the curve on (i - 2, i + 2): nothing changes 4 cells or more away
+    far = (GRID <= lo - 4 * H) | (GRID >= hi + 4 * H)
+    assert diff[far].max() < 1e-12
+    assert diff[(GRID > lo - 3 * H) & (GRID < lo - 2 * H)].max() > 1e-6  # and it reaches 3
+    assert diff[(GRID > hi + 2 * H) & (GRID < hi + 3 * H)].max() > 1e-6
+    assert diff[np.abs(GRID - (lo + hi) / 2) < H / 2].min() > 0.5
+
+
+# Sparse data: 4 samples, 2 channels, 16 cells on [0, 4] (h = 0.25); zero weights drop samples.
+SPARSE_CELLS, SPARSE_T1 = 16, 4.0
+
+
+def sparse_fit(t, z, w=None):
+    return fit_quasi_interpolant(
+        np.asarray(t, float), np.asarray(z, float), SPARSE_CELLS, w, t0=0.0, t1=SPARSE_T1
+    )
+
+
+def test_sparse_samples_follow_the_rank_rule():
+    grid = np.linspace(0, SPARSE_T1, 801)
+    # 3 samples at least 4 cells apart (a 4th with zero weight): every window holds at most
+    # one, fitted with a constant; the curve interpolates them and is zero 4 cells away
+    t = np.array([0.3, 1.7, 3.2, 2.0])
+    z = np.array([[1.0, -2.0], [0.5, 4.0], [-1.0, 3.0], [50.0, 50.0]])
+    curve = sparse_fit(t, z, [1.0, 1.0, 1.0, 0.0])
+    assert np.all(np.isfinite(np.asarray(curve.control_points)))
+    np.testing.assert_allclose(np.asarray(curve(t[:3])), z[:3], atol=1e-12)
+    far = np.min(np.abs(grid[:, None] - t[None, :3]), axis=1) >= 4 * SPARSE_T1 / SPARSE_CELLS
+    assert np.all(np.asarray(curve(grid))[far] == 0)
+    # samples only at one end: a line is reproduced there, zero 4 cells past the last sample
+    t = np.linspace(0.0, 0.3, 4)
+    line = np.stack([2.0 - 3.0 * t, t], axis=-1)
+    curve = sparse_fit(t, line)
+    near = np.linspace(0, 0.25, 6)  # up to 4 cells: windows beyond hold a single sample
+    np.testing.assert_allclose(
+        np.asarray(curve(near)), np.stack([2 - 3 * near, near], -1), atol=1e-12
+    )
+    assert np.all(np.asarray(curve(grid[grid >= 1.3])) == 0)
+    # one sample on a knot: interpolated, and the same with or without zero-weight samples
+    one = sparse_fit([1.0, 2.0, 2.5, 3.0], [[5.0, 1.0]] * 4, [1.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(np.asarray(one(1.0)), [5.0, 1.0], atol=1e-12)
+    moved = sparse_fit(
+        [1.0, 0.1, 3.9, 2.2], [[5.0, 1.0], [7.0, 7.0], [8, 8], [9, 9]], [1.0, 0.0, 0.0, 0.0]
+    )
+    np.testing.assert_array_equal(np.asarray(one.control_points), moved.control_points)
+
+
+def test_sparse_gradients_are_finite():
+    def loss(values, times):
+        curve = sparse_fit(times, values, jnp.ones(4))
+        return jnp.sum(curve(jnp.linspace(0, SPARSE_T1, 9)) ** 2)
+
+    t = jnp.asarray([0.3, 0.35, 0.5, 3.2])  # one on a knot, three in a few windows
+    g_v, g_t = jax.grad(loss, argnums=(0, 1))(jnp.ones((4, 2)), t)
+    assert np.all(np.isfinite(g_v)) and np.all(np.isfinite(g_t))
+
+
+# ---------------------------------------------------------------------------------------------
+# BA
+
+
+def test_single_ba_level_does_not_reproduce_constants(dense):
+    curve = fit_ba(dense, np.full((dense.size, 3), 2.0), CELLS)
+    err = np.abs(np.asarray(curve(GRID)) - 2.0).max()
+    assert err > 0.05  # documented: one BA level smooths, it is not a projection
+
+
+def test_ba_against_its_formula(dense):
+    z = smooth(dense)
+    w = np.random.default_rng(2).uniform(0.2, 1.0, dense.size)
+    got = np.asarray(fit_ba(dense, z, CELLS, w).control_points)
+    b = ScipyBSpline.design_matrix(dense, knots(T0, T1, CELLS), 3).toarray()
+    proposal = b[:, :, None] * z[:, None, :] / np.sum(b**2, axis=1)[:, None, None]
+    num = np.einsum("n,nj,njc->jc", w, b**2, proposal)
+    den = np.einsum("n,nj->j", w, b**2)
+    np.testing.assert_allclose(got, num / den[:, None], rtol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# Multilevel (on `dense`: 2, 4, 8, 16 cells)
+
+
+@pytest.fixture(scope="module")
+def multilevel(dense) -> MultilevelBSpline:
+    return fit_multilevel(dense, smooth(dense), 2, levels=4)
+
+
+def test_multilevel_sum_equals_collapse_and_scipy(multilevel):
+    ml = multilevel
+    assert ml.num_levels == 4 and [lv.cells for lv in ml.levels] == [2, 4, 8, 16]
+    by_scipy = sum(scipy_curve(lv.control_points, T0, T1)(GRID) for lv in ml.levels)
+    np.testing.assert_allclose(np.asarray(ml(GRID)), by_scipy, atol=1e-12)
+    collapsed = ml.collapse()
+    assert collapsed.cells == 16
+    for order in range(3):
+        np.testing.assert_allclose(
+            np.asarray(collapsed.evaluate(GRID, order)),
+            np.asarray(ml.evaluate(GRID, order)),
+            atol=1e-11 * 10**order,
+        )
+
+
+def test_multilevel_residuals_and_finest_fit(dense, multilevel):
+    z = smooth(dense)
+    sums = partial_sums(multilevel)
+    expected = [np.abs(np.asarray(s(dense)) - z).max() for s in sums]
+    np.testing.assert_allclose(np.asarray(multilevel.residuals), expected, rtol=1e-9)
+    assert np.all(np.diff(expected) < 0)
+    # every partial sum is the single-level quasi-interpolant on its lattice; on the finest:
+    single = fit_quasi_interpolant(dense, z, CELLS)
+    np.testing.assert_allclose(
+        np.asarray(multilevel.collapse().control_points),
+        np.asarray(single.control_points),
+        atol=1e-11,
+    )
+
+
+def test_multilevel_stops_at_tolerance(dense, multilevel):
+    z = smooth(dense)
+    tol = float(multilevel.residuals[1]) * 1.01
+    ml = fit_multilevel(dense, z, 2, levels=4, tol=tol)
+    assert ml.num_levels == 2
+    np.testing.assert_allclose(np.asarray(ml.residuals), np.asarray(multilevel.residuals[:2]))
+    # under jit the shapes stay fixed: later levels are zero and the residuals stay put
+    jitted = jax.jit(lambda t, z: fit_multilevel(t, z, 2, levels=4, tol=tol))(dense, z)
+    assert jitted.num_levels == 4
+    assert all(np.all(np.asarray(lv.control_points) == 0) for lv in jitted.levels[2:])
+    np.testing.assert_allclose(np.asarray(jitted.residuals[2:]), float(ml.residuals[1]))
+    np.testing.assert_allclose(
+        np.asarray(jitted(GRID)), np.asarray(ml(GRID)), rtol=1e-12, atol=1e-12
+    )
+
+
+def test_multilevel_ba_matches_its_definition(dense):
+    z = smooth(dense)
+    ml = fit_multilevel(dense, z, 2, levels=4, method="ba")
+    residual = z
+    for level in ml.levels:
+        one = fit_ba(dense, residual, level.cells)
+        np.testing.assert_allclose(level.control_points, one.control_points, atol=1e-12)
+        residual = residual - np.asarray(level(dense))
+    assert np.all(np.diff(np.asarray(ml.residuals)) < 0)
+
+
+def test_multilevel_levels_from_tolerance():
+    # without `levels`, levels are added until the tolerance is met or the finest lattice has
+    # a cell per sample (here 8 samples: 1, 2, 4, 8 cells)
+    t = np.linspace(0, 1, 8)
+    ml = fit_multilevel(t, np.sin(3 * t), 1, tol=1e-12)
+    assert ml.num_levels == 4
+    coarse = fit_multilevel(t, np.sin(3 * t), 1, tol=10.0)
+    assert coarse.num_levels == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Motion helpers
+
+
+def test_displacement_helpers_round_trip():
+    frames = np.arange(0.0, 60.0)
+    bones = 5
+    root = np.stack([np.sin(frames / 9), np.cos(frames / 7), frames / 60], axis=-1)
+    periods = 4 + 6 * np.random.default_rng(4).uniform(size=(1, bones, 3))
+    rot = 0.1 * np.sin(frames[:, None, None] / periods)
+    curve = fit_displacement(frames, root, rot, 12, t0=0.0, t1=59.0)
+    assert curve.channels == 3 + 3 * bones
+    flat = fit_quasi_interpolant(frames, np.concatenate([root, rot.reshape(60, -1)], 1), 12)
+    np.testing.assert_allclose(curve.control_points, flat.control_points, atol=1e-14)
+    query = np.array([[0.0, 10.5], [33.0, 59.0]])
+    r, q = evaluate_displacement(curve, query)
+    assert r.shape == (2, 2, 3) and q.shape == (2, 2, bones, 3)
+    values = np.asarray(flat(query))
+    np.testing.assert_allclose(np.asarray(r), values[..., :3])
+    np.testing.assert_allclose(np.asarray(q), values[..., 3:].reshape(2, 2, bones, 3))
+    ml = fit_displacement_multilevel(frames, root, rot, 3, levels=3, t0=0.0, t1=59.0)
+    r, q = evaluate_displacement(ml, frames)
+    assert r.shape == (60, 3) and q.shape == (60, bones, 3)
+    error = max(np.abs(np.asarray(r) - root).max(), np.abs(np.asarray(q) - rot).max())
+    assert error == pytest.approx(float(ml.residuals[-1]), rel=1e-9)
+    with pytest.raises(ValueError, match="rotation displacements"):
+        fit_displacement(frames, root, rot[..., :2], 12)
+    with pytest.raises(ValueError, match="same number of samples"):
+        fit_displacement(frames, root[:-1], rot[:-1], 12)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad input
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"values": np.array([0.0, np.nan, 1.0, 2.0])}, "values contains 1 non-finite"),
+        ({"times": np.array([0.0, 1.0, np.inf, 3.0])}, "times contains 1 non-finite"),
+        ({"times": np.array([0.0, 1.0, 2.0, 3.5]), "t1": 3.0}, "outside [t0, t1]"),
+        ({"times": np.array([-0.5, 1.0, 2.0, 3.0]), "t0": 0.0}, "first times[0] = -0.5"),
+        ({"values": np.zeros(3)}, "values has 3 samples but times has 4"),
+        ({"values": np.zeros((4, 2, 2))}, "values must have shape (samples, channels)"),
+        ({"times": np.zeros((4, 1))}, "times must be one-dimensional"),
+        ({"weights": np.array([1.0, -1.0, 1.0, 1.0])}, "weights must be non-negative"),
+        ({"weights": np.ones(3)}, "weights must have shape (samples,)"),
+        ({"t0": 3.0, "t1": 0.0}, "t0 must be smaller than t1"),
+        ({"times": np.ones(4)}, "all sample times are equal"),
+        ({"cells": 0}, "cells must be a positive int"),
+        ({"cells": 2.5}, "cells must be a positive int"),
+    ],
+)
+def test_bad_input_raises_value_error(kwargs, message):
+    args = {"times": np.array([0.0, 1.0, 2.0, 3.0]), "values": np.zeros(4), "cells": 4}
+    args.update(kwargs)
+    for fit in (fit_quasi_interpolant, fit_ba):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            fit(**args)
+
+
+def test_bad_multilevel_and_curve_arguments_raise():
+    t, z = np.linspace(0, 1, 10), np.zeros(10)
+    with pytest.raises(ValueError, match="give levels, tol or both"):
+        fit_multilevel(t, z, 4)
+    with pytest.raises(ValueError, match="method must be one of"):
+        fit_multilevel(t, z, 4, levels=2, method="lsq")
+    with pytest.raises(ValueError, match="tol must be a non-negative number"):
+        fit_multilevel(t, z, 4, tol=-1.0)
+    with pytest.raises(ValueError, match="levels must be a positive int"):
+        fit_multilevel(t, z, 4, levels=0)
+    with pytest.raises(ValueError, match="base_cells must be a positive int"):
+        fit_multilevel(t, z, -2, levels=2)
+    with pytest.raises(ValueError, match=re.escape("values contains 10 non-finite")):
+        fit_multilevel(t, np.full(10, np.nan), 4, levels=2)
+    with pytest.raises(ValueError, match=re.escape("control_points must have shape")):
+        BSpline(np.zeros((3, 2)), 0.0, 1.0)
+    with pytest.raises(ValueError, match="t0 must be smaller than t1"):
+        BSpline(np.zeros((5, 2)), 1.0, 1.0)
+    with pytest.raises(ValueError, match="derivative must be 0, 1, 2 or 3"):
+        BSpline(np.zeros((5, 2)), 0.0, 1.0).evaluate(0.5, derivative=4)
+    with pytest.raises(ValueError, match="twice the cells"):
+        levels = (BSpline(np.zeros((5, 1)), 0, 1), BSpline(np.zeros((6, 1)), 0, 1))
+        MultilevelBSpline(levels, [0.0, 0.0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Real data
+
+
+def _bvh_channels(path) -> tuple[np.ndarray, np.ndarray]:
+    """Frame times and raw channel values of a BVH file's MOTION block (numpy only)."""
+    lines = path.read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.strip().startswith("Frame Time"))
+    dt = float(lines[start].split(":")[1])
+    rows = [[float(v) for v in line.split()] for line in lines[start + 1 :] if line.strip()]
+    return np.arange(len(rows)) * dt, np.array(rows)
+
+
+@pytest.mark.slow
+def test_real_joint_angle_curves():
+    t, data = _bvh_channels(shared_file("bvh", "cmu_01_01.bvh"))
+    angles = data[:, 9:21]  # the left leg's joint angles, degrees (Fig. 11 of the paper)
+    ml = fit_multilevel(t, angles, 23, levels=5)
+    res = np.asarray(ml.residuals)
+    assert np.all(np.diff(res) < 0), res
+    # the multilevel sum is the finest lattice's quasi-interpolant, close to least squares
+    lsq = make_lsq_spline(t, angles, knots(t[0], t[-1], 23 * 16), k=3)
+    lsq_err = np.abs(lsq(t) - angles).max()
+    assert lsq_err <= res[-1] < 3 * lsq_err
