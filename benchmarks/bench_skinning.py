@@ -7,7 +7,8 @@ Cases (float32, XLA:CPU):
    all frames at once, output 10,000 x 1728 x 3 floats = 207 MB.
 2. A 50,000-vertex mesh (4 smooth influences per vertex from the nearest bones) on the CMU
    skeleton (cmu_01_01.bvh, 38 bones), 10,000 frames streamed in chunks of 256 (the whole
-   output would be 6 GB); each chunk is computed, waited for and dropped.
+   output would be 6 GB); each chunk is computed, waited for and dropped (the sparse layout,
+   about 10x slower, streams 2048 frames).
 
 For each: compile time (first call minus a second call), run time, vertices x frames per second
 for LBS alone (world transforms given) and for FK + LBS (`jaxik.skinning.skin`), and two numpy
@@ -257,7 +258,8 @@ def bench_cmu(frames: int, quick: bool, nv: int = 50_000, chunk: int = 256) -> N
         compile_t, run_t = _timed(blend, mesh, tr0, repeat=1)
         t0 = time.perf_counter()
         done = 0
-        for i in range(n_chunks if not quick else 4):
+        # the slow sparse layout streams 8 chunks (2048 frames), which is enough for a rate
+        for i in range(4 if quick else n_chunks if dense else min(n_chunks, 8)):
             p = Pose(
                 pose.root_position[i * chunk : (i + 1) * chunk],
                 pose.rotations[i * chunk : (i + 1) * chunk],

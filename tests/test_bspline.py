@@ -267,9 +267,7 @@ SPARSE_CELLS, SPARSE_T1 = 16, 4.0
 
 
 def sparse_fit(t, z, w=None):
-    return fit_quasi_interpolant(
-        np.asarray(t, float), np.asarray(z, float), SPARSE_CELLS, w, t0=0.0, t1=SPARSE_T1
-    )
+    return fit_quasi_interpolant(t, z, SPARSE_CELLS, w, t0=0.0, t1=SPARSE_T1)
 
 
 def test_sparse_samples_follow_the_rank_rule():
@@ -302,13 +300,20 @@ def test_sparse_samples_follow_the_rank_rule():
 
 
 def test_sparse_gradients_are_finite():
-    def loss(values, times):
-        curve = sparse_fit(times, values, jnp.ones(4))
-        return jnp.sum(curve(jnp.linspace(0, SPARSE_T1, 9)) ** 2)
+    # with respect to the values the fit is linear: its gradient is the transposed fit
+    t = np.array([0.3, 0.35, 0.5, 3.2])  # one on a knot, three sharing windows
 
-    t = jnp.asarray([0.3, 0.35, 0.5, 3.2])  # one on a knot, three in a few windows
-    g_v, g_t = jax.grad(loss, argnums=(0, 1))(jnp.ones((4, 2)), t)
-    assert np.all(np.isfinite(g_v)) and np.all(np.isfinite(g_t))
+    def loss(values):
+        return jnp.sum(sparse_fit(t, values, np.ones(4))(GRID * 2) ** 2)
+
+    values = np.random.default_rng(6).normal(size=(4, 2))
+    g = np.asarray(jax.grad(loss)(jnp.asarray(values)))
+    assert np.all(np.isfinite(g))
+    ahead, behind = values.copy(), values.copy()
+    ahead[2, 1] += 1e-6
+    behind[2, 1] -= 1e-6
+    fd = (loss(jnp.asarray(ahead)) - loss(jnp.asarray(behind))) / 2e-6
+    assert g[2, 1] == pytest.approx(float(fd), rel=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -371,41 +376,47 @@ def test_multilevel_residuals_and_finest_fit(dense, multilevel):
     )
 
 
-def test_multilevel_stops_at_tolerance(dense, multilevel):
+def test_multilevel_under_jit_with_tolerance(dense, multilevel):
     z = smooth(dense)
     tol = float(multilevel.residuals[1]) * 1.01
-    ml = fit_multilevel(dense, z, 2, levels=4, tol=tol)
-    assert ml.num_levels == 2
-    np.testing.assert_allclose(np.asarray(ml.residuals), np.asarray(multilevel.residuals[:2]))
-    # under jit the shapes stay fixed: later levels are zero and the residuals stay put
+    # under jit the shapes stay fixed: the levels after the first within tol are zero and the
+    # residuals stay put
     jitted = jax.jit(lambda t, z: fit_multilevel(t, z, 2, levels=4, tol=tol))(dense, z)
     assert jitted.num_levels == 4
     assert all(np.all(np.asarray(lv.control_points) == 0) for lv in jitted.levels[2:])
-    np.testing.assert_allclose(np.asarray(jitted.residuals[2:]), float(ml.residuals[1]))
+    np.testing.assert_allclose(jitted.levels[1].control_points, multilevel.levels[1].control_points)
     np.testing.assert_allclose(
-        np.asarray(jitted(GRID)), np.asarray(ml(GRID)), rtol=1e-12, atol=1e-12
+        np.asarray(jitted.residuals), np.asarray(multilevel.residuals)[[0, 1, 1, 1]], rtol=1e-12
     )
 
 
-def test_multilevel_ba_matches_its_definition(dense):
+def test_multilevel_ba_matches_its_definition_and_stops_at_tolerance(dense):
     z = smooth(dense)
-    ml = fit_multilevel(dense, z, 2, levels=4, method="ba")
+    ml = fit_multilevel(dense, z, 2, levels=4, method="ba", tol=0.0)
+    assert ml.num_levels == 4
     residual = z
     for level in ml.levels:
         one = fit_ba(dense, residual, level.cells)
         np.testing.assert_allclose(level.control_points, one.control_points, atol=1e-12)
         residual = residual - np.asarray(level(dense))
-    assert np.all(np.diff(np.asarray(ml.residuals)) < 0)
+    res = np.asarray(ml.residuals)
+    assert np.all(np.diff(res) < 0)
+    assert res[-1] == pytest.approx(np.abs(residual).max(), rel=1e-9)
+    # concrete inputs: the levels after the first within tol are dropped
+    early = fit_multilevel(dense, z, 2, levels=4, method="ba", tol=float(res[1]) * 1.01)
+    assert early.num_levels == 2
+    np.testing.assert_allclose(np.asarray(early.residuals), res[:2])
+    np.testing.assert_allclose(
+        np.asarray(early(GRID)), np.asarray(MultilevelBSpline(ml.levels[:2], res[:2])(GRID))
+    )
 
 
 def test_multilevel_levels_from_tolerance():
-    # without `levels`, levels are added until the tolerance is met or the finest lattice has
-    # a cell per sample (here 8 samples: 1, 2, 4, 8 cells)
+    # without `levels`, at most as many levels as it takes for a cell per sample (8 samples:
+    # 1, 2, 4, 8 cells); traced, so nothing is trimmed and nothing is compiled
     t = np.linspace(0, 1, 8)
-    ml = fit_multilevel(t, np.sin(3 * t), 1, tol=1e-12)
-    assert ml.num_levels == 4
-    coarse = fit_multilevel(t, np.sin(3 * t), 1, tol=10.0)
-    assert coarse.num_levels == 1
+    shapes = jax.eval_shape(lambda t: fit_multilevel(t, jnp.sin(3 * t), 1, tol=1e-3), t)
+    assert [lv.control_points.shape for lv in shapes.levels] == [(4, 1), (5, 1), (7, 1), (11, 1)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -428,15 +439,21 @@ def test_displacement_helpers_round_trip():
     values = np.asarray(flat(query))
     np.testing.assert_allclose(np.asarray(r), values[..., :3])
     np.testing.assert_allclose(np.asarray(q), values[..., 3:].reshape(2, 2, bones, 3))
-    ml = fit_displacement_multilevel(frames, root, rot, 3, levels=3, t0=0.0, t1=59.0)
-    r, q = evaluate_displacement(ml, frames)
-    assert r.shape == (60, 3) and q.shape == (60, bones, 3)
-    error = max(np.abs(np.asarray(r) - root).max(), np.abs(np.asarray(q) - rot).max())
-    assert error == pytest.approx(float(ml.residuals[-1]), rel=1e-9)
     with pytest.raises(ValueError, match="rotation displacements"):
         fit_displacement(frames, root, rot[..., :2], 12)
     with pytest.raises(ValueError, match="same number of samples"):
         fit_displacement(frames, root[:-1], rot[:-1], 12)
+
+
+def test_displacement_multilevel_without_bones(dense, multilevel):
+    # a root-only pose: the same channels as the shared multilevel fit
+    no_bones = np.zeros((dense.size, 0, 3))
+    ml = fit_displacement_multilevel(dense, smooth(dense), no_bones, 2, levels=4)
+    expected = multilevel.collapse().control_points
+    np.testing.assert_array_equal(ml.collapse().control_points, expected)
+    root, rot = evaluate_displacement(ml, GRID)
+    assert root.shape == (GRID.size, 3) and rot.shape == (GRID.size, 0, 3)
+    np.testing.assert_allclose(np.asarray(root), np.asarray(multilevel(GRID)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -511,10 +528,10 @@ def _bvh_channels(path) -> tuple[np.ndarray, np.ndarray]:
 def test_real_joint_angle_curves():
     t, data = _bvh_channels(shared_file("bvh", "cmu_01_01.bvh"))
     angles = data[:, 9:21]  # the left leg's joint angles, degrees (Fig. 11 of the paper)
-    ml = fit_multilevel(t, angles, 23, levels=5)
+    ml = fit_multilevel(t, angles, 46, levels=4)
     res = np.asarray(ml.residuals)
     assert np.all(np.diff(res) < 0), res
     # the multilevel sum is the finest lattice's quasi-interpolant, close to least squares
-    lsq = make_lsq_spline(t, angles, knots(t[0], t[-1], 23 * 16), k=3)
+    lsq = make_lsq_spline(t, angles, knots(t[0], t[-1], 46 * 8), k=3)
     lsq_err = np.abs(lsq(t) - angles).max()
     assert lsq_err <= res[-1] < 3 * lsq_err

@@ -464,3 +464,37 @@ def test_magic_constants_match_the_spec():
     assert IKF_MAGIC == b"\x89IKF\r\n\x1a\n" and IKM_MAGIC == b"\x89IKM\r\n\x1a\n"
     spec = (Path(__file__).resolve().parents[1] / "docs" / "formats.md").read_text()
     assert "89 49 4B 46 0D 0A 1A 0A" in spec and "89 49 4B 4D 0D 0A 1A 0A" in spec
+
+
+# ----------------------------------------------------------------------------------------------
+# plain meshes through trimesh
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".ply", ".stl", ".off"])
+def test_plain_mesh_round_trip(tmp_path, suffix):
+    from jaxik.io.mesh import load_mesh, save_mesh
+
+    sk, _ = _small()
+    mesh = capsules(sk)
+    path = save_mesh(tmp_path / f"body{suffix}", mesh)
+    v, f, n = load_mesh(path)
+    tri = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
+    np.testing.assert_allclose(v[f], tri, atol=1e-5)  # STL stores float32 triangle soup
+    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-9)
+    bound = load_mesh(path, sk, bone="a")
+    assert bound.bones == (1,) and bound.num_vertices == len(v)
+    from jaxik.mesh import rest_pose
+    from jaxik.skinning import skin
+
+    np.testing.assert_allclose(np.asarray(skin(sk, bound, rest_pose(sk))), v, atol=1e-12)
+
+
+def test_plain_mesh_errors(tmp_path):
+    from jaxik.io.mesh import load_mesh
+
+    bad = tmp_path / "bad.obj"
+    bad.write_text("this is not a mesh\n")
+    with pytest.raises(FormatError, match="bad.obj"):
+        load_mesh(bad)
+    with pytest.raises(FileNotFoundError):
+        load_mesh(tmp_path / "missing.ply")

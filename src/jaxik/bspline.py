@@ -27,16 +27,15 @@ the intermediate approximations and the early stop.
 
 Rank-deficiency rule. Each window's fit is solved in a basis of discrete orthogonal
 polynomials of degree 0..6 of its 7 coefficients, in that order, by an LDL^T factorisation
-that drops a direction whose pivot is at most `rcond` times its diagonal (`rcond` defaults to
-`1000 eps` of the dtype): its coefficient is set to zero. When the samples determine the 7
-coefficients this is exactly the local least-squares fit. When they do not (few samples, the
-ends of the clip, a handful of constrained frames), the fit is the least-squares one over
-the lowest-degree polynomials the samples determine: 1 sample in a window gives a constant,
-2 a line, 3 a parabola (so data at the knots give the classical `(-f_i-1 + 8 f_i - f_i+1)/6`),
-4 a cubic; B-splines beyond the ends of the clip are never determined and take no part; a
-window without samples gives 0, so a fit from a few frames is exactly zero 4 cells away
-from them.
-Nothing is divided by a dropped pivot, so no NaN whatever the data.
+that drops a direction whose pivot is at most `rcond` times the largest diagonal entry
+(`rcond` defaults to `1000 eps` of the dtype): its coefficient is set to zero. When the
+samples determine the 7 coefficients this is exactly the local least-squares fit. When they
+do not (few samples, the ends of the clip, a handful of constrained frames), the fit is the
+least-squares one over the lowest-degree polynomials the samples determine: 1 sample in a
+window gives a constant, 2 a line, 3 a parabola (so data at the knots give the classical
+`(-f_i-1 + 8 f_i - f_i+1) / 6`), 4 a cubic; B-splines beyond the ends of the clip are never
+determined and take no part; a window without samples gives 0, so a fit from a few frames
+is exactly zero 4 cells away from them. Nothing is divided by a dropped pivot: no NaN.
 
 This module imports only jax, equinox, numpy and jaxtyping: it sits at the bottom of jaxik.
 """
@@ -209,13 +208,15 @@ class BSpline(eqx.Module):
                 "control_points must have shape (cells + 3, channels) with at least one cell, "
                 f"got shape {cp.shape}; use jax.vmap to work with several curves"
             )
+        if _is_concrete(t0, t1):  # check on the host: no device round trip, no compilation
+            t0, t1 = np.asarray(t0, dtype=cp.dtype), np.asarray(t1, dtype=cp.dtype)
+            if t0.shape == () == t1.shape and not t0 < t1:
+                raise ValueError(f"t0 must be smaller than t1, got t0={t0}, t1={t1}")
         self.control_points = cp
         self.t0 = jnp.asarray(t0, dtype=cp.dtype)
         self.t1 = jnp.asarray(t1, dtype=cp.dtype)
         if self.t0.shape != () or self.t1.shape != ():
             raise ValueError(f"t0 and t1 must be scalars, got {self.t0.shape}, {self.t1.shape}")
-        if _is_concrete(self.t0, self.t1) and not bool(self.t0 < self.t1):
-            raise ValueError(f"t0 must be smaller than t1, got t0={self.t0}, t1={self.t1}")
 
     @property
     def cells(self) -> int:
@@ -264,16 +265,18 @@ class MultilevelBSpline(eqx.Module):
     """A sum of B-spline levels on the same domain, level `l` with `base_cells * 2**l` cells."""
 
     levels: tuple[BSpline, ...]
-    residuals: Float[Array, " levels"]
+    residuals: Float[Array, " levels"] | None
 
-    def __init__(self, levels: tuple[BSpline, ...], residuals: Float[ArrayLike, " levels"]):
+    def __init__(
+        self, levels: tuple[BSpline, ...], residuals: Float[ArrayLike, " levels"] | None = None
+    ):
         """Group fitted levels.
 
         **Arguments:**
 
         - `levels`: the levels, coarse to fine; each has twice the cells of the one before.
         - `residuals`: `(levels,)`, the largest absolute residual over the samples (with
-          positive weight) and channels after each level.
+          positive weight) and channels after each level, or None when not computed.
         """
         levels = tuple(levels)
         if not levels:
@@ -285,7 +288,7 @@ class MultilevelBSpline(eqx.Module):
                     f"before, got {coarse.control_points.shape} then {fine.control_points.shape}"
                 )
         self.levels = levels
-        self.residuals = jnp.asarray(residuals)
+        self.residuals = None if residuals is None else jnp.asarray(residuals)
 
     @property
     def num_levels(self) -> int:
@@ -503,26 +506,22 @@ def _snap(times: Array, t0: Array, t1: Array, cells: int) -> tuple[Array, Array,
     return k.astype(jnp.int32), on_knot, c.astype(jnp.int32), s - c
 
 
+def _segment_sum(data: Array, segments: Array, count: int) -> Array:
+    # Indices are clipped to the lattice; XLA:CPU's segment sum beats `.at[].add` here.
+    return jax.ops.segment_sum(data, segments, count, mode="promise_in_bounds")
+
+
 def _sample_moments(times, values, weights, t0, t1, cells: int) -> _Moments:
     k, on_knot, c, u = _snap(times, t0, t1, cells)
     b = _basis(u)
     w_cell = jnp.where(on_knot, 0, weights)
     w_knot = weights - w_cell
     wb = w_cell[:, None] * b
-    gram = (
-        jnp.zeros((cells, 16), b.dtype)
-        .at[c]
-        .add((wb[:, :, None] * b[:, None, :]).reshape(-1, 16), mode="promise_in_bounds")
-    )
-    knot_weight = jnp.zeros((cells + 1,), b.dtype).at[k].add(w_knot, mode="promise_in_bounds")
+    gram = _segment_sum((wb[:, :, None] * b[:, None, :]).reshape(-1, 16), c, cells)
+    knot_weight = _segment_sum(w_knot, k, cells + 1)
     # One scatter for both: a knot sample has a zero cell part and vice versa.
     coef = jnp.concatenate([wb, w_knot[:, None]], axis=1)
-    row = jnp.where(on_knot, k, c)
-    both = (
-        jnp.zeros((cells + 1, 5, values.shape[1]), values.dtype)
-        .at[row]
-        .add(coef[:, :, None] * values[:, None, :], mode="promise_in_bounds")
-    )
+    both = _segment_sum(coef[:, :, None] * values[:, None, :], jnp.where(on_knot, k, c), cells + 1)
     return _Moments(gram.reshape(-1, 4, 4), knot_weight, both[:cells, :4], both[:, 4])
 
 
@@ -556,34 +555,48 @@ def _restrict(moments: _Moments) -> _Moments:
     return _Moments(gram_c, knot_weight[0::2], cell_c, knot[0::2])
 
 
-def _curve_moments(moments: _Moments, control_points: Array) -> tuple[Array, Array]:
-    """Cell and knot moments of a curve on the same lattice, as if it were the data."""
-    gram, knot_weight = moments.gram, moments.knot_weight
-    m = gram.shape[0]
-    local = [control_points[b : b + m] for b in range(4)]
-    cell = jnp.stack(
-        [sum(gram[:, a, b, None] * local[b] for b in range(4)) for a in range(4)], axis=1
-    )
-    at_knots = (control_points[:-2] + 4 * control_points[1:-1] + control_points[2:]) / 6
-    return cell, knot_weight[:, None] * at_knots
+class _Laid(NamedTuple):
+    """Lattices laid end to end, with 3 empty cells and 2 empty knots around each.
 
-
-def _window_grams(lattices: list[_Moments]) -> Array:
-    """The 7x7 normal matrix of every window of every lattice: `(7, 7, windows)`.
-
-    The lattices are laid end to end with 3 empty cells (2 empty knots) around each, so that
-    window `w` covers cells `w .. w + 3` (touching local basis functions `d .. d + 3`) and knots
-    `w .. w + 2` (touching `e + 1 .. e + 3`) of the padded arrays, for all lattices at once.
-    Padding is empty, so the basis functions that do not exist at the ends of a clip get zero
-    rows and columns.
+    Window `w` of the result covers cells `w .. w + 3` and knots `w .. w + 2` of these arrays;
+    the windows of lattice `l` (`m_l + 3` of them) follow those of lattice `l - 1`. Work on all
+    lattices is then one set of operations, and the empty padding makes the basis functions
+    that do not exist at the ends of a clip drop out (zero rows and columns).
     """
-    gram = [jnp.zeros((3, 4, 4), lattices[0].gram.dtype)]
-    knot = [jnp.zeros((2,), gram[0].dtype)]
+
+    gram: Array  # (4, 4, P): batch last
+    knot_weight: Array  # (P - 1,)
+    cell: Array  # (P, 4, C)
+    knot: Array  # (P - 1, C)
+
+
+def _lay(lattices: list[_Moments]) -> _Laid:
+    dtype = lattices[0].gram.dtype
+    channels = lattices[0].cell.shape[-1]
+    gram = [jnp.zeros((3, 4, 4), dtype)]
+    knot_weight = [jnp.zeros((2,), dtype)]
+    cell = [jnp.zeros((3, 4, channels), dtype)]
+    knot = [jnp.zeros((2, channels), dtype)]
     for lattice in lattices:
         gram += [lattice.gram, gram[0]]
-        knot += [lattice.knot_weight, knot[0]]
-    gram = jnp.moveaxis(jnp.concatenate(gram), 0, -1)  # (4, 4, cells + padding)
-    knot = jnp.concatenate(knot)
+        knot_weight += [lattice.knot_weight, knot_weight[0]]
+        cell += [lattice.cell, cell[0]]
+        knot += [lattice.knot, knot[0]]
+    return _Laid(
+        jnp.moveaxis(jnp.concatenate(gram), 0, -1),
+        jnp.concatenate(knot_weight),
+        jnp.concatenate(cell),
+        jnp.concatenate(knot),
+    )
+
+
+def _window_grams(laid: _Laid) -> Array:
+    """The 7x7 normal matrix of every window: `(7, 7, windows)`.
+
+    Cell `w + d` touches the local basis functions `d .. d + 3`, knot `w + e` touches
+    `e + 1 .. e + 3` (basis values `(1, 4, 1) / 6`).
+    """
+    gram, knot = laid.gram, laid.knot_weight
     windows = gram.shape[-1] - 3
     beta = jnp.asarray(_KNOT_BASIS, gram.dtype)
     kk = jnp.outer(beta, beta)[:, :, None]
@@ -596,23 +609,48 @@ def _window_grams(lattices: list[_Moments]) -> Array:
     return out
 
 
-def _apply_rows(rows: Array, cell: Array, knot: Array) -> Array:
-    """Control points from the window rows `(7, m + 3)` and one lattice's moments."""
-    m = cell.shape[0]
-    cell_p = jnp.pad(cell, ((3, 3), (0, 0), (0, 0)))
-    knot_p = jnp.pad(knot, ((2, 2), (0, 0)))
-    beta = jnp.asarray(_KNOT_BASIS, rows.dtype)
-    out = sum(rows[d + a, :, None] * cell_p[d : d + m + 3, a] for d in range(4) for a in range(4))
-    for e in range(3):
-        out = out + (beta @ rows[e + 1 : e + 4])[:, None] * knot_p[e : e + m + 3]
+def _knot_rows(rows: Array) -> list[Array]:
+    """Row weight of the knot `w + e` (e = 0, 1, 2) in window `w`: `rows[e+1:e+4] . beta`."""
+    beta = _KNOT_BASIS
+    return [sum(float(beta[i]) * rows[e + 1 + i] for i in range(3)) for e in range(3)]
+
+
+def _apply_to_data(rows: Array, laid: _Laid) -> Array:
+    """Each window's middle coefficient from the data's moments: `(windows, C)`."""
+    windows = rows.shape[-1]
+    cell, knot = laid.cell, laid.knot
+    out = sum(rows[d + a, :, None] * cell[d : d + windows, a] for d in range(4) for a in range(4))
+    for e, alpha in enumerate(_knot_rows(rows)):
+        out = out + alpha[:, None] * knot[e : e + windows]
     return out
+
+
+def _curve_operator(rows: Array, laid: _Laid) -> Array:
+    """What each window's coefficient takes from a curve on its lattice: `(7, windows)`.
+
+    Fitting the samples of a spline `psi` gives, in window `w` (control row `j`), the sum over
+    offsets `o = -3 .. 3` of `K[o + 3, w] * psi[j + o]`: the window rows applied to the Gram
+    blocks. The multilevel fit subtracts this from the data part for the levels above.
+    """
+    windows = rows.shape[-1]
+    gram, knot = laid.gram, laid.knot_weight
+    out = [0.0] * 7
+    for d in range(4):
+        for b in range(4):
+            out[d + b] = out[d + b] + sum(
+                rows[d + a] * gram[a, b, d : d + windows] for a in range(4)
+            )
+    for e, alpha in enumerate(_knot_rows(rows)):
+        for i in range(3):
+            out[e + i + 1] = out[e + i + 1] + float(_KNOT_BASIS[i]) * alpha * knot[e : e + windows]
+    return jnp.stack(out)
 
 
 def _ldl_solve(h: Array, b: Array, rcond: Array) -> Array:
     """Solve `H x = b` for a batch `(k, k, W)` of PSD matrices, dropping weak directions.
 
     LDL^T without pivoting, in the order of the basis. A direction whose pivot (the part of its
-    diagonal not explained by the earlier directions) is `<= rcond * H_jj` is dropped: its
+    diagonal not explained by the earlier directions) is `<= rcond * max_i H_ii` is dropped: its
     coefficient is zero and the solve goes on with the others, so the result is the least-
     squares solution over the earliest directions the data determine. No division by a dropped
     pivot, so no NaN. The loops are `fori_loop`s of whole-batch operations with the batch on the
@@ -621,11 +659,14 @@ def _ldl_solve(h: Array, b: Array, rcond: Array) -> Array:
     """
     k = h.shape[0]
     index = jnp.arange(k)
+    # Relative to the largest diagonal, not the direction's own: a direction the samples barely
+    # touch has a diagonal at rounding level, and so would its pivot.
+    floor = rcond * jnp.max(jnp.diagonal(h), axis=-1)
 
     def factor(j, carry):
         a, low, inv = carry
         d = a[j, j]
-        keep = d > rcond * h[j, j]
+        keep = d > floor
         inv_d = jnp.where(keep, 1 / jnp.where(keep, d, 1), 0)
         col = jnp.where((index > j)[:, None], a[:, j] * inv_d, 0)
         a = a - col[:, None] * a[j][None]  # eliminate direction j from the rows below
@@ -685,16 +726,8 @@ def _ba_level(times, residual, weights, t0, t1, cells: int) -> Array:
     proposal = (b / jnp.sum(b * b, axis=-1, keepdims=True))[:, :, None] * residual[:, None, :]
     index = (c[:, None] + jnp.arange(4)).reshape(-1)
     channels = residual.shape[1]
-    num = (
-        jnp.zeros((cells + 3, channels), residual.dtype)
-        .at[index]
-        .add((wb2[:, :, None] * proposal).reshape(-1, channels), mode="promise_in_bounds")
-    )
-    den = (
-        jnp.zeros((cells + 3,), residual.dtype)
-        .at[index]
-        .add(wb2.reshape(-1), mode="promise_in_bounds")
-    )
+    num = _segment_sum((wb2[:, :, None] * proposal).reshape(-1, channels), index, cells + 3)
+    den = _segment_sum(wb2.reshape(-1), index, cells + 3)
     return jnp.where(den[:, None] > 0, num / jnp.where(den > 0, den, 1)[:, None], 0)
 
 
@@ -710,60 +743,76 @@ def _fit_ba_jit(times, values, weights, t0, t1, cells):
 
 @functools.partial(jax.jit, static_argnames=("cells",))
 def _fit_qi_jit(times, values, weights, t0, t1, rcond, cells):
-    moments = _sample_moments(times, values, weights, t0, t1, cells)
-    rows = _window_rows(_window_grams([moments]), _window_extents(cells), rcond)
-    return _apply_rows(rows, moments.cell, moments.knot)
+    laid = _lay([_sample_moments(times, values, weights, t0, t1, cells)])
+    rows = _window_rows(_window_grams(laid), _window_extents(cells), rcond)
+    return _apply_to_data(rows, laid)
 
 
 def _qi_levels(times, values, weights, t0, t1, rcond, cells):
-    """Quasi-interpolant levels (coarse to fine), each fitted to the residual of the others."""
+    """Quasi-interpolant levels (coarse to fine), each fitted to the residual of the others.
+
+    Level `l`'s coefficients are its data part (the data's moments through its window rows,
+    for all levels at once) minus the curve operator applied to the sum of the levels above
+    (refined to its lattice): only that 7-term product and the refinement run level by level.
+    """
     lattices = [_sample_moments(times, values, weights, t0, t1, cells[-1])]
     for _ in cells[1:]:
         lattices.insert(0, _restrict(lattices[0]))
+    laid = _lay(lattices)
     # The window rows depend only on times and weights: one batched solve for all levels.
     extents = [e for m in cells for e in _window_extents(m)]
-    rows = _window_rows(_window_grams(lattices), extents, rcond)
-    rows = jnp.split(rows, np.cumsum([m + 3 for m in cells])[:-1], axis=1)
+    rows = _window_rows(_window_grams(laid), extents, rcond)
+    data = _apply_to_data(rows, laid)
+    operator = _curve_operator(rows, laid)
+    starts = np.cumsum([0] + [m + 3 for m in cells])
     phis, totals, total = [], [], None
-    for level, lattice in enumerate(lattices):
-        cell, knot = lattice.cell, lattice.knot
+    for level, m in enumerate(cells):
+        window = slice(int(starts[level]), int(starts[level + 1]))
+        phi = data[window]
         if level:
             total = _refine(total)
-            cell_fit, knot_fit = _curve_moments(lattice, total)
-            cell, knot = cell - cell_fit, knot - knot_fit
-        phi = _apply_rows(rows[level], cell, knot)
+            padded = jnp.pad(total, ((3, 3), (0, 0)))
+            k = operator[:, window]
+            phi = phi - sum(k[o, :, None] * padded[o : o + m + 3] for o in range(7))
+            # Without a barrier XLA:CPU fuses the chain of levels into one expression,
+            # recomputing coarse levels inside fine ones (slow to compile and to run).
+            phi, total = jax.lax.optimization_barrier((phi, total))
         total = phi if total is None else total + phi
-        # Without a barrier XLA:CPU fuses the whole chain of levels into one expression,
-        # recomputing coarse levels inside fine ones (slow to compile and to run).
-        phi, total = jax.lax.optimization_barrier((phi, total))
         phis.append(phi)
         totals.append(total)
     return phis, totals
 
 
+def _max_residual(residual, weights):
+    return jnp.max(jnp.where(weights > 0, jnp.max(jnp.abs(residual), axis=-1), 0), axis=-1)
+
+
 def _ba_levels(times, values, weights, t0, t1, cells):
-    phis, totals, residual, total = [], [], values, None
+    phis, maxima, residual, total = [], [], values, None
     for m in cells:
         phi = _ba_level(times, residual, weights, t0, t1, m)
         total = phi if total is None else _refine(total) + phi
         residual = values - _evaluate_samples(times, t0, t1, total)
         phis.append(phi)
-        totals.append(total)
-    return phis, totals
+        maxima.append(_max_residual(residual, weights))
+    return phis, jnp.stack(maxima)
 
 
-@functools.partial(jax.jit, static_argnames=("base_cells", "levels", "method"))
-def _fit_multilevel_jit(times, values, weights, t0, t1, rcond, tol, base_cells, levels, method):
+@functools.partial(jax.jit, static_argnames=("base_cells", "levels", "method", "with_residuals"))
+def _fit_multilevel_jit(
+    times, values, weights, t0, t1, rcond, tol, base_cells, levels, method, with_residuals
+):
     cells = [base_cells * 2**level for level in range(levels)]
-    if method == "quasi_interpolant":
-        phis, totals = _qi_levels(times, values, weights, t0, t1, rcond, cells)
+    if method == "ba":
+        phis, residuals = _ba_levels(times, values, weights, t0, t1, cells)
     else:
-        phis, totals = _ba_levels(times, values, weights, t0, t1, cells)
-    # All residuals in one pass: on XLA:CPU one stacked reduction is much faster than one
-    # reduction per level.
-    fitted = jnp.stack([_evaluate_samples(times, t0, t1, total) for total in totals])
-    mask = (weights > 0)[None, :, None]
-    residuals = jnp.max(jnp.where(mask, jnp.abs(values[None] - fitted), 0), axis=(1, 2))
+        phis, totals = _qi_levels(times, values, weights, t0, t1, rcond, cells)
+        if not with_residuals:
+            return phis, None
+        # All levels in one pass: on XLA:CPU one stacked reduction is much faster than one
+        # reduction per level.
+        fitted = jnp.stack([_evaluate_samples(times, t0, t1, total) for total in totals])
+        residuals = _max_residual(values[None] - fitted, weights)
     if tol is not None:
         # Levels after the first one within tolerance are zero (fixed shapes under jit).
         met = residuals <= tol
@@ -847,7 +896,8 @@ def fit_quasi_interpolant(
     """
     cells = _check_cells("cells", cells)
     times, values, weights, t0, t1 = _prepare(times, values, weights, t0, t1)
-    rcond = jnp.asarray(_default_rcond(times.dtype) if rcond is None else rcond, times.dtype)
+    rcond = _default_rcond(times.dtype) if rcond is None else rcond
+    rcond = (np if _is_concrete(rcond) else jnp).asarray(rcond, times.dtype)
     return BSpline(_fit_qi_jit(times, values, weights, t0, t1, rcond, cells), t0, t1)
 
 
@@ -863,6 +913,7 @@ def fit_multilevel(
     t0: Float[ArrayLike, ""] | None = None,
     t1: Float[ArrayLike, ""] | None = None,
     rcond: float | None = None,
+    residuals: bool = True,
 ) -> MultilevelBSpline:
     """Fit a multilevel cubic B-spline: each level fits the residual of the levels before.
 
@@ -884,10 +935,14 @@ def fit_multilevel(
     - `weights`: optional `(samples,)` non-negative sample weights.
     - `t0`, `t1`: the domain; default the smallest and largest sample time.
     - `rcond`: for the quasi-interpolant, as in `fit_quasi_interpolant`.
+    - `residuals`: report the largest residual after each level. For the quasi-interpolant
+      this is one more pass over the samples per level (about a third of the time of a
+      multilevel fit); `False` skips it unless `tol` needs it.
 
     **Returns:**
 
-    A `MultilevelBSpline`; its `residuals` field holds the largest residual after each level.
+    A `MultilevelBSpline`; its `residuals` field holds the largest residual after each level
+    (None if not computed).
     """
     base_cells = _check_cells("base_cells", base_cells)
     _check_method(method)
@@ -901,10 +956,24 @@ def fit_multilevel(
         while levels < _MAX_LEVELS and base_cells * 2 ** (levels - 1) < times.shape[0]:
             levels += 1
     levels = _check_cells("levels", levels)
-    rcond = jnp.asarray(_default_rcond(times.dtype) if rcond is None else rcond, times.dtype)
-    tol_array = None if tol is None else jnp.asarray(tol, times.dtype)
+    rcond = _default_rcond(times.dtype) if rcond is None else rcond
+    rcond = (np if _is_concrete(rcond) else jnp).asarray(rcond, times.dtype)
+    tol_array = (
+        None if tol is None else (np if _is_concrete(tol) else jnp).asarray(tol, times.dtype)
+    )
+    with_residuals = bool(residuals) or tol is not None
     phis, residuals = _fit_multilevel_jit(
-        times, values, weights, t0, t1, rcond, tol_array, base_cells, levels, method
+        times,
+        values,
+        weights,
+        t0,
+        t1,
+        rcond,
+        tol_array,
+        base_cells,
+        levels,
+        method,
+        with_residuals,
     )
     if tol is not None and _is_concrete(residuals, tol_array):
         met = np.flatnonzero(np.asarray(residuals) <= float(tol))
@@ -1028,4 +1097,4 @@ def evaluate_displacement(
     if channels < 3 or channels % 3:
         raise ValueError(f"a pose displacement curve has 3 + 3 * bones channels, got {channels}")
     rotations = flat[..., 3:]
-    return flat[..., :3], rotations.reshape(*rotations.shape[:-1], -1, 3)
+    return flat[..., :3], rotations.reshape(*rotations.shape[:-1], (channels - 3) // 3, 3)

@@ -214,7 +214,11 @@ def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False
     qi = quat.from_matrix(ib[:, :3, :3])  # (J, 4)
     w = mesh.weights.astype(dtype)
     pivot = jnp.argmax(w, axis=-1)  # the heaviest influence sets the hemisphere
-    piv_bone = jnp.take_along_axis(mesh.influences, pivot[:, None], axis=1)[:, 0]
+    piv_bone = jnp.take_along_axis(mesh.influences, pivot[:, None], axis=1)
+    nj, nk = qw.shape[-2], mesh.num_influences
+    # rows: per vertex its pivot bone, then its K influences
+    pick = jax.nn.one_hot(jnp.concatenate([piv_bone, mesh.influences], axis=1), nj, dtype=dtype)
+    pick = pick.reshape(nv * (nk + 1), nj)
     v = mesh.vertices.astype(dtype).T[:, :, None]  # (3, V, 1)
     nrm0 = mesh.normals.astype(dtype).T[:, :, None]
     w = w[:, :, None]  # (V, K, 1)
@@ -230,9 +234,13 @@ def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False
         t = tuple(pwp[c] + rot_ti[c] for c in range(3))
         d = _qmul_planes((jnp.zeros_like(t[0]), *t), r)
         d = tuple(0.5 * x for x in d)
-        piv = tuple(x[piv_bone][:, None, :] for x in r)  # (V, 1, b)
-        rg = tuple(x[mesh.influences] for x in r)  # (V, K, b)
-        dg = tuple(x[mesh.influences] for x in d)
+        # gathers as one-hot products: XLA:CPU runs these far faster than row gathers
+        planes = jnp.concatenate([*r, *d], axis=0).reshape(8, nj, -1)  # (8, J, b)
+        planes = jnp.transpose(planes, (1, 0, 2)).reshape(nj, -1)  # (J, 8 b)
+        g = jnp.matmul(pick, planes, precision=_HIGHEST).reshape(nv, nk + 1, 8, -1)
+        piv = tuple(g[:, :1, c] for c in range(4))  # (V, 1, b)
+        rg = tuple(g[:, 1:, c] for c in range(4))  # (V, K, b)
+        dg = tuple(g[:, 1:, 4 + c] for c in range(4))
         dot = sum(rg[c] * piv[c] for c in range(4))
         ws = jnp.where(dot < 0, -w, w)
         b0 = tuple(jnp.sum(ws * x, axis=1) for x in rg)  # (V, b)

@@ -831,6 +831,12 @@ def _skinned_mesh(f, nodes, rig, node, rest_world, dtype):
         ibm = ibm_raw.reshape(-1, 4, 4).transpose(0, 2, 1)
     else:
         ibm = np.tile(np.eye(4), (len(js), 1, 1))
+    missing = [j for j in js if j not in rig.bone_of]
+    if missing:
+        raise f.error(
+            f"joint node {missing[0]} is not in the scene the skeleton was built from",
+            f"skins[{s}].joints",
+        )
     bones = [rig.bone_of[j] for j in js]
     scale = np.zeros((len(js), 4, 4))
     scale[:, 3, 3] = 1.0

@@ -291,7 +291,9 @@ def _sharded(one, arrays, pose, base, devices):
         arrays, pose = jtu.tree_map(
             lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), (arrays, pose)
         )
-    mesh = jax.make_mesh((nd,), ("frames",), devices=devices)
+    mesh = jax.make_mesh(
+        (nd,), ("frames",), axis_types=(jax.sharding.AxisType.Auto,), devices=devices
+    )
     dyn_base, static_base = eqx.partition(base, eqx.is_array)
 
     def local(arr, p, db):

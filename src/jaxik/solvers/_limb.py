@@ -20,6 +20,7 @@ from collections.abc import Sequence
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from .. import quat
@@ -55,16 +56,14 @@ def _shortest_arc(u: Array, v: Array) -> Array:
     return quat.normalize(jnp.where(opposite, q_opp, q))
 
 
-def _hinge_axis(a: Array, b: Array, fallback: Array | None) -> Array:
-    """The bend plane's normal `a x b` (upper frame) or, for a straight limb, `fallback`."""
+def _hinge_axis(a: Array, b: Array, fallback: Array) -> Array:
+    """The bend plane's normal `a x b` (upper frame) or, for a straight limb, `fallback`
+    (projected across `a`; a zero `fallback` picks any perpendicular)."""
     c = jnp.cross(a, b)
     straight = jnp.sum(c * c) <= (1e-6 * jnp.sum(a * a) * jnp.sum(b * b))
-    if fallback is None:
-        fb = _perpendicular(a)
-    else:
-        f = jnp.asarray(fallback, a.dtype)
-        f = f - jnp.sum(f * _unit(a)) * _unit(a)  # keep it a true hinge when it is usable
-        fb = jnp.where(jnp.sum(f * f) > 1e-12, _unit(f), _perpendicular(a))
+    au = _unit(a)
+    f = fallback - jnp.sum(fallback * au) * au
+    fb = jnp.where(jnp.sum(f * f) > 1e-12, _unit(f), _perpendicular(a))
     return jnp.where(straight, fb, _unit(c))
 
 
@@ -130,45 +129,61 @@ def _chain(skeleton: Skeleton, limb: Sequence[str | int]) -> tuple[int, int, int
     return u, m, e
 
 
-def _limb_pose(
+def _limbs_pose(
     skeleton: Skeleton,
     pose: Pose,
     pose_for_axis: Pose,
-    limb: tuple[int, int, int],
-    target: Array,
-    swivel,
-    hinge,
+    limbs: tuple[tuple[int, int, int], ...],
+    targets: Array,
+    swivels: Array,
+    hinges: Array,
     world: tuple[Array, Array],
-    end_rotation: Array | None = None,
+    end_rotations: tuple[Array | None, ...],
 ) -> tuple[Pose, Array]:
-    """Solve one limb of `pose`, given world rotations/positions `world` of `pose`."""
-    u, m, e = limb
+    """Solve disjoint limbs of `pose` at once (one vmapped `two_bone`).
+
+    `world` are the world rotations/positions of `pose`; `targets (L, 3)`, `swivels (L,)`,
+    `hinges (L, 3)` (zero rows: no fallback axis); `end_rotations` a world rotation or `None`
+    per limb. The hinge comes from the bend of `pose_for_axis` (the initial pose), so that
+    it stays fixed while an outer solver moves the rest of the body.
+    """
     rot_w, pos_w = world
     off = skeleton.offsets if pose.translations is None else pose.translations
     dt = pose.rotations.dtype
-    p = skeleton.parents[u]
-    parent_rot = rot_w[p] if p >= 0 else quat.identity((), dt)
-    a = off[m].astype(dt)
-    # the hinge comes from the bend of `pose_for_axis` (the initial pose), so that it stays
-    # fixed while an outer solver moves the rest of the body
-    b_axis = quat.rotate(pose_for_axis.rotations[m], off[e].astype(dt))
-    h = _hinge_axis(a, b_axis, hinge)
-    qu, ql, ok = two_bone(
+    off = off.astype(dt)
+    u, m, e = (np.asarray(c, np.int32) for c in zip(*limbs, strict=True))
+    par = np.asarray([skeleton.parents[b] for b in u], np.int32)
+    parent_rot = jnp.where(
+        (par >= 0)[:, None], rot_w[np.maximum(par, 0)], quat.identity((len(limbs),), dt)
+    )
+    a = off[m]
+    b_axis = quat.rotate(pose_for_axis.rotations[m], off[e])
+    h = jax.vmap(_hinge_axis)(a, b_axis, jnp.asarray(hinges, dt))
+    qu, ql, ok = jax.vmap(two_bone)(
         parent_rot,
         pos_w[u],
         pose.rotations[u],
         pose.rotations[m],
         a,
-        off[e].astype(dt),
-        jnp.asarray(target, dt),
-        jnp.asarray(swivel, dt),
+        off[e],
+        jnp.asarray(targets, dt),
+        jnp.asarray(swivels, dt),
         h,
     )
     rot = pose.rotations.at[u].set(qu).at[m].set(ql)
-    if end_rotation is not None:
-        lower_world = quat.multiply(quat.multiply(parent_rot, qu), ql)
-        rot = rot.at[e].set(quat.multiply(quat.conjugate(lower_world), end_rotation))
+    ends = [k for k, r in enumerate(end_rotations) if r is not None]
+    if ends:
+        k = np.asarray(ends, np.int32)
+        lower_world = quat.multiply(quat.multiply(parent_rot[k], qu[k]), ql[k])
+        goal = jnp.stack([end_rotations[i] for i in ends]).astype(dt)
+        rot = rot.at[e[k]].set(quat.multiply(quat.conjugate(lower_world), goal))
     return Pose(pose.root_position, rot, pose.translations), ok
+
+
+def _hinge_rows(hinges, dt) -> Array:
+    return jnp.stack(
+        [jnp.zeros(3, dt) if h is None else jnp.asarray(h, dt).reshape(3) for h in hinges]
+    )
 
 
 def solve_limb(
@@ -197,8 +212,20 @@ def solve_limb(
     """
     limb = _chain(skeleton, limb)
     er = None if end_rotation is None else jnp.asarray(end_rotation)
+    dt = pose.rotations.dtype
     world = world_transforms(skeleton, pose)
-    return _limb_pose(skeleton, pose, pose, limb, target, swivel, hinge, world, er)
+    new, ok = _limbs_pose(
+        skeleton,
+        pose,
+        pose,
+        (limb,),
+        jnp.asarray(target, dt)[None],
+        jnp.asarray(swivel, dt)[None],
+        _hinge_rows([hinge], dt),
+        world,
+        (er,),
+    )
+    return new, ok[0]
 
 
 class _EvalState(eqx.Module):
@@ -262,9 +289,17 @@ class AnalyticLimb(AbstractIKSolver):
         pose0 = param.pose0
         sk = param.problem.skeleton
         er = None if ori is None else ori.rotation
-        world = world_transforms(sk, pose0)
-        pose, _ = _limb_pose(
-            sk, pose0, pose0, limb, pos.position, self.swivel, self.hinge, world, er
+        dt = pose0.rotations.dtype
+        pose, _ = _limbs_pose(
+            sk,
+            pose0,
+            pose0,
+            (limb,),
+            pos.position.astype(dt)[None],
+            jnp.full((1,), self.swivel, dt),
+            _hinge_rows([self.hinge], dt),
+            world_transforms(sk, pose0),
+            (er,),
         )
         slot = {b: k for k, b in enumerate(param.free)}
         off = 3 if param.problem.free_root else 0

@@ -32,6 +32,11 @@ def effective_atol(atol: float, dtype) -> float:
     return max(float(atol), 100.0 * _eps(dtype))
 
 
+def effective_rtol(rtol: float, dtype) -> float:
+    """A relative stall threshold the dtype can resolve."""
+    return max(float(rtol), 10.0 * _eps(dtype))
+
+
 class _AbstractParam(eqx.Module):
     """The interface solvers see: parameters `x` of size `n`, residual rows `r(x)`.
 
@@ -447,9 +452,14 @@ class _FullBody(_AbstractParam):
         mode = self.jacobian_mode()
         if mode == "geometric":
             return self._geometric(x)
-        r, err, _ = self._residual(x)
+
+        def rows(y):
+            r, err, _ = self._residual(y)
+            return r, (r, err)
+
         jac = jax.jacrev if mode == "rev" else jax.jacfwd
-        return r, jac(self.residual_rows)(x), err
+        J, (r, err) = jac(rows, has_aux=True)(x)
+        return r, J, err
 
     def _geometric(self, x: Array):
         """Closed-form Jacobian from one FK pass (column for axis a of joint j: a x (p - p_j))."""

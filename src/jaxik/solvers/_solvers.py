@@ -18,7 +18,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._param import _AbstractParam, _FullBody, effective_atol
+from ._param import _AbstractParam, _FullBody, effective_atol, effective_rtol
 from ._problem import Problem
 from ._results import RESULTS
 
@@ -61,16 +61,19 @@ class AbstractIKSolver(eqx.Module):
     def terminate(self, param: _AbstractParam, x: Array, state: Any):
         """Done when every active target is within `atol`, or when the steps have stalled.
 
-        A stalled solve is successful if every active target is within `reach_tol` (this
-        covers a small rest term that keeps targets slightly off) and `unreachable` otherwise.
+        A stalled solve short of `atol` is `unreachable`, except that with a rest term (which
+        keeps targets off by design) every active target within `reach_tol` is a success.
         A `fresh` state (not evaluated yet) is never done.
         """
         active = param.weights() > 0
         atol = effective_atol(self.atol, param.dtype)
         reached = jnp.all((state.err <= atol) | ~active)
-        close = jnp.all((state.err <= max(self.reach_tol, atol)) | ~active)
         done = (reached | state.stalled) & ~state.fresh
-        result = RESULTS.where(reached | close, RESULTS.successful, RESULTS.unreachable)
+        if param.has_rest:
+            # the rest term keeps targets off by design: "close" is good enough
+            close = jnp.all((state.err <= max(self.reach_tol, atol)) | ~active)
+            reached = reached | close
+        result = RESULTS.where(reached, RESULTS.successful, RESULTS.unreachable)
         return done, result
 
 
@@ -179,7 +182,8 @@ class _AbstractLinearised(AbstractIKSolver):
         x_new = x + dx
         r, J, err = param.linearise(x_new)
         cost = _cost(r, x_new, param.rest_weight)
-        stalled = _stalled(dx, x, state.cost, cost, self.rtol) & ~state.fresh
+        rtol = effective_rtol(self.rtol, x.dtype)
+        stalled = _stalled(dx, x, state.cost, cost, rtol) & ~state.fresh
         return x_new, _LinState(r, J, err, cost, stalled, jnp.asarray(False))
 
 
@@ -357,9 +361,10 @@ class LevenbergMarquardt(AbstractIKSolver):
         def pick(a, b):
             return jnp.where(accept, a, b)
 
+        rtol = effective_rtol(self.rtol, x.dtype)
         stalled = (
-            _small_step(dx, x, self.rtol)
-            | (accept & _small_change(state.cost, cost_c, self.rtol))
+            _small_step(dx, x, rtol)
+            | (accept & _small_change(state.cost, cost_c, rtol))
             | ~jnp.isfinite(mu)
         ) & ~fresh
         new = _LMState(

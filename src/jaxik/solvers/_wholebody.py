@@ -24,10 +24,10 @@ from jaxtyping import Array
 from .. import quat
 from ..pose import Pose
 from ..skeleton import Skeleton
-from ._limb import _chain, _limb_pose
+from ._limb import _chain, _limbs_pose
 from ._param import _AbstractParam, _FullBody, world_transforms
 from ._problem import OrientationTarget, PositionTarget, Problem
-from ._solvers import AbstractIKSolver, GaussNewton
+from ._solvers import AbstractIKSolver, LevenbergMarquardt
 
 __all__ = ["LimbMap", "guess_limbs", "WholeBody"]
 
@@ -166,45 +166,85 @@ def guess_limbs(skeleton: Skeleton) -> LimbMap:
     elif arms:  # one arm: up to its clavicle's parent
         spine = tuple(reversed(skeleton.ancestors(arms[0])))[1:-1]
     names = skeleton.names
+    try:
+        hinges = _rest_hinges(skeleton, found, np.asarray(skeleton.offsets, np.float64))
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        hinges = {}  # traced skeleton: WholeBody derives them in the traced graph instead
     return LimbMap(
         names[0],
         tuple(names[b] for b in spine),
+        hinges=hinges,
         **{k: tuple(names[b] for b in v) for k, v in found.items()},
     )
 
 
-def _default_hinges(skeleton: Skeleton, limbs: dict[str, tuple[int, int, int]]) -> dict:
-    """Hinge axes (upper-bone frame) for straight limbs, from the rest pose (traceable).
+def _np_qmul(a, b):
+    w1, v1, w2, v2 = a[0], a[1:], b[0], b[1:]
+    return np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
 
-    Knees bend so the foot moves backwards, elbows so the hand moves forwards; forward is
-    lateral x up, flipped to the toes' side when the feet have toes.
-    """
-    dt = skeleton.offsets.dtype
-    rot, pos = world_transforms(skeleton, Pose(jnp.zeros(3, dt), skeleton.rest_rotations))
-    up = jnp.zeros(3, dt).at[_up_axis(skeleton)].set(1.0)
-    lateral = jnp.asarray([1.0, 0.0, 0.0], dt)
+
+def _np_qrot(q, v):
+    t = 2.0 * np.cross(q[1:], v)
+    return v + q[0] * t + np.cross(q[1:], t)
+
+
+def _rest_hinges(skeleton: Skeleton, limbs, offsets: np.ndarray) -> dict[str, np.ndarray]:
+    """`_default_hinges` in numpy, for a concrete skeleton (no compilation needed)."""
+    rest = np.asarray(skeleton.rest_rotations, np.float64)
+    rot = np.zeros_like(rest)
+    pos = np.zeros_like(offsets)
+    for i, p in enumerate(skeleton.parents):
+        if p < 0:
+            rot[i] = rest[i]
+        else:
+            pos[i] = pos[p] + _np_qrot(rot[p], offsets[i])
+            rot[i] = _np_qmul(rot[p], rest[i])
+    return _hinges_from_rest(skeleton, limbs, rot, pos, np)
+
+
+def _hinges_from_rest(skeleton, limbs, rot, pos, xp):
+    """Knees bend so the foot moves backwards, elbows so the hand moves forwards; forward is
+    lateral x up, flipped to the toes' side when the feet have toes. `xp` is np or jnp."""
+    dt = pos.dtype
+    up = np.zeros(3)
+    up[_up_axis(skeleton)] = 1.0
+    up = xp.asarray(up, dt)
+    lateral = xp.asarray([1.0, 0.0, 0.0], dt)
     for left, right in (("left_leg", "right_leg"), ("left_arm", "right_arm")):
         if left in limbs and right in limbs:
             lateral = pos[limbs[left][0]] - pos[limbs[right][0]]
             break
-    lateral = lateral - jnp.dot(lateral, up) * up
-    lateral = lateral / jnp.maximum(quat.safe_norm(lateral), jnp.finfo(dt).tiny)
-    forward = jnp.cross(lateral, up)
+    lateral = lateral - xp.dot(lateral, up) * up
+    lateral = lateral / xp.maximum(xp.sqrt(xp.sum(lateral * lateral)), 1e-30)
+    forward = xp.cross(lateral, up)
     for name in ("left_leg", "right_leg"):
         if name in limbs and skeleton.children(limbs[name][2]):
             end = limbs[name][2]
             toe = pos[skeleton.children(end)[0]] - pos[end]
-            forward = jnp.where(jnp.dot(toe, forward) < 0, -forward, forward)
+            forward = xp.where(xp.dot(toe, forward) < 0, -forward, forward)
             break
     out = {}
     for name, (u, m, _) in limbs.items():
         link = pos[m] - pos[u]
         bend = -forward if name.endswith("leg") else forward  # where the end moves
-        h = jnp.cross(link, bend)
-        h = jnp.where(quat.safe_norm(h) > 1e-9 * quat.safe_norm(link), h, jnp.cross(link, up))
-        h = h / jnp.maximum(quat.safe_norm(h), jnp.finfo(dt).tiny)
-        out[name] = quat.rotate(quat.conjugate(rot[u]), h)  # into the upper bone's frame
+        h = xp.cross(link, bend)
+        norm = xp.sqrt(xp.sum(h * h))
+        h = xp.where(norm > 1e-9 * xp.sqrt(xp.sum(link * link)), h, xp.cross(link, up))
+        h = h / xp.maximum(xp.sqrt(xp.sum(h * h)), 1e-30)
+        q = rot[u]
+        conj = q * xp.asarray([1.0, -1.0, -1.0, -1.0], dt)
+        if xp is np:
+            out[name] = _np_qrot(conj, h)
+        else:
+            out[name] = quat.rotate(conj, h)  # into the upper bone's frame
     return out
+
+
+def _default_hinges(skeleton: Skeleton, limbs: dict[str, tuple[int, int, int]]) -> dict:
+    """Hinge axes (upper-bone frame) for straight limbs, from the rest pose (traceable)."""
+    dt = skeleton.offsets.dtype
+    rot, pos = world_transforms(skeleton, Pose(jnp.zeros(3, dt), skeleton.rest_rotations))
+    return _hinges_from_rest(skeleton, limbs, rot, pos, jnp)
 
 
 def _up_axis(skeleton: Skeleton) -> int:
@@ -239,7 +279,8 @@ class _WholeBodyParam(_AbstractParam):
         self.spine = tuple(b for b in spine if b not in locked and b != pelvis)
         limbs, hinges = [], []
         chains = {name: _chain(sk, chain) for name, chain in limbmap.limbs().items()}
-        defaults = _default_hinges(sk, chains)
+        missing = {k: v for k, v in chains.items() if limbmap.hinge(k) is None}
+        defaults = _default_hinges(sk, missing) if missing else {}
         for name, chain in limbmap.limbs().items():
             u, m, e = _chain(sk, chain)
             pos = [
@@ -257,7 +298,8 @@ class _WholeBodyParam(_AbstractParam):
                 continue  # nothing to place, or not allowed to: the limb keeps its rotations
             limbs.append((name, (u, m, e), pos[0], ori[0] if ori else None))
             given = limbmap.hinge(name)
-            hinges.append(defaults[name] if given is None else jnp.asarray(given))
+            dt = self.pose0.rotations.dtype
+            hinges.append((defaults[name] if given is None else jnp.asarray(given)).astype(dt))
         self.limbs = tuple(limbs)
         self.hinges = tuple(hinges)
         n = 3 if problem.free_root else 0
@@ -297,27 +339,28 @@ class _WholeBodyParam(_AbstractParam):
             return pose
         world = world_transforms(self.problem.skeleton, pose)
         tg = self.problem.targets
-        for i, ((_, limb, kp, ko), hinge) in enumerate(zip(self.limbs, self.hinges, strict=True)):
-            end_rot = None if ko is None else tg[ko].rotation
-            pose, _ = _limb_pose(
-                self.problem.skeleton,
-                pose,
-                pose0,
-                limb,
-                tg[kp].position,
-                p["swivel"][i],
-                hinge,
-                world,
-                end_rot,
-            )
+        pose, _ = _limbs_pose(
+            self.problem.skeleton,
+            pose,
+            pose0,
+            tuple(limb for _, limb, _, _ in self.limbs),
+            jnp.stack([tg[kp].position for _, _, kp, _ in self.limbs]),
+            p["swivel"],
+            jnp.stack(self.hinges),
+            world,
+            tuple(None if ko is None else tg[ko].rotation for _, _, _, ko in self.limbs),
+        )
         return pose
 
     def evaluate(self, x):
         return self.full.evaluate_pose(self.to_pose(x))
 
     def linearise(self, x):
-        r, err = self.evaluate(x)
-        jac = jax.jacfwd(lambda y: self.evaluate(y)[0])(x)
+        def rows(y):
+            r, err = self.evaluate(y)
+            return r, (r, err)
+
+        jac, (r, err) = jax.jacfwd(rows, has_aux=True)(x)
         return r, jac, err
 
 
@@ -326,8 +369,9 @@ class WholeBody(AbstractIKSolver):
 
     **Arguments:**
     - `limbs`: a `LimbMap`; `None` guesses it from the bone names (`guess_limbs`).
-    - `solver`: the inner step (`GaussNewton()` by default; `JacobianTranspose()` or
-      `PseudoInverse()` as in the paper, or `LevenbergMarquardt()`); its tolerances apply.
+    - `solver`: the inner step: `LevenbergMarquardt()` by default (the robust one);
+      `JacobianTranspose()` or `PseudoInverse()` as in the paper, or `GaussNewton()`. Its
+      tolerances apply.
 
     A limb is solved in closed form when its end bone has a `PositionTarget` and its bones
     are not locked; an `OrientationTarget` on the end bone is then met exactly too. Limbs
@@ -335,7 +379,7 @@ class WholeBody(AbstractIKSolver):
     """
 
     limbs: LimbMap | None = None
-    solver: AbstractIKSolver = GaussNewton()
+    solver: AbstractIKSolver = LevenbergMarquardt()
 
     @property
     def atol(self):
