@@ -28,6 +28,8 @@ bench: $(TEST_STAMP)
 	$(BIN)/python -m benchmarks.bench_fk
 	$(BIN)/python -m benchmarks.bench_bspline
 	$(BIN)/python -m benchmarks.bench_ik
+	$(BIN)/python -m benchmarks.bench_edit
+	$(BIN)/python -m benchmarks.bench_skinning
 
 lint: $(TEST_STAMP)
 	$(BIN)/ruff format --check src tests benchmarks

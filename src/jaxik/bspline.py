@@ -609,6 +609,18 @@ def _window_grams(laid: _Laid) -> Array:
     return out
 
 
+def _materialise(finite: Array, tree):
+    """The same values, computed once into memory before any consumer reads them.
+
+    XLA:CPU fuses cheap element-wise producers into each consumer, including gathers that read
+    each element thousands of times (measured: the residual pass several times slower), and
+    neither `optimization_barrier` nor a reduction stops it; the outputs of a conditional it
+    cannot decide at compile time are materialised. `finite` is True for valid inputs; when
+    it is not (non-finite times) the result is NaN, as it would be anyway.
+    """
+    return jax.lax.cond(finite, lambda x: x, lambda x: jax.tree.map(lambda v: v * jnp.nan, x), tree)
+
+
 def _knot_rows(rows: Array) -> list[Array]:
     """Row weight of the knot `w + e` (e = 0, 1, 2) in window `w`: `rows[e+1:e+4] . beta`."""
     beta = _KNOT_BASIS
@@ -619,10 +631,9 @@ def _apply_to_data(rows: Array, laid: _Laid) -> Array:
     """Each window's middle coefficient from the data's moments: `(windows, C)`."""
     windows = rows.shape[-1]
     cell, knot = laid.cell, laid.knot
-    out = sum(rows[d + a, :, None] * cell[d : d + windows, a] for d in range(4) for a in range(4))
-    for e, alpha in enumerate(_knot_rows(rows)):
-        out = out + alpha[:, None] * knot[e : e + windows]
-    return out
+    terms = [rows[d + a, :, None] * cell[d : d + windows, a] for d in range(4) for a in range(4)]
+    terms += [alpha[:, None] * knot[e : e + windows] for e, alpha in enumerate(_knot_rows(rows))]
+    return sum(terms)
 
 
 def _curve_operator(rows: Array, laid: _Laid) -> Array:
@@ -761,23 +772,23 @@ def _qi_levels(times, values, weights, t0, t1, rcond, cells):
     laid = _lay(lattices)
     # The window rows depend only on times and weights: one batched solve for all levels.
     extents = [e for m in cells for e in _window_extents(m)]
-    rows = _window_rows(_window_grams(laid), extents, rcond)
-    data = _apply_to_data(rows, laid)
-    operator = _curve_operator(rows, laid)
+    finite = jnp.isfinite(t1 - t0)
+    rows = _materialise(finite, _window_rows(_window_grams(laid), extents, rcond))
+    data, operator = _materialise(finite, (_apply_to_data(rows, laid), _curve_operator(rows, laid)))
     starts = np.cumsum([0] + [m + 3 for m in cells])
     phis, totals, total = [], [], None
     for level, m in enumerate(cells):
         window = slice(int(starts[level]), int(starts[level + 1]))
         phi = data[window]
         if level:
-            total = _refine(total)
-            padded = jnp.pad(total, ((3, 3), (0, 0)))
+            refined = _refine(total)
+            padded = jnp.pad(refined, ((3, 3), (0, 0)))
             k = operator[:, window]
             phi = phi - sum(k[o, :, None] * padded[o : o + m + 3] for o in range(7))
-            # Without a barrier XLA:CPU fuses the chain of levels into one expression,
-            # recomputing coarse levels inside fine ones (slow to compile and to run).
-            phi, total = jax.lax.optimization_barrier((phi, total))
-        total = phi if total is None else total + phi
+            total = refined + phi
+        else:
+            total = phi
+        phi, total = _materialise(finite, (phi, total))
         phis.append(phi)
         totals.append(total)
     return phis, totals

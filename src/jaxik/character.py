@@ -40,12 +40,12 @@ _BONES = [
     ("LeftLeg", "LeftUpLeg", (0.0, -_THIGH, 0.0)),
     ("LeftFoot", "LeftLeg", (0.0, -_SHIN, 0.0)),
     ("LeftToeBase", "LeftFoot", (0.0, -_ANKLE_HEIGHT, 0.12)),
-    ("LeftToe_End", "LeftToeBase", (0.0, 0.0, 0.06)),
+    ("LeftToeBase_End", "LeftToeBase", (0.0, 0.0, 0.06)),
     ("RightUpLeg", "Hips", (-0.10, -0.05, 0.0)),
     ("RightLeg", "RightUpLeg", (0.0, -_THIGH, 0.0)),
     ("RightFoot", "RightLeg", (0.0, -_SHIN, 0.0)),
     ("RightToeBase", "RightFoot", (0.0, -_ANKLE_HEIGHT, 0.12)),
-    ("RightToe_End", "RightToeBase", (0.0, 0.0, 0.06)),
+    ("RightToeBase_End", "RightToeBase", (0.0, 0.0, 0.06)),
 ]
 
 

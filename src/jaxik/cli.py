@@ -2,6 +2,8 @@
 
     jaxik info FILE.bvh              bone tree, frames, fps, channel orders, height
     jaxik fk FILE.bvh --frame N      world positions of every bone (a table, or --json)
+    jaxik convert IN OUT             between .bvh, .ikf (+ .ikm) and .gltf/.glb
+    jaxik render IN -o OUT.png|.gif  a filmstrip or animation of the skeleton (--mesh)
     jaxik edit IN.bvh -o OUT.bvh --reach RightHand@120=x,y,z [--pin LeftFoot@30:60]
                                      [--keep-contacts] [--lock Spine] [--plot curves.png]
     jaxik demo [--out DIR]           the main job on the built-in character
@@ -22,7 +24,7 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from . import _cli_edit
+from . import _cli_edit, _cli_mesh
 
 __all__ = ["main", "CLIError", "COMMANDS"]
 
@@ -169,6 +171,18 @@ COMMANDS: tuple[Command, ...] = (
         "info", "show a BVH file's skeleton, frames, fps, channel orders", _add_info, _run_info
     ),
     Command("fk", "print world positions of every bone at one frame", _add_fk, _run_fk),
+    Command(
+        "convert",
+        "convert between .bvh, .ikf (+ .ikm) and .gltf/.glb",
+        _cli_mesh.add_convert,
+        _cli_mesh.run_convert,
+    ),
+    Command(
+        "render",
+        "draw a skeleton (or skinned mesh) as a PNG filmstrip or a GIF",
+        _cli_mesh.add_render,
+        _cli_mesh.run_render,
+    ),
     Command(
         "edit",
         "edit a BVH: reach targets, pinned bones, locked bones (displacement maps)",

@@ -1,7 +1,21 @@
-"""File formats: BVH (and, later, more). Plain numpy; nothing here is traced."""
+"""File formats: BVH, the paper's .ikf/.ikm, glTF 2.0, meshes through trimesh.
 
+Plain numpy (trimesh for plain meshes): nothing here is traced.
+"""
+
+from ._binary import FormatError as FormatError
 from .bvh import BVHError as BVHError
 from .bvh import format_bvh_string as format_bvh_string
 from .bvh import load_bvh as load_bvh
 from .bvh import parse_bvh_string as parse_bvh_string
 from .bvh import save_bvh as save_bvh
+from .gltf import load_gltf as load_gltf
+from .gltf import save_gltf as save_gltf
+from .ikf import load_ikf as load_ikf
+from .ikf import save_ikf as save_ikf
+from .ikm import load_ikm as load_ikm
+from .ikm import save_ikm as save_ikm
+from .mesh import load_character as load_character
+from .mesh import load_mesh as load_mesh
+from .mesh import save_character as save_character
+from .mesh import save_mesh as save_mesh

@@ -494,7 +494,8 @@ class _Rig:
                     visit(c)
 
         roots = [p[0] for p in paths] if self.synthetic else [common[-1]]
-        for r in dict.fromkeys(x for x in (tops + sorted(set(roots))) if x in set(roots)):
+        root_set = set(roots)  # visited in scene order, then any outside the scene's list
+        for r in [x for x in tops if x in root_set] + sorted(root_set - set(tops)):
             visit(r)
         self.order = order  # node index per (non-synthetic) bone
         names = [nodes.names[i] for i in order]

@@ -44,8 +44,11 @@ class AbstractIKSolver(eqx.Module):
     count it). That keeps a single copy of FK + Jacobian in the compiled loop.
 
     Concrete solvers define the float fields `atol` (target tolerance: position error over
-    the problem's scale, or radians), `rtol` (a step below `rtol * (1 + |x|)` has stalled)
-    and `reach_tol` (see `terminate`) after their own hyperparameters, so that the main
+    the problem's scale, or radians), `rtol` (a step below `rtol * (1 + |x|)`, or a relative
+    change of the objective below `rtol`, has stalled), `reach_tol` (see `terminate`) and,
+    where a rest term applies, `rest_rtol` (stop once the targets are within `reach_tol` and
+    a step improves the objective by less than this fraction; 0 runs to full convergence, as
+    exact implicit gradients need) after their own hyperparameters, so that the main
     hyperparameter can be given positionally (`DampedLeastSquares(0.1)`).
     """
 
@@ -93,6 +96,21 @@ def _small_change(cost_old: Array, cost_new: Array, rtol: float) -> Array:
 
 def _stalled(dx: Array, x: Array, cost_old: Array, cost_new: Array, rtol: float) -> Array:
     return _small_step(dx, x, rtol) | _small_change(cost_old, cost_new, rtol)
+
+
+def _rest_settled(param, solver, err: Array, cost_old: Array, cost_new: Array) -> Array:
+    """With a rest term: every active target within `reach_tol` and the objective improving
+    by less than `rest_rtol` a step. A small rest weight is only balanced by second-order
+    terms of the target residuals, so the last digits of the compromise come at a slow linear
+    rate; they are not worth tens of steps (and within vmap every frame waits for the slowest).
+    """
+    if not param.has_rest or not solver.rest_rtol > 0:
+        return jnp.asarray(False)
+    active = param.weights() > 0
+    close = jnp.all(
+        (err <= max(solver.reach_tol, effective_atol(solver.atol, err.dtype))) | ~active
+    )
+    return close & _small_change(cost_old, cost_new, solver.rest_rtol)
 
 
 def _clip_step(dx: Array, max_step: float | None) -> Array:
@@ -183,7 +201,8 @@ class _AbstractLinearised(AbstractIKSolver):
         r, J, err = param.linearise(x_new)
         cost = _cost(r, x_new, param.rest_weight)
         rtol = effective_rtol(self.rtol, x.dtype)
-        stalled = _stalled(dx, x, state.cost, cost, rtol) & ~state.fresh
+        stalled = _stalled(dx, x, state.cost, cost, rtol)
+        stalled = (stalled | _rest_settled(param, self, err, state.cost, cost)) & ~state.fresh
         return x_new, _LinState(r, J, err, cost, stalled, jnp.asarray(False))
 
 
@@ -196,6 +215,7 @@ class JacobianTranspose(_AbstractLinearised):
     atol: float = 1e-8
     rtol: float = 1e-12
     reach_tol: float = 1e-3
+    rest_rtol: float = 1e-3
 
     def direction(self, param, r, J, x):
         g = _gradient(param, r, J, x)
@@ -219,6 +239,7 @@ class PseudoInverse(_AbstractLinearised):
     atol: float = 1e-8
     rtol: float = 1e-10
     reach_tol: float = 1e-3
+    rest_rtol: float = 1e-3
 
     def direction(self, param, r, J, x):
         ra, ja = _augmented(param, r, J, x)
@@ -240,6 +261,7 @@ class DampedLeastSquares(_AbstractLinearised):
     atol: float = 1e-8
     rtol: float = 1e-10
     reach_tol: float = 1e-3
+    rest_rtol: float = 1e-3
 
     def __check_init__(self):
         if not self.damping > 0:
@@ -263,6 +285,7 @@ class SelectivelyDampedLeastSquares(_AbstractLinearised):
     atol: float = 1e-8
     rtol: float = 1e-10
     reach_tol: float = 1e-3
+    rest_rtol: float = 1e-3
 
     def direction(self, param, r, J, x):
         ra, ja = _augmented(param, r, J, x)
@@ -304,6 +327,7 @@ class GaussNewton(_AbstractLinearised):
     atol: float = 1e-8
     rtol: float = 1e-10
     reach_tol: float = 1e-3
+    rest_rtol: float = 1e-3
 
     def direction(self, param, r, J, x):
         scale = jnp.sum(J * J) / J.shape[0]
@@ -334,6 +358,7 @@ class LevenbergMarquardt(AbstractIKSolver):
     atol: float = 1e-8
     rtol: float = 1e-10
     reach_tol: float = 1e-3
+    rest_rtol: float = 1e-3
 
     def init(self, param, x):
         one = jnp.ones((), x.dtype)
@@ -365,6 +390,7 @@ class LevenbergMarquardt(AbstractIKSolver):
         stalled = (
             _small_step(dx, x, rtol)
             | (accept & _small_change(state.cost, cost_c, rtol))
+            | (accept & _rest_settled(param, self, errc, state.cost, cost_c))
             | ~jnp.isfinite(mu)
         ) & ~fresh
         new = _LMState(
