@@ -158,8 +158,8 @@ def main(argv=None):
     (err, st), r_optx = _timed(lambda: compiled(arrays, clip_pose), max(1, args.repeats // 2))
     err = np.asarray(err).max(-1)
     st = np.asarray(st)
-    rows.append(("optimistix LM, vmapped (baseline)", n / r_optx, np.median(st),
-                 np.percentile(st, 90), np.median(err), err.max(), c_optx, r_optx, 1.0))  # fmt: skip
+    stats = (np.median(st), np.percentile(st, 90), np.median(err), err.max())
+    rows.append(("optimistix LM, vmapped (baseline)", n / r_optx, *stats, c_optx, r_optx, 1.0))
     print(f"  {rows[-1][0]:34s} {n / r_optx:9.0f} solves/s  compile {c_optx:.2f} s", flush=True)
 
     # -- baseline 2: scipy least_squares frame by frame, same residuals and Jacobian --------
@@ -190,8 +190,8 @@ def main(argv=None):
         errs.append(np.linalg.norm(out.fun.reshape(-1, 3), axis=-1).max())  # / height already
     r_scipy = (time.perf_counter() - t) * n / m
     errs = np.asarray(errs)
-    rows.append(("scipy least_squares loop (baseline)", n / r_scipy, np.median(nfev),
-                 np.percentile(nfev, 90), np.median(errs), errs.max(), 0.0, r_scipy, 1.0))  # fmt: skip
+    stats = (np.median(nfev), np.percentile(nfev, 90), np.median(errs), errs.max())
+    rows.append(("scipy least_squares loop (baseline)", n / r_scipy, *stats, 0.0, r_scipy, 1.0))
     print(f"  {rows[-1][0]:34s} {n / r_scipy:9.0f} solves/s  (on {m} frames)", flush=True)
 
     print()

@@ -272,14 +272,17 @@ def sparse_fit(t, z, w=None):
 
 def test_sparse_samples_follow_the_rank_rule():
     grid = np.linspace(0, SPARSE_T1, 801)
-    # 3 samples at least 4 cells apart (a 4th with zero weight): every window holds at most
-    # one, fitted with a constant; the curve interpolates them and is zero 4 cells away
-    t = np.array([0.3, 1.7, 3.2, 2.0])
+    h = SPARSE_T1 / SPARSE_CELLS
+    # 3 interior samples 4 cells apart (a 4th with zero weight): every window holding one holds
+    # only it and takes the minimum-norm fit, phi_i = z B_i(s) / sum_k B_k(s)^2 (what BA gives)
+    t = np.array([1.1, 2.1, 3.1, 2.6])
     z = np.array([[1.0, -2.0], [0.5, 4.0], [-1.0, 3.0], [50.0, 50.0]])
     curve = sparse_fit(t, z, [1.0, 1.0, 1.0, 0.0])
-    assert np.all(np.isfinite(np.asarray(curve.control_points)))
-    np.testing.assert_allclose(np.asarray(curve(t[:3])), z[:3], atol=1e-12)
-    far = np.min(np.abs(grid[:, None] - t[None, :3]), axis=1) >= 4 * SPARSE_T1 / SPARSE_CELLS
+    b = ScipyBSpline.design_matrix(t[:3], knots(0.0, SPARSE_T1, SPARSE_CELLS), 3).toarray()
+    expected = (b / np.sum(b**2, axis=1, keepdims=True)).T @ z[:3]
+    np.testing.assert_allclose(np.asarray(curve.control_points), expected, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(curve(t[:3])), z[:3], atol=1e-12)  # interpolated
+    far = np.min(np.abs(grid[:, None] - t[None, :3]), axis=1) >= 4 * h
     assert np.all(np.asarray(curve(grid))[far] == 0)
     # samples only at one end: a line is reproduced there, zero 4 cells past the last sample
     t = np.linspace(0.0, 0.3, 4)
@@ -411,6 +414,19 @@ def test_multilevel_ba_matches_its_definition_and_stops_at_tolerance(dense):
     )
 
 
+def test_multilevel_residuals_can_be_skipped(dense):
+    shapes = jax.eval_shape(
+        lambda t, z: fit_multilevel(t, z, 2, levels=4, residuals=False), dense, smooth(dense)
+    )
+    assert shapes.residuals is None and shapes.num_levels == 4
+    with_tol = jax.eval_shape(
+        lambda t, z: fit_multilevel(t, z, 2, levels=4, tol=0.1, residuals=False),
+        dense,
+        smooth(dense),
+    )
+    assert with_tol.residuals.shape == (4,)  # the tolerance needs them
+
+
 def test_multilevel_levels_from_tolerance():
     # without `levels`, at most as many levels as it takes for a cell per sample (8 samples:
     # 1, 2, 4, 8 cells); traced, so nothing is trimmed and nothing is compiled
@@ -528,10 +544,11 @@ def _bvh_channels(path) -> tuple[np.ndarray, np.ndarray]:
 def test_real_joint_angle_curves():
     t, data = _bvh_channels(shared_file("bvh", "cmu_01_01.bvh"))
     angles = data[:, 9:21]  # the left leg's joint angles, degrees (Fig. 11 of the paper)
-    ml = fit_multilevel(t, angles, 46, levels=4)
-    res = np.asarray(ml.residuals)
-    assert np.all(np.diff(res) < 0), res
-    # the multilevel sum is the finest lattice's quasi-interpolant, close to least squares
-    lsq = make_lsq_spline(t, angles, knots(t[0], t[-1], 46 * 8), k=3)
-    lsq_err = np.abs(lsq(t) - angles).max()
-    assert lsq_err <= res[-1] < 3 * lsq_err
+    cells = 368  # about 7.5 frames per cell
+    qi = fit_quasi_interpolant(t, angles, cells)
+    lsq = make_lsq_spline(t, angles, knots(t[0], t[-1], cells), k=3)
+    qi_err = np.abs(np.asarray(qi(t)) - angles)
+    lsq_err = np.abs(lsq(t) - angles)
+    # a local projection: close to global least squares on the same knots
+    assert lsq_err.max() <= qi_err.max() < 3 * lsq_err.max()
+    assert np.sqrt(np.mean(qi_err**2)) < 1.5 * np.sqrt(np.mean(lsq_err**2))

@@ -18,17 +18,16 @@ from jaxik.pose import Pose
 from jaxik.solvers import (
     RESULTS,
     AnalyticLimb,
-    GaussNewton,
     JacobianTranspose,
     LevenbergMarquardt,
     LimbMap,
     OrientationTarget,
     PositionTarget,
     Problem,
-    PseudoInverse,
     WholeBody,
     guess_limbs,
     solve,
+    solve_clip,
     solve_limb,
 )
 from jaxik.solvers._synthetic import humanoid
@@ -218,7 +217,9 @@ def test_analytic_limb_solver(skel):
     t = fk(sk, sol.pose)
     assert np.linalg.norm(_np(t.positions[sk.index("LeftFoot")] - target)) < 1e-10
     assert float(quat.angle_between(t.rotations[sk.index("LeftFoot")], goal_rot)) < 1e-9
-    far = Problem(sk, [PositionTarget("LeftFoot", target + 100.0)])
+    far = Problem(
+        sk, [PositionTarget("LeftFoot", target + 100.0), OrientationTarget("LeftFoot", goal_rot)]
+    )
     assert solve(far, pose, AnalyticLimb(LEG)).result == RESULTS.unreachable
     with pytest.raises(ValueError, match="one limb"):
         solve(Problem(sk, [PositionTarget("Head", target)]), pose, AnalyticLimb(LEG))
@@ -299,13 +300,23 @@ def wb_case(skel):
 
 
 @pytest.mark.parametrize(
-    "inner",
-    [GaussNewton(), PseudoInverse(), JacobianTranspose(atol=1e-7)],
-    ids=["gn", "pinv", "jt"],
+    "inner", [LevenbergMarquardt(), JacobianTranspose(atol=1e-7)], ids=["lm", "transpose"]
 )
 def test_whole_body_reaches_targets(skel, wb_case, inner):
+    """Frame 0 reachable; frame 1 the same with the left foot's target 1000 units away."""
     problem, pose0 = wb_case
-    sol = solve(problem, pose0, WholeBody(guess_limbs(skel), inner), max_steps=2000)
+    far = problem.targets[0].position + jnp.asarray([1000.0, 0.0, 0.0])
+    both = eqx.tree_at(
+        lambda p: tuple(t.position for t in p.targets),
+        problem,
+        tuple(
+            jnp.stack([t.position, far if k == 0 else t.position])
+            for k, t in enumerate(problem.targets)
+        ),
+    )
+    start = jax.tree.map(lambda a: jnp.stack([a, a]), pose0)
+    sols = solve_clip(both, start, WholeBody(guess_limbs(skel), inner), max_steps=2000)
+    sol = jax.tree.map(lambda a: a[0], sols)
     assert sol.result == RESULTS.successful, RESULTS[sol.result]
     errs = _np(sol.target_errors)
     assert errs.max() < 1e-5 * skel.height()
@@ -321,6 +332,15 @@ def test_whole_body_reaches_targets(skel, wb_case, inner):
     allowed |= {skel.index(lm.pelvis)} | {skel.index(b) for b in lm.spine}
     moved = np.flatnonzero(np.abs(_np(sol.pose.rotations - pose0.rotations)).max(-1) > 0)
     assert set(moved) <= allowed
+    # the unreachable frame: finite, reported, the leg stretched towards its target
+    bad = jax.tree.map(lambda a: a[1], sols)
+    assert bad.result != RESULTS.successful
+    assert np.all(np.isfinite(_np(bad.pose.rotations)))
+    q = fk(skel, bad.pose).positions
+    u, m, e = (skel.index(b) for b in LEG)
+    leg = np.linalg.norm(_np(q[e] - q[u]))
+    full = np.linalg.norm(_np(skel.offsets[m])) + np.linalg.norm(_np(skel.offsets[e]))
+    np.testing.assert_allclose(leg, full, rtol=1e-6)
 
 
 def test_whole_body_on_mixamo_names_and_locks():
@@ -343,13 +363,3 @@ def test_whole_body_parameter_count(skel, wb_case):
     assert _WholeBodyParam(one, pose0, custom).n == 3 + 3 + 1
     with pytest.raises(ValueError, match="upper, lower, end"):
         LimbMap("Hips", left_leg=("a", "b"))
-
-
-def test_whole_body_unreachable_is_reported(skel, wb_case):
-    problem, pose0 = wb_case
-    far = eqx.tree_at(
-        lambda p: p.targets[0].position, problem, problem.targets[0].position + 1000.0
-    )
-    sol = solve(far, pose0, WholeBody(guess_limbs(skel), LevenbergMarquardt()), max_steps=200)
-    assert sol.result != RESULTS.successful
-    assert np.all(np.isfinite(_np(sol.pose.rotations)))

@@ -31,11 +31,14 @@ that drops a direction whose pivot is at most `rcond` times the largest diagonal
 (`rcond` defaults to `1000 eps` of the dtype): its coefficient is set to zero. When the
 samples determine the 7 coefficients this is exactly the local least-squares fit. When they
 do not (few samples, the ends of the clip, a handful of constrained frames), the fit is the
-least-squares one over the lowest-degree polynomials the samples determine: 1 sample in a
-window gives a constant, 2 a line, 3 a parabola (so data at the knots give the classical
-`(-f_i-1 + 8 f_i - f_i+1) / 6`), 4 a cubic; B-splines beyond the ends of the clip are never
-determined and take no part; a window without samples gives 0, so a fit from a few frames
-is exactly zero 4 cells away from them. Nothing is divided by a dropped pivot: no NaN.
+least-squares one over the lowest-degree polynomials the samples determine: samples at 2
+times give a line, 3 a parabola (so data at the knots give the classical
+`(-f_i-1 + 8 f_i - f_i+1) / 6`), 4 a cubic; B-splines beyond the ends of the clip never take
+part. Samples at a single time determine only a constant: a window at an end of the clip takes
+it (the curve holds the value to the edge), an interior window takes the minimum-norm fit,
+which for one sample is what BA gives: a smooth bump through the sample instead of a plateau.
+A window without samples gives 0, so a fit from a few frames is exactly zero 4 cells away from
+them. Nothing is divided by a dropped pivot or by zero: no NaN.
 
 This module imports only jax, equinox, numpy and jaxtyping: it sits at the bottom of jaxik.
 """
@@ -463,7 +466,7 @@ class _Moments(NamedTuple):
 
     gram: Array  # (m, 4, 4): sum over the samples inside cell c of w B_a B_b
     knot_weight: Array  # (m + 1,): sum over the samples on knot k of w
-    cell: Array  # (m, 4, C): sum over the samples inside cell c of w B_a z
+    cell: Array  # (4, m, C): sum over the samples inside cell c of w B_a z
     knot: Array  # (m + 1, C): sum over the samples on knot k of w z
 
 
@@ -522,7 +525,8 @@ def _sample_moments(times, values, weights, t0, t1, cells: int) -> _Moments:
     # One scatter for both: a knot sample has a zero cell part and vice versa.
     coef = jnp.concatenate([wb, w_knot[:, None]], axis=1)
     both = _segment_sum(coef[:, :, None] * values[:, None, :], jnp.where(on_knot, k, c), cells + 1)
-    return _Moments(gram.reshape(-1, 4, 4), knot_weight, both[:cells, :4], both[:, 4])
+    cell = jnp.moveaxis(both[:cells, :4], 1, 0)  # piece-major: contiguous (m, C) slices
+    return _Moments(gram.reshape(-1, 4, 4), knot_weight, cell, both[:, 4])
 
 
 def _restrict(moments: _Moments) -> _Moments:
@@ -538,19 +542,18 @@ def _restrict(moments: _Moments) -> _Moments:
     flat = gram.reshape(-1, 2, 16)
     gram_c = flat[:, 0] @ kron[0].T + flat[:, 1] @ kron[1].T
     gram_c = gram_c.reshape(-1, 4, 4) + knot_weight[1::2, None, None] * jnp.outer(half, half)
-    halves = (cell[0::2], cell[1::2])
+    halves = (cell[:, 0::2], cell[:, 1::2])
     cell_c = jnp.stack(
         [
             sum(
-                float(_SUBDIVISION[h, a, b]) * halves[h][:, b]
+                float(_SUBDIVISION[h, a, b]) * halves[h][b]
                 for h in range(2)
                 for b in range(4)
                 if _SUBDIVISION[h, a, b]
             )
             + float(_HALF_BASIS[a]) * knot[1::2]
             for a in range(4)
-        ],
-        axis=1,
+        ]
     )
     return _Moments(gram_c, knot_weight[0::2], cell_c, knot[0::2])
 
@@ -566,7 +569,7 @@ class _Laid(NamedTuple):
 
     gram: Array  # (4, 4, P): batch last
     knot_weight: Array  # (P - 1,)
-    cell: Array  # (P, 4, C)
+    cell: Array  # (4, P, C)
     knot: Array  # (P - 1, C)
 
 
@@ -575,7 +578,7 @@ def _lay(lattices: list[_Moments]) -> _Laid:
     channels = lattices[0].cell.shape[-1]
     gram = [jnp.zeros((3, 4, 4), dtype)]
     knot_weight = [jnp.zeros((2,), dtype)]
-    cell = [jnp.zeros((3, 4, channels), dtype)]
+    cell = [jnp.zeros((4, 3, channels), dtype)]
     knot = [jnp.zeros((2, channels), dtype)]
     for lattice in lattices:
         gram += [lattice.gram, gram[0]]
@@ -585,7 +588,7 @@ def _lay(lattices: list[_Moments]) -> _Laid:
     return _Laid(
         jnp.moveaxis(jnp.concatenate(gram), 0, -1),
         jnp.concatenate(knot_weight),
-        jnp.concatenate(cell),
+        jnp.concatenate(cell, axis=1),
         jnp.concatenate(knot),
     )
 
@@ -631,7 +634,7 @@ def _apply_to_data(rows: Array, laid: _Laid) -> Array:
     """Each window's middle coefficient from the data's moments: `(windows, C)`."""
     windows = rows.shape[-1]
     cell, knot = laid.cell, laid.knot
-    terms = [rows[d + a, :, None] * cell[d : d + windows, a] for d in range(4) for a in range(4)]
+    terms = [rows[d + a, :, None] * cell[a, d : d + windows] for d in range(4) for a in range(4)]
     terms += [alpha[:, None] * knot[e : e + windows] for e, alpha in enumerate(_knot_rows(rows))]
     return sum(terms)
 
@@ -657,7 +660,7 @@ def _curve_operator(rows: Array, laid: _Laid) -> Array:
     return jnp.stack(out)
 
 
-def _ldl_solve(h: Array, b: Array, rcond: Array) -> Array:
+def _ldl_solve(h: Array, b: Array, rcond: Array) -> tuple[Array, Array]:
     """Solve `H x = b` for a batch `(k, k, W)` of PSD matrices, dropping weak directions.
 
     LDL^T without pivoting, in the order of the basis. A direction whose pivot (the part of its
@@ -666,7 +669,7 @@ def _ldl_solve(h: Array, b: Array, rcond: Array) -> Array:
     squares solution over the earliest directions the data determine. No division by a dropped
     pivot, so no NaN. The loops are `fori_loop`s of whole-batch operations with the batch on the
     last axis: on XLA:CPU far cheaper than one LAPACK call per small matrix, and quick to
-    compile.
+    compile. Returns `x` and the number of directions kept (the rank), `(W,)`.
     """
     k = h.shape[0]
     index = jnp.arange(k)
@@ -675,16 +678,17 @@ def _ldl_solve(h: Array, b: Array, rcond: Array) -> Array:
     floor = rcond * jnp.max(jnp.diagonal(h), axis=-1)
 
     def factor(j, carry):
-        a, low, inv = carry
+        a, low, inv, rank = carry
         d = a[j, j]
         keep = d > floor
         inv_d = jnp.where(keep, 1 / jnp.where(keep, d, 1), 0)
         col = jnp.where((index > j)[:, None], a[:, j] * inv_d, 0)
         a = a - col[:, None] * a[j][None]  # eliminate direction j from the rows below
-        return a, low.at[:, j].set(col), inv.at[j].set(inv_d)
+        return a, low.at[:, j].set(col), inv.at[j].set(inv_d), rank + keep
 
     zeros = jnp.zeros_like(b)
-    _, low, inv = jax.lax.fori_loop(0, k, factor, (h, jnp.zeros_like(h), zeros))
+    rank = jnp.zeros(b.shape[1:], jnp.int32)
+    _, low, inv, rank = jax.lax.fori_loop(0, k, factor, (h, jnp.zeros_like(h), zeros, rank))
     y = jax.lax.fori_loop(0, k, lambda j, y: y - low[:, j] * y[j], b)
     z = y * inv
 
@@ -692,7 +696,7 @@ def _ldl_solve(h: Array, b: Array, rcond: Array) -> Array:
         j = k - 1 - i
         return x.at[j].set(z[j] - jnp.sum(low[:, j] * x, axis=0))
 
-    return jax.lax.fori_loop(0, k, back, zeros)
+    return jax.lax.fori_loop(0, k, back, zeros), rank
 
 
 def _window_rows(grams: Array, extents: list[tuple[int, int]], rcond: Array) -> Array:
@@ -701,9 +705,12 @@ def _window_rows(grams: Array, extents: list[tuple[int, int]], rcond: Array) -> 
     The fit is solved in the polynomial basis of `_local_basis`, dropping the directions the
     samples do not determine (`_ldl_solve`). When the window determines all its B-spline
     coefficients this is the plain local least-squares fit; when it does not, the fit is the
-    lowest-degree one the samples determine: 1 sample gives a constant, 2 a line, 3 a parabola
-    (so data at the knots give `(-f_i-1 + 8 f_i - f_i+1) / 6`), 4 a cubic. B-splines beyond the
-    ends of the clip are never determined and get no weight.
+    lowest-degree one the samples determine: 2 sample times give a line, 3 a parabola (so data
+    at the knots give `(-f_i-1 + 8 f_i - f_i+1) / 6`), 4 a cubic. B-splines beyond the ends of
+    the clip are never determined and get no weight. Samples at a single time determine only a
+    constant: at the ends of the clip the window takes it; inside, it takes the minimum-norm
+    fit instead, `phi = G[:, 3] . r / tr(G)^2` (G has rank one), which is what BA gives for an
+    isolated sample: a bump that peaks at the sample and fades smoothly, not a plateau.
 
     **Arguments:**
 
@@ -723,11 +730,15 @@ def _window_rows(grams: Array, extents: list[tuple[int, int]], rcond: Array) -> 
         h_ends = jnp.einsum("iaw,ijw,jbw->abw", q_ends, g[:, :, ends], q_ends)
         h = h.at[:, :, ends].set(h_ends)
         rhs = rhs.at[:, ends].set(q_ends[3])
-    x = _ldl_solve(h, rhs, rcond)
+    x, rank = _ldl_solve(h, rhs, rcond)
     rows = q @ x
     if ends:
         rows = rows.at[:, ends].set(jnp.einsum("iaw,aw->iw", q_ends, x[:, ends]))
-    return rows
+    interior = np.array([e == (0, 6) for e in extents])
+    trace = jnp.trace(g)
+    trace = jnp.where(trace > 0, trace, 1)
+    isolated = (rank == 1) & interior
+    return jnp.where(isolated, g[:, 3] / trace**2, rows)
 
 
 def _ba_level(times, residual, weights, t0, t1, cells: int) -> Array:
@@ -766,13 +777,13 @@ def _qi_levels(times, values, weights, t0, t1, rcond, cells):
     for all levels at once) minus the curve operator applied to the sum of the levels above
     (refined to its lattice): only that 7-term product and the refinement run level by level.
     """
-    lattices = [_sample_moments(times, values, weights, t0, t1, cells[-1])]
-    for _ in cells[1:]:
-        lattices.insert(0, _restrict(lattices[0]))
-    laid = _lay(lattices)
+    finite = jnp.isfinite(t1 - t0)
+    lattices = [_materialise(finite, _sample_moments(times, values, weights, t0, t1, cells[-1]))]
+    for _ in cells[1:]:  # each from the next finer, computed once (not re-fused per use)
+        lattices.insert(0, _materialise(finite, _restrict(lattices[0])))
+    laid = _materialise(finite, _lay(lattices))
     # The window rows depend only on times and weights: one batched solve for all levels.
     extents = [e for m in cells for e in _window_extents(m)]
-    finite = jnp.isfinite(t1 - t0)
     rows = _materialise(finite, _window_rows(_window_grams(laid), extents, rcond))
     data, operator = _materialise(finite, (_apply_to_data(rows, laid), _curve_operator(rows, laid)))
     starts = np.cumsum([0] + [m + 3 for m in cells])
@@ -798,6 +809,33 @@ def _max_residual(residual, weights):
     return jnp.max(jnp.where(weights > 0, jnp.max(jnp.abs(residual), axis=-1), 0), axis=-1)
 
 
+_RESIDUAL_CHUNK = 1024
+
+
+def _residual_maxima(times, values, weights, t0, t1, totals) -> Array:
+    """Largest residual of each level's sum, `(levels,)`, in chunks of samples.
+
+    All levels of a chunk are evaluated together (on XLA:CPU one stacked reduction is several
+    times faster than one per level) and the chunks run in a loop: evaluating every sample at
+    once needs a temporary of `levels x samples x channels` values, and above about 32 MB the
+    allocator maps fresh pages for it on every call (measured: the page faults cost more than
+    the arithmetic).
+    """
+    n = times.shape[0]
+    chunk = min(n, _RESIDUAL_CHUNK)
+    count = -(-n // chunk)
+    pad = count * chunk - n
+    times = jnp.pad(times, (0, pad), constant_values=t0).reshape(count, chunk)
+    values = jnp.pad(values, ((0, pad), (0, 0))).reshape(count, chunk, -1)
+    weights = jnp.pad(weights, (0, pad)).reshape(count, chunk)  # padding has weight 0
+
+    def body(i, best):
+        fitted = jnp.stack([_evaluate_samples(times[i], t0, t1, total) for total in totals])
+        return jnp.maximum(best, _max_residual(values[i][None] - fitted, weights[i]))
+
+    return jax.lax.fori_loop(0, count, body, jnp.zeros(len(totals), values.dtype))
+
+
 def _ba_levels(times, values, weights, t0, t1, cells):
     phis, maxima, residual, total = [], [], values, None
     for m in cells:
@@ -820,10 +858,7 @@ def _fit_multilevel_jit(
         phis, totals = _qi_levels(times, values, weights, t0, t1, rcond, cells)
         if not with_residuals:
             return phis, None
-        # All levels in one pass: on XLA:CPU one stacked reduction is much faster than one
-        # reduction per level.
-        fitted = jnp.stack([_evaluate_samples(times, t0, t1, total) for total in totals])
-        residuals = _max_residual(values[None] - fitted, weights)
+        residuals = _residual_maxima(times, values, weights, t0, t1, totals)
     if tol is not None:
         # Levels after the first one within tolerance are zero (fixed shapes under jit).
         met = residuals <= tol

@@ -254,8 +254,7 @@ def run_demo(
     for p in pins:
         b = skeleton.index(p.bone)
         a, e = p.frames
-        goal = pos_before[a:e, b].mean(axis=0)
-        pin_err.append(np.linalg.norm(pos_after[a:e, b] - goal, axis=-1).max())
+        pin_err.append(np.linalg.norm(pos_after[a:e, b] - pos_before[a:e, b], axis=-1).max())
     reach_err = float(np.linalg.norm(pos_after[frame, hi] - target))
     untouched = [
         f for f in range(motion.num_frames) if np.abs(pos_after[f] - pos_before[f]).max() == 0.0

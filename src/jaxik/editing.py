@@ -84,10 +84,13 @@ class Reach:
 
 @dataclasses.dataclass(frozen=True)
 class Pin:
-    """Hold `bone` at a world position over frames `start <= f < stop` (a foot plant).
+    """Hold `bone` in place over frames `start <= f < stop` (a foot plant).
 
-    `position=None` holds it at its mean position over the range in the original motion, which
-    also removes any sliding the original had.
+    `position=None` keeps the bone where it is in the original motion, frame by frame, so the
+    edit cannot drag it; a `position` holds it at that one world point over the whole range
+    (which also removes sliding, e.g. pass the mean of the original positions). Pins of
+    neighbouring bones (ankle and toe) stay consistent with the default; fixed points must be
+    chosen consistently by the caller, or they may be unreachable together.
     """
 
     bone: str | int
@@ -145,7 +148,7 @@ def detect_contacts(
     `height_tol = 0.02 H`, `speed_tol = 0.3 H` per second. Ranges shorter than `min_frames`
     are dropped.
 
-    **Returns:** one `Pin` (position `None`: where the bone is on average) per contact range.
+    **Returns:** one `Pin` (position `None`: the bone stays on its original path) per contact range.
     """
     h = skeleton.height()
     height_tol = 0.02 * h if height_tol is None else float(height_tol)
@@ -459,8 +462,8 @@ def _gather_constraints(
         world = np.asarray(jax.jit(fk)(skeleton, motion.pose).positions)
     for b, c in pins:
         a, e = c.frames
-        target = np.asarray(c.position) if c.position is not None else world[a:e, b].mean(axis=0)
         for f in range(a, e):
+            target = np.asarray(c.position) if c.position is not None else world[f, b]
             positions[slot[f], pos_bones.index(b)] = target
             pw[slot[f], pos_bones.index(b)] = 1.0
     for b, c in reaches:  # a Reach overrides a Pin of the same bone at that frame

@@ -131,8 +131,14 @@ def _solve_x(vjp_arg, solver, max_steps, history):
 
 
 def _objective_grad(vjp_arg, solver, x):
+    """`J^T r + lam x`, the exact gradient of the objective, from the solver's own
+    linearisation (the closed-form Jacobian where there is one: cheaper to differentiate
+    again than reverse-mode through FK)."""
     problem, pose0 = vjp_arg
-    return jax.grad(solver.parameterise(problem, pose0).objective)(x)
+    param = solver.parameterise(problem, pose0)
+    r, J, _ = param.linearise(x)
+    g = J.T @ r
+    return g + param.rest_weight * x if param.has_rest else g
 
 
 @_solve_x.def_fwd

@@ -249,6 +249,7 @@ class AnalyticLimb(AbstractIKSolver):
     hinge: tuple[float, float, float] | None = eqx.field(static=True, default=None)
     atol: float = 1e-8
     rtol: float = 0.0
+    ftol: float = 0.0
     reach_tol: float = 1e-3
 
     def _targets(self, param: _AbstractParam):

@@ -56,6 +56,7 @@ class Optimistix(AbstractIKSolver):
     solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser
     atol: float = 1e-8
     rtol: float = 0.0
+    ftol: float = 0.0
     reach_tol: float = 1e-3
 
     def _fn(self, param):

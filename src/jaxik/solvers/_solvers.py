@@ -44,12 +44,13 @@ class AbstractIKSolver(eqx.Module):
     count it). That keeps a single copy of FK + Jacobian in the compiled loop.
 
     Concrete solvers define the float fields `atol` (target tolerance: position error over
-    the problem's scale, or radians), `rtol` (a step below `rtol * (1 + |x|)`, or a relative
-    change of the objective below `rtol`, has stalled), `reach_tol` (see `terminate`) and,
-    where a rest term applies, `rest_rtol` (stop once the targets are within `reach_tol` and
-    a step improves the objective by less than this fraction; 0 runs to full convergence, as
-    exact implicit gradients need) after their own hyperparameters, so that the main
-    hyperparameter can be given positionally (`DampedLeastSquares(0.1)`).
+    the problem's scale, or radians), `rtol` (a step below `rtol * (1 + |x|)` has stalled),
+    `ftol` (so has a step changing the objective by less than this fraction: slow progress
+    towards an unreachable target), `reach_tol` (see `terminate`) and, where a rest term
+    applies, `rest_rtol` (stop once the targets are within `reach_tol` and a step improves
+    the objective by less than this fraction; 0 runs to full convergence, as exact implicit
+    gradients need), after their own hyperparameters, so that the main hyperparameter can be
+    given positionally (`DampedLeastSquares(0.1)`).
     """
 
     def parameterise(self, problem: Problem, pose0) -> _AbstractParam:
@@ -94,8 +95,10 @@ def _small_change(cost_old: Array, cost_new: Array, rtol: float) -> Array:
     return jnp.abs(cost_old - cost_new) <= rtol * cost_old
 
 
-def _stalled(dx: Array, x: Array, cost_old: Array, cost_new: Array, rtol: float) -> Array:
-    return _small_step(dx, x, rtol) | _small_change(cost_old, cost_new, rtol)
+def _stalled(dx, x, cost_old, cost_new, solver) -> Array:
+    rtol = effective_rtol(solver.rtol, x.dtype)
+    ftol = effective_rtol(solver.ftol, x.dtype)
+    return _small_step(dx, x, rtol) | _small_change(cost_old, cost_new, ftol)
 
 
 def _rest_settled(param, solver, err: Array, cost_old: Array, cost_new: Array) -> Array:
@@ -200,8 +203,7 @@ class _AbstractLinearised(AbstractIKSolver):
         x_new = x + dx
         r, J, err = param.linearise(x_new)
         cost = _cost(r, x_new, param.rest_weight)
-        rtol = effective_rtol(self.rtol, x.dtype)
-        stalled = _stalled(dx, x, state.cost, cost, rtol)
+        stalled = _stalled(dx, x, state.cost, cost, self)
         stalled = (stalled | _rest_settled(param, self, err, state.cost, cost)) & ~state.fresh
         return x_new, _LinState(r, J, err, cost, stalled, jnp.asarray(False))
 
@@ -214,6 +216,7 @@ class JacobianTranspose(_AbstractLinearised):
 
     atol: float = 1e-8
     rtol: float = 1e-12
+    ftol: float = 1e-12
     reach_tol: float = 1e-3
     rest_rtol: float = 1e-3
 
@@ -238,6 +241,7 @@ class PseudoInverse(_AbstractLinearised):
     max_step: float | None = 1.0
     atol: float = 1e-8
     rtol: float = 1e-10
+    ftol: float = 1e-6
     reach_tol: float = 1e-3
     rest_rtol: float = 1e-3
 
@@ -260,6 +264,7 @@ class DampedLeastSquares(_AbstractLinearised):
     damping: float = 1e-2
     atol: float = 1e-8
     rtol: float = 1e-10
+    ftol: float = 1e-6
     reach_tol: float = 1e-3
     rest_rtol: float = 1e-3
 
@@ -284,6 +289,7 @@ class SelectivelyDampedLeastSquares(_AbstractLinearised):
     rcond: float = 1e-10
     atol: float = 1e-8
     rtol: float = 1e-10
+    ftol: float = 1e-6
     reach_tol: float = 1e-3
     rest_rtol: float = 1e-3
 
@@ -326,6 +332,7 @@ class GaussNewton(_AbstractLinearised):
     max_step: float | None = 1.0
     atol: float = 1e-8
     rtol: float = 1e-10
+    ftol: float = 1e-6
     reach_tol: float = 1e-3
     rest_rtol: float = 1e-3
 
@@ -350,13 +357,15 @@ class LevenbergMarquardt(AbstractIKSolver):
     """Levenberg-Marquardt with Nielsen's damping update (accept/reject by gain ratio).
 
     `dx = -(J^T J + (lam + mu) I)^-1 (J^T r + lam x)`; `mu` starts at
-    `damping * max(diag(J^T J))`; a step is accepted when it lowers the objective. Robust at
+    `damping * max(diag(J^T J))` (small: IK usually starts near a solution, and rejected
+    steps raise `mu` quickly); a step is accepted when it lowers the objective. Robust at
     singular poses and unreachable targets; as fast as Gauss-Newton near a solution.
     """
 
-    damping: float = 1e-3
+    damping: float = 1e-6
     atol: float = 1e-8
     rtol: float = 1e-10
+    ftol: float = 1e-6
     reach_tol: float = 1e-3
     rest_rtol: float = 1e-3
 
@@ -386,10 +395,9 @@ class LevenbergMarquardt(AbstractIKSolver):
         def pick(a, b):
             return jnp.where(accept, a, b)
 
-        rtol = effective_rtol(self.rtol, x.dtype)
         stalled = (
-            _small_step(dx, x, rtol)
-            | (accept & _small_change(state.cost, cost_c, rtol))
+            _small_step(dx, x, effective_rtol(self.rtol, x.dtype))
+            | (accept & _small_change(state.cost, cost_c, effective_rtol(self.ftol, x.dtype)))
             | (accept & _rest_settled(param, self, errc, state.cost, cost_c))
             | ~jnp.isfinite(mu)
         ) & ~fresh

@@ -393,6 +393,10 @@ class WholeBody(AbstractIKSolver):
     def reach_tol(self):
         return self.solver.reach_tol
 
+    @property
+    def ftol(self):
+        return self.solver.ftol
+
     def parameterise(self, problem, pose0):
         limbs = self.limbs if self.limbs is not None else guess_limbs(problem.skeleton)
         return _WholeBodyParam(problem, pose0, limbs)
