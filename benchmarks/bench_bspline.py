@@ -11,9 +11,11 @@ output says so.
 Prints the time after compilation (median and best of several runs, `block_until_ready`), the
 compile time apart, the largest error over all samples and channels, and scipy's
 `make_lsq_spline` on the finest knots timed in the same run (both of its methods), with the
-ratio. Because the quasi-interpolant is a local projection, at equal knots its error is a
-little above global least squares; the last line compares at equal or better error (one more
-level for jaxik).
+ratio (with and without jaxik's per-level residuals, which scipy does not compute). Errors
+are given as the largest and the RMS error over all samples and channels: the mocap clip has a
+few glitched frames that dominate the largest error of any smooth fit. Because the
+quasi-interpolant is a local projection, at equal knots its error is a little above global
+least squares; the last line compares at equal or better RMS error (one more level for jaxik).
 """
 
 from __future__ import annotations
@@ -128,16 +130,22 @@ def main(argv=None):
     base, levels = args.base_cells, args.levels
     finest = base * 2 ** (levels - 1)
 
-    def compiled(levels):
-        fit = jax.jit(lambda t, z: fit_multilevel(t, z, base, levels=levels))
+    def compiled(levels, residuals=True):
+        fit = jax.jit(lambda t, z: fit_multilevel(t, z, base, levels=levels, residuals=residuals))
         start = time.perf_counter()
         exe = fit.lower(t, z).compile()
         return exe, time.perf_counter() - start
 
+    def errors(curve):
+        e = np.asarray(curve(t), np.float64) - data
+        return float(np.abs(e).max()), float(np.sqrt(np.mean(e**2)))
+
     fit_c, compile_s = compiled(levels)
     ml = fit_c(t, z)
-    err = float(np.abs(np.asarray(ml.collapse()(t), np.float64) - data).max())
+    err, rms = errors(ml.collapse())
     run_med, run_min = timeit(lambda: fit_c(t, z), args.repeats)
+    bare_c, _ = compiled(levels, residuals=False)
+    bare_med, bare_min = timeit(lambda: bare_c(t, z), args.repeats)
     # the public call on numpy input, with its input checks (compiled kernels are cached)
     fit_multilevel(times, data.astype(np.dtype(dtype)), base, levels=levels)
     eager_med, _ = timeit(
@@ -154,13 +162,14 @@ def main(argv=None):
 
         spline = lsq()
         med, _ = timeit(lsq, 3)
-        scipy[method] = (med, float(np.abs(spline(times) - data).max()))
+        e = spline(times) - data
+        scipy[method] = (med, float(np.abs(e).max()), float(np.sqrt(np.mean(e**2))))
     best = min(scipy, key=lambda m: scipy[m][0])
 
     # equal or better error: jaxik with one more level against scipy on `finest` knots
     fit_more, compile_more = compiled(levels + 1)
     more = fit_more(t, z)
-    err_more = float(np.abs(np.asarray(more.collapse()(t), np.float64) - data).max())
+    err_more, rms_more = errors(more.collapse())
     more_med, _ = timeit(lambda: fit_more(t, z), args.repeats)
 
     res = {
@@ -178,15 +187,20 @@ def main(argv=None):
         "run_ms_best": run_min * 1e3,
         "compile_s": compile_s,
         "eager_call_ms_median": eager_med * 1e3,
+        "run_ms_median_without_residuals": bare_med * 1e3,
+        "run_ms_best_without_residuals": bare_min * 1e3,
         "max_error": err,
+        "rms_error": rms,
         "residuals_per_level": [float(r) for r in np.asarray(ml.residuals)],
         "scipy_ms": {m: v[0] * 1e3 for m, v in scipy.items()},
         "scipy_max_error": {m: v[1] for m, v in scipy.items()},
+        "scipy_rms_error": {m: v[2] for m, v in scipy.items()},
         "ratio_vs_scipy": scipy[best][0] / run_med,
         "more_levels": levels + 1,
         "more_run_ms_median": more_med * 1e3,
         "more_compile_s": compile_more,
         "more_max_error": err_more,
+        "more_rms_error": rms_more,
         "more_ratio_vs_scipy": scipy[best][0] / more_med,
     }
     print(f"B-spline benchmark: {args.frames:,} frames x {data.shape[1]} channels, {res['dtype']}")
@@ -194,23 +208,28 @@ def main(argv=None):
     print(f"  machine: {res['machine']}, jax {jax.__version__}, {res['devices']}")
     print(f"  jaxik fit_multilevel, {levels} quasi-interpolant levels ({base}..{finest} cells)")
     print(f"    run (jit)       {run_med * 1e3:8.2f} ms median, {run_min * 1e3:.2f} ms best")
+    print(
+        f"    without the per-level residuals {bare_med * 1e3:.2f} ms median, "
+        f"{bare_min * 1e3:.2f} ms best"
+    )
     print(f"    compile         {compile_s:8.2f} s")
     print(f"    eager call      {eager_med * 1e3:8.2f} ms (numpy in, input checks)")
-    print(
-        f"    max error       {err:8.2e}   residual per level: "
-        + " ".join(f"{r:.1e}" for r in res["residuals_per_level"])
-    )
-    for method, (med, e) in scipy.items():
+    print(f"    error           max {err:.2e}, RMS {rms:.2e}")
+    print("    residual per level " + " ".join(f"{r:.1e}" for r in res["residuals_per_level"]))
+    for method, (med, e, r) in scipy.items():
         print(
-            f"  scipy make_lsq_spline ({finest} cells, {method:7s}) "
-            f"{med * 1e3:8.2f} ms, max error {e:.2e}"
+            f"  scipy make_lsq_spline ({finest} cells, {method:7s}) {med * 1e3:8.2f} ms, "
+            f"error max {e:.2e}, RMS {r:.2e}"
         )
     print(f"  ratio (scipy {best} / jaxik)   {res['ratio_vs_scipy']:8.1f} x faster")
-    verdict = "equal or better" if err_more <= scipy[best][1] else "WORSE"
     print(
-        f"  at {verdict} error: jaxik {levels + 1} levels ({2 * finest} cells) "
-        f"{more_med * 1e3:.2f} ms, max error {err_more:.2e}, vs scipy {finest} cells: "
-        f"{res['more_ratio_vs_scipy']:.1f} x faster"
+        f"  ratio without residuals (scipy computes none) {scipy[best][0] / bare_med:8.1f} x faster"
+    )
+    verdict = "equal or better" if rms_more <= scipy[best][2] else "WORSE"
+    print(
+        f"  at {verdict} RMS error: jaxik {levels + 1} levels ({2 * finest} cells) "
+        f"{more_med * 1e3:.2f} ms, error max {err_more:.2e}, RMS {rms_more:.2e}, "
+        f"vs scipy {finest} cells: {res['more_ratio_vs_scipy']:.1f} x faster"
     )
     outdir = ROOT / "benchmarks" / "out"
     outdir.mkdir(exist_ok=True)
