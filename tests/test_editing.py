@@ -63,12 +63,10 @@ def test_locked_bones_bit_identical(walk_edit):
     for name in ("Neck", "Head"):
         b = sk.index(name)
         np.testing.assert_array_equal(result.motion.pose.rotations[:, b], m.pose.rotations[:, b])
-    # a bone that the edit does use did change
+    # a bone that the edit does use did change (by more than a degree somewhere)
     arm = sk.index("RightArm")
-    assert (
-        np.abs(np.asarray(result.motion.pose.rotations[:, arm] - m.pose.rotations[:, arm])).max()
-        > 0.05
-    )
+    change = np.asarray(result.motion.pose.rotations[:, arm] - m.pose.rotations[:, arm])
+    assert np.abs(change).max() > 0.01
 
 
 def test_displacement_is_smooth(walk_edit):

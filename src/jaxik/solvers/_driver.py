@@ -210,8 +210,7 @@ def solve(
     max_steps = int(max_steps)
     x, steps, result, hist = _solve_x((problem, pose0), solver, max_steps, bool(history))
     param = solver.parameterise(problem, pose0)
-    pose = param.to_pose(x)
-    r, err = param.evaluate(x)
+    pose, r, err = param.evaluate_with_pose(x)
     full = jnp.concatenate([r, jnp.sqrt(param.rest_weight) * x]) if param.has_rest else r
     kinds = np.asarray([isinstance(t, PositionTarget) for t in problem.targets])
     errors = jnp.where(kinds, err * problem.scale, err)

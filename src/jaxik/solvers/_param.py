@@ -59,6 +59,11 @@ class _AbstractParam(eqx.Module):
     def linearise(self, x: Array) -> tuple[Array, Array, Array]:
         """Residual `(m,)`, Jacobian `(m, n)` and scaled per-target errors at `x`."""
 
+    def evaluate_with_pose(self, x: Array) -> tuple[Pose, Array, Array]:
+        """The pose at `x` with its residual rows and scaled errors (one pass)."""
+        r, err = self.evaluate(x)
+        return self.to_pose(x), r, err
+
     @property
     def dtype(self):
         return self.pose0.rotations.dtype

@@ -355,6 +355,11 @@ class _WholeBodyParam(_AbstractParam):
     def evaluate(self, x):
         return self.full.evaluate_pose(self.to_pose(x))
 
+    def evaluate_with_pose(self, x):
+        pose = self.to_pose(x)  # the limbs are solved once, not once per output
+        r, err = self.full.evaluate_pose(pose)
+        return pose, r, err
+
     def linearise(self, x):
         def rows(y):
             r, err = self.evaluate(y)
