@@ -299,10 +299,10 @@ def wb_case(skel):
     return _whole_body_problem(skel, np.random.default_rng(21))
 
 
-@pytest.mark.parametrize(
-    "inner", [LevenbergMarquardt(), JacobianTranspose(atol=1e-7)], ids=["lm", "transpose"]
-)
-def test_whole_body_reaches_targets(skel, wb_case, inner):
+def test_whole_body_reaches_targets(skel, wb_case):
+    """The paper's variant: the transpose step on the 13 parameters (LM is the default, tested
+    on the Mixamo-named skeleton and on CMU data)."""
+    inner = JacobianTranspose(atol=1e-7)
     """Frame 0 reachable; frame 1 the same with the left foot's target 1000 units away."""
     problem, pose0 = wb_case
     far = problem.targets[0].position + jnp.asarray([1000.0, 0.0, 0.0])

@@ -522,11 +522,13 @@ def _sample_moments(times, values, weights, t0, t1, cells: int) -> _Moments:
     wb = w_cell[:, None] * b
     gram = _segment_sum((wb[:, :, None] * b[:, None, :]).reshape(-1, 16), c, cells)
     knot_weight = _segment_sum(w_knot, k, cells + 1)
-    # One scatter for both: a knot sample has a zero cell part and vice versa.
-    coef = jnp.concatenate([wb, w_knot[:, None]], axis=1)
-    both = _segment_sum(coef[:, :, None] * values[:, None, :], jnp.where(on_knot, k, c), cells + 1)
-    cell = jnp.moveaxis(both[:cells, :4], 1, 0)  # piece-major: contiguous (m, C) slices
-    return _Moments(gram.reshape(-1, 4, 4), knot_weight, cell, both[:, 4])
+    # One scatter for both, 4 values per sample: a cell sample adds w B_a z to row c, a knot
+    # sample adds (w z, 0, 0, 0) to row cells + k.
+    coef = jnp.where(on_knot[:, None], jnp.zeros_like(b).at[:, 0].set(w_knot), wb)
+    row = jnp.where(on_knot, cells + k, c)
+    both = _segment_sum(coef[:, :, None] * values[:, None, :], row, 2 * cells + 1)
+    cell = jnp.moveaxis(both[:cells], 1, 0)  # piece-major: contiguous (m, C) slices
+    return _Moments(gram.reshape(-1, 4, 4), knot_weight, cell, both[cells:, 0])
 
 
 def _restrict(moments: _Moments) -> _Moments:

@@ -799,26 +799,35 @@ class Keyframes:
         if not times_s:
             raise ValueError("no keys to make a layer from")
         frames = np.array([min(max(t * motion.fps, 0.0), n - 1) for t in times_s])
-        rot = np.asarray(motion.pose.rotations, np.float64)
-        root = np.asarray(motion.pose.root_position, np.float64)
         fi = np.clip(np.round(frames).astype(int), 0, n - 1)
-        d_root = np.zeros((len(frames), 3))
-        d_rot = np.zeros((len(frames), skeleton.num_bones, 3))
-        w = np.zeros(len(frames))
-        for k, t in enumerate(times_s):
-            for name, keys in self.rotation_keys.items():
-                for kt, kq in keys:
-                    if kt == t:
-                        b = skeleton.index(name)
-                        d_rot[k, b] = np.asarray(quat.difference(rot[fi[k], b], np.asarray(kq)))
-                        w[k] = 1.0
-            for kt, kp in self.root_keys:
-                if kt == t:
-                    d_root[k] = np.asarray(kp) - root[fi[k]]
-                    w[k] = 1.0
         cells = cells or max(1, min(len(frames) * 2, n - 1))
-        curve = fit_displacement(frames, d_root, d_rot, cells, w, t0=0.0, t1=float(n - 1))
-        return DisplacementLayer((curve,), skeleton.names, n, motion.fps)
+        levels: list[BSpline] = []
+        current = motion
+        # A few residual passes (levels of the same size): sparse keys give rank-deficient
+        # local fits, so one pass need not hit them exactly; each pass fits what is left.
+        for _ in range(24):
+            rot = np.asarray(current.pose.rotations, np.float64)
+            root = np.asarray(current.pose.root_position, np.float64)
+            d_root = np.zeros((len(frames), 3))
+            d_rot = np.zeros((len(frames), skeleton.num_bones, 3))
+            w = np.zeros(len(frames))
+            for k, t in enumerate(times_s):
+                for name, keys in self.rotation_keys.items():
+                    for kt, kq in keys:
+                        if kt == t:
+                            b = skeleton.index(name)
+                            d_rot[k, b] = np.asarray(quat.difference(rot[fi[k], b], np.asarray(kq)))
+                            w[k] = 1.0
+                for kt, kp in self.root_keys:
+                    if kt == t:
+                        d_root[k] = np.asarray(kp) - root[fi[k]]
+                        w[k] = 1.0
+            if levels and max(np.abs(d_rot).max(), np.abs(d_root).max()) < 1e-10:
+                break
+            curve = fit_displacement(frames, d_root, d_rot, cells, w, t0=0.0, t1=float(n - 1))
+            levels.append(curve)
+            current = DisplacementLayer((curve,), skeleton.names, n, motion.fps).apply(current)
+        return DisplacementLayer(tuple(levels), skeleton.names, n, motion.fps)
 
 
 def _interp_values(kt, kv, t, interpolation):
