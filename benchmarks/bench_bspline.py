@@ -93,13 +93,16 @@ def load_signal(frames: int, channels: int = 96) -> tuple[np.ndarray, np.ndarray
     return np.arange(frames) / fps, data, what
 
 
-def timeit(f, repeats: int) -> tuple[float, float]:
-    ts = []
+def timeit(f, repeats: int) -> tuple[float, float, float]:
+    """Median and best wall time, and median CPU time of this process (steadier when the
+    machine is shared), in seconds."""
+    ts, cs = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         jax.block_until_ready(f())
         ts.append(time.perf_counter() - t)
-    return float(np.median(ts)), float(np.min(ts))
+        cs.append(time.process_time() - c)
+    return float(np.median(ts)), float(np.min(ts)), float(np.median(cs))
 
 
 def knots(t0: float, t1: float, cells: int) -> np.ndarray:
@@ -143,12 +146,12 @@ def main(argv=None):
     fit_c, compile_s = compiled(levels)
     ml = fit_c(t, z)
     err, rms = errors(ml.collapse())
-    run_med, run_min = timeit(lambda: fit_c(t, z), args.repeats)
+    run_med, run_min, run_cpu = timeit(lambda: fit_c(t, z), args.repeats)
     bare_c, _ = compiled(levels, residuals=False)
-    bare_med, bare_min = timeit(lambda: bare_c(t, z), args.repeats)
+    bare_med, bare_min, bare_cpu = timeit(lambda: bare_c(t, z), args.repeats)
     # the public call on numpy input, with its input checks (compiled kernels are cached)
     fit_multilevel(times, data.astype(np.dtype(dtype)), base, levels=levels)
-    eager_med, _ = timeit(
+    eager_med, _, _ = timeit(
         lambda: fit_multilevel(times, data.astype(np.dtype(dtype)), base, levels=levels).levels,
         max(3, args.repeats // 5),
     )
@@ -161,16 +164,16 @@ def main(argv=None):
             return make_lsq_spline(times, data, k, k=3, method=method)
 
         spline = lsq()
-        med, _ = timeit(lsq, 3)
+        med, _, cpu = timeit(lsq, 5)
         e = spline(times) - data
-        scipy[method] = (med, float(np.abs(e).max()), float(np.sqrt(np.mean(e**2))))
+        scipy[method] = (med, float(np.abs(e).max()), float(np.sqrt(np.mean(e**2))), cpu)
     best = min(scipy, key=lambda m: scipy[m][0])
 
     # equal or better error: jaxik with one more level against scipy on `finest` knots
     fit_more, compile_more = compiled(levels + 1)
     more = fit_more(t, z)
     err_more, rms_more = errors(more.collapse())
-    more_med, _ = timeit(lambda: fit_more(t, z), args.repeats)
+    more_med, _, _ = timeit(lambda: fit_more(t, z), args.repeats)
 
     res = {
         "data": what,
@@ -185,16 +188,20 @@ def main(argv=None):
         "devices": str(jax.devices()),
         "run_ms_median": run_med * 1e3,
         "run_ms_best": run_min * 1e3,
+        "run_cpu_ms_median": run_cpu * 1e3,
+        "load_average_1min": os.getloadavg()[0],
         "compile_s": compile_s,
         "eager_call_ms_median": eager_med * 1e3,
         "run_ms_median_without_residuals": bare_med * 1e3,
         "run_ms_best_without_residuals": bare_min * 1e3,
+        "run_cpu_ms_median_without_residuals": bare_cpu * 1e3,
         "max_error": err,
         "rms_error": rms,
         "residuals_per_level": [float(r) for r in np.asarray(ml.residuals)],
         "scipy_ms": {m: v[0] * 1e3 for m, v in scipy.items()},
         "scipy_max_error": {m: v[1] for m, v in scipy.items()},
         "scipy_rms_error": {m: v[2] for m, v in scipy.items()},
+        "scipy_cpu_ms": {m: v[3] * 1e3 for m, v in scipy.items()},
         "ratio_vs_scipy": scipy[best][0] / run_med,
         "more_levels": levels + 1,
         "more_run_ms_median": more_med * 1e3,
@@ -205,21 +212,27 @@ def main(argv=None):
     }
     print(f"B-spline benchmark: {args.frames:,} frames x {data.shape[1]} channels, {res['dtype']}")
     print(f"  data: {what}")
-    print(f"  machine: {res['machine']}, jax {jax.__version__}, {res['devices']}")
+    print(
+        f"  machine: {res['machine']}, jax {jax.__version__}, {res['devices']}, "
+        f"load average {res['load_average_1min']:.1f}"
+    )
     print(f"  jaxik fit_multilevel, {levels} quasi-interpolant levels ({base}..{finest} cells)")
-    print(f"    run (jit)       {run_med * 1e3:8.2f} ms median, {run_min * 1e3:.2f} ms best")
+    print(
+        f"    run (jit)       {run_med * 1e3:8.2f} ms median, {run_min * 1e3:.2f} ms best, "
+        f"{run_cpu * 1e3:.2f} ms CPU"
+    )
     print(
         f"    without the per-level residuals {bare_med * 1e3:.2f} ms median, "
-        f"{bare_min * 1e3:.2f} ms best"
+        f"{bare_min * 1e3:.2f} ms best, {bare_cpu * 1e3:.2f} ms CPU"
     )
     print(f"    compile         {compile_s:8.2f} s")
     print(f"    eager call      {eager_med * 1e3:8.2f} ms (numpy in, input checks)")
     print(f"    error           max {err:.2e}, RMS {rms:.2e}")
     print("    residual per level " + " ".join(f"{r:.1e}" for r in res["residuals_per_level"]))
-    for method, (med, e, r) in scipy.items():
+    for method, (med, e, r, cpu) in scipy.items():
         print(
-            f"  scipy make_lsq_spline ({finest} cells, {method:7s}) {med * 1e3:8.2f} ms, "
-            f"error max {e:.2e}, RMS {r:.2e}"
+            f"  scipy make_lsq_spline ({finest} cells, {method:7s}) {med * 1e3:8.2f} ms "
+            f"({cpu * 1e3:.2f} ms CPU), error max {e:.2e}, RMS {r:.2e}"
         )
     print(f"  ratio (scipy {best} / jaxik)   {res['ratio_vs_scipy']:8.1f} x faster")
     print(

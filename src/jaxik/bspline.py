@@ -109,8 +109,21 @@ def _locate(times: Array, t0: Array, t1: Array, cells: int, clamp: bool) -> tupl
 def _evaluate_at(control_points: Array, c: Array, u: Array, derivative: int = 0) -> Array:
     """Sum of the 4 control rows `c .. c + 3` weighted by the basis at `u`."""
     b = _basis(u.astype(control_points.dtype), derivative)
-    # `c` is clipped to the cells, so the rows exist (and XLA need not check).
-    rows = [control_points.at[c + a].get(mode="promise_in_bounds") for a in range(4)]
+    # `c` is clipped to the cells, so the rows exist: a plain row gather, without the bounds
+    # checks and negative-index wrapping of `x[i]`.
+    numbers = jax.lax.GatherDimensionNumbers(
+        offset_dims=(c.ndim,), collapsed_slice_dims=(0,), start_index_map=(0,)
+    )
+    rows = [
+        jax.lax.gather(
+            control_points,
+            (c + a)[..., None],
+            numbers,
+            (1, *control_points.shape[1:]),
+            mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+        )
+        for a in range(4)
+    ]
     return sum(b[..., a, None] * rows[a] for a in range(4))
 
 
@@ -984,7 +997,7 @@ def fit_multilevel(
     - `t0`, `t1`: the domain; default the smallest and largest sample time.
     - `rcond`: for the quasi-interpolant, as in `fit_quasi_interpolant`.
     - `residuals`: report the largest residual after each level. For the quasi-interpolant
-      this is one more pass over the samples per level (about a third of the time of a
+      this is one more pass over the samples per level (a third to a half of the time of a
       multilevel fit); `False` skips it unless `tol` needs it.
 
     **Returns:**
