@@ -21,7 +21,6 @@ import functools
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -312,7 +311,9 @@ class DisplacementLayer(eqx.Module):
             data = buf.getvalue()
         else:
             raise ValueError(f"{path}: a layer is saved as .json or .npz, not {path.suffix!r}")
-        _atomic_write(path, data)
+        from .io._binary import atomic_write
+
+        atomic_write(path, data)
 
 
 def load_layer(path: str | os.PathLike) -> DisplacementLayer:
@@ -343,23 +344,6 @@ def apply_layers(
     for layer in layers:
         motion = layer.apply(motion, skeleton)
     return motion
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 # ---------------------------------------------------------------------------------------------
