@@ -3,6 +3,7 @@
 from importlib.metadata import PackageNotFoundError, version
 
 from . import quat as quat
+from . import solvers as solvers
 from .fk import Transforms as Transforms
 from .fk import fk as fk
 from .fk import fk_matrices as fk_matrices

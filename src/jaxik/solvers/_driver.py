@@ -9,9 +9,8 @@ import jax.tree_util as jtu
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from .. import quat
 from ..pose import Motion, Pose
-from ._param import _AbstractParam
+from ._param import _AbstractParam, norm
 from ._problem import OrientationTarget, PositionTarget, Problem
 from ._results import RESULTS
 from ._solvers import AbstractIKSolver, LevenbergMarquardt
@@ -214,7 +213,7 @@ def solve(
     full = jnp.concatenate([r, jnp.sqrt(param.rest_weight) * x]) if param.has_rest else r
     kinds = np.asarray([isinstance(t, PositionTarget) for t in problem.targets])
     errors = jnp.where(kinds, err * problem.scale, err)
-    sol = Solution(pose, quat.safe_norm(full), errors, steps, result, hist)
+    sol = Solution(pose, norm(full), errors, steps, result, hist)
     if throw:
         sol = result.error_if(sol, result != RESULTS.successful)
     return sol

@@ -17,7 +17,6 @@ import numpy as np
 from jaxtyping import Array
 
 from .. import quat
-from ..fk import fk
 from ..pose import Pose
 from ..skeleton import Skeleton
 from ._problem import OrientationTarget, PositionTarget, Problem
@@ -25,6 +24,15 @@ from ._problem import OrientationTarget, PositionTarget, Problem
 
 def _eps(dtype) -> float:
     return float(jnp.finfo(dtype).eps)
+
+
+def norm(v: Array) -> Array:
+    """Euclidean norm over the last axis, exact down to zero, with a zero (not NaN) gradient
+    at zero (`quat.safe_norm` flushes norms below ~1e-6 to zero in float32: too coarse for
+    reporting errors)."""
+    n2 = jnp.sum(v * v, axis=-1)
+    pos = n2 > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1.0)), 0.0)
 
 
 def effective_atol(atol: float, dtype) -> float:
@@ -95,19 +103,6 @@ class _AbstractParam(eqx.Module):
             leaves.append(t.position if isinstance(t, PositionTarget) else t.rotation)
             leaves.append(t.weight)
         return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves]))
-
-    def target_errors(self, pose: Pose) -> Array:
-        """Unscaled per-target errors at a pose: distances (skeleton units) or angles (rad)."""
-        t = fk(self.problem.skeleton, pose)
-        out = []
-        for bone, target in zip(self.problem.target_bones, self.problem.targets, strict=True):
-            if isinstance(target, PositionTarget):
-                out.append(quat.safe_norm(t.positions[bone] - target.position))
-            else:
-                out.append(
-                    2.0 * quat.safe_norm(quat.difference(target.rotation, t.rotations[bone]))
-                )
-        return jnp.stack(out)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -397,14 +392,14 @@ class _FullBody(_AbstractParam):
             w = jnp.stack([tg[k].weight for k in self.pos_targets]).astype(self.dtype)
             d = (pos_w[self._slots(self.pos_targets)] - goal) / s
             rows.append((jnp.sqrt(w)[:, None] * d).reshape(-1))
-            errs.append(quat.safe_norm(d))
+            errs.append(norm(d))
             parts["pos"] = (pos_w, w)
         if self.ori_targets:
             goal = jnp.stack([tg[k].rotation for k in self.ori_targets]).astype(self.dtype)
             w = jnp.stack([tg[k].weight for k in self.ori_targets]).astype(self.dtype)
             phi = 2.0 * quat.difference(goal, rot_w[self._slots(self.ori_targets)])
             rows.append((jnp.sqrt(w)[:, None] * phi).reshape(-1))
-            errs.append(quat.safe_norm(phi))
+            errs.append(norm(phi))
             parts["ori"] = (goal, phi, w)
         if self.limit_slots:
             rows.append(self._limit_residual(qf))

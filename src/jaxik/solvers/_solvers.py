@@ -116,6 +116,28 @@ def _rest_settled(param, solver, err: Array, cost_old: Array, cost_new: Array) -
     return close & _small_change(cost_old, cost_new, solver.rest_rtol)
 
 
+def _trial(param, solver, x, dx, state, ok):
+    """Evaluate `x + dx` and keep it where it lowers the objective (and `ok(cost)`); the
+    first (`fresh`) pass only evaluates `x0`. Returns `(x, fields, stalled, accept, cost)`
+    with `fields` the new `(r, J, err, cost)` of the state."""
+    fresh = state.fresh
+    xc = x + dx
+    rc, jc, errc = param.linearise(xc)
+    cost_c = _cost(rc, xc, param.rest_weight)
+    accept = fresh | (ok(cost_c) & (cost_c <= state.cost) & jnp.isfinite(cost_c))
+    stalled = (
+        _small_step(dx, x, effective_rtol(solver.rtol, x.dtype))
+        | (accept & _small_change(state.cost, cost_c, effective_rtol(solver.ftol, x.dtype)))
+        | (accept & _rest_settled(param, solver, errc, state.cost, cost_c))
+    ) & ~fresh
+
+    def pick(a, b):
+        return jnp.where(accept, a, b)
+
+    fields = (pick(rc, state.r), pick(jc, state.J), pick(errc, state.err), pick(cost_c, state.cost))
+    return pick(xc, x), fields, stalled, accept, cost_c
+
+
 def _clip_step(dx: Array, max_step: float | None) -> Array:
     if max_step is None:
         return dx
@@ -322,10 +344,23 @@ def _clamp_max_abs(w: Array, d) -> Array:
     return w * jnp.minimum(1.0, d / jnp.where(big > 0, big, 1.0))
 
 
+class _GNState(eqx.Module):
+    r: Float[Array, " m"]
+    J: Float[Array, "m n"]
+    err: Float[Array, " targets"]
+    cost: Float[Array, ""]
+    stalled: Bool[Array, ""]
+    fresh: Bool[Array, ""]
+    alpha: Float[Array, ""]
+
+
 class GaussNewton(_AbstractLinearised):
     """Gauss-Newton: `dx = -(J^T J + lam I)^+ (J^T r + lam x)`, the minimum-norm step when
     the problem is under-determined (row-space Cholesky with a `ridge * mean(diag J J^T)`
-    regulariser). `max_step` caps the largest parameter change of one step.
+    regulariser), with step halving: a step that raises the objective is not taken and the
+    next one is half as long (full steps again once they succeed), so the objective never
+    increases. Near a solution every full step succeeds: plain Gauss-Newton. `max_step` caps
+    the largest parameter change of one step.
     """
 
     ridge: float = 1e-12
@@ -338,8 +373,20 @@ class GaussNewton(_AbstractLinearised):
 
     def direction(self, param, r, J, x):
         scale = jnp.sum(J * J) / J.shape[0]
-        mu = self.ridge * scale + jnp.finfo(J.dtype).tiny
+        # a ridge the dtype can represent: float32 needs ~10 eps to keep J J^T definite
+        ridge = max(self.ridge, 10.0 * float(jnp.finfo(J.dtype).eps))
+        mu = ridge * scale + jnp.finfo(J.dtype).tiny
         return _clip_step(_damped_step(param, r, J, x, mu), self.max_step)
+
+    def init(self, param, x):
+        return _fresh_state(param, x, _GNState, alpha=jnp.ones((), x.dtype))
+
+    def step(self, param, x, state):
+        dx = self.direction(param, state.r, state.J, x)
+        dx = jnp.where(state.fresh, 0.0, state.alpha * dx)
+        x, fields, stalled, accept, _ = _trial(param, self, x, dx, state, lambda c: True)
+        alpha = jnp.where(accept, jnp.minimum(1.0, 2.0 * state.alpha), 0.5 * state.alpha)
+        return x, _GNState(*fields, stalled, jnp.asarray(False), alpha)
 
 
 class _LMState(eqx.Module):
@@ -374,41 +421,21 @@ class LevenbergMarquardt(AbstractIKSolver):
         return _fresh_state(param, x, _LMState, mu=one, nu=2 * one)
 
     def step(self, param, x, state):
-        lam = param.rest_weight
         fresh = state.fresh
         g = _gradient(param, state.r, state.J, x)
         dx = jnp.where(fresh, 0.0, _damped_step(param, state.r, state.J, x, state.mu))
         pred = 0.5 * (state.mu * jnp.sum(dx * dx) - jnp.sum(g * dx))
-        xc = x + dx
-        rc, jc, errc = param.linearise(xc)
-        cost_c = _cost(rc, xc, lam)
-        gain = (state.cost - cost_c) / jnp.where(pred > 0, pred, 1.0)
-        accept = fresh | ((pred > 0) & (cost_c < state.cost) & jnp.isfinite(cost_c))
+        old_cost = state.cost
+        x, fields, stalled, accept, cost_c = _trial(
+            param, self, x, dx, state, lambda c: (pred > 0) & (c < old_cost)
+        )
+        gain = (old_cost - cost_c) / jnp.where(pred > 0, pred, 1.0)
         tiny = jnp.finfo(state.mu.dtype).tiny
         mu_acc = state.mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
         mu = jnp.where(accept, jnp.maximum(mu_acc, tiny), state.mu * state.nu)
-        diag = jnp.max(jnp.sum(jc * jc, axis=0), initial=0.0)
-        mu0 = self.damping * jnp.maximum(diag, jnp.finfo(jc.dtype).eps)
+        diag = jnp.max(jnp.sum(fields[1] * fields[1], axis=0), initial=0.0)
+        mu0 = self.damping * jnp.maximum(diag, jnp.finfo(x.dtype).eps)
         mu = jnp.where(fresh, mu0, mu)
         nu = jnp.where(accept, 2.0, 2.0 * state.nu)
-
-        def pick(a, b):
-            return jnp.where(accept, a, b)
-
-        stalled = (
-            _small_step(dx, x, effective_rtol(self.rtol, x.dtype))
-            | (accept & _small_change(state.cost, cost_c, effective_rtol(self.ftol, x.dtype)))
-            | (accept & _rest_settled(param, self, errc, state.cost, cost_c))
-            | ~jnp.isfinite(mu)
-        ) & ~fresh
-        new = _LMState(
-            pick(rc, state.r),
-            pick(jc, state.J),
-            pick(errc, state.err),
-            pick(cost_c, state.cost),
-            stalled,
-            jnp.asarray(False),
-            mu,
-            nu,
-        )
-        return pick(xc, x), new
+        stalled = stalled | (~jnp.isfinite(mu) & ~fresh)
+        return x, _LMState(*fields, stalled, jnp.asarray(False), mu, nu)
