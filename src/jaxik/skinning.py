@@ -26,7 +26,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import quat
-from .fk import Transforms, fk
+from .fk import Transforms, _qrot, fk
 from .mesh import Mesh
 from .pose import Motion, Pose
 from .skeleton import Skeleton
@@ -230,7 +230,7 @@ def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False
         qip = tuple(qi[:, c][:, None] for c in range(4))
         r = _qmul_planes(qwp, qip)  # skinning rotation, (J, b) planes
         ti = tuple(ib[:, c, 3][:, None] for c in range(3))
-        rot_ti = _rotate_planes(qwp, ti)
+        rot_ti = _qrot(qwp, ti)
         t = tuple(pwp[c] + rot_ti[c] for c in range(3))
         d = _qmul_planes((jnp.zeros_like(t[0]), *t), r)
         d = tuple(0.5 * x for x in d)
@@ -257,28 +257,15 @@ def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False
             v0[0] * ve[1] - v0[1] * ve[0],
         )
         trans = tuple(2.0 * (w0 * ve[c] - we * v0[c] + cr[c]) for c in range(3))
-        p = _rotate_planes(c0, tuple(v[c] for c in range(3)))
+        p = _qrot(c0, tuple(v[c] for c in range(3)))
         out = jnp.stack([p[c] + trans[c] for c in range(3)], axis=-1).transpose(1, 0, 2)
         if not normals:
             return out
-        nr = _rotate_planes(c0, tuple(nrm0[c] for c in range(3)))
+        nr = _qrot(c0, tuple(nrm0[c] for c in range(3)))
         return out, jnp.stack(nr, axis=-1).transpose(1, 0, 2)
 
     out = _by_chunks(blend, qw.reshape(n, -1, 4), pw.reshape(n, -1, 3))
     return jax.tree.map(lambda y: y.reshape(*batch, nv, 3), out)
-
-
-def _rotate_planes(q, v):
-    w, x, y, z = q
-    vx, vy, vz = v
-    tx = 2.0 * (y * vz - z * vy)
-    ty = 2.0 * (z * vx - x * vz)
-    tz = 2.0 * (x * vy - y * vx)
-    return (
-        vx + w * tx + (y * tz - z * ty),
-        vy + w * ty + (z * tx - x * tz),
-        vz + w * tz + (x * ty - y * tx),
-    )
 
 
 _METHODS = ("lbs", "dqs")

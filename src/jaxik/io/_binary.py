@@ -47,26 +47,39 @@ class FormatError(ValueError):
         super().__init__(text if self.path is None else f"{self.path}: {text}")
 
 
-def atomic_write(path: str | os.PathLike, data: bytes) -> Path:
+def atomic_write(path: str | os.PathLike, data: bytes, what: str = "file") -> Path:
     """Write `data` to `path` atomically: a temporary file in the same folder, then `os.replace`.
 
-    A crash or an exception leaves either the old file or the new one, never half of one.
+    A crash or an exception leaves either the old file or the new one, never half of one. The
+    new file keeps an existing file's permissions (or gets the umask's defaults), and an
+    `OSError` names `path`, not the temporary file: "cannot save <what>: ...".
     """
     path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        mode = path.stat().st_mode & 0o777
+    except OSError:
+        umask = os.umask(0)
+        os.umask(umask)
+        mode = 0o666 & ~umask
+    folder = path.parent if str(path.parent) else Path(".")
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, mode)
         os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+        tmp = None
+    except OSError as e:
+        raise OSError(e.errno, f"cannot save {what}: {e.strerror}", os.fspath(path)) from e
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
     return path
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 import itertools
 import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +27,7 @@ import numpy as np
 
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
+from ._binary import atomic_write
 
 __all__ = [
     "BVHError",
@@ -784,32 +784,4 @@ def save_bvh(
     """
     where = os.fspath(path)
     text = _format(skeleton, motion, root_offset, decimals, where)
-    _atomic_write(Path(path), text.encode("utf-8"))
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write to a temporary file beside `path`, then rename it over `path`."""
-    try:
-        mode = path.stat().st_mode & 0o777
-    except OSError:
-        umask = os.umask(0)
-        os.umask(umask)
-        mode = 0o666 & ~umask
-    tmp = None
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-        tmp = None
-    except OSError as e:
-        raise OSError(e.errno, f"cannot save BVH file: {e.strerror}", os.fspath(path)) from e
-    finally:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
+    atomic_write(path, text.encode("utf-8"), "BVH file")
