@@ -229,6 +229,48 @@ def test_convergence_order_about_four():
     assert np.all(errors[:-1] / errors[1:] > 12), errors
 
 
+def test_per_channel_weights_equal_separate_fits(dense):
+    """Each channel fitted with its own weight column equals fitting it alone, concrete
+    (columns deduplicated) or traced (one group per channel); an all-zero column gives 0."""
+    values = np.concatenate([smooth(dense), cubic(dense)[:, :2]], axis=1)
+    w = np.ones_like(values)
+    w[dense < 1.2, 1] = 0.0  # a channel constrained on part of the clip only
+    w[:, 2] = np.where(dense > 2.0, 0.5, 0.0)
+    w[:, 3] = 0.0
+    w[:, 4] = w[:, 1]  # shares channel 1's pattern
+    curve = fit_quasi_interpolant(dense, values, CELLS, w)
+    alone = np.stack(
+        [
+            np.asarray(fit_quasi_interpolant(dense, values[:, k], CELLS, w[:, k]).control_points)[
+                :, 0
+            ]
+            for k in range(values.shape[1])
+        ],
+        axis=1,
+    )
+    cp = np.asarray(curve.control_points)
+    np.testing.assert_allclose(cp, alone, rtol=0, atol=1e-9)
+    assert np.all(cp[:, 3] == 0.0)
+    assert np.any(cp[:, 1] != cp[:, 0])  # the weights changed the fit
+    traced = jax.jit(lambda ww: fit_quasi_interpolant(dense, values, CELLS, ww).control_points)
+    np.testing.assert_allclose(np.asarray(traced(w)), alone, rtol=0, atol=1e-7)
+
+
+def test_vmap_over_fits_equals_a_loop(dense):
+    """Fits batched with `jax.vmap` (over values, weights and times) equal unbatched fits."""
+    rng = np.random.default_rng(11)
+    times = np.stack([dense[:500], np.sort(dense[500:1000])])
+    values = np.stack([smooth(times[0]), cubic(times[1])])
+    weights = rng.uniform(0.2, 1.0, times.shape)
+
+    def fit(t, v, w):
+        return fit_quasi_interpolant(t, v, CELLS, w, t0=T0, t1=T1).control_points
+
+    batched = np.asarray(jax.vmap(fit)(times, values, weights))
+    for k in range(2):
+        np.testing.assert_allclose(batched[k], fit(times[k], values[k], weights[k]), atol=1e-9)
+
+
 def test_agrees_with_scipy_make_lsq_spline(dense, random_spline):
     x = np.sort(dense)
     t = knots(T0, T1, CELLS)
@@ -500,6 +542,18 @@ def test_bad_input_raises_value_error(kwargs, message):
     for fit in (fit_quasi_interpolant, fit_ba):
         with pytest.raises(ValueError, match=re.escape(message)):
             fit(**args)
+
+
+def test_bad_per_channel_weights_raise():
+    times, values = np.array([0.0, 1.0, 2.0, 3.0]), np.zeros((4, 2))
+    with pytest.raises(ValueError, match=re.escape("(samples, channels) = (4, 2), got (4, 3)")):
+        fit_quasi_interpolant(times, values, 4, np.ones((4, 3)))
+    w = np.ones((4, 2))
+    w[2, 1] = -1
+    with pytest.raises(ValueError, match=re.escape("weights[2, 1] = -1.0")):
+        fit_quasi_interpolant(times, values, 4, w)
+    with pytest.raises(ValueError, match=re.escape("weights must have shape (samples,)")):
+        fit_ba(times, values, 4, np.ones((4, 2)))
 
 
 def test_bad_multilevel_and_curve_arguments_raise():

@@ -365,8 +365,10 @@ def _is_concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
-def _prepare(times, values, weights, t0, t1, name: str = "values"):
+def _prepare(times, values, weights, t0, t1, name: str = "values", per_channel: bool = False):
     """Convert and check the samples: arrays of one floating dtype, values `(samples, C)`.
+
+    Weights are `(samples,)`, or with `per_channel` also `(samples, C)`.
 
     Concrete inputs are checked (and converted with numpy, which costs no compilation);
     traced ones (under jit) can only have their shapes checked.
@@ -390,9 +392,16 @@ def _prepare(times, values, weights, t0, t1, name: str = "values"):
         values = values[:, None]
     if weights is not None:
         weights = xp.asarray(weights)
-        if weights.shape != times.shape:
+        if per_channel and weights.ndim == 2:
+            if weights.shape != values.shape:
+                raise ValueError(
+                    f"per-channel weights must have shape (samples, channels) = "
+                    f"{values.shape}, got {weights.shape}"
+                )
+        elif weights.shape != times.shape:
+            also = f" or (samples, channels) = {values.shape}" if per_channel else ""
             raise ValueError(
-                f"weights must have shape (samples,) = {times.shape}, got {weights.shape}"
+                f"weights must have shape (samples,) = {times.shape}{also}, got {weights.shape}"
             )
     dtype = jnp.result_type(times, values, *([] if weights is None else [weights]), 1.0)
     times = times.astype(dtype)
@@ -419,10 +428,11 @@ def _prepare(times, values, weights, t0, t1, name: str = "values"):
                 f"{outside.size} sample times lie outside [t0, t1] = [{t0}, {t1}], "
                 f"first times[{i}] = {times[i]}"
             )
-        negative = np.flatnonzero(weights < 0)
+        negative = np.argwhere(weights < 0)
         if negative.size:
-            i = int(negative[0])
-            raise ValueError(f"weights must be non-negative, got weights[{i}] = {weights[i]}")
+            i = tuple(int(x) for x in negative[0])
+            where = ", ".join(map(str, i))
+            raise ValueError(f"weights must be non-negative, got weights[{where}] = {weights[i]}")
     return times, values, weights, t0, t1
 
 
@@ -500,14 +510,6 @@ def _local_basis(lo: int, hi: int) -> np.ndarray:
     return basis
 
 
-def _window_extents(cells: int) -> list[tuple[int, int]]:
-    """`(lo, hi)` existing local coefficients of every window of a lattice."""
-    return [(max(0, 3 - j), min(6, cells + 5 - j)) for j in range(cells + 3)]
-
-
-_INTERIOR_BASIS = _local_basis(0, 6)
-
-
 def _snap(times: Array, t0: Array, t1: Array, cells: int) -> tuple[Array, Array, Array, Array]:
     """Knot index, knot flag, cell index and local coordinate of every sample."""
     span = t1 - t0
@@ -527,21 +529,36 @@ def _segment_sum(data: Array, segments: Array, count: int) -> Array:
     return jax.ops.segment_sum(data, segments, count, mode="promise_in_bounds")
 
 
-def _sample_moments(times, values, weights, t0, t1, cells: int) -> _Moments:
-    k, on_knot, c, u = _snap(times, t0, t1, cells)
+def _sample_grams(snapped, weights, size: int) -> tuple[Array, Array]:
+    """Per-cell Gram blocks `(size, 4, 4)` and per-knot weights `(size + 1,)` of the samples."""
+    k, on_knot, c, u = snapped
     b = _basis(u)
     w_cell = jnp.where(on_knot, 0, weights)
-    w_knot = weights - w_cell
     wb = w_cell[:, None] * b
-    gram = _segment_sum((wb[:, :, None] * b[:, None, :]).reshape(-1, 16), c, cells)
-    knot_weight = _segment_sum(w_knot, k, cells + 1)
-    # One scatter for both, 4 values per sample: a cell sample adds w B_a z to row c, a knot
-    # sample adds (w z, 0, 0, 0) to row cells + k.
-    coef = jnp.where(on_knot[:, None], jnp.zeros_like(b).at[:, 0].set(w_knot), wb)
-    row = jnp.where(on_knot, cells + k, c)
-    both = _segment_sum(coef[:, :, None] * values[:, None, :], row, 2 * cells + 1)
-    cell = jnp.moveaxis(both[:cells], 1, 0)  # piece-major: contiguous (m, C) slices
-    return _Moments(gram.reshape(-1, 4, 4), knot_weight, cell, both[cells:, 0])
+    gram = _segment_sum((wb[:, :, None] * b[:, None, :]).reshape(-1, 16), c, size)
+    return gram.reshape(-1, 4, 4), _segment_sum(weights - w_cell, k, size + 1)
+
+
+def _sample_data(snapped, coef_weights, values, size: int) -> tuple[Array, Array]:
+    """Per-cell sums `w B_a z` `(4, size, C)` and per-knot sums `w z` `(size + 1, C)`.
+
+    One scatter for both, 4 values per sample: a cell sample adds `w B_a z` to row `c`, a knot
+    sample adds `(w z, 0, 0, 0)` to row `size + k`. `coef_weights` is `w` (or 1 when the
+    values are already weighted, as with per-channel weights).
+    """
+    k, on_knot, c, u = snapped
+    wb = coef_weights[:, None] * _basis(u)
+    coef = jnp.where(on_knot[:, None], jnp.zeros_like(wb).at[:, 0].set(coef_weights), wb)
+    row = jnp.where(on_knot, size + k, c)
+    both = _segment_sum(coef[:, :, None] * values[:, None, :], row, 2 * size + 1)
+    return jnp.moveaxis(both[:size], 1, 0), both[size:, 0]  # piece-major: contiguous slices
+
+
+def _sample_moments(times, values, weights, t0, t1, cells: int) -> _Moments:
+    snapped = _snap(times, t0, t1, cells)
+    gram, knot_weight = _sample_grams(snapped, weights, cells)
+    cell, knot = _sample_data(snapped, weights, values, cells)
+    return _Moments(gram, knot_weight, cell, knot)
 
 
 def _restrict(moments: _Moments) -> _Moments:
@@ -646,11 +663,15 @@ def _knot_rows(rows: Array) -> list[Array]:
 
 
 def _apply_to_data(rows: Array, laid: _Laid) -> Array:
-    """Each window's middle coefficient from the data's moments: `(windows, C)`."""
-    windows = rows.shape[-1]
+    """Each window's middle coefficient from the data's moments: `(windows, C)`.
+
+    `rows` is `(7, windows)`, shared by all channels, or `(7, windows, C)`, one per channel.
+    """
+    windows = rows.shape[1]
     cell, knot = laid.cell, laid.knot
-    terms = [rows[d + a, :, None] * cell[a, d : d + windows] for d in range(4) for a in range(4)]
-    terms += [alpha[:, None] * knot[e : e + windows] for e, alpha in enumerate(_knot_rows(rows))]
+    rows = rows if rows.ndim == 3 else rows[:, :, None]
+    terms = [rows[d + a] * cell[a, d : d + windows] for d in range(4) for a in range(4)]
+    terms += [alpha * knot[e : e + windows] for e, alpha in enumerate(_knot_rows(rows))]
     return sum(terms)
 
 
@@ -714,7 +735,7 @@ def _ldl_solve(h: Array, b: Array, rcond: Array) -> tuple[Array, Array]:
     return jax.lax.fori_loop(0, k, back, zeros), rank
 
 
-def _window_rows(grams: Array, extents: list[tuple[int, int]], rcond: Array) -> Array:
+def _window_rows(grams: Array, cells, rcond: Array, offsets=None) -> Array:
     """Middle row of every window's local least-squares fit: `(7, windows)`.
 
     The fit is solved in the polynomial basis of `_local_basis`, dropping the directions the
@@ -730,30 +751,45 @@ def _window_rows(grams: Array, extents: list[tuple[int, int]], rcond: Array) -> 
     **Arguments:**
 
     - `grams`: `(7, 7, windows)` normal matrices.
-    - `extents`: `(lo, hi)` of every window (static).
+    - `cells`: the lattice size of every window, `(windows,)`: static (numpy) or traced (the
+      editing loop pads every level to the finest lattice and compiles once).
     - `rcond`: relative pivot below which a direction counts as undetermined.
+    - `offsets`: each window's index within its lattice, `(windows,)` (default `0, 1, ...`).
     """
     g = grams
-    q = jnp.asarray(_INTERIOR_BASIS, dtype=g.dtype)
-    # Interior windows share one basis (two small GEMMs); the few windows at the ends of each
-    # lattice get their own.
-    h = jnp.einsum("ia,ibw->abw", q, jnp.einsum("ijw,jb->ibw", g, q))
-    rhs = jnp.broadcast_to(q[3][:, None], (7, g.shape[-1]))
-    ends = [w for w, e in enumerate(extents) if e != (0, 6)]
-    if ends:
-        q_ends = jnp.asarray(np.stack([_local_basis(*extents[w]) for w in ends], -1), g.dtype)
-        h_ends = jnp.einsum("iaw,ijw,jbw->abw", q_ends, g[:, :, ends], q_ends)
-        h = h.at[:, :, ends].set(h_ends)
-        rhs = rhs.at[:, ends].set(q_ends[3])
-    x, rank = _ldl_solve(h, rhs, rcond)
-    rows = q @ x
-    if ends:
-        rows = rows.at[:, ends].set(jnp.einsum("iaw,aw->iw", q_ends, x[:, ends]))
-    interior = np.array([e == (0, 6) for e in extents])
+    windows = g.shape[-1]
+    j = np.arange(windows) if offsets is None else np.asarray(offsets)
+    lo = 3 - np.minimum(j, 3)
+    hi_raw = cells + 5 - j
+    hi = (np if isinstance(hi_raw, np.ndarray) else jnp).clip(hi_raw, 3, 6)
+    interior = (lo == 0) & (hi_raw >= 6)
+    if isinstance(interior, np.ndarray):
+        # Interior windows share one basis (two small GEMMs, several times faster on XLA:CPU
+        # than a batched product); the few windows at the ends of each lattice get their own.
+        q = jnp.asarray(_BASES[0, 3], g.dtype)
+        h = jnp.einsum("ia,ibw->abw", q, jnp.einsum("ijw,jb->ibw", g, q))
+        rhs = jnp.broadcast_to(q[3][:, None], (7, windows))
+        ends = np.flatnonzero(~interior)
+        if ends.size:
+            q_ends = jnp.asarray(np.moveaxis(_BASES[lo[ends], hi[ends] - 3], 0, -1), g.dtype)
+            h = h.at[:, :, ends].set(jnp.einsum("iaw,ijw,jbw->abw", q_ends, g[:, :, ends], q_ends))
+            rhs = rhs.at[:, ends].set(q_ends[3])
+        x, rank = _ldl_solve(h, rhs, rcond)
+        rows = q @ x
+        if ends.size:
+            rows = rows.at[:, ends].set(jnp.einsum("iaw,aw->iw", q_ends, x[:, ends]))
+    else:  # traced lattice size: where the ends are is known only at run time
+        q = jnp.moveaxis(jnp.asarray(_BASES, g.dtype)[lo, hi - 3], 0, -1)  # (7, 7, windows)
+        x, rank = _ldl_solve(jnp.einsum("iaw,ijw,jbw->abw", q, g, q), q[3], rcond)
+        rows = jnp.einsum("iaw,aw->iw", q, x)
     trace = jnp.trace(g)
     trace = jnp.where(trace > 0, trace, 1)
     isolated = (rank == 1) & interior
     return jnp.where(isolated, g[:, 3] / trace**2, rows)
+
+
+# Local bases of every window extent `(lo, hi)`, `lo` in 0..3, `hi` in 3..6.
+_BASES = np.stack([np.stack([_local_basis(lo, hi) for hi in range(3, 7)]) for lo in range(4)])
 
 
 def _ba_level(times, residual, weights, t0, t1, cells: int) -> Array:
@@ -781,8 +817,64 @@ def _fit_ba_jit(times, values, weights, t0, t1, cells):
 @functools.partial(jax.jit, static_argnames=("cells",))
 def _fit_qi_jit(times, values, weights, t0, t1, rcond, cells):
     laid = _lay([_sample_moments(times, values, weights, t0, t1, cells)])
-    rows = _window_rows(_window_grams(laid), _window_extents(cells), rcond)
+    rows = _window_rows(_window_grams(laid), cells, rcond)
     return _apply_to_data(rows, laid)
+
+
+def _fit_qi_grouped(times, values, weights, group, t0, t1, rcond, cells, size: int):
+    """Quasi-interpolant with per-channel sample weights: `(size + 3, C)` control points.
+
+    `weights` is `(samples, G)`, one column per distinct weight pattern, and `group` `(C,)`
+    says which column each channel uses: the window solves depend only on the times and the
+    weights, so channels of one pattern share them (one batch of `G` solves, not `C`). A
+    channel's data moments use its own weights. `cells` may be traced (`<= size`, the static
+    buffer): the lattice's cells past `cells` see no samples, so the control rows past
+    `cells + 2` come out exactly zero; editing pads every level to its finest lattice so the
+    fit compiles once.
+    """
+    snapped = _snap(times, t0, t1, cells)
+
+    def rows_of(w):
+        gram, knot_weight = _sample_grams(snapped, w, size)
+        laid = _Laid(
+            jnp.moveaxis(jnp.pad(gram, ((3, 3), (0, 0), (0, 0))), 0, -1),
+            jnp.pad(knot_weight, (2, 2)),
+            None,
+            None,
+        )
+        return _window_rows(_window_grams(laid), cells, rcond)
+
+    rows = jnp.moveaxis(jax.vmap(rows_of, in_axes=1)(weights)[group], 0, -1)  # (7, W, C)
+    cell, knot = _sample_data(snapped, jnp.ones_like(times), weights[:, group] * values, size)
+    laid = _Laid(
+        None, None, jnp.pad(cell, ((0, 0), (3, 3), (0, 0))), jnp.pad(knot, ((2, 2), (0, 0)))
+    )
+    return _apply_to_data(rows, laid)
+
+
+def _evaluate_padded(control_points: Array, cells, t0, t1, times: Array) -> Array:
+    """Evaluate a curve of `cells` cells (may be traced) stored in a longer buffer."""
+    c, u = _locate(times, t0, t1, cells, clamp=True)
+    return _evaluate_at(control_points, c, u)
+
+
+@functools.partial(jax.jit, static_argnames=("cells",))
+def _fit_qi_grouped_jit(times, values, weights, group, t0, t1, rcond, cells):
+    return _fit_qi_grouped(times, values, weights, group, t0, t1, rcond, cells, cells)
+
+
+def _weight_groups(weights, channels: int):
+    """`(samples, G)` distinct weight columns and each channel's column, `(C,)`.
+
+    Concrete weights are deduplicated (numpy, no compilation); traced ones cannot be, so each
+    channel is its own group.
+    """
+    if weights.ndim == 1:
+        return weights[:, None], np.zeros(channels, np.int32)
+    if _is_concrete(weights):
+        unique, group = np.unique(np.asarray(weights), axis=1, return_inverse=True)
+        return unique, group.reshape(-1).astype(np.int32)
+    return weights, np.arange(channels, dtype=np.int32)
 
 
 def _qi_levels(times, values, weights, t0, t1, rcond, cells):
@@ -798,8 +890,9 @@ def _qi_levels(times, values, weights, t0, t1, rcond, cells):
         lattices.insert(0, _materialise(finite, _restrict(lattices[0])))
     laid = _materialise(finite, _lay(lattices))
     # The window rows depend only on times and weights: one batched solve for all levels.
-    extents = [e for m in cells for e in _window_extents(m)]
-    rows = _materialise(finite, _window_rows(_window_grams(laid), extents, rcond))
+    sizes = np.concatenate([np.full(m + 3, m) for m in cells])
+    offsets = np.concatenate([np.arange(m + 3) for m in cells])
+    rows = _materialise(finite, _window_rows(_window_grams(laid), sizes, rcond, offsets))
     data, operator = _materialise(finite, (_apply_to_data(rows, laid), _curve_operator(rows, laid)))
     starts = np.cumsum([0] + [m + 3 for m in cells])
     phis, totals, total = [], [], None
@@ -946,7 +1039,10 @@ def fit_quasi_interpolant(
     - `times`: `(samples,)`, any order, inside `[t0, t1]`.
     - `values`: `(samples, channels)` (or `(samples,)` for one channel).
     - `cells`: number of cells `m` of the fitted curve.
-    - `weights`: optional `(samples,)` non-negative sample weights.
+    - `weights`: optional non-negative sample weights, `(samples,)`, or `(samples, channels)`
+      to weight every channel's samples apart (a channel whose weights are all zero comes out
+      zero). Channels with the same weight column share their local solves, so a few distinct
+      patterns cost little more than one.
     - `t0`, `t1`: the domain; default the smallest and largest sample time.
     - `rcond`: relative pivot below which a direction of a local fit counts as undetermined;
       default `1000 eps` of the dtype.
@@ -956,9 +1052,13 @@ def fit_quasi_interpolant(
     A `BSpline` with `m + 3` control points.
     """
     cells = _check_cells("cells", cells)
-    times, values, weights, t0, t1 = _prepare(times, values, weights, t0, t1)
+    times, values, weights, t0, t1 = _prepare(times, values, weights, t0, t1, per_channel=True)
     rcond = _default_rcond(times.dtype) if rcond is None else rcond
     rcond = (np if _is_concrete(rcond) else jnp).asarray(rcond, times.dtype)
+    if weights.ndim == 2:
+        columns, group = _weight_groups(weights, values.shape[1])
+        cp = _fit_qi_grouped_jit(times, values, columns, group, t0, t1, rcond, cells)
+        return BSpline(cp, t0, t1)
     return BSpline(_fit_qi_jit(times, values, weights, t0, t1, rcond, cells), t0, t1)
 
 

@@ -32,7 +32,15 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from . import quat
-from .bspline import BSpline, evaluate_displacement, fit_displacement, fit_quasi_interpolant
+from .bspline import (
+    BSpline,
+    _evaluate_padded,
+    _fit_qi_grouped,
+    _weight_groups,
+    evaluate_displacement,
+    fit_displacement,
+    fit_quasi_interpolant,
+)
 from .fk import fk
 from .pose import Motion, Pose
 from .skeleton import Skeleton
@@ -532,13 +540,15 @@ def edit(
     solver = ik.LevenbergMarquardt() if solver is None else solver
 
     frames = np.asarray(cons.frames)
-    solve_frames = jax.jit(_frame_solver(skeleton, cons, locked, solver, ik_steps, rest_weight))
-    errors = jax.jit(_constraint_errors)
+
+    def solve_frames(sub: Pose) -> Pose:
+        return _solve_frames(skeleton, cons, sub, locked, solver, ik_steps, rest_weight, height)
+
+    errors = _errors
     dtype = motion.pose.rotations.dtype
     times = jnp.asarray(frames, dtype)
-    w_np = _channel_weights(skeleton, cons, locked)
-    groups = _channel_groups(w_np)
-    weights = jnp.asarray(w_np, dtype)
+    columns, group = _weight_groups(_channel_weights(skeleton, cons, locked), 0)
+    weights = jnp.asarray(columns, dtype)
     t_end = float(n - 1)
     all_frames = jnp.arange(n, dtype=dtype)
 
@@ -556,21 +566,20 @@ def edit(
         solved = solve_frames(sub)
         jax.block_until_ready(solved.rotations)
         t_ik = time.perf_counter() - t0
-        cp = _fit_level(sub, solved, times, weights, groups, cells, t_end)
+        m = np.int32(cells)
+        cp = _fit_level(sub, solved, times, weights, group, m, finest, t_end)
         # Safeguard: a level may overshoot where constraints of different frames compete;
         # halve it until the worst error does not grow (or drop it), so levels never hurt.
         prev = reports[-1].max_error if reports else initial
         for scale in (1.0, 0.5, 0.25, 0.0):
-            trial = _apply_curve(sub, cp * scale, times, t_end)
+            trial = _apply_curve(sub, cp * scale, m, times, t_end)
             err = np.asarray(errors(skeleton, trial, cons))
             if err.max() <= prev or scale == 0.0:
                 break
         if scale > 0.0:
-            curve = BSpline(cp * scale, 0.0, t_end)
-            levels.append(curve)
-            current = Motion(
-                _apply_curve(current.pose, curve.control_points, all_frames, t_end), current.fps
-            )
+            cp = cp * scale
+            levels.append(BSpline(cp[: cells + 3], 0.0, t_end))
+            current = Motion(_apply_curve(current.pose, cp, m, all_frames, t_end), current.fps)
         else:
             err = np.asarray(errors(skeleton, sub, cons))
         active = np.asarray(cons.pos_weights) > 0
@@ -623,38 +632,39 @@ def _channel_weights(skeleton: Skeleton, cons: _Constraints, locked) -> np.ndarr
     return np.concatenate([root, np.repeat(active, 3, axis=1).astype(float)], axis=1)
 
 
-def _channel_groups(weights: np.ndarray) -> tuple[tuple[int, ...], ...]:
-    """Channels sharing one sample-weight pattern, fitted together (they share the systems)."""
-    groups: dict[bytes, list[int]] = {}
-    for c in range(weights.shape[1]):
-        groups.setdefault(weights[:, c].tobytes(), []).append(c)
-    return tuple(tuple(g) for g in groups.values())
+@functools.partial(jax.jit, static_argnames=("size", "t_end"))
+def _fit_level(sub, solved, times, weights, group, cells, size, t_end):
+    """One level's control points from the IK displacement samples, `(size + 3, channels)`.
 
-
-@functools.partial(jax.jit, static_argnames=("groups", "cells", "t_end"))
-def _fit_level(sub, solved, times, weights, groups, cells, t_end):
-    """One level's control points from the IK displacement samples, channel groups apart."""
+    Every channel is fitted from its own samples (`weights[:, group[c]]`); channels sharing a
+    weight pattern share the local solves. `cells` is traced and the buffer padded to the
+    finest lattice (`size`), so all levels of an edit run one compiled function; rows past
+    `cells + 2` are zero.
+    """
     d_root = solved.root_position - sub.root_position
     d_rot = quat.difference(sub.rotations, solved.rotations)
     values = jnp.concatenate([d_root, d_rot.reshape(d_rot.shape[0], -1)], axis=1)
-    cp = jnp.zeros((cells + 3, values.shape[1]), values.dtype)
-    for cols in groups:
-        w = weights[:, cols[0]]
-        fit = fit_quasi_interpolant(times, values[:, cols], cells, w, t0=0.0, t1=t_end)
-        # a channel no frame constrains stays exactly zero
-        cp = cp.at[:, cols].set(jnp.where(jnp.any(w > 0), fit.control_points, 0.0))
-    return cp
+    rcond = 1000 * jnp.finfo(values.dtype).eps
+    return _fit_qi_grouped(times, values, weights, group, 0.0, t_end, rcond, cells, size)
 
 
 @functools.partial(jax.jit, static_argnames=("t_end",))
-def _apply_curve(pose, control_points, frames, t_end):
+def _apply_curve(pose, control_points, cells, frames, t_end):
     """`pose (+) curve(frames)` for poses with a leading frame axis matching `frames`."""
-    root, rot = evaluate_displacement(BSpline(control_points, 0.0, t_end), frames)
-    return _displace(pose, root, rot)
+    flat = _evaluate_padded(control_points, cells, 0.0, t_end, frames)
+    rot = flat[:, 3:].reshape(flat.shape[0], -1, 3)
+    return _displace(pose, flat[:, :3], rot)
 
 
-def _frame_solver(skeleton, cons: _Constraints, locked, solver, steps, rest_weight):
-    """A jitted function solving IK at every constrained frame at once."""
+@eqx.filter_jit
+def _solve_frames(
+    skeleton, cons: _Constraints, sub: Pose, locked, solver, steps, rest_weight, scale
+):
+    """IK at every constrained frame at once, each from its current pose.
+
+    Module-level and jitted on its arguments (the constraint arrays are data), so repeated
+    edits with the same constrained frames, bones and solver reuse one compilation.
+    """
     from . import solvers as ik
 
     targets = [
@@ -664,12 +674,11 @@ def _frame_solver(skeleton, cons: _Constraints, locked, solver, steps, rest_weig
         ik.OrientationTarget(b, cons.rotations[:, k], weight=cons.rot_weights[:, k])
         for k, b in enumerate(cons.rot_bones)
     ]
-    problem = ik.Problem(skeleton, targets, locked=locked, rest_weight=rest_weight)
+    problem = ik.Problem(skeleton, targets, locked=locked, rest_weight=rest_weight, scale=scale)
+    return ik.solve_clip(problem, Motion(sub, 1.0), solver, max_steps=steps).pose
 
-    def run(sub: Pose) -> Pose:
-        return ik.solve_clip(problem, Motion(sub, 1.0), solver, max_steps=steps).pose
 
-    return run
+_errors = jax.jit(_constraint_errors)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -819,8 +828,6 @@ def _interp_values(kt, kv, t, interpolation):
         return np.tile(kv[0], (len(t), 1))
     if interpolation == "slerp":
         return np.stack([np.interp(t, kt, kv[:, c]) for c in range(kv.shape[1])], axis=-1)
-    from .bspline import fit_quasi_interpolant
-
     cells = max(1, len(kt) - 1)
     curve = fit_quasi_interpolant(kt, kv, cells, t0=kt[0], t1=kt[-1])
     return np.asarray(curve.evaluate(np.clip(t, kt[0], kt[-1])))

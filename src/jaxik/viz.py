@@ -163,9 +163,16 @@ def _draw_floor(ax, cam: _Camera) -> None:
     ax.add_collection3d(Line3DCollection(segs, colors="#d0d0d0", linewidths=0.5, zorder=0))
 
 
-def _draw_frame(ax, scene: _Scene, k: int, cam: _Camera, color: str) -> None:
-    _draw_floor(ax, cam)
+def _bone_segments(scene: _Scene, k: int) -> list:
+    p = scene.joints[k]
+    segs = [(p[pa], p[i]) for i, pa in enumerate(scene.parents) if pa >= 0]
+    return segs or [(p[0], p[0])]  # a lone root: a point (matplotlib cannot draw no segments)
+
+
+def _mesh_polys(scene: _Scene, k: int, cam: _Camera) -> list[Poly3DCollection]:
+    """The skinned meshes of frame `k`, shaded, faces sorted far to near."""
     toward_camera = cam.view_dir()
+    polys = []
     for verts, faces in scene.meshes:
         v = verts[k]
         tri = v[faces]
@@ -177,9 +184,15 @@ def _draw_frame(ax, scene: _Scene, k: int, cam: _Camera, color: str) -> None:
         shade = 0.3 + 0.7 * np.clip(n @ light, 0.0, 1.0)
         base = np.asarray(matplotlib.colors.to_rgb("#c9b8a6"))
         colors = np.clip(shade[:, None] * base, 0, 1)
-        poly = Poly3DCollection(
-            tri[order], facecolors=colors[order], edgecolors="none", linewidths=0
+        polys.append(
+            Poly3DCollection(tri[order], facecolors=colors[order], edgecolors="none", linewidths=0)
         )
+    return polys
+
+
+def _draw_frame(ax, scene: _Scene, k: int, cam: _Camera, color: str) -> None:
+    _draw_floor(ax, cam)
+    for poly in _mesh_polys(scene, k, cam):
         ax.add_collection3d(poly)
     p = scene.joints[k]
     segs = [(p[pa], p[i]) for i, pa in enumerate(scene.parents) if pa >= 0]
@@ -357,12 +370,30 @@ def save_gif(
     axes = [_new_axes(fig, 1, cols, c + 1) for c in range(cols)]
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92, wspace=0)
     colors = list(colors or _COLORS)
+    # The camera, the floor and the artists are set up once; each frame only moves them
+    # (redrawing the axes from scratch per frame was most of the time).
+    artists = []
+    for c, (ax, scene) in enumerate(zip(axes, scenes, strict=True)):
+        cam.apply(ax)
+        _draw_floor(ax, cam)
+        color = colors[c % len(colors)]
+        width, alpha = (0.9, 0.7) if scene.meshes else (2.0, 1.0)
+        bones = Line3DCollection(
+            _bone_segments(scene, 0), colors=color, linewidths=width, alpha=alpha, zorder=3
+        )
+        ax.add_collection3d(bones)
+        (joints,) = ax.plot([], [], [], "o", ms=2.2 if scene.meshes else 2.6, color=color, zorder=4)
+        artists.append((bones, joints))
     images = []
     for k, f in enumerate(idx):
         for c, (ax, scene) in enumerate(zip(axes, scenes, strict=True)):
-            ax.cla()
-            _draw_frame(ax, scene, k, cam, colors[c % len(colors)])
-            cam.apply(ax)
+            for old in getattr(ax, "_jaxik_meshes", ()):
+                old.remove()
+            ax._jaxik_meshes = [ax.add_collection3d(poly) for poly in _mesh_polys(scene, k, cam)]
+            bones, joints = artists[c]
+            p = scene.joints[k]
+            bones.set_segments(_bone_segments(scene, k))
+            joints.set_data_3d(p[:, 0], p[:, 1], p[:, 2])
             head = f"frame {f}" if labels is None else f"{labels[c]}  frame {f}"
             ax.set_title(head, fontsize=9)
         images.append(Image.fromarray(_rgb(fig)).quantize(colors=128, dither=Image.Dither.NONE))
