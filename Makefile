@@ -21,8 +21,10 @@ $(TEST_STAMP): pyproject.toml | $(BIN)/python
 demo: $(STAMP)
 	$(BIN)/jaxik demo
 
+# Two workers, whole files per worker (module-scoped fixtures compile once per file): the
+# suite is mostly single-threaded XLA compilation, so this halves it on a 2-core machine.
 test: $(TEST_STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadfile
 
 bench: $(TEST_STAMP)
 	$(BIN)/python -m benchmarks.bench_fk
