@@ -13,9 +13,11 @@ compile time apart, the largest error over all samples and channels, and scipy's
 `make_lsq_spline` on the finest knots timed in the same run (both of its methods), with the
 ratio (with and without jaxik's per-level residuals, which scipy does not compute). Errors
 are given as the largest and the RMS error over all samples and channels: the mocap clip has a
-few glitched frames that dominate the largest error of any smooth fit. Because the
-quasi-interpolant is a local projection, at equal knots its error is a little above global
-least squares; the last line compares at equal or better RMS error (one more level for jaxik).
+few glitched frames (frame 0 of the clip, for one) that dominate the largest error of any
+smooth fit; rotations are made continuous in time before the log (no branch-cut jumps).
+Because the quasi-interpolant is a local projection, at equal knots its error is a little
+above global least squares; the last line compares at equal or better RMS error (one more
+level for jaxik).
 """
 
 from __future__ import annotations
@@ -44,9 +46,25 @@ def _clip_path() -> Path | None:
     return None
 
 
+def _continuous(q: np.ndarray) -> np.ndarray:
+    """Quaternions `(frames, ..., 4)` with signs chosen so each frame is on the hemisphere of
+    the previous one (the first frame has w >= 0): a continuous curve in time."""
+    q = np.where(q[:1, ..., :1] < 0, -q, q)
+    step = np.sign(np.sum(q[1:] * q[:-1], axis=-1, keepdims=True))
+    step = np.where(step == 0, 1, step)
+    flips = np.concatenate([np.ones_like(step[:1]), np.cumprod(step, axis=0)], axis=0)
+    return q * flips
+
+
 def _rotation_vectors(q: np.ndarray) -> np.ndarray:
-    """`log q` for unit wxyz quaternions: axis * half-angle (jaxik: exp(v) turns by 2|v|)."""
-    q = np.where(q[..., :1] < 0, -q, q)
+    """`log q` for unit wxyz quaternions: axis * half-angle (jaxik: exp(v) turns by 2|v|).
+
+    The quaternions are first made continuous in time, so the rotation vectors are too: taking
+    each frame's w >= 0 hemisphere instead puts a jump of about pi into any channel whose
+    rotation passes 180 degrees (the CMU hips do), and that jump, not the fit, would then set
+    the largest error of every method.
+    """
+    q = _continuous(q)
     xyz = q[..., 1:]
     s = np.linalg.norm(xyz, axis=-1, keepdims=True)
     angle = np.arctan2(s, q[..., :1])
@@ -164,7 +182,7 @@ def main(argv=None):
             return make_lsq_spline(times, data, k, k=3, method=method)
 
         spline = lsq()
-        med, _, cpu = timeit(lsq, 5)
+        med, _, cpu = timeit(lsq, 5 if method == "qr" else 15)
         e = spline(times) - data
         scipy[method] = (med, float(np.abs(e).max()), float(np.sqrt(np.mean(e**2))), cpu)
     best = min(scipy, key=lambda m: scipy[m][0])
@@ -174,6 +192,8 @@ def main(argv=None):
     more = fit_more(t, z)
     err_more, rms_more = errors(more.collapse())
     more_med, _, _ = timeit(lambda: fit_more(t, z), args.repeats)
+    more_bare, _ = compiled(levels + 1, residuals=False)
+    more_bare_med, _, _ = timeit(lambda: more_bare(t, z), args.repeats)
 
     res = {
         "data": what,
@@ -209,6 +229,8 @@ def main(argv=None):
         "more_max_error": err_more,
         "more_rms_error": rms_more,
         "more_ratio_vs_scipy": scipy[best][0] / more_med,
+        "more_run_ms_median_without_residuals": more_bare_med * 1e3,
+        "more_ratio_vs_scipy_without_residuals": scipy[best][0] / more_bare_med,
     }
     print(f"B-spline benchmark: {args.frames:,} frames x {data.shape[1]} channels, {res['dtype']}")
     print(f"  data: {what}")
@@ -242,7 +264,9 @@ def main(argv=None):
     print(
         f"  at {verdict} RMS error: jaxik {levels + 1} levels ({2 * finest} cells) "
         f"{more_med * 1e3:.2f} ms, error max {err_more:.2e}, RMS {rms_more:.2e}, "
-        f"vs scipy {finest} cells: {res['more_ratio_vs_scipy']:.1f} x faster"
+        f"vs scipy {finest} cells: {res['more_ratio_vs_scipy']:.1f} x faster; without "
+        f"residuals {more_bare_med * 1e3:.2f} ms, "
+        f"{res['more_ratio_vs_scipy_without_residuals']:.1f} x faster"
     )
     outdir = ROOT / "benchmarks" / "out"
     outdir.mkdir(exist_ok=True)
