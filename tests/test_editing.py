@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 
@@ -87,6 +88,31 @@ def test_layer_reproduces_the_edit_and_saves_as_bvh(walk_edit, tmp_path):
     )
     sk2, m2 = parse_bvh_string(format_bvh_string(sk, result.motion))
     np.testing.assert_allclose(_positions(sk2, m2), _positions(sk, result.motion), atol=1e-5)
+
+
+def test_a_second_edit_compiles_nothing(walk_edit):
+    """Same constrained frames and bones, new target positions: every level and the IK reuse
+    the first edit's compilations (the cell count is data, the IK a module-level function)."""
+    sk, m, before, _, reaches, pins, first = walk_edit
+    moved = [
+        Reach(r.bone, r.frame, tuple(np.asarray(r.position) + [0.05, -0.05, 0.0])) for r in reaches
+    ]
+    compiles = []
+
+    def listen(event, seconds, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(seconds)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        second = edit(sk, m, [*moved, *pins, Lock("Neck"), Lock("Head")])
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert second.report.converged and len(second.report.levels) > 1
+    assert compiles == [], f"{len(compiles)} compilations in a repeated edit"
+    hand = sk.index("RightHand")
+    after = _positions(sk, second.motion)
+    assert np.linalg.norm(after[40, hand] - moved[0].position) <= second.report.tol
 
 
 def test_edit_is_exactly_zero_far_from_a_single_reach():
