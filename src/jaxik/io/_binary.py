@@ -169,6 +169,22 @@ class Reader:
                 offset=0,
             )
 
+    def version(self, known: int, field: str = "header.version") -> int:
+        """A u32 format version that must be `known`."""
+        at = self.pos
+        version = self.u32(field)
+        if version != known:
+            raise self.error(field, f"unknown version {version} (this reader knows {known})", at)
+        return version
+
+    def scalar_dtype(self, field: str = "header.scalar_size") -> type:
+        """A u8 scalar size, 4 or 8: the file's float type."""
+        at = self.pos
+        size = self.u8(field)
+        if size not in (4, 8):
+            raise self.error(field, f"scalar size {size} is not 4 or 8", at)
+        return np.float32 if size == 4 else np.float64
+
     def finite(self, arr: np.ndarray, field: str, offset: int) -> None:
         if not np.all(np.isfinite(arr)):
             bad = np.argwhere(~np.isfinite(arr))[0]

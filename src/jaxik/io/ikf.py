@@ -162,21 +162,13 @@ def load_ikf(path: str | os.PathLike) -> Character:
     path = Path(path)
     r = Reader(path.read_bytes(), path)
     r.magic(IKF_MAGIC)
-    at = r.pos
-    version = r.u32("header.version")
-    if version != IKF_VERSION:
-        raise r.error(
-            "header.version", f"unknown version {version} (this reader knows {IKF_VERSION})", at
-        )
+    r.version(IKF_VERSION)
     at = r.pos
     flags = r.u32("header.flags")
     if flags & ~(_FLAG_TRANSLATIONS | _FLAG_CHANNELS):
         raise r.error("header.flags", f"unknown flag bits {flags:#x}", at)
-    at = r.pos
-    size = r.u8("header.scalar_size")
-    if size not in (4, 8):
-        raise r.error("header.scalar_size", f"scalar size {size} is not 4 or 8", at)
-    dt = np.float32 if size == 4 else np.float64
+    dt = r.scalar_dtype()
+    size = np.dtype(dt).itemsize
     at = r.pos
     up = r.u8("header.up_axis")
     if up > 2:

@@ -76,17 +76,9 @@ def load_ikm(path: str | os.PathLike, skeleton: Skeleton | None = None) -> tuple
     path = Path(path)
     r = Reader(path.read_bytes(), path)
     r.magic(IKM_MAGIC)
-    at = r.pos
-    version = r.u32("header.version")
-    if version != IKM_VERSION:
-        raise r.error(
-            "header.version", f"unknown version {version} (this reader knows {IKM_VERSION})", at
-        )
-    at = r.pos
-    size = r.u8("header.scalar_size")
-    if size not in (4, 8):
-        raise r.error("header.scalar_size", f"scalar size {size} is not 4 or 8", at)
-    dt = np.float32 if size == 4 else np.float64
+    r.version(IKM_VERSION)
+    dt = r.scalar_dtype()
+    size = np.dtype(dt).itemsize
     at = r.pos
     if r.bytes(3, "header.reserved") != b"\0\0\0":
         raise r.error("header.reserved", "reserved bytes are not 0", at)
