@@ -43,6 +43,29 @@ def random_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
     return q
 
 
+# Files that take longest (mostly XLA compilation) run first, so that with `pytest -n 2
+# --dist loadfile` (make test) the two workers finish together instead of one waiting on a
+# heavy file handed out last. Only the order changes; every test still runs.
+_HEAVY_FIRST = (
+    "test_notebooks.py",
+    "test_solvers_core.py",
+    "test_cli_edit.py",
+    "test_editing.py",
+    "test_solvers_limb.py",
+    "test_solvers_cmu.py",
+    "test_bspline.py",
+    "test_gltf.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    def rank(item):
+        name = item.path.name
+        return _HEAVY_FIRST.index(name) if name in _HEAVY_FIRST else len(_HEAVY_FIRST)
+
+    items.sort(key=rank)  # stable: the order within a file is kept
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)

@@ -256,6 +256,35 @@ def test_per_channel_weights_equal_separate_fits(dense):
     np.testing.assert_allclose(np.asarray(traced(w)), alone, rtol=0, atol=1e-7)
 
 
+def test_padded_fit_with_traced_cells_equals_the_static_fit():
+    """The fit editing uses: cell count traced, control points in a longer buffer. Equal to
+    `fit_quasi_interpolant` on that many cells, for channels constrained everywhere, from
+    t = 16 on, only inside 12..20 (partial domain) and nowhere; exactly zero past the curve."""
+    from jaxik.bspline import _fit_qi_grouped, _weight_groups
+
+    size = 48
+    eps = 1000 * np.finfo(float).eps
+    fit = jax.jit(lambda t, v, w, g, c: _fit_qi_grouped(t, v, w, g, 0.0, 40.0, eps, c, size))
+    rng = np.random.default_rng(5)
+    t = np.concatenate([np.arange(41.0), rng.uniform(0, 40, 400)])  # frames and scattered
+    values = np.stack([np.sin(t / 5), np.cos(t / 3), (t / 40) ** 3, np.sin(t)], axis=1)
+    w = np.ones_like(values)
+    w[t < 16, 1] = 0.0
+    w[(t < 12) | (t > 20), 2] = 0.0
+    w[:, 3] = 0.0
+    columns, group = _weight_groups(w, 4)
+    # Tolerance: a window that samples cover in small part fits a cubic extrapolated over
+    # several cells, and the two paths' different rounding grows there to ~1e-6 relative
+    # (1e-9 elsewhere); a wrong cell count or offset gives errors of order 1.
+    for m in (1, 3, 40):
+        got = np.asarray(fit(t, values, columns, group, np.int32(m)))
+        ref = np.asarray(fit_quasi_interpolant(t, values, m, w, t0=0.0, t1=40.0).control_points)
+        tol = 1e-5 * max(1.0, np.abs(ref).max())
+        np.testing.assert_allclose(got[: m + 3], ref, rtol=0, atol=tol, err_msg=f"m={m}")
+        assert np.all(got[m + 3 :] == 0), f"m={m}: rows past the curve"
+        assert np.all(got[:, 3] == 0)
+
+
 def test_vmap_over_fits_equals_a_loop(dense):
     """Fits batched with `jax.vmap` (over values, weights and times) equal unbatched fits."""
     rng = np.random.default_rng(11)

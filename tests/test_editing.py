@@ -12,6 +12,8 @@ from jaxik.editing import Lock, Pin, Reach, detect_contacts, edit
 from jaxik.fk import fk_serial
 from jaxik.io import load_bvh, parse_bvh_string
 from jaxik.io.bvh import format_bvh_string
+from jaxik.pose import Motion, Pose
+from jaxik.skeleton import Skeleton
 
 FEET = ["LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase"]
 
@@ -113,6 +115,18 @@ def test_a_second_edit_compiles_nothing(walk_edit):
     hand = sk.index("RightHand")
     after = _positions(sk, second.motion)
     assert np.linalg.norm(after[40, hand] - moved[0].position) <= second.report.tol
+
+
+def test_flat_skeleton_edits():
+    """A skeleton with no vertical extent (height 0) scales by its largest extent instead."""
+    sk = Skeleton(["root", "a", "b"], [-1, 0, 1], np.array([[0.0, 0, 0], [1, 0, 0], [1, 0, 0]]))
+    m = Motion(Pose.rest(sk, (20,)), 30.0)
+    result = edit(sk, m, [Reach("b", 10, (1.5, 0.0, 1.0))])
+    assert result.report.converged and 0 < result.report.tol <= 1e-2
+    end = _positions(sk, result.motion)[10, 2]
+    assert np.linalg.norm(end - [1.5, 0.0, 1.0]) <= result.report.tol
+    with pytest.raises(ValueError, match="rest_weight must be a non-negative number"):
+        edit(sk, m, [Reach("b", 10, (1.5, 0.0, 1.0))], rest_weight=-1.0)
 
 
 def test_edit_is_exactly_zero_far_from_a_single_reach():

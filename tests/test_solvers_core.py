@@ -549,6 +549,7 @@ def test_implicit_gradient_matches_finite_differences(chain_batch):
 
     grad = jax.jit(jax.grad(loss, argnums=(0, 2)))
     g_goal, g_w = grad(base_tip, base_mid, w, pose0)
+    loss = jax.jit(loss)  # the 8 finite-difference solves share one compilation
     # finite differences are limited by how exactly the solver converges (about 1e-9 in x):
     # a larger step keeps that noise below the tolerance
     eps = 1e-3

@@ -85,6 +85,24 @@ def test_gif_is_animated(walk, tmp_path):
     assert np.abs(frames[0] - frames[2]).sum() > 0
 
 
+def test_mesh_gif_draws_each_frame_once(walk, tmp_path):
+    """Each GIF frame shows the shaded body once: earlier frames' meshes are removed (a
+    leftover would add body pixels frame after frame)."""
+    sk, mo = walk
+    n = mo.num_frames
+    frames = [0, n // 2, n - 1]
+    path = save_gif(sk, [mo], tmp_path / "body.gif", frames=frames, mesh=capsules(sk))
+    counts = []
+    with Image.open(path) as im:
+        for k in range(im.n_frames):
+            im.seek(k)
+            img = np.asarray(im.convert("RGB")).astype(int)
+            body = (np.abs(img[..., 0] - 0xC9) < 60) & (np.abs(img[..., 2] - 0xA6) < 60)
+            counts.append(int((body & (img.sum(-1) < 700)).sum()))
+    assert len(counts) == 3 and min(counts) > 200, counts
+    assert max(counts) < 1.3 * min(counts), counts
+
+
 def test_select_frames():
     assert select_frames(None, 5) == [0, 1, 2, 3, 4]
     assert select_frames(slice(1, None, 2), 6) == [1, 3, 5]

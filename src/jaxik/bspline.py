@@ -15,8 +15,9 @@ that need not be sorted, uniform or dense:
 How the quasi-interpolant is computed: the 7x7 normal equations of a window are sums of
 per-cell 4x4 Gram blocks (and of per-knot blocks), accumulated with one scatter over the
 samples (each sample touches 4 basis functions); the middle row of each window's solution
-depends only on the sample times and weights, so all channels share it, and the windows of
-all levels are solved at once as one batch. For the multilevel fit the per-cell sums are
+depends only on the sample times and weights, so all channels with the same weights share it
+(per-channel weights: one solve per distinct weight column), and the windows of all levels
+are solved at once as one batch. For the multilevel fit the per-cell sums are
 accumulated once on the finest lattice and restricted exactly to the coarser ones (the
 coarse basis pieces are fixed combinations of the fine ones); the residual sums of a level
 are the data's minus the Gram blocks times the sum of the previous levels (refined), so the
@@ -95,8 +96,10 @@ def _basis(u: Array, derivative: int = 0) -> Array:
     return jnp.stack(b, axis=-1)
 
 
-def _locate(times: Array, t0: Array, t1: Array, cells: int, clamp: bool) -> tuple[Array, Array]:
-    """Cell index and local coordinate `u` in [0, 1] (outside the domain unless `clamp`)."""
+def _locate(times: Array, t0: Array, t1: Array, cells, clamp: bool) -> tuple[Array, Array]:
+    """Cell index and local coordinate `u` in [0, 1] (outside the domain unless `clamp`).
+
+    `cells` is an int or a traced integer scalar."""
     span = t1 - t0
     span = jnp.where(span > 0, span, 1)
     s = (times - t0) * (cells / span)
@@ -510,8 +513,10 @@ def _local_basis(lo: int, hi: int) -> np.ndarray:
     return basis
 
 
-def _snap(times: Array, t0: Array, t1: Array, cells: int) -> tuple[Array, Array, Array, Array]:
-    """Knot index, knot flag, cell index and local coordinate of every sample."""
+def _snap(times: Array, t0: Array, t1: Array, cells) -> tuple[Array, Array, Array, Array]:
+    """Knot index, knot flag, cell index and local coordinate of every sample.
+
+    `cells` is an int or a traced integer scalar."""
     span = t1 - t0
     span = jnp.where(span > 0, span, 1)
     s = jnp.clip((times - t0) * (cells / span), 0, cells)
@@ -751,8 +756,9 @@ def _window_rows(grams: Array, cells, rcond: Array, offsets=None) -> Array:
     **Arguments:**
 
     - `grams`: `(7, 7, windows)` normal matrices.
-    - `cells`: the lattice size of every window, `(windows,)`: static (numpy) or traced (the
-      editing loop pads every level to the finest lattice and compiles once).
+    - `cells`: the lattice size, one for all windows or one per window `(windows,)`; static
+      (int or numpy) or traced (the editing loop pads every level to the finest lattice and
+      compiles once).
     - `rcond`: relative pivot below which a direction counts as undetermined.
     - `offsets`: each window's index within its lattice, `(windows,)` (default `0, 1, ...`).
     """
@@ -830,7 +836,11 @@ def _fit_qi_grouped(times, values, weights, group, t0, t1, rcond, cells, size: i
     channel's data moments use its own weights. `cells` may be traced (`<= size`, the static
     buffer): the lattice's cells past `cells` see no samples, so the control rows past
     `cells + 2` come out exactly zero; editing pads every level to its finest lattice so the
-    fit compiles once.
+    fit compiles once. The caller guarantees `1 <= cells <= size` (a traced value cannot be
+    checked here; a larger one would scatter out of the buffer).
+
+    A sample with weight 0 contributes nothing even if its value is not finite (the values
+    are masked, not multiplied by 0).
     """
     snapped = _snap(times, t0, t1, cells)
 
@@ -845,7 +855,9 @@ def _fit_qi_grouped(times, values, weights, group, t0, t1, rcond, cells, size: i
         return _window_rows(_window_grams(laid), cells, rcond)
 
     rows = jnp.moveaxis(jax.vmap(rows_of, in_axes=1)(weights)[group], 0, -1)  # (7, W, C)
-    cell, knot = _sample_data(snapped, jnp.ones_like(times), weights[:, group] * values, size)
+    w = weights[:, group]
+    weighted = jnp.where(w > 0, w * values, 0)
+    cell, knot = _sample_data(snapped, jnp.ones_like(times), weighted, size)
     laid = _Laid(
         None, None, jnp.pad(cell, ((0, 0), (3, 3), (0, 0))), jnp.pad(knot, ((2, 2), (0, 0)))
     )
@@ -1019,7 +1031,7 @@ def fit_quasi_interpolant(
     times: Float[ArrayLike, " samples"],
     values: Float[ArrayLike, "samples channels"],
     cells: int,
-    weights: Float[ArrayLike, " samples"] | None = None,
+    weights: Float[ArrayLike, " samples"] | Float[ArrayLike, "samples channels"] | None = None,
     *,
     t0: Float[ArrayLike, ""] | None = None,
     t1: Float[ArrayLike, ""] | None = None,

@@ -508,7 +508,7 @@ def edit(
       levels past that refit the remaining error at that finest size. Default: up to 4 such
       extra passes.
     - `tol`: stop once every constraint is within this distance; default `1e-3` of the
-      skeleton's height.
+      skeleton's height (of its largest rest extent for a flat skeleton).
     - `solver`: the IK solver for the constrained frames (default Levenberg-Marquardt).
     - `ik_steps`: IK iterations per level.
     - `rest_weight`: pull of the IK towards the current pose (minimal displacement).
@@ -523,8 +523,10 @@ def edit(
     if n < 2:
         raise ValueError("edit needs a motion of at least 2 frames")
     cons, locked = _gather_constraints(skeleton, motion, constraints)
-    height = skeleton.height()
+    height = _size(skeleton)
     tol = 1e-3 * height if tol is None else float(tol)
+    if not rest_weight >= 0:
+        raise ValueError(f"rest_weight must be a non-negative number, got {rest_weight!r}")
     if base_cells is None:
         base_cells = max(1, round((n - 1) / motion.fps))
     if base_cells < 1:
@@ -541,13 +543,16 @@ def edit(
 
     frames = np.asarray(cons.frames)
 
+    pull = jnp.asarray(rest_weight, motion.pose.rotations.dtype)  # data: no recompile
+
     def solve_frames(sub: Pose) -> Pose:
-        return _solve_frames(skeleton, cons, sub, locked, solver, ik_steps, rest_weight, height)
+        return _solve_frames(skeleton, cons, sub, locked, solver, ik_steps, pull, height)
 
     errors = _errors
     dtype = motion.pose.rotations.dtype
     times = jnp.asarray(frames, dtype)
-    columns, group = _weight_groups(_channel_weights(skeleton, cons, locked), 0)
+    channel_weights = _channel_weights(skeleton, cons, locked)
+    columns, group = _weight_groups(channel_weights, channel_weights.shape[1])
     weights = jnp.asarray(columns, dtype)
     t_end = float(n - 1)
     all_frames = jnp.arange(n, dtype=dtype)
@@ -578,7 +583,7 @@ def edit(
                 break
         if scale > 0.0:
             cp = cp * scale
-            levels.append(BSpline(cp[: cells + 3], 0.0, t_end))
+            levels.append(BSpline(np.asarray(cp)[: cells + 3], 0.0, t_end))  # host slice
             current = Motion(_apply_curve(current.pose, cp, m, all_frames, t_end), current.fps)
         else:
             err = np.asarray(errors(skeleton, sub, cons))
@@ -609,6 +614,14 @@ def edit(
         tuple(reports), initial, tol, converged, len(frames), time.perf_counter() - t_start
     )
     return Edit(current, layer, report)
+
+
+def _size(skeleton: Skeleton) -> float:
+    """The skeleton's height, or for a flat one its largest rest extent (1 if it has none)."""
+    for size in (skeleton.height(), float(np.ptp(skeleton.rest_world_positions(), axis=0).max())):
+        if np.isfinite(size) and size > 0:
+            return float(size)
+    return 1.0
 
 
 def _channel_weights(skeleton: Skeleton, cons: _Constraints, locked) -> np.ndarray:

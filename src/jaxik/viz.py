@@ -383,14 +383,14 @@ def save_gif(
         )
         ax.add_collection3d(bones)
         (joints,) = ax.plot([], [], [], "o", ms=2.2 if scene.meshes else 2.6, color=color, zorder=4)
-        artists.append((bones, joints))
+        artists.append((bones, joints, []))
     images = []
     for k, f in enumerate(idx):
         for c, (ax, scene) in enumerate(zip(axes, scenes, strict=True)):
-            for old in getattr(ax, "_jaxik_meshes", ()):
+            bones, joints, meshes = artists[c]
+            for old in meshes:
                 old.remove()
-            ax._jaxik_meshes = [ax.add_collection3d(poly) for poly in _mesh_polys(scene, k, cam)]
-            bones, joints = artists[c]
+            meshes[:] = [ax.add_collection3d(poly) for poly in _mesh_polys(scene, k, cam)]
             p = scene.joints[k]
             bones.set_segments(_bone_segments(scene, k))
             joints.set_data_3d(p[:, 0], p[:, 1], p[:, 2])
