@@ -21,10 +21,12 @@ $(TEST_STAMP): pyproject.toml | $(BIN)/python
 demo: $(STAMP)
 	$(BIN)/jaxik demo
 
-# Two workers, whole files per worker (module-scoped fixtures compile once per file): the
-# suite is mostly single-threaded XLA compilation, so this halves it on a 2-core machine.
+# Three workers, whole files per worker (module-scoped fixtures compile once per file): the
+# suite is mostly single-threaded XLA compilation, and a worker waiting on a notebook kernel or
+# a subprocess leaves its core to another. On the 2-core machine: 10.6 min serial, 6.7 min
+# with 2 workers, 5.8 min with 3. --durations lists the slowest tests in the CI log.
 test: $(TEST_STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadfile
+	$(BIN)/python -m pytest -n 3 --dist loadfile --durations=15
 
 bench: $(TEST_STAMP)
 	$(BIN)/python -m benchmarks.bench_fk

@@ -5,9 +5,19 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import jax
-import numpy as np
-import pytest
+# The suite's time is mostly XLA compilation, and most of that is LLVM optimising the
+# generated code (measured: the editing tests take 29 s at -O0, 64 s at the default). Tests
+# check results, not speed, and LLVM without fast-math keeps IEEE semantics at every level, so
+# they compile at -O0; notebooks and subprocesses started by the tests inherit it. Benchmarks
+# and users get the default. Set XLA_FLAGS yourself to override.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+    ).strip()
+
+import jax  # noqa: E402  (after XLA_FLAGS)
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

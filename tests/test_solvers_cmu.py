@@ -200,7 +200,8 @@ _SHARDED = textwrap.dedent(
 def test_solve_clip_shards_frames_across_devices(tmp_path):
     script = tmp_path / "sharded.py"
     script.write_text(_SHARDED)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = dict(os.environ, XLA_FLAGS=flags.strip())
     env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1] / "src")
     out = subprocess.run(
         [sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600
