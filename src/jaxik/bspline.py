@@ -1201,7 +1201,8 @@ def fit_displacement(
     - `root`: `(samples, 3)` root translation displacements.
     - `rotations`: `(samples, bones, 3)` rotation-vector displacements per bone.
     - `cells`: number of cells of the curve.
-    - `weights`: optional `(samples,)` non-negative sample weights.
+    - `weights`: optional non-negative sample weights, `(samples,)`; with the quasi-interpolant
+      also `(samples, 3 + 3 * bones)`, one column per channel (as `fit_quasi_interpolant`).
     - `t0`, `t1`: the domain (pass the clip's first and last frame times); default the
       smallest and largest sample time.
     - `method`: `"quasi_interpolant"` (default) or `"ba"`.
