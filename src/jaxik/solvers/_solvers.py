@@ -344,14 +344,8 @@ def _clamp_max_abs(w: Array, d) -> Array:
     return w * jnp.minimum(1.0, d / jnp.where(big > 0, big, 1.0))
 
 
-class _GNState(eqx.Module):
-    r: Float[Array, " m"]
-    J: Float[Array, "m n"]
-    err: Float[Array, " targets"]
-    cost: Float[Array, ""]
-    stalled: Bool[Array, ""]
-    fresh: Bool[Array, ""]
-    alpha: Float[Array, ""]
+class _GNState(_LinState):
+    alpha: Float[Array, ""]  # step-length factor (halved after a rejected step)
 
 
 class GaussNewton(_AbstractLinearised):
@@ -389,13 +383,7 @@ class GaussNewton(_AbstractLinearised):
         return x, _GNState(*fields, stalled, jnp.asarray(False), alpha)
 
 
-class _LMState(eqx.Module):
-    r: Float[Array, " m"]
-    J: Float[Array, "m n"]
-    err: Float[Array, " targets"]
-    cost: Float[Array, ""]
-    stalled: Bool[Array, ""]
-    fresh: Bool[Array, ""]
+class _LMState(_LinState):
     mu: Float[Array, ""]
     nu: Float[Array, ""]
 
