@@ -209,10 +209,31 @@ def test_closed_form_for_data_at_the_knots():
     phi = np.asarray(fit_quasi_interpolant(k, f, m, t0=0.0, t1=float(m)).control_points)
     # rows 2 .. m hold phi_1 .. phi_m-1, whose windows hold the knots i - 1, i, i + 1
     np.testing.assert_allclose(phi[2 : m + 1], (-f[:-2] + 8 * f[1:-1] - f[2:]) / 6, atol=1e-12)
-    # the ends follow the rank rule: phi_-1 sees f_0 alone (a constant), phi_0 sees f_0 and
-    # f_1 (a line, whose coefficient at knot 0 is f_0); the same at the other end
-    for row, value in [(0, f[0]), (1, f[0]), (m + 1, f[m]), (m + 2, f[m])]:
-        np.testing.assert_allclose(phi[row], value, atol=1e-12)
+    # the end rows take their coefficients from the window of phi_1 (phi_m-1 at the other
+    # end), which holds the knots 0, 1, 2: the parabola p through them, whose B-spline
+    # coefficient at knot i is p(i) - p''/6
+    for knots_, rows in [([0, 1, 2], {0: -1, 1: 0}), ([m - 2, m - 1, m], {m + 1: m, m + 2: m + 1})]:
+        for channel in range(2):
+            p = np.polynomial.Polynomial.fit(knots_, f[knots_, channel], 2).convert()
+            for row, knot in rows.items():
+                expected = p(knot) - p.deriv(2)(knot) / 6
+                np.testing.assert_allclose(phi[row, channel], expected, atol=1e-12)
+
+
+def test_a_step_at_the_first_sample_does_not_overshoot():
+    """A clip whose first (last) frame jumps, as mocap clips often do at frame 0: the end
+    control points come from a window that holds the first cells, so the fit near the jump
+    is as good as global least squares (it overshot by 7x its error when the end rows were
+    fitted from their own one- or two-cell windows)."""
+    for n, m in [(400, 20), (1000, 250)]:
+        t = np.linspace(0.0, 1.0, n)
+        y = -np.ones(n)
+        y[0], y[-1] = 0.0, 1.0
+        fit = np.asarray(fit_quasi_interpolant(t, y, m)(t))[:, 0]
+        lsq = make_lsq_spline(t, y, knots(0.0, 1.0, m), k=3)(t)
+        err, lsq_err = np.abs(fit - y).max(), np.abs(lsq - y).max()
+        assert err <= 1.05 * lsq_err, (n, m, err, lsq_err)
+        assert np.abs(fit[[0, -1]] - lsq[[0, -1]]).max() < 0.05 * 2, (fit[[0, -1]], lsq[[0, -1]])
 
 
 def test_convergence_order_about_four():
@@ -249,7 +270,9 @@ def test_per_channel_weights_equal_separate_fits(dense):
         axis=1,
     )
     cp = np.asarray(curve.control_points)
-    np.testing.assert_allclose(cp, alone, rtol=0, atol=1e-9)
+    # windows the samples cover only in part (channel 1 at t = 1.2) are ill-conditioned and
+    # amplify rounding, which depends on how XLA fuses the batched solves: 2e-8 measured
+    np.testing.assert_allclose(cp, alone, rtol=0, atol=1e-7)
     assert np.all(cp[:, 3] == 0.0)
     assert np.any(cp[:, 1] != cp[:, 0])  # the weights changed the fit
     traced = jax.jit(lambda ww: fit_quasi_interpolant(dense, values, CELLS, ww).control_points)

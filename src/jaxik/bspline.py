@@ -630,22 +630,51 @@ def _lay(lattices: list[_Moments]) -> _Laid:
     )
 
 
-def _window_grams(laid: _Laid) -> Array:
-    """The 7x7 normal matrix of every window: `(7, 7, windows)`.
+def _stencil(x: Array, offset: int, windows: int, at, axis: int = 0) -> Array:
+    """`x[w + offset]` along `axis` for every window `w` (`at is None`: a slice) or for the
+    windows `at` (indices: a gather)."""
+    if at is None:
+        return jax.lax.slice_in_dim(x, offset, offset + windows, axis=axis)
+    return jnp.take(x, at + offset, axis=axis)
 
-    Cell `w + d` touches the local basis functions `d .. d + 3`, knot `w + e` touches
-    `e + 1 .. e + 3` (basis values `(1, 4, 1) / 6`).
+
+# Gram entries `(a, b)`, `a <= b`, of one cell (the blocks are symmetric).
+_UPPER = [(a, b) for a in range(4) for b in range(a, 4)]
+
+
+def _window_inputs(laid: _Laid, at=None) -> Array:
+    """What each window's normal matrix is made of: `(43, windows)` (or of the windows `at`).
+
+    The 10 distinct Gram entries of its cells `w + d` (d = 0 .. 3), then the sample weight on
+    its knots `w + e` (e = 0, 1, 2). The normal matrix, and any fixed change of basis of it, is
+    a fixed linear map of these (`_window_map`): one matrix product for all windows.
     """
     gram, knot = laid.gram, laid.knot_weight
-    windows = gram.shape[-1] - 3
-    beta = jnp.asarray(_KNOT_BASIS, gram.dtype)
-    kk = jnp.outer(beta, beta)[:, :, None]
-    out = sum(
-        jnp.pad(gram[:, :, d : d + windows], ((d, 3 - d), (d, 3 - d), (0, 0))) for d in range(4)
-    )
-    for e in range(3):
-        block = kk * knot[e : e + windows]
-        out = out + jnp.pad(block, ((e + 1, 3 - e), (e + 1, 3 - e), (0, 0)))
+    windows = gram.shape[-1] - 3 if at is None else at.shape[0]
+    rows = [_stencil(gram[a, b], d, windows, at) for d in range(4) for a, b in _UPPER]
+    return jnp.stack(rows + [_stencil(knot, e, windows, at) for e in range(3)])
+
+
+def _window_map(q: np.ndarray) -> np.ndarray:
+    """`(57, 43)`: window inputs to `Q^T G Q` (49 entries), `G[:, 3]` and `tr G`.
+
+    `G` is the window's 7x7 normal matrix: cell `w + d` touches the local basis functions
+    `d .. d + 3`, knot `w + e` touches `e + 1 .. e + 3` (basis values `(1, 4, 1) / 6`).
+    """
+    out = np.zeros((57, 43))
+    unit = np.zeros(43)
+    for r in range(43):
+        unit[:] = 0
+        unit[r] = 1
+        g = np.zeros((7, 7))
+        for d in range(4):
+            block = np.zeros((4, 4))
+            for (a, b), v in zip(_UPPER, unit[10 * d : 10 * d + 10], strict=True):
+                block[a, b] = block[b, a] = v
+            g[d : d + 4, d : d + 4] += block
+        for e in range(3):
+            g[e + 1 : e + 4, e + 1 : e + 4] += unit[40 + e] * np.outer(_KNOT_BASIS, _KNOT_BASIS)
+        out[:, r] = np.concatenate([(q.T @ g @ q).reshape(-1), g[:, 3], [np.trace(g)]])
     return out
 
 
@@ -667,25 +696,27 @@ def _knot_rows(rows: Array) -> list[Array]:
     return [sum(float(beta[i]) * rows[e + 1 + i] for i in range(3)) for e in range(3)]
 
 
-def _apply_to_data(rows: Array, laid: _Laid) -> Array:
-    """Each window's middle coefficient from the data's moments: `(windows, C)`.
+def _apply_to_data(rows: Array, laid: _Laid, at=None) -> Array:
+    """Each window's kept coefficient from the data's moments: `(windows, C)`.
 
-    `rows` is `(7, windows)`, shared by all channels, or `(7, windows, C)`, one per channel.
+    `rows` is `(7, windows)`, shared by all channels, or `(7, windows, C)`, one per channel;
+    with `at` (window indices, `(windows,)`) the rows apply to those windows' moments.
     """
     windows = rows.shape[1]
     cell, knot = laid.cell, laid.knot
     rows = rows if rows.ndim == 3 else rows[:, :, None]
-    terms = [rows[d + a] * cell[a, d : d + windows] for d in range(4) for a in range(4)]
-    terms += [alpha * knot[e : e + windows] for e, alpha in enumerate(_knot_rows(rows))]
+    terms = [rows[d + a] * _stencil(cell[a], d, windows, at) for d in range(4) for a in range(4)]
+    terms += [alpha * _stencil(knot, e, windows, at) for e, alpha in enumerate(_knot_rows(rows))]
     return sum(terms)
 
 
-def _curve_operator(rows: Array, laid: _Laid) -> Array:
+def _curve_operator(rows: Array, laid: _Laid, at=None) -> Array:
     """What each window's coefficient takes from a curve on its lattice: `(7, windows)`.
 
     Fitting the samples of a spline `psi` gives, in window `w` (control row `j`), the sum over
     offsets `o = -3 .. 3` of `K[o + 3, w] * psi[j + o]`: the window rows applied to the Gram
-    blocks. The multilevel fit subtracts this from the data part for the levels above.
+    blocks. The multilevel fit subtracts this from the data part for the levels above. With
+    `at`, the rows are those of the windows `at` (and `j` their control rows).
     """
     windows = rows.shape[-1]
     gram, knot = laid.gram, laid.knot_weight
@@ -693,11 +724,12 @@ def _curve_operator(rows: Array, laid: _Laid) -> Array:
     for d in range(4):
         for b in range(4):
             out[d + b] = out[d + b] + sum(
-                rows[d + a] * gram[a, b, d : d + windows] for a in range(4)
+                rows[d + a] * _stencil(gram[a, b], d, windows, at) for a in range(4)
             )
     for e, alpha in enumerate(_knot_rows(rows)):
+        knot_e = _stencil(knot, e, windows, at)
         for i in range(3):
-            out[e + i + 1] = out[e + i + 1] + float(_KNOT_BASIS[i]) * alpha * knot[e : e + windows]
+            out[e + i + 1] = out[e + i + 1] + float(_KNOT_BASIS[i]) * alpha * knot_e
     return jnp.stack(out)
 
 
@@ -708,39 +740,37 @@ def _ldl_solve(h: Array, b: Array, rcond: Array) -> tuple[Array, Array]:
     diagonal not explained by the earlier directions) is `<= rcond * max_i H_ii` is dropped: its
     coefficient is zero and the solve goes on with the others, so the result is the least-
     squares solution over the earliest directions the data determine. No division by a dropped
-    pivot, so no NaN. The loops are `fori_loop`s of whole-batch operations with the batch on the
-    last axis: on XLA:CPU far cheaper than one LAPACK call per small matrix, and quick to
-    compile. Returns `x` and the number of directions kept (the rank), `(W,)`.
+    pivot, so no NaN. Unrolled over the `k` directions, each step one whole-batch operation on
+    the trailing block with the batch on the last axis (measured on XLA:CPU: 3x faster than a
+    `fori_loop` of in-place updates, and far cheaper than one LAPACK call per small matrix).
+    Returns `x` and the number of directions kept (the rank), `(W,)`.
     """
     k = h.shape[0]
-    index = jnp.arange(k)
     # Relative to the largest diagonal, not the direction's own: a direction the samples barely
     # touch has a diagonal at rounding level, and so would its pivot.
     floor = rcond * jnp.max(jnp.diagonal(h), axis=-1)
-
-    def factor(j, carry):
-        a, low, inv, rank = carry
-        d = a[j, j]
+    cols, invs, rank = [], [], jnp.zeros(b.shape[1:], jnp.int32)
+    a = h
+    for _ in range(k):  # eliminate the leading direction of the trailing block
+        d = a[0, 0]
         keep = d > floor
         inv_d = jnp.where(keep, 1 / jnp.where(keep, d, 1), 0)
-        col = jnp.where((index > j)[:, None], a[:, j] * inv_d, 0)
-        a = a - col[:, None] * a[j][None]  # eliminate direction j from the rows below
-        return a, low.at[:, j].set(col), inv.at[j].set(inv_d), rank + keep
-
-    zeros = jnp.zeros_like(b)
-    rank = jnp.zeros(b.shape[1:], jnp.int32)
-    _, low, inv, rank = jax.lax.fori_loop(0, k, factor, (h, jnp.zeros_like(h), zeros, rank))
-    y = jax.lax.fori_loop(0, k, lambda j, y: y - low[:, j] * y[j], b)
-    z = y * inv
-
-    def back(i, x):
-        j = k - 1 - i
-        return x.at[j].set(z[j] - jnp.sum(low[:, j] * x, axis=0))
-
-    return jax.lax.fori_loop(0, k, back, zeros), rank
+        col = a[1:, 0] * inv_d
+        a = a[1:, 1:] - col[:, None] * a[0, 1:][None]
+        cols.append(col)
+        invs.append(inv_d)
+        rank = rank + keep
+    y, rest = [], b
+    for j in range(k):  # forward: L y = b
+        y.append(rest[0])
+        rest = rest[1:] - cols[j] * rest[0]
+    x = [y[k - 1] * invs[k - 1]]
+    for j in reversed(range(k - 1)):  # back: L^T x = D^-1 y
+        x.insert(0, y[j] * invs[j] - jnp.sum(cols[j] * jnp.stack(x), axis=0))
+    return jnp.stack(x), rank
 
 
-def _window_rows(grams: Array, cells, rcond: Array, offsets=None) -> Array:
+def _window_rows(laid: _Laid, cells, rcond: Array, offsets=None) -> Array:
     """Middle row of every window's local least-squares fit: `(7, windows)`.
 
     The fit is solved in the polynomial basis of `_local_basis`, dropping the directions the
@@ -755,47 +785,106 @@ def _window_rows(grams: Array, cells, rcond: Array, offsets=None) -> Array:
 
     **Arguments:**
 
-    - `grams`: `(7, 7, windows)` normal matrices.
+    - `laid`: the lattices' Gram blocks and knot weights (`_Laid`; the data part is unused).
     - `cells`: the lattice size, one for all windows or one per window `(windows,)`; static
       (int or numpy) or traced (the editing loop pads every level to the finest lattice and
       compiles once).
     - `rcond`: relative pivot below which a direction counts as undetermined.
     - `offsets`: each window's index within its lattice, `(windows,)` (default `0, 1, ...`).
     """
-    g = grams
-    windows = g.shape[-1]
+    inputs = _window_inputs(laid)
+    dtype, windows = inputs.dtype, inputs.shape[-1]
     j = np.arange(windows) if offsets is None else np.asarray(offsets)
     lo = 3 - np.minimum(j, 3)
     hi_raw = cells + 5 - j
     hi = (np if isinstance(hi_raw, np.ndarray) else jnp).clip(hi_raw, 3, 6)
     interior = (lo == 0) & (hi_raw >= 6)
     if isinstance(interior, np.ndarray):
-        # Interior windows share one basis (two small GEMMs, several times faster on XLA:CPU
-        # than a batched product); the few windows at the ends of each lattice get their own.
-        q = jnp.asarray(_BASES[0, 3], g.dtype)
-        h = jnp.einsum("ia,ibw->abw", q, jnp.einsum("ijw,jb->ibw", g, q))
+        # Interior windows share one basis: one matrix product maps every window's inputs to
+        # its normal matrix in that basis (on XLA:CPU several times faster than building the
+        # matrices and transforming them); the few windows at the ends of each lattice get
+        # their own map.
+        out = jnp.asarray(_WINDOW_MAPS[0, 3], dtype) @ inputs
+        q = jnp.asarray(_BASES[0, 3], dtype)
         rhs = jnp.broadcast_to(q[3][:, None], (7, windows))
         ends = np.flatnonzero(~interior)
         if ends.size:
-            q_ends = jnp.asarray(np.moveaxis(_BASES[lo[ends], hi[ends] - 3], 0, -1), g.dtype)
-            h = h.at[:, :, ends].set(jnp.einsum("iaw,ijw,jbw->abw", q_ends, g[:, :, ends], q_ends))
+            maps = jnp.asarray(_WINDOW_MAPS[lo[ends], hi[ends] - 3], dtype)
+            out = out.at[:, ends].set(jnp.einsum("erk,ke->re", maps, inputs[:, ends]))
+            q_ends = jnp.asarray(np.moveaxis(_BASES[lo[ends], hi[ends] - 3], 0, -1), dtype)
             rhs = rhs.at[:, ends].set(q_ends[3])
-        x, rank = _ldl_solve(h, rhs, rcond)
+        x, rank = _ldl_solve(out[:49].reshape(7, 7, windows), rhs, rcond)
         rows = q @ x
         if ends.size:
             rows = rows.at[:, ends].set(jnp.einsum("iaw,aw->iw", q_ends, x[:, ends]))
     else:  # traced lattice size: where the ends are is known only at run time
-        q = jnp.moveaxis(jnp.asarray(_BASES, g.dtype)[lo, hi - 3], 0, -1)  # (7, 7, windows)
+        out = jnp.asarray(_WINDOW_MAPS_PLAIN, dtype) @ inputs
+        g = out[:49].reshape(7, 7, windows)
+        q = jnp.moveaxis(jnp.asarray(_BASES, dtype)[lo, hi - 3], 0, -1)  # (7, 7, windows)
         x, rank = _ldl_solve(jnp.einsum("iaw,ijw,jbw->abw", q, g, q), q[3], rcond)
         rows = jnp.einsum("iaw,aw->iw", q, x)
-    trace = jnp.trace(g)
+    g3, trace = out[49:56], out[56]
     trace = jnp.where(trace > 0, trace, 1)
     isolated = (rank == 1) & interior
-    return jnp.where(isolated, g[:, 3] / trace**2, rows)
+    return jnp.where(isolated, g3 / trace**2, rows)
 
 
-# Local bases of every window extent `(lo, hi)`, `lo` in 0..3, `hi` in 3..6.
+# Local bases of every window extent `(lo, hi)`, `lo` in 0..3, `hi` in 3..6, and the maps from
+# window inputs to the normal matrix in each basis (and in the B-spline basis itself).
 _BASES = np.stack([np.stack([_local_basis(lo, hi) for hi in range(3, 7)]) for lo in range(4)])
+_WINDOW_MAPS = np.stack([np.stack([_window_map(q) for q in row]) for row in _BASES])
+_WINDOW_MAPS_PLAIN = _window_map(np.eye(7))
+
+
+class _Ends(NamedTuple):
+    """The end control points of each lattice, fitted from a neighbour's window.
+
+    Rows `0, 1` of a lattice of `m` cells (`phi_-1`, `phi_0`) keep coefficients 1 and 2 of the
+    local fit of window 2 (`phi_1`'s, which holds every B-spline non-zero on the first cell);
+    rows `m + 1, m + 2` keep coefficients 4 and 5 of window `m`'s. Their own windows, cut by
+    the end of the clip, hold one or two cells: fitted there alone, a step or a glitch at the
+    first frame made them overshoot by more than the step (cmu_01_01's frame 0: 1.3 against
+    0.37 for global least squares).
+    """
+
+    rows: Array  # (7, n) or (7, n, C): the rows, applied to the moments of the windows `at`
+    at: Array  # (n,) laid window of the source
+    target: Array  # (n,) laid window (= control row) the coefficient goes to
+    source: Array  # (n,) the source's control row within its lattice
+
+
+def _end_sources(starts, cells):
+    """`_Ends` index arrays (at, target, source, lo, hi, kept) for lattices starting at laid
+    window `starts[l]` with `cells[l]` cells (static ints, or one traced lattice size)."""
+    xp = np if all(isinstance(m, (int, np.integer)) for m in cells) else jnp
+    parts = []
+    for start, m in zip(starts, cells, strict=True):
+        source = xp.stack([xp.asarray(2), xp.asarray(2), xp.asarray(m), xp.asarray(m)])
+        target = xp.stack([xp.asarray(0), xp.asarray(1), xp.asarray(m + 1), xp.asarray(m + 2)])
+        parts.append((start + source, start + target, source, target - source + 3))
+    at, target, source, kept = (xp.concatenate([p[i] for p in parts]) for i in range(4))
+    lo = 3 - xp.minimum(source, 3)
+    hi = xp.clip(xp.repeat(xp.asarray(cells), 4) + 5 - source, 3, 6)
+    return at, target, source, lo, hi, kept
+
+
+def _end_rows(laid: _Laid, starts, cells, rcond: Array) -> _Ends:
+    """Rows of the end control points (see `_Ends`), solved like their source windows."""
+    at, target, source, lo, hi, kept = _end_sources(starts, cells)
+    inputs = _window_inputs(laid, at)
+    dtype, n = inputs.dtype, inputs.shape[-1]
+    maps = jnp.asarray(_WINDOW_MAPS, dtype)[lo, hi - 3]  # (n, 57, 43)
+    out = jnp.einsum("nrk,kn->rn", maps, inputs)
+    q = jnp.moveaxis(jnp.asarray(_BASES, dtype)[lo, hi - 3], 0, -1)  # (7, 7, n)
+    rhs = q[kept, :, jnp.arange(n)].T  # row `kept` of each basis: (7, n)
+    x, _ = _ldl_solve(out[:49].reshape(7, 7, n), rhs, rcond)
+    rows = jnp.einsum("iaw,aw->iw", q, x)
+    return _Ends(rows, at, target, source)
+
+
+def _with_ends(coefficients: Array, ends: _Ends, laid: _Laid) -> Array:
+    """`coefficients` `(windows, C)` with the end rows replaced by their fits."""
+    return coefficients.at[ends.target].set(_apply_to_data(ends.rows, laid, ends.at))
 
 
 def _ba_level(times, residual, weights, t0, t1, cells: int) -> Array:
@@ -823,8 +912,8 @@ def _fit_ba_jit(times, values, weights, t0, t1, cells):
 @functools.partial(jax.jit, static_argnames=("cells",))
 def _fit_qi_jit(times, values, weights, t0, t1, rcond, cells):
     laid = _lay([_sample_moments(times, values, weights, t0, t1, cells)])
-    rows = _window_rows(_window_grams(laid), cells, rcond)
-    return _apply_to_data(rows, laid)
+    rows = _window_rows(laid, cells, rcond)
+    return _with_ends(_apply_to_data(rows, laid), _end_rows(laid, [0], [cells], rcond), laid)
 
 
 def _fit_qi_grouped(times, values, weights, group, t0, t1, rcond, cells, size: int):
@@ -852,16 +941,19 @@ def _fit_qi_grouped(times, values, weights, group, t0, t1, rcond, cells, size: i
             None,
             None,
         )
-        return _window_rows(_window_grams(laid), cells, rcond)
+        return _window_rows(laid, cells, rcond), _end_rows(laid, [0], [cells], rcond).rows
 
-    rows = jnp.moveaxis(jax.vmap(rows_of, in_axes=1)(weights)[group], 0, -1)  # (7, W, C)
+    rows, end_rows = jax.vmap(rows_of, in_axes=1)(weights)
+    rows = jnp.moveaxis(rows[group], 0, -1)  # (7, W, C)
+    at, target, source = _end_sources([0], [cells])[:3]
+    ends = _Ends(jnp.moveaxis(end_rows[group], 0, -1), at, target, source)
     w = weights[:, group]
     weighted = jnp.where(w > 0, w * values, 0)
     cell, knot = _sample_data(snapped, jnp.ones_like(times), weighted, size)
     laid = _Laid(
         None, None, jnp.pad(cell, ((0, 0), (3, 3), (0, 0))), jnp.pad(knot, ((2, 2), (0, 0)))
     )
-    return _apply_to_data(rows, laid)
+    return _with_ends(_apply_to_data(rows, laid), ends, laid)
 
 
 def _evaluate_padded(control_points: Array, cells, t0, t1, times: Array) -> Array:
@@ -904,21 +996,28 @@ def _qi_levels(times, values, weights, t0, t1, rcond, cells):
     # The window rows depend only on times and weights: one batched solve for all levels.
     sizes = np.concatenate([np.full(m + 3, m) for m in cells])
     offsets = np.concatenate([np.arange(m + 3) for m in cells])
-    rows = _materialise(finite, _window_rows(_window_grams(laid), sizes, rcond, offsets))
+    rows = _materialise(finite, _window_rows(laid, sizes, rcond, offsets))
     data, operator = _materialise(finite, (_apply_to_data(rows, laid), _curve_operator(rows, laid)))
     starts = np.cumsum([0] + [m + 3 for m in cells])
+    ends = _end_rows(laid, starts[:-1], cells, rcond)
+    end_data, end_operator = _materialise(
+        finite,
+        (_apply_to_data(ends.rows, laid, ends.at), _curve_operator(ends.rows, laid, ends.at)),
+    )
     phis, totals, total = [], [], None
     for level, m in enumerate(cells):
         window = slice(int(starts[level]), int(starts[level + 1]))
-        phi = data[window]
+        phi, end = data[window], slice(4 * level, 4 * level + 4)
+        phi_end, source = end_data[end], ends.source[end]
         if level:
             refined = _refine(total)
             padded = jnp.pad(refined, ((3, 3), (0, 0)))
             k = operator[:, window]
             phi = phi - sum(k[o, :, None] * padded[o : o + m + 3] for o in range(7))
-            total = refined + phi
-        else:
-            total = phi
+            k = end_operator[:, end]
+            phi_end = phi_end - sum(k[o, :, None] * padded[source + o] for o in range(7))
+        phi = phi.at[ends.target[end] - starts[level]].set(phi_end)
+        total = refined + phi if level else phi
         phi, total = _materialise(finite, (phi, total))
         phis.append(phi)
         totals.append(total)
