@@ -658,3 +658,47 @@ def test_real_joint_angle_curves():
     # a local projection: close to global least squares on the same knots
     assert lsq_err.max() <= qi_err.max() < 3 * lsq_err.max()
     assert np.sqrt(np.mean(qi_err**2)) < 1.5 * np.sqrt(np.mean(lsq_err**2))
+
+
+def test_gathered_moments_equal_the_scatter_and_differentiate():
+    """Sorted dense samples (a clip's frames) take the gather path for the data moments; it
+    equals the plain scatter, and derivatives (which use the scatter) match finite
+    differences in both modes."""
+    from jaxik.bspline import _pull_data, _push_data, _row_sums
+
+    rng = np.random.default_rng(12)
+    n, size = 600, 40
+    row = rng.integers(0, 2 * size + 1, n).astype(np.int32)  # cells, then knots at `size + k`
+    row = row[np.argsort(np.where(row < size, 2 * row + 1, 2 * (row - size)))]  # in time order
+    coef = rng.uniform(0.1, 1.0, (n, 4))
+    coef[row >= size, 1:] = 0
+    values = rng.normal(size=(n, 3))
+    timed = np.where(row < size, 2 * row + 1, 2 * (row - size))
+    count = np.bincount(timed, minlength=2 * size + 1)
+    pushed = _push_data(jnp.asarray(coef), jnp.asarray(values), jnp.asarray(row), size)
+    pulled = _pull_data(jnp.asarray(coef), jnp.asarray(values), jnp.asarray(count))
+    chosen = _row_sums(jnp.asarray(coef), jnp.asarray(values), jnp.asarray(row), size)
+    for a, b, c in zip(pushed, pulled, chosen, strict=True):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-12)
+        np.testing.assert_allclose(np.asarray(c), np.asarray(a), atol=1e-12)
+
+    t = np.linspace(0.0, 2.0, 800)  # sorted and dense: the gather path
+    z = np.stack([np.sin(3 * t), np.cos(t)], axis=-1)
+
+    def loss(values, times):
+        return jnp.sum(fit_quasi_interpolant(times, values, 25, t0=0.0, t1=2.0)(GRID / 2) ** 3)
+
+    g_values, g_times = jax.grad(loss, argnums=(0, 1))(jnp.asarray(z), jnp.asarray(t))
+    for k, (i, j) in enumerate([(100, 0), (401, 1)]):
+        dz = np.zeros_like(z)
+        dz[i, j] = 1e-6
+        fd = (loss(z + dz, t) - loss(z - dz, t)) / 2e-6
+        assert float(g_values[i, j]) == pytest.approx(float(fd), rel=1e-5, abs=1e-9), k
+        dt = np.zeros_like(t)
+        dt[i] = 1e-7
+        fd = (loss(z, t + dt) - loss(z, t - dt)) / 2e-7
+        assert float(g_times[i]) == pytest.approx(float(fd), rel=1e-4, abs=1e-7), k
+    tangent = np.zeros_like(z)
+    tangent[100, 0] = 1.0
+    _, forward = jax.jvp(lambda v: loss(v, t), (jnp.asarray(z),), (jnp.asarray(tangent),))
+    assert float(forward) == pytest.approx(float(g_values[100, 0]), rel=1e-10)

@@ -407,9 +407,9 @@ def _prepare(times, values, weights, t0, t1, name: str = "values", per_channel: 
                 f"weights must have shape (samples,) = {times.shape}{also}, got {weights.shape}"
             )
     dtype = jnp.result_type(times, values, *([] if weights is None else [weights]), 1.0)
-    times = times.astype(dtype)
-    values = values.astype(dtype)
-    weights = xp.ones_like(times) if weights is None else weights.astype(dtype)
+    times = times.astype(dtype, copy=False)
+    values = values.astype(dtype, copy=False)
+    weights = xp.ones_like(times) if weights is None else weights.astype(dtype, copy=False)
     auto = t0 is None and t1 is None
     t0 = xp.min(times) if t0 is None else xp.asarray(t0, dtype=dtype)
     t1 = xp.max(times) if t1 is None else xp.asarray(t1, dtype=dtype)
@@ -544,19 +544,84 @@ def _sample_grams(snapped, weights, size: int) -> tuple[Array, Array]:
     return gram.reshape(-1, 4, 4), _segment_sum(weights - w_cell, k, size + 1)
 
 
-def _sample_data(snapped, coef_weights, values, size: int) -> tuple[Array, Array]:
+def _push_data(coef: Array, values: Array, row: Array, size: int) -> tuple[Array, Array]:
+    """`_row_sums` by one scatter over the samples (any order)."""
+    both = _segment_sum(coef[:, :, None] * values[:, None, :], row, 2 * size + 1)
+    return jnp.moveaxis(both[:size], 1, 0), both[size:, 0]
+
+
+def _pull_data(coef, values, count: Array) -> tuple[Array, Array]:
+    """`_row_sums` for samples in time order: each row gathers its samples, the k-th of every
+    row in pass k, as many passes as the fullest row has samples. On XLA:CPU a gather of whole
+    rows of channels is about twice as fast as the scatter when rows hold a few samples each.
+    `count` is the samples per row in time order (knot 0, cell 0, knot 1, ...)."""
+    n = values.shape[0]
+    start = jnp.cumsum(count) - count
+
+    def gather(start, count, width):
+        def body(carry):
+            k, total = carry
+            i = jnp.minimum(start + k, n - 1)
+            ok = (k < count)[:, None, None]
+            return k + 1, total + jnp.where(ok, coef[i, :width, None] * values[i][:, None], 0)
+
+        zero = jnp.zeros((start.shape[0], width, values.shape[1]), values.dtype)
+        most = jnp.max(count)
+        return jax.lax.while_loop(lambda c: c[0] < most, body, (0, zero))[1]
+
+    cell = gather(start[1::2], count[1::2], 4)
+    knot = gather(start[0::2], count[0::2], 1)
+    return jnp.moveaxis(cell, 1, 0), knot[:, 0]
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _row_sums(coef: Array, values: Array, row: Array, size: int) -> tuple[Array, Array]:
+    """Sums over the samples of each row: `(4, size, C)` of `coef[s, a] * values[s]` over the
+    samples in row `r < size` (a cell), and `(size + 1, C)` of `coef[s, 0] * values[s]` over
+    those in row `size + k` (a knot).
+
+    Sorted rows (times in order, as a clip's frames are) holding a few samples each are
+    gathered (`_pull_data`); otherwise, and for derivatives, one scatter (`_push_data`). Both
+    compute the same sums, in different orders of addition.
+    """
+    n = row.shape[0]
+    # rows in time order (knot k is 2k, cell c is 2c + 1): sorted times give sorted rows
+    timed = jnp.where(row < size, 2 * row + 1, 2 * (row - size))
+    count = _segment_sum(jnp.ones_like(row), timed, 2 * size + 1)
+    most = jnp.max(count)
+    in_order = jnp.all(timed[1:] >= timed[:-1])
+    gather = in_order & (most * (size + 1) <= 2 * n)
+    return jax.lax.cond(
+        gather,
+        lambda: _pull_data(coef, values, count),
+        lambda: _push_data(coef, values, row, size),
+    )
+
+
+@_row_sums.defjvp
+def _row_sums_jvp(size, primals, tangents):
+    # The sums are bilinear in (coef, values); the scatter form is transposable (reverse mode).
+    coef, values, row = primals
+    d_coef, d_values, _ = tangents
+    out = _row_sums(coef, values, row, size)
+    a = _push_data(d_coef, values, row, size)
+    b = _push_data(coef, d_values, row, size)
+    return out, jax.tree.map(jnp.add, a, b)
+
+
+def _sample_data(snapped, coef_weights, values, size: int, gather: bool = True):
     """Per-cell sums `w B_a z` `(4, size, C)` and per-knot sums `w z` `(size + 1, C)`.
 
-    One scatter for both, 4 values per sample: a cell sample adds `w B_a z` to row `c`, a knot
-    sample adds `(w z, 0, 0, 0)` to row `size + k`. `coef_weights` is `w` (or 1 when the
-    values are already weighted, as with per-channel weights).
+    A cell sample adds `w B_a z` to row `c`, a knot sample adds `(w z, 0, 0, 0)` to row
+    `size + k` (`_row_sums`). `coef_weights` is `w` (or 1 when the values are already
+    weighted, as with per-channel weights). `gather=False` always scatters (`_push_data`):
+    less to compile, where the sums are not the time that matters.
     """
     k, on_knot, c, u = snapped
     wb = coef_weights[:, None] * _basis(u)
     coef = jnp.where(on_knot[:, None], jnp.zeros_like(wb).at[:, 0].set(coef_weights), wb)
     row = jnp.where(on_knot, size + k, c)
-    both = _segment_sum(coef[:, :, None] * values[:, None, :], row, 2 * size + 1)
-    return jnp.moveaxis(both[:size], 1, 0), both[size:, 0]  # piece-major: contiguous slices
+    return (_row_sums if gather else _push_data)(coef, values, row, size)
 
 
 def _sample_moments(times, values, weights, t0, t1, cells: int) -> _Moments:
@@ -630,12 +695,13 @@ def _lay(lattices: list[_Moments]) -> _Laid:
     )
 
 
-def _stencil(x: Array, offset: int, windows: int, at, axis: int = 0) -> Array:
-    """`x[w + offset]` along `axis` for every window `w` (`at is None`: a slice) or for the
-    windows `at` (indices: a gather)."""
+def _stencils(x: Array, windows: int, at, axis: int = 0, width: int = 4) -> list[Array]:
+    """`[x[w + d] for d in range(width)]` along `axis`, for every window `w` (`at is None`:
+    slices) or for the windows `at` (indices: one gather for all `d`)."""
     if at is None:
-        return jax.lax.slice_in_dim(x, offset, offset + windows, axis=axis)
-    return jnp.take(x, at + offset, axis=axis)
+        return [jax.lax.slice_in_dim(x, d, d + windows, axis=axis) for d in range(width)]
+    block = jnp.take(x, at[:, None] + np.arange(width), axis=axis)
+    return [jax.lax.index_in_dim(block, d, axis=axis + 1, keepdims=False) for d in range(width)]
 
 
 # Gram entries `(a, b)`, `a <= b`, of one cell (the blocks are symmetric).
@@ -651,8 +717,9 @@ def _window_inputs(laid: _Laid, at=None) -> Array:
     """
     gram, knot = laid.gram, laid.knot_weight
     windows = gram.shape[-1] - 3 if at is None else at.shape[0]
-    rows = [_stencil(gram[a, b], d, windows, at) for d in range(4) for a, b in _UPPER]
-    return jnp.stack(rows + [_stencil(knot, e, windows, at) for e in range(3)])
+    cells = _stencils(gram, windows, at, axis=2)
+    rows = [cells[d][a, b] for d in range(4) for a, b in _UPPER]
+    return jnp.stack(rows + _stencils(knot, windows, at, width=3))
 
 
 def _window_map(q: np.ndarray) -> np.ndarray:
@@ -678,16 +745,28 @@ def _window_map(q: np.ndarray) -> np.ndarray:
     return out
 
 
-def _materialise(finite: Array, tree):
-    """The same values, computed once into memory before any consumer reads them.
+def _computed(finite: Array, fn, *args):
+    """`fn(*args)`, computed once into memory before any consumer reads it.
 
     XLA:CPU fuses cheap element-wise producers into each consumer, including gathers that read
     each element thousands of times (measured: the residual pass several times slower), and
     neither `optimization_barrier` nor a reduction stops it; the outputs of a conditional it
-    cannot decide at compile time are materialised. `finite` is True for valid inputs; when
-    it is not (non-finite times) the result is NaN, as it would be anyway.
+    cannot decide at compile time are materialised. `fn` runs inside the conditional, so its
+    results are written once, where the consumers read them (returning already computed
+    values from it would copy them: measured 2-3 ms of the 7-level fit). `finite` is True for
+    valid inputs; when it is not (non-finite times) the result is NaN (floats) or 0, as
+    meaningless as it would be anyway.
     """
-    return jax.lax.cond(finite, lambda x: x, lambda x: jax.tree.map(lambda v: v * jnp.nan, x), tree)
+
+    def invalid(*args):
+        def fill(s):
+            return jnp.full(
+                s.shape, jnp.nan if jnp.issubdtype(s.dtype, jnp.floating) else 0, s.dtype
+            )
+
+        return jax.tree.map(fill, jax.eval_shape(fn, *args))
+
+    return jax.lax.cond(finite, fn, invalid, *args)
 
 
 def _knot_rows(rows: Array) -> list[Array]:
@@ -703,10 +782,11 @@ def _apply_to_data(rows: Array, laid: _Laid, at=None) -> Array:
     with `at` (window indices, `(windows,)`) the rows apply to those windows' moments.
     """
     windows = rows.shape[1]
-    cell, knot = laid.cell, laid.knot
+    cells = _stencils(laid.cell, windows, at, axis=1)
+    knots = _stencils(laid.knot, windows, at, width=3)
     rows = rows if rows.ndim == 3 else rows[:, :, None]
-    terms = [rows[d + a] * _stencil(cell[a], d, windows, at) for d in range(4) for a in range(4)]
-    terms += [alpha * _stencil(knot, e, windows, at) for e, alpha in enumerate(_knot_rows(rows))]
+    terms = [rows[d + a] * cells[d][a] for d in range(4) for a in range(4)]
+    terms += [alpha * knots[e] for e, alpha in enumerate(_knot_rows(rows))]
     return sum(terms)
 
 
@@ -719,36 +799,64 @@ def _curve_operator(rows: Array, laid: _Laid, at=None) -> Array:
     `at`, the rows are those of the windows `at` (and `j` their control rows).
     """
     windows = rows.shape[-1]
-    gram, knot = laid.gram, laid.knot_weight
+    cells = _stencils(laid.gram, windows, at, axis=2)
+    knots = _stencils(laid.knot_weight, windows, at, width=3)
     out = [0.0] * 7
     for d in range(4):
         for b in range(4):
-            out[d + b] = out[d + b] + sum(
-                rows[d + a] * _stencil(gram[a, b], d, windows, at) for a in range(4)
-            )
+            out[d + b] = out[d + b] + sum(rows[d + a] * cells[d][a, b] for a in range(4))
     for e, alpha in enumerate(_knot_rows(rows)):
-        knot_e = _stencil(knot, e, windows, at)
         for i in range(3):
-            out[e + i + 1] = out[e + i + 1] + float(_KNOT_BASIS[i]) * alpha * knot_e
+            out[e + i + 1] = out[e + i + 1] + float(_KNOT_BASIS[i]) * alpha * knots[e]
     return jnp.stack(out)
 
 
-def _ldl_solve(h: Array, b: Array, rcond: Array) -> tuple[Array, Array]:
+def _ldl_loop(h: Array, b: Array, floor: Array) -> tuple[Array, Array]:
+    """`_ldl_solve` as `fori_loop`s (less to compile)."""
+    k = h.shape[0]
+    index = jnp.arange(k)
+
+    def factor(j, carry):
+        a, low, inv, rank = carry
+        d = a[j, j]
+        keep = d > floor
+        inv_d = jnp.where(keep, 1 / jnp.where(keep, d, 1), 0)
+        col = jnp.where((index > j)[:, None], a[:, j] * inv_d, 0)
+        a = a - col[:, None] * a[j][None]  # eliminate direction j from the rows below
+        return a, low.at[:, j].set(col), inv.at[j].set(inv_d), rank + keep
+
+    zeros = jnp.zeros_like(b)
+    rank = jnp.zeros(b.shape[1:], jnp.int32)
+    _, low, inv, rank = jax.lax.fori_loop(0, k, factor, (h, jnp.zeros_like(h), zeros, rank))
+    y = jax.lax.fori_loop(0, k, lambda j, y: y - low[:, j] * y[j], b)
+    z = y * inv
+
+    def back(i, x):
+        j = k - 1 - i
+        return x.at[j].set(z[j] - jnp.sum(low[:, j] * x, axis=0))
+
+    return jax.lax.fori_loop(0, k, back, zeros), rank
+
+
+def _ldl_solve(h: Array, b: Array, rcond: Array, unroll: bool = True) -> tuple[Array, Array]:
     """Solve `H x = b` for a batch `(k, k, W)` of PSD matrices, dropping weak directions.
 
     LDL^T without pivoting, in the order of the basis. A direction whose pivot (the part of its
     diagonal not explained by the earlier directions) is `<= rcond * max_i H_ii` is dropped: its
     coefficient is zero and the solve goes on with the others, so the result is the least-
     squares solution over the earliest directions the data determine. No division by a dropped
-    pivot, so no NaN. Unrolled over the `k` directions, each step one whole-batch operation on
-    the trailing block with the batch on the last axis (measured on XLA:CPU: 3x faster than a
-    `fori_loop` of in-place updates, and far cheaper than one LAPACK call per small matrix).
-    Returns `x` and the number of directions kept (the rank), `(W,)`.
+    pivot, so no NaN. Whole-batch operations with the batch on the last axis: on XLA:CPU far
+    cheaper than one LAPACK call per small matrix. `unroll=True` unrolls the `k` steps, each on
+    the trailing block (measured: 3x faster than the `fori_loop` of in-place updates at 5,000
+    windows, but twice the compile time; `unroll=False` is the loop). Returns `x` and the
+    number of directions kept (the rank), `(W,)`.
     """
     k = h.shape[0]
     # Relative to the largest diagonal, not the direction's own: a direction the samples barely
     # touch has a diagonal at rounding level, and so would its pivot.
     floor = rcond * jnp.max(jnp.diagonal(h), axis=-1)
+    if not unroll:
+        return _ldl_loop(h, b, floor)
     cols, invs, rank = [], [], jnp.zeros(b.shape[1:], jnp.int32)
     a = h
     for _ in range(k):  # eliminate the leading direction of the trailing block
@@ -770,7 +878,7 @@ def _ldl_solve(h: Array, b: Array, rcond: Array) -> tuple[Array, Array]:
     return jnp.stack(x), rank
 
 
-def _window_rows(laid: _Laid, cells, rcond: Array, offsets=None) -> Array:
+def _window_rows(laid: _Laid, cells, rcond: Array, offsets=None, lattices=None):
     """Middle row of every window's local least-squares fit: `(7, windows)`.
 
     The fit is solved in the polynomial basis of `_local_basis`, dropping the directions the
@@ -791,6 +899,9 @@ def _window_rows(laid: _Laid, cells, rcond: Array, offsets=None) -> Array:
       compiles once).
     - `rcond`: relative pivot below which a direction counts as undetermined.
     - `offsets`: each window's index within its lattice, `(windows,)` (default `0, 1, ...`).
+    - `lattices`: `(starts, cells)` of the lattices (their first laid window and size), to
+      also solve their end rows (`_Ends`) in the same batch; the result is then
+      `(rows, ends)`.
     """
     inputs = _window_inputs(laid)
     dtype, windows = inputs.dtype, inputs.shape[-1]
@@ -813,7 +924,17 @@ def _window_rows(laid: _Laid, cells, rcond: Array, offsets=None) -> Array:
             out = out.at[:, ends].set(jnp.einsum("erk,ke->re", maps, inputs[:, ends]))
             q_ends = jnp.asarray(np.moveaxis(_BASES[lo[ends], hi[ends] - 3], 0, -1), dtype)
             rhs = rhs.at[:, ends].set(q_ends[3])
-        x, rank = _ldl_solve(out[:49].reshape(7, 7, windows), rhs, rcond)
+        h = out[:49].reshape(7, 7, windows)
+        if lattices is not None:  # the end rows: their sources' systems, another coefficient
+            at, target, source, kept = _end_sources(*lattices)
+            q_at = np.moveaxis(_BASES[lo[at], hi[at] - 3], 0, -1)  # (7, 7, n)
+            q_at, rhs_at = (
+                jnp.asarray(q_at, dtype),
+                jnp.asarray(q_at[kept, :, np.arange(kept.size)].T, dtype),
+            )
+        x, rank, x_at = _ldl_solve_with(
+            h, rhs, rcond, None if lattices is None else (h[:, :, at], rhs_at)
+        )
         rows = q @ x
         if ends.size:
             rows = rows.at[:, ends].set(jnp.einsum("iaw,aw->iw", q_ends, x[:, ends]))
@@ -821,12 +942,33 @@ def _window_rows(laid: _Laid, cells, rcond: Array, offsets=None) -> Array:
         out = jnp.asarray(_WINDOW_MAPS_PLAIN, dtype) @ inputs
         g = out[:49].reshape(7, 7, windows)
         q = jnp.moveaxis(jnp.asarray(_BASES, dtype)[lo, hi - 3], 0, -1)  # (7, 7, windows)
-        x, rank = _ldl_solve(jnp.einsum("iaw,ijw,jbw->abw", q, g, q), q[3], rcond)
+        h = jnp.einsum("iaw,ijw,jbw->abw", q, g, q)
+        if lattices is not None:
+            at, target, source, kept = _end_sources(*lattices)
+            q_at = q[:, :, at]
+            rhs_at = q_at[kept, :, np.arange(kept.size)].T
+        # used by editing (a few hundred windows; compile time matters more): the loop
+        extra = None if lattices is None else (h[:, :, at], rhs_at)
+        x, rank, x_at = _ldl_solve_with(h, q[3], rcond, extra, unroll=False)
         rows = jnp.einsum("iaw,aw->iw", q, x)
     g3, trace = out[49:56], out[56]
     trace = jnp.where(trace > 0, trace, 1)
     isolated = (rank == 1) & interior
-    return jnp.where(isolated, g3 / trace**2, rows)
+    rows = jnp.where(isolated, g3 / trace**2, rows)
+    if lattices is None:
+        return rows
+    return rows, _Ends(jnp.einsum("iaw,aw->iw", q_at, x_at), at, target, source)
+
+
+def _ldl_solve_with(h: Array, b: Array, rcond: Array, extra, unroll: bool = True):
+    """`_ldl_solve` of `h x = b`, and of the systems `extra = (h, b)` in the same batch (one
+    compiled solve): `(x, rank, x_extra)`."""
+    if extra is None:
+        return (*_ldl_solve(h, b, rcond, unroll), None)
+    windows = h.shape[-1]
+    h = jnp.concatenate([h, extra[0]], axis=-1)
+    x, rank = _ldl_solve(h, jnp.concatenate([b, extra[1]], axis=-1), rcond, unroll)
+    return x[:, :windows], rank[:windows], x[:, windows:]
 
 
 # Local bases of every window extent `(lo, hi)`, `lo` in 0..3, `hi` in 3..6, and the maps from
@@ -854,32 +996,17 @@ class _Ends(NamedTuple):
 
 
 def _end_sources(starts, cells):
-    """`_Ends` index arrays (at, target, source, lo, hi, kept) for lattices starting at laid
-    window `starts[l]` with `cells[l]` cells (static ints, or one traced lattice size)."""
+    """`_Ends` index arrays `(at, target, source)` for lattices starting at laid window
+    `starts[l]` with `cells[l]` cells (static ints: numpy; or one traced lattice size), and
+    the coefficient each end row keeps from its source's fit (static: 1, 2, 4, 5)."""
     xp = np if all(isinstance(m, (int, np.integer)) for m in cells) else jnp
     parts = []
     for start, m in zip(starts, cells, strict=True):
         source = xp.stack([xp.asarray(2), xp.asarray(2), xp.asarray(m), xp.asarray(m)])
         target = xp.stack([xp.asarray(0), xp.asarray(1), xp.asarray(m + 1), xp.asarray(m + 2)])
-        parts.append((start + source, start + target, source, target - source + 3))
-    at, target, source, kept = (xp.concatenate([p[i] for p in parts]) for i in range(4))
-    lo = 3 - xp.minimum(source, 3)
-    hi = xp.clip(xp.repeat(xp.asarray(cells), 4) + 5 - source, 3, 6)
-    return at, target, source, lo, hi, kept
-
-
-def _end_rows(laid: _Laid, starts, cells, rcond: Array) -> _Ends:
-    """Rows of the end control points (see `_Ends`), solved like their source windows."""
-    at, target, source, lo, hi, kept = _end_sources(starts, cells)
-    inputs = _window_inputs(laid, at)
-    dtype, n = inputs.dtype, inputs.shape[-1]
-    maps = jnp.asarray(_WINDOW_MAPS, dtype)[lo, hi - 3]  # (n, 57, 43)
-    out = jnp.einsum("nrk,kn->rn", maps, inputs)
-    q = jnp.moveaxis(jnp.asarray(_BASES, dtype)[lo, hi - 3], 0, -1)  # (7, 7, n)
-    rhs = q[kept, :, jnp.arange(n)].T  # row `kept` of each basis: (7, n)
-    x, _ = _ldl_solve(out[:49].reshape(7, 7, n), rhs, rcond)
-    rows = jnp.einsum("iaw,aw->iw", q, x)
-    return _Ends(rows, at, target, source)
+        parts.append((start + source, start + target, source))
+    at, target, source = (xp.concatenate([p[i] for p in parts]) for i in range(3))
+    return at, target, source, np.tile([1, 2, 4, 5], len(parts))
 
 
 def _with_ends(coefficients: Array, ends: _Ends, laid: _Laid) -> Array:
@@ -912,8 +1039,8 @@ def _fit_ba_jit(times, values, weights, t0, t1, cells):
 @functools.partial(jax.jit, static_argnames=("cells",))
 def _fit_qi_jit(times, values, weights, t0, t1, rcond, cells):
     laid = _lay([_sample_moments(times, values, weights, t0, t1, cells)])
-    rows = _window_rows(laid, cells, rcond)
-    return _with_ends(_apply_to_data(rows, laid), _end_rows(laid, [0], [cells], rcond), laid)
+    rows, ends = _window_rows(laid, cells, rcond, lattices=([0], [cells]))
+    return _with_ends(_apply_to_data(rows, laid), ends, laid)
 
 
 def _fit_qi_grouped(times, values, weights, group, t0, t1, rcond, cells, size: int):
@@ -941,7 +1068,8 @@ def _fit_qi_grouped(times, values, weights, group, t0, t1, rcond, cells, size: i
             None,
             None,
         )
-        return _window_rows(laid, cells, rcond), _end_rows(laid, [0], [cells], rcond).rows
+        rows, ends = _window_rows(laid, cells, rcond, lattices=([0], [cells]))
+        return rows, ends.rows
 
     rows, end_rows = jax.vmap(rows_of, in_axes=1)(weights)
     rows = jnp.moveaxis(rows[group], 0, -1)  # (7, W, C)
@@ -949,7 +1077,8 @@ def _fit_qi_grouped(times, values, weights, group, t0, t1, rcond, cells, size: i
     ends = _Ends(jnp.moveaxis(end_rows[group], 0, -1), at, target, source)
     w = weights[:, group]
     weighted = jnp.where(w > 0, w * values, 0)
-    cell, knot = _sample_data(snapped, jnp.ones_like(times), weighted, size)
+    # editing calls this with a few constrained frames per lattice: scattered (compiles less)
+    cell, knot = _sample_data(snapped, jnp.ones_like(times), weighted, size, gather=False)
     laid = _Laid(
         None, None, jnp.pad(cell, ((0, 0), (3, 3), (0, 0))), jnp.pad(knot, ((2, 2), (0, 0)))
     )
@@ -981,44 +1110,89 @@ def _weight_groups(weights, channels: int):
     return weights, np.arange(channels, dtype=np.int32)
 
 
+def _lay_grams(lattices: list[_Moments]) -> _Laid:
+    """The Gram blocks and knot weights of all lattices laid end to end (as `_lay`)."""
+    dtype = lattices[0].gram.dtype
+    gram, knot_weight = [jnp.zeros((3, 4, 4), dtype)], [jnp.zeros((2,), dtype)]
+    for lattice in lattices:
+        gram += [lattice.gram, gram[0]]
+        knot_weight += [lattice.knot_weight, knot_weight[0]]
+    return _Laid(
+        jnp.moveaxis(jnp.concatenate(gram), 0, -1), jnp.concatenate(knot_weight), None, None
+    )
+
+
 def _qi_levels(times, values, weights, t0, t1, rcond, cells):
     """Quasi-interpolant levels (coarse to fine), each fitted to the residual of the others.
 
-    Level `l`'s coefficients are its data part (the data's moments through its window rows,
-    for all levels at once) minus the curve operator applied to the sum of the levels above
-    (refined to its lattice): only that 7-term product and the refinement run level by level.
+    The moments are accumulated once, on the finest lattice, and restricted exactly to the
+    coarser ones. The window rows depend only on the times and weights: one batched solve for
+    all levels. Level `l`'s coefficients are then its data part (its moments through its
+    window rows) minus the curve operator applied to the sum of the levels above (refined to
+    its lattice): a 7-term product per level. The data moments are never laid end to end
+    (copying them cost more than the products).
     """
     finite = jnp.isfinite(t1 - t0)
-    lattices = [_materialise(finite, _sample_moments(times, values, weights, t0, t1, cells[-1]))]
+
+    def moments(times, values, weights):
+        return _sample_moments(times, values, weights, t0, t1, cells[-1])
+
+    lattices = [_computed(finite, moments, times, values, weights)]
     for _ in cells[1:]:  # each from the next finer, computed once (not re-fused per use)
-        lattices.insert(0, _materialise(finite, _restrict(lattices[0])))
-    laid = _materialise(finite, _lay(lattices))
-    # The window rows depend only on times and weights: one batched solve for all levels.
+        lattices.insert(0, _computed(finite, _restrict, lattices[0]))
     sizes = np.concatenate([np.full(m + 3, m) for m in cells])
     offsets = np.concatenate([np.arange(m + 3) for m in cells])
-    rows = _materialise(finite, _window_rows(laid, sizes, rcond, offsets))
-    data, operator = _materialise(finite, (_apply_to_data(rows, laid), _curve_operator(rows, laid)))
     starts = np.cumsum([0] + [m + 3 for m in cells])
-    ends = _end_rows(laid, starts[:-1], cells, rcond)
-    end_data, end_operator = _materialise(
-        finite,
-        (_apply_to_data(ends.rows, laid, ends.at), _curve_operator(ends.rows, laid, ends.at)),
-    )
-    phis, totals, total = [], [], None
-    for level, m in enumerate(cells):
-        window = slice(int(starts[level]), int(starts[level + 1]))
-        phi, end = data[window], slice(4 * level, 4 * level + 4)
-        phi_end, source = end_data[end], ends.source[end]
-        if level:
+    at, target, source = (np.asarray(x) for x in _end_sources(starts[:-1], cells)[:3])
+
+    def solve(laid):
+        rows, ends = _window_rows(laid, sizes, rcond, offsets, lattices=(starts[:-1], cells))
+        operators = (_curve_operator(rows, laid), _curve_operator(ends.rows, laid, ends.at))
+        return rows, ends.rows, operators
+
+    # Only the Gram parts go into the conditionals (operands they do not read are still
+    # copied); laid apart, once (laid inside `solve`, each use re-fused the concatenation).
+    grams = [_Moments(m.gram, m.knot_weight, None, None) for m in lattices]
+    laid = _computed(finite, _lay_grams, grams)
+    rows, end_rows, (operator, end_operator) = _computed(finite, solve, laid)
+
+    def level_fit(lattice, rows, end_rows, operator, end_operator, total, level, m):
+        laid = _Laid(
+            None,
+            None,
+            jnp.pad(lattice.cell, ((0, 0), (3, 3), (0, 0))),
+            jnp.pad(lattice.knot, ((2, 2), (0, 0))),
+        )
+        start, end = starts[level], slice(4 * level, 4 * level + 4)
+        phi = _apply_to_data(rows, laid)
+        phi_end = _apply_to_data(end_rows, laid, at[end] - start)
+        if total is not None:
             refined = _refine(total)
             padded = jnp.pad(refined, ((3, 3), (0, 0)))
-            k = operator[:, window]
-            phi = phi - sum(k[o, :, None] * padded[o : o + m + 3] for o in range(7))
-            k = end_operator[:, end]
-            phi_end = phi_end - sum(k[o, :, None] * padded[source + o] for o in range(7))
-        phi = phi.at[ends.target[end] - starts[level]].set(phi_end)
-        total = refined + phi if level else phi
-        phi, total = _materialise(finite, (phi, total))
+            phi = phi - sum(operator[o, :, None] * padded[o : o + m + 3] for o in range(7))
+            phi_end = phi_end - sum(
+                end_operator[o, :, None] * padded[source[end] + o] for o in range(7)
+            )
+        phi = phi.at[target[end] - start].set(phi_end)
+        return phi, phi if total is None else refined + phi
+
+    phis, totals, total = [], [], None
+    for level, m in enumerate(cells):
+        window, end = (
+            slice(int(starts[level]), int(starts[level + 1])),
+            slice(4 * level, 4 * level + 4),
+        )
+        fit = functools.partial(level_fit, level=level, m=m)
+        phi, total = _computed(
+            finite,
+            fit,
+            lattices[level],
+            rows[:, window],
+            end_rows[:, end],
+            operator[:, window],
+            end_operator[:, end],
+            total,
+        )
         phis.append(phi)
         totals.append(total)
     return phis, totals
@@ -1252,6 +1426,7 @@ def fit_multilevel(
         if met.size:
             keep = int(met[0]) + 1
             phis, residuals = phis[:keep], residuals[:keep]
+    t0, t1 = jnp.asarray(t0), jnp.asarray(t1)  # once, not per level (a transfer each)
     return MultilevelBSpline(tuple(BSpline(phi, t0, t1) for phi in phis), residuals)
 
 
