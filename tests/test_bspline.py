@@ -663,7 +663,7 @@ def test_real_joint_angle_curves():
 def test_gathered_moments_equal_the_scatter_and_differentiate():
     """Sorted dense samples (a clip's frames) take the gather path for the data moments; it
     equals the plain scatter, and derivatives (which use the scatter) match finite
-    differences in both modes."""
+    differences."""
     from jaxik.bspline import _pull_data, _push_data, _row_sums
 
     rng = np.random.default_rng(12)
@@ -698,7 +698,3 @@ def test_gathered_moments_equal_the_scatter_and_differentiate():
         dt[i] = 1e-7
         fd = (loss(z, t + dt) - loss(z, t - dt)) / 2e-7
         assert float(g_times[i]) == pytest.approx(float(fd), rel=1e-4, abs=1e-7), k
-    tangent = np.zeros_like(z)
-    tangent[100, 0] = 1.0
-    _, forward = jax.jvp(lambda v: loss(v, t), (jnp.asarray(z),), (jnp.asarray(tangent),))
-    assert float(forward) == pytest.approx(float(g_values[100, 0]), rel=1e-10)

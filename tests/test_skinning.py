@@ -195,7 +195,7 @@ def test_motion_batch_and_chunks(rig):
 
 @pytest.mark.parametrize("method, dense", [("lbs", True), ("lbs", False), ("dqs", None)])
 def test_long_clips_go_in_chunks(rig, method, dense):
-    """More frames than CHUNK_FRAMES (70 = 64 + a padded 6): the same as the reference."""
+    """More frames than CHUNK_FRAMES (a padded last chunk of 6): the same as the reference."""
     from jaxik.skinning import CHUNK_FRAMES
 
     sk, mesh, _ = rig

@@ -47,8 +47,10 @@ __all__ = [
 # (V, 4J) weight matrix small.
 DENSE_MAX_BONES = 256
 
-# Frames per lax.map step inside the blends (see _by_chunks).
-CHUNK_FRAMES = 64
+# Frames per lax.map step inside the blends (see _by_chunks). Measured on Fox.glb (1,728
+# vertices, 10,000 frames, 2 cores): 16 frames 74-83 M vertex-frames/s, 8: 73, 32-64: 54,
+# 128-256: 52-57 (the product's output and its transpose stay in L1/L2 at 16).
+CHUNK_FRAMES = 16
 
 _HIGHEST = jax.lax.Precision.HIGHEST
 
