@@ -675,23 +675,24 @@ class _Laid(NamedTuple):
     knot: Array  # (P - 1, C)
 
 
-def _lay(lattices: list[_Moments]) -> _Laid:
+def _lay_grams(lattices: list[_Moments]) -> _Laid:
+    """The Gram blocks and knot weights of the lattices laid end to end (`_Laid`, no data)."""
     dtype = lattices[0].gram.dtype
-    channels = lattices[0].cell.shape[-1]
-    gram = [jnp.zeros((3, 4, 4), dtype)]
-    knot_weight = [jnp.zeros((2,), dtype)]
-    cell = [jnp.zeros((4, 3, channels), dtype)]
-    knot = [jnp.zeros((2, channels), dtype)]
+    gram, knot_weight = [jnp.zeros((3, 4, 4), dtype)], [jnp.zeros((2,), dtype)]
     for lattice in lattices:
         gram += [lattice.gram, gram[0]]
         knot_weight += [lattice.knot_weight, knot_weight[0]]
-        cell += [lattice.cell, cell[0]]
-        knot += [lattice.knot, knot[0]]
     return _Laid(
-        jnp.moveaxis(jnp.concatenate(gram), 0, -1),
-        jnp.concatenate(knot_weight),
-        jnp.concatenate(cell, axis=1),
-        jnp.concatenate(knot),
+        jnp.moveaxis(jnp.concatenate(gram), 0, -1), jnp.concatenate(knot_weight), None, None
+    )
+
+
+def _lay_data(cell: Array, knot: Array) -> _Laid:
+    """One lattice's data moments with the empty cells and knots around it (`_Laid`, no
+    Gram parts): the data are laid one lattice at a time (copying all of them end to end cost
+    more than the products that read them)."""
+    return _Laid(
+        None, None, jnp.pad(cell, ((0, 0), (3, 3), (0, 0))), jnp.pad(knot, ((2, 2), (0, 0)))
     )
 
 
@@ -910,7 +911,10 @@ def _window_rows(laid: _Laid, cells, rcond: Array, offsets=None, lattices=None):
     hi_raw = cells + 5 - j
     hi = (np if isinstance(hi_raw, np.ndarray) else jnp).clip(hi_raw, 3, 6)
     interior = (lo == 0) & (hi_raw >= 6)
-    if isinstance(interior, np.ndarray):
+    static = isinstance(interior, np.ndarray)
+    if lattices is not None:  # the end rows: their sources' systems, another coefficient
+        at, target, source, kept = _end_sources(*lattices)
+    if static:
         # Interior windows share one basis: one matrix product maps every window's inputs to
         # its normal matrix in that basis (on XLA:CPU several times faster than building the
         # matrices and transforming them); the few windows at the ends of each lattice get
@@ -925,31 +929,26 @@ def _window_rows(laid: _Laid, cells, rcond: Array, offsets=None, lattices=None):
             q_ends = jnp.asarray(np.moveaxis(_BASES[lo[ends], hi[ends] - 3], 0, -1), dtype)
             rhs = rhs.at[:, ends].set(q_ends[3])
         h = out[:49].reshape(7, 7, windows)
-        if lattices is not None:  # the end rows: their sources' systems, another coefficient
-            at, target, source, kept = _end_sources(*lattices)
-            q_at = np.moveaxis(_BASES[lo[at], hi[at] - 3], 0, -1)  # (7, 7, n)
-            q_at, rhs_at = (
-                jnp.asarray(q_at, dtype),
-                jnp.asarray(q_at[kept, :, np.arange(kept.size)].T, dtype),
-            )
-        x, rank, x_at = _ldl_solve_with(
-            h, rhs, rcond, None if lattices is None else (h[:, :, at], rhs_at)
-        )
-        rows = q @ x
-        if ends.size:
-            rows = rows.at[:, ends].set(jnp.einsum("iaw,aw->iw", q_ends, x[:, ends]))
+        if lattices is not None:
+            q_at = jnp.asarray(np.moveaxis(_BASES[lo[at], hi[at] - 3], 0, -1), dtype)
     else:  # traced lattice size: where the ends are is known only at run time
         out = jnp.asarray(_WINDOW_MAPS_PLAIN, dtype) @ inputs
         g = out[:49].reshape(7, 7, windows)
         q = jnp.moveaxis(jnp.asarray(_BASES, dtype)[lo, hi - 3], 0, -1)  # (7, 7, windows)
-        h = jnp.einsum("iaw,ijw,jbw->abw", q, g, q)
+        h, rhs = jnp.einsum("iaw,ijw,jbw->abw", q, g, q), q[3]
         if lattices is not None:
-            at, target, source, kept = _end_sources(*lattices)
             q_at = q[:, :, at]
-            rhs_at = q_at[kept, :, np.arange(kept.size)].T
-        # used by editing (a few hundred windows; compile time matters more): the loop
-        extra = None if lattices is None else (h[:, :, at], rhs_at)
-        x, rank, x_at = _ldl_solve_with(h, q[3], rcond, extra, unroll=False)
+    extra = None
+    if lattices is not None:  # row `kept` of each source's basis
+        extra = (h[:, :, at], q_at[kept, :, np.arange(kept.size)].T)
+    # A traced lattice size is editing's (a few hundred windows, where compile time matters
+    # more than run time): the loop there.
+    x, rank, x_at = _ldl_solve_with(h, rhs, rcond, extra, unroll=static)
+    if static:
+        rows = q @ x
+        if ends.size:
+            rows = rows.at[:, ends].set(jnp.einsum("iaw,aw->iw", q_ends, x[:, ends]))
+    else:
         rows = jnp.einsum("iaw,aw->iw", q, x)
     g3, trace = out[49:56], out[56]
     trace = jnp.where(trace > 0, trace, 1)
@@ -1038,7 +1037,9 @@ def _fit_ba_jit(times, values, weights, t0, t1, cells):
 
 @functools.partial(jax.jit, static_argnames=("cells",))
 def _fit_qi_jit(times, values, weights, t0, t1, rcond, cells):
-    laid = _lay([_sample_moments(times, values, weights, t0, t1, cells)])
+    moments = _sample_moments(times, values, weights, t0, t1, cells)
+    grams, data = _lay_grams([moments]), _lay_data(moments.cell, moments.knot)
+    laid = _Laid(grams.gram, grams.knot_weight, data.cell, data.knot)
     rows, ends = _window_rows(laid, cells, rcond, lattices=([0], [cells]))
     return _with_ends(_apply_to_data(rows, laid), ends, laid)
 
@@ -1061,13 +1062,7 @@ def _fit_qi_grouped(times, values, weights, group, t0, t1, rcond, cells, size: i
     snapped = _snap(times, t0, t1, cells)
 
     def rows_of(w):
-        gram, knot_weight = _sample_grams(snapped, w, size)
-        laid = _Laid(
-            jnp.moveaxis(jnp.pad(gram, ((3, 3), (0, 0), (0, 0))), 0, -1),
-            jnp.pad(knot_weight, (2, 2)),
-            None,
-            None,
-        )
+        laid = _lay_grams([_Moments(*_sample_grams(snapped, w, size), None, None)])
         rows, ends = _window_rows(laid, cells, rcond, lattices=([0], [cells]))
         return rows, ends.rows
 
@@ -1079,9 +1074,7 @@ def _fit_qi_grouped(times, values, weights, group, t0, t1, rcond, cells, size: i
     weighted = jnp.where(w > 0, w * values, 0)
     # editing calls this with a few constrained frames per lattice: scattered (compiles less)
     cell, knot = _sample_data(snapped, jnp.ones_like(times), weighted, size, gather=False)
-    laid = _Laid(
-        None, None, jnp.pad(cell, ((0, 0), (3, 3), (0, 0))), jnp.pad(knot, ((2, 2), (0, 0)))
-    )
+    laid = _lay_data(cell, knot)
     return _with_ends(_apply_to_data(rows, laid), ends, laid)
 
 
@@ -1108,18 +1101,6 @@ def _weight_groups(weights, channels: int):
         unique, group = np.unique(np.asarray(weights), axis=1, return_inverse=True)
         return unique, group.reshape(-1).astype(np.int32)
     return weights, np.arange(channels, dtype=np.int32)
-
-
-def _lay_grams(lattices: list[_Moments]) -> _Laid:
-    """The Gram blocks and knot weights of all lattices laid end to end (as `_lay`)."""
-    dtype = lattices[0].gram.dtype
-    gram, knot_weight = [jnp.zeros((3, 4, 4), dtype)], [jnp.zeros((2,), dtype)]
-    for lattice in lattices:
-        gram += [lattice.gram, gram[0]]
-        knot_weight += [lattice.knot_weight, knot_weight[0]]
-    return _Laid(
-        jnp.moveaxis(jnp.concatenate(gram), 0, -1), jnp.concatenate(knot_weight), None, None
-    )
 
 
 def _qi_levels(times, values, weights, t0, t1, rcond, cells):
@@ -1157,12 +1138,7 @@ def _qi_levels(times, values, weights, t0, t1, rcond, cells):
     rows, end_rows, (operator, end_operator) = _computed(finite, solve, laid)
 
     def level_fit(lattice, rows, end_rows, operator, end_operator, total, level, m):
-        laid = _Laid(
-            None,
-            None,
-            jnp.pad(lattice.cell, ((0, 0), (3, 3), (0, 0))),
-            jnp.pad(lattice.knot, ((2, 2), (0, 0))),
-        )
+        laid = _lay_data(lattice.cell, lattice.knot)
         start, end = starts[level], slice(4 * level, 4 * level + 4)
         phi = _apply_to_data(rows, laid)
         phi_end = _apply_to_data(end_rows, laid, at[end] - start)
@@ -1426,7 +1402,6 @@ def fit_multilevel(
         if met.size:
             keep = int(met[0]) + 1
             phis, residuals = phis[:keep], residuals[:keep]
-    t0, t1 = jnp.asarray(t0), jnp.asarray(t1)  # once, not per level (a transfer each)
     return MultilevelBSpline(tuple(BSpline(phi, t0, t1) for phi in phis), residuals)
 
 
