@@ -1,4 +1,4 @@
-"""Skinning throughput: JAX (dense and sparse LBS, DQS) against numpy, in one run.
+"""Skinning throughput: JAX (blocked, dense and gather LBS, DQS) against numpy, in one run.
 
     .venv/bin/python -m benchmarks.bench_skinning [--frames 10000] [--quick]
 
@@ -7,13 +7,19 @@ Cases (float32, XLA:CPU):
    all frames at once, output 10,000 x 1728 x 3 floats = 207 MB.
 2. A 50,000-vertex mesh (4 smooth influences per vertex from the nearest bones) on the CMU
    skeleton (cmu_01_01.bvh, 38 bones), 10,000 frames streamed in chunks of 256 (the whole
-   output would be 6 GB); each chunk is computed, waited for and dropped (the sparse layout,
-   about 10x slower, streams 2048 frames).
+   output would be 6 GB); each chunk is computed, waited for and dropped, or written into the
+   previous chunk's buffer (`out=`, donated).
 
 For each: compile time (first call minus a second call), run time, vertices x frames per second
-for LBS alone (world transforms given) and for FK + LBS (`jaxik.skinning.skin`), and two numpy
-baselines timed in the same run on a subset of frames: a gather + einsum LBS (the textbook
-form) and the same dense matrix product the JAX dense layout uses (numpy with BLAS).
+for LBS alone (world transforms given) and for FK + LBS (`jaxik.skinning.skin`), each into a
+fresh output and into a donated buffer; and numpy baselines timed in the same run:
+- "numpy textbook": gather the K matrices of every vertex, blend, apply (einsum), all frames
+  of a subset at once (1,000 Fox frames, 32 CMU frames: its intermediates are 5-D);
+- "numpy tiled": the same over tiles of frames x vertices (the fastest of 8-32 frames x
+  1,024 / 4,096 / all vertices on a trial, picked in the run) over the same frames as JAX, into
+  a fresh output and into a reused buffer: the fastest numpy form found (its intermediates
+  stay in cache), 1.5-2.5x the textbook form;
+- "numpy BLAS": the dense matrix product `(V, 4J) @ (4J, frames * 3)` with numpy's BLAS.
 """
 
 from __future__ import annotations
@@ -103,25 +109,89 @@ def _report(name, value, unit=""):
     print(f"  {name:<52s} {value}{unit}")
 
 
-def _numpy_baselines(mesh: Mesh, tr: Transforms, frames: int):
+def _np_inputs(mesh: Mesh, tr: Transforms):
     ibm = np.asarray(mesh.inverse_bind, np.float64)
     m = _np_world(tr, mesh.bones, ibm)
     v = np.asarray(mesh.vertices, np.float32)
-    infl, w = np.asarray(mesh.influences), np.asarray(mesh.weights, np.float32)
-    x = _dense_x(mesh)
-    out = {}
-    for label, fn in (
-        ("numpy gather+einsum", lambda: np_lbs_gather(m, v, infl, w)),
-        ("numpy dense BLAS", lambda: np_lbs_dense(m, x)),
-    ):
+    return m, v, np.asarray(mesh.influences), np.asarray(mesh.weights, np.float32)
+
+
+def _best_time(fn, repeat: int = 2) -> float:
+    fn()
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
         fn()
-        best = np.inf
-        for _ in range(2):
-            t0 = time.perf_counter()
-            fn()
-            best = min(best, time.perf_counter() - t0)
-        out[label] = mesh.num_vertices * frames / best
-    return out, m
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def np_lbs_tiled(m, v, infl, w, frames: int, verts: int, out=None) -> np.ndarray:
+    """The textbook numpy LBS over tiles of `frames` frames x `verts` vertices (so its 5-D
+    intermediates stay in cache), into `out` (a fresh array if None)."""
+    if out is None:
+        out = np.empty((m.shape[0], len(v), 3), np.float32)
+    for s in range(0, m.shape[0], frames):
+        for a in range(0, len(v), verts):
+            b = a + verts
+            out[s : s + frames, a:b] = np_lbs_gather(m[s : s + frames], v[a:b], infl[a:b], w[a:b])
+    return out
+
+
+def _numpy_baselines(mesh: Mesh, tr: Transforms, one_shot: int, quick: bool):
+    """numpy rates (vertex-frames/s): textbook and BLAS on the first `one_shot` frames, tiled
+    on all of `tr`'s frames (into a fresh output, and into a reused buffer)."""
+    m, v, infl, w = _np_inputs(mesh, tr)
+    frames = m.shape[0]
+    nv = mesh.num_vertices
+    out = {}
+    sub = m[:one_shot]
+    out["numpy textbook"] = nv * one_shot / _best_time(lambda: np_lbs_gather(sub, v, infl, w))
+    x = _dense_x(mesh)
+    out["numpy BLAS"] = nv * one_shot / _best_time(lambda: np_lbs_dense(sub, x))
+    # the tile that runs fastest on a trial of the frames
+    trial = m[: min(frames, 64 if nv > 10_000 else 512)]
+    tiles = [(f, c) for f in (8, 16, 32) for c in sorted({1024, 4096, nv}) if c <= nv]
+    tile = min(tiles, key=lambda t: _best_time(lambda: np_lbs_tiled(trial, v, infl, w, *t), 1))
+    rep = 1 if quick else 2
+    name = f"numpy tiled ({tile[0]} frames x {tile[1]} vertices)"
+    t = _best_time(lambda: np_lbs_tiled(m, v, infl, w, *tile), rep)
+    out[f"{name}, fresh output"] = nv * frames / t
+    buf = np.empty((frames, nv, 3), np.float32)
+    t = _best_time(lambda: np_lbs_tiled(m, v, infl, w, *tile, out=buf), rep)
+    out[f"{name}, into a buffer"] = nv * frames / t
+    return out
+
+
+def _donated_rate(fn, shape, nvf: float, repeat: int) -> float:
+    """Rate of `fn(out) -> result` with `out` donated: each call writes into the last result."""
+    buf = [jnp.zeros(shape, jnp.float32)]
+
+    def call():
+        buf[0] = fn(buf[0])
+        return buf[0]
+
+    _, run_t = _timed(call, repeat=repeat)
+    return nvf / run_t
+
+
+def _ratios(rates: dict, base: dict) -> None:
+    fresh = next(v for k, v in base.items() if k.endswith("fresh output"))
+    reused = next(v for k, v in base.items() if k.endswith("into a buffer"))
+    blocks = rates["LBS blocks"]
+    _report("ratio JAX blocks / numpy textbook", f"{blocks / base['numpy textbook']:8.1f}x")
+    _report("ratio JAX blocks / numpy tiled (fresh outputs)", f"{blocks / fresh:8.1f}x")
+    into = rates["LBS blocks, into a donated buffer"] / reused
+    _report("ratio JAX blocks / numpy tiled (into buffers)", f"{into:8.1f}x")
+    _report("ratio JAX blocks / numpy BLAS", f"{blocks / base['numpy BLAS']:8.1f}x")
+    dense = rates["LBS dense"] / base["numpy textbook"]
+    _report("ratio JAX dense / numpy textbook", f"{dense:8.1f}x")
+
+
+def _print_numpy(base: dict, one_shot: int, frames: int) -> None:
+    for label, r in base.items():
+        n = one_shot if label in ("numpy textbook", "numpy BLAS") else frames
+        _report(f"{label} ({n} frames)", f"{r / 1e6:8.1f} M vertex-frames/s")
 
 
 def bench_fox(frames: int, quick: bool) -> None:
@@ -140,53 +210,48 @@ def bench_fox(frames: int, quick: bool) -> None:
         np.asarray(sk.rest_rotations, np.float32),
     )
     mesh = char.meshes[0].astype(jnp.float32)
-    motion = _tile(char.animation("Survey"), frames).pose.astype(jnp.float32)
-    motion = Motion(motion, 24.0)
+    motion = Motion(_tile(char.animation("Survey"), frames).pose.astype(jnp.float32), 24.0)
     nv = mesh.num_vertices
+    plan = mesh.blocks
     print(
         f"\nFox.glb: {nv} vertices, {len(mesh.bones)} bones, "
-        f"{mesh.num_influences} influences, {frames} frames"
+        f"{mesh.num_influences} influences, {frames} frames; block plan: "
+        f"{plan.num_parts} part(s) x {plan.num_blocks} blocks of {plan.size} vertices, "
+        f"<= {plan.cap} bones each"
     )
     tr = eqx.filter_jit(fk)(sk, motion.pose)
     jax.block_until_ready(tr)
-    results = {}
+    rep = 2 if quick else 3
+    rates = {}
     for label, fn in (
-        (
-            "LBS dense (transforms given)",
-            eqx.filter_jit(lambda m, t: linear_blend(m, t, dense=True)),
-        ),
-        (
-            "LBS sparse/gather (transforms given)",
-            eqx.filter_jit(lambda m, t: linear_blend(m, t, dense=False)),
-        ),
-        ("DQS (transforms given)", eqx.filter_jit(dual_quaternion)),
+        ("LBS blocks", eqx.filter_jit(lambda m, t: linear_blend(m, t, layout="blocks"))),
+        ("LBS dense", eqx.filter_jit(lambda m, t: linear_blend(m, t, layout="dense"))),
+        ("LBS gather", eqx.filter_jit(lambda m, t: linear_blend(m, t, layout="gather"))),
+        ("DQS", eqx.filter_jit(dual_quaternion)),
     ):
-        c, r = _timed(fn, mesh, tr, repeat=2 if quick else 3)
-        results[label] = nv * frames / r
+        c, r = _timed(fn, mesh, tr, repeat=rep)
+        rates[label] = nv * frames / r
         _report(
-            label,
+            f"{label} (transforms given)",
             f"{nv * frames / r / 1e6:8.1f} M vertex-frames/s",
             f"  (run {r * 1e3:.0f} ms, compile {c:.2f} s)",
         )
-    c, r = _timed(lambda: skin(sk, mesh, motion, dense=True), repeat=2 if quick else 3)
+    into = jax.jit(lambda m, t, o: linear_blend(m, t, out=o), donate_argnums=2)
+    rate = _donated_rate(lambda o: into(mesh, tr, o), (frames, nv, 3), nv * frames, rep)
+    rates["LBS blocks, into a donated buffer"] = rate
+    _report("LBS blocks, into a donated buffer", f"{rate / 1e6:8.1f} M vertex-frames/s")
+    c, r = _timed(lambda: skin(sk, mesh, motion), repeat=rep)
     _report(
-        "FK + LBS dense, skin(motion)",
+        "FK + LBS blocks, skin(motion)",
         f"{nv * frames / r / 1e6:8.1f} M vertex-frames/s",
         f"  (run {r * 1e3:.0f} ms, compile {c:.2f} s)",
     )
-    sub = min(frames, 1000)
-    base, _ = _numpy_baselines(mesh, Transforms(tr.rotations[:sub], tr.positions[:sub]), sub)
-    for label, rate in base.items():
-        _report(f"{label} ({sub} frames)", f"{rate / 1e6:8.1f} M vertex-frames/s")
-    best_jax = results["LBS dense (transforms given)"]
-    _report(
-        "ratio JAX dense / numpy gather+einsum", f"{best_jax / base['numpy gather+einsum']:8.1f}x"
-    )
-    _report("ratio JAX dense / numpy dense BLAS", f"{best_jax / base['numpy dense BLAS']:8.1f}x")
-    _report(
-        "ratio JAX sparse / numpy gather+einsum",
-        f"{results['LBS sparse/gather (transforms given)'] / base['numpy gather+einsum']:8.1f}x",
-    )
+    rate = _donated_rate(lambda o: skin(sk, mesh, motion, out=o), (frames, nv, 3), nv * frames, rep)
+    _report("FK + LBS blocks, skin(motion, out=donated)", f"{rate / 1e6:8.1f} M vertex-frames/s")
+    one_shot = min(frames, 1000)
+    base = _numpy_baselines(mesh, tr, one_shot, quick)
+    _print_numpy(base, one_shot, frames)
+    _ratios(rates, base)
 
 
 def _synthetic_mesh(sk: Skeleton, nv: int, k: int = 4, seed: int = 0) -> Mesh:
@@ -243,60 +308,54 @@ def bench_cmu(frames: int, quick: bool, nv: int = 50_000, chunk: int = 256) -> N
         np.asarray(sk.rest_rotations, np.float32),
     )
     mesh = _synthetic_mesh(sk, nv)
-    motion = _tile(motion, frames)
-    pose = motion.pose.astype(jnp.float32)
+    plan = mesh.blocks
+    pose = _tile(motion, frames).pose.astype(jnp.float32)
     print(
         f"\n{what}: {nv} vertices, {len(mesh.bones)} bones, 4 influences, "
-        f"{frames} frames in chunks of {chunk}"
+        f"{frames} frames in chunks of {chunk}; block plan: {plan.num_parts} parts x "
+        f"{plan.num_blocks} blocks of {plan.size} vertices, <= {plan.cap} bones each"
     )
-    n_chunks = -(-frames // chunk)
-    fk_j = eqx.filter_jit(fk)
-    for dense in (True, False):
-        blend = eqx.filter_jit(lambda m, t, dense=dense: linear_blend(m, t, dense=dense))
-        first = Pose(pose.root_position[:chunk], pose.rotations[:chunk])
-        tr0 = fk_j(sk, first)
-        compile_t, run_t = _timed(blend, mesh, tr0, repeat=1)
+    n_chunks = min(4, frames // chunk) if quick else frames // chunk
+    tr0 = eqx.filter_jit(fk)(sk, Pose(pose.root_position[:chunk], pose.rotations[:chunk]))
+    rep = 2 if quick else 3
+    rates = {}
+    for layout in ("blocks", "dense", "gather"):
+        blend = eqx.filter_jit(lambda m, t, layout=layout: linear_blend(m, t, layout=layout))
+        c, r = _timed(blend, mesh, tr0, repeat=1 if layout == "gather" else rep)
+        rates[f"LBS {layout}"] = nv * chunk / r
+        _report(
+            f"LBS {layout} alone, one chunk",
+            f"{nv * chunk / r / 1e6:8.1f} M vertex-frames/s",
+            f"  ({r * 1e3:.0f} ms per {chunk} frames, compile {c:.2f} s)",
+        )
+    into = jax.jit(lambda m, t, o: linear_blend(m, t, out=o), donate_argnums=2)
+    rate = _donated_rate(lambda o: into(mesh, tr0, o), (chunk, nv, 3), nv * chunk, rep)
+    rates["LBS blocks, into a donated buffer"] = rate
+    _report("LBS blocks, one chunk into a donated buffer", f"{rate / 1e6:8.1f} M vertex-frames/s")
+    chunks = [
+        Pose(
+            pose.root_position[i * chunk : (i + 1) * chunk],
+            pose.rotations[i * chunk : (i + 1) * chunk],
+        )
+        for i in range(n_chunks)
+    ]
+    for reuse in (False, True):
+        out = skin(sk, mesh, chunks[0])
+        out = jax.block_until_ready(skin(sk, mesh, chunks[0], out=out) if reuse else out)
         t0 = time.perf_counter()
-        done = 0
-        # the slow sparse layout streams 8 chunks (2048 frames), which is enough for a rate
-        for i in range(4 if quick else n_chunks if dense else min(n_chunks, 8)):
-            p = Pose(
-                pose.root_position[i * chunk : (i + 1) * chunk],
-                pose.rotations[i * chunk : (i + 1) * chunk],
-            )
-            if p.batch_shape[0] != chunk:
-                break
-            jax.block_until_ready(blend(mesh, fk_j(sk, p)))
-            done += chunk
+        for p in chunks:
+            out = skin(sk, mesh, p, out=out) if reuse else skin(sk, mesh, p)
+            jax.block_until_ready(out)
         total = time.perf_counter() - t0
-        label = "dense" if dense else "sparse/gather"
+        how = "each into the last one's buffer" if reuse else "fresh outputs"
         _report(
-            f"FK + LBS {label}, streamed ({done} frames)",
-            f"{nv * done / total / 1e6:8.1f} M vertex-frames/s",
-            f"  ({total:.1f} s, compile {compile_t:.2f} s)",
+            f"FK + LBS blocks streamed, {how} ({n_chunks * chunk} frames)",
+            f"{nv * n_chunks * chunk / total / 1e6:8.1f} M vertex-frames/s",
+            f"  ({total:.1f} s)",
         )
-        _report(
-            f"LBS {label} alone, one chunk",
-            f"{nv * chunk / run_t / 1e6:8.1f} M vertex-frames/s",
-            f"  ({run_t * 1e3:.0f} ms per {chunk} frames)",
-        )
-        if dense:
-            dense_rate = nv * chunk / run_t
-        else:
-            sparse_rate = nv * chunk / run_t
-    sub = 32
-    tr = fk_j(sk, Pose(pose.root_position[:sub], pose.rotations[:sub]))
-    base, _ = _numpy_baselines(mesh, tr, sub)
-    for label, rate in base.items():
-        _report(f"{label} ({sub} frames)", f"{rate / 1e6:8.1f} M vertex-frames/s")
-    _report(
-        "ratio JAX dense / numpy gather+einsum", f"{dense_rate / base['numpy gather+einsum']:8.1f}x"
-    )
-    _report("ratio JAX dense / numpy dense BLAS", f"{dense_rate / base['numpy dense BLAS']:8.1f}x")
-    _report(
-        "ratio JAX sparse / numpy gather+einsum",
-        f"{sparse_rate / base['numpy gather+einsum']:8.1f}x",
-    )
+    base = _numpy_baselines(mesh, tr0, 32, quick)
+    _print_numpy(base, 32, chunk)
+    _ratios(rates, base)
 
 
 def main() -> None:

@@ -14,7 +14,14 @@ from scipy.spatial.transform import Rotation
 from conftest import random_quaternions
 from jaxik import quat
 from jaxik.fk import Transforms
-from jaxik.mesh import Mesh, capsules, normalize_weights, rest_pose, rest_world_transforms
+from jaxik.mesh import (
+    Mesh,
+    capsules,
+    normalize_weights,
+    plan_blocks,
+    rest_pose,
+    rest_world_transforms,
+)
 from jaxik.pose import Motion, Pose
 from jaxik.skeleton import Skeleton
 from jaxik.skinning import dual_quaternion, linear_blend, skin
@@ -135,10 +142,17 @@ def reference_world(rig):
     return np_world(sk, np.asarray(pose.root_position), np.asarray(pose.rotations))
 
 
-@pytest.mark.parametrize("dense", [True, False])
-def test_lbs_matches_numpy(rig, reference_world, dense):
+def _with_layout(mesh, layout):
+    """The rig's mesh with a block plan (8-vertex blocks of 6 bones, so padded, partly full
+    blocks) when `layout` is "blocks"; the random influences make the automatic plan none."""
+    return mesh.with_blocks(8, 6) if layout == "blocks" else mesh
+
+
+@pytest.mark.parametrize("layout", ["blocks", "dense", "gather"])
+def test_lbs_matches_numpy(rig, reference_world, layout):
     sk, mesh, pose = rig
-    got = np.asarray(skin(sk, mesh, pose, dense=dense))
+    mesh = _with_layout(mesh, layout)
+    got = np.asarray(skin(sk, mesh, pose, layout=layout))
     np.testing.assert_allclose(got, np_lbs(mesh, reference_world), atol=1e-12)
 
 
@@ -193,17 +207,20 @@ def test_motion_batch_and_chunks(rig):
     np.testing.assert_allclose(np.asarray(vm), full, atol=1e-13)
 
 
-@pytest.mark.parametrize("method, dense", [("lbs", True), ("lbs", False), ("dqs", None)])
-def test_long_clips_go_in_chunks(rig, method, dense):
+@pytest.mark.parametrize(
+    "method, layout", [("lbs", "blocks"), ("lbs", "dense"), ("lbs", "gather"), ("dqs", None)]
+)
+def test_long_clips_go_in_chunks(rig, method, layout):
     """More frames than CHUNK_FRAMES (a padded last chunk of 6): the same as the reference."""
     from jaxik.skinning import CHUNK_FRAMES
 
     sk, mesh, _ = rig
+    mesh = _with_layout(mesh, layout)
     rng = np.random.default_rng(5)
     frames = CHUNK_FRAMES + 6
     rot = random_quaternions(rng, frames * sk.num_bones).reshape(frames, sk.num_bones, 4)
     root = rng.normal(size=(frames, 3))
-    got = np.asarray(skin(sk, mesh, Pose(root, rot), method=method, dense=dense))
+    got = np.asarray(skin(sk, mesh, Pose(root, rot), method=method, layout=layout))
     world = np_world(sk, root, rot)
     ref = np_lbs(mesh, world) if method == "lbs" else np_dqs(mesh, world)
     np.testing.assert_allclose(got, ref, atol=1e-12)
@@ -236,6 +253,113 @@ def test_float32(rig):
 
 
 # ----------------------------------------------------------------------------------------------
+# the blocked layout: plans, several parts, stale plans, buffers written in place
+
+
+def _check_plan(mesh: Mesh, plan):
+    """Independent check of a plan: each part's vertices each sit in exactly one live slot of
+    that part, every block holds its vertices' bones and respects size and cap."""
+    infl = np.asarray(mesh.influences)
+    vertex, live = np.asarray(plan.vertex), np.asarray(plan.live)
+    bones, slot, start = np.asarray(plan.bones), np.asarray(plan.slot), np.asarray(plan.start)
+    nv = mesh.num_vertices
+    covered = np.zeros(nv, bool)
+    for p in range(plan.num_parts):
+        part = np.arange(start[p], start[p] + plan.part_size)
+        covered[part] = True
+        flat_v, flat_live = vertex[p].reshape(-1), live[p].reshape(-1)
+        assert sorted(flat_v[flat_live]) == list(part)
+        np.testing.assert_array_equal(flat_v[slot[p]], part)
+        assert flat_live[slot[p]].all()
+        for b in range(plan.num_blocks):
+            used = set(infl[vertex[p, b][live[p, b]]].ravel())
+            held = set(bones[p, b][bones[p, b] >= 0])
+            assert used <= held and len(held) <= plan.cap
+    assert covered.all() and start[-1] + plan.part_size == nv
+
+
+@pytest.fixture(scope="module")
+def limb_mesh():
+    """40 bones; each vertex uses 4 bones among 6 of consecutive index (like a body's limbs),
+    in a shuffled vertex order: blocks pay, and the automatic plan must find them. A shallow
+    tree (3 children per bone) keeps FK's compile short."""
+    rng = np.random.default_rng(11)
+    nb, nv = 40, 700
+    parents = [-1] + [(i - 1) // 3 for i in range(1, nb)]
+    sk = Skeleton([f"b{i}" for i in range(nb)], parents, 0.1 * rng.normal(size=(nb, 3)))
+    world = rest_world_transforms(sk)
+    base = rng.integers(0, nb - 6, nv)
+    infl = np.stack([b + rng.choice(6, size=4, replace=False) for b in base])
+    w = rng.random((nv, 4)) + 0.05
+    w /= w.sum(axis=1, keepdims=True)
+    verts = world[infl[:, 0], :3, 3] + 0.05 * rng.normal(size=(nv, 3))
+    faces = rng.integers(0, nv, size=(100, 3))
+    mesh = Mesh(verts, faces, infl, w, tuple(range(nb)), np.linalg.inv(world), name="limbs")
+    rot = random_quaternions(rng, 21 * nb).reshape(21, nb, 4)
+    return sk, mesh, Pose(rng.normal(size=(21, 3)), rot)
+
+
+def test_automatic_plan_is_valid_and_cheaper_than_dense(limb_mesh):
+    _, mesh, _ = limb_mesh
+    plan = mesh.blocks
+    assert plan is not None
+    _check_plan(mesh, plan)
+    dense_work = mesh.num_vertices * len(mesh.bones)
+    assert plan.num_parts * plan.num_blocks * plan.size * plan.cap < 0.5 * dense_work
+    # random influences over all bones: no plan pays, so Mesh keeps dense LBS
+    rng = np.random.default_rng(2)
+    spread = np.stack([rng.choice(40, size=4, replace=False) for _ in range(700)])
+    assert plan_blocks(spread, None, 40) is None
+
+
+@pytest.mark.parametrize("part_size", [None, 128, 250])
+def test_blocks_in_parts_match_numpy_with_normals(limb_mesh, part_size):
+    """Parts of 128 (the last one overlapping) and 250 vertices, 21 frames (a chunk of 16 and
+    an overlapping last chunk): vertices and unit normals equal the dense layout's, and the
+    vertices an explicit numpy LBS."""
+    sk, mesh, pose = limb_mesh
+    m = mesh.with_blocks(64, 8, part_size) if part_size else mesh
+    _check_plan(m, m.blocks)
+    v, n = skin(sk, m, pose, normals=True, layout="blocks")
+    vd, nd = skin(sk, m, pose, normals=True, layout="dense")
+    world = np_world(sk, np.asarray(pose.root_position), np.asarray(pose.rotations))
+    np.testing.assert_allclose(np.asarray(v), np_lbs(m, world), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(n), np.asarray(nd), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(v), np.asarray(vd), atol=1e-12)
+
+
+def test_a_stale_plan_raises(limb_mesh):
+    """Influences replaced after planning (eqx.tree_at skips the constructor): the blocked
+    layout refuses to skin with a message that says what to do, instead of a wrong mesh."""
+    sk, mesh, pose = limb_mesh
+    infl = np.asarray(mesh.influences)
+    stale = eqx.tree_at(lambda m: m.influences, mesh, jnp.asarray(infl[::-1].copy()))
+    with pytest.raises(RuntimeError, match="block plan .* made for other influences"):
+        jax.block_until_ready(skin(sk, stale, pose[:2]))
+    with pytest.raises(ValueError, match="has no block plan"):
+        skin(sk, eqx.tree_at(lambda m: m.blocks, mesh, None), pose[:2], layout="blocks")
+
+
+@pytest.mark.parametrize("layout", ["blocks", "dense", "gather"])
+def test_out_buffer_is_donated_and_written(limb_mesh, layout):
+    sk, mesh, pose = limb_mesh
+    want = np.asarray(skin(sk, mesh, pose, layout=layout))
+    buf = jnp.full((21, mesh.num_vertices, 3), np.nan)
+    got = skin(sk, mesh, pose, layout=layout, out=buf)
+    assert buf.is_deleted()
+    np.testing.assert_array_equal(np.asarray(got), want)
+    # FK + skinning 8 frames at a time into a buffer, with normals
+    bufs = (jnp.zeros_like(got), jnp.zeros_like(got))
+    v, n = skin(sk, mesh, pose, layout=layout, normals=True, batch_size=8, out=bufs)
+    np.testing.assert_allclose(np.asarray(v), want, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(n), axis=-1), 1.0, atol=1e-12)
+    with pytest.raises(ValueError, match=r"out buffer must be \(21, 700, 3\) float64"):
+        skin(sk, mesh, pose, layout=layout, out=jnp.zeros((20, 700, 3)))
+    with pytest.raises(ValueError, match="must be a pair"):
+        skin(sk, mesh, pose, layout=layout, normals=True, out=jnp.zeros((21, 700, 3)))
+
+
+# ----------------------------------------------------------------------------------------------
 # gradients against central finite differences
 
 
@@ -259,10 +383,13 @@ def _check_gradient(loss, params, rng, also_at=None):
         np.testing.assert_allclose(float(jnp.sum(g * d)), float(fd), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("method, dense", [("lbs", True), ("lbs", False), ("dqs", None)])
-def test_blend_gradients_match_finite_differences(rig, method, dense):
+@pytest.mark.parametrize(
+    "method, layout", [("lbs", "blocks"), ("lbs", "dense"), ("lbs", "gather"), ("dqs", None)]
+)
+def test_blend_gradients_match_finite_differences(rig, method, layout):
     """d loss / d (world rotations, world positions, vertices, weights), without FK."""
     _, mesh, pose = rig
+    mesh = _with_layout(mesh, layout)
     rng = np.random.default_rng(7)
     q0 = pose.rotations[:2]
     target = jnp.asarray(rng.normal(size=(2, mesh.num_vertices, 3)))
@@ -272,7 +399,7 @@ def test_blend_gradients_match_finite_differences(rig, method, dense):
         tr = Transforms(quat.multiply(q0, quat.exp(v)), pos)
         m = eqx.tree_at(lambda x: (x.vertices, x.weights), mesh, (verts, weights))
         if method == "lbs":
-            out = linear_blend(m, tr, dense=dense)
+            out = linear_blend(m, tr, layout=layout)
         else:
             out = dual_quaternion(m, tr)
         return jnp.sum((out - target) ** 2)

@@ -6,13 +6,21 @@ the `M_j` as unit dual quaternions, blended on the hemisphere of each vertex's h
 influence, normalised, applied; a vertex bound to one bone moves exactly rigidly. DQS uses
 only the rotation of `inverse_bind` (meshes from the loaders have rigid inverse binds).
 
-Two LBS layouts, both differentiable (benchmarks/bench_skinning.py has the numbers):
-- dense (default up to `DENSE_MAX_BONES` linked bones): the weights as a `(V, J)` matrix, so a
-  chunk of frames is one matrix product `(V, 4J) @ (4J, frames * 3)`, no gathers;
-- sparse: per-vertex gathers of the K influence matrices; less arithmetic, but XLA:CPU gathers
-  are slow, so it only pays (in memory) for very many bones.
-Long clips are processed `CHUNK_FRAMES` frames at a time (`lax.map`), which keeps the final
-transposes in cache; `skin(..., batch_size=...)` bounds memory further for huge meshes.
+The LBS and DQS blends use the bind-local form: `M_j [v; 1] = [R_j | p_j] (inverse_bind[j]
+[v; 1])`, so the inverse binds are applied to the vertices once per call, not to the bones once
+per frame. Three LBS layouts, all differentiable (docs/skinning.md; numbers in
+benchmarks/RESULTS.md):
+- blocks (the default for meshes with a plan, `Mesh.blocks`, which `Mesh` makes when it pays):
+  vertices grouped into blocks of 64-128 that share at most `cap` bones, within parts of 4,096
+  vertices; for each part and chunk of frames one batched product
+  `(blocks, size, 4 cap) @ (blocks, 4 cap, frames * 3)`, put back in vertex order in cache;
+- dense (the default otherwise, up to `DENSE_MAX_BONES` linked bones): the weights as a
+  `(V, J)` matrix, so a chunk of frames is one matrix product `(V, 4J) @ (4J, frames * 3)`;
+- gather: per-vertex gathers of the K influence matrices; least arithmetic, but XLA:CPU
+  gathers are slow, so it only serves rigs of very many bones without a block plan.
+Long clips go `CHUNK_FRAMES` frames at a time, each chunk written in place into the output, so
+intermediates stay in cache. `out=` writes into a buffer you donate instead of a fresh one;
+`skin(..., batch_size=...)` also runs FK a chunk at a time.
 """
 
 from __future__ import annotations
@@ -37,19 +45,21 @@ __all__ = [
     "dual_quaternion",
     "skin",
     "DENSE_MAX_BONES",
+    "LAYOUTS",
     "CHUNK_FRAMES",
 ]
 
-# Above this many linked bones LBS switches to the sparse (gather) layout by default. The dense
+# Without a block plan, above this many linked bones LBS uses the gather layout. The dense
 # product costs 24 J flops per vertex and frame against about 100 for the gathers, but XLA:CPU
-# gathers run at a few M vertex-frames/s while the product runs at 40+ (24-38 bones, measured
+# gathers run at a few M vertex-frames/s while the product runs at 60+ (24-38 bones, measured
 # in benchmarks/bench_skinning.py), so dense wins far beyond human rigs; the bound keeps the
 # (V, 4J) weight matrix small.
 DENSE_MAX_BONES = 256
 
-# Frames per lax.map step inside the blends (see _by_chunks). Measured on Fox.glb (1,728
-# vertices, 10,000 frames, 2 cores): 16 frames 74-83 M vertex-frames/s, 8: 73, 32-64: 54,
-# 128-256: 52-57 (the product's output and its transpose stay in L1/L2 at 16).
+# Frames per step of the blends (see _by_chunks). Measured on Fox.glb (1,728 vertices, 10,000
+# frames, 2 cores), dense: 16 frames 74-83 M vertex-frames/s, 8: 73, 32-64: 54, 128-256:
+# 52-57; blocks (session 4): 8: 98, 16: 124, 32: 112 (a step's product output and its
+# transpose stay in L1/L2 at 16).
 CHUNK_FRAMES = 16
 
 _HIGHEST = jax.lax.Precision.HIGHEST
@@ -61,16 +71,44 @@ def _bone_index(bones: tuple[int, ...]):
     return np.asarray(bones, dtype=np.int32)
 
 
+def _world(mesh: Mesh, transforms: Transforms):
+    """World rotation matrices `(*b, J, 3, 3)` and positions `(*b, J, 3)` of the linked bones."""
+    idx = _bone_index(mesh.bones)
+    return quat.to_matrix(transforms.rotations[..., idx, :]), transforms.positions[..., idx, :]
+
+
+def _apply_rows(m, x):
+    """`m[..., :, :n] @ x` for small `n = x.shape[-2]`, as `n` fused multiply-adds (XLA:CPU runs
+    batched tiny dots, and reductions over a short axis, far slower than fused loops)."""
+    out = m[..., :, 0, None] * x[..., None, 0, :]
+    for c in range(1, x.shape[-2]):
+        out = out + m[..., :, c, None] * x[..., None, c, :]
+    return out
+
+
 def _rigid(mesh: Mesh, transforms: Transforms):
     """Rotations `(*b, J, 3, 3)` and translations `(*b, J, 3)` of the skinning matrices."""
-    idx = _bone_index(mesh.bones)
-    r_world = quat.to_matrix(transforms.rotations[..., idx, :])
-    p_world = transforms.positions[..., idx, :]
+    return _skinning_rt(mesh, *_world(mesh, transforms))
+
+
+def _skinning_rt(mesh: Mesh, r_world, p_world):
     ib = mesh.inverse_bind.astype(r_world.dtype)
-    # 3x3 products written out: XLA:CPU runs batched tiny dots far slower than fused loops
-    a = jnp.sum(r_world[..., :, :, None] * ib[:, None, :3, :3], axis=-2)
-    t = jnp.sum(r_world * ib[:, None, :3, 3], axis=-1) + p_world
+    a = _apply_rows(r_world, ib[:, :3, :3])
+    t = _apply_rows(r_world, ib[:, :3, 3:])[..., 0] + p_world
     return a, t
+
+
+def _bind_local(mesh: Mesh, dtype, vertices, bones):
+    """Bind-pose positions and normals of `vertices` in the frames of `bones` (index arrays that
+    broadcast together to `shape`; returns `(*shape, 3)` each): `inverse_bind[bones] @ [v; 1]`
+    and its rotation applied to the normal. Skinning these local points by world transforms
+    `[R | p]` is skinning by `[R | p] @ inverse_bind`, without forming that product per frame."""
+    ib = mesh.inverse_bind.astype(dtype)[bones]
+    v = mesh.vertices.astype(dtype)[vertices]
+    n = mesh.normals.astype(dtype)[vertices]
+    local = sum(ib[..., :3, c] * v[..., c, None] for c in range(3)) + ib[..., :3, 3]
+    normal = sum(ib[..., :3, c] * n[..., c, None] for c in range(3))
+    return local, normal
 
 
 def skinning_matrices(mesh: Mesh, transforms: Transforms) -> Float[Array, "*batch joints 4 4"]:
@@ -91,25 +129,36 @@ def _dense_weights(mesh: Mesh, dtype) -> Array:
     return jnp.zeros((nv, nj), dtype).at[rows, mesh.influences].add(mesh.weights.astype(dtype))
 
 
-def _by_chunks(fn, *arrays):
-    """`fn` over the leading (frame) axis in chunks of `CHUNK_FRAMES` (lax.map), then joined.
+def _by_chunks(fn, *args, out=None, size: int | None = None):
+    """`fn` over the leading (frame) axis of `args` (arrays or pytrees) in chunks of `size`
+    (`CHUNK_FRAMES`), each result written in place into full-length buffers (`out`, else zeros).
 
     Each chunk's intermediates stay in cache; without this the final (V, frames, 3) ->
-    (frames, V, 3) transposes of a long clip run at memory speed and dominate.
+    (frames, V, 3) transposes of a long clip run at memory speed and dominate. The last chunk
+    overlaps the one before instead of being padded, so nothing is copied at the end.
     """
-    n = arrays[0].shape[0]
-    if n <= CHUNK_FRAMES:
-        return fn(*arrays)
-    c = -(-n // CHUNK_FRAMES)
-    pad = c * CHUNK_FRAMES - n
+    size = size or CHUNK_FRAMES
+    n = jax.tree.leaves(args)[0].shape[0]
+    if n <= size:
+        return fn(*args)
 
-    def split(x):
-        if pad:
-            x = jnp.concatenate([x, jnp.broadcast_to(x[-1:], (pad, *x.shape[1:]))], axis=0)
-        return x.reshape(c, CHUNK_FRAMES, *x.shape[1:])
+    def take(f0):
+        return jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, f0, size), args)
 
-    out = jax.lax.map(lambda xs: fn(*xs), tuple(split(x) for x in arrays))
-    return jax.tree.map(lambda y: y.reshape(c * CHUNK_FRAMES, *y.shape[2:])[:n], out)
+    if out is None:
+        shapes = jax.eval_shape(lambda a: fn(*a), take(0))
+        out = jax.tree.map(lambda s: jnp.zeros((n, *s.shape[1:]), s.dtype), shapes)
+
+    def step(c, outs):
+        f0 = jnp.minimum(c * size, n - size)
+        new = fn(*take(f0))
+        return jax.tree.map(
+            lambda o, y: jax.lax.dynamic_update_slice_in_dim(o, y.astype(o.dtype), f0, 0),
+            outs,
+            new,
+        )
+
+    return jax.lax.fori_loop(0, -(-n // size), step, out)
 
 
 def _flatten(*xs):
@@ -118,36 +167,129 @@ def _flatten(*xs):
     return batch, [x.reshape(n, *x.shape[len(batch) :]) for x in xs]
 
 
-def _lbs_dense(mesh: Mesh, a, t, normals: bool):
-    batch, (a, t) = _flatten(a, t)
-    nj = a.shape[1]
-    dtype = a.dtype
-    w = _dense_weights(mesh, dtype)  # (V, J)
-    v = mesh.vertices.astype(dtype)
-    nv = v.shape[0]
-    vh = jnp.concatenate([v, jnp.ones((nv, 1), dtype)], axis=-1)
-    x = (w[:, :, None] * vh[:, None, :]).reshape(nv, nj * 4)  # (V, 4J)
-    xn = (w[:, :, None] * mesh.normals.astype(dtype)[:, None, :]).reshape(nv, nj * 3)
+def _flat_out(out, n: int, nv: int):
+    """`out` buffers `(*batch, V, 3)` (one array, or a pair with normals) as `(n, V, 3)`."""
+    if out is None:
+        return None
+    return jax.tree.map(lambda o: o.reshape(n, nv, 3), out)
 
-    def blend(a, t):
-        b = a.shape[0]
-        m = jnp.concatenate([a, t[..., None]], axis=-1)  # (b, J, 3, 4): rows r, columns c
-        m = jnp.transpose(m, (1, 3, 0, 2)).reshape(nj * 4, b * 3)  # (J c, b r)
+
+def _lbs_dense(mesh: Mesh, r, p, normals: bool, out=None):
+    batch, (r, p) = _flatten(r, p)
+    blend = _dense_blend(mesh, r.shape[1], r.dtype, normals)
+    res = _by_chunks(blend, r, p, out=_flat_out(out, r.shape[0], mesh.num_vertices))
+    return jax.tree.map(lambda y: y.reshape(*batch, mesh.num_vertices, 3), res)
+
+
+def _weighted_columns(w, local, normal):
+    """Product inputs `(..., 4 n)` and `(..., 3 n)` from weights `(..., n)` and bind-local points
+    and normals `(..., n, 3)`: column `(j, c)` is `w_j [local_j; 1]_c` (`w_j normal_j`)."""
+    ones = jnp.ones((*local.shape[:-1], 1), local.dtype)
+    x = w[..., None] * jnp.concatenate([local, ones], axis=-1)
+    return x.reshape(*w.shape[:-1], -1), (w[..., None] * normal).reshape(*w.shape[:-1], -1)
+
+
+def _dense_blend(mesh: Mesh, nj: int, dtype, normals: bool):
+    """The dense blend of one chunk of frames: world `(r, p)` -> vertices `(b, V, 3)`."""
+    nv = mesh.num_vertices
+    local, normal = _bind_local(mesh, dtype, jnp.arange(nv)[:, None], jnp.arange(nj)[None, :])
+    x, xn = _weighted_columns(_dense_weights(mesh, dtype), local, normal)  # (V, 4J), (V, 3J)
+
+    def blend(r, p):
+        b = r.shape[0]
+        m = jnp.concatenate([r, p[..., None]], axis=-1)  # (b, J, 3, 4): rows i, columns c
+        m = jnp.transpose(m, (1, 3, 0, 2)).reshape(nj * 4, b * 3)  # (J c, b i)
         out = jnp.matmul(x, m, precision=_HIGHEST).reshape(nv, b, 3).transpose(1, 0, 2)
         if not normals:
             return out
-        mn = jnp.transpose(a, (1, 3, 0, 2)).reshape(nj * 3, b * 3)
+        mn = jnp.transpose(r, (1, 3, 0, 2)).reshape(nj * 3, b * 3)
         nrm = jnp.matmul(xn, mn, precision=_HIGHEST).reshape(nv, b, 3).transpose(1, 0, 2)
         return out, _unit(nrm)
 
-    out = _by_chunks(blend, a, t)
-    return jax.tree.map(lambda y: y.reshape(*batch, nv, 3), out)
+    return blend
 
 
-def _lbs_sparse(mesh: Mesh, a, t, normals: bool):
+def _block_inputs(mesh: Mesh, dtype):
+    """The product inputs of every block `(parts, blocks, size, 4 cap)` (normals': `3 cap`), and
+    whether every influence of every vertex is among its block's bones (if not, the plan was
+    made for other influences)."""
+    blk = mesh.blocks
+    sv = blk.vertex  # (parts, blocks, size)
+    match = mesh.influences[sv][..., None] == blk.bones[:, :, None, None, :]  # (.., size, K, cap)
+    w = jnp.where(blk.live[..., None], mesh.weights[sv].astype(dtype), 0)
+    wb = jnp.sum(jnp.where(match, w[..., None], 0), axis=-2)  # (parts, blocks, size, cap)
+    covered = jnp.all(jnp.any(match, axis=-1) | ~blk.live[..., None])
+    bones = jnp.maximum(blk.bones, 0)  # unused bone slots have zero weight
+    local, normal = _bind_local(mesh, dtype, sv[..., None], bones[:, :, None, :])
+    x, xn = _weighted_columns(wb, local, normal)
+    return x, xn, bones, covered
+
+
+def _lbs_blocks(mesh: Mesh, r, p, normals: bool, out=None):
+    """Blocked LBS: for each part of the mesh, for each chunk of frames, one batched product
+    over the part's blocks, put back in vertex order while in cache and written in place."""
+    batch, (r, p) = _flatten(r, p)
+    n, nj = r.shape[:2]
+    dtype = r.dtype
+    blk = mesh.blocks
+    nparts, nb, size = blk.vertex.shape
+    cap = blk.bones.shape[-1]
+    nv = mesh.num_vertices
+    x, xn, bones, covered = _block_inputs(mesh, dtype)
+    fc = max(min(CHUNK_FRAMES, n), 1)
+    # the chunks' matrices, frames last: (chunk frames, J, 4, 3 rows) -> (J, 4, 3 fc) per chunk
+    m = jnp.transpose(jnp.concatenate([r, p[..., None]], axis=-1), (0, 1, 3, 2))
+
+    def tile(x, bones, slot, m, k):  # one part, one chunk: (fc, part_size, 3)
+        mc = jnp.transpose(m, (1, 2, 0, 3)).reshape(nj, k, fc * 3)[bones]
+        y = jnp.einsum("nvk,nkf->nvf", x, mc.reshape(nb, cap * k, fc * 3), precision=_HIGHEST)
+        return y.reshape(nb * size, fc, 3)[slot].transpose(1, 0, 2)
+
+    def part_loop(i, outs):
+        xi, xni, bi, si, v0 = x[i], xn[i], bones[i], blk.slot[i], blk.start[i]
+
+        def chunk_loop(c, outs):
+            f0 = jnp.minimum(c * fc, n - fc)  # the last chunk overlaps, never pads
+            mc = jax.lax.dynamic_slice_in_dim(m, f0, fc)
+            new = [tile(xi, bi, si, mc, 4)]
+            if normals:
+                new.append(_unit(tile(xni, bi, si, mc[:, :, :3], 3)))
+            at = (f0.astype(jnp.int32), v0.astype(jnp.int32), jnp.int32(0))
+            return tuple(
+                jax.lax.dynamic_update_slice(o, t.astype(o.dtype), at)
+                for o, t in zip(outs, new, strict=True)
+            )
+
+        return jax.lax.fori_loop(0, -(-n // fc), chunk_loop, outs)
+
+    outs = _flat_out(out, n, nv)
+    if outs is None:
+        outs = tuple(jnp.zeros((n, nv, 3), dtype) for _ in range(2 if normals else 1))
+    elif not normals:
+        outs = (outs,)
+    # a plan made for other influences (the mesh edited after planning) must not skin silently
+    # wrong; checked on the small block inputs, so the output is still written in place
+    x = eqx.error_if(
+        x,
+        ~covered,
+        f"mesh {mesh.name!r}: its block plan (Mesh.blocks) was made for other influences; "
+        "rebuild the mesh, call mesh.with_blocks(), or pass layout='dense'",
+    )
+    res = jax.lax.fori_loop(0, nparts, part_loop, tuple(outs)) if n else tuple(outs)
+    res = tuple(y.reshape(*batch, nv, 3) for y in res)
+    return res if normals else res[0]
+
+
+def _lbs_sparse(mesh: Mesh, a, t, normals: bool, out=None):
     batch, (a, t) = _flatten(a, t)
-    dtype = a.dtype
-    nv, nj = mesh.num_vertices, a.shape[1]
+    blend = _sparse_blend(mesh, a.shape[1], a.dtype, normals)
+    res = _by_chunks(blend, a, t, out=_flat_out(out, a.shape[0], mesh.num_vertices))
+    return jax.tree.map(lambda y: y.reshape(*batch, mesh.num_vertices, 3), res)
+
+
+def _sparse_blend(mesh: Mesh, nj: int, dtype, normals: bool):
+    """The gather blend of one chunk of frames, `(a, t) -> vertices (b, V, 3)`."""
+    nv = mesh.num_vertices
     w = mesh.weights.astype(dtype)[:, :, None, None]  # (V, K, 1, 1)
     vh = jnp.concatenate([mesh.vertices.astype(dtype), jnp.ones((nv, 1), dtype)], axis=-1)
     nrm0 = mesh.normals.astype(dtype)
@@ -162,8 +304,7 @@ def _lbs_sparse(mesh: Mesh, a, t, normals: bool):
         n = jnp.sum(g[:, :, :3] * nrm0[:, None, :, None], axis=2).transpose(2, 0, 1)
         return out, _unit(n)
 
-    out = _by_chunks(blend, a, t)
-    return jax.tree.map(lambda y: y.reshape(*batch, nv, 3), out)
+    return blend
 
 
 def _unit(v):
@@ -172,20 +313,71 @@ def _unit(v):
     return v / jnp.sqrt(jnp.where(n2 > tiny, n2, 1.0))
 
 
+LAYOUTS = ("blocks", "dense", "gather")
+
+
+def _layout(mesh: Mesh, layout: str | None) -> str:
+    if layout is None:
+        if mesh.blocks is not None:
+            return "blocks"
+        return "dense" if len(mesh.bones) <= DENSE_MAX_BONES else "gather"
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS} or None, got {layout!r}")
+    if layout == "blocks" and mesh.blocks is None:
+        raise ValueError(f"mesh {mesh.name!r} has no block plan; make one with mesh.with_blocks()")
+    return layout
+
+
+def _result_dtype(transforms: Transforms):
+    return jnp.result_type(transforms.rotations.dtype, transforms.positions.dtype)
+
+
+def _check_out(out, shape, dtype, normals: bool):
+    """Raise ValueError unless `out` holds buffers of `shape` and `dtype` (a pair with normals)."""
+    if out is None:
+        return
+    bufs = out if normals else (out,)
+    if normals and not (isinstance(out, tuple | list) and len(out) == 2):
+        raise ValueError("with normals=True, out must be a pair (vertices, normals) of buffers")
+    for o in bufs:
+        if tuple(o.shape) != tuple(shape) or o.dtype != dtype:
+            raise ValueError(
+                f"out buffer must be {tuple(shape)} {jnp.dtype(dtype).name}, "
+                f"got {tuple(o.shape)} {jnp.dtype(o.dtype).name}"
+            )
+
+
 def linear_blend(
-    mesh: Mesh, transforms: Transforms, *, normals: bool = False, dense: bool | None = None
+    mesh: Mesh,
+    transforms: Transforms,
+    *,
+    normals: bool = False,
+    layout: str | None = None,
+    out=None,
 ):
     """Linear blend skinning of `mesh` by world `transforms` (any batch shape).
 
-    **Arguments:** `mesh`; `transforms` from `fk` with batch `*batch`; `normals` also returns
-    skinned unit normals; `dense` picks the layout (`None`: dense up to `DENSE_MAX_BONES`
-    linked bones).
+    **Arguments:**
+    - `mesh`; `transforms` from `fk` with batch `*batch`.
+    - `normals`: also return skinned unit normals.
+    - `layout`: `"blocks"`, `"dense"` or `"gather"` (see the module docstring); `None` takes
+      blocks when the mesh has a plan (`Mesh.blocks`), else dense up to `DENSE_MAX_BONES` linked
+      bones, else gather.
+    - `out`: a buffer `(*batch, V, 3)` of the result's dtype (with `normals`, a pair) to write
+      into. Donate it at your `jax.jit` boundary (`donate_argnums`) and the result reuses its
+      memory; a long clip then skips allocating (and the OS zeroing) a fresh output.
+
     **Returns:** vertices `(*batch, V, 3)`, or `(vertices, normals)` when `normals`.
     """
-    a, t = _rigid(mesh, transforms)
-    if dense is None:
-        dense = len(mesh.bones) <= DENSE_MAX_BONES
-    return (_lbs_dense if dense else _lbs_sparse)(mesh, a, t, normals)
+    layout = _layout(mesh, layout)
+    shape = (*transforms.rotations.shape[:-2], mesh.num_vertices, 3)
+    _check_out(out, shape, _result_dtype(transforms), normals)
+    if out is not None and normals:
+        out = tuple(out)
+    if layout == "gather":
+        return _lbs_sparse(mesh, *_rigid(mesh, transforms), normals, out)
+    fn = _lbs_blocks if layout == "blocks" else _lbs_dense
+    return fn(mesh, *_world(mesh, transforms), normals, out)
 
 
 def _qmul_planes(a, b):
@@ -199,12 +391,18 @@ def _qmul_planes(a, b):
     )
 
 
-def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False):
+def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False, out=None):
     """Dual-quaternion skinning of `mesh` by world `transforms` (any batch shape).
 
-    **Arguments:** as `linear_blend`.
+    **Arguments:** as `linear_blend` (but no `layout`).
     **Returns:** vertices `(*batch, V, 3)`, or `(vertices, normals)` when `normals`.
     """
+    _check_out(
+        out,
+        (*transforms.rotations.shape[:-2], mesh.num_vertices, 3),
+        _result_dtype(transforms),
+        normals,
+    )
     idx = _bone_index(mesh.bones)
     qw = transforms.rotations[..., idx, :]
     pw = transforms.positions[..., idx, :]
@@ -266,21 +464,37 @@ def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False
         nr = _qrot(c0, tuple(nrm0[c] for c in range(3)))
         return out, jnp.stack(nr, axis=-1).transpose(1, 0, 2)
 
-    out = _by_chunks(blend, qw.reshape(n, -1, 4), pw.reshape(n, -1, 3))
-    return jax.tree.map(lambda y: y.reshape(*batch, nv, 3), out)
+    res = _by_chunks(blend, qw.reshape(n, -1, 4), pw.reshape(n, -1, 3), out=_flat_out(out, n, nv))
+    return jax.tree.map(lambda y: y.reshape(*batch, nv, 3), res)
 
 
 _METHODS = ("lbs", "dqs")
 
 
-def _skin_pose(skeleton, mesh, pose, method, normals, dense):
+def _skin_pose(skeleton, mesh, pose, method, normals, layout, out=None):
     tr = fk(skeleton, pose)
     if method == "lbs":
-        return linear_blend(mesh, tr, normals=normals, dense=dense)
-    return dual_quaternion(mesh, tr, normals=normals)
+        return linear_blend(mesh, tr, normals=normals, layout=layout, out=out)
+    return dual_quaternion(mesh, tr, normals=normals, out=out)
 
 
-@eqx.filter_jit
+def _skin(args, out):
+    skeleton, mesh, pose, method, normals, layout, batch_size = args
+    if batch_size is None or not pose.batch_shape or pose.batch_shape[0] <= batch_size:
+        return _skin_pose(skeleton, mesh, pose, method, normals, layout, out)
+    # FK and skinning of `batch_size` frames at a time, each written in place into the output
+    return _by_chunks(
+        lambda p: _skin_pose(skeleton, mesh, p, method, normals, layout),
+        pose,
+        out=out,
+        size=batch_size,
+    )
+
+
+_skin_jit = eqx.filter_jit(_skin)
+_skin_into = eqx.filter_jit(_skin, donate="all-except-first")
+
+
 def skin(
     skeleton: Skeleton,
     mesh: Mesh,
@@ -288,8 +502,9 @@ def skin(
     *,
     method: str = "lbs",
     normals: bool = False,
-    dense: bool | None = None,
+    layout: str | None = None,
     batch_size: int | None = None,
+    out=None,
 ):
     """Skin `mesh` by a pose (any batch shape) or every frame of a motion; jitted.
 
@@ -298,36 +513,31 @@ def skin(
     - `pose`: a `Pose` with batch `*batch`, or a `Motion` (frames are the batch).
     - `method`: `"lbs"` (linear blend) or `"dqs"` (dual quaternion).
     - `normals`: also return skinned unit normals.
-    - `dense`: LBS layout, see `linear_blend`.
-    - `batch_size`: frames per step (`lax.map` over chunks of the leading axis) to bound
-      memory; `None` does all frames at once.
+    - `layout`: LBS layout, see `linear_blend`.
+    - `batch_size`: frames per step (FK and skinning of that many frames at a time, along the
+      leading axis) to bound memory; `None` does all frames at once.
+    - `out`: a buffer of the result's shape and dtype (with `normals`, a pair), donated: the
+      result is written into its memory and `out` must not be used again. Reusing the previous
+      result as `out` when streaming chunks of a clip skips allocating a fresh output.
 
     **Returns:** vertices `(*batch, V, 3)` (`(frames, V, 3)` for a motion), or
     `(vertices, normals)` when `normals`.
     """
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
+    if method == "lbs":
+        _layout(mesh, layout)
     if isinstance(pose, Motion):
         pose = pose.pose
     if pose.num_bones != skeleton.num_bones:
         raise ValueError(
             f"pose has {pose.num_bones} bones but the skeleton has {skeleton.num_bones}"
         )
-    batch = pose.batch_shape
-    if batch_size is None or not batch or batch[0] <= batch_size:
-        return _skin_pose(skeleton, mesh, pose, method, normals, dense)
-    if batch_size < 1:
+    if batch_size is not None and batch_size < 1:
         raise ValueError(f"batch_size must be positive, got {batch_size}")
-    frames = batch[0]
-    chunks = -(-frames // batch_size)
-    pad = chunks * batch_size - frames
-
-    def split(x):
-        if pad:
-            x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)], axis=0)
-        return x.reshape(chunks, batch_size, *x.shape[1:])
-
-    out = jax.lax.map(
-        lambda p: _skin_pose(skeleton, mesh, p, method, normals, dense), jax.tree.map(split, pose)
-    )
-    return jax.tree.map(lambda y: y.reshape(chunks * batch_size, *y.shape[2:])[:frames], out)
+    args = (skeleton, mesh, pose, method, normals, layout, batch_size)
+    if out is None:
+        return _skin_jit(args, None)
+    dtype = jnp.result_type(pose.rotations.dtype, skeleton.offsets.dtype)
+    _check_out(out, (*pose.batch_shape, mesh.num_vertices, 3), dtype, normals)
+    return _skin_into(args, tuple(out) if normals else out)
