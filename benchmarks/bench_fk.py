@@ -74,6 +74,62 @@ def timeit(f, repeats):
     return float(np.median(ts)), float(np.min(ts))
 
 
+def _deep_row(rng, depth: int, frames: int, scan_depth: int) -> dict:
+    parents = [-1] + list(range(depth - 1)) + [int(rng.integers(0, depth)) for _ in range(12)]
+    nb = len(parents)
+    offsets = rng.normal(size=(nb, 3)).astype(np.float32)
+    sk = Skeleton([f"b{i}" for i in range(nb)], parents, offsets)
+    q = rng.normal(size=(frames, nb, 4))
+    q = (q / np.linalg.norm(q, axis=-1, keepdims=True)).astype(np.float32)
+    root = rng.normal(size=(frames, 3)).astype(np.float32)
+    pose = Pose(jnp.asarray(root), jnp.asarray(q))
+    t0 = time.perf_counter()
+    fk_c = jax.jit(fk).lower(sk, pose).compile()
+    c_fk = time.perf_counter() - t0
+
+    def loss(offsets, rotations):
+        s = Skeleton(sk.names, sk.parents, offsets)
+        return jnp.mean(fk(s, Pose(pose.root_position, rotations)).positions ** 2)
+
+    t0 = time.perf_counter()
+    g_c = jax.jit(jax.grad(loss, argnums=(0, 1))).lower(sk.offsets, pose.rotations).compile()
+    c_g = time.perf_counter() - t0
+    run, _ = timeit(lambda: fk_c(sk, pose), 5)
+    g_run, _ = timeit(lambda: g_c(sk.offsets, pose.rotations), 5)
+    np_run, _ = timeit(lambda: numpy_fk(sk.parents, offsets, root, q), 2)
+    return {
+        "depth": len(sk.levels),
+        "path": "scan" if len(sk.levels) > scan_depth else "unrolled",
+        "compile_fk_s": c_fk,
+        "compile_grad_s": c_g,
+        "fk_frames_per_s": frames / run,
+        "grad_frames_per_s": frames / g_run,
+        "numpy_frames_per_s": frames / np_run,
+    }
+
+
+def deep_trees(frames: int = 10_000, spines=(12, 16, 20, 40, 80)) -> list[dict]:
+    """Compile and run times of FK and its gradient on spines of that many bones with 12 side
+    bones (a tail or a rope): up to `SCAN_DEPTH` levels unrolled, deeper trees as a scan.
+    numpy quaternion FK on the same tree is the baseline."""
+    from jaxik.fk import SCAN_DEPTH
+
+    rng = np.random.default_rng(0)
+    rows = []
+    print(f"\nDeep trees ({frames:,} frames, float32; a scan past {SCAN_DEPTH} levels)")
+    for spine in spines:
+        r = _deep_row(rng, spine, frames, SCAN_DEPTH)
+        rows.append(r)
+        print(
+            f"  {r['depth']:3d} levels ({r['path']:8s}) compile fk {r['compile_fk_s']:5.2f} s, "
+            f"grad {r['compile_grad_s']:5.2f} s; fk {r['fk_frames_per_s'] / 1e6:6.2f} M frames/s, "
+            f"grad {r['grad_frames_per_s'] / 1e6:6.3f} M, "
+            f"numpy {r['numpy_frames_per_s'] / 1e6:6.3f} M "
+            f"({r['fk_frames_per_s'] / r['numpy_frames_per_s']:5.1f}x)"
+        )
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--frames", type=int, default=100_000)
@@ -134,6 +190,7 @@ def main(argv=None):
     print(f"  grad of loss        {res['grad_frames_per_s'] / 1e6:8.2f} M frames/s")
     print(f"  compile fk          {compile_fk:8.2f} s   compile grad {compile_grad:.2f} s")
     print(f"  max |fk - numpy|    {err:.2e}")
+    res["deep_trees"] = deep_trees()
     outdir = ROOT / "benchmarks" / "out"
     outdir.mkdir(exist_ok=True)
     (outdir / "fk.json").write_text(json.dumps(res, indent=2))

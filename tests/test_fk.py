@@ -124,3 +124,60 @@ def test_gradient_through_fk_matches_finite_differences(at_identity):
     assert np.all(np.isfinite(g)) and np.abs(g[:27]).max() > 1e-3
     jloss = jax.jit(loss)
     np.testing.assert_allclose(g, _fd(lambda x: float(jloss(x)), x0), rtol=1e-6, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------
+# deep trees (tails, ropes): FK runs as a scan over levels past SCAN_DEPTH
+
+
+def deep_tree(rng, depth: int, branches: int = 12) -> Skeleton:
+    """A spine of `depth` bones with `branches` side bones hanging off random spine bones but
+    the last (so `depth` levels, some wide, most one bone wide), not depth-sorted."""
+    parents = [-1] + list(range(depth - 1))
+    parents += [int(rng.integers(0, depth - 1)) for _ in range(branches)]
+    return Skeleton(
+        [f"b{i}" for i in range(len(parents))], parents, rng.normal(size=(len(parents), 3))
+    )
+
+
+@pytest.mark.parametrize("extra", [0, 1, 25])
+def test_deep_trees_match_numpy_matrices(extra):
+    """Both sides of SCAN_DEPTH (that many levels unrolled, one or 25 more as a scan):
+    positions equal an independent matrix FK, with rest offsets and with animated translations,
+    for a 2-D batch."""
+    from jaxik.fk import SCAN_DEPTH
+
+    depth = SCAN_DEPTH + extra
+    rng = np.random.default_rng(depth)
+    sk = deep_tree(rng, depth)
+    assert len(sk.levels) == depth
+    n = sk.num_bones
+    q = random_quaternions(rng, 6 * n).reshape(2, 3, n, 4)
+    root, tr = rng.normal(size=(2, 3, 3)), rng.normal(size=(2, 3, n, 3))
+    out = jax.jit(fk)(sk, Pose(root, q))
+    ref = numpy_matrix_fk(sk.parents, np.asarray(sk.offsets), root, q)
+    np.testing.assert_allclose(out.positions, ref[..., :3, 3], atol=1e-9)
+    np.testing.assert_allclose(fk_serial(sk, Pose(root, q)).rotations, out.rotations, atol=1e-12)
+    moved = jax.jit(fk)(sk, Pose(root, q, tr))
+    ref = numpy_matrix_fk(sk.parents, None, root, q, tr)
+    np.testing.assert_allclose(moved.positions, ref[..., :3, 3], atol=1e-9)
+
+
+def test_deep_tree_gradient_equals_the_serial_fk_gradient():
+    """d loss / d (rotations, root, offsets) through the scan equals autodiff of the
+    bone-by-bone fk_serial (an independent code path)."""
+    rng = np.random.default_rng(4)
+    sk = deep_tree(rng, 30, branches=6)
+    n = sk.num_bones
+    q = jnp.asarray(random_quaternions(rng, 5 * n).reshape(5, n, 4))
+    root = jnp.asarray(rng.normal(size=(5, 3)))
+    target = jnp.asarray(rng.normal(size=(5, n, 3)))
+
+    def loss(f, q, root, offsets):
+        s = Skeleton(sk.names, sk.parents, offsets)
+        return jnp.sum((f(s, Pose(root, q)).positions - target) ** 2)
+
+    got = jax.jit(jax.grad(lambda *a: loss(fk, *a), argnums=(0, 1, 2)))(q, root, sk.offsets)
+    want = jax.grad(lambda *a: loss(fk_serial, *a), argnums=(0, 1, 2))(q, root, sk.offsets)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-9)

@@ -11,6 +11,10 @@ Why level-parallel and laid out this way (measured on XLA:CPU, see benchmarks/RE
 - inside, quaternion components are separate planes shaped `(bones_in_level, frames)` with the
   long frame axis last, so every elementwise op streams contiguous memory;
 - each level keeps its own arrays (no scatter into one buffer), which keeps the gradient fast.
+Trees deeper than `SCAN_DEPTH` (tails, ropes, long spines) run the same compose as one
+`lax.scan` over levels padded to the widest level: unrolled, the gradient's compile time grows
+faster than the depth (11 s at 20 levels, minutes at 40), while the scan compiles once
+(about 2 s for the gradient at any depth) but runs 2-3x slower than the unrolled levels.
 """
 
 from __future__ import annotations
@@ -27,7 +31,14 @@ from . import quat
 from .pose import Pose
 from .skeleton import Skeleton
 
-__all__ = ["Transforms", "fk", "fk_serial", "fk_matrices", "world_positions"]
+__all__ = ["Transforms", "fk", "fk_serial", "fk_matrices", "world_positions", "SCAN_DEPTH"]
+
+# Trees with more depth levels than this run FK as a scan over levels. Measured (10,000 frames,
+# float32, benchmarks/bench_fk.py): unrolled, 12 levels compile in 1.9 s (gradient 7.7-8.4 s)
+# and run 0.9-1.6 M frames/s, 20 levels in 3.4 s (gradient 16.7 s) at 0.87 M; as a scan any
+# depth compiles in 0.8 s (gradient 2-2.5 s), 17-22 levels at 0.56-1.0 M frames/s. Human rigs
+# (6-13 levels in the test data) stay unrolled.
+SCAN_DEPTH = 16
 
 
 class Transforms(eqx.Module):
@@ -124,6 +135,11 @@ def fk(skeleton: Skeleton, pose: Pose) -> Transforms:
     else:
         off = jnp.moveaxis(pose.translations.reshape(n, nb, 3).astype(dtype), (1, 2), (1, 0))
 
+    if len(skeleton.levels) > SCAN_DEPTH:
+        rot_w, pos_w = _fk_scan(skeleton, q_planes, p_root, off)
+        rot_w = jnp.moveaxis(rot_w, 1, 0).reshape(*batch, nb, 4)
+        pos_w = jnp.moveaxis(pos_w, 1, 0).reshape(*batch, nb, 3)
+        return Transforms(rot_w, pos_w)
     plan, restore = _plan(skeleton)
     out_r, out_p = [], []
     prev_r = prev_p = None
@@ -152,6 +168,55 @@ def fk(skeleton: Skeleton, pose: Pose) -> Transforms:
     rot_w = jnp.moveaxis(rot_w, 1, 0).reshape(*batch, nb, 4)
     pos_w = jnp.moveaxis(pos_w, 1, 0).reshape(*batch, nb, 3)
     return Transforms(rot_w, pos_w)
+
+
+def _scan_plan(skeleton: Skeleton):
+    """Levels padded to the widest one: bones `(levels, W)`, parent slots one level up
+    `(levels, W)` (padding repeats slot 0), and each bone's flat index `level * W + slot`."""
+    levels = skeleton.levels
+    width = max(len(level) for level in levels)
+    bones = np.zeros((len(levels), width), np.int32)
+    parents = np.zeros((len(levels), width), np.int32)
+    flat = np.zeros(skeleton.num_bones, np.int32)
+    slot = {}
+    for d, level in enumerate(levels):
+        bones[d, : len(level)] = level
+        bones[d, len(level) :] = level[0]
+        for k, b in enumerate(level):
+            slot[b] = k
+            flat[b] = d * width + k
+            if d:
+                parents[d, k] = slot[skeleton.parents[b]]
+    return width, bones, parents, flat
+
+
+def _fk_scan(skeleton: Skeleton, q_planes, p_root, off):
+    """The level compose as a scan; returns world `(bones, n, 4)` and `(bones, n, 3)`."""
+    width, bones, parents, flat = _scan_plan(skeleton)
+    q_all = jnp.stack(q_planes)  # (4, bones, n)
+    root = bones[0]
+    r0 = q_all[:, root]  # (4, W, n); slots past the roots are padding
+    p0 = jnp.broadcast_to(p_root[:, None, :], (3, width, p_root.shape[-1]))
+
+    def level(carry, idx):
+        prev_r, prev_p = carry
+        b, par = idx
+        q = q_all[:, b]
+        pr = tuple(prev_r[c][par] for c in range(4))
+        pp = prev_p[:, par]
+        o = tuple(jnp.broadcast_to(off[c][b], q[0].shape) for c in range(3))
+        r = jnp.stack(_qmul(pr, tuple(q)))
+        d = _qrot(pr, o)
+        p = jnp.stack([pp[c] + d[c] for c in range(3)])
+        return (r, p), (r, p)
+
+    _, (rs, ps) = jax.lax.scan(level, (r0, p0), (jnp.asarray(bones[1:]), jnp.asarray(parents[1:])))
+    n = p_root.shape[-1]
+    rs = jnp.concatenate([r0[None], rs], axis=0)  # (levels, 4, W, n)
+    ps = jnp.concatenate([p0[None], ps], axis=0)
+    rot = jnp.moveaxis(rs, 1, -1).reshape(-1, n, 4)[flat]  # (bones, n, 4)
+    pos = jnp.moveaxis(ps, 1, -1).reshape(-1, n, 3)[flat]
+    return rot, pos
 
 
 def fk_serial(skeleton: Skeleton, pose: Pose) -> Transforms:
