@@ -161,6 +161,8 @@ def test_deep_trees_match_numpy_matrices(extra):
     moved = jax.jit(fk)(sk, Pose(root, q, tr))
     ref = numpy_matrix_fk(sk.parents, None, root, q, tr)
     np.testing.assert_allclose(moved.positions, ref[..., :3, 3], atol=1e-9)
+    empty = fk(sk, Pose(np.zeros((0, 3)), np.zeros((0, n, 4))))  # an empty clip
+    assert empty.positions.shape == (0, n, 3) and empty.rotations.shape == (0, n, 4)
 
 
 def test_deep_tree_gradient_equals_the_serial_fk_gradient():

@@ -338,6 +338,17 @@ def test_a_stale_plan_raises(limb_mesh):
         jax.block_until_ready(skin(sk, stale, pose[:2]))
     with pytest.raises(ValueError, match="has no block plan"):
         skin(sk, eqx.tree_at(lambda m: m.blocks, mesh, None), pose[:2], layout="blocks")
+    # vertices added after planning would be left unskinned: refused before tracing
+    grown = eqx.tree_at(
+        lambda m: (m.vertices, m.normals, m.influences, m.weights),
+        mesh,
+        tuple(
+            jnp.concatenate([a, a[:5]])
+            for a in (mesh.vertices, mesh.normals, mesh.influences, mesh.weights)
+        ),
+    )
+    with pytest.raises(ValueError, match="has 705 vertices but its block plan"):
+        skin(sk, grown, pose[:2])
 
 
 @pytest.mark.parametrize("layout", ["blocks", "dense", "gather"])
@@ -353,10 +364,18 @@ def test_out_buffer_is_donated_and_written(limb_mesh, layout):
     v, n = skin(sk, mesh, pose, layout=layout, normals=True, batch_size=8, out=bufs)
     np.testing.assert_allclose(np.asarray(v), want, atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(np.asarray(n), axis=-1), 1.0, atol=1e-12)
+    # a short clip (one chunk) is written into the donated buffer as well
+    short = jnp.zeros((3, mesh.num_vertices, 3))
+    np.testing.assert_array_equal(
+        np.asarray(skin(sk, mesh, pose[:3], layout=layout, out=short)), want[:3]
+    )
+    assert short.is_deleted()
     with pytest.raises(ValueError, match=r"out buffer must be \(21, 700, 3\) float64"):
         skin(sk, mesh, pose, layout=layout, out=jnp.zeros((20, 700, 3)))
     with pytest.raises(ValueError, match="must be a pair"):
         skin(sk, mesh, pose, layout=layout, normals=True, out=jnp.zeros((21, 700, 3)))
+    with pytest.raises(ValueError, match="must be one buffer"):
+        skin(sk, mesh, pose, layout=layout, out=(jnp.zeros((21, 700, 3)),))
 
 
 # ----------------------------------------------------------------------------------------------

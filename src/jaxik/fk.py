@@ -214,8 +214,9 @@ def _fk_scan(skeleton: Skeleton, q_planes, p_root, off):
     n = p_root.shape[-1]
     rs = jnp.concatenate([r0[None], rs], axis=0)  # (levels, 4, W, n)
     ps = jnp.concatenate([p0[None], ps], axis=0)
-    rot = jnp.moveaxis(rs, 1, -1).reshape(-1, n, 4)[flat]  # (bones, n, 4)
-    pos = jnp.moveaxis(ps, 1, -1).reshape(-1, n, 3)[flat]
+    slots = len(skeleton.levels) * width
+    rot = jnp.moveaxis(rs, 1, -1).reshape(slots, n, 4)[flat]  # (bones, n, 4)
+    pos = jnp.moveaxis(ps, 1, -1).reshape(slots, n, 3)[flat]
     return rot, pos
 
 

@@ -129,6 +129,7 @@ class SkinBlocks(eqx.Module):
     - `bones`: `(parts, blocks, cap)` linked-bone indices of each block, `-1` where unused.
     - `slot`: `(parts, part_size)` the slot (`block * size + i`) of each vertex of the part.
     - `start`: `(parts,)` the first vertex of each part.
+    - `num_vertices`: the vertex count the plan was made for.
     """
 
     vertex: Int[Array, "parts blocks size"]
@@ -136,6 +137,7 @@ class SkinBlocks(eqx.Module):
     bones: Int[Array, "parts blocks cap"]
     slot: Int[Array, "parts part_size"]
     start: Int[Array, " parts"]
+    num_vertices: int = eqx.field(static=True)
 
     @property
     def num_parts(self) -> int:
@@ -219,8 +221,9 @@ def plan_blocks(
 
     The vertices are cut into parts of `part_size` consecutive vertices (`PART_SIZE`); in each
     part they are sorted by their heaviest bone, then by their bone set, and cut greedily into
-    blocks of at most `size` vertices using at most `cap` distinct bones. With `size` or `cap`
-    given that plan is returned as it is; otherwise the cheapest of a few candidates, if it does
+    blocks of at most `size` vertices using at most `cap` distinct bones (`cap` is raised to
+    the widest bone set of one vertex when smaller). With `size` or `cap` given that plan is
+    returned as it is; otherwise the cheapest of a few candidates, if it does
     at most 3/4 of the dense layout's work.
 
     **Arguments:** `influences`, `weights`: `(V, K)` as in `Mesh` (weights only order the
@@ -286,6 +289,7 @@ def plan_blocks(
         jnp.asarray(bones),
         jnp.asarray(slot),
         jnp.asarray(starts, dtype=jnp.int32),
+        nv,
     )
 
 
@@ -303,7 +307,7 @@ class Mesh(eqx.Module):
     - `normals`: `(V, 3)` unit bind-pose normals; computed from the faces when `None`.
     - `name`: a label for messages and files.
     - `blocks`: the blocked LBS layout (`plan_blocks`); `"auto"` plans one when the influences
-      are concrete and blocks pay, `None` keeps dense LBS.
+      and weights are concrete (not traced) and blocks pay, `None` keeps dense LBS.
     """
 
     vertices: Float[Array, "vertices 3"]

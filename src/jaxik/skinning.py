@@ -140,7 +140,13 @@ def _by_chunks(fn, *args, out=None, size: int | None = None):
     size = size or CHUNK_FRAMES
     n = jax.tree.leaves(args)[0].shape[0]
     if n <= size:
-        return fn(*args)
+        res = fn(*args)
+        if out is None:
+            return res
+        # written into `out` all the same, so a donated buffer is reused
+        return jax.tree.map(
+            lambda o, y: jax.lax.dynamic_update_slice_in_dim(o, y.astype(o.dtype), 0, 0), out, res
+        )
 
     def take(f0):
         return jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, f0, size), args)
@@ -230,7 +236,8 @@ def _lbs_blocks(mesh: Mesh, r, p, normals: bool, out=None):
     over the part's blocks, put back in vertex order while in cache and written in place."""
     batch, (r, p) = _flatten(r, p)
     n, nj = r.shape[:2]
-    dtype = r.dtype
+    dtype = jnp.result_type(r.dtype, p.dtype)
+    r, p = r.astype(dtype), p.astype(dtype)
     blk = mesh.blocks
     nparts, nb, size = blk.vertex.shape
     cap = blk.bones.shape[-1]
@@ -269,13 +276,15 @@ def _lbs_blocks(mesh: Mesh, r, p, normals: bool, out=None):
         outs = (outs,)
     # a plan made for other influences (the mesh edited after planning) must not skin silently
     # wrong; checked on the small block inputs, so the output is still written in place
-    x = eqx.error_if(
-        x,
-        ~covered,
+    stale = (
         f"mesh {mesh.name!r}: its block plan (Mesh.blocks) was made for other influences; "
-        "rebuild the mesh, call mesh.with_blocks(), or pass layout='dense'",
+        "rebuild the mesh, call mesh.with_blocks(), or pass layout='dense'"
     )
-    res = jax.lax.fori_loop(0, nparts, part_loop, tuple(outs)) if n else tuple(outs)
+    x = eqx.error_if(x, ~covered, stale)
+    if n:
+        res = jax.lax.fori_loop(0, nparts, part_loop, tuple(outs))
+    else:  # nothing to skin; the (empty) outputs still carry the check
+        res = tuple(eqx.error_if(o, ~covered, stale) for o in outs)
     res = tuple(y.reshape(*batch, nv, 3) for y in res)
     return res if normals else res[0]
 
@@ -319,12 +328,19 @@ LAYOUTS = ("blocks", "dense", "gather")
 def _layout(mesh: Mesh, layout: str | None) -> str:
     if layout is None:
         if mesh.blocks is not None:
-            return "blocks"
-        return "dense" if len(mesh.bones) <= DENSE_MAX_BONES else "gather"
+            layout = "blocks"
+        else:
+            layout = "dense" if len(mesh.bones) <= DENSE_MAX_BONES else "gather"
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS} or None, got {layout!r}")
     if layout == "blocks" and mesh.blocks is None:
         raise ValueError(f"mesh {mesh.name!r} has no block plan; make one with mesh.with_blocks()")
+    if layout == "blocks" and mesh.blocks.num_vertices != mesh.num_vertices:
+        raise ValueError(
+            f"mesh {mesh.name!r} has {mesh.num_vertices} vertices but its block plan "
+            f"(Mesh.blocks) was made for {mesh.blocks.num_vertices}; rebuild the mesh, call "
+            "mesh.with_blocks(), or pass layout='dense'"
+        )
     return layout
 
 
@@ -336,9 +352,11 @@ def _check_out(out, shape, dtype, normals: bool):
     """Raise ValueError unless `out` holds buffers of `shape` and `dtype` (a pair with normals)."""
     if out is None:
         return
-    bufs = out if normals else (out,)
     if normals and not (isinstance(out, tuple | list) and len(out) == 2):
         raise ValueError("with normals=True, out must be a pair (vertices, normals) of buffers")
+    if not normals and isinstance(out, tuple | list):
+        raise ValueError("with normals=False, out must be one buffer, not a sequence")
+    bufs = out if normals else (out,)
     for o in bufs:
         if tuple(o.shape) != tuple(shape) or o.dtype != dtype:
             raise ValueError(
@@ -403,6 +421,8 @@ def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False
         _result_dtype(transforms),
         normals,
     )
+    if out is not None and normals:
+        out = tuple(out)
     idx = _bone_index(mesh.bones)
     qw = transforms.rotations[..., idx, :]
     pw = transforms.positions[..., idx, :]
@@ -538,6 +558,11 @@ def skin(
     args = (skeleton, mesh, pose, method, normals, layout, batch_size)
     if out is None:
         return _skin_jit(args, None)
-    dtype = jnp.result_type(pose.rotations.dtype, skeleton.offsets.dtype)
+    dtype = jnp.result_type(
+        pose.rotations.dtype,
+        pose.root_position.dtype,
+        skeleton.offsets.dtype,
+        *(() if pose.translations is None else (pose.translations.dtype,)),
+    )
     _check_out(out, (*pose.batch_shape, mesh.num_vertices, 3), dtype, normals)
     return _skin_into(args, tuple(out) if normals else out)
