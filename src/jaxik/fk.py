@@ -13,8 +13,8 @@ Why level-parallel and laid out this way (measured on XLA:CPU, see benchmarks/RE
 - each level keeps its own arrays (no scatter into one buffer), which keeps the gradient fast.
 Trees deeper than `SCAN_DEPTH` (tails, ropes, long spines) run the same compose as one
 `lax.scan` over levels padded to the widest level: unrolled, the gradient's compile time grows
-faster than the depth (11 s at 20 levels, minutes at 40), while the scan compiles once
-(about 2 s for the gradient at any depth) but runs 2-3x slower than the unrolled levels.
+faster than the depth (11-17 s at 20 levels, minutes at 40), while the scan compiles once
+(about 2 s for the gradient at any depth) but runs 1.5-3x slower than the unrolled levels.
 """
 
 from __future__ import annotations
