@@ -163,6 +163,17 @@ def _numpy_baselines(mesh: Mesh, tr: Transforms, one_shot: int, quick: bool):
     return out
 
 
+def _time_blend(rates: dict, key: str, label: str, fn, args, nvf: int, repeat: int, per=""):
+    """Time `fn(*args)` (`nvf` vertex-frames), store its rate as `rates[key]` and report it."""
+    c, r = _timed(fn, *args, repeat=repeat)
+    rates[key] = nvf / r
+    _report(
+        label,
+        f"{nvf / r / 1e6:8.1f} M vertex-frames/s",
+        f"  ({'run ' if not per else ''}{r * 1e3:.0f} ms{per}, compile {c:.2f} s)",
+    )
+
+
 def _donated_rate(fn, shape, nvf: float, repeat: int) -> float:
     """Rate of `fn(out) -> result` with `out` donated: each call writes into the last result."""
     buf = [jnp.zeros(shape, jnp.float32)]
@@ -229,13 +240,7 @@ def bench_fox(frames: int, quick: bool) -> None:
         ("LBS gather", eqx.filter_jit(lambda m, t: linear_blend(m, t, layout="gather"))),
         ("DQS", eqx.filter_jit(dual_quaternion)),
     ):
-        c, r = _timed(fn, mesh, tr, repeat=rep)
-        rates[label] = nv * frames / r
-        _report(
-            f"{label} (transforms given)",
-            f"{nv * frames / r / 1e6:8.1f} M vertex-frames/s",
-            f"  (run {r * 1e3:.0f} ms, compile {c:.2f} s)",
-        )
+        _time_blend(rates, label, f"{label} (transforms given)", fn, (mesh, tr), nv * frames, rep)
     into = jax.jit(lambda m, t, o: linear_blend(m, t, out=o), donate_argnums=2)
     rate = _donated_rate(lambda o: into(mesh, tr, o), (frames, nv, 3), nv * frames, rep)
     rates["LBS blocks, into a donated buffer"] = rate
@@ -321,12 +326,15 @@ def bench_cmu(frames: int, quick: bool, nv: int = 50_000, chunk: int = 256) -> N
     rates = {}
     for layout in ("blocks", "dense", "gather"):
         blend = eqx.filter_jit(lambda m, t, layout=layout: linear_blend(m, t, layout=layout))
-        c, r = _timed(blend, mesh, tr0, repeat=1 if layout == "gather" else rep)
-        rates[f"LBS {layout}"] = nv * chunk / r
-        _report(
+        _time_blend(
+            rates,
+            f"LBS {layout}",
             f"LBS {layout} alone, one chunk",
-            f"{nv * chunk / r / 1e6:8.1f} M vertex-frames/s",
-            f"  ({r * 1e3:.0f} ms per {chunk} frames, compile {c:.2f} s)",
+            blend,
+            (mesh, tr0),
+            nv * chunk,
+            1 if layout == "gather" else rep,
+            per=f" per {chunk} frames",
         )
     into = jax.jit(lambda m, t, o: linear_blend(m, t, out=o), donate_argnums=2)
     rate = _donated_rate(lambda o: into(mesh, tr0, o), (chunk, nv, 3), nv * chunk, rep)

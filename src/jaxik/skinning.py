@@ -129,9 +129,10 @@ def _dense_weights(mesh: Mesh, dtype) -> Array:
     return jnp.zeros((nv, nj), dtype).at[rows, mesh.influences].add(mesh.weights.astype(dtype))
 
 
-def _by_chunks(fn, *args, out=None, size: int | None = None):
+def _by_chunks(fn, *args, out=None, size: int | None = None, offset=0):
     """`fn` over the leading (frame) axis of `args` (arrays or pytrees) in chunks of `size`
-    (`CHUNK_FRAMES`), each result written in place into full-length buffers (`out`, else zeros).
+    (`CHUNK_FRAMES`), each result written in place into full-length buffers (`out`, else zeros),
+    at `offset` along their second (vertex) axis when the results cover only some vertices.
 
     Each chunk's intermediates stay in cache; without this the final (V, frames, 3) ->
     (frames, V, 3) transposes of a long clip run at memory speed and dominate. The last chunk
@@ -139,14 +140,19 @@ def _by_chunks(fn, *args, out=None, size: int | None = None):
     """
     size = size or CHUNK_FRAMES
     n = jax.tree.leaves(args)[0].shape[0]
+
+    def write(outs, new, f0):
+        def put(o, y):
+            at = (jnp.asarray(f0, jnp.int32), jnp.asarray(offset, jnp.int32))
+            at += (jnp.int32(0),) * (o.ndim - 2)
+            return jax.lax.dynamic_update_slice(o, y.astype(o.dtype), at)
+
+        return jax.tree.map(put, outs, new)
+
     if n <= size:
         res = fn(*args)
-        if out is None:
-            return res
         # written into `out` all the same, so a donated buffer is reused
-        return jax.tree.map(
-            lambda o, y: jax.lax.dynamic_update_slice_in_dim(o, y.astype(o.dtype), 0, 0), out, res
-        )
+        return res if out is None else write(out, res, 0)
 
     def take(f0):
         return jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, f0, size), args)
@@ -156,13 +162,8 @@ def _by_chunks(fn, *args, out=None, size: int | None = None):
         out = jax.tree.map(lambda s: jnp.zeros((n, *s.shape[1:]), s.dtype), shapes)
 
     def step(c, outs):
-        f0 = jnp.minimum(c * size, n - size)
-        new = fn(*take(f0))
-        return jax.tree.map(
-            lambda o, y: jax.lax.dynamic_update_slice_in_dim(o, y.astype(o.dtype), f0, 0),
-            outs,
-            new,
-        )
+        f0 = jnp.minimum(c * size, n - size)  # the last chunk overlaps, never pads
+        return write(outs, fn(*take(f0)), f0)
 
     return jax.lax.fori_loop(0, -(-n // size), step, out)
 
@@ -180,10 +181,12 @@ def _flat_out(out, n: int, nv: int):
     return jax.tree.map(lambda o: o.reshape(n, nv, 3), out)
 
 
-def _lbs_dense(mesh: Mesh, r, p, normals: bool, out=None):
-    batch, (r, p) = _flatten(r, p)
-    blend = _dense_blend(mesh, r.shape[1], r.dtype, normals)
-    res = _by_chunks(blend, r, p, out=_flat_out(out, r.shape[0], mesh.num_vertices))
+def _lbs_chunked(make_blend, mesh: Mesh, a, t, normals: bool, out=None):
+    """A per-chunk blend `make_blend(mesh, J, dtype, normals)` run over every frame of `(a, t)`
+    (any batch shape), into `out` if given."""
+    batch, (a, t) = _flatten(a, t)
+    blend = make_blend(mesh, a.shape[1], a.dtype, normals)
+    res = _by_chunks(blend, a, t, out=_flat_out(out, a.shape[0], mesh.num_vertices))
     return jax.tree.map(lambda y: y.reshape(*batch, mesh.num_vertices, 3), res)
 
 
@@ -243,31 +246,23 @@ def _lbs_blocks(mesh: Mesh, r, p, normals: bool, out=None):
     cap = blk.bones.shape[-1]
     nv = mesh.num_vertices
     x, xn, bones, covered = _block_inputs(mesh, dtype)
-    fc = max(min(CHUNK_FRAMES, n), 1)
-    # the chunks' matrices, frames last: (chunk frames, J, 4, 3 rows) -> (J, 4, 3 fc) per chunk
+    # the matrices with their columns first: (frames, J, 4 columns, 3 rows)
     m = jnp.transpose(jnp.concatenate([r, p[..., None]], axis=-1), (0, 1, 3, 2))
 
-    def tile(x, bones, slot, m, k):  # one part, one chunk: (fc, part_size, 3)
-        mc = jnp.transpose(m, (1, 2, 0, 3)).reshape(nj, k, fc * 3)[bones]
-        y = jnp.einsum("nvk,nkf->nvf", x, mc.reshape(nb, cap * k, fc * 3), precision=_HIGHEST)
-        return y.reshape(nb * size, fc, 3)[slot].transpose(1, 0, 2)
+    def tile(x, bones, slot, mc, k):  # one part, one chunk of b frames: (b, part_size, 3)
+        b = mc.shape[0]
+        mc = jnp.transpose(mc, (1, 2, 0, 3)).reshape(nj, k, b * 3)[bones]
+        y = jnp.einsum("nvk,nkf->nvf", x, mc.reshape(nb, cap * k, b * 3), precision=_HIGHEST)
+        return y.reshape(nb * size, b, 3)[slot].transpose(1, 0, 2)
 
     def part_loop(i, outs):
-        xi, xni, bi, si, v0 = x[i], xn[i], bones[i], blk.slot[i], blk.start[i]
+        xi, xni, bi, si = x[i], xn[i], bones[i], blk.slot[i]
 
-        def chunk_loop(c, outs):
-            f0 = jnp.minimum(c * fc, n - fc)  # the last chunk overlaps, never pads
-            mc = jax.lax.dynamic_slice_in_dim(m, f0, fc)
-            new = [tile(xi, bi, si, mc, 4)]
-            if normals:
-                new.append(_unit(tile(xni, bi, si, mc[:, :, :3], 3)))
-            at = (f0.astype(jnp.int32), v0.astype(jnp.int32), jnp.int32(0))
-            return tuple(
-                jax.lax.dynamic_update_slice(o, t.astype(o.dtype), at)
-                for o, t in zip(outs, new, strict=True)
-            )
+        def chunk(mc):
+            new = (tile(xi, bi, si, mc, 4),)
+            return (*new, _unit(tile(xni, bi, si, mc[:, :, :3], 3))) if normals else new
 
-        return jax.lax.fori_loop(0, -(-n // fc), chunk_loop, outs)
+        return _by_chunks(chunk, m, out=outs, offset=blk.start[i])
 
     outs = _flat_out(out, n, nv)
     if outs is None:
@@ -287,13 +282,6 @@ def _lbs_blocks(mesh: Mesh, r, p, normals: bool, out=None):
         res = tuple(eqx.error_if(o, ~covered, stale) for o in outs)
     res = tuple(y.reshape(*batch, nv, 3) for y in res)
     return res if normals else res[0]
-
-
-def _lbs_sparse(mesh: Mesh, a, t, normals: bool, out=None):
-    batch, (a, t) = _flatten(a, t)
-    blend = _sparse_blend(mesh, a.shape[1], a.dtype, normals)
-    res = _by_chunks(blend, a, t, out=_flat_out(out, a.shape[0], mesh.num_vertices))
-    return jax.tree.map(lambda y: y.reshape(*batch, mesh.num_vertices, 3), res)
 
 
 def _sparse_blend(mesh: Mesh, nj: int, dtype, normals: bool):
@@ -349,9 +337,10 @@ def _result_dtype(transforms: Transforms):
 
 
 def _check_out(out, shape, dtype, normals: bool):
-    """Raise ValueError unless `out` holds buffers of `shape` and `dtype` (a pair with normals)."""
+    """`out` (a pair as a tuple with normals), or ValueError unless it holds buffers of `shape`
+    and `dtype`."""
     if out is None:
-        return
+        return None
     if normals and not (isinstance(out, tuple | list) and len(out) == 2):
         raise ValueError("with normals=True, out must be a pair (vertices, normals) of buffers")
     if not normals and isinstance(out, tuple | list):
@@ -363,6 +352,7 @@ def _check_out(out, shape, dtype, normals: bool):
                 f"out buffer must be {tuple(shape)} {jnp.dtype(dtype).name}, "
                 f"got {tuple(o.shape)} {jnp.dtype(o.dtype).name}"
             )
+    return tuple(out) if normals else out
 
 
 def linear_blend(
@@ -389,13 +379,12 @@ def linear_blend(
     """
     layout = _layout(mesh, layout)
     shape = (*transforms.rotations.shape[:-2], mesh.num_vertices, 3)
-    _check_out(out, shape, _result_dtype(transforms), normals)
-    if out is not None and normals:
-        out = tuple(out)
+    out = _check_out(out, shape, _result_dtype(transforms), normals)
     if layout == "gather":
-        return _lbs_sparse(mesh, *_rigid(mesh, transforms), normals, out)
-    fn = _lbs_blocks if layout == "blocks" else _lbs_dense
-    return fn(mesh, *_world(mesh, transforms), normals, out)
+        return _lbs_chunked(_sparse_blend, mesh, *_rigid(mesh, transforms), normals, out)
+    if layout == "dense":
+        return _lbs_chunked(_dense_blend, mesh, *_world(mesh, transforms), normals, out)
+    return _lbs_blocks(mesh, *_world(mesh, transforms), normals, out)
 
 
 def _qmul_planes(a, b):
@@ -415,14 +404,8 @@ def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False
     **Arguments:** as `linear_blend` (but no `layout`).
     **Returns:** vertices `(*batch, V, 3)`, or `(vertices, normals)` when `normals`.
     """
-    _check_out(
-        out,
-        (*transforms.rotations.shape[:-2], mesh.num_vertices, 3),
-        _result_dtype(transforms),
-        normals,
-    )
-    if out is not None and normals:
-        out = tuple(out)
+    shape = (*transforms.rotations.shape[:-2], mesh.num_vertices, 3)
+    out = _check_out(out, shape, _result_dtype(transforms), normals)
     idx = _bone_index(mesh.bones)
     qw = transforms.rotations[..., idx, :]
     pw = transforms.positions[..., idx, :]
@@ -558,11 +541,6 @@ def skin(
     args = (skeleton, mesh, pose, method, normals, layout, batch_size)
     if out is None:
         return _skin_jit(args, None)
-    dtype = jnp.result_type(
-        pose.rotations.dtype,
-        pose.root_position.dtype,
-        skeleton.offsets.dtype,
-        *(() if pose.translations is None else (pose.translations.dtype,)),
-    )
-    _check_out(out, (*pose.batch_shape, mesh.num_vertices, 3), dtype, normals)
-    return _skin_into(args, tuple(out) if normals else out)
+    dtype = jax.eval_shape(fk, skeleton, pose).positions.dtype  # FK's own promotion
+    out = _check_out(out, (*pose.batch_shape, mesh.num_vertices, 3), dtype, normals)
+    return _skin_into(args, out)
