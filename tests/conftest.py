@@ -15,6 +15,10 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
         os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
     ).strip()
 
+# Tests call `jaxik.cli.main` in-process: they must not read or fill the user's compilation
+# cache (compile-count tests would see cache hits, and a stale cache could hide a change).
+os.environ["JAXIK_COMPILATION_CACHE"] = "off"
+
 import jax  # noqa: E402  (after XLA_FLAGS)
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -57,6 +61,7 @@ def random_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
 # --dist loadfile` (make test) the two workers finish together instead of one waiting on a
 # heavy file handed out last. Only the order changes; every test still runs.
 _HEAVY_FIRST = (
+    "test_editing_real.py",
     "test_notebooks.py",
     "test_solvers_core.py",
     "test_cli_edit.py",
@@ -79,3 +84,53 @@ def pytest_collection_modifyitems(items):
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)
+
+
+def rest_on_the_floor(skeleton, motion, seed: int = 0):
+    """The same animation on a skeleton whose rest pose does not stand.
+
+    Every bone's rest frame is turned by its own rotation `C_i` (the first lays the body
+    along the floor, the others are random): offsets become `C_parent o_i` and local rotations
+    `C_parent q_i C_i^-1` (the root's `q_0 C_0^-1`), so every world position of every frame is
+    unchanged while the rest pose lies down, as LAFAN1 and Rokoko exports do. Numpy only.
+    """
+    from jaxik import Motion, Pose, Skeleton
+
+    def qmul(a, b):
+        w1, v1, w2, v2 = a[..., :1], a[..., 1:], b[..., :1], b[..., 1:]
+        return np.concatenate(
+            [w1 * w2 - np.sum(v1 * v2, -1, keepdims=True), w1 * v2 + w2 * v1 + np.cross(v1, v2)],
+            axis=-1,
+        )
+
+    def qrot(q, v):
+        t = 2.0 * np.cross(q[..., 1:], v)
+        return v + q[..., :1] * t + np.cross(q[..., 1:], t)
+
+    rng = np.random.default_rng(seed)
+    nb = skeleton.num_bones
+    lie = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0])  # 90 degrees about X
+    c = random_quaternions(rng, nb)
+    c[0] = lie
+    conj = c * np.array([1.0, -1.0, -1.0, -1.0])
+    off = np.asarray(skeleton.offsets, np.float64)
+    parents = np.asarray(skeleton.parents)
+    cp = np.where((parents >= 0)[:, None], c[np.maximum(parents, 0)], [1.0, 0, 0, 0])
+    new_off = qrot(cp, off)
+    new_off[0] = off[0]
+    rot = np.asarray(motion.pose.rotations, np.float64)
+    new_rot = qmul(qmul(np.broadcast_to(cp, rot.shape), rot), np.broadcast_to(conj, rot.shape))
+    trans = motion.pose.translations
+    if trans is not None:
+        trans = qrot(np.broadcast_to(cp, (*rot.shape[:-1], 4)), np.asarray(trans, np.float64))
+    # the rest rotations stay (identity for BVH): the rest pose is what the new offsets draw
+    sk = Skeleton(
+        skeleton.names,
+        skeleton.parents,
+        new_off,
+        skeleton.rest_rotations,
+        skeleton.end_sites,
+        skeleton.channels,
+    )
+    pose = Pose(np.asarray(motion.pose.root_position, np.float64), new_rot, trans)
+    return sk, Motion(pose, motion.fps)

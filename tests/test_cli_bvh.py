@@ -49,6 +49,19 @@ def _rest_positions(path: Path) -> np.ndarray:
     return np.array(positions)
 
 
+def _standing_height(path: Path, axis: int) -> float:
+    """The 95th percentile over frames of the extent of all bones along `axis` (numpy, from
+    `jaxik.fk` world positions): how tall the character stands over the clip."""
+    import jax
+
+    from jaxik.fk import fk
+    from jaxik.io import load_bvh
+
+    skeleton, motion = load_bvh(path)
+    pos = np.asarray(jax.jit(fk)(skeleton, motion.pose).positions, dtype=np.float64)
+    return float(np.percentile(np.ptp(pos[..., axis], axis=1), 95))
+
+
 def test_info_biovision(capsys):
     path = shared_file("bvh", "biovision_example_bvhio.bvh")
     code, out, err = run(capsys, "info", str(path))
@@ -58,8 +71,10 @@ def test_info_biovision(capsys):
     fps = float(re.search(r"^fps:\s+(\S+)", out, re.M).group(1))
     assert fps == pytest.approx(1 / 0.033333, rel=1e-5)
     assert re.search(r"^rotation orders:\s+ZXY \(18 joints\)$", out, re.M)
-    height = float(re.search(r"^height:\s+(\S+)", out, re.M).group(1))
-    assert height == pytest.approx(np.ptp(_rest_positions(path)[:, 1]), rel=1e-5)
+    assert re.search(r"^up:\s+Y \(from the motion\)$", out, re.M)
+    height = re.search(r"^height:\s+(\S+) \((.*)\)$", out, re.M)
+    assert height.group(2) == "standing extent along Y over the clip, file units"
+    assert float(height.group(1)) == pytest.approx(_standing_height(path, 1), rel=1e-5)
     # the tree: every joint of the file, End Sites marked, children indented under parents
     names = re.findall(r"JOINT\s+(\S+)", path.read_text())
     for name in names:
@@ -85,10 +100,30 @@ def test_info_mixed_orders(capsys):
     for order, n in orders.items():
         assert f"{order} ({n} joints)" in line
     assert re.search(r"^frames:\s+779$", out, re.M)
-    # Z-up file: the height is measured along Z
-    rest = _rest_positions(path)
-    height = float(re.search(r"^height:\s+(\S+) \(rest pose, along Z", out, re.M).group(1))
-    assert height == pytest.approx(np.ptp(rest[:, 2]), rel=1e-5)
+    # Z-up file: the motion says so, and the height is measured along Z
+    assert re.search(r"^up:\s+Z \(from the motion\)$", out, re.M)
+    height = re.search(r"^height:\s+(\S+) \(standing extent along Z over the clip", out, re.M)
+    assert float(height.group(1)) == pytest.approx(_standing_height(path, 2), rel=1e-5)
+
+
+def test_info_standing_height_of_a_clip_whose_rest_pose_lies_down(capsys):
+    """Rokoko's rest pose lies on the floor (20 cm tall along Y); the dancer stands 171.6."""
+    path = shared_file("bvh", "rokoko_jesse_dance.bvh")
+    code, out, err = run(capsys, "info", str(path))
+    assert code == 0 and err == ""
+    assert re.search(r"^up:\s+Y \(from the motion\)$", out, re.M)
+    height = re.search(r"^height:\s+(\S+) \(standing extent along Y over the clip", out, re.M)
+    reference = _standing_height(path, 1)
+    assert float(height.group(1)) == pytest.approx(reference, rel=1e-5)
+    assert reference == pytest.approx(171.6, rel=0.15)
+    assert np.ptp(_rest_positions(path)[:, 1]) < 0.5 * reference, "the rest pose is no guide"
+    # --up overrides the axis; the height is then measured along it
+    code, out, _ = run(capsys, "info", str(path), "--up", "z")
+    assert code == 0 and re.search(r"^up:\s+Z \(given\)$", out, re.M)
+    height = re.search(r"^height:\s+(\S+) \(standing extent along Z", out, re.M)
+    assert float(height.group(1)) == pytest.approx(_standing_height(path, 2), rel=1e-5)
+    code, _, err = run(capsys, "info", str(path), "--up", "W")
+    assert code == 2 and "invalid choice" in err
 
 
 def test_fk_table_published_values(capsys):

@@ -65,38 +65,63 @@ def _walk_bvh(tmp_path):
     return path, sk, m
 
 
+def _edit_args(path, out, goal):
+    """A reach held over frames 28-32 with a 0.3 s ease, detected contacts, a pin, a lock."""
+    return [
+        "edit",
+        str(path),
+        "-o",
+        str(out),
+        "--reach",
+        f"RightHand@28:33={goal[0]},{goal[1]},{goal[2]}",
+        "--keep-contacts",
+        "--pin",
+        "LeftFoot@0:20",
+        "--lock",
+        "Head",
+        "--ease",
+        "0.3",
+    ]
+
+
 @pytest.mark.slow
 def test_edit_command_end_to_end(tmp_path, capsys):
     path, sk, m = _walk_bvh(tmp_path)
-    hand = np.asarray(fk_serial(sk, m.pose).positions)[30, sk.index("RightHand")]
-    goal = hand + [0.0, 0.25, 0.2]
+    pos = np.asarray(fk_serial(sk, m.pose).positions)
+    goal = pos[30, sk.index("RightHand")] + [0.0, 0.25, 0.2]
     out = tmp_path / "out.bvh"
+    args = _edit_args(path, out, goal)
     code = main(
-        [
-            "edit",
-            str(path),
-            "-o",
-            str(out),
-            "--reach",
-            f"RightHand@30={goal[0]},{goal[1]},{goal[2]}",
-            "--pin",
-            "LeftFoot@0:20",
-            "--lock",
-            "Head",
-            "--plot",
-            str(tmp_path / "curves.png"),
-            "--layer",
-            str(tmp_path / "layer.json"),
-        ]
+        [*args, "--plot", str(tmp_path / "curves.png"), "--layer", str(tmp_path / "l.json")]
     )
-    text = capsys.readouterr().out
-    assert code == 0, text
+    captured = capsys.readouterr()
+    text = captured.out
+    assert code == 0, captured.err
     assert "converged: True" in text
+    # every constraint is in the table, the contacts are counted
+    assert "| Reach RightHand@28:33 | 28:33 |" in text and "| Pin LeftFoot@0:20 | 0:20 |" in text
+    assert "frames the edit leaves exactly unchanged" in text
+    contacts = [line for line in captured.err.splitlines() if line.startswith("--keep-contacts:")]
+    assert len(contacts) == 1 and " contacts of " in contacts[0]
     sk2, m2 = load_bvh(out)
     after = np.asarray(fk_serial(sk2, m2.pose).positions)
-    assert np.linalg.norm(after[30, sk2.index("RightHand")] - goal) < 2e-3 * sk.height()
+    hand = sk2.index("RightHand")
+    assert np.linalg.norm(after[28:33, hand] - goal, axis=-1).max() < 2e-3 * 1.7
+    # 0.3 s ease at 30 fps: 9 frames; beyond them the file holds the input to BVH precision
+    np.testing.assert_allclose(after[:20], pos[:20], atol=1e-5)
+    np.testing.assert_allclose(after[41:], pos[41:], atol=1e-5)
     _image_is_not_blank(tmp_path / "curves.png")
-    assert (tmp_path / "layer.json").stat().st_size > 100
+    assert (tmp_path / "l.json").stat().st_size > 100
+    # the same edit with a tolerance no edit meets: the failures are named, nothing is
+    # written, unless --keep-failed asks for the best effort (same constraints: no compile)
+    out.unlink()
+    code = main([*args, "--tol", "1e-14"])
+    captured = capsys.readouterr()
+    assert code == 1 and not out.exists()
+    assert "edit failed: Reach RightHand@28:33" in captured.err
+    assert "nothing written" in captured.err and "| NO |" in captured.out
+    assert main([*args, "--tol", "1e-14", "--keep-failed"]) == 1
+    assert out.exists()
 
 
 @pytest.mark.parametrize(
@@ -130,3 +155,26 @@ def test_edit_and_demo_missing_files(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     assert main(["demo", "--input", str(tmp_path / "nope.bvh"), "--out", str(tmp_path)]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_unreachable_reach_exits_1_names_it_and_writes_nothing(tmp_path, capsys):
+    path, sk, m = _walk_bvh(tmp_path)
+    out = tmp_path / "out.bvh"
+    code = main(["edit", str(path), "-o", str(out), "--reach", "RightHand@30=0,1,9"])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "Reach RightHand@30: unreachable: the target is" in err and "nothing written" in err
+    assert "Traceback" not in err and not out.exists()
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("RightHand@12=1,2,3", ("RightHand", 12, (1.0, 2.0, 3.0))),
+        ("RightHand@10:20=1,2,3", ("RightHand", (10, 20), (1.0, 2.0, 3.0))),
+    ],
+)
+def test_parse_reach_frame_or_range(text, expected):
+    from jaxik._cli_edit import parse_reach
+
+    assert parse_reach(text) == expected

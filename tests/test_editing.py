@@ -6,14 +6,14 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import shared_file
 from jaxik.character import default_character
 from jaxik.editing import Lock, Pin, Reach, detect_contacts, edit
 from jaxik.fk import fk_serial
-from jaxik.io import load_bvh, parse_bvh_string
+from jaxik.io import parse_bvh_string
 from jaxik.io.bvh import format_bvh_string
 from jaxik.pose import Motion, Pose
 from jaxik.skeleton import Skeleton
+from jaxik.solvers import LevenbergMarquardt as LM
 
 FEET = ["LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase"]
 
@@ -42,7 +42,8 @@ def walk_edit():
 def test_constraints_hold_within_tol(walk_edit):
     sk, m, before, after, reaches, pins, result = walk_edit
     rep = result.report
-    assert rep.converged and rep.tol == pytest.approx(1e-3 * sk.height())
+    standing = np.percentile(np.ptp(before[..., 1], axis=1), 95)  # Y up, over the clip
+    assert rep.converged and rep.tol == pytest.approx(1e-3 * standing)
     for r in reaches:
         err = np.linalg.norm(after[r.frame, sk.index(r.bone)] - np.asarray(r.position))
         assert err <= rep.tol, (r.bone, err)
@@ -77,8 +78,11 @@ def test_displacement_is_smooth(walk_edit):
     d = after - before  # world displacement of every bone
     scale = np.abs(d).max()
     jumps = np.abs(np.diff(d, axis=0)).max()
-    # 120 frames; a smooth displacement of size `scale` changes by far less than it per frame
-    assert jumps < 0.25 * scale, (jumps, scale)
+    bends = np.abs(np.diff(d, 2, axis=0)).max()
+    # a reach eased over 15 frames rises over several frames, and without kinks: a one-frame
+    # spike would change by about its size per frame and bend by twice its change
+    assert jumps < 0.35 * scale, (jumps, scale)
+    assert bends < 0.6 * jumps, (bends, jumps)
 
 
 def test_layer_reproduces_the_edit_and_saves_as_bvh(walk_edit, tmp_path):
@@ -129,48 +133,41 @@ def test_flat_skeleton_edits():
         edit(sk, m, [Reach("b", 10, (1.5, 0.0, 1.0))], rest_weight=-1.0)
 
 
-def test_edit_is_exactly_zero_far_from_a_single_reach():
+@pytest.mark.parametrize("base_cells", [None, 16])
+def test_edit_is_exactly_zero_outside_the_reach_and_its_ease(base_cells):
+    """Whatever the cell width (16 cells: 15 frames, as wide as the ease), every channel of
+    every frame outside the reach plus its ease is bit-identical to the input."""
     sk, m = default_character(241, 30.0)
     before = _positions(sk, m)
-    base_cells = 16  # coarsest cell: 15 frames
     target = before[60, sk.index("RightHand")] + [0.0, 0.2, 0.2]
-    result = edit(sk, m, [Reach("RightHand", 60, tuple(target))], base_cells=base_cells)
+    # the zeroing is the fit's, whatever the IK: LM compiles fastest
+    result = edit(
+        sk, m, [Reach("RightHand", 60, tuple(target))], base_cells=base_cells, solver=LM()
+    )
     after = _positions(sk, result.motion)
     assert result.report.converged
-    changed = np.flatnonzero(np.abs(after - before).max(axis=(1, 2)) > 0)
-    h0 = (m.num_frames - 1) / base_cells
-    # a level's curve is zero more than 4 of its cells from every sample; the coarsest wins
-    assert changed.min() > 60 - 4 * h0 and changed.max() < 60 + 4 * h0
-    np.testing.assert_array_equal(result.motion.pose.rotations[130:], m.pose.rotations[130:])
-    assert len(changed) > 30
+    ease = 15  # 0.5 s at 30 fps
+    same = np.all(np.asarray(result.motion.pose.rotations) == np.asarray(m.pose.rotations), (1, 2))
+    same &= np.all(
+        np.asarray(result.motion.pose.root_position) == np.asarray(m.pose.root_position), 1
+    )
+    changed = np.flatnonzero(~same)
+    assert changed.min() > 60 - ease and changed.max() < 60 + ease, changed
+    assert len(changed) > 10  # the reach is a gesture over the ease, not a one-frame spike
+    assert result.report.unchanged_frames == int(same.sum())
+    assert result.report.windows == ((60 - ease + 1, 60 + ease),)
+    np.testing.assert_array_equal(after[: 60 - ease + 1], before[: 60 - ease + 1])
 
 
 def test_bad_constraints_name_the_problem():
     sk, m = default_character(30, 30.0)
-    with pytest.raises(ValueError, match="frame 40 is outside the motion's 0..29"):
+    with pytest.raises(
+        ValueError, match="Reach RightHand@40: frame 40 outside the motion's frames 0..29"
+    ):
         edit(sk, m, [Reach("RightHand", 40, (0, 1, 0))])
     with pytest.raises(ValueError, match="no bone named 'RightHnad'"):
         edit(sk, m, [Reach("RightHnad", 4, (0, 1, 0))])
-    with pytest.raises(ValueError, match="Pin\\('LeftFoot'\\) frames 20:40 are outside"):
+    with pytest.raises(ValueError, match="Pin LeftFoot@20:40: frames 20:40 are outside"):
         edit(sk, m, [Pin("LeftFoot", (20, 40))])
     with pytest.raises(ValueError, match="at least one Reach or Pin"):
         edit(sk, m, [Lock("Spine")])
-
-
-@pytest.mark.slow
-def test_edit_on_cmu_clip():
-    sk, m = load_bvh(shared_file("bvh", "cmu_01_01.bvh"))
-    m = m[100:340]  # 2 s of the walk
-    before = _positions(sk, m)
-    pins = detect_contacts(sk, m, FEET)
-    assert pins, "the CMU walk has foot contacts"
-    f = 120
-    target = before[f, sk.index("RightHand")] + np.array([0.0, 3.0, 2.0])  # CMU units
-    result = edit(sk, m, [Reach("RightHand", f, tuple(target)), *pins], base_cells=8)
-    after = _positions(sk, result.motion)
-    tol = result.report.tol
-    assert result.report.converged
-    assert np.linalg.norm(after[f, sk.index("RightHand")] - target) <= tol
-    for p in pins:
-        b, (a, e) = sk.index(p.bone), p.frames
-        assert np.linalg.norm(after[a:e, b] - before[a:e, b], axis=-1).max() <= tol

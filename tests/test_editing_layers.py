@@ -113,7 +113,7 @@ def test_constraint_validation():
         Reach("RightHand", 3, (1.0, 2.0))
     with pytest.raises(ValueError, match="non-finite"):
         Reach("RightHand", 3, (1.0, float("nan"), 0))
-    with pytest.raises(ValueError, match="start < stop"):
+    with pytest.raises(ValueError, match="frames 30:10: start must be below stop"):
         Pin("LeftFoot", (30, 10))
     assert Pin("LeftFoot", range(3, 9)).frames == (3, 9)
     assert Lock("Spine").bone == "Spine"

@@ -363,3 +363,26 @@ def test_whole_body_parameter_count(skel, wb_case):
     assert _WholeBodyParam(one, pose0, custom).n == 3 + 3 + 1
     with pytest.raises(ValueError, match="upper, lower, end"):
         LimbMap("Hips", left_leg=("a", "b"))
+
+
+def test_whole_body_switched_off_limb_target_keeps_the_limb(skel, wb_case):
+    """A limb whose end target has weight 0 (a frame without that constraint) keeps its
+    rotations, whatever its target position says, and so does an end bone whose orientation
+    target is off; the limbs with active targets are still placed exactly."""
+    problem, pose0 = wb_case
+    nowhere = jnp.asarray([1e3, -1e3, 1e3])  # a meaningless position under weight 0
+    targets = list(problem.targets)
+    targets[0] = PositionTarget(targets[0].bone, nowhere, weight=0.0)  # LeftFoot off
+    rf = skel.index("RightFoot")
+    targets.append(OrientationTarget(rf, jnp.asarray([0.0, 1.0, 0.0, 0.0]), weight=0.0))
+    off = Problem(skel, targets, locked=problem.locked)
+    sol = solve(off, pose0, WholeBody(solver=LevenbergMarquardt()), max_steps=200)
+    lm = guess_limbs(skel)
+    for b in lm.left_leg:  # the switched-off limb: exactly its initial rotations
+        i = skel.index(b)
+        assert np.array_equal(_np(sol.pose.rotations[i]), _np(pose0.rotations[i])), b
+    # the others reach their targets (the right foot too: only its orientation is off)
+    p = _np(fk(skel, sol.pose).positions)
+    for t in targets[1:-1]:
+        assert np.linalg.norm(p[skel.index(t.bone)] - _np(t.position)) < 1e-5 * skel.height()
+    assert np.array_equal(_np(sol.pose.rotations[rf]), _np(pose0.rotations[rf]))

@@ -110,8 +110,27 @@ def test_select_frames():
     assert select_frames(None, 100, 4) == [0, 33, 66, 99]
     with pytest.raises(ValueError, match="frame 9 is out of range"):
         select_frames([9], 4)
-    with pytest.raises(ValueError, match="empty"):
-        select_frames(slice(3, 3), 4)
+    with pytest.raises(ValueError, match="the frame list is empty"):
+        select_frames([], 4)
+
+
+@pytest.mark.parametrize(
+    "frames, message",
+    [
+        (slice(5, 2), "frames 5:2 select no frames (start must be below stop)"),
+        (slice(3, 3), "frames 3:3 select no frames (start must be below stop)"),
+        (slice(-1, -3), "frames -1:-3 select no frames (start must be below stop)"),
+        (slice(20, None), "frames 20: select no frames (the clip has frames 0 to 9)"),
+        (slice(None, 0), "frames :0 select no frames (start must be below stop)"),
+        (slice(0, 5, 0), "frames 0:5:0: the step must not be 0"),
+        (slice(2, 5, -1), "frames 2:5:-1 select no frames (a negative step needs start above"),
+    ],
+)
+def test_select_frames_errors_in_user_words(frames, message):
+    with pytest.raises(ValueError) as e:
+        select_frames(frames, 10)
+    assert message in str(e.value)
+    assert "slice(" not in str(e.value) and "None" not in str(e.value)
 
 
 # ----------------------------------------------------------------------------------------------

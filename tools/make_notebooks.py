@@ -52,7 +52,9 @@ if path is not None:
 else:
     skeleton, motion = default_character(150, 30.0)
     hand, feet = "RightHand", ["LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase"]
-print(motion.num_frames, "frames,", skeleton.num_bones, "bones, height", round(skeleton.height(), 2))'''
+from jaxik.ground import estimate_up
+up = estimate_up(skeleton, motion)  # from the motion, not the rest pose
+print(motion.num_frames, "frames,", skeleton.num_bones, "bones; up", up.describe(), "height", round(up.height, 2))'''
         ),
         new_code_cell(
             '''frame = motion.num_frames // 2
@@ -62,7 +64,9 @@ print(len(pins), "foot contacts:", [(p.bone, p.frames) for p in pins][:6], "..."
 t = time.perf_counter()
 result = edit(skeleton, motion, [Reach(hand, frame, tuple(target)), *pins])
 print(f"edit took {time.perf_counter() - t:.2f} s (first call includes compilation)")
-print(result.report.table())'''
+print(result.report.table())
+print(result.report.constraint_table().splitlines()[2])  # the reach; every pin follows
+print(result.report.summary())'''
         ),
         new_markdown_cell("## Constraint error level by level"),
         new_code_cell(
@@ -80,21 +84,22 @@ assert all(b <= a * (1 + 1e-6) for a, b in zip(errs[1:], errs[2:])), "error grew
         new_markdown_cell(
             "## Displacement by level and the edited joint angles\n\n"
             "Coarse levels carry the broad motion of the reach; finer ones correct what is left "
-            "near the constrained frames. Far from every constraint the displacement is exactly zero."
+            "near the constrained frames. Outside the reach and its ease (0.5 s each side, shaded) "
+            "the displacement is exactly zero."
         ),
         new_code_cell(
-            '''from jaxik.demo import _curves_figure
+            '''from jaxik.demo import plot_edit_curves
 hi = skeleton.index(hand)
 chain = [skeleton.parents[skeleton.parents[hi]], skeleton.parents[hi]]
-_curves_figure(skeleton, motion, result.motion, result, chain, frame)'''
+window = (frame - motion.fps, frame + motion.fps)
+plot_edit_curves(skeleton, motion, result.motion, result, chain, frame, window=window)'''
         ),
         new_code_cell(
             '''before = np.asarray(jax.jit(fk)(skeleton, motion.pose).positions)
 after = np.asarray(jax.jit(fk)(skeleton, result.motion.pose).positions)
 fig, ax = plt.subplots(1, 2, figsize=(11, 3.5))
-up = skeleton.up_axis()
-ax[0].plot(before[:, hi, up], label="original")
-ax[0].plot(after[:, hi, up], label="edited")
+ax[0].plot(before[:, hi, up.axis], label="original")
+ax[0].plot(after[:, hi, up.axis], label="edited")
 ax[0].axvline(frame, color="k", ls=":")
 ax[0].set_title(f"{hand} height")
 ax[0].legend()
@@ -107,7 +112,9 @@ print("reach error", np.linalg.norm(after[frame, hi] - target))'''
         ),
         new_code_cell(
             '''from jaxik import viz
-viz.render_frames(skeleton, [motion, result.motion], [frame - 20, frame, frame + 20], labels=["original", "edited"])'''
+step = int(motion.fps // 4)
+marker = viz.Marker(tuple(target), label="target")
+viz.render_frames(skeleton, [motion, result.motion], [frame - 2 * step, frame, frame + 2 * step], labels=["original", "edited"], markers=[marker])'''
         ),
     ]
     return new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}})

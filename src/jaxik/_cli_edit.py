@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 import re
+import sys
 
 __all__ = ["add_edit", "run_edit", "add_demo", "run_demo_command", "parse_reach", "parse_pin"]
 
-_REACH = re.compile(r"^(?P<bone>[^@]+)@(?P<frame>-?\d+)=(?P<xyz>.+)$")
+_REACH = re.compile(r"^(?P<bone>[^@]+)@(?P<a>-?\d+)(?::(?P<b>-?\d+))?=(?P<xyz>.+)$")
 _PIN = re.compile(r"^(?P<bone>[^@]+)@(?P<a>-?\d+):(?P<b>-?\d+)$")
 
 
@@ -17,11 +18,14 @@ def _error(message: str) -> Exception:
     return CLIError(message)
 
 
-def parse_reach(text: str) -> tuple[str, int, tuple[float, float, float]]:
-    """`BONE@FRAME=x,y,z` -> (bone, frame, position)."""
+def parse_reach(text: str) -> tuple[str, int | tuple[int, int], tuple[float, float, float]]:
+    """`BONE@FRAME=x,y,z` -> (bone, frame, position); `BONE@A:B=x,y,z` -> (bone, (A, B), ...)."""
     m = _REACH.match(text.strip())
     if not m:
-        raise _error(f"--reach {text!r}: expected BONE@FRAME=x,y,z, e.g. RightHand@120=10,150,30")
+        raise _error(
+            f"--reach {text!r}: expected BONE@FRAME=x,y,z or BONE@START:STOP=x,y,z, "
+            "e.g. RightHand@120=10,150,30"
+        )
     parts = m["xyz"].split(",")
     try:
         xyz = tuple(float(p) for p in parts)
@@ -29,7 +33,8 @@ def parse_reach(text: str) -> tuple[str, int, tuple[float, float, float]]:
         raise _error(f"--reach {text!r}: coordinates {m['xyz']!r} are not three numbers") from None
     if len(xyz) != 3 or not all(abs(v) < float("inf") for v in xyz):
         raise _error(f"--reach {text!r}: coordinates {m['xyz']!r} are not three finite numbers")
-    return m["bone"], int(m["frame"]), xyz
+    frame = int(m["a"]) if m["b"] is None else (int(m["a"]), int(m["b"]))
+    return m["bone"], frame, xyz
 
 
 def parse_pin(text: str) -> tuple[str, int, int]:
@@ -40,6 +45,14 @@ def parse_pin(text: str) -> tuple[str, int, int]:
     return m["bone"], int(m["a"]), int(m["b"])
 
 
+def _add_up(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--up",
+        choices=("X", "Y", "Z", "x", "y", "z"),
+        help="the up axis (default: decided from the motion, Y when unclear)",
+    )
+
+
 def add_edit(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", help="the BVH file to edit")
     p.add_argument("-o", "--output", required=True, help="the edited BVH file to write")
@@ -48,7 +61,8 @@ def add_edit(p: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="BONE@FRAME=x,y,z",
-        help="put BONE at world position x,y,z at FRAME (repeatable)",
+        help="put BONE at world position x,y,z at FRAME, or over frames START:STOP "
+        "(stop exclusive) with BONE@START:STOP=x,y,z (repeatable)",
     )
     p.add_argument(
         "--pin",
@@ -69,24 +83,61 @@ def add_edit(p: argparse.ArgumentParser) -> None:
         metavar="BONE",
         help="never change BONE's local rotation (repeatable)",
     )
+    p.add_argument(
+        "--ease",
+        type=float,
+        metavar="SECONDS",
+        help="blend each reach in and out over this long (default 0.5 s)",
+    )
+    p.add_argument(
+        "--max-root-shift",
+        type=float,
+        metavar="LENGTH",
+        help="farthest the root may move, file units (default 10%% of the standing height)",
+    )
+    _add_up(p)
     p.add_argument("--tol", type=float, default=None, help="constraint tolerance (file units)")
+    p.add_argument(
+        "--keep-failed",
+        action="store_true",
+        help="write the output even when a constraint fails (default: write nothing)",
+    )
     p.add_argument(
         "--plot", metavar="CURVES.png", help="also write joint-angle/displacement curves"
     )
     p.add_argument("--layer", metavar="LAYER.json", help="also write the displacement layer")
 
 
-def _constraints(args, skeleton, motion):
-    from .editing import Lock, Pin, Reach, detect_contacts
+def _moves(skeleton, motion, up) -> bool:
+    """Whether the clip moves at all (its root travels or any bone moves a tenth of a height)."""
+    import jax
+    import numpy as np
+
+    from .fk import fk
+
+    pos = np.asarray(jax.jit(fk)(skeleton, motion.pose).positions)
+    return bool(np.ptp(pos, axis=0).max() > 0.1 * up.height)
+
+
+def _constraints(args, skeleton, motion, up, log):
+    from .editing import Lock, Pin, Reach, contact_bones, detect_contacts
 
     n = motion.num_frames
+    ease = None
+    if args.ease is not None:
+        if not args.ease >= 0 or args.ease == float("inf"):
+            raise _error(f"--ease {args.ease:g}: must be a non-negative number of seconds")
+        ease = args.ease * motion.fps
     out = []
     for text in args.reach:
         bone, frame, xyz = parse_reach(text)
         skeleton.index(bone)
-        if not 0 <= frame < n:
+        a, b = (frame, frame + 1) if isinstance(frame, int) else frame
+        if isinstance(frame, int) and not 0 <= frame < n:
             raise _error(f"--reach {text!r}: frame {frame} is out of range 0..{n - 1}")
-        out.append(Reach(bone, frame, xyz))
+        if not (0 <= a < b <= n):
+            raise _error(f"--reach {text!r}: frames {a}:{b} must satisfy 0 <= start < stop <= {n}")
+        out.append(Reach(bone, frame, xyz, ease=ease))
     for text in args.pin:
         bone, a, b = parse_pin(text)
         skeleton.index(bone)
@@ -97,42 +148,107 @@ def _constraints(args, skeleton, motion):
         skeleton.index(bone)
         out.append(Lock(bone))
     if args.keep_contacts:
-        from .demo import _foot_bones
-
-        feet, _ = _foot_bones(skeleton)
-        out.extend(detect_contacts(skeleton, motion, feet))
+        try:
+            feet = contact_bones(skeleton)
+        except ValueError as e:
+            raise _error(f"--keep-contacts: {e}") from None
+        pins = detect_contacts(skeleton, motion, feet, up_axis=up.axis)
+        frames = sum(p.frames[1] - p.frames[0] for p in pins)
+        log(
+            f"--keep-contacts: {len(pins)} contacts of {', '.join(feet)} "
+            f"({frames} bone-frames, up {up.describe()})"
+        )
+        if not pins and _moves(skeleton, motion, up):
+            log(
+                "warning: --keep-contacts found no ground contact in a clip that moves; "
+                "check the up axis (--up) or pin the feet with --pin"
+            )
+        out.extend(pins)
     if not any(not isinstance(c, Lock) for c in out):
         raise _error("nothing to edit: give at least one --reach, --pin or --keep-contacts")
     return out
 
 
+def _window(report, fps: float, n: int) -> tuple[int, int]:
+    """Frames to plot: the edit windows plus a second on each side."""
+    if not report.windows:
+        return 0, n
+    a = min(w[0] for w in report.windows)
+    b = max(w[1] for w in report.windows)
+    pad = int(round(fps))
+    return max(0, a - pad), min(n, b + pad)
+
+
 def run_edit(args: argparse.Namespace) -> int:
     from .cli import _load
-    from .editing import edit
+    from .editing import UnreachableError, edit
+    from .ground import estimate_up
     from .io import save_bvh
 
-    skeleton, motion = _load(args.input)
-    constraints = _constraints(args, skeleton, motion)
-    result = edit(skeleton, motion, constraints, tol=args.tol)
+    def log(text: str) -> None:
+        print(text, file=sys.stderr)
+
+    loaded = _load(args.input)
+    skeleton, motion = loaded.skeleton, loaded.motion
+    if motion is None or motion.num_frames < 2:
+        raise _error(f"{args.input} has no animation to edit (it needs at least 2 frames)")
+    up = estimate_up(skeleton, motion, args.up)
+    constraints = _constraints(args, skeleton, motion, up, log)
+    try:
+        result = edit(
+            skeleton,
+            motion,
+            constraints,
+            tol=args.tol,
+            up_axis=up.axis,
+            max_root_shift=args.max_root_shift,
+        )
+    except UnreachableError as e:
+        for c in e.constraints:
+            log(
+                f"jaxik: {c.name}: unreachable: the target is {c.distance:.4g} from the root, "
+                f"the chain reaches at most {c.limit:.4g} (bone lengths plus the allowed root "
+                "shift)"
+            )
+        log(f"jaxik: nothing written: {len(e.constraints)} target(s) out of reach")
+        return 1
+    rep = result.report
+    print(rep.table())
+    print()
+    print(rep.constraint_table())
+    print()
+    print(rep.summary())
+    if not rep.converged and not args.keep_failed:
+        names = ", ".join(c.name for c in rep.failed)
+        log(f"jaxik: edit failed: {names} not within {rep.tol:.3g}; nothing written")
+        log("(--keep-failed writes the best effort anyway)")
+        return 1
     save_bvh(args.output, skeleton, result.motion)
     if args.layer:
         result.layer.save(args.layer)
     if args.plot:
         from . import viz
-        from .demo import _curves_figure
+        from .demo import plot_edit_curves
 
         reach = next((c for c in constraints if hasattr(c, "frame")), None)
         bone = skeleton.index(reach.bone) if reach else skeleton.index(constraints[0].bone)
         chain = [
             b for b in (skeleton.parents[skeleton.parents[bone]], skeleton.parents[bone]) if b >= 0
         ]
-        frame = reach.frame if reach else 0
+        frame = reach.frames[0] if reach else 0
         viz.save_figure(
-            _curves_figure(skeleton, motion, result.motion, result, chain, frame), args.plot
+            plot_edit_curves(
+                skeleton,
+                motion,
+                result.motion,
+                result,
+                chain,
+                frame,
+                window=_window(rep, motion.fps, motion.num_frames),
+            ),
+            args.plot,
         )
-    rep = result.report
     final = rep.levels[-1].max_error if rep.levels else rep.initial_max_error
-    print(rep.table())
     print(
         f"wrote {args.output}: {len(rep.levels)} levels, max error {final:.3g}, "
         f"converged: {rep.converged}"
@@ -145,6 +261,7 @@ def add_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--input", metavar="FILE.bvh", help="edit this BVH instead of the built-in walk")
     p.add_argument("--frames", type=int, help="use only the first N frames of the input")
     p.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
+    _add_up(p)
 
 
 def run_demo_command(args: argparse.Namespace) -> int:
@@ -155,5 +272,7 @@ def run_demo_command(args: argparse.Namespace) -> int:
 
         if not Path(args.input).is_file():
             raise _error(f"no such file: {args.input}")
-    summary = run_demo(args.out, args.input, frames=args.frames, gif=not args.no_gif)
+    summary = run_demo(
+        args.out, args.input, frames=args.frames, gif=not args.no_gif, up_axis=args.up
+    )
     return 0 if summary["converged"] else 1

@@ -3,7 +3,11 @@
     jaxik convert IN OUT [--animation NAME] [--fps F] [--mesh]
         between .bvh, .ikf (+ .ikm beside it) and .gltf/.glb, chosen by suffix
     jaxik render IN -o OUT.png|.gif [--frames a:b] [--mesh] [--animation NAME] [--dqs]
-        a filmstrip (PNG) or an animation (GIF) of the skeleton, with --mesh the skinned mesh
+                 [--up X|Y|Z] [--max-frames N]
+        a filmstrip (PNG) or an animation (GIF) of the skeleton, with --mesh the skinned mesh;
+        the up axis comes from the motion unless --up is given. When the clip has more frames
+        than are drawn, and for every GIF, one line on stderr says what is drawn and how fast
+        the GIF plays.
 
 `register(subparsers)` adds both to an argparse subparsers object; each sets `func` to a
 handler taking the parsed arguments and returning an exit code. A user error (missing file,
@@ -130,18 +134,67 @@ def add_render(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--animation", help="which animation (default: the first)")
     p.add_argument("--dqs", action="store_true", help="dual-quaternion skinning for --mesh")
+    p.add_argument(
+        "--up",
+        type=str.upper,
+        choices=("X", "Y", "Z"),
+        help="the up axis (default: decided from the motion)",
+    )
+    p.add_argument(
+        "--max-frames",
+        type=int,
+        metavar="N",
+        help="most frames drawn, evenly spaced: PNG panels (default 6), GIF frames (default 120)",
+    )
+
+
+def _ordinal(n: int) -> str:
+    tail = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"{n}{tail}"
+
+
+def _drawing_note(idx: list[int], selected: int, total: int, gif_fps: float | None, clip_fps):
+    """The stderr line saying which frames are drawn and how fast a GIF plays, or None."""
+    import numpy as np
+
+    parts = []
+    if len(idx) < selected:
+        of = f"{selected} frames" if selected == total else f"{selected} selected frames"
+        text = f"drawing {len(idx)} of {of}"
+        if len(idx) > 1:
+            gaps = set(np.diff(idx).tolist())
+            step = round((idx[-1] - idx[0]) / (len(idx) - 1))
+            text += f" ({'every' if len(gaps) == 1 else 'about every'} {_ordinal(step)})"
+        parts.append(text)
+    if gif_fps is not None:
+        if len(idx) == 1 or clip_fps is None:  # one frame (of the clip, or the rest pose)
+            parts.append("the GIF is a single frame")
+        else:
+            text = f"the GIF plays at {gif_fps:.3g} fps (clip {clip_fps:.3g} fps)"
+            real_time = clip_fps * (len(idx) - 1) / max(abs(idx[-1] - idx[0]), 1)
+            if gif_fps < 0.9 * real_time:
+                text += ", slower than real time: a GIF frame lasts at least 1/50 s"
+            parts.append(text)
+    return f"render: {'; '.join(parts)}" if parts else None
 
 
 def run_render(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from .viz import gif_frame_rate, render, select_frames
+
     suffix = Path(args.output).suffix.lower()
     if suffix not in (".png", ".gif"):
         raise _UserError(f"cannot write {args.output}: render writes .png or .gif")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise _UserError(f"--max-frames {args.max_frames}: must be at least 1")
     frames = parse_frames(args.frames)
     char = _load(args.input)
-    from .viz import render
-
+    most = args.max_frames or (120 if suffix == ".gif" else 6)
+    motion = char.animation(args.animation) if char.animations else None
+    total = motion.num_frames if motion is not None else 1
+    selected = len(select_frames(frames, total))
+    idx = select_frames(frames, total, most)
     path = render(
         char,
         args.output,
@@ -149,7 +202,15 @@ def run_render(args: argparse.Namespace) -> int:
         frames=frames,
         mesh=args.mesh,
         method="dqs" if args.dqs else "lbs",
+        max_panels=most,
+        max_frames=most,
+        up_axis=args.up,
     )
+    clip_fps = motion.fps if motion is not None else None
+    gif_fps = gif_frame_rate(idx, clip_fps or 30.0) if suffix == ".gif" else None
+    note = _drawing_note(idx, selected, total, gif_fps, clip_fps)
+    if note:
+        print(note, file=sys.stderr)
     print(f"wrote {path}")
     return 0
 

@@ -16,31 +16,41 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_demo", "reach_target"]
+__all__ = ["run_demo", "reach_target", "plot_edit_curves"]
 
 
 class _Progress:
-    """A one-line progress bar on stderr, shown only once a step has taken over a second."""
+    """Progress on stderr, shown only once a step has taken over a second.
+
+    On a terminal it is one bar redrawn in place; anywhere else (a log file, CI) a plain line
+    per update, since carriage returns there pile up as one unreadable line.
+    """
 
     def __init__(self, total: int, label: str, stream=None):
         self.total, self.label, self.stream = total, label, stream or sys.stderr
         self.start = time.perf_counter()
         self.done = 0
         self.shown = False
+        isatty = getattr(self.stream, "isatty", None)
+        self.tty = bool(isatty and isatty())
 
     def update(self, note: str = "") -> None:
         self.done += 1
         if not self.shown and time.perf_counter() - self.start < 1.0:
             return
         self.shown = True
+        if not self.tty:
+            self.stream.write(f"{self.label} {self.done}/{self.total} {note}\n")
+            self.stream.flush()
+            return
         width = 24
-        fill = int(width * self.done / max(self.total, 1))
+        fill = int(width * min(self.done, self.total) / max(self.total, 1))
         bar = "#" * fill + "-" * (width - fill)
         self.stream.write(f"\r{self.label} [{bar}] {self.done}/{self.total} {note:<40}")
         self.stream.flush()
 
     def close(self) -> None:
-        if self.shown:
+        if self.shown and self.tty:
             self.stream.write("\n")
             self.stream.flush()
 
@@ -61,61 +71,75 @@ def _step(label: str, log: Callable[[str], None]):
     return _Timer()
 
 
-def _forward(skeleton, motion, positions: np.ndarray, up: int) -> np.ndarray:
+def _forward(positions: np.ndarray, up: int, height: float) -> np.ndarray:
     """Unit facing direction on the floor: the root's travel, or +Z for a motion in place."""
     travel = positions[-1, 0] - positions[0, 0]
     travel[up] = 0.0
-    if np.linalg.norm(travel) < 0.05 * skeleton.height():
+    if np.linalg.norm(travel) < 0.05 * height:
         travel = np.zeros(3)
         travel[2 if up == 1 else 1] = 1.0
     return travel / np.linalg.norm(travel)
 
 
-def reach_target(skeleton, motion, hand: str, frame: int) -> np.ndarray:
-    """A point a demanding reach away: ahead of and above where the hand is at `frame`."""
+def reach_target(skeleton, motion, hand: str, frame: int, up_axis=None) -> np.ndarray:
+    """A reach the arm can make: 18 % of the height ahead of the hand and 22 % above it,
+    brought within 90 % of the arm's length from the shoulder when that is farther.
+
+    Ahead is the character's facing (its travel, or +Z for a motion in place); measured from
+    the hand at `frame`, so it is a gesture from wherever the hand is, and never out of the
+    arm's reach whatever the pose.
+    """
     import jax
 
     from .fk import fk
+    from .ground import estimate_up
 
     pos = np.asarray(jax.jit(fk)(skeleton, motion.pose).positions)
-    up = skeleton.up_axis()
-    h = skeleton.height()
-    fwd = _forward(skeleton, motion, pos, up)
+    up = estimate_up(skeleton, motion, up_axis)
+    fwd = _forward(pos, up.axis, up.height)
     lift = np.zeros(3)
-    lift[up] = 1.0
-    return pos[frame, skeleton.index(hand)] + 0.18 * h * fwd + 0.22 * h * lift
+    lift[up.axis] = 1.0
+    h = skeleton.index(hand)
+    elbow = skeleton.parents[h]
+    shoulder = skeleton.parents[elbow]
+    p = pos[frame]
+    arm = np.linalg.norm(p[h] - p[elbow]) + np.linalg.norm(p[elbow] - p[shoulder])
+    target = p[h] + 0.18 * up.height * fwd + 0.22 * up.height * lift
+    away = target - p[shoulder]
+    if np.linalg.norm(away) > 0.9 * arm:
+        target = p[shoulder] + 0.9 * arm * away / np.linalg.norm(away)
+    return target
 
 
-def _foot_bones(skeleton) -> tuple[list[str], str]:
-    from .solvers import guess_limbs
+def plot_edit_curves(skeleton, before, after, edit_result, bones, frame, window=None):
+    """The paper's Figs. 11-12 for an edit: joint angles of `bones` before and after, each
+    level's rotation displacement of the first bone, and the root displacement.
 
-    limbs = guess_limbs(skeleton)
-    feet = [limbs.left_leg[-1], limbs.right_leg[-1]]
-    hand = limbs.right_arm[-1]
-    names = [skeleton.names[skeleton.index(f)] for f in feet]
-    # the toe bones keep the planted foot flat, not just the ankle in place
-    for f in list(names):
-        for c in skeleton.children(f):
-            if not skeleton.end_sites[c]:
-                names.append(skeleton.names[c])
-    return names, skeleton.names[skeleton.index(hand)]
-
-
-def _curves_figure(skeleton, before, after, edit_result, hand_chain, frame):
+    **Arguments:** `skeleton`; the `before` and `after` motions; the `Edit`; `bones` (indices,
+    e.g. the shoulder and elbow of the reaching arm); `frame`, marked by a dotted line;
+    `window`, optional `(start, stop)` frames to show (default: the whole clip). The edit's
+    windows are shaded. **Returns:** a matplotlib `Figure`.
+    """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     from . import quat
 
     n = before.num_frames
-    t = np.arange(n)
+    a, b = (0, n) if window is None else (max(0, int(window[0])), min(n, int(window[1])))
+    t = np.arange(a, b)
     fig = Figure(figsize=(11, 7.5), dpi=100)
     FigureCanvasAgg(fig)
     axes = fig.subplots(3, 1, sharex=True)
     colors = ["tab:blue", "tab:orange", "tab:green"]
-    for b, style in zip(hand_chain, ["-", "--"], strict=False):
-        qb = np.asarray(quat.to_euler(before.pose.rotations[:, b], "zyx", degrees=True))
-        qa = np.asarray(quat.to_euler(after.pose.rotations[:, b], "zyx", degrees=True))
+    for bone, style in zip(bones, ["-", "--"], strict=False):
+        # unwrapped over time, so an angle passing 180 degrees is not drawn as a jump
+        qb = np.rad2deg(
+            np.unwrap(np.asarray(quat.to_euler(before.pose.rotations[a:b, bone], "zyx")), axis=0)
+        )
+        qa = np.rad2deg(
+            np.unwrap(np.asarray(quat.to_euler(after.pose.rotations[a:b, bone], "zyx")), axis=0)
+        )
         for c in range(3):
             axes[0].plot(t, qb[:, c], style, color=colors[c], alpha=0.35, lw=1)
             axes[0].plot(
@@ -124,20 +148,20 @@ def _curves_figure(skeleton, before, after, edit_result, hand_chain, frame):
                 style,
                 color=colors[c],
                 lw=1.6,
-                label=f"{skeleton.names[b]} {'ZYX'[c]}",
+                label=f"{skeleton.names[bone]} {'ZYX'[c]}",
             )
     axes[0].set_ylabel("joint angle (deg)")
     axes[0].set_title("Joint angles before (faint) and after (solid) the edit")
     axes[0].legend(ncol=3, fontsize=7, loc="upper left")
     layer = edit_result.layer
-    total = np.zeros((n, 3))
+    total = np.zeros((len(t), 3))
     for k, (root, rot) in enumerate(layer.displacement(t)):
-        mag = np.linalg.norm(np.asarray(rot[:, hand_chain[0]]), axis=-1)
+        mag = np.linalg.norm(np.asarray(rot[:, bones[0]]), axis=-1)
         axes[1].plot(
             t, np.rad2deg(2 * mag), lw=1.2, label=f"level {k} ({layer.levels[k].cells} cells)"
         )
         total += np.asarray(root)
-    axes[1].set_ylabel(f"{skeleton.names[hand_chain[0]]}\nrotation displacement (deg)")
+    axes[1].set_ylabel(f"{skeleton.names[bones[0]]}\nrotation displacement (deg)")
     axes[1].set_title("Displacement by level (each level fits what the coarser ones left)")
     axes[1].legend(fontsize=7, ncol=3)
     for c in range(3):
@@ -146,10 +170,28 @@ def _curves_figure(skeleton, before, after, edit_result, hand_chain, frame):
     axes[2].set_xlabel("frame")
     axes[2].legend(fontsize=7)
     for ax in axes:
+        for w0, w1 in edit_result.report.windows:
+            ax.axvspan(w0, w1 - 1, color="0.85", alpha=0.5, lw=0, zorder=0)
         ax.axvline(frame, color="k", lw=0.8, ls=":")
         ax.grid(alpha=0.3)
+        ax.set_xlim(a, max(b - 1, a + 1))
+    axes[2].text(
+        0.01,
+        0.04,
+        "shaded: where the edit may differ from zero; elsewhere it is exactly zero",
+        transform=axes[2].transAxes,
+        fontsize=7,
+        color="0.3",
+    )
     fig.tight_layout()
     return fig
+
+
+def _filmstrip_frames(frame: int, ease: float, fps: float, n: int) -> list[int]:
+    """Before the blend, rising, the reach, returning, after: the reach read as one gesture."""
+    picks = [frame - ease - 0.5 * fps, frame - ease / 2, frame, frame + ease / 2]
+    picks.append(frame + ease + 0.5 * fps)
+    return sorted({int(round(min(max(f, 0), n - 1))) for f in picks})
 
 
 def run_demo(
@@ -158,6 +200,7 @@ def run_demo(
     *,
     frames: int | None = None,
     gif: bool = True,
+    up_axis: str | int | None = None,
     log: Callable[[str], None] = print,
 ) -> dict:
     """Run the main job and write its files; returns a summary dict.
@@ -167,15 +210,19 @@ def run_demo(
     - `input_path`: a BVH file to edit instead of the built-in walk.
     - `frames`: use only the first this many frames of the input.
     - `gif`: also write the animated GIF (the slowest step).
+    - `up_axis`: override the up axis (default: decided from the motion).
     """
     import jax
 
     from . import viz
     from .character import default_character
-    from .editing import Reach, detect_contacts, edit
+    from .editing import Reach, contact_bones, detect_contacts, edit
     from .fk import fk
+    from .ground import estimate_up
     from .io import load_bvh, save_bvh
+    from .io._binary import atomic_write
     from .pose import Motion
+    from .solvers import guess_limbs
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -197,14 +244,18 @@ def run_demo(
             )
     timings["load"] = s.seconds
 
-    feet, hand = _foot_bones(skeleton)
+    up = estimate_up(skeleton, motion, up_axis)
+    log(f"  up axis {up.describe()}, standing height {up.height:.4g}")
+    feet = contact_bones(skeleton)
+    hand = skeleton.names[skeleton.index(guess_limbs(skeleton).right_arm[-1])]
     frame = motion.num_frames // 2
-    target = reach_target(skeleton, motion, hand, frame)
+    target = reach_target(skeleton, motion, hand, frame, up.axis)
     with _step("detect foot contacts", log) as s:
-        pins = detect_contacts(skeleton, motion, feet)
-        # a planted foot under the reach would fight it less than one left free: keep all
+        pins = detect_contacts(skeleton, motion, feet, up_axis=up.axis)
     timings["contacts"] = s.seconds
-    constraints = [Reach(hand, frame, tuple(target)), *pins]
+    log(f"  {len(pins)} foot contacts ({', '.join(feet)})")
+    ease = 0.5 * motion.fps
+    constraints = [Reach(hand, frame, tuple(target), ease=ease), *pins]
 
     bar = _Progress(8, "  editing")
     with _step("edit (IK + B-spline levels)", log) as s:
@@ -212,6 +263,7 @@ def run_demo(
             skeleton,
             motion,
             constraints,
+            up_axis=up.axis,
             progress=lambda r: bar.update(f"level {r.level}: max error {r.max_error:.2e}"),
         )
         bar.close()
@@ -227,15 +279,26 @@ def run_demo(
     pos_after = np.asarray(jax.jit(fk)(skeleton, edited.pose).positions)
     hi = skeleton.index(hand)
     chain = [skeleton.parents[skeleton.parents[hi]], skeleton.parents[hi]]
+    n = motion.num_frames
+    window = (frame - ease - motion.fps, frame + ease + motion.fps + 1)
+    marker = viz.Marker(
+        tuple(target), frames=(int(frame - ease), int(frame + ease) + 1), label="target"
+    )
 
     with _step("curves.png", log) as s:
-        fig = _curves_figure(skeleton, motion, edited, result, chain, frame)
+        fig = plot_edit_curves(skeleton, motion, edited, result, chain, frame, window=window)
         viz.save_figure(fig, out / "curves.png")
     timings["curves"] = s.seconds
-    show = sorted({0, max(frame - 15, 0), frame, min(frame + 15, motion.num_frames - 1)})
+    show = _filmstrip_frames(frame, ease, motion.fps, n)
     with _step("filmstrip.png", log) as s:
         viz.render_frames(
-            skeleton, [motion, edited], show, out / "filmstrip.png", labels=["original", "edited"]
+            skeleton,
+            [motion, edited],
+            show,
+            out / "filmstrip.png",
+            labels=["original", "edited"],
+            up_axis=up.axis,
+            markers=[marker],
         )
     timings["filmstrip"] = s.seconds
     if gif:
@@ -245,32 +308,38 @@ def run_demo(
                 [motion, edited],
                 out / "before_after.gif",
                 labels=["original", "edited"],
-                max_frames=60,
+                up_axis=up.axis,
+                max_frames=90,
+                markers=[marker],
             )
         timings["gif"] = s.seconds
 
     rep = result.report
-    pin_err = []
-    for p in pins:
-        b = skeleton.index(p.bone)
-        a, e = p.frames
-        pin_err.append(np.linalg.norm(pos_after[a:e, b] - pos_before[a:e, b], axis=-1).max())
     reach_err = float(np.linalg.norm(pos_after[frame, hi] - target))
-    untouched = [
-        f for f in range(motion.num_frames) if np.abs(pos_after[f] - pos_before[f]).max() == 0.0
-    ]
+    pin_err = [c.max_error for c in rep.constraints if c.name.startswith("Pin")]
+    # bones other than the reaching arm, away from the reach: the body is untouched there
+    arm = set(skeleton.subtree(chain[0]))
+    others = [b for b in range(skeleton.num_bones) if b not in arm]
+    far = np.abs(np.arange(n) - frame) > motion.fps
+    body_far = float(np.abs(pos_after[far][:, others] - pos_before[far][:, others]).max(initial=0))
     summary = {
         "source": source,
-        "frames": motion.num_frames,
+        "frames": n,
         "bones": skeleton.num_bones,
+        "up": rep.up,
+        "height": rep.height,
         "reach": {"bone": hand, "frame": frame, "target": target.tolist(), "error": reach_err},
         "pins": len(pins),
-        "max_pin_error": float(max(pin_err)) if pin_err else 0.0,
+        "max_pin_error": float(max(pin_err, default=0.0)),
         "levels": len(rep.levels),
         "converged": rep.converged,
         "tol": rep.tol,
         "edit_seconds": rep.seconds,
-        "untouched_frames": len(untouched),
+        "untouched_frames": rep.unchanged_frames,
+        "frames_over_1s_away": int(far.sum()),
+        "body_change_over_1s_away": body_far,
+        "root_accel": rep.root_accel,
+        "root_accel_original": rep.root_accel_original,
         "seconds": time.perf_counter() - t_all,
         "timings": timings,
         "files": sorted(p.name for p in out.iterdir() if not p.name.startswith(".")),
@@ -278,19 +347,33 @@ def run_demo(
     report = [
         "# jaxik demo report",
         "",
-        f"Source: {source}; {motion.num_frames} frames at {motion.fps:g} fps, "
-        f"{skeleton.num_bones} bones.",
+        f"Source: {source}; {n} frames at {motion.fps:g} fps, {skeleton.num_bones} bones; "
+        f"up axis {rep.up}, standing height {rep.height:.4g}.",
         "",
-        f"Edit: {hand} reaches {np.round(target, 3).tolist()} at frame {frame}; "
-        f"{len(pins)} foot pins from detected contacts ({', '.join(feet)}).",
+        f"Edit: {hand} reaches {np.round(target, 3).tolist()} at frame {frame}, blending in "
+        f"and out over {ease / motion.fps:g} s; {len(pins)} foot pins from detected contacts "
+        f"({', '.join(feet)}).",
+        "",
+        "## Constraints",
+        "",
+        rep.constraint_table(),
+        "",
+        f"Tolerance {rep.tol:.3g} (skeleton units); converged: {rep.converged}.",
+        "",
+        "## Locality and smoothness",
+        "",
+        f"Frames the edit leaves exactly unchanged: {rep.unchanged_frames} of {n} "
+        f"(it may differ from zero only on frames "
+        f"{', '.join(f'{a}:{b}' for a, b in rep.windows)}).",
+        f"Frames more than 1 s from the reach: {int(far.sum())}; largest change of any bone "
+        f"there: {body_far:.3g}.",
+        f"Root: largest shift {rep.root_shift:.3g} (cap {rep.max_root_shift:.3g}); largest "
+        f"per-frame acceleration in the edit window {rep.root_accel:.3g} against the "
+        f"original's {rep.root_accel_original:.3g} there.",
         "",
         "## Constraint error per level",
         "",
         rep.table(),
-        "",
-        f"Tolerance {rep.tol:.3g} (skeleton units); converged: {rep.converged}.",
-        f"Reach error {reach_err:.3g}; worst pinned-bone drift {summary['max_pin_error']:.3g}.",
-        f"Frames the edit leaves exactly unchanged: {len(untouched)} of {motion.num_frames}.",
         "",
         "## Timings (seconds, first run includes JIT compilation)",
         "",
@@ -301,14 +384,17 @@ def run_demo(
         "Files: " + ", ".join(f"`{f}`" for f in summary["files"] + ["report.md"]),
         "",
     ]
-    from .io._binary import atomic_write
-
     atomic_write(out / "report.md", "\n".join(report).encode())
     summary["files"] = sorted(set(summary["files"]) | {"report.md"})
     log("")
-    log(f"  {'constraint':<22} {'error':>10}")
-    log(f"  {hand + ' reach @' + str(frame):<22} {reach_err:10.2e}")
-    log(f"  {'feet (' + str(len(pins)) + ' pins)':<22} {summary['max_pin_error']:10.2e}")
+    log(f"  {'constraint':<26} {'error':>10}  holds")
+    for c in rep.constraints[:1] + tuple(c for c in rep.constraints[1:] if not c.holds):
+        log(f"  {c.name:<26} {c.max_error:10.2e}  {'yes' if c.holds else 'NO'}")
+    log(f"  {'feet (' + str(len(pins)) + ' pins)':<26} {summary['max_pin_error']:10.2e}")
+    log(
+        f"  unchanged frames: {rep.unchanged_frames} of {n}; root acceleration "
+        f"{rep.root_accel:.3g} (original {rep.root_accel_original:.3g})"
+    )
     log(f"  levels used: {len(rep.levels)}, converged: {rep.converged}, tol {rep.tol:.2e}")
     log(f"  wrote {', '.join(summary['files'])} in {summary['seconds']:.1f} s")
     return summary

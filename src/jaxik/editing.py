@@ -49,6 +49,9 @@ __all__ = [
     "Reach",
     "Pin",
     "Lock",
+    "contact_bones",
+    "ConstraintReport",
+    "UnreachableError",
     "detect_contacts",
     "DisplacementLayer",
     "LevelReport",
@@ -68,25 +71,77 @@ LAYER_VERSION = 1
 # Constraints
 
 
+def _frame_range(frames, what: str) -> tuple[int, int]:
+    """`frame`, `(start, stop)`, `range` or `slice` -> `(start, stop)`, stop exclusive."""
+    if isinstance(frames, int | np.integer):
+        return int(frames), int(frames) + 1
+    if isinstance(frames, range | slice):
+        if frames.step not in (None, 1):
+            raise ValueError(f"{what} frames must be contiguous, got step {frames.step}")
+        if frames.start is None or frames.stop is None:
+            raise ValueError(f"{what} frames need a start and a stop")
+        frames = (frames.start, frames.stop)
+    try:
+        a, b = (int(f) for f in frames)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} frames must be a frame or (start, stop), got {frames}") from None
+    if a >= b:
+        raise ValueError(f"{what} frames {a}:{b}: start must be below stop (stop is exclusive)")
+    return a, b
+
+
+def _ease_frames(ease, what: str) -> float | None:
+    if ease is None:
+        return None
+    e = float(ease)
+    if not (np.isfinite(e) and e >= 0):
+        raise ValueError(f"{what} ease must be a non-negative number of frames, got {ease}")
+    return e
+
+
 @dataclasses.dataclass(frozen=True)
 class Reach:
-    """Put `bone` at world `position` at `frame` (optionally with world `rotation`, wxyz)."""
+    """Put `bone` at world `position` (optionally with world `rotation`, wxyz) for a while.
+
+    **Arguments:**
+    - `bone`: name or index.
+    - `frame`: one frame, or `(start, stop)` (stop exclusive): the target is held over it.
+    - `position`: world position, in the skeleton's units.
+    - `rotation`: optional world rotation, wxyz.
+    - `ease`: frames over which the bone blends from its own path to the target before
+      `start` and back after `stop - 1`; `None` takes the edit's default (0.5 s at the clip's
+      fps). Outside the frames plus ease the edit leaves the motion exactly as it was.
+    """
 
     bone: str | int
-    frame: int
+    frame: int | tuple[int, int]
     position: tuple[float, float, float]
     rotation: tuple[float, float, float, float] | None = None
+    ease: float | None = None
 
     def __post_init__(self):
-        object.__setattr__(
-            self, "position", _vec(self.position, 3, f"Reach({self.bone!r}).position")
-        )
+        what = f"Reach({self.bone!r})"
+        a, b = _frame_range(self.frame, what)
+        object.__setattr__(self, "frame", a if b == a + 1 else (a, b))
+        object.__setattr__(self, "position", _vec(self.position, 3, f"{what}.position"))
+        object.__setattr__(self, "ease", _ease_frames(self.ease, what))
         if self.rotation is not None:
-            r = _vec(self.rotation, 4, f"Reach({self.bone!r}).rotation")
+            r = _vec(self.rotation, 4, f"{what}.rotation")
             n = math.sqrt(sum(x * x for x in r))
             if n < 1e-8:
-                raise ValueError(f"Reach({self.bone!r}).rotation is a zero quaternion")
+                raise ValueError(f"{what}.rotation is a zero quaternion")
             object.__setattr__(self, "rotation", tuple(x / n for x in r))
+
+    @property
+    def frames(self) -> tuple[int, int]:
+        """The held frames as `(start, stop)`, stop exclusive."""
+        return _frame_range(self.frame, "Reach")
+
+    @property
+    def name(self) -> str:
+        a, b = self.frames
+        at = f"{a}" if b == a + 1 else f"{a}:{b}"
+        return f"Reach {self.bone}@{at}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,33 +149,30 @@ class Pin:
     """Hold `bone` in place over frames `start <= f < stop` (a foot plant).
 
     `position=None` keeps the bone where it is in the original motion, frame by frame, so the
-    edit cannot drag it; a `position` holds it at that one world point over the whole range
-    (which also removes sliding, e.g. pass the mean of the original positions). Pins of
-    neighbouring bones (ankle and toe) stay consistent with the default; fixed points must be
-    chosen consistently by the caller, or they may be unreachable together.
+    edit cannot drag it: such a pin asks for no change, so it only matters where another
+    constraint edits the motion. A `position` holds the bone at that one world point over the
+    whole range (which also removes sliding, e.g. pass the mean of the original positions);
+    it blends in and out over `ease` frames like a `Reach`. Pins of neighbouring bones (ankle
+    and toe) stay consistent with the default; fixed points must be chosen consistently by
+    the caller, or they may be unreachable together.
     """
 
     bone: str | int
     frames: tuple[int, int]
     position: tuple[float, float, float] | None = None
+    ease: float | None = None
 
     def __post_init__(self):
-        fr = self.frames
-        if isinstance(fr, range | slice):
-            if fr.step not in (None, 1):
-                raise ValueError(
-                    f"Pin({self.bone!r}) frames must be contiguous, got step {fr.step}"
-                )
-            fr = (fr.start, fr.stop)
-        if len(fr) != 2 or int(fr[0]) >= int(fr[1]):
-            raise ValueError(
-                f"Pin({self.bone!r}) frames must be (start, stop) with start < stop, got {fr}"
-            )
-        object.__setattr__(self, "frames", (int(fr[0]), int(fr[1])))
+        what = f"Pin({self.bone!r})"
+        object.__setattr__(self, "frames", _frame_range(self.frames, what))
+        object.__setattr__(self, "ease", _ease_frames(self.ease, what))
         if self.position is not None:
-            object.__setattr__(
-                self, "position", _vec(self.position, 3, f"Pin({self.bone!r}).position")
-            )
+            object.__setattr__(self, "position", _vec(self.position, 3, f"{what}.position"))
+
+    @property
+    def name(self) -> str:
+        a, b = self.frames
+        return f"Pin {self.bone}@{a}:{b}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,6 +180,10 @@ class Lock:
     """Never edit the local rotation of `bone` (the paper's lock function)."""
 
     bone: str | int
+
+    @property
+    def name(self) -> str:
+        return f"Lock {self.bone}"
 
 
 def _vec(x, n: int, what: str) -> tuple[float, ...]:
@@ -139,41 +195,70 @@ def _vec(x, n: int, what: str) -> tuple[float, ...]:
     return tuple(float(v) for v in a)
 
 
+def contact_bones(skeleton: Skeleton) -> list[str]:
+    """The bones that touch the ground in a walk: both feet (leg ends) and their toes.
+
+    The toes keep a planted foot flat, not just the ankle in place. Raises `ValueError` when
+    the skeleton has no legs that `jaxik.solvers.guess_limbs` recognises.
+    """
+    from .solvers import guess_limbs
+
+    limbs = guess_limbs(skeleton)
+    legs = [leg for leg in (limbs.left_leg, limbs.right_leg) if leg]
+    if not legs:
+        raise ValueError("no legs found (no bones named like LeftFoot / foot.L / L_Ankle)")
+    names = [skeleton.names[skeleton.index(leg[-1])] for leg in legs]
+    for f in list(names):
+        for c in skeleton.children(f):
+            if not skeleton.end_sites[c]:
+                names.append(skeleton.names[c])
+    return names
+
+
 def detect_contacts(
     skeleton: Skeleton,
     motion: Motion,
-    bones: Sequence[str | int],
+    bones: Sequence[str | int] | None = None,
     *,
     height_tol: float | None = None,
     speed_tol: float | None = None,
     min_frames: int = 3,
+    up_axis: int | str | None = None,
 ) -> list[Pin]:
     """Find ground-contact ranges of `bones` (low and slow) and return them as `Pin`s.
 
-    A frame is in contact when the bone is within `height_tol` of its lowest height in the
-    clip and moves slower than `speed_tol`. Defaults are relative to the skeleton's height `H`:
-    `height_tol = 0.02 H`, `speed_tol = 0.3 H` per second. Ranges shorter than `min_frames`
-    are dropped.
+    A frame is in contact when the bone is within `height_tol` of its own low level in the
+    clip (its 2nd-percentile height, so one glitched frame does not set it) and moves slower
+    than `speed_tol`. Defaults are relative to the character's standing height `H` and the
+    up axis, both decided from the motion (`jaxik.ground.estimate_up`; `up_axis` overrides
+    the axis): `height_tol = 0.02 H`, `speed_tol = 0.3 H` per second. Ranges shorter than
+    `min_frames` are dropped. `bones=None` takes `contact_bones(skeleton)`.
 
     **Returns:** one `Pin` (position `None`: the bone stays on its original path) per contact range.
     """
-    h = skeleton.height()
+    from .ground import estimate_up
+
+    bones = contact_bones(skeleton) if bones is None else bones
+    up = estimate_up(skeleton, motion, up_axis)
+    h = up.height
     height_tol = 0.02 * h if height_tol is None else float(height_tol)
     speed_tol = 0.3 * h if speed_tol is None else float(speed_tol)
-    up = skeleton.up_axis()
     idx = [skeleton.index(b) for b in bones]
+    n = motion.num_frames
+    if n == 0:
+        return []
     pos = np.asarray(jax.jit(fk)(skeleton, motion.pose).positions)[:, idx]
     pins: list[Pin] = []
-    n = motion.num_frames
     for k, b in enumerate(idx):
         p = pos[:, k]
-        height = p[:, up]
+        height = p[:, up.axis]
         vel = np.zeros(n)
         if n > 1:
             d = np.linalg.norm(np.diff(p, axis=0), axis=-1) * motion.fps
             vel[1:-1] = np.maximum(d[:-1], d[1:]) * 0.5 + np.minimum(d[:-1], d[1:]) * 0.5
             vel[0], vel[-1] = d[0], d[-1]
-        contact = (height <= height.min() + height_tol) & (vel <= speed_tol)
+        low = np.percentile(height, 2)
+        contact = (height <= low + height_tol) & (vel <= speed_tol)
         for start, stop in _runs(contact):
             if stop - start >= min_frames:
                 pins.append(Pin(skeleton.names[b], (start, stop)))
@@ -370,8 +455,41 @@ class LevelReport:
 
 
 @dataclasses.dataclass(frozen=True)
+class ConstraintReport:
+    """One constraint's outcome: its worst position error over its frames, and whether it holds.
+
+    For a `Reach` the frames are the held ones (not the ease); for a `Pin` all of its frames.
+    `limit` is, for a target checked before solving, the farthest the chain can reach from the
+    root (chain length plus the allowed root shift) and `distance` the target's distance from
+    the root; both `nan` for a pin that keeps the original path.
+    """
+
+    name: str
+    bone: str
+    frames: tuple[int, int]
+    max_error: float
+    holds: bool
+    distance: float = float("nan")
+    limit: float = float("nan")
+
+    @property
+    def reachable(self) -> bool:
+        return not self.distance > self.limit
+
+
+@dataclasses.dataclass(frozen=True)
 class EditReport:
-    """Per level: cells, max and mean constraint error (skeleton units) and seconds spent."""
+    """What an edit did: per level the error and time; per constraint its error; locality.
+
+    **Fields:** `levels` (`LevelReport`s), `initial_max_error`, `tol`, `converged` (every
+    constraint within `tol`), `constrained_frames` (frames solved by IK), `seconds`;
+    `constraints` (`ConstraintReport`s), `unchanged_frames` of `num_frames` (frames whose
+    every channel is exactly as in the input), `windows` (frame ranges `(start, stop)` where
+    the edit may differ from zero), `root_shift` (largest root displacement), `root_accel` and
+    `root_accel_original` (largest per-frame root acceleration inside the windows, edited and
+    input), `up` (how the up axis was decided) and `height` (standing height used for the
+    defaults), `max_root_shift`.
+    """
 
     levels: tuple[LevelReport, ...]
     initial_max_error: float
@@ -379,6 +497,21 @@ class EditReport:
     converged: bool
     constrained_frames: int
     seconds: float
+    constraints: tuple[ConstraintReport, ...] = ()
+    unchanged_frames: int = 0
+    num_frames: int = 0
+    windows: tuple[tuple[int, int], ...] = ()
+    root_shift: float = 0.0
+    root_accel: float = 0.0
+    root_accel_original: float = 0.0
+    up: str = ""
+    height: float = float("nan")
+    max_root_shift: float = float("nan")
+
+    @property
+    def failed(self) -> tuple[ConstraintReport, ...]:
+        """The constraints that do not hold."""
+        return tuple(c for c in self.constraints if not c.holds)
 
     def table(self) -> str:
         rows = [
@@ -394,6 +527,47 @@ class EditReport:
             )
         return "\n".join(rows)
 
+    def constraint_table(self) -> str:
+        """Every constraint with its final error and whether it holds, as a markdown table."""
+        rows = ["| constraint | frames | max error | holds |", "|---|---|---:|---|"]
+        for c in self.constraints:
+            a, b = c.frames
+            rows.append(
+                f"| {c.name} | {a}:{b} | {c.max_error:.3g} | {'yes' if c.holds else 'NO'} |"
+            )
+        return "\n".join(rows)
+
+    def summary(self) -> str:
+        """A few lines: convergence, failures by name, locality and the root's smoothness."""
+        spans = ", ".join(f"{a}:{b}" for a, b in self.windows) or "none"
+        lines = [
+            f"converged: {self.converged} (tolerance {self.tol:.3g}); up axis {self.up}, "
+            f"height {self.height:.4g}",
+            f"frames the edit leaves exactly unchanged: {self.unchanged_frames} of "
+            f"{self.num_frames} (edit windows {spans})",
+            f"root: largest shift {self.root_shift:.3g} (cap {self.max_root_shift:.3g}); "
+            f"largest per-frame acceleration in the windows {self.root_accel:.3g} "
+            f"(input {self.root_accel_original:.3g})",
+        ]
+        if self.failed:
+            lines.append(
+                "failed: " + "; ".join(f"{c.name} (error {c.max_error:.3g})" for c in self.failed)
+            )
+        return "\n".join(lines)
+
+
+class UnreachableError(ValueError):
+    """Targets that no pose can meet, found before solving; `constraints` names them."""
+
+    def __init__(self, constraints: Sequence[ConstraintReport]):
+        self.constraints = tuple(constraints)
+        parts = [
+            f"{c.name}: the target is {c.distance:.4g} from the root, but the chain reaches "
+            f"at most {c.limit:.4g} (bone lengths plus the allowed root shift)"
+            for c in self.constraints
+        ]
+        super().__init__("unreachable: " + "; ".join(parts))
+
 
 @dataclasses.dataclass(frozen=True)
 class Edit:
@@ -405,80 +579,278 @@ class Edit:
 
 
 class _Constraints(eqx.Module):
-    """All constraints as dense per-frame arrays over the constrained frames."""
+    """All constraints as dense per-frame arrays over the frames solved by IK.
 
-    frames: tuple[int, ...] = eqx.field(static=True)  # sorted constrained frame indices
+    Which frames those are is not part of it (the plan keeps them): the IK compiled for one
+    window serves a window of the same length anywhere in the clip.
+    """
+
     pos_bones: tuple[int, ...] = eqx.field(static=True)
     positions: Array  # (F, P, 3)
     pos_weights: Array  # (F, P) 1 where active
     rot_bones: tuple[int, ...] = eqx.field(static=True)
     rotations: Array  # (F, R, 4)
     rot_weights: Array  # (F, R)
+    root_weights: Array  # (F,) weight of the root-stay target (the root where it is)
 
 
-def _gather_constraints(
-    skeleton: Skeleton, motion: Motion, constraints
-) -> tuple[_Constraints, tuple[int, ...]]:
+@dataclasses.dataclass
+class _Plan:
+    cons: _Constraints
+    locked: tuple[int, ...]
+    frames: np.ndarray  # (F,) the solved frames, sorted
+    support: np.ndarray  # (n,) bool: frames the edit may change
+    hold: np.ndarray  # (F, P) bool: samples that are constraints (not ease)
+    items: list  # (constraint, bone index, (a, b), ease or None for a pass-through pin)
+    # `items` are the caller's constraints; the arrays also hold the limb ends they imply
+    min_ease: float
+
+
+def _ease_weight(f: np.ndarray, a: int, b: int, e: float) -> np.ndarray:
+    """1 on `[a, b)`, a raised cosine to 0 over `e` frames on each side, 0 beyond."""
+    f = np.asarray(f, np.float64)
+    s = np.zeros_like(f)
+    s[(f >= a) & (f <= b - 1)] = 1.0
+    if e > 0:
+        for dist in (a - f, f - (b - 1)):
+            ramp = (dist > 0) & (dist < e)
+            s[ramp] = 0.5 + 0.5 * np.cos(np.pi * dist[ramp] / e)
+    return s
+
+
+# How much coarser than a level's lattice the root's displacement is fitted.
+_ROOT_COARSER = 4
+
+# The narrowest ease: a cubic B-spline bump on a one-frame lattice spans 4 frames, and the
+# frames where the edit must be exactly zero may not fall inside any surviving basis function.
+_MIN_EASE = 3.0
+
+
+def _plan(
+    skeleton: Skeleton,
+    motion: Motion,
+    constraints,
+    world_pos: np.ndarray,
+    world_rot: np.ndarray,
+    default_ease: float,
+    root_weight: float,
+    limb_ends: frozenset[int] = frozenset(),
+) -> _Plan:
     n = motion.num_frames
-    reaches, pins, locked = [], [], []
+    items, locked = [], []
     for c in constraints:
         if isinstance(c, Reach):
-            if not 0 <= c.frame < n:
-                raise ValueError(
-                    f"Reach({c.bone!r}) frame {c.frame} is outside the motion's 0..{n - 1}"
-                )
-            reaches.append((skeleton.index(c.bone), c))
+            a, b = c.frames
+            if a < 0 or b > n:
+                at = f"frame {a}" if b == a + 1 else f"frames {a}:{b}"
+                raise ValueError(f"{c.name}: {at} outside the motion's frames 0..{n - 1}")
+            e = default_ease if c.ease is None else c.ease
+            items.append((c, skeleton.index(c.bone), (a, b), max(e, _MIN_EASE)))
         elif isinstance(c, Pin):
             a, b = c.frames
             if a < 0 or b > n:
-                raise ValueError(f"Pin({c.bone!r}) frames {a}:{b} are outside the motion's 0:{n}")
-            pins.append((skeleton.index(c.bone), c))
+                raise ValueError(f"{c.name}: frames {a}:{b} are outside the motion's 0:{n}")
+            e = None
+            if c.position is not None:
+                e = max(default_ease if c.ease is None else c.ease, _MIN_EASE)
+            items.append((c, skeleton.index(c.bone), (a, b), e))
         elif isinstance(c, Lock):
             locked.append(skeleton.index(c.bone))
         else:
             raise ValueError(f"unknown constraint {c!r}: use Reach, Pin or Lock")
-    if not reaches and not pins:
+    if not items:
         raise ValueError("edit needs at least one Reach or Pin constraint")
+    # A bone held on its path below a limb end (a toe, a finger) holds the limb end too: the
+    # closed-form limb solve places the end bone, and only through it the bones below.
+    implied = []
+    for _, b, frames, e in items:
+        p = skeleton.parents[b]
+        if e is None and b not in limb_ends and p in limb_ends:
+            implied.append((Pin(skeleton.names[p], frames), p, frames, None))
+    items_reported = list(items)
+    items = items + implied
 
-    frames = sorted({c.frame for _, c in reaches} | {f for _, c in pins for f in range(*c.frames)})
-    slot = {f: k for k, f in enumerate(frames)}
-    pos_bones = tuple(sorted({b for b, _ in reaches} | {b for b, _ in pins}))
-    rot_bones = tuple(sorted({b for b, c in reaches if c.rotation is not None}))
+    all_frames = np.arange(n)
+    support = np.zeros(n, bool)
+    for _, _, (a, b), e in items:
+        if e is not None:
+            support |= _ease_weight(all_frames, a, b, e) > 0
+    frames = np.flatnonzero(support)
+    slot = {int(f): k for k, f in enumerate(frames)}
+    pos_bones = tuple(sorted({b for _, b, _, _ in items}))
+    # a pin that keeps the original path keeps the bone's orientation too (a planted foot
+    # stays flat, so its toes need not pull it round)
+    rot_bones = tuple(
+        sorted({b for c, b, _, e in items if e is None or getattr(c, "rotation", None) is not None})
+    )
     F, P, R = len(frames), len(pos_bones), len(rot_bones)
-    positions = np.zeros((F, P, 3))
+    # targets that are off at a frame sit where the bone is in the input (their weight is 0;
+    # a closed-form limb solve must not read a meaningless target)
+    positions = world_pos[frames][:, list(pos_bones)].copy()
     pw = np.zeros((F, P))
-    rotations = np.tile(np.array([1.0, 0, 0, 0]), (F, max(R, 1), 1))[:, :R]
+    hold = np.zeros((F, P), bool)
+    rotations = world_rot[frames][:, list(rot_bones)].copy()
     rw = np.zeros((F, R))
-    world = None
-    if any(c.position is None for _, c in pins):
-        world = np.asarray(jax.jit(fk)(skeleton, motion.pose).positions)
-    for b, c in pins:
-        a, e = c.frames
-        for f in range(a, e):
-            target = np.asarray(c.position) if c.position is not None else world[f, b]
-            positions[slot[f], pos_bones.index(b)] = target
-            pw[slot[f], pos_bones.index(b)] = 1.0
-    for b, c in reaches:  # a Reach overrides a Pin of the same bone at that frame
-        positions[slot[c.frame], pos_bones.index(b)] = c.position
-        pw[slot[c.frame], pos_bones.index(b)] = 1.0
-        if c.rotation is not None:
-            rotations[slot[c.frame], rot_bones.index(b)] = c.rotation
-            rw[slot[c.frame], rot_bones.index(b)] = 1.0
+    # pass-through pins first, so that a target of the same bone at a frame overrides them
+    order = sorted(items, key=lambda it: it[3] is not None)
+    for c, b, (a, e_stop), e in order:
+        k = pos_bones.index(b)
+        if e is None:
+            r = rot_bones.index(b)
+            for f in range(a, e_stop):
+                if f in slot:
+                    positions[slot[f], k] = world_pos[f, b]
+                    pw[slot[f], k] = hold[slot[f], k] = 1.0
+                    rotations[slot[f], r] = world_rot[f, b]
+                    rw[slot[f], r] = 1.0
+            continue
+        s = _ease_weight(frames, a, e_stop, e)
+        on = s > 0
+        target = np.asarray(c.position)
+        positions[on, k] = (1 - s[on, None]) * world_pos[frames[on], b] + s[on, None] * target
+        pw[on, k] = 1.0
+        hold[on, k] = s[on] >= 1.0
+        if getattr(c, "rotation", None) is not None:
+            r = rot_bones.index(b)
+            q = np.asarray(
+                quat.slerp(world_rot[frames[on], b], np.asarray(c.rotation), s[on, None])
+            )
+            rotations[on, r] = q
+            rw[on, r] = 1.0
     dtype = motion.pose.rotations.dtype
     cons = _Constraints(
-        tuple(int(f) for f in frames),
         pos_bones,
         jnp.asarray(positions, dtype),
         jnp.asarray(pw, dtype),
         rot_bones,
         jnp.asarray(rotations, dtype),
         jnp.asarray(rw, dtype),
+        jnp.full((F,), root_weight, dtype),
     )
-    return cons, tuple(sorted(set(locked)))
+    eases = [e for *_, e in items if e is not None]
+    return _Plan(
+        cons=cons,
+        frames=frames,
+        locked=tuple(sorted(set(locked))),
+        support=support,
+        hold=hold,
+        items=items_reported,
+        min_ease=min(eases, default=default_ease),
+    )
+
+
+def _check_reach(skeleton, plan: _Plan, world_pos, max_root_shift, tol) -> list[ConstraintReport]:
+    """Targets farther from the root than the chain's length plus the root shift allows."""
+    out = []
+    for c, b, (a, stop), e in plan.items:
+        if e is None or c.position is None:
+            continue
+        path = [b, *skeleton.ancestors(b)][:-1]  # the bones between the root and the target
+        parents = [skeleton.parents[j] for j in path]
+        f = np.arange(a, stop)
+        links = np.linalg.norm(world_pos[f][:, path] - world_pos[f][:, parents], axis=-1)
+        limit = links.sum(axis=1) + max_root_shift
+        dist = np.linalg.norm(np.asarray(c.position) - world_pos[f, 0], axis=-1)
+        worst = int(np.argmax(dist - limit))
+        if dist[worst] > limit[worst] + tol:
+            out.append(
+                ConstraintReport(
+                    c.name,
+                    skeleton.names[b],
+                    (a, stop),
+                    float("nan"),
+                    False,
+                    float(dist[worst]),
+                    float(limit[worst]),
+                )
+            )
+    return out
+
+
+def _cell_mask(support: np.ndarray, cells: int, size: int) -> np.ndarray:
+    """`(size + 3,)`: 1 for the control points whose basis function stays inside `support`.
+
+    Control point row `k` (`phi_{k-1}`) is non-zero only on frames `((k - 3) h, (k + 1) h)`,
+    `h` the cell width in frames; keeping only those whose span holds no frame outside the
+    support makes the level exactly zero there, whatever its data (the closed span, so a
+    rounding of the evaluation point at a knot cannot leak a tiny value).
+    """
+    n = len(support)
+    h = (n - 1) / cells
+    outside = np.concatenate([[0], np.cumsum(~support)])
+    k = np.arange(cells + 3)
+    lo = np.clip(np.ceil((k - 3) * h - 1e-6).astype(int), 0, n)
+    hi = np.clip(np.floor((k + 1) * h + 1e-6).astype(int) + 1, 0, n)
+    mask = np.zeros(size + 3)
+    mask[: cells + 3] = (outside[np.maximum(hi, lo)] - outside[lo]) == 0
+    return mask
+
+
+def _ik_scale(skeleton: Skeleton) -> float:
+    """The length the IK measures position errors in: twice the longest root-to-leaf chain.
+
+    About the standing height of a human, and a property of the skeleton alone (its rest
+    offsets' lengths, whatever their directions), so every clip of a skeleton, of any length
+    or pose, runs one compiled IK (the scale is a static part of the problem).
+    """
+    off = np.linalg.norm(np.asarray(skeleton.offsets, np.float64), axis=-1)
+    reach = np.zeros(skeleton.num_bones)
+    for i, p in enumerate(skeleton.parents):
+        if p >= 0:
+            reach[i] = reach[p] + off[i]
+    scale = 2.0 * float(reach.max())
+    if not (np.isfinite(scale) and scale > 0):
+        return 1.0
+    # three significant digits: a unit, and the same one for a skeleton whose offsets differ
+    # only by rounding (turned rest frames, a file written and read back)
+    return float(f"{scale:.3g}")
+
+
+def _default_solver(skeleton: Skeleton):
+    """The paper's whole-body solver for a body with recognisable limbs, else LM.
+
+    Limbs in closed form are what make a reach read as a reach: a joint-space least-squares
+    step spreads the motion over every joint in proportion to its lever arm, so the spine,
+    with the longest, bends most and the head dips for a hand that only had to rise.
+    """
+    from . import solvers as ik
+
+    try:
+        return ik.WholeBody(ik.guess_limbs(skeleton))
+    except ValueError:
+        return ik.LevenbergMarquardt()
+
+
+def _limb_ends(skeleton: Skeleton, solver) -> frozenset[int]:
+    """The end bones a `WholeBody` solver places in closed form (none for another solver)."""
+    from . import solvers as ik
+
+    if not isinstance(solver, ik.WholeBody):
+        return frozenset()
+    limbs = solver.limbs if solver.limbs is not None else ik.guess_limbs(skeleton)
+    return frozenset(skeleton.index(chain[-1]) for chain in limbs.limbs().values())
+
+
+def _halve_cells(p: np.ndarray) -> np.ndarray:
+    """Exact knot halving in numpy: `phi'_2i = (phi_i-1 + 6 phi_i + phi_i+1) / 8`,
+    `phi'_2i+1 = (phi_i + phi_i+1) / 2` (the same curve on twice as many cells)."""
+    edge = (p[:-1] + p[1:]) / 2
+    vertex = (p[:-2] + 6 * p[1:-1] + p[2:]) / 8
+    inner = np.stack([edge[:-1], vertex], axis=1).reshape((-1, *p.shape[1:]))
+    return np.concatenate([inner, edge[-1:]], axis=0)
+
+
+def _root_accel(root: np.ndarray, frames: np.ndarray) -> float:
+    """Largest per-frame acceleration `|p[f+1] - 2 p[f] + p[f-1]|` at the interior `frames`."""
+    f = frames[(frames > 0) & (frames < len(root) - 1)]
+    if not len(f):
+        return 0.0
+    acc = root[f + 1] - 2 * root[f] + root[f - 1]
+    return float(np.linalg.norm(acc, axis=-1).max())
 
 
 def _constraint_errors(skeleton: Skeleton, pose: Pose, cons: _Constraints) -> Array:
-    """Per constrained frame and bone, the position error (and rotation error times height)."""
+    """Per solved frame and target bone, the position error (0 where there is no target)."""
     world = fk(skeleton, pose)
     p = world.positions[:, list(cons.pos_bones)]
     e = jnp.sqrt(jnp.sum((p - cons.positions) ** 2, axis=-1)) * cons.pos_weights
@@ -490,6 +862,11 @@ def edit(
     motion: Motion,
     constraints: Sequence[Reach | Pin | Lock],
     *,
+    ease: float | None = None,
+    up_axis: int | str | None = None,
+    max_root_shift: float | None = None,
+    root_weight: float = 1.0,
+    check_reach: bool = True,
     base_cells: int | None = None,
     max_levels: int | None = None,
     tol: float | None = None,
@@ -503,32 +880,76 @@ def edit(
     **Arguments:**
     - `skeleton`, `motion`: the base motion.
     - `constraints`: `Reach`, `Pin` and `Lock` objects.
-    - `base_cells`: cells of the coarsest level; default one cell per second of motion.
+    - `ease`: default blend in/out, in frames, for constraints without their own; default
+      0.5 s at the clip's fps (at least 3 frames). Outside every target's frames plus ease the
+      edit is exactly zero on every channel.
+    - `up_axis`: `"X"`/`"Y"`/`"Z"` (or 0/1/2) to override the up axis; by default it and the
+      standing height come from the motion (`jaxik.ground.estimate_up`).
+    - `max_root_shift`: the farthest the root may move for the edit; default 10 % of the
+      standing height. Targets beyond the chain's length plus this from the root are
+      unreachable.
+    - `root_weight`: IK weight of the pull that keeps the root where it is (a target weighs 1,
+      a joint's pull `rest_weight`), so the joints do the reaching; 0 lets the root move as
+      freely as the joints (up to `max_root_shift`).
+    - `check_reach`: raise `UnreachableError` before solving when a target is out of reach;
+      `False` solves anyway (the report marks the failures).
+    - `base_cells`: cells of the coarsest level; default a cell width of a third of the
+      smallest ease, so the coarsest level is one smooth bump the width of the blend.
     - `max_levels`: most levels to fit. Cells double per level up to about one cell per frame;
       levels past that refit the remaining error at that finest size. Default: up to 4 such
       extra passes.
     - `tol`: stop once every constraint is within this distance; default `1e-3` of the
-      skeleton's height (of its largest rest extent for a flat skeleton).
-    - `solver`: the IK solver for the constrained frames (default Levenberg-Marquardt).
+      standing height.
+    - `solver`: the IK solver for the solved frames; default the paper's whole-body solver
+      (`jaxik.solvers.WholeBody`, limbs in closed form) when `guess_limbs` recognises the
+      limbs, Levenberg-Marquardt otherwise.
     - `ik_steps`: IK iterations per level.
     - `rest_weight`: pull of the IK towards the current pose (minimal displacement).
     - `progress`: called with each level's report as it finishes.
 
-    **Returns:** `Edit(motion, layer, report)`.
+    **Returns:** `Edit(motion, layer, report)`; `report.converged` is true only when every
+    constraint holds, and `report.failed` names those that do not.
     """
-    from . import solvers as ik
+    from .ground import estimate_up
 
     t_start = time.perf_counter()
     n = motion.num_frames
     if n < 2:
         raise ValueError("edit needs a motion of at least 2 frames")
-    cons, locked = _gather_constraints(skeleton, motion, constraints)
-    height = _size(skeleton)
+    up = estimate_up(skeleton, motion, up_axis)
+    height = up.height
     tol = 1e-3 * height if tol is None else float(tol)
     if not rest_weight >= 0:
         raise ValueError(f"rest_weight must be a non-negative number, got {rest_weight!r}")
+    if not root_weight >= 0:
+        raise ValueError(f"root_weight must be a non-negative number, got {root_weight!r}")
+    default_ease = 0.5 * motion.fps if ease is None else _ease_frames(ease, "edit")
+    max_root_shift = 0.1 * height if max_root_shift is None else float(max_root_shift)
+    if not max_root_shift >= 0:
+        raise ValueError(f"max_root_shift must be a non-negative length, got {max_root_shift}")
+
+    if solver is None:
+        solver = _default_solver(skeleton)
+    world = jax.jit(fk)(skeleton, motion.pose)
+    world_pos = np.asarray(world.positions, np.float64)
+    world_rot = np.asarray(world.rotations, np.float64)
+    plan = _plan(
+        skeleton,
+        motion,
+        constraints,
+        world_pos,
+        world_rot,
+        default_ease,
+        root_weight,
+        _limb_ends(skeleton, solver),
+    )
+    unreachable = _check_reach(skeleton, plan, world_pos, max_root_shift, tol)
+    if unreachable and check_reach:
+        raise UnreachableError(unreachable)
+    cons, locked = plan.cons, plan.locked
+
     if base_cells is None:
-        base_cells = max(1, round((n - 1) / motion.fps))
+        base_cells = max(1, math.ceil((n - 1) / max(plan.min_ease / 3.0, 1.0)))
     if base_cells < 1:
         raise ValueError(f"base_cells must be at least 1, got {base_cells}")
     finest = base_cells
@@ -539,46 +960,61 @@ def edit(
         max_levels = int(round(math.log2(finest / base_cells))) + 5
     if max_levels < 1:
         raise ValueError(f"max_levels must be at least 1, got {max_levels}")
-    solver = ik.LevenbergMarquardt() if solver is None else solver
 
-    frames = np.asarray(cons.frames)
-
-    pull = jnp.asarray(rest_weight, motion.pose.rotations.dtype)  # data: no recompile
-
-    def solve_frames(sub: Pose) -> Pose:
-        return _solve_frames(skeleton, cons, sub, locked, solver, ik_steps, pull, height)
-
-    errors = _errors
+    frames = plan.frames
+    ik_scale = _ik_scale(skeleton)
     dtype = motion.pose.rotations.dtype
+    pull = jnp.asarray(rest_weight, dtype)  # data: no recompile
+    cap = jnp.asarray(max_root_shift, dtype)
+    input_root = jnp.asarray(motion.pose.root_position[frames], dtype) if len(frames) else None
+    hold = jnp.asarray(plan.hold, dtype)
     times = jnp.asarray(frames, dtype)
-    channel_weights = _channel_weights(skeleton, cons, locked)
-    columns, group = _weight_groups(channel_weights, channel_weights.shape[1])
-    weights = jnp.asarray(columns, dtype)
     t_end = float(n - 1)
     all_frames = jnp.arange(n, dtype=dtype)
 
     current = motion
-    err = np.asarray(errors(skeleton, current.pose[frames], cons))
-    initial = float(err.max())
     levels: list[BSpline] = []
     reports: list[LevelReport] = []
+    initial = 0.0
+    if len(frames):
+        err = np.asarray(_errors(skeleton, current.pose[frames], cons) * hold)
+        initial = float(err.max())
+        channel_weights = _channel_weights(skeleton, cons, locked)
+        columns, group = _weight_groups(channel_weights, channel_weights.shape[1])
+        weights = jnp.asarray(columns, dtype)
     converged = initial <= tol
     level = 0
     while not converged and level < max_levels:
         t0 = time.perf_counter()
         cells = min(base_cells * 2**level, finest)
         sub = current.pose[frames]
-        solved = solve_frames(sub)
+        solved = _solve_frames(skeleton, cons, sub, locked, solver, ik_steps, pull, ik_scale)
         jax.block_until_ready(solved.rotations)
         t_ik = time.perf_counter() - t0
         m = np.int32(cells)
-        cp = _fit_level(sub, solved, times, weights, group, m, finest, t_end)
+        mask = jnp.asarray(_cell_mask(plan.support, cells, finest), dtype)
+        fit_args = (sub, solved, input_root, cap, times, weights, group)
+        cp = _fit_level(*fit_args, m, finest, t_end) * mask[:, None]
+        root_cells = max(base_cells, cells // _ROOT_COARSER)
+        if root_cells < cells:
+            # The root is fitted on a lattice 4 times coarser (never finer than the coarsest)
+            # and refined exactly to this one: the root displacement stays a sum of smooth
+            # bumps (a root curve as fine as the joints' is what makes the whole body pop),
+            # while later levels can still correct it. The same compiled fit (cells are data).
+            coarse = _fit_level(*fit_args, np.int32(root_cells), finest, t_end)
+            keep = _cell_mask(plan.support, root_cells, finest)[: root_cells + 3, None]
+            root = np.asarray(coarse)[: root_cells + 3, :3] * keep
+            for _ in range(round(math.log2(cells // root_cells))):
+                root = _halve_cells(root)
+            cp = np.array(cp)  # host: shapes change per level, so no eager device op compiles
+            cp[: cells + 3, :3] = root
+            cp = jnp.asarray(cp)
         # Safeguard: a level may overshoot where constraints of different frames compete;
         # halve it until the worst error does not grow (or drop it), so levels never hurt.
         prev = reports[-1].max_error if reports else initial
         for scale in (1.0, 0.5, 0.25, 0.0):
             trial = _apply_curve(sub, cp * scale, m, times, t_end)
-            err = np.asarray(errors(skeleton, trial, cons))
+            err = np.asarray(_errors(skeleton, trial, cons) * hold)
             if err.max() <= prev or scale == 0.0:
                 break
         if scale > 0.0:
@@ -586,13 +1022,12 @@ def edit(
             levels.append(BSpline(np.asarray(cp)[: cells + 3], 0.0, t_end))  # host slice
             current = Motion(_apply_curve(current.pose, cp, m, all_frames, t_end), current.fps)
         else:
-            err = np.asarray(errors(skeleton, sub, cons))
-        active = np.asarray(cons.pos_weights) > 0
+            err = np.asarray(_errors(skeleton, sub, cons) * hold)
         rep = LevelReport(
             level,
             cells,
             float(err.max()),
-            float(err[active].mean()),
+            float(err[plan.hold].mean()) if plan.hold.any() else 0.0,
             time.perf_counter() - t0,
             t_ik,
             scale,
@@ -610,51 +1045,104 @@ def edit(
             )
         )
     layer = DisplacementLayer(tuple(levels), skeleton.names, n, motion.fps)
-    report = EditReport(
-        tuple(reports), initial, tol, converged, len(frames), time.perf_counter() - t_start
+    report = _final_report(
+        skeleton, motion, current, plan, unreachable, world_pos, tol, up, max_root_shift
+    )
+    report = dataclasses.replace(
+        report,
+        levels=tuple(reports),
+        initial_max_error=initial,
+        constrained_frames=len(frames),
+        seconds=time.perf_counter() - t_start,
     )
     return Edit(current, layer, report)
 
 
-def _size(skeleton: Skeleton) -> float:
-    """The skeleton's height, or for a flat one its largest rest extent (1 if it has none)."""
-    for size in (skeleton.height(), float(np.ptp(skeleton.rest_world_positions(), axis=0).max())):
-        if np.isfinite(size) and size > 0:
-            return float(size)
-    return 1.0
+def _final_report(
+    skeleton, before: Motion, after: Motion, plan: _Plan, unreachable, world_pos, tol, up, cap
+) -> EditReport:
+    after_pos = np.asarray(jax.jit(fk)(skeleton, after.pose).positions, np.float64)
+    flagged = {c.name: c for c in unreachable}
+    out = []
+    for c, b, (a, stop), e in plan.items:
+        if e is None:
+            target = world_pos[a:stop, b]
+        else:
+            target = np.asarray(c.position)
+        err = float(np.linalg.norm(after_pos[a:stop, b] - target, axis=-1).max())
+        d = flagged.get(c.name)
+        out.append(
+            ConstraintReport(
+                c.name,
+                skeleton.names[b],
+                (a, stop),
+                err,
+                err <= tol,
+                d.distance if d else float("nan"),
+                d.limit if d else float("nan"),
+            )
+        )
+    r0 = np.asarray(before.pose.root_position, np.float64)
+    r1 = np.asarray(after.pose.root_position, np.float64)
+    same = np.all(
+        np.asarray(before.pose.rotations) == np.asarray(after.pose.rotations), axis=(1, 2)
+    ) & np.all(r0 == r1, axis=1)
+    inside = np.flatnonzero(plan.support)
+    return EditReport(
+        levels=(),
+        initial_max_error=0.0,
+        tol=tol,
+        converged=all(c.holds for c in out),
+        constrained_frames=0,
+        seconds=0.0,
+        constraints=tuple(out),
+        unchanged_frames=int(same.sum()),
+        num_frames=before.num_frames,
+        windows=tuple(_runs(plan.support)),
+        root_shift=float(np.linalg.norm(r1 - r0, axis=-1).max()),
+        root_accel=_root_accel(r1, inside),
+        root_accel_original=_root_accel(r0, inside),
+        up=up.describe(),
+        height=up.height,
+        max_root_shift=cap,
+    )
 
 
 def _channel_weights(skeleton: Skeleton, cons: _Constraints, locked) -> np.ndarray:
-    """Per constrained frame and displacement channel, whether the IK there determines it.
+    """Per solved frame and displacement channel, whether the IK there determines it.
 
     A bone's rotation is determined at a frame only if it lies on the path from the root to a
     bone constrained at that frame; elsewhere the IK leaves it alone (a zero that says
     nothing), and counting that zero would fight the constraints of other frames (a foot pin
     next to a hand reach would pull the arm back). So those samples get weight 0, and each
     channel is fitted from the frames that constrain it. Root translation is determined at
-    every constrained frame.
+    every solved frame.
     """
-    active = np.zeros((len(cons.frames), skeleton.num_bones), bool)
+    active = np.zeros((cons.pos_weights.shape[0], skeleton.num_bones), bool)
     pw, rw = np.asarray(cons.pos_weights) > 0, np.asarray(cons.rot_weights) > 0
     for bones, w in ((cons.pos_bones, pw), (cons.rot_bones, rw)):
         for k, b in enumerate(bones):
             for j in (b, *skeleton.ancestors(b)):
                 active[:, j] |= w[:, k]
     active[:, list(locked)] = False
-    root = np.ones((len(cons.frames), 3))
+    root = np.ones((cons.pos_weights.shape[0], 3))
     return np.concatenate([root, np.repeat(active, 3, axis=1).astype(float)], axis=1)
 
 
 @functools.partial(jax.jit, static_argnames=("size", "t_end"))
-def _fit_level(sub, solved, times, weights, group, cells, size, t_end):
+def _fit_level(sub, solved, input_root, cap, times, weights, group, cells, size, t_end):
     """One level's control points from the IK displacement samples, `(size + 3, channels)`.
 
-    Every channel is fitted from its own samples (`weights[:, group[c]]`); channels sharing a
-    weight pattern share the local solves. `cells` is traced and the buffer padded to the
-    finest lattice (`size`), so all levels of an edit run one compiled function; rows past
+    The root's total displacement from `input_root` is first limited to `cap`. Every channel
+    is fitted from its own samples (`weights[:, group[c]]`); channels sharing a weight
+    pattern share the local solves. `cells` is traced and the buffer padded to the finest
+    lattice (`size`), so all levels of an edit run one compiled function; rows past
     `cells + 2` are zero.
     """
-    d_root = solved.root_position - sub.root_position
+    total = solved.root_position - input_root
+    norm = jnp.sqrt(jnp.sum(total * total, axis=-1, keepdims=True))
+    limited = total * jnp.minimum(1.0, cap / jnp.maximum(norm, jnp.finfo(norm.dtype).tiny))
+    d_root = input_root + limited - sub.root_position
     d_rot = quat.difference(sub.rotations, solved.rotations)
     values = jnp.concatenate([d_root, d_rot.reshape(d_rot.shape[0], -1)], axis=1)
     rcond = 1000 * jnp.finfo(values.dtype).eps
@@ -673,20 +1161,28 @@ def _apply_curve(pose, control_points, cells, frames, t_end):
 def _solve_frames(
     skeleton, cons: _Constraints, sub: Pose, locked, solver, steps, rest_weight, scale
 ):
-    """IK at every constrained frame at once, each from its current pose.
+    """IK at every solved frame at once, each from its current pose.
 
     Module-level and jitted on its arguments (the constraint arrays are data), so repeated
-    edits with the same constrained frames, bones and solver reuse one compilation.
+    edits with the same solved frames, bones and solver reuse one compilation. The root-stay
+    target pulls the root towards where it is with `root_weight`, far above the joints' pull
+    (`rest_weight`), so the joints do the reaching and the root moves only for what they cannot
+    reach; as it pulls towards the current pose, not the input, later levels can move the root
+    further and the constraints are still met exactly (up to `max_root_shift`).
     """
     from . import solvers as ik
 
-    targets = [
-        ik.PositionTarget(b, cons.positions[:, k], weight=cons.pos_weights[:, k])
-        for k, b in enumerate(cons.pos_bones)
-    ] + [
-        ik.OrientationTarget(b, cons.rotations[:, k], weight=cons.rot_weights[:, k])
-        for k, b in enumerate(cons.rot_bones)
-    ]
+    targets = (
+        [
+            ik.PositionTarget(b, cons.positions[:, k], weight=cons.pos_weights[:, k])
+            for k, b in enumerate(cons.pos_bones)
+        ]
+        + [
+            ik.OrientationTarget(b, cons.rotations[:, k], weight=cons.rot_weights[:, k])
+            for k, b in enumerate(cons.rot_bones)
+        ]
+        + [ik.PositionTarget(0, fk(skeleton, sub).positions[:, 0], weight=cons.root_weights)]
+    )
     problem = ik.Problem(skeleton, targets, locked=locked, rest_weight=rest_weight, scale=scale)
     return ik.solve_clip(problem, Motion(sub, 1.0), solver, max_steps=steps).pose
 

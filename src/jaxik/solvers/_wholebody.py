@@ -339,7 +339,7 @@ class _WholeBodyParam(_AbstractParam):
             return pose
         world = world_transforms(self.problem.skeleton, pose)
         tg = self.problem.targets
-        pose, _ = _limbs_pose(
+        solved, _ = _limbs_pose(
             self.problem.skeleton,
             pose,
             pose0,
@@ -350,7 +350,18 @@ class _WholeBodyParam(_AbstractParam):
             world,
             tuple(None if ko is None else tg[ko].rotation for _, _, _, ko in self.limbs),
         )
-        return pose
+        # A limb whose end target is switched off (weight 0, e.g. at the frames of a clip
+        # where it has no constraint) keeps its rotations: its target position means nothing.
+        # The same for an end bone whose orientation target is off.
+        rot = solved.rotations
+        for _, (u, m, e), kp, ko in self.limbs:
+            on = jnp.asarray(tg[kp].weight) > 0
+            idx = np.asarray([u, m], np.int32)
+            rot = rot.at[idx].set(jnp.where(on, rot[idx], pose.rotations[idx]))
+            if ko is not None:
+                on_end = on & (jnp.asarray(tg[ko].weight) > 0)
+                rot = rot.at[e].set(jnp.where(on_end, rot[e], pose.rotations[e]))
+        return Pose(solved.root_position, rot, solved.translations)
 
     def evaluate(self, x):
         return self.full.evaluate_pose(self.to_pose(x))

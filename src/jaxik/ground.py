@@ -1,0 +1,178 @@
+"""Which way is up, where the floor is and how tall the character stands, from the motion.
+
+A rest pose says little about which way is up: LAFAN1 and Rokoko exports rest folded or lying
+along the floor, CMU rests in a T-pose. Over the frames of a clip the answer is plain: the
+world axis along which the head stays above the feet. `estimate_up` decides it from the
+motion when there is one, falls back to the rest pose only for a bare skeleton, and uses
+BVH's convention (Y up) when the evidence is weak; the caller can always override it.
+
+Height is the standing extent along that axis: a high percentile (the 95th) of the per-frame
+extent of all bones (End Sites included, so the top of the head counts), so a clip that
+crouches or lies down for a while still reports the standing height. The floor is a low
+percentile of the per-frame lowest bone.
+
+Everything here reads world positions only, so rotating a skeleton's rest offsets and
+compensating in the motion (the same animation) gives the same answer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .pose import Motion
+from .skeleton import Skeleton
+
+__all__ = ["Up", "estimate_up", "parse_axis"]
+
+AXES = "XYZ"
+# Most frames sampled for the evidence: enough for percentiles, cheap on an hour-long take.
+_MAX_FRAMES = 2000
+# The head-above-feet direction must lie within 60 degrees of an axis in the median frame.
+_MIN_ALIGNMENT = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class Up:
+    """The up axis, standing height and floor level of a character in a clip.
+
+    **Fields:**
+    - `axis`: 0, 1 or 2 for X, Y or Z up.
+    - `height`: standing extent along `axis`, in the file's units (positive).
+    - `floor`: the floor level along `axis` (a low percentile of the per-frame lowest bone).
+    - `source`: how `axis` was decided: `"given"`, `"from the motion"`, `"from the rest pose"`
+      or `"BVH default, weak evidence"`.
+    - `alignment`: for `"from the motion"`, the median cosine between the feet-to-head
+      direction and the axis (1 for a character that always stands straight).
+    """
+
+    axis: int
+    height: float
+    floor: float
+    source: str
+    alignment: float = float("nan")
+
+    @property
+    def name(self) -> str:
+        return AXES[self.axis]
+
+    def describe(self) -> str:
+        """`"Y (from the motion)"`: for printing."""
+        return f"{self.name} ({self.source})"
+
+
+def parse_axis(value) -> int:
+    """`"X"`/`"Y"`/`"Z"` (any case) or 0/1/2 -> 0, 1 or 2; ValueError naming the value."""
+    if isinstance(value, str) and value.strip().upper() in ("X", "Y", "Z"):
+        return AXES.index(value.strip().upper())
+    if isinstance(value, int | np.integer) and not isinstance(value, bool) and 0 <= value <= 2:
+        return int(value)
+    raise ValueError(f"up axis must be X, Y or Z (or 0, 1, 2), got {value!r}")
+
+
+def _positions(skeleton: Skeleton, motion: Motion) -> np.ndarray:
+    import jax
+
+    from .fk import fk
+
+    n = motion.num_frames
+    idx = np.unique(np.linspace(0, n - 1, min(n, _MAX_FRAMES)).round().astype(int))
+    pose = motion.pose[idx]
+    return np.asarray(jax.jit(fk)(skeleton, pose).positions, dtype=np.float64)
+
+
+def _feet_and_head(skeleton: Skeleton) -> tuple[list[int], int] | None:
+    """Foot bones (leg ends) and the head (the bone farthest from the root outside the limbs)."""
+    from .solvers import guess_limbs
+
+    try:
+        limbs = guess_limbs(skeleton)
+    except ValueError:
+        return None
+    legs = [skeleton.index(leg[-1]) for leg in (limbs.left_leg, limbs.right_leg) if leg]
+    if not legs:
+        return None
+    outside = np.ones(skeleton.num_bones, bool)
+    for limb in (limbs.left_leg, limbs.right_leg, limbs.left_arm, limbs.right_arm):
+        if limb:
+            outside[list(skeleton.subtree(limb[0]))] = False
+    outside[0] = False
+    off = np.linalg.norm(np.asarray(skeleton.offsets, np.float64), axis=-1)
+    reach = np.zeros(skeleton.num_bones)
+    for i, p in enumerate(skeleton.parents):
+        if p >= 0:
+            reach[i] = reach[p] + off[i]
+    candidates = np.flatnonzero(outside)
+    if not len(candidates):
+        return None
+    return legs, int(candidates[np.argmax(reach[candidates])])
+
+
+def _from_limbs(pos: np.ndarray, feet: list[int], head: int) -> tuple[int, float] | None:
+    v = pos[:, head] - pos[:, feet].mean(axis=1)
+    norm = np.linalg.norm(v, axis=-1)
+    ok = norm > 1e-9 * max(float(norm.max()), 1e-300)
+    if not ok.any():
+        return None
+    cos = np.median(v[ok] / norm[ok, None], axis=0)
+    axis = int(np.argmax(cos))
+    return axis, float(cos[axis])
+
+
+def _from_floor(pos: np.ndarray) -> int | None:
+    """The axis along which the lowest bone stays at one level while the body has extent."""
+    low = pos.min(axis=1)
+    extent = np.median(np.ptp(pos, axis=1), axis=0)
+    spread = np.percentile(low, 90, axis=0) - np.percentile(low, 10, axis=0)
+    score = spread / np.maximum(extent, 1e-300)
+    order = np.argsort(score)
+    best, second = score[order[0]], score[order[1]]
+    if extent[order[0]] <= 0 or not (best < 0.25 and best < 0.5 * second):
+        return None
+    return int(order[0])
+
+
+def estimate_up(
+    skeleton: Skeleton, motion: Motion | None = None, up_axis: int | str | None = None
+) -> Up:
+    """Decide the up axis, standing height and floor of `skeleton` performing `motion`.
+
+    **Arguments:**
+    - `skeleton`; `motion`: the clip (`None` or no frames: the rest pose is the only evidence).
+    - `up_axis`: `"X"`/`"Y"`/`"Z"` or 0/1/2 to override the axis (height and floor still come
+      from the motion).
+
+    **Returns:** an `Up`.
+
+    The axis is the one along which the head stays above the feet (the median direction from
+    the feet to the head, over frames, within 60 degrees of it). A skeleton without named legs
+    is judged by its floor: the axis along which the lowest bone keeps one level. When neither
+    is clear, Y (BVH's convention).
+    """
+    given = None if up_axis is None else parse_axis(up_axis)
+    if motion is None or motion.num_frames == 0:
+        pos = skeleton.rest_world_positions()[None]
+        axis = skeleton.up_axis() if given is None else given
+        source = "given" if given is not None else "from the rest pose"
+        alignment = float("nan")
+    else:
+        pos = _positions(skeleton, motion)
+        axis, source, alignment = given, "given", float("nan")
+        if given is None:
+            found = _feet_and_head(skeleton)
+            guess = _from_limbs(pos, *found) if found else None
+            if guess is not None and guess[1] >= _MIN_ALIGNMENT:
+                axis, source, alignment = guess[0], "from the motion", guess[1]
+            elif found is None and (floor_axis := _from_floor(pos)) is not None:
+                axis, source = floor_axis, "from the motion"
+            else:
+                axis, source = 1, "BVH default, weak evidence"
+    along = pos[..., axis]
+    extent = np.ptp(along, axis=1)
+    height = float(np.percentile(extent, 95))
+    if not np.isfinite(height) or height <= 0:
+        # a flat or single-bone skeleton: its largest extent keeps thresholds meaningful
+        height = float(np.ptp(pos.reshape(-1, 3), axis=0).max()) or 1.0
+    floor = float(np.percentile(along.min(axis=1), 5))
+    return Up(int(axis), height, floor, source, alignment)
