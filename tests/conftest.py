@@ -62,6 +62,7 @@ def random_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
 # heavy file handed out last. Only the order changes; every test still runs.
 _HEAVY_FIRST = (
     "test_editing_real.py",
+    "test_editing_real_more.py",
     "test_notebooks.py",
     "test_solvers_core.py",
     "test_cli_edit.py",

@@ -171,3 +171,47 @@ def test_bad_constraints_name_the_problem():
         edit(sk, m, [Pin("LeftFoot", (20, 40))])
     with pytest.raises(ValueError, match="at least one Reach or Pin"):
         edit(sk, m, [Lock("Spine")])
+
+
+def test_two_targets_of_one_bone_keep_their_own_held_frames():
+    """Reaches 10 frames apart with 15-frame eases blend into each other; each still holds
+    its own frame (the stronger target wins a frame), and targets held over common frames
+    are refused by name."""
+    from jaxik import editing as E
+    from jaxik.fk import fk
+
+    sk, m = default_character(90, 30.0)
+    world = fk(sk, m.pose)
+    pos, rot = np.asarray(world.positions), np.asarray(world.rotations)
+    a, b = (0.1, 1.3, 0.5), (0.3, 1.2, 0.6)
+    cons = [Reach("RightHand", 40, a), Reach("RightHand", 50, b)]
+    plan = E._plan(sk, m, cons, pos, rot, 15.0, 1.0)
+    k = plan.cons.pos_bones.index(sk.index("RightHand"))
+    slot = {int(f): i for i, f in enumerate(plan.frames)}
+    for f, target in ((40, a), (50, b)):
+        assert plan.hold[slot[f], k]
+        np.testing.assert_allclose(plan.cons.positions[slot[f], k], target)
+    assert plan.hold[:, k].sum() == 2  # only the two held frames are constraints
+    with pytest.raises(
+        ValueError, match="Reach RightHand@40:46 and Reach RightHand@44:50 both hold"
+    ):
+        edit(sk, m, [Reach("RightHand", (40, 46), a), Reach("RightHand", (44, 50), b)])
+    with pytest.raises(ValueError, match="tol must be a non-negative length"):
+        edit(sk, m, [Reach("RightHand", 40, a)], tol=-1.0)
+
+
+def test_default_solver_is_whole_body_only_where_it_can_meet_every_target():
+    from jaxik import editing as E
+    from jaxik import solvers as ik
+
+    sk, _ = default_character(10, 30.0)
+    hand = Reach("RightHand", 5, (0.0, 1.0, 0.0))
+    toe = Pin("LeftToeBase", (0, 5))
+    assert isinstance(E._default_solver(sk, [hand, toe, Lock("Head")]), ik.WholeBody)
+    # a head reach, a locked elbow on the reaching arm, a fixed toe: joints WholeBody lacks
+    for cons in (
+        [Reach("Head", 5, (0.0, 1.8, 0.0))],
+        [hand, Lock("RightForeArm")],
+        [Pin("LeftToeBase", (0, 5), position=(0.0, 0.0, 0.0))],
+    ):
+        assert isinstance(E._default_solver(sk, cons), ik.LevenbergMarquardt), cons

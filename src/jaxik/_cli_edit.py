@@ -87,7 +87,7 @@ def add_edit(p: argparse.ArgumentParser) -> None:
         "--ease",
         type=float,
         metavar="SECONDS",
-        help="blend each reach in and out over this long (default 0.5 s)",
+        help="blend each reach in and out over this long (default 0.5 s; at least 3 frames)",
     )
     p.add_argument(
         "--max-root-shift",
@@ -152,7 +152,7 @@ def _constraints(args, skeleton, motion, up, log):
             feet = contact_bones(skeleton)
         except ValueError as e:
             raise _error(f"--keep-contacts: {e}") from None
-        pins = detect_contacts(skeleton, motion, feet, up_axis=up.axis)
+        pins = detect_contacts(skeleton, motion, feet, up_axis=args.up)
         frames = sum(p.frames[1] - p.frames[0] for p in pins)
         log(
             f"--keep-contacts: {len(pins)} contacts of {', '.join(feet)} "
@@ -200,7 +200,7 @@ def run_edit(args: argparse.Namespace) -> int:
             motion,
             constraints,
             tol=args.tol,
-            up_axis=up.axis,
+            up_axis=args.up,
             max_root_shift=args.max_root_shift,
         )
     except UnreachableError as e:
@@ -232,9 +232,8 @@ def run_edit(args: argparse.Namespace) -> int:
 
         reach = next((c for c in constraints if hasattr(c, "frame")), None)
         bone = skeleton.index(reach.bone) if reach else skeleton.index(constraints[0].bone)
-        chain = [
-            b for b in (skeleton.parents[skeleton.parents[bone]], skeleton.parents[bone]) if b >= 0
-        ]
+        # the two joints above the edited bone (a shoulder and an elbow), as many as there are
+        chain = list(reversed([*skeleton.ancestors(bone)][:2])) or [bone]
         frame = reach.frames[0] if reach else 0
         viz.save_figure(
             plot_edit_curves(

@@ -130,16 +130,17 @@ def _evaluate_at(control_points: Array, c: Array, u: Array, derivative: int = 0)
     return sum(b[..., a, None] * rows[a] for a in range(4))
 
 
-def _refine(control_points: Array) -> Array:
+def _refine(control_points: Array, xp=jnp) -> Array:
     """Exact knot halving: the same curve on twice as many cells.
 
     `phi'_2i = (phi_i-1 + 6 phi_i + phi_i+1) / 8`, `phi'_2i+1 = (phi_i + phi_i+1) / 2`.
+    `xp=np` runs it on the host (no compilation for each new size).
     """
     p = control_points
     edge = (p[:-1] + p[1:]) / 2
     vertex = (p[:-2] + 6 * p[1:-1] + p[2:]) / 8
-    inner = jnp.stack([edge[:-1], vertex], axis=1).reshape((-1, *p.shape[1:]))
-    return jnp.concatenate([inner, edge[-1:]], axis=0)
+    inner = xp.stack([edge[:-1], vertex], axis=1).reshape((-1, *p.shape[1:]))
+    return xp.concatenate([inner, edge[-1:]], axis=0)
 
 
 def _subdivision_blocks() -> np.ndarray:

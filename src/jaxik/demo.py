@@ -247,11 +247,15 @@ def run_demo(
     up = estimate_up(skeleton, motion, up_axis)
     log(f"  up axis {up.describe()}, standing height {up.height:.4g}")
     feet = contact_bones(skeleton)
-    hand = skeleton.names[skeleton.index(guess_limbs(skeleton).right_arm[-1])]
+    arms = guess_limbs(skeleton)
+    arm = arms.right_arm or arms.left_arm
+    if arm is None:
+        raise ValueError(f"{source}: the demo needs an arm to reach with; none was recognised")
+    hand = skeleton.names[skeleton.index(arm[-1])]
     frame = motion.num_frames // 2
-    target = reach_target(skeleton, motion, hand, frame, up.axis)
+    target = reach_target(skeleton, motion, hand, frame, up_axis)
     with _step("detect foot contacts", log) as s:
-        pins = detect_contacts(skeleton, motion, feet, up_axis=up.axis)
+        pins = detect_contacts(skeleton, motion, feet, up_axis=up_axis)
     timings["contacts"] = s.seconds
     log(f"  {len(pins)} foot contacts ({', '.join(feet)})")
     ease = 0.5 * motion.fps
@@ -263,7 +267,7 @@ def run_demo(
             skeleton,
             motion,
             constraints,
-            up_axis=up.axis,
+            up_axis=up_axis,
             progress=lambda r: bar.update(f"level {r.level}: max error {r.max_error:.2e}"),
         )
         bar.close()

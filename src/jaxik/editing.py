@@ -6,8 +6,9 @@ point at a frame (`Reach`), a foot stays planted over a range (`Pin`), a bone is
 turns the solutions into displacement samples (root translation and `ln(q^-1 q_target)` per
 bone), fits them with one cubic B-spline level of `base_cells * 2**l` cells (the
 quasi-interpolant of `jaxik.bspline`), and applies it to every frame (`p + v`, `q exp(v)`).
-Levels stop once every constraint is within `tol`. Frames far from every constraint get no
-samples, so the displacement there is exactly zero.
+Levels stop once every constraint is within `tol`. Every level's control points whose basis
+functions reach a frame outside the constraints' windows (plus their ease) are zero, so the
+displacement there is exactly zero (docs/editing.md says why this keeps the hierarchy).
 
 The result is a `DisplacementLayer` (the paper's second kind of key-frame values, added to the
 motion data): it can be applied, scaled, saved and loaded, and applied to another take of the
@@ -36,6 +37,7 @@ from .bspline import (
     BSpline,
     _evaluate_padded,
     _fit_qi_grouped,
+    _refine,
     _weight_groups,
     evaluate_displacement,
     fit_displacement,
@@ -110,7 +112,8 @@ class Reach:
     - `rotation`: optional world rotation, wxyz.
     - `ease`: frames over which the bone blends from its own path to the target before
       `start` and back after `stop - 1`; `None` takes the edit's default (0.5 s at the clip's
-      fps). Outside the frames plus ease the edit leaves the motion exactly as it was.
+      fps); less than 3 frames counts as 3. Outside the frames plus ease the edit leaves the
+      motion exactly as it was.
     """
 
     bone: str | int
@@ -459,9 +462,10 @@ class ConstraintReport:
     """One constraint's outcome: its worst position error over its frames, and whether it holds.
 
     For a `Reach` the frames are the held ones (not the ease); for a `Pin` all of its frames.
-    `limit` is, for a target checked before solving, the farthest the chain can reach from the
-    root (chain length plus the allowed root shift) and `distance` the target's distance from
-    the root; both `nan` for a pin that keeps the original path.
+    The error is the position's (a target's rotation is not checked here). For a target found
+    out of reach before solving, `limit` is the farthest the chain can reach from the root
+    (chain length plus the allowed root shift) and `distance` the target's distance from the
+    root; both are `nan` otherwise.
     """
 
     name: str
@@ -692,6 +696,11 @@ def _plan(
     rotations = world_rot[frames][:, list(rot_bones)].copy()
     rw = np.zeros((F, R))
     # pass-through pins first, so that a target of the same bone at a frame overrides them
+    _check_overlaps(skeleton, items)
+    # Pass-through pins first; a target then overrides them where its ease weight is above 0,
+    # and where two targets of one bone blend into each other the stronger one holds the frame
+    # (so a reach held at a frame is never replaced by another's ease).
+    strength = np.zeros((F, P))
     order = sorted(items, key=lambda it: it[3] is not None)
     for c, b, (a, e_stop), e in order:
         k = pos_bones.index(b)
@@ -705,18 +714,26 @@ def _plan(
                     rw[slot[f], r] = 1.0
             continue
         s = _ease_weight(frames, a, e_stop, e)
-        on = s > 0
+        on = s > strength[:, k]
+        strength[on, k] = s[on]
         target = np.asarray(c.position)
         positions[on, k] = (1 - s[on, None]) * world_pos[frames[on], b] + s[on, None] * target
         pw[on, k] = 1.0
         hold[on, k] = s[on] >= 1.0
-        if getattr(c, "rotation", None) is not None:
+        if b in rot_bones:
             r = rot_bones.index(b)
-            q = np.asarray(
-                quat.slerp(world_rot[frames[on], b], np.asarray(c.rotation), s[on, None])
-            )
-            rotations[on, r] = q
-            rw[on, r] = 1.0
+            rotation = getattr(c, "rotation", None)
+            if rotation is None:
+                rw[on, r] = 0.0  # this target leaves the bone's orientation free
+            else:
+                q = np.asarray(
+                    quat.slerp(world_rot[frames[on], b], np.asarray(rotation), s[on, None])
+                )
+                rotations[on, r] = q
+                rw[on, r] = 1.0
+    root_w = np.full(F, float(root_weight))
+    if 0 in pos_bones:  # a target on the root itself: the root-stay pull must not fight it
+        root_w[pw[:, pos_bones.index(0)] > 0] = 0.0
     dtype = motion.pose.rotations.dtype
     cons = _Constraints(
         pos_bones,
@@ -725,7 +742,7 @@ def _plan(
         rot_bones,
         jnp.asarray(rotations, dtype),
         jnp.asarray(rw, dtype),
-        jnp.full((F,), root_weight, dtype),
+        jnp.asarray(root_w, dtype),
     )
     eases = [e for *_, e in items if e is not None]
     return _Plan(
@@ -737,6 +754,19 @@ def _plan(
         items=items_reported,
         min_ease=min(eases, default=default_ease),
     )
+
+
+def _check_overlaps(skeleton: Skeleton, items) -> None:
+    """Two targets of one bone held over common frames contradict each other: name them."""
+    held = [(c, b, fr) for c, b, fr, e in items if e is not None]
+    for i, (c1, b1, (a1, e1)) in enumerate(held):
+        for c2, b2, (a2, e2) in held[i + 1 :]:
+            lo, hi = max(a1, a2), min(e1, e2)
+            if b1 == b2 and lo < hi:
+                raise ValueError(
+                    f"{c1.name} and {c2.name} both hold {skeleton.names[b1]} at frames "
+                    f"{lo}:{hi}; give them separate frames"
+                )
 
 
 def _check_reach(skeleton, plan: _Plan, world_pos, max_root_shift, tol) -> list[ConstraintReport]:
@@ -767,7 +797,7 @@ def _check_reach(skeleton, plan: _Plan, world_pos, max_root_shift, tol) -> list[
     return out
 
 
-def _cell_mask(support: np.ndarray, cells: int, size: int) -> np.ndarray:
+def _cell_mask(support: np.ndarray, cells: int, size: int, dtype=np.float64) -> np.ndarray:
     """`(size + 3,)`: 1 for the control points whose basis function stays inside `support`.
 
     Control point row `k` (`phi_{k-1}`) is non-zero only on frames `((k - 3) h, (k + 1) h)`,
@@ -777,10 +807,12 @@ def _cell_mask(support: np.ndarray, cells: int, size: int) -> np.ndarray:
     """
     n = len(support)
     h = (n - 1) / cells
+    # where the evaluation (in `dtype`) may put a frame next to a knot in the wrong cell
+    slack = max(1e-6, 8 * float(np.finfo(dtype).eps) * n)
     outside = np.concatenate([[0], np.cumsum(~support)])
     k = np.arange(cells + 3)
-    lo = np.clip(np.ceil((k - 3) * h - 1e-6).astype(int), 0, n)
-    hi = np.clip(np.floor((k + 1) * h + 1e-6).astype(int) + 1, 0, n)
+    lo = np.clip(np.ceil((k - 3) * h - slack).astype(int), 0, n)
+    hi = np.clip(np.floor((k + 1) * h + slack).astype(int) + 1, 0, n)
     mask = np.zeros(size + 3)
     mask[: cells + 3] = (outside[np.maximum(hi, lo)] - outside[lo]) == 0
     return mask
@@ -806,19 +838,37 @@ def _ik_scale(skeleton: Skeleton) -> float:
     return float(f"{scale:.3g}")
 
 
-def _default_solver(skeleton: Skeleton):
-    """The paper's whole-body solver for a body with recognisable limbs, else LM.
+def _default_solver(skeleton: Skeleton, constraints):
+    """The paper's whole-body solver when it can meet every constraint, else LM.
 
     Limbs in closed form are what make a reach read as a reach: a joint-space least-squares
     step spreads the motion over every joint in proportion to its lever arm, so the spine,
-    with the longest, bends most and the head dips for a hand that only had to rise.
+    with the longest, bends most and the head dips for a hand that only had to rise. But
+    `WholeBody` moves only the root, pelvis, chest and its two-bone limbs, so it is chosen
+    only when every target is on a limb end (a pin that keeps the path may also sit one bone
+    below one: a toe) of a limb with no locked bone; a reach of the head, an elbow or a
+    finger, or a locked arm, goes to Levenberg-Marquardt, which bends any joint.
     """
     from . import solvers as ik
 
     try:
-        return ik.WholeBody(ik.guess_limbs(skeleton))
+        limbs = ik.guess_limbs(skeleton)
     except ValueError:
         return ik.LevenbergMarquardt()
+    chains = {
+        skeleton.index(ch[-1]): [skeleton.index(b) for b in ch] for ch in limbs.limbs().values()
+    }
+    locked = {skeleton.index(c.bone) for c in constraints if isinstance(c, Lock)}
+    for c in constraints:
+        if isinstance(c, Lock):
+            continue
+        b = skeleton.index(c.bone)
+        end = b
+        if end not in chains and isinstance(c, Pin) and c.position is None:
+            end = skeleton.parents[b]
+        if end not in chains or locked & set(chains[end]):
+            return ik.LevenbergMarquardt()
+    return ik.WholeBody(limbs)
 
 
 def _limb_ends(skeleton: Skeleton, solver) -> frozenset[int]:
@@ -829,15 +879,6 @@ def _limb_ends(skeleton: Skeleton, solver) -> frozenset[int]:
         return frozenset()
     limbs = solver.limbs if solver.limbs is not None else ik.guess_limbs(skeleton)
     return frozenset(skeleton.index(chain[-1]) for chain in limbs.limbs().values())
-
-
-def _halve_cells(p: np.ndarray) -> np.ndarray:
-    """Exact knot halving in numpy: `phi'_2i = (phi_i-1 + 6 phi_i + phi_i+1) / 8`,
-    `phi'_2i+1 = (phi_i + phi_i+1) / 2` (the same curve on twice as many cells)."""
-    edge = (p[:-1] + p[1:]) / 2
-    vertex = (p[:-2] + 6 * p[1:-1] + p[2:]) / 8
-    inner = np.stack([edge[:-1], vertex], axis=1).reshape((-1, *p.shape[1:]))
-    return np.concatenate([inner, edge[-1:]], axis=0)
 
 
 def _root_accel(root: np.ndarray, frames: np.ndarray) -> float:
@@ -885,7 +926,8 @@ def edit(
       edit is exactly zero on every channel.
     - `up_axis`: `"X"`/`"Y"`/`"Z"` (or 0/1/2) to override the up axis; by default it and the
       standing height come from the motion (`jaxik.ground.estimate_up`).
-    - `max_root_shift`: the farthest the root may move for the edit; default 10 % of the
+    - `max_root_shift`: about the farthest the root may move for the edit (the IK samples
+      are capped; the fitted curve may pass it by a few per cent); default 10 % of the
       standing height. Targets beyond the chain's length plus this from the root are
       unreachable.
     - `root_weight`: IK weight of the pull that keeps the root where it is (a target weighs 1,
@@ -901,8 +943,9 @@ def edit(
     - `tol`: stop once every constraint is within this distance; default `1e-3` of the
       standing height.
     - `solver`: the IK solver for the solved frames; default the paper's whole-body solver
-      (`jaxik.solvers.WholeBody`, limbs in closed form) when `guess_limbs` recognises the
-      limbs, Levenberg-Marquardt otherwise.
+      (`jaxik.solvers.WholeBody`, limbs in closed form) when every target is on a hand or
+      foot (or a pinned toe) of an unlocked limb that `guess_limbs` recognises,
+      Levenberg-Marquardt otherwise.
     - `ik_steps`: IK iterations per level.
     - `rest_weight`: pull of the IK towards the current pose (minimal displacement).
     - `progress`: called with each level's report as it finishes.
@@ -919,6 +962,8 @@ def edit(
     up = estimate_up(skeleton, motion, up_axis)
     height = up.height
     tol = 1e-3 * height if tol is None else float(tol)
+    if not tol >= 0:
+        raise ValueError(f"tol must be a non-negative length, got {tol}")
     if not rest_weight >= 0:
         raise ValueError(f"rest_weight must be a non-negative number, got {rest_weight!r}")
     if not root_weight >= 0:
@@ -929,7 +974,7 @@ def edit(
         raise ValueError(f"max_root_shift must be a non-negative length, got {max_root_shift}")
 
     if solver is None:
-        solver = _default_solver(skeleton)
+        solver = _default_solver(skeleton, constraints)
     world = jax.jit(fk)(skeleton, motion.pose)
     world_pos = np.asarray(world.positions, np.float64)
     world_rot = np.asarray(world.rotations, np.float64)
@@ -992,20 +1037,20 @@ def edit(
         jax.block_until_ready(solved.rotations)
         t_ik = time.perf_counter() - t0
         m = np.int32(cells)
-        mask = jnp.asarray(_cell_mask(plan.support, cells, finest), dtype)
+        mask = jnp.asarray(_cell_mask(plan.support, cells, finest, dtype), dtype)
         fit_args = (sub, solved, input_root, cap, times, weights, group)
         cp = _fit_level(*fit_args, m, finest, t_end) * mask[:, None]
         root_cells = max(base_cells, cells // _ROOT_COARSER)
         if root_cells < cells:
-            # The root is fitted on a lattice 4 times coarser (never finer than the coarsest)
+            # The root is fitted on a lattice 4 times coarser (never coarser than the coarsest)
             # and refined exactly to this one: the root displacement stays a sum of smooth
             # bumps (a root curve as fine as the joints' is what makes the whole body pop),
             # while later levels can still correct it. The same compiled fit (cells are data).
             coarse = _fit_level(*fit_args, np.int32(root_cells), finest, t_end)
-            keep = _cell_mask(plan.support, root_cells, finest)[: root_cells + 3, None]
+            keep = _cell_mask(plan.support, root_cells, finest, dtype)[: root_cells + 3, None]
             root = np.asarray(coarse)[: root_cells + 3, :3] * keep
             for _ in range(round(math.log2(cells // root_cells))):
-                root = _halve_cells(root)
+                root = _refine(root, np)
             cp = np.array(cp)  # host: shapes change per level, so no eager device op compiles
             cp[: cells + 3, :3] = root
             cp = jnp.asarray(cp)

@@ -1,0 +1,60 @@
+"""Up axis, standing height and floor from the motion (`jaxik.ground`), on real clips from
+several sources, checked with an independent numpy FK; a rest pose laid on the floor (the
+animation unchanged) gives the same answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import BVH_DIR, rest_on_the_floor
+from jaxik.editing import contact_bones, detect_contacts
+from jaxik.ground import estimate_up
+from jaxik.io import load_bvh
+from realclips import FILES, clip, np_fk, standing
+
+
+@pytest.mark.parametrize("name", [*FILES, "builtin"])
+def test_up_axis_and_height_from_the_motion(name):
+    sk, m = clip(name)
+    pos = np_fk(sk, m)
+    up = estimate_up(sk, m)
+    axis = FILES.get(name, 1)
+    assert up.axis == axis and up.source == "from the motion", up
+    # within 15 % of the standing extent along the true up axis, computed here
+    assert abs(up.height - standing(pos, axis)) <= 0.15 * standing(pos, axis)
+    # the floor is where the lowest bone is in most frames
+    low = pos[..., axis].min(axis=1)
+    assert np.percentile(low, 1) - 0.05 * up.height <= up.floor <= np.median(low)
+
+
+@pytest.mark.parametrize("name", ["rokoko_jesse_dance.bvh", "fair1_zombie_zup.bvh", "builtin"])
+def test_a_rest_pose_that_does_not_stand_changes_nothing(name):
+    sk, m = clip(name)
+    lying, same = rest_on_the_floor(sk, m)
+    np.testing.assert_allclose(
+        np_fk(lying, same),
+        np_fk(sk, m),
+        atol=1e-9 * standing(np_fk(sk, m), 1 if name != "fair1_zombie_zup.bvh" else 2),
+    )
+    # the rest pose really lies down: its own guess is off
+    assert abs(lying.height() - sk.height()) > 0.1 * sk.height() or lying.up_axis() != sk.up_axis()
+    a, b = estimate_up(sk, m), estimate_up(lying, same)
+    assert (a.axis, a.source) == (b.axis, b.source)
+    assert b.height == pytest.approx(a.height, rel=1e-9)
+    feet = contact_bones(sk)
+    assert detect_contacts(sk, m, feet) == detect_contacts(lying, same, feet)
+
+
+def test_bare_skeleton_falls_back_to_the_rest_pose_and_weak_evidence_to_y():
+    sk, m = clip("builtin")
+    assert estimate_up(sk).source == "from the rest pose"
+    assert estimate_up(sk, m, up_axis="z").axis == 2
+    assert estimate_up(sk, m, up_axis="Z").source == "given"
+    with pytest.raises(ValueError, match="up axis must be X, Y or Z"):
+        estimate_up(sk, m, up_axis="W")
+    path = BVH_DIR / "fairmotion_sinusoidal.bvh"  # a 4-bone chain: no legs, no floor
+    if path.exists():
+        s2, m2 = load_bvh(path)
+        up = estimate_up(s2, m2)
+        assert up.axis == 1 and up.source == "BVH default, weak evidence"
