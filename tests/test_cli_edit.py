@@ -66,31 +66,31 @@ def _walk_bvh(tmp_path):
 
 
 def _edit_args(path, out, goal):
-    """A reach held over frames 28-32 with a 0.3 s ease, detected contacts, a pin, a lock."""
+    """The demo's edit from the command line (a reach at frame 75 with the default 0.5 s
+    ease, the feet on their contacts) plus a pin: the demo's compiled IK serves it."""
     return [
         "edit",
         str(path),
         "-o",
         str(out),
         "--reach",
-        f"RightHand@28:33={goal[0]},{goal[1]},{goal[2]}",
+        f"RightHand@75={goal[0]},{goal[1]},{goal[2]}",
         "--keep-contacts",
         "--pin",
         "LeftFoot@0:20",
-        "--lock",
-        "Head",
-        "--ease",
-        "0.3",
     ]
 
 
 @pytest.mark.slow
-def test_edit_command_end_to_end(tmp_path, capsys):
-    path, sk, m = _walk_bvh(tmp_path)
+def test_edit_command_end_to_end(demo_dir, tmp_path, capsys):
+    sk, m = default_character(150, 30.0)
+    path = tmp_path / "walk.bvh"
+    save_bvh(path, sk, m)
     pos = np.asarray(fk_serial(sk, m.pose).positions)
-    goal = pos[30, sk.index("RightHand")] + [0.0, 0.25, 0.2]
+    goal = pos[75, sk.index("RightHand")] + [0.0, 0.3, 0.25]
     out = tmp_path / "out.bvh"
     args = _edit_args(path, out, goal)
+    capsys.readouterr()
     code = main(
         [*args, "--plot", str(tmp_path / "curves.png"), "--layer", str(tmp_path / "l.json")]
     )
@@ -99,17 +99,16 @@ def test_edit_command_end_to_end(tmp_path, capsys):
     assert code == 0, captured.err
     assert "converged: True" in text
     # every constraint is in the table, the contacts are counted
-    assert "| Reach RightHand@28:33 | 28:33 |" in text and "| Pin LeftFoot@0:20 | 0:20 |" in text
+    assert "| Reach RightHand@75 | 75:76 |" in text and "| Pin LeftFoot@0:20 | 0:20 |" in text
     assert "frames the edit leaves exactly unchanged" in text
     contacts = [line for line in captured.err.splitlines() if line.startswith("--keep-contacts:")]
     assert len(contacts) == 1 and " contacts of " in contacts[0]
     sk2, m2 = load_bvh(out)
     after = np.asarray(fk_serial(sk2, m2.pose).positions)
-    hand = sk2.index("RightHand")
-    assert np.linalg.norm(after[28:33, hand] - goal, axis=-1).max() < 2e-3 * 1.7
-    # 0.3 s ease at 30 fps: 9 frames; beyond them the file holds the input to BVH precision
-    np.testing.assert_allclose(after[:20], pos[:20], atol=1e-5)
-    np.testing.assert_allclose(after[41:], pos[41:], atol=1e-5)
+    assert np.linalg.norm(after[75, sk2.index("RightHand")] - goal) < 2e-3 * 1.7
+    # 0.5 s ease at 30 fps: 15 frames; beyond them the file holds the input to BVH precision
+    np.testing.assert_allclose(after[:61], pos[:61], atol=1e-5)
+    np.testing.assert_allclose(after[90:], pos[90:], atol=1e-5)
     _image_is_not_blank(tmp_path / "curves.png")
     assert (tmp_path / "l.json").stat().st_size > 100
     # the same edit with a tolerance no edit meets: the failures are named, nothing is
@@ -118,7 +117,7 @@ def test_edit_command_end_to_end(tmp_path, capsys):
     code = main([*args, "--tol", "1e-14"])
     captured = capsys.readouterr()
     assert code == 1 and not out.exists()
-    assert "edit failed: Reach RightHand@28:33" in captured.err
+    assert "edit failed: Reach RightHand@75" in captured.err
     assert "nothing written" in captured.err and "| NO |" in captured.out
     assert main([*args, "--tol", "1e-14", "--keep-failed"]) == 1
     assert out.exists()

@@ -868,7 +868,19 @@ def _default_solver(skeleton: Skeleton, constraints):
             end = skeleton.parents[b]
         if end not in chains or locked & set(chains[end]):
             return ik.LevenbergMarquardt()
-    return ik.WholeBody(limbs)
+    # without `hinges` WholeBody derives them from the rest offsets as data, not as static
+    # numbers: takes of one rig whose offsets differ (or whose rest frames are turned) then
+    # share one compiled IK
+    return ik.WholeBody(
+        ik.LimbMap(
+            limbs.pelvis,
+            limbs.spine,
+            limbs.left_leg,
+            limbs.right_leg,
+            limbs.left_arm,
+            limbs.right_arm,
+        )
+    )
 
 
 def _limb_ends(skeleton: Skeleton, solver) -> frozenset[int]:
