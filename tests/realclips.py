@@ -1,11 +1,14 @@
 """Real clips for the editing tests: the shared files, an independent numpy FK, one reach.
 
-Imported by the test modules (not a test module itself, so pytest collects nothing here).
+Imported by the test modules (not a test module itself, so pytest collects nothing here);
+the two tests at the end run in each module that imports them, on that module's `case`
+fixture (its own clips).
 """
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from conftest import shared_file
 from jaxik.character import default_character
@@ -109,3 +112,13 @@ def check_root_stays_smooth(case) -> None:
         np.asarray(result.motion.pose.root_position) - np.asarray(m.pose.root_position), axis=-1
     )
     assert shift.max() <= 1.05 * result.report.max_root_shift
+
+
+@pytest.mark.slow
+def test_mid_clip_reach_holds_and_stays_local(case):
+    check_reach_holds_and_stays_local(case)
+
+
+@pytest.mark.slow
+def test_root_stays_smooth_inside_the_edit(case):
+    check_root_stays_smooth(case)

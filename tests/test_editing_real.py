@@ -9,7 +9,14 @@ import pytest
 
 from conftest import rest_on_the_floor
 from jaxik.editing import Reach, detect_contacts, edit
-from realclips import check_reach_holds_and_stays_local, check_root_stays_smooth, np_fk, reach_edit
+from realclips import (  # the two tests run here on this module's `case` fixture
+    check_reach_holds_and_stays_local,
+    check_root_stays_smooth,
+    np_fk,
+    reach_edit,
+    test_mid_clip_reach_holds_and_stays_local,  # noqa: F401
+    test_root_stays_smooth_inside_the_edit,  # noqa: F401
+)
 
 CASES = [
     ("cmu_cgspeed_walk_crlf.bvh", None),
@@ -21,16 +28,6 @@ CASES = [
 @pytest.fixture(scope="module", params=CASES, ids=[f"{n}-{f or 'all'}" for n, f in CASES])
 def case(request):
     return reach_edit(*request.param)
-
-
-@pytest.mark.slow
-def test_mid_clip_reach_holds_and_stays_local(case):
-    check_reach_holds_and_stays_local(case)
-
-
-@pytest.mark.slow
-def test_root_stays_smooth_inside_the_edit(case):
-    check_root_stays_smooth(case)
 
 
 @pytest.mark.slow

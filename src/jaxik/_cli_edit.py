@@ -152,7 +152,7 @@ def _constraints(args, skeleton, motion, up, log):
             feet = contact_bones(skeleton)
         except ValueError as e:
             raise _error(f"--keep-contacts: {e}") from None
-        pins = detect_contacts(skeleton, motion, feet, up_axis=args.up)
+        pins = detect_contacts(skeleton, motion, feet, up_axis=up)
         frames = sum(p.frames[1] - p.frames[0] for p in pins)
         log(
             f"--keep-contacts: {len(pins)} contacts of {', '.join(feet)} "
@@ -200,7 +200,7 @@ def run_edit(args: argparse.Namespace) -> int:
             motion,
             constraints,
             tol=args.tol,
-            up_axis=args.up,
+            up_axis=up,
             max_root_shift=args.max_root_shift,
         )
     except UnreachableError as e:

@@ -253,9 +253,9 @@ def run_demo(
         raise ValueError(f"{source}: the demo needs an arm to reach with; none was recognised")
     hand = skeleton.names[skeleton.index(arm[-1])]
     frame = motion.num_frames // 2
-    target = reach_target(skeleton, motion, hand, frame, up_axis)
+    target = reach_target(skeleton, motion, hand, frame, up)
     with _step("detect foot contacts", log) as s:
-        pins = detect_contacts(skeleton, motion, feet, up_axis=up_axis)
+        pins = detect_contacts(skeleton, motion, feet, up_axis=up)
     timings["contacts"] = s.seconds
     log(f"  {len(pins)} foot contacts ({', '.join(feet)})")
     ease = 0.5 * motion.fps
@@ -267,7 +267,7 @@ def run_demo(
             skeleton,
             motion,
             constraints,
-            up_axis=up_axis,
+            up_axis=up,
             progress=lambda r: bar.update(f"level {r.level}: max error {r.max_error:.2e}"),
         )
         bar.close()

@@ -25,6 +25,7 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
@@ -46,6 +47,9 @@ from .bspline import (
 from .fk import fk
 from .pose import Motion, Pose
 from .skeleton import Skeleton
+
+if TYPE_CHECKING:
+    from .ground import Up
 
 __all__ = [
     "Reach",
@@ -226,7 +230,7 @@ def detect_contacts(
     height_tol: float | None = None,
     speed_tol: float | None = None,
     min_frames: int = 3,
-    up_axis: int | str | None = None,
+    up_axis: int | str | Up | None = None,
 ) -> list[Pin]:
     """Find ground-contact ranges of `bones` (low and slow) and return them as `Pin`s.
 
@@ -916,7 +920,7 @@ def edit(
     constraints: Sequence[Reach | Pin | Lock],
     *,
     ease: float | None = None,
-    up_axis: int | str | None = None,
+    up_axis: int | str | Up | None = None,
     max_root_shift: float | None = None,
     root_weight: float = 1.0,
     check_reach: bool = True,

@@ -134,14 +134,15 @@ def _from_floor(pos: np.ndarray) -> int | None:
 
 
 def estimate_up(
-    skeleton: Skeleton, motion: Motion | None = None, up_axis: int | str | None = None
+    skeleton: Skeleton, motion: Motion | None = None, up_axis: int | str | Up | None = None
 ) -> Up:
     """Decide the up axis, standing height and floor of `skeleton` performing `motion`.
 
     **Arguments:**
     - `skeleton`; `motion`: the clip (`None` or no frames: the rest pose is the only evidence).
     - `up_axis`: `"X"`/`"Y"`/`"Z"` or 0/1/2 to override the axis (height and floor still come
-      from the motion).
+      from the motion); an `Up` already decided for this clip is returned as it is, so callers
+      that pass it on (`edit`, `detect_contacts`) do not decide again.
 
     **Returns:** an `Up`.
 
@@ -150,6 +151,8 @@ def estimate_up(
     is judged by its floor: the axis along which the lowest bone keeps one level. When neither
     is clear, Y (BVH's convention).
     """
+    if isinstance(up_axis, Up):
+        return up_axis
     given = None if up_axis is None else parse_axis(up_axis)
     if motion is None or motion.num_frames == 0:
         pos = skeleton.rest_world_positions()[None]
