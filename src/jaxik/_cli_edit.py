@@ -228,7 +228,7 @@ def run_edit(args: argparse.Namespace) -> int:
         result.layer.save(args.layer)
     if args.plot:
         from . import viz
-        from .demo import plot_edit_curves
+        from .viz import plot_edit_curves
 
         reach = next((c for c in constraints if hasattr(c, "frame")), None)
         bone = skeleton.index(reach.bone) if reach else skeleton.index(constraints[0].bone)

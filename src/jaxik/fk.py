@@ -1,4 +1,6 @@
-"""Forward kinematics: level-parallel (one compose per tree depth) and a serial reference.
+"""Forward kinematics, every form in one place: level-parallel over a clip (`fk`), a scan over
+levels for deep trees, a single pose for solvers (`fk_pose`, `compose_pose`), and a serial
+reference (`fk_serial`); plus the planar quaternion ops that skinning shares.
 
 World transform of bone i: `R_i = R_parent(i) q_i`, `P_i = P_parent(i) + R_parent(i) offset_i`;
 the root takes `P_0 = root_position`, `R_0 = q_0`.
@@ -19,7 +21,9 @@ faster than the depth (11-17 s at 20 levels, minutes at 40), while the scan comp
 
 from __future__ import annotations
 
+import functools
 import math
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -29,9 +33,22 @@ from jaxtyping import Array, Float
 
 from . import quat
 from .pose import Pose
-from .skeleton import Skeleton
+from .skeleton import Skeleton, tree_levels
 
-__all__ = ["Transforms", "fk", "fk_serial", "fk_matrices", "world_positions", "SCAN_DEPTH"]
+__all__ = [
+    "Transforms",
+    "fk",
+    "fk_pose",
+    "fk_serial",
+    "fk_matrices",
+    "world_positions",
+    "compose_pose",
+    "level_plan",
+    "LevelPlan",
+    "planar_multiply",
+    "planar_rotate",
+    "SCAN_DEPTH",
+]
 
 # Trees with more depth levels than this run FK as a scan over levels. Measured (10,000 frames,
 # float32, benchmarks/bench_fk.py): unrolled, 12 levels compile in 1.9 s (gradient 7.7-8.4 s)
@@ -80,7 +97,8 @@ def _plan(skeleton: Skeleton):
     return plan, restore
 
 
-def _qmul(a, b):
+def planar_multiply(a, b):
+    """Hamilton product of quaternions given as component planes `(w, x, y, z)`."""
     aw, ax, ay, az = a
     bw, bx, by, bz = b
     return (
@@ -91,7 +109,8 @@ def _qmul(a, b):
     )
 
 
-def _qrot(q, v):
+def planar_rotate(q, v):
+    """Rotate vectors given as planes `(x, y, z)` by quaternion planes `(w, x, y, z)`."""
     w, x, y, z = q
     vx, vy, vz = v
     tx = 2.0 * (y * vz - z * vy)
@@ -152,8 +171,8 @@ def fk(skeleton: Skeleton, pose: Pose) -> Transforms:
             pr = _take(prev_r, parents)
             pp = _take(prev_p, parents)
             o = tuple(jnp.broadcast_to(off[c][bones], q[0].shape) for c in range(3))
-            r = _qmul(pr, q)
-            d = _qrot(pr, o)
+            r = planar_multiply(pr, q)
+            d = planar_rotate(pr, o)
             p = tuple(pp[c] + d[c] for c in range(3))
         r, p = jax.lax.optimization_barrier((r, p))
         out_r.append(r)
@@ -170,29 +189,50 @@ def fk(skeleton: Skeleton, pose: Pose) -> Transforms:
     return Transforms(rot_w, pos_w)
 
 
-def _scan_plan(skeleton: Skeleton):
-    """Levels padded to the widest one: bones `(levels, W)`, parent slots one level up
-    `(levels, W)` (padding repeats slot 0), and each bone's flat index `level * W + slot`."""
-    levels = skeleton.levels
+class LevelPlan(NamedTuple):
+    """A tree's depth levels padded to the widest one, for FK as a scan over levels.
+
+    `bones (levels, width)`: the bone in each slot (padding repeats the level's first bone);
+    `parent_slots (levels, width)`: each slot's parent slot one level up (0 for padding and the
+    root level); `valid (levels, width)`: real slots; `flat (bones,)`: each bone's flat slot
+    `level * width + k`.
+    """
+
+    width: int
+    bones: np.ndarray
+    parent_slots: np.ndarray
+    valid: np.ndarray
+    flat: np.ndarray
+
+
+@functools.lru_cache(maxsize=128)
+def level_plan(parents: tuple[int, ...]) -> LevelPlan:
+    """The padded level layout of the tree `parents` (stored parents first), cached."""
+    levels = tree_levels(parents)
     width = max(len(level) for level in levels)
     bones = np.zeros((len(levels), width), np.int32)
-    parents = np.zeros((len(levels), width), np.int32)
-    flat = np.zeros(skeleton.num_bones, np.int32)
+    slots = np.zeros((len(levels), width), np.int32)
+    valid = np.zeros((len(levels), width), bool)
+    flat = np.zeros(len(parents), np.int32)
     slot = {}
     for d, level in enumerate(levels):
         bones[d, : len(level)] = level
         bones[d, len(level) :] = level[0]
+        valid[d, : len(level)] = True
         for k, b in enumerate(level):
             slot[b] = k
             flat[b] = d * width + k
             if d:
-                parents[d, k] = slot[skeleton.parents[b]]
-    return width, bones, parents, flat
+                slots[d, k] = slot[parents[b]]
+    for a in (bones, slots, valid, flat):
+        a.flags.writeable = False
+    return LevelPlan(width, bones, slots, valid, flat)
 
 
 def _fk_scan(skeleton: Skeleton, q_planes, p_root, off):
     """The level compose as a scan; returns world `(bones, n, 4)` and `(bones, n, 3)`."""
-    width, bones, parents, flat = _scan_plan(skeleton)
+    plan = level_plan(skeleton.parents)
+    width, bones, parents, flat = plan.width, plan.bones, plan.parent_slots, plan.flat
     q_all = jnp.stack(q_planes)  # (4, bones, n)
     root = bones[0]
     r0 = q_all[:, root]  # (4, W, n); slots past the roots are padding
@@ -205,8 +245,8 @@ def _fk_scan(skeleton: Skeleton, q_planes, p_root, off):
         pr = tuple(prev_r[c][par] for c in range(4))
         pp = prev_p[:, par]
         o = tuple(jnp.broadcast_to(off[c][b], q[0].shape) for c in range(3))
-        r = jnp.stack(_qmul(pr, tuple(q)))
-        d = _qrot(pr, o)
+        r = jnp.stack(planar_multiply(pr, tuple(q)))
+        d = planar_rotate(pr, o)
         p = jnp.stack([pp[c] + d[c] for c in range(3)])
         return (r, p), (r, p)
 
@@ -218,6 +258,57 @@ def _fk_scan(skeleton: Skeleton, q_planes, p_root, off):
     rot = jnp.moveaxis(rs, 1, -1).reshape(slots, n, 4)[flat]  # (bones, n, 4)
     pos = jnp.moveaxis(ps, 1, -1).reshape(slots, n, 3)[flat]
     return rot, pos
+
+
+def compose_pose(
+    parents: tuple[int, ...], rotations: Array, root: Array, offsets: Array
+) -> tuple[Array, Array]:
+    """World rotations `(bones, 4)` and positions `(bones, 3)` of one pose of the tree
+    `parents`, as one `lax.scan` step per depth level over padded levels.
+
+    This is the form for a solver's inner loop (and `jax.jacfwd` through it): the scan body
+    compiles once whatever the tree, so a solver loop (FK and Jacobian, at init and step)
+    compiles in about a second where the unrolled level-parallel `fk` takes several, and at
+    run time it is within a factor of two of `fk` (measured, 1,000 CMU frames). `parents` may
+    be a sub-tree (a solver's target bones and their ancestors), so it takes arrays, not a
+    `Skeleton`.
+    """
+    plan = level_plan(tuple(parents))
+    idx, width = plan.bones, plan.width
+    valid = plan.valid[..., None]
+    q = jnp.where(valid, rotations[idx], jnp.asarray([1.0, 0.0, 0.0, 0.0], rotations.dtype))
+    o = jnp.where(valid, offsets[idx], 0.0)
+    r0 = q[0]
+    p0 = jnp.broadcast_to(root, (width, 3))
+
+    def level(carry, xs):
+        prev_r, prev_p = carry
+        q_l, o_l, parent = xs
+        pr = prev_r[parent]
+        r = quat.multiply(pr, q_l)
+        p = prev_p[parent] + quat.rotate(pr, o_l)
+        return (r, p), (r, p)
+
+    if idx.shape[0] == 1:
+        rs, ps = r0[None], p0[None]
+    else:
+        parent = jnp.asarray(plan.parent_slots[1:])
+        _, (rs, ps) = jax.lax.scan(level, (r0, p0), (q[1:], o[1:], parent))
+        rs = jnp.concatenate([r0[None], rs])
+        ps = jnp.concatenate([p0[None], ps])
+    return rs.reshape(-1, 4)[plan.flat], ps.reshape(-1, 3)[plan.flat]
+
+
+def fk_pose(skeleton: Skeleton, pose: Pose) -> Transforms:
+    """FK of a single pose (no batch axes) by `compose_pose`: the form solvers differentiate."""
+    if pose.rotations.ndim != 2:
+        raise ValueError(f"fk_pose takes one pose, got batch shape {pose.rotations.shape[:-2]}")
+    off = skeleton.offsets if pose.translations is None else pose.translations
+    dt = pose.rotations.dtype
+    rot, pos = compose_pose(
+        skeleton.parents, pose.rotations, pose.root_position.astype(dt), off.astype(dt)
+    )
+    return Transforms(rot, pos)
 
 
 def fk_serial(skeleton: Skeleton, pose: Pose) -> Transforms:

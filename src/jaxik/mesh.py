@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from . import _npquat
 from .pose import Motion, Pose
 from .skeleton import Skeleton
 
@@ -44,29 +45,12 @@ def rest_pose(skeleton: Skeleton) -> Pose:
     return Pose(skeleton.offsets[0], skeleton.rest_rotations)
 
 
-def _qmat(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
-
-
 def rest_world_transforms(skeleton: Skeleton) -> np.ndarray:
     """World 4x4 matrices `(bones, 4, 4)` of `rest_pose(skeleton)`, in float64 numpy."""
-    off = np.asarray(skeleton.offsets, dtype=np.float64)
-    rest = np.asarray(skeleton.rest_rotations, dtype=np.float64)
-    rest = rest / np.linalg.norm(rest, axis=-1, keepdims=True)
-    local = np.tile(np.eye(4), (skeleton.num_bones, 1, 1))
-    local[:, :3, :3] = _qmat(rest)
-    local[:, :3, 3] = off
-    world = np.empty_like(local)
-    for i, p in enumerate(skeleton.parents):
-        world[i] = local[i] if p < 0 else world[p] @ local[i]
+    rot, pos = skeleton.rest_world(root_offset=True)
+    world = np.tile(np.eye(4), (skeleton.num_bones, 1, 1))
+    world[:, :3, :3] = _npquat.to_matrix(rot)
+    world[:, :3, 3] = pos
     return world
 
 

@@ -9,10 +9,15 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-__all__ = ["Skeleton"]
+from . import _npquat
+
+__all__ = ["Skeleton", "tree_levels"]
 
 
-def _levels(parents: tuple[int, ...]) -> tuple[tuple[int, ...], ...]:
+def tree_levels(parents: Sequence[int]) -> tuple[tuple[int, ...], ...]:
+    """Bone indices grouped by depth (root level first) of a tree stored parents first: the
+    one place depth levels are computed (`Skeleton.levels`, FK's plans, the solvers' reduced
+    trees)."""
     depth = [0] * len(parents)
     for i, p in enumerate(parents):
         depth[i] = 0 if p < 0 else depth[p] + 1
@@ -119,7 +124,7 @@ class Skeleton(eqx.Module):
         self.offsets = offsets
         self.rest_rotations = rest_rotations
         self.end_sites = ends
-        self.levels = _levels(parents)
+        self.levels = tree_levels(parents)
         if channels is not None:
             channels = tuple(tuple(str(c) for c in ch) for ch in channels)
             if len(channels) != n:
@@ -185,22 +190,32 @@ class Skeleton(eqx.Module):
             inside[j] = p >= 0 and inside[p]
         return tuple(int(j) for j in np.flatnonzero(inside))
 
+    def rest_world(self, *, root_offset: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """World rotations `(bones, 4)` and positions `(bones, 3)` of the rest pose, in float64
+        numpy (no compilation, independent of JAX's x64 flag).
+
+        The root sits at the origin, or at its rest translation `offsets[0]` with
+        `root_offset=True` (where glTF rigs bind their meshes). Composed level by level, the
+        same convention as `jaxik.fk`.
+        """
+        off = np.asarray(self.offsets, dtype=np.float64)
+        rest = _npquat.normalize(np.asarray(self.rest_rotations, dtype=np.float64))
+        rot = np.empty_like(rest)
+        pos = np.empty_like(off)
+        root = self.levels[0]
+        rot[list(root)] = rest[list(root)]
+        pos[list(root)] = off[list(root)] if root_offset else 0.0
+        parents = np.asarray(self.parents)
+        for level in self.levels[1:]:
+            b = np.asarray(level)
+            p = parents[b]
+            pos[b] = pos[p] + _npquat.rotate(rot[p], off[b])
+            rot[b] = _npquat.multiply(rot[p], rest[b])
+        return rot, pos
+
     def rest_world_positions(self) -> np.ndarray:
         """World positions `(bones, 3)` of the rest pose with the root at the origin (numpy)."""
-        off = np.asarray(self.offsets, dtype=np.float64)
-        rest = np.asarray(self.rest_rotations, dtype=np.float64)
-        rot = np.zeros_like(rest)
-        pos = np.zeros_like(off)
-        for i, p in enumerate(self.parents):
-            if p < 0:
-                rot[i] = rest[i]
-                continue
-            w1, v1 = rot[p][0], rot[p][1:]
-            t = 2.0 * np.cross(v1, off[i])
-            pos[i] = pos[p] + off[i] + w1 * t + np.cross(v1, t)
-            w2, v2 = rest[i][0], rest[i][1:]
-            rot[i] = np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
-        return pos
+        return self.rest_world()[1]
 
     def up_axis(self) -> int:
         """Guess of the up axis (1 for Y, 2 for Z): the larger rest extent of the two."""
@@ -214,9 +229,7 @@ class Skeleton(eqx.Module):
     def tree(self) -> str:
         """The bone tree as indented text, one bone a line."""
         lines = []
-        depth = [0] * self.num_bones
-        for i, p in enumerate(self.parents):
-            depth[i] = 0 if p < 0 else depth[p] + 1
+        depth = {b: d for d, level in enumerate(self.levels) for b in level}
 
         def visit(i: int) -> None:
             tag = " (End Site)" if self.end_sites[i] else ""

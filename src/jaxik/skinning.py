@@ -34,7 +34,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import quat
-from .fk import Transforms, _qrot, fk
+from .fk import Transforms, fk, planar_multiply, planar_rotate
 from .mesh import Mesh
 from .pose import Motion, Pose
 from .skeleton import Skeleton
@@ -387,17 +387,6 @@ def linear_blend(
     return _lbs_blocks(mesh, *_world(mesh, transforms), normals, out)
 
 
-def _qmul_planes(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
-
-
 def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False, out=None):
     """Dual-quaternion skinning of `mesh` by world `transforms` (any batch shape).
 
@@ -431,11 +420,11 @@ def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False
         qwp = tuple(qw[..., c].T for c in range(4))
         pwp = tuple(pw[..., c].T for c in range(3))
         qip = tuple(qi[:, c][:, None] for c in range(4))
-        r = _qmul_planes(qwp, qip)  # skinning rotation, (J, b) planes
+        r = planar_multiply(qwp, qip)  # skinning rotation, (J, b) planes
         ti = tuple(ib[:, c, 3][:, None] for c in range(3))
-        rot_ti = _qrot(qwp, ti)
+        rot_ti = planar_rotate(qwp, ti)
         t = tuple(pwp[c] + rot_ti[c] for c in range(3))
-        d = _qmul_planes((jnp.zeros_like(t[0]), *t), r)
+        d = planar_multiply((jnp.zeros_like(t[0]), *t), r)
         d = tuple(0.5 * x for x in d)
         # gathers as one-hot products: XLA:CPU runs these far faster than row gathers
         planes = jnp.concatenate([*r, *d], axis=0).reshape(8, nj, -1)  # (8, J, b)
@@ -460,11 +449,11 @@ def dual_quaternion(mesh: Mesh, transforms: Transforms, *, normals: bool = False
             v0[0] * ve[1] - v0[1] * ve[0],
         )
         trans = tuple(2.0 * (w0 * ve[c] - we * v0[c] + cr[c]) for c in range(3))
-        p = _qrot(c0, tuple(v[c] for c in range(3)))
+        p = planar_rotate(c0, tuple(v[c] for c in range(3)))
         out = jnp.stack([p[c] + trans[c] for c in range(3)], axis=-1).transpose(1, 0, 2)
         if not normals:
             return out
-        nr = _qrot(c0, tuple(nrm0[c] for c in range(3)))
+        nr = planar_rotate(c0, tuple(nrm0[c] for c in range(3)))
         return out, jnp.stack(nr, axis=-1).transpose(1, 0, 2)
 
     res = _by_chunks(blend, qw.reshape(n, -1, 4), pw.reshape(n, -1, 3), out=_flat_out(out, n, nv))

@@ -24,9 +24,10 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from .. import quat
+from ..fk import Transforms, fk_pose
 from ..pose import Pose
 from ..skeleton import Skeleton
-from ._param import _AbstractParam, world_transforms
+from ._param import _AbstractParam
 from ._problem import OrientationTarget, PositionTarget
 from ._solvers import AbstractIKSolver, _cost
 
@@ -137,7 +138,7 @@ def _limbs_pose(
     targets: Array,
     swivels: Array,
     hinges: Array,
-    world: tuple[Array, Array],
+    world: Transforms,
     end_rotations: tuple[Array | None, ...],
 ) -> tuple[Pose, Array]:
     """Solve disjoint limbs of `pose` at once (one vmapped `two_bone`).
@@ -147,7 +148,7 @@ def _limbs_pose(
     per limb. The hinge comes from the bend of `pose_for_axis` (the initial pose), so that
     it stays fixed while an outer solver moves the rest of the body.
     """
-    rot_w, pos_w = world
+    rot_w, pos_w = world.rotations, world.positions
     off = skeleton.offsets if pose.translations is None else pose.translations
     dt = pose.rotations.dtype
     off = off.astype(dt)
@@ -213,7 +214,7 @@ def solve_limb(
     limb = _chain(skeleton, limb)
     er = None if end_rotation is None else jnp.asarray(end_rotation)
     dt = pose.rotations.dtype
-    world = world_transforms(skeleton, pose)
+    world = fk_pose(skeleton, pose)
     new, ok = _limbs_pose(
         skeleton,
         pose,
@@ -299,7 +300,7 @@ class AnalyticLimb(AbstractIKSolver):
             pos.position.astype(dt)[None],
             jnp.full((1,), self.swivel, dt),
             _hinge_rows([self.hinge], dt),
-            world_transforms(sk, pose0),
+            fk_pose(sk, pose0),
             (er,),
         )
         slot = {b: k for k, b in enumerate(param.free)}

@@ -8,7 +8,6 @@ the `_AbstractParam` interface.
 from __future__ import annotations
 
 import abc
-import functools
 
 import equinox as eqx
 import jax
@@ -17,8 +16,8 @@ import numpy as np
 from jaxtyping import Array
 
 from .. import quat
+from ..fk import compose_pose
 from ..pose import Pose
-from ..skeleton import Skeleton
 from ._problem import OrientationTarget, PositionTarget, Problem
 
 
@@ -165,93 +164,6 @@ def _limit_rows(rest: Array, q: Array, axis: Array, cone, lo, hi, weight) -> Arr
     return jnp.concatenate([over_cone, outside])
 
 
-# ----------------------------------------------------------------------------------------------
-# A compact FK for the solvers' inner loop: one `lax.scan` step per depth level over padded
-# levels. The body is compiled once whatever the tree, so a solver loop (FK + Jacobian, twice:
-# init and step) compiles in about a second where the unrolled level-parallel `fk` takes
-# several; at run time it is within a factor of two of `fk` (measured, 1000 CMU frames).
-
-
-class _ScanPlan(eqx.Module):
-    """Static padded level layout of a tree stored parents-first (root = bone 0)."""
-
-    idx: tuple[tuple[int, ...], ...]  # (levels, width) bone per slot (0 where padding)
-    parent_slot: tuple[tuple[int, ...], ...]  # (levels, width) parent's slot one level up
-    valid: tuple[tuple[bool, ...], ...]
-    where: tuple[int, ...]  # flat slot of each bone
-
-    @staticmethod
-    def build(parents: tuple[int, ...]) -> _ScanPlan:
-        depth = [0] * len(parents)
-        for i, p in enumerate(parents):
-            depth[i] = 0 if p < 0 else depth[p] + 1
-        levels = [[i for i, d in enumerate(depth) if d == lv] for lv in range(max(depth) + 1)]
-        width = max(len(lv) for lv in levels)
-        idx = np.zeros((len(levels), width), np.int32)
-        par = np.zeros((len(levels), width), np.int32)
-        valid = np.zeros((len(levels), width), bool)
-        slot = {}
-        for d, lv in enumerate(levels):
-            for k, b in enumerate(lv):
-                slot[b] = (d, k)
-                idx[d, k], valid[d, k] = b, True
-                if d:
-                    par[d, k] = slot[parents[b]][1]
-        where = tuple(slot[b][0] * width + slot[b][1] for b in range(len(parents)))
-        return _ScanPlan(
-            tuple(map(tuple, idx.tolist())),
-            tuple(map(tuple, par.tolist())),
-            tuple(map(tuple, valid.tolist())),
-            where,
-        )
-
-
-def _scan_fk(plan: _ScanPlan, rot: Array, root: Array, off: Array) -> tuple[Array, Array]:
-    """World rotations `(bones, 4)` and positions `(bones, 3)` of one pose."""
-    idx = np.asarray(plan.idx, np.int32)
-    valid = np.asarray(plan.valid, bool)[..., None]
-    width = idx.shape[1]
-    q = jnp.where(valid, rot[idx], jnp.asarray([1.0, 0.0, 0.0, 0.0], rot.dtype))
-    o = jnp.where(valid, off[idx], 0.0)
-    r0 = q[0]
-    p0 = jnp.broadcast_to(root, (width, 3))
-
-    def level(carry, xs):
-        prev_r, prev_p = carry
-        q_l, o_l, parent = xs
-        pr = prev_r[parent]
-        r = quat.multiply(pr, q_l)
-        p = prev_p[parent] + quat.rotate(pr, o_l)
-        return (r, p), (r, p)
-
-    if idx.shape[0] == 1:
-        rs, ps = r0[None], p0[None]
-    else:
-        parent = jnp.asarray(np.asarray(plan.parent_slot, np.int32)[1:])
-        _, (rs, ps) = jax.lax.scan(level, (r0, p0), (q[1:], o[1:], parent))
-        rs = jnp.concatenate([r0[None], rs])
-        ps = jnp.concatenate([p0[None], ps])
-    where = np.asarray(plan.where, np.int32)
-    return rs.reshape(-1, 4)[where], ps.reshape(-1, 3)[where]
-
-
-@functools.lru_cache(maxsize=64)
-def _plan_for(parents: tuple[int, ...]) -> _ScanPlan:
-    return _ScanPlan.build(parents)
-
-
-def world_transforms(skeleton: Skeleton, pose: Pose) -> tuple[Array, Array]:
-    """World rotations and positions of every bone of one pose, by the scan FK."""
-    off = skeleton.offsets if pose.translations is None else pose.translations
-    dt = pose.rotations.dtype
-    return _scan_fk(
-        _plan_for(skeleton.parents), pose.rotations, pose.root_position.astype(dt), off.astype(dt)
-    )
-
-
-# ----------------------------------------------------------------------------------------------
-
-
 class _FullBody(_AbstractParam):
     """Root translation (3, if free) and a displacement `v_j` per free bone (3 each).
 
@@ -272,7 +184,7 @@ class _FullBody(_AbstractParam):
     ori_mask: tuple[tuple[bool, ...], ...] = eqx.field(static=True)
     limit_slots: tuple[int, ...] = eqx.field(static=True)  # index into `free` per limit
     limit_data: tuple = eqx.field(static=True)
-    plan: _ScanPlan = eqx.field(static=True)
+    reduced_parents: tuple[int, ...] = eqx.field(static=True)  # parents within `reduced`
 
     def __init__(self, problem: Problem, pose0: Pose):
         sk = problem.skeleton
@@ -304,8 +216,8 @@ class _FullBody(_AbstractParam):
         free = tuple(sorted(b for b in movers if b not in locked and not sk.end_sites[b]))
         self.reduced = tuple(sorted(closure))
         slot = {b: k for k, b in enumerate(self.reduced)}
-        self.plan = _ScanPlan.build(
-            tuple(-1 if k == 0 else slot[sk.parents[b]] for k, b in enumerate(self.reduced))
+        self.reduced_parents = tuple(
+            -1 if k == 0 else slot[sk.parents[b]] for k, b in enumerate(self.reduced)
         )
         self.free = free
         self.free_slots = tuple(slot[b] for b in free)
@@ -372,7 +284,7 @@ class _FullBody(_AbstractParam):
         else:
             off = base.translations[red]
         root = base.root_position + self.problem.scale * t
-        rot_w, pos_w = _scan_fk(self.plan, rot, root, off)
+        rot_w, pos_w = compose_pose(self.reduced_parents, rot, root, off)
         return rot_w, pos_w, qf
 
     # -- residuals -------------------------------------------------------------------------

@@ -21,11 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from .. import quat
+from .. import _npquat, quat
+from ..fk import fk_pose
 from ..pose import Pose
 from ..skeleton import Skeleton
 from ._limb import _chain, _limbs_pose
-from ._param import _AbstractParam, _FullBody, world_transforms
+from ._param import _AbstractParam, _FullBody
 from ._problem import OrientationTarget, PositionTarget, Problem
 from ._solvers import AbstractIKSolver, LevenbergMarquardt
 
@@ -167,7 +168,7 @@ def guess_limbs(skeleton: Skeleton) -> LimbMap:
         spine = tuple(reversed(skeleton.ancestors(arms[0])))[1:-1]
     names = skeleton.names
     try:
-        hinges = _rest_hinges(skeleton, found, np.asarray(skeleton.offsets, np.float64))
+        hinges = _rest_hinges(skeleton, found)
     except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
         hinges = {}  # traced skeleton: WholeBody derives them in the traced graph instead
     return LimbMap(
@@ -178,27 +179,9 @@ def guess_limbs(skeleton: Skeleton) -> LimbMap:
     )
 
 
-def _np_qmul(a, b):
-    w1, v1, w2, v2 = a[0], a[1:], b[0], b[1:]
-    return np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
-
-
-def _np_qrot(q, v):
-    t = 2.0 * np.cross(q[1:], v)
-    return v + q[0] * t + np.cross(q[1:], t)
-
-
-def _rest_hinges(skeleton: Skeleton, limbs, offsets: np.ndarray) -> dict[str, np.ndarray]:
+def _rest_hinges(skeleton: Skeleton, limbs) -> dict[str, np.ndarray]:
     """`_default_hinges` in numpy, for a concrete skeleton (no compilation needed)."""
-    rest = np.asarray(skeleton.rest_rotations, np.float64)
-    rot = np.zeros_like(rest)
-    pos = np.zeros_like(offsets)
-    for i, p in enumerate(skeleton.parents):
-        if p < 0:
-            rot[i] = rest[i]
-        else:
-            pos[i] = pos[p] + _np_qrot(rot[p], offsets[i])
-            rot[i] = _np_qmul(rot[p], rest[i])
+    rot, pos = skeleton.rest_world()
     return _hinges_from_rest(skeleton, limbs, rot, pos, np)
 
 
@@ -233,17 +216,16 @@ def _hinges_from_rest(skeleton, limbs, rot, pos, xp):
         h = h / xp.maximum(xp.sqrt(xp.sum(h * h)), 1e-30)
         q = rot[u]
         conj = q * xp.asarray([1.0, -1.0, -1.0, -1.0], dt)
-        if xp is np:
-            out[name] = _np_qrot(conj, h)
-        else:
-            out[name] = quat.rotate(conj, h)  # into the upper bone's frame
+        # into the upper bone's frame
+        out[name] = _npquat.rotate(conj, h) if xp is np else quat.rotate(conj, h)
     return out
 
 
 def _default_hinges(skeleton: Skeleton, limbs: dict[str, tuple[int, int, int]]) -> dict:
     """Hinge axes (upper-bone frame) for straight limbs, from the rest pose (traceable)."""
     dt = skeleton.offsets.dtype
-    rot, pos = world_transforms(skeleton, Pose(jnp.zeros(3, dt), skeleton.rest_rotations))
+    world = fk_pose(skeleton, Pose(jnp.zeros(3, dt), skeleton.rest_rotations))
+    rot, pos = world.rotations, world.positions
     return _hinges_from_rest(skeleton, limbs, rot, pos, jnp)
 
 
@@ -337,7 +319,7 @@ class _WholeBodyParam(_AbstractParam):
         pose = Pose(root, rot, pose0.translations)
         if not self.limbs:
             return pose
-        world = world_transforms(self.problem.skeleton, pose)
+        world = fk_pose(self.problem.skeleton, pose)
         tg = self.problem.targets
         solved, _ = _limbs_pose(
             self.problem.skeleton,

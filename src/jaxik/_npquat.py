@@ -1,0 +1,160 @@
+"""Quaternions in numpy (wxyz, float64): the twin of `jaxik.quat` for code that must not
+compile or depend on JAX's x64 flag (file readers and writers, rest-pose set-up).
+
+`jaxik.quat` is the differentiable, jittable version; tests check the two agree.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+AXIS = {"x": 0, "y": 1, "z": 2}
+IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product `a b`, broadcasting over leading axes."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    aw, av = a[..., :1], a[..., 1:]
+    bw, bv = b[..., :1], b[..., 1:]
+    w = aw * bw - np.sum(av * bv, -1, keepdims=True)
+    v = aw * bv + bw * av + np.cross(av, bv)
+    return np.concatenate([w, v], -1)
+
+
+def conjugate(q: np.ndarray) -> np.ndarray:
+    return np.asarray(q, np.float64) * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors `v (..., 3)` by unit quaternions `q (..., 4)`."""
+    q, v = np.asarray(q, np.float64), np.asarray(v, np.float64)
+    u = q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + q[..., :1] * t + np.cross(u, t)
+
+
+def normalize(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions; zero (or tiny) ones become the identity."""
+    q = np.asarray(q, np.float64)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(n > 1e-12, q / np.where(n > 1e-12, n, 1.0), IDENTITY)
+
+
+def to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices `(..., 3, 3)` of quaternions `(..., 4)` (normalised first)."""
+    w, x, y, z = np.moveaxis(normalize(q), -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def from_matrix(m: np.ndarray) -> np.ndarray:
+    """Unit quaternions (w >= 0) of rotation matrices `(..., 3, 3)` (Shepperd's method)."""
+    m = np.asarray(m, dtype=np.float64)
+    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    rows = [
+        [
+            1 + tr,
+            m[..., 2, 1] - m[..., 1, 2],
+            m[..., 0, 2] - m[..., 2, 0],
+            m[..., 1, 0] - m[..., 0, 1],
+        ],
+        [
+            m[..., 2, 1] - m[..., 1, 2],
+            1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
+            m[..., 0, 1] + m[..., 1, 0],
+            m[..., 0, 2] + m[..., 2, 0],
+        ],
+        [
+            m[..., 0, 2] - m[..., 2, 0],
+            m[..., 0, 1] + m[..., 1, 0],
+            1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
+            m[..., 1, 2] + m[..., 2, 1],
+        ],
+        [
+            m[..., 1, 0] - m[..., 0, 1],
+            m[..., 0, 2] + m[..., 2, 0],
+            m[..., 1, 2] + m[..., 2, 1],
+            1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2],
+        ],
+    ]
+    cands = np.stack([np.stack(r, -1) for r in rows], -2)
+    pivots = np.stack([tr, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]], -1)
+    best = np.argmax(pivots, axis=-1)
+    q = np.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0, -q, q)
+
+
+def slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Shortest-arc slerp, `t` broadcasting over the leading axes."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    t = np.asarray(t, dtype=np.float64)[..., None]
+    d = np.sum(a * b, -1, keepdims=True)
+    b = np.where(d < 0, -b, b)
+    d = np.abs(d)
+    theta = np.arccos(np.clip(d, -1.0, 1.0))
+    s = np.sin(theta)
+    close = s < 1e-9
+    safe = np.where(close, 1.0, s)
+    wa = np.where(close, 1 - t, np.sin((1 - t) * theta) / safe)
+    wb = np.where(close, t, np.sin(t * theta) / safe)
+    return normalize(wa * a + wb * b)
+
+
+def about_axis(axis: int, angle: np.ndarray) -> np.ndarray:
+    """Rotations by `angle` (radians) about coordinate axis 0, 1 or 2."""
+    angle = np.asarray(angle, np.float64)
+    q = np.zeros((*angle.shape, 4))
+    q[..., 0] = np.cos(0.5 * angle)
+    q[..., axis + 1] = np.sin(0.5 * angle)
+    return q
+
+
+def from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotations by `angle` (radians) about unit vectors `axis (..., 3)`."""
+    axis, angle = np.asarray(axis, np.float64), np.asarray(angle, np.float64)[..., None]
+    return np.concatenate([np.cos(0.5 * angle), np.sin(0.5 * angle) * axis], -1)
+
+
+def arc(c: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Shortest-arc rotations turning directions `c` into directions `d`."""
+    c = np.asarray(c, np.float64)
+    d = np.asarray(d, np.float64)
+    c = c / np.linalg.norm(c, axis=-1, keepdims=True)
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    q = np.concatenate([1.0 + np.sum(c * d, -1, keepdims=True), np.cross(c, d)], axis=-1)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def from_euler(degrees: np.ndarray, axes: str) -> np.ndarray:
+    """Intrinsic rotations about `axes` (one to three of "xyz", in order) of angles in degrees
+    `(..., len(axes))`."""
+    angles = np.deg2rad(np.asarray(degrees, np.float64))
+    q = about_axis(AXIS[axes[0]], angles[..., 0])
+    for k in range(1, len(axes)):
+        q = multiply(q, about_axis(AXIS[axes[k]], angles[..., k]))
+    return q
+
+
+def to_euler(q: np.ndarray, order: str) -> np.ndarray:
+    """Intrinsic Euler angles in degrees, the twin of `quat.to_euler(q, order, degrees=True)`:
+    same formulas and gimbal-lock rule (middle angle in [-90, 90]; at lock the last is 0)."""
+    m = to_matrix(q)
+    i, j, k = (AXIS[c] for c in order)
+    s = 1.0 if (j - i) % 3 == 1 else -1.0
+    b = np.arctan2(s * m[..., i, k], np.sqrt(m[..., i, i] ** 2 + m[..., i, j] ** 2))
+    locked = np.sqrt(m[..., i, i] ** 2 + m[..., i, j] ** 2) < 1e-7
+    a = np.where(
+        locked,
+        np.arctan2(s * m[..., k, j], m[..., j, j]),
+        np.arctan2(-s * m[..., j, k], m[..., k, k]),
+    )
+    c = np.where(locked, 0.0, np.arctan2(-s * m[..., i, j], m[..., i, i]))
+    return np.rad2deg(np.stack([a, b, c], axis=-1))
