@@ -78,8 +78,6 @@ def main(argv=None):
         guess_limbs,
         solve_clip,
     )
-    from jaxik.solvers._driver import _per_frame, _with_targets
-    from jaxik.solvers._param import _FullBody
 
     sk, motion = load_bvh(_data())
     dtype = jnp.float64 if args.x64 else jnp.float32
@@ -136,11 +134,15 @@ def main(argv=None):
         run("WholeBody(GaussNewton), 13 DOF", problem, WholeBody(guess_limbs(sk), GaussNewton()))
 
     # -- baseline 1: optimistix LM vmapped over the clip, its own loop and Jacobian ---------
-    arrays = _per_frame(problem, n)
-    base = _with_targets(problem, jtu.tree_map(lambda a: a[0], arrays))
+    # per frame: the target positions, and the same residuals and Jacobian as the solvers'
+    arrays = tuple(t.position for t in targets)
+
+    def one_param(arr, pose):
+        one = Problem(sk, [PositionTarget(b, p) for b, p in zip(BONES, arr, strict=True)])
+        return LevenbergMarquardt().parameterise(one, pose)
 
     def optx_one(arr, pose):
-        param = _FullBody(_with_targets(base, arr), pose)
+        param = one_param(arr, pose)
         sol = optx.least_squares(
             lambda x, _: param.residual_rows(x),
             optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6),
@@ -163,9 +165,6 @@ def main(argv=None):
     print(f"  {rows[-1][0]:34s} {n / r_optx:9.0f} solves/s  compile {c_optx:.2f} s", flush=True)
 
     # -- baseline 2: scipy least_squares frame by frame, same residuals and Jacobian --------
-    def one_param(arr, pose):
-        return _FullBody(_with_targets(base, arr), pose)
-
     res_fn = eqx.filter_jit(lambda x, arr, pose: one_param(arr, pose).residual_rows(x))
     jac_fn = eqx.filter_jit(lambda x, arr, pose: one_param(arr, pose).linearise(x)[1])
     m = min(args.scipy_frames, n)

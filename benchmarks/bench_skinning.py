@@ -302,7 +302,7 @@ def bench_cmu(frames: int, quick: bool, nv: int = 50_000, chunk: int = 256) -> N
         sk, motion = load_bvh(path)
         what = "cmu_01_01.bvh"
     else:
-        from jaxik.character import default_skeleton, walk_cycle
+        from jaxik.examples import default_skeleton, walk_cycle
 
         sk, motion = default_skeleton(), walk_cycle(120)
         what = "the built-in skeleton (cmu_01_01.bvh or load_bvh unavailable)"

@@ -1,4 +1,5 @@
-"""Shared fixtures: x64 for numerics, the shared real-data folder, random rotations."""
+"""Shared fixtures: x64 for numerics, the shared real-data folder, random rotations, the one
+table of IK solvers, the CMU-named humanoid."""
 
 from __future__ import annotations
 
@@ -29,6 +30,40 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("JAXIK_SHARED_DATA", REPO.parent / "shared" / "data"))
 BVH_DIR = SHARED_DATA / "bvh"
 GLTF_DIR = SHARED_DATA / "gltf"
+
+
+def solver_table():
+    """Every Jacobian IK solver, and the optimistix reference, as tests compare them; with
+    `max_steps(name)` the step budget each needs (the transpose method converges linearly)."""
+    import optimistix as optx
+
+    from jaxik.solvers import (
+        DampedLeastSquares,
+        GaussNewton,
+        JacobianTranspose,
+        LevenbergMarquardt,
+        Optimistix,
+        PseudoInverse,
+        SelectivelyDampedLeastSquares,
+    )
+
+    return {
+        "transpose": JacobianTranspose(atol=1e-6),
+        "pinv": PseudoInverse(),
+        "dls": DampedLeastSquares(1e-3),
+        "sdls": SelectivelyDampedLeastSquares(),
+        "gn": GaussNewton(),
+        "lm": LevenbergMarquardt(),
+        "optx": Optimistix(optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12)),
+    }
+
+
+SOLVERS = solver_table()
+STEPS = {"transpose": 20000, "sdls": 200}
+
+
+def max_steps(name: str, default: int = 200) -> int:
+    return STEPS.get(name, default)
 
 
 def shared_file(*parts: str) -> Path:
@@ -85,6 +120,14 @@ def pytest_collection_modifyitems(items):
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="session")
+def cmu_humanoid():
+    """CMU subject 01's skeleton with CMU bone names (`jaxik.examples.humanoid("cmu")`)."""
+    from jaxik.examples import humanoid
+
+    return humanoid("cmu")
 
 
 def rest_on_the_floor(skeleton, motion, seed: int = 0):

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from conftest import shared_file
-from jaxik.character import default_character
 from jaxik.demo import reach_target
 from jaxik.editing import Reach, detect_contacts, edit
+from jaxik.examples import default_character
 from jaxik.io import load_bvh
 from jaxik.solvers import guess_limbs
 
@@ -55,7 +55,8 @@ def np_fk(skeleton, motion) -> np.ndarray:
 
 def clip(name: str, frames: int | None = None):
     if name == "builtin":
-        sk, m = default_character(150, 30.0)
+        c = default_character(150, 30.0)
+        sk, m = c.skeleton, c.motion
     else:
         sk, m = load_bvh(shared_file("bvh", name))
     return sk, (m if frames is None else m[:frames])

@@ -22,13 +22,11 @@ from conftest import shared_file
 from jaxik.bspline import (
     BSpline,
     MultilevelBSpline,
-    evaluate_displacement,
     fit_ba,
-    fit_displacement,
-    fit_displacement_multilevel,
     fit_multilevel,
     fit_quasi_interpolant,
 )
+from jaxik.editing import evaluate_displacement, fit_displacement, fit_displacement_multilevel
 
 T0, T1, CELLS = 0.5, 2.5, 16  # the lattice most tests share
 H = (T1 - T0) / CELLS
@@ -283,11 +281,12 @@ def test_padded_fit_with_traced_cells_equals_the_static_fit():
     """The fit editing uses: cell count traced, control points in a longer buffer. Equal to
     `fit_quasi_interpolant` on that many cells, for channels constrained everywhere, from
     t = 16 on, only inside 12..20 (partial domain) and nowhere; exactly zero past the curve."""
-    from jaxik.bspline import _fit_qi_grouped, _weight_groups
+    # internal: the traced-cells kernel editing uses, checked against the public fit
+    from jaxik._bspline_fits import fit_qi_grouped, weight_groups
 
     size = 48
     eps = 1000 * np.finfo(float).eps
-    fit = jax.jit(lambda t, v, w, g, c: _fit_qi_grouped(t, v, w, g, 0.0, 40.0, eps, c, size))
+    fit = jax.jit(lambda t, v, w, g, c: fit_qi_grouped(t, v, w, g, 0.0, 40.0, eps, c, size))
     rng = np.random.default_rng(5)
     t = np.concatenate([np.arange(41.0), rng.uniform(0, 40, 400)])  # frames and scattered
     values = np.stack([np.sin(t / 5), np.cos(t / 3), (t / 40) ** 3, np.sin(t)], axis=1)
@@ -295,7 +294,7 @@ def test_padded_fit_with_traced_cells_equals_the_static_fit():
     w[t < 16, 1] = 0.0
     w[(t < 12) | (t > 20), 2] = 0.0
     w[:, 3] = 0.0
-    columns, group = _weight_groups(w, 4)
+    columns, group = weight_groups(w, 4)
     # Tolerance: a window that samples cover in small part fits a cubic extrapolated over
     # several cells, and the two paths' different rounding grows there to ~1e-6 relative
     # (1e-9 elsewhere); a wrong cell count or offset gives errors of order 1.
@@ -664,26 +663,13 @@ def test_gathered_moments_equal_the_scatter_and_differentiate():
     """Sorted dense samples (a clip's frames) take the gather path for the data moments; it
     equals the plain scatter, and derivatives (which use the scatter) match finite
     differences."""
-    from jaxik.bspline import _pull_data, _push_data, _row_sums
-
-    rng = np.random.default_rng(12)
-    n, size = 600, 40
-    row = rng.integers(0, 2 * size + 1, n).astype(np.int32)  # cells, then knots at `size + k`
-    row = row[np.argsort(np.where(row < size, 2 * row + 1, 2 * (row - size)))]  # in time order
-    coef = rng.uniform(0.1, 1.0, (n, 4))
-    coef[row >= size, 1:] = 0
-    values = rng.normal(size=(n, 3))
-    timed = np.where(row < size, 2 * row + 1, 2 * (row - size))
-    count = np.bincount(timed, minlength=2 * size + 1)
-    pushed = _push_data(jnp.asarray(coef), jnp.asarray(values), jnp.asarray(row), size)
-    pulled = _pull_data(jnp.asarray(coef), jnp.asarray(values), jnp.asarray(count))
-    chosen = _row_sums(jnp.asarray(coef), jnp.asarray(values), jnp.asarray(row), size)
-    for a, b, c in zip(pushed, pulled, chosen, strict=True):
-        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-12)
-        np.testing.assert_allclose(np.asarray(c), np.asarray(a), atol=1e-12)
-
     t = np.linspace(0.0, 2.0, 800)  # sorted and dense: the gather path
     z = np.stack([np.sin(3 * t), np.cos(t)], axis=-1)
+    perm = np.random.default_rng(12).permutation(len(t))  # out of order: the scatter path
+    gathered = fit_quasi_interpolant(t, z, 25, t0=0.0, t1=2.0).control_points
+    scattered = fit_quasi_interpolant(t[perm], z[perm], 25, t0=0.0, t1=2.0).control_points
+    np.testing.assert_allclose(np.asarray(gathered), np.asarray(scattered), rtol=0, atol=1e-12)
+    assert not np.array_equal(np.asarray(gathered), np.asarray(scattered))  # two summations
 
     def loss(values, times):
         return jnp.sum(fit_quasi_interpolant(times, values, 25, t0=0.0, t1=2.0)(GRID / 2) ** 3)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from jaxik.character import default_character
 from jaxik.cli import main
+from jaxik.examples import default_character
 from jaxik.fk import fk_serial
 from jaxik.io import load_bvh, save_bvh
 
@@ -43,7 +43,8 @@ def test_demo_writes_valid_files(demo_dir, capsys):
         "report.md",
     } <= names
     sk, m = load_bvh(demo_dir / "edited.bvh")
-    ref_sk, ref_m = default_character(150, 30.0)
+    ref = default_character(150, 30.0)
+    ref_sk, ref_m = ref.skeleton, ref.motion
     assert sk.names == ref_sk.names and m.num_frames == ref_m.num_frames
     # the edit changed the motion, and the feet are still on the floor
     before = np.asarray(fk_serial(ref_sk, ref_m.pose).positions)
@@ -59,7 +60,8 @@ def test_demo_writes_valid_files(demo_dir, capsys):
 
 
 def _walk_bvh(tmp_path):
-    sk, m = default_character(60, 30.0)
+    walker = default_character(60, 30.0)
+    sk, m = walker.skeleton, walker.motion
     path = tmp_path / "walk.bvh"
     save_bvh(path, sk, m)
     return path, sk, m
@@ -83,7 +85,8 @@ def _edit_args(path, out, goal):
 
 @pytest.mark.slow
 def test_edit_command_end_to_end(demo_dir, tmp_path, capsys):
-    sk, m = default_character(150, 30.0)
+    walker = default_character(150, 30.0)
+    sk, m = walker.skeleton, walker.motion
     path = tmp_path / "walk.bvh"
     save_bvh(path, sk, m)
     pos = np.asarray(fk_serial(sk, m.pose).positions)
@@ -167,13 +170,13 @@ def test_unreachable_reach_exits_1_names_it_and_writes_nothing(tmp_path, capsys)
 
 
 @pytest.mark.parametrize(
-    "text, expected",
+    "reach, message",
     [
-        ("RightHand@12=1,2,3", ("RightHand", 12, (1.0, 2.0, 3.0))),
-        ("RightHand@10:20=1,2,3", ("RightHand", (10, 20), (1.0, 2.0, 3.0))),
+        ("RightHand@60=1,2,3", "--reach 'RightHand@60=1,2,3': frame 60 is out of range 0..59"),
+        ("RightHand@50:70=1,2,3", "frames 50:70 must satisfy 0 <= start < stop <= 60"),
     ],
 )
-def test_parse_reach_frame_or_range(text, expected):
-    from jaxik._cli_edit import parse_reach
-
-    assert parse_reach(text) == expected
+def test_reach_is_a_frame_or_a_range(tmp_path, capsys, reach, message):
+    path, *_ = _walk_bvh(tmp_path)
+    assert main(["edit", str(path), "-o", str(tmp_path / "o.bvh"), "--reach", reach]) == 2
+    assert message in capsys.readouterr().err

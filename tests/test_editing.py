@@ -6,8 +6,8 @@ import jax
 import numpy as np
 import pytest
 
-from jaxik.character import default_character
 from jaxik.editing import Lock, Pin, Reach, detect_contacts, edit
+from jaxik.examples import default_character
 from jaxik.fk import fk_serial
 from jaxik.io import parse_bvh_string
 from jaxik.io.bvh import format_bvh_string
@@ -25,7 +25,8 @@ def _positions(sk, motion):
 @pytest.fixture(scope="module")
 def walk_edit():
     """Two reaches (one with the spine locked nowhere) and planted feet on the built-in walk."""
-    sk, m = default_character(120, 30.0)
+    c = default_character(120, 30.0)
+    sk, m = c.skeleton, c.motion
     before = _positions(sk, m)
     hand = sk.index("RightHand")
     up = np.array([0.0, 0.3, 0.25])
@@ -137,7 +138,8 @@ def test_flat_skeleton_edits():
 def test_edit_is_exactly_zero_outside_the_reach_and_its_ease(base_cells):
     """Whatever the cell width (16 cells: 15 frames, as wide as the ease), every channel of
     every frame outside the reach plus its ease is bit-identical to the input."""
-    sk, m = default_character(241, 30.0)
+    c = default_character(241, 30.0)
+    sk, m = c.skeleton, c.motion
     before = _positions(sk, m)
     target = before[60, sk.index("RightHand")] + [0.0, 0.2, 0.2]
     # the zeroing is the fit's, whatever the IK: LM compiles fastest
@@ -160,7 +162,8 @@ def test_edit_is_exactly_zero_outside_the_reach_and_its_ease(base_cells):
 
 
 def test_bad_constraints_name_the_problem():
-    sk, m = default_character(30, 30.0)
+    c = default_character(30, 30.0)
+    sk, m = c.skeleton, c.motion
     with pytest.raises(
         ValueError, match="Reach RightHand@40: frame 40 outside the motion's frames 0..29"
     ):
@@ -177,15 +180,17 @@ def test_two_targets_of_one_bone_keep_their_own_held_frames():
     """Reaches 10 frames apart with 15-frame eases blend into each other; each still holds
     its own frame (the stronger target wins a frame), and targets held over common frames
     are refused by name."""
-    from jaxik import editing as E
+    # internal: which samples an edit holds shows only in its plan, not without solving
+    from jaxik.editing._plan import plan_edit
     from jaxik.fk import fk
 
-    sk, m = default_character(90, 30.0)
+    c = default_character(90, 30.0)
+    sk, m = c.skeleton, c.motion
     world = fk(sk, m.pose)
     pos, rot = np.asarray(world.positions), np.asarray(world.rotations)
     a, b = (0.1, 1.3, 0.5), (0.3, 1.2, 0.6)
     cons = [Reach("RightHand", 40, a), Reach("RightHand", 50, b)]
-    plan = E._plan(sk, m, cons, pos, rot, 15.0, 1.0)
+    plan = plan_edit(sk, m, cons, pos, rot, 15.0, 1.0)
     k = plan.cons.pos_bones.index(sk.index("RightHand"))
     slot = {int(f): i for i, f in enumerate(plan.frames)}
     for f, target in ((40, a), (50, b)):
@@ -201,17 +206,17 @@ def test_two_targets_of_one_bone_keep_their_own_held_frames():
 
 
 def test_default_solver_is_whole_body_only_where_it_can_meet_every_target():
-    from jaxik import editing as E
     from jaxik import solvers as ik
+    from jaxik.editing import default_solver
 
-    sk, _ = default_character(10, 30.0)
+    sk = default_character(10, 30.0).skeleton
     hand = Reach("RightHand", 5, (0.0, 1.0, 0.0))
     toe = Pin("LeftToeBase", (0, 5))
-    assert isinstance(E._default_solver(sk, [hand, toe, Lock("Head")]), ik.WholeBody)
+    assert isinstance(default_solver(sk, [hand, toe, Lock("Head")]), ik.WholeBody)
     # a head reach, a locked elbow on the reaching arm, a fixed toe: joints WholeBody lacks
     for cons in (
         [Reach("Head", 5, (0.0, 1.8, 0.0))],
         [hand, Lock("RightForeArm")],
         [Pin("LeftToeBase", (0, 5), position=(0.0, 0.0, 0.0))],
     ):
-        assert isinstance(E._default_solver(sk, cons), ik.LevenbergMarquardt), cons
+        assert isinstance(default_solver(sk, cons), ik.LevenbergMarquardt), cons

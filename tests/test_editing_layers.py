@@ -9,8 +9,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from jaxik import quat
-from jaxik.bspline import fit_displacement
-from jaxik.character import default_character
 from jaxik.editing import (
     DisplacementLayer,
     Keyframes,
@@ -19,15 +17,18 @@ from jaxik.editing import (
     Reach,
     apply_layers,
     detect_contacts,
-    load_layer,
+    fit_displacement,
 )
+from jaxik.examples import default_character
 from jaxik.fk import fk_serial
+from jaxik.io import load_layer, save_layer
 from jaxik.pose import Motion, Pose
 
 
 @pytest.fixture(scope="module")
 def walk():
-    return default_character(90, 30.0)
+    c = default_character(90, 30.0)
+    return c.skeleton, c.motion
 
 
 def _layer(sk, n, rng, cells=6):
@@ -76,7 +77,7 @@ def test_layer_save_load_round_trip(walk, tmp_path, suffix):
     sk, m = walk
     layer = _layer(sk, m.num_frames, np.random.default_rng(2)).scaled(0.5)
     path = tmp_path / f"layer{suffix}"
-    layer.save(path)
+    save_layer(layer, path)
     back = load_layer(path)
     assert back.bone_names == sk.names and back.num_frames == m.num_frames and back.scale == 0.5
     np.testing.assert_array_equal(back.levels[0].control_points, layer.levels[0].control_points)
@@ -100,7 +101,7 @@ def test_layer_bad_files(walk, tmp_path):
     target = tmp_path / "keep.json"
     target.write_text("old")
     with pytest.raises(ValueError):
-        _layer(sk, m.num_frames, np.random.default_rng(4)).save(tmp_path / "keep.txt")
+        save_layer(_layer(sk, m.num_frames, np.random.default_rng(4)), tmp_path / "keep.txt")
     assert target.read_text() == "old"
     with pytest.raises(ValueError, match="layer is for 27 bones"):
         _layer(sk, m.num_frames, np.random.default_rng(5)).apply(

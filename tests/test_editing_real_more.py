@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from jaxik.character import default_character
 from jaxik.demo import reach_target
 from jaxik.editing import Reach, UnreachableError, detect_contacts, edit
+from jaxik.examples import default_character
 from jaxik.solvers import LevenbergMarquardt as LM
 from realclips import (  # the two tests run here on this module's `case` fixture
     np_fk,
@@ -37,7 +37,8 @@ def case(request):
 def test_reach_held_over_a_range_with_its_ease():
     """Held over frames 70-80 with a 10-frame ease: the same 29 solved frames as the built-in
     walk's one-frame reach with the default ease, so the compiled IK is shared."""
-    sk, m = default_character(150, 30.0)
+    c = default_character(150, 30.0)
+    sk, m = c.skeleton, c.motion
     before = np_fk(sk, m)
     hand = sk.index("RightHand")
     target = reach_target(sk, m, "RightHand", 75)
@@ -54,7 +55,8 @@ def test_reach_held_over_a_range_with_its_ease():
 
 
 def test_unreachable_targets_are_named_before_solving():
-    sk, m = default_character(60, 30.0)
+    c = default_character(60, 30.0)
+    sk, m = c.skeleton, c.motion
     pos = np_fk(sk, m)
     far = pos[30, 0] + [0.0, 0.5, 5.0]  # 5 m from the hips of a 1.7 m character
     with pytest.raises(

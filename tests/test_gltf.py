@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from conftest import shared_file
 from jaxik.fk import fk
-from jaxik.io._binary import FormatError
+from jaxik.io import FormatError
 from jaxik.io.gltf import load_gltf, save_gltf
 from jaxik.mesh import Character, capsules, rest_pose
 from jaxik.skinning import skin
@@ -351,9 +351,10 @@ def test_save_load_round_trip(loaded, tmp_path, name, suffix):
 
 
 def test_save_bare_skeleton_with_capsules(tmp_path):
-    from jaxik.character import default_character
+    from jaxik.examples import default_character
 
-    sk, mo = default_character(num_frames=10)
+    walker = default_character(num_frames=10)
+    sk, mo = walker.skeleton, walker.motion
     char = Character(sk, [capsules(sk)], {"walk": mo})
     back = load_gltf(save_gltf(tmp_path / "walk.glb", char))
     assert back.motion.fps == 30.0
@@ -764,13 +765,14 @@ BPY_PYTHON = Path("/tmp/bpyenv/bin/python")
 
 
 def _exported(tmp_path, loaded) -> list[Path]:
-    from jaxik.character import default_character
+    from jaxik.examples import default_character
 
     out = []
     for name in ("CesiumMan.glb", "Fox.glb", "SimpleSkin.gltf"):
         char, _ = loaded(name)
         out.append(save_gltf(tmp_path / f"{Path(name).stem}_out.glb", char))
-    sk, mo = default_character(num_frames=30)
+    walker = default_character(num_frames=30)
+    sk, mo = walker.skeleton, walker.motion
     out.append(
         save_gltf(tmp_path / "walk_capsules.gltf", Character(sk, [capsules(sk)], {"walk": mo}))
     )
@@ -845,7 +847,7 @@ def _blender_frame(p: np.ndarray) -> np.ndarray:
 def test_blender_imports_same_joint_positions(tmp_path, loaded):
     if not BPY_PYTHON.exists():
         pytest.skip("bpy is not installed in /tmp/bpyenv (see docs/formats.md)")
-    from jaxik.character import default_skeleton, walk_cycle
+    from jaxik.examples import default_skeleton, walk_cycle
 
     script = tmp_path / "probe.py"
     script.write_text(BLENDER_SCRIPT)

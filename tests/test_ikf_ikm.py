@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import shared_bvh_files, shared_file
-from jaxik.io._binary import FormatError
+from jaxik.io import FormatError
 from jaxik.io.ikf import IKF_MAGIC, load_ikf, save_ikf
 from jaxik.io.ikm import IKM_MAGIC, load_ikm, save_ikm
 from jaxik.mesh import Mesh, capsules
@@ -199,7 +199,9 @@ def _small():
 def test_skeleton_only_and_float32(tmp_path):
     sk, mo = _small()
     back = load_ikf(save_ikf(tmp_path / "s.ikf", sk))
-    assert back.animations == {} and back.motion is None
+    assert back.animations == {}
+    with pytest.raises(ValueError, match="has no animations"):
+        _ = back.motion
     sk32 = Skeleton(sk.names, sk.parents, np.asarray(sk.offsets, np.float32))
     mo32 = mo.pose.astype(np.float32)
     p = save_ikf(tmp_path / "s32.ikf", sk32, Motion(mo32, mo.fps))
@@ -266,7 +268,7 @@ def gltf_char():
 
 
 def test_ikm_round_trip_is_bit_exact(tmp_path, gltf_char):
-    from jaxik.character import default_skeleton
+    from jaxik.examples import default_skeleton
 
     for sk, meshes in [
         (default_skeleton(), (capsules(default_skeleton()),)),
@@ -472,7 +474,7 @@ def test_magic_constants_match_the_spec():
 
 @pytest.mark.parametrize("suffix", [".obj", ".ply", ".stl", ".off"])
 def test_plain_mesh_round_trip(tmp_path, suffix):
-    from jaxik.io.mesh import load_mesh, save_mesh
+    from jaxik.io.meshfile import load_mesh, save_mesh
 
     sk, _ = _small()
     mesh = capsules(sk)
@@ -490,7 +492,7 @@ def test_plain_mesh_round_trip(tmp_path, suffix):
 
 
 def test_plain_mesh_errors(tmp_path):
-    from jaxik.io.mesh import load_mesh
+    from jaxik.io.meshfile import load_mesh
 
     bad = tmp_path / "bad.obj"
     bad.write_text("this is not a mesh\n")

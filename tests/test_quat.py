@@ -200,3 +200,43 @@ def test_float32_stays_float32(rng):
     assert quat.multiply(q, q).dtype == jnp.float32
     assert quat.exp(np.zeros((2, 3), np.float32)).dtype == jnp.float32
     np.testing.assert_allclose(quat.log(quat.exp(np.full(3, 1e-4, np.float32))), 1e-4, rtol=1e-3)
+
+
+def test_numpy_twin_agrees(rng):
+    # `_npquat` is the numpy twin the file readers use; only a side-by-side check against
+    # `jaxik.quat` keeps the two from drifting.
+    # internal: the numpy twin of jaxik.quat, checked against it
+    from jaxik import _npquat
+
+    a, b = random_quaternions(rng, 60), random_quaternions(rng, 60)
+    v, t = rng.normal(size=(60, 3)), rng.uniform(0, 1, 60)
+    close = dict(atol=1e-12)
+    np.testing.assert_allclose(_npquat.multiply(a, b), quat.multiply(a, b), **close)
+    np.testing.assert_allclose(_npquat.conjugate(a), quat.conjugate(a), **close)
+    np.testing.assert_allclose(_npquat.rotate(a, v), quat.rotate(a, v), **close)
+    np.testing.assert_allclose(_npquat.normalize(3 * a), quat.normalize(3 * a), **close)
+    np.testing.assert_allclose(_npquat.to_matrix(3 * a), quat.to_matrix(a), **close)
+    m = np.asarray(quat.to_matrix(a))
+    assert_same_rotation(_npquat.from_matrix(m), quat.from_matrix(m), atol=1e-12)
+    assert_same_rotation(_npquat.slerp(a, b, t), quat.slerp(a, b, t), atol=1e-9)
+    axis = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = rng.uniform(-np.pi, np.pi, 60)
+    np.testing.assert_allclose(
+        _npquat.from_axis_angle(axis, angle), quat.from_axis_angle(axis, angle), **close
+    )
+    for k, name in enumerate("xyz"):
+        np.testing.assert_allclose(
+            _npquat.about_axis(_npquat.AXIS[name], angle),
+            quat.from_axis_angle(np.eye(3)[k], angle),
+            **close,
+        )
+    degrees = rng.uniform(-180, 180, size=(60, 3))
+    degrees[:, 1] /= 2
+    for order in ("xyz", "zyx", "yzx", "zxy"):
+        assert_same_rotation(
+            _npquat.from_euler(degrees, order),
+            quat.from_euler(degrees, order, degrees=True),
+            atol=1e-12,
+        )
+        diff = _npquat.to_euler(a, order) - np.asarray(quat.to_euler(a, order, degrees=True))
+        np.testing.assert_allclose((diff + 180.0) % 360.0 - 180.0, 0.0, atol=1e-9)

@@ -18,13 +18,12 @@ from jaxik.mesh import (
     Mesh,
     capsules,
     normalize_weights,
-    plan_blocks,
     rest_pose,
     rest_world_transforms,
 )
 from jaxik.pose import Motion, Pose
 from jaxik.skeleton import Skeleton
-from jaxik.skinning import dual_quaternion, linear_blend, skin
+from jaxik.skinning import dual_quaternion, linear_blend, plan_blocks, skin
 
 # ----------------------------------------------------------------------------------------------
 # independent references (scipy rotations, 4x4 matrices, explicit loops over influences)
@@ -467,7 +466,7 @@ def test_normalize_weights_warns_and_fixes():
 
 
 def test_capsules_wrap_the_bones():
-    from jaxik.character import default_skeleton
+    from jaxik.examples import default_skeleton
 
     sk = default_skeleton()
     mesh = capsules(sk, radius=0.03)

@@ -18,21 +18,16 @@ import numpy as np
 import optimistix as optx
 import pytest
 
-from conftest import shared_file
+from conftest import SOLVERS, max_steps, shared_file
 from jaxik import quat
 from jaxik.fk import fk_serial as fk
 from jaxik.solvers import (
     RESULTS,
-    DampedLeastSquares,
-    GaussNewton,
-    JacobianTranspose,
     LevenbergMarquardt,
     Optimistix,
     OrientationTarget,
     PositionTarget,
     Problem,
-    PseudoInverse,
-    SelectivelyDampedLeastSquares,
     WholeBody,
     guess_limbs,
     solve,
@@ -67,22 +62,14 @@ def reference(cmu, cmu_problem):
     return solve_clip(cmu_problem, start, ref, max_steps=200)
 
 
-SOLVERS = {
-    "lm": (LevenbergMarquardt(), 100),
-    "gn": (GaussNewton(), 100),
-    "dls": (DampedLeastSquares(1e-3), 100),
-    "pinv": (PseudoInverse(), 100),
-    "sdls": (SelectivelyDampedLeastSquares(), 200),
-    "transpose": (JacobianTranspose(atol=1e-6), 20000),
-}
+CMU_SOLVERS = [n for n in SOLVERS if n != "optx"]  # the reference is the fixture
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", list(SOLVERS))
+@pytest.mark.parametrize("name", CMU_SOLVERS)
 def test_cmu_every_solver_reaches_targets(cmu, cmu_problem, reference, name):
     sk, _, start, later = cmu
-    solver, steps = SOLVERS[name]
-    sol = solve_clip(cmu_problem, start, solver, max_steps=steps)
+    sol = solve_clip(cmu_problem, start, SOLVERS[name], max_steps=max_steps(name, 100))
     assert np.all(np.asarray(sol.result == RESULTS.successful)), RESULTS[sol.result]
     pos = np.asarray(fk(sk, sol.pose).positions)
     for b in BONES:
@@ -173,7 +160,7 @@ _SHARDED = textwrap.dedent(
     from jaxik.pose import Pose
     from jaxik.fk import fk_serial
     from jaxik.solvers import Problem, PositionTarget, LevenbergMarquardt, solve, solve_clip
-    from jaxik.solvers._synthetic import chain
+    from jaxik.examples import chain
     sk = chain(5)
     rng = np.random.default_rng(0)
     frames = 7  # not a multiple of the device count: padded, then trimmed

@@ -14,7 +14,9 @@ import numpy as np
 import optimistix as optx
 import pytest
 
+from conftest import SOLVERS, max_steps
 from jaxik import quat
+from jaxik.examples import chain
 from jaxik.fk import fk_serial as fk
 from jaxik.pose import Pose
 from jaxik.skeleton import Skeleton
@@ -25,30 +27,20 @@ from jaxik.solvers import (
     JacobianTranspose,
     JointLimit,
     LevenbergMarquardt,
-    Optimistix,
     OrientationTarget,
     PositionTarget,
     Problem,
     PseudoInverse,
-    SelectivelyDampedLeastSquares,
     solve,
     solve_clip,
 )
-from jaxik.solvers._param import _FullBody
-from jaxik.solvers._solvers import _damped_step
-from jaxik.solvers._synthetic import chain, humanoid
 
-SOLVERS = {
-    "transpose": JacobianTranspose(atol=1e-6),
-    "pinv": PseudoInverse(),
-    "dls": DampedLeastSquares(1e-3),
-    "sdls": SelectivelyDampedLeastSquares(),
-    "gn": GaussNewton(),
-    "lm": LevenbergMarquardt(),
-    "optx": Optimistix(optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12)),
-}
-STEPS = {"transpose": 20000}
 # the reference FK is the plain serial one, run eagerly (cheaper than compiling `fk` per shape)
+
+
+def _param(problem, pose0):
+    """The full-body parameterisation every Jacobian solver works on."""
+    return LevenbergMarquardt().parameterise(problem, pose0)
 
 
 def _random_pose(rng, skeleton, scale=0.3, base=None):
@@ -106,7 +98,7 @@ def _chain_problem(sk, tip, mid, mid_weight=1.0, **kw):
 
 
 def _clip(problem, start, name):
-    return solve_clip(problem, start, SOLVERS[name], max_steps=STEPS.get(name, 200))
+    return solve_clip(problem, start, SOLVERS[name], max_steps=max_steps(name))
 
 
 @pytest.fixture(scope="module")
@@ -118,7 +110,7 @@ def chain_solutions(chain_batch):
 
 def _optx_reference(problem, pose0):
     """Minimise the same objective with optimistix.least_squares (its own loop)."""
-    param = _FullBody(problem, pose0)
+    param = _param(problem, pose0)
 
     def fn(x, _):
         r = param.residual_rows(x)
@@ -156,8 +148,8 @@ def test_problem_validation(chain_skel):
         solve(Problem(chain_skel, [PositionTarget("b1", jnp.zeros((2, 3)))]), Pose.rest(chain_skel))
 
 
-def test_free_parameters_are_the_target_paths():
-    sk = humanoid("cmu")
+def test_free_parameters_are_the_target_paths(cmu_humanoid):
+    sk = cmu_humanoid
     problem = Problem(
         sk,
         [
@@ -166,7 +158,7 @@ def test_free_parameters_are_the_target_paths():
         ],
         locked=["Spine"],
     )
-    param = _FullBody(problem, Pose.rest(sk))
+    param = _param(problem, Pose.rest(sk))
     names = {sk.names[b] for b in param.free}
     # the hand's position depends on its ancestors only; the head's orientation on itself too
     assert names == {
@@ -187,8 +179,8 @@ def test_free_parameters_are_the_target_paths():
 # Jacobians
 
 
-def test_geometric_jacobian_equals_autodiff():
-    sk = humanoid("cmu")
+def test_geometric_jacobian_equals_autodiff(cmu_humanoid):
+    sk = cmu_humanoid
     rng = np.random.default_rng(3)
     pose = _random_pose(rng, sk, 0.5)
     # animated local translations (BVH position channels) replace the offsets
@@ -204,7 +196,7 @@ def test_geometric_jacobian_equals_autodiff():
     # soft joint limits add rows with an autodiff Jacobian of their own
     limits = {"LeftArm": JointLimit(cone=0.2, twist=(-0.1, 0.1)), "Neck": JointLimit(cone=0.05)}
     problem = Problem(sk, targets, locked=["Spine1"], limits=limits)
-    param = _FullBody(problem, pose)
+    param = _param(problem, pose)
     assert param.m == 4 * 3 + 2 * 2
 
     @eqx.filter_jit
@@ -234,7 +226,7 @@ def test_gradient_at_zero_displacement_is_finite():
         ],
         rest_weight=0.1,
     )
-    param = _FullBody(problem, pose)
+    param = _param(problem, pose)
     g = eqx.filter_jit(jax.grad(lambda x, p: p.objective(x)))(param.zeros(), param)
     assert np.all(np.isfinite(g)) and np.allclose(g, 0.0)
     # (the implicit gradient of a whole solve at a zero-displacement solution is checked in
@@ -251,7 +243,7 @@ def test_step_properties(chain_skel, rest):
     problem = Problem(
         chain_skel, [PositionTarget("b5_End", jnp.zeros(3))], free_root=False, rest_weight=rest
     )
-    param = _FullBody(problem, Pose.rest(chain_skel))
+    param = _param(problem, Pose.rest(chain_skel))
     for m, n in [(6, 18), (18, 6), (9, 9)]:
         for _ in range(5):
             r = jnp.asarray(rng.normal(size=m))
@@ -294,17 +286,15 @@ def test_step_properties(chain_skel, rest):
 def test_damped_step_row_and_column_forms_agree(chain_skel):
     rng = np.random.default_rng(6)
     problem = Problem(chain_skel, [PositionTarget("b5_End", jnp.zeros(3))], rest_weight=0.2)
-    param = _FullBody(problem, Pose.rest(chain_skel))
+    param = _param(problem, Pose.rest(chain_skel))
     r = jnp.asarray(rng.normal(size=6))
     J = jnp.asarray(rng.normal(size=(6, 12)))
     x = jnp.asarray(rng.normal(size=12))
-    mu = jnp.asarray(0.3)
-    row = _damped_step(param, r, J, x, mu)  # m <= n: row space
+    dls = DampedLeastSquares(np.sqrt(0.3))  # the damped step with mu = 0.3
+    row = dls.direction(param, r, J, x)  # m <= n: row space
     # the same system with zero rows padded to m > n takes the column-space branch
-    col = _damped_step(
-        param, jnp.concatenate([r, jnp.zeros(8)]), jnp.pad(J, ((0, 8), (0, 0))), x, mu
-    )
-    ref = -np.linalg.solve(J.T @ J + 0.5 * np.eye(12), J.T @ r + 0.2 * x)
+    col = dls.direction(param, jnp.concatenate([r, jnp.zeros(8)]), jnp.pad(J, ((0, 8), (0, 0))), x)
+    ref = -np.linalg.solve(J.T @ J + (dls.damping**2 + 0.2) * np.eye(12), J.T @ r + 0.2 * x)
     np.testing.assert_allclose(row, ref, rtol=1e-10)
     np.testing.assert_allclose(col, ref, rtol=1e-10)
 
@@ -568,7 +558,7 @@ def test_implicit_gradient_matches_finite_differences(chain_batch):
 
     # and exactly optimistix's implicit adjoint on the same objective
     def loss_optx(tip, weight):
-        param = _FullBody(make(tip, base_mid, weight), pose0)
+        param = _param(make(tip, base_mid, weight), pose0)
 
         def fn(x, _):
             return jnp.concatenate([param.residual_rows(x), jnp.sqrt(0.05) * x])

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from jaxik import quat
+from jaxik.examples import humanoid
 from jaxik.fk import fk_serial as fk
 from jaxik.pose import Pose
 from jaxik.solvers import (
@@ -29,8 +30,8 @@ from jaxik.solvers import (
     solve,
     solve_clip,
     solve_limb,
+    two_bone,
 )
-from jaxik.solvers._synthetic import humanoid
 
 LEG = ("LeftUpLeg", "LeftLeg", "LeftFoot")
 
@@ -45,8 +46,8 @@ def _bent_pose(rng, sk, scale=0.3):
 
 
 @pytest.fixture(scope="module")
-def skel():
-    return humanoid("cmu")
+def skel(cmu_humanoid):
+    return cmu_humanoid
 
 
 @pytest.fixture(scope="module")
@@ -129,8 +130,6 @@ def test_straight_limb_bends_about_the_given_hinge(skel, limb_fn):
 
 def test_paper_eq4_offsets_formula():
     """Eq. 4 with r < l (signed axial parts) gives the end distance of a hinged two-link."""
-    from jaxik.solvers._limb import two_bone
-
     rng = np.random.default_rng(3)
     for _ in range(5):
         h = rng.normal(size=3)
@@ -354,13 +353,11 @@ def test_whole_body_on_mixamo_names_and_locks():
 
 
 def test_whole_body_parameter_count(skel, wb_case):
-    from jaxik.solvers._wholebody import _WholeBodyParam
-
     problem, pose0 = wb_case
-    assert _WholeBodyParam(problem, pose0, guess_limbs(skel)).n == 13
+    assert WholeBody(guess_limbs(skel)).parameterise(problem, pose0).n == 13
     custom = LimbMap("Hips", ("Spine",), left_leg=LEG)
     one = Problem(skel, [problem.targets[0]], free_root=False)
-    assert _WholeBodyParam(one, pose0, custom).n == 3 + 3 + 1
+    assert WholeBody(custom).parameterise(one, pose0).n == 3 + 3 + 1
     with pytest.raises(ValueError, match="upper, lower, end"):
         LimbMap("Hips", left_leg=("a", "b"))
 

@@ -2,23 +2,22 @@
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import pytest
 from matplotlib.figure import Figure
 from PIL import Image
 
 from conftest import shared_bvh_files, shared_file
-from jaxik import _cli_mesh
-from jaxik.character import default_character
+from jaxik.cli import main
+from jaxik.examples import default_character
 from jaxik.mesh import capsules
 from jaxik.viz import plot_skeleton, render_frames, save_gif, select_frames
 
 
 @pytest.fixture(scope="module")
 def walk():
-    return default_character(num_frames=12)
+    c = default_character(num_frames=12)
+    return c.skeleton, c.motion
 
 
 def _ink(path) -> np.ndarray:
@@ -134,15 +133,11 @@ def test_select_frames_errors_in_user_words(frames, message):
 
 
 # ----------------------------------------------------------------------------------------------
-# the commands, through an argparse parser as cli.py will build it
+# the commands
 
 
 def _run(capsys, *argv):
-    parser = argparse.ArgumentParser(prog="jaxik")
-    sub = parser.add_subparsers(dest="command", required=True)
-    _cli_mesh.register(sub)
-    args = parser.parse_args([str(a) for a in argv])
-    code = args.func(args)
+    code = main([str(a) for a in argv])
     out = capsys.readouterr()
     return code, out.out, out.err
 

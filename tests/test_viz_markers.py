@@ -8,7 +8,7 @@ from mpl_toolkits.mplot3d import proj3d
 from PIL import Image
 
 from jaxik import Motion, Pose, Skeleton
-from jaxik.character import default_character
+from jaxik.examples import default_character
 from jaxik.fk import fk
 from jaxik.ground import estimate_up
 from jaxik.viz import Marker, gif_frame_rate, plot_skeleton, render_frames, save_gif
@@ -19,7 +19,8 @@ DPI = 60  # small pictures keep the file fast; a marker is still ~20 px across
 
 @pytest.fixture(scope="module")
 def walk():
-    sk, mo = default_character(num_frames=12)
+    c = default_character(num_frames=12)
+    sk, mo = c.skeleton, c.motion
     pos = np.asarray(fk(sk, mo.pose).positions, dtype=np.float64)
     return sk, mo, pos
 

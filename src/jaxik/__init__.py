@@ -1,19 +1,86 @@
-"""jaxik: differentiable JAX kinematics for character animation."""
+"""jaxik: differentiable JAX kinematics for character animation.
 
-from importlib.metadata import PackageNotFoundError, version
+Everything a newcomer needs is one hop from here: the classes (`Skeleton`, `Pose`, `Motion`,
+`Character`, `Mesh`, ...), the verbs (`fk`, `solve`, `solve_clip`, `edit`, `skin`,
+`load_bvh`, ...) and the namespaces, one per concept (`jaxik.solvers`, `jaxik.editing`,
+`jaxik.bspline`, `jaxik.skinning`, `jaxik.io`, `jaxik.quat`, `jaxik.ground`,
+`jaxik.examples`, and `jaxik.viz`, imported on first use since it loads matplotlib).
 
+`jaxik.fk` is the FK function, which hides the module `jaxik/fk.py` of the same name; every
+public name of that module is here too (`fk_pose`, `fk_serial`, `fk_matrices`,
+`world_positions`, `Transforms`, `SCAN_DEPTH`), and `from jaxik.fk import ...` still reads the
+module. docs/architecture.md maps the modules.
+"""
+
+from importlib import import_module
+
+from . import bspline as bspline
+from . import editing as editing
+from . import examples as examples
+from . import ground as ground
+from . import io as io
 from . import quat as quat
+from . import skinning as skinning
 from . import solvers as solvers
+from ._version import __version__ as __version__
+from .bspline import BSpline as BSpline
+from .bspline import MultilevelBSpline as MultilevelBSpline
+from .bspline import fit_multilevel as fit_multilevel
+from .bspline import fit_quasi_interpolant as fit_quasi_interpolant
+from .editing import DisplacementLayer as DisplacementLayer
+from .editing import Keyframes as Keyframes
+from .editing import Lock as Lock
+from .editing import Pin as Pin
+from .editing import Reach as Reach
+from .editing import apply_layers as apply_layers
+from .editing import detect_contacts as detect_contacts
+from .editing import edit as edit
+from .examples import default_character as default_character
+from .fk import SCAN_DEPTH as SCAN_DEPTH
 from .fk import Transforms as Transforms
 from .fk import fk as fk
 from .fk import fk_matrices as fk_matrices
+from .fk import fk_pose as fk_pose
 from .fk import fk_serial as fk_serial
 from .fk import world_positions as world_positions
+from .ground import estimate_up as estimate_up
+from .io import load_bvh as load_bvh
+from .io import load_character as load_character
+from .io import load_gltf as load_gltf
+from .io import load_ikf as load_ikf
+from .io import load_ikm as load_ikm
+from .io import load_layer as load_layer
+from .io import load_mesh as load_mesh
+from .io import save_bvh as save_bvh
+from .io import save_character as save_character
+from .io import save_gltf as save_gltf
+from .io import save_ikf as save_ikf
+from .io import save_ikm as save_ikm
+from .io import save_layer as save_layer
+from .io import save_mesh as save_mesh
+from .mesh import Character as Character
+from .mesh import Mesh as Mesh
+from .mesh import capsules as capsules
 from .pose import Motion as Motion
 from .pose import Pose as Pose
 from .skeleton import Skeleton as Skeleton
+from .skinning import skin as skin
+from .solvers import OrientationTarget as OrientationTarget
+from .solvers import PositionTarget as PositionTarget
+from .solvers import Problem as Problem
+from .solvers import solve as solve
+from .solvers import solve_clip as solve_clip
+from .solvers import solve_limb as solve_limb
 
-try:
-    __version__ = version("jaxik")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree
-    __version__ = "0.0.0"
+# Loaded on first use: `viz` imports matplotlib, `demo` and `cli` the whole application.
+_LAZY = ("viz", "demo", "cli")
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return import_module(f".{name}", __name__)
+    raise AttributeError(f"module 'jaxik' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted([*globals(), *_LAZY])

@@ -139,12 +139,12 @@ def run_demo(
     import jax
 
     from . import viz
-    from .character import default_character
+    from ._atomic import atomic_write
     from .editing import Reach, contact_bones, detect_contacts, edit
+    from .examples import default_character
     from .fk import fk
     from .ground import estimate_up
-    from .io import load_bvh, save_bvh
-    from .io._binary import atomic_write
+    from .io import load_bvh, save_bvh, save_layer
     from .pose import Motion
     from .solvers import guess_limbs
 
@@ -155,7 +155,8 @@ def run_demo(
     log(f"jaxik demo -> {out}/")
     with _step("load", log) as s:
         if input_path is None:
-            skeleton, motion = default_character(150, 30.0)
+            walker = default_character(150, 30.0)
+            skeleton, motion = walker.skeleton, walker.motion
             source = "built-in character, procedural walk"
         else:
             skeleton, motion = load_bvh(input_path)
@@ -200,7 +201,7 @@ def run_demo(
 
     with _step("write edited.bvh and layer.json", log) as s:
         save_bvh(out / "edited.bvh", skeleton, Motion(edited.pose, motion.fps))
-        result.layer.save(out / "layer.json")
+        save_layer(result.layer, out / "layer.json")
     timings["save"] = s.seconds
 
     pos_before = np.asarray(jax.jit(fk)(skeleton, motion.pose).positions)

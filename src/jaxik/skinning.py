@@ -34,6 +34,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import quat
+from ._skin_blocks import SkinBlocks, plan_blocks
 from .fk import Transforms, fk, planar_multiply, planar_rotate
 from .mesh import Mesh
 from .pose import Motion, Pose
@@ -47,6 +48,8 @@ __all__ = [
     "DENSE_MAX_BONES",
     "LAYOUTS",
     "CHUNK_FRAMES",
+    "SkinBlocks",
+    "plan_blocks",
 ]
 
 # Without a block plan, above this many linked bones LBS uses the gather layout. The dense
@@ -58,7 +61,7 @@ DENSE_MAX_BONES = 256
 
 # Frames per step of the blends (see _by_chunks). Measured on Fox.glb (1,728 vertices, 10,000
 # frames, 2 cores), dense: 16 frames 74-83 M vertex-frames/s, 8: 73, 32-64: 54, 128-256:
-# 52-57; blocks (session 4): 8: 98, 16: 124, 32: 112 (a step's product output and its
+# 52-57; blocked: 8: 98, 16: 124, 32: 112 (a step's product output and its
 # transpose stay in L1/L2 at 16).
 CHUNK_FRAMES = 16
 

@@ -519,7 +519,7 @@ def render_frames(
 
 def save_figure(fig: Figure, path: str | os.PathLike, dpi: int | None = None) -> Path:
     """Write a figure as PNG (or any format matplotlib knows from the suffix), atomically."""
-    from .io._binary import atomic_write
+    from ._atomic import atomic_write
 
     buf = io.BytesIO()
     suffix = Path(path).suffix.lstrip(".").lower() or "png"
@@ -560,7 +560,7 @@ def save_gif(
     """
     from PIL import Image
 
-    from .io._binary import atomic_write
+    from ._atomic import atomic_write
 
     motions, idx, scenes, cam, marks = _prepare(
         skeleton, motions, frames, mesh, up_axis, method, max_frames, markers

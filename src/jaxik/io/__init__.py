@@ -1,4 +1,5 @@
-"""File formats: BVH, the paper's .ikf/.ikm, glTF 2.0, meshes through trimesh.
+"""File formats: BVH, the paper's .ikf/.ikm, glTF 2.0, meshes through trimesh, displacement
+layers.
 
 Plain numpy (trimesh for plain meshes): nothing here is traced.
 """
@@ -15,7 +16,9 @@ from .ikf import load_ikf as load_ikf
 from .ikf import save_ikf as save_ikf
 from .ikm import load_ikm as load_ikm
 from .ikm import save_ikm as save_ikm
-from .mesh import load_character as load_character
-from .mesh import load_mesh as load_mesh
-from .mesh import save_character as save_character
-from .mesh import save_mesh as save_mesh
+from .layers import load_layer as load_layer
+from .layers import save_layer as save_layer
+from .meshfile import load_character as load_character
+from .meshfile import load_mesh as load_mesh
+from .meshfile import save_character as save_character
+from .meshfile import save_mesh as save_mesh

@@ -1,17 +1,16 @@
-"""Shared helpers for the binary readers and writers: FormatError, a bounds-checked reader,
-atomic writes, and the few numpy quaternion/matrix helpers the readers need (io never traces).
+"""Shared helpers for the file readers and writers: FormatError, a bounds-checked reader and
+its writing mirror. Quaternion math comes from `jaxik._npquat`, atomic writes from
+`jaxik._atomic`.
 """
 
 from __future__ import annotations
 
 import os
 import struct
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FormatError", "Reader", "Writer", "atomic_write"]
+__all__ = ["FormatError", "Reader", "Writer"]
 
 
 class FormatError(ValueError):
@@ -45,42 +44,6 @@ class FormatError(ValueError):
             where.append(f"line {line}")
         text = message if not where else f"{', '.join(where)}: {message}"
         super().__init__(text if self.path is None else f"{self.path}: {text}")
-
-
-def atomic_write(path: str | os.PathLike, data: bytes, what: str = "file") -> Path:
-    """Write `data` to `path` atomically: a temporary file in the same folder, then `os.replace`.
-
-    A crash or an exception leaves either the old file or the new one, never half of one. The
-    new file keeps an existing file's permissions (or gets the umask's defaults), and an
-    `OSError` names `path`, not the temporary file: "cannot save <what>: ...".
-    """
-    path = Path(path)
-    try:
-        mode = path.stat().st_mode & 0o777
-    except OSError:
-        umask = os.umask(0)
-        os.umask(umask)
-        mode = 0o666 & ~umask
-    folder = path.parent if str(path.parent) else Path(".")
-    tmp = None
-    try:
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-        tmp = None
-    except OSError as e:
-        raise OSError(e.errno, f"cannot save {what}: {e.strerror}", os.fspath(path)) from e
-    finally:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-    return path
 
 
 class Reader:
@@ -234,103 +197,3 @@ class Writer:
 
     def getvalue(self) -> bytes:
         return b"".join(self.parts)
-
-
-# numpy quaternion helpers (wxyz), float64; io never imports jax
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices `(..., 3, 3)` of unit quaternions `(..., 4)` (wxyz)."""
-    q = np.asarray(q, dtype=np.float64)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
-
-
-def quat_from_matrix(m: np.ndarray) -> np.ndarray:
-    """Unit quaternions (w >= 0) of rotation matrices `(..., 3, 3)` (Shepperd's method)."""
-    m = np.asarray(m, dtype=np.float64)
-    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
-    cands = np.stack(
-        [
-            np.stack(
-                [
-                    1 + tr,
-                    m[..., 2, 1] - m[..., 1, 2],
-                    m[..., 0, 2] - m[..., 2, 0],
-                    m[..., 1, 0] - m[..., 0, 1],
-                ],
-                -1,
-            ),
-            np.stack(
-                [
-                    m[..., 2, 1] - m[..., 1, 2],
-                    1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
-                    m[..., 0, 1] + m[..., 1, 0],
-                    m[..., 0, 2] + m[..., 2, 0],
-                ],
-                -1,
-            ),
-            np.stack(
-                [
-                    m[..., 0, 2] - m[..., 2, 0],
-                    m[..., 0, 1] + m[..., 1, 0],
-                    1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
-                    m[..., 1, 2] + m[..., 2, 1],
-                ],
-                -1,
-            ),
-            np.stack(
-                [
-                    m[..., 1, 0] - m[..., 0, 1],
-                    m[..., 0, 2] + m[..., 2, 0],
-                    m[..., 1, 2] + m[..., 2, 1],
-                    1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2],
-                ],
-                -1,
-            ),
-        ],
-        -2,
-    )
-    pivots = np.stack([tr, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]], -1)
-    best = np.argmax(pivots, axis=-1)
-    q = np.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(q[..., :1] < 0, -q, q)
-
-
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product `a b` of wxyz quaternions."""
-    aw, av = a[..., :1], a[..., 1:]
-    bw, bv = b[..., :1], b[..., 1:]
-    w = aw * bw - np.sum(av * bv, -1, keepdims=True)
-    v = aw * bv + bw * av + np.cross(av, bv)
-    return np.concatenate([w, v], -1)
-
-
-def quat_normalize(q: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    ident = np.zeros_like(q)
-    ident[..., 0] = 1.0
-    return np.where(n > 1e-12, q / np.where(n > 1e-12, n, 1.0), ident)
-
-
-def quat_slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Shortest-arc slerp of wxyz quaternions, `t` broadcasting over the leading axes."""
-    t = np.asarray(t, dtype=np.float64)[..., None]
-    d = np.sum(a * b, -1, keepdims=True)
-    b = np.where(d < 0, -b, b)
-    d = np.abs(d)
-    theta = np.arccos(np.clip(d, -1.0, 1.0))
-    s = np.sin(theta)
-    close = s < 1e-9
-    safe = np.where(close, 1.0, s)
-    wa = np.where(close, 1 - t, np.sin((1 - t) * theta) / safe)
-    wb = np.where(close, t, np.sin(t * theta) / safe)
-    return quat_normalize(wa * a + wb * b)

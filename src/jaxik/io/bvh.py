@@ -12,7 +12,8 @@ Conventions (see docs/bvh.md):
 - End Sites become leaf bones with `end_sites=True`, identity rotations and channels `()`, named
   `<Parent>_End` (`<Parent>_End2`, ... where that name is taken).
 
-Parsing and writing are plain numpy: nothing here is traced or jitted.
+Parsing and writing are plain numpy: nothing here is traced or jitted. This module reads and
+holds the public functions; the writer's channel layouts and Euler angles are in `_bvh_write.py`.
 """
 
 from __future__ import annotations
@@ -25,9 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import _npquat
+from .._atomic import atomic_write
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
-from ._binary import atomic_write
+from ._bvh_spec import CANONICAL, CHANNEL_NAMES, BVHError, check_root_mode
+from ._bvh_write import format_text
 
 __all__ = [
     "BVHError",
@@ -38,36 +42,10 @@ __all__ = [
     "CHANNEL_NAMES",
 ]
 
-CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
-_CANONICAL = {c.lower(): c for c in CHANNEL_NAMES}
-_AXIS = {"x": 0, "y": 1, "z": 2}
-_ROOT_MODES = ("replace", "add")
-_POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
-_DEFAULT_JOINT_CHANNELS = ("Zrotation", "Yrotation", "Xrotation")
-_DEFAULT_ROOT_CHANNELS = _POSITION_CHANNELS + _DEFAULT_JOINT_CHANNELS
-
 _TOKEN = re.compile(r"[{}]|[^\s{}]+")
 _BINARY = re.compile(r"[\x00-\x08\x0e-\x1f\x7f]")
 _FRAMES = re.compile(r"^\s*frames\s*:\s*(.*?)\s*$", re.IGNORECASE)
 _FRAME_TIME = re.compile(r"^\s*frame\s+time\s*:\s*(.*?)\s*$", re.IGNORECASE)
-_NAME_OK = re.compile(r"[^\s{}]+( [^\s{}]+)*")
-
-
-class BVHError(ValueError):
-    """A BVH file that cannot be read or a motion that cannot be written as BVH.
-
-    The message starts with `path:line:` where the line is known. `path`, `line` and `reason`
-    are also kept as attributes.
-    """
-
-    def __init__(self, reason: str, path: str | None = None, line: int | None = None):
-        self.reason = reason
-        self.path = path
-        self.line = line
-        where = path or ""
-        if line is not None:
-            where = f"{where}:{line}" if where else f"line {line}"
-        super().__init__(f"{where}: {reason}" if where else reason)
 
 
 def _show(token: str) -> str:
@@ -164,7 +142,7 @@ def _parse_channels(lex: _Lexer, node: _Node, line: int) -> None:
     names: list[str] = []
     for k in range(count):
         tok, tline = lex.next(f"{count} channel names after CHANNELS {count}")
-        canon = _CANONICAL.get(tok.lower())
+        canon = CANONICAL.get(tok.lower())
         if canon is None:
             if tok.upper() in ("JOINT", "END", "OFFSET", "CHANNELS", "MOTION", "}", "{"):
                 raise lex.error(
@@ -385,47 +363,11 @@ def _parse_motion_data(
     return data
 
 
-def _axis_quat(axis: int, angle: np.ndarray) -> np.ndarray:
-    q = np.zeros((*angle.shape, 4))
-    q[..., 0] = np.cos(0.5 * angle)
-    q[..., axis + 1] = np.sin(0.5 * angle)
-    return q
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
-
-
-def _euler_to_quat(degrees: np.ndarray, axes: str) -> np.ndarray:
-    """Intrinsic rotations about `axes` (one to three, in order) of angles `(..., len(axes))`."""
-    angles = np.deg2rad(degrees)
-    q = _axis_quat(_AXIS[axes[0]], angles[..., 0])
-    for k in range(1, len(axes)):
-        q = _qmul(q, _axis_quat(_AXIS[axes[k]], angles[..., k]))
-    return q
-
-
-def _check_root_mode(root_offset: str) -> str:
-    if root_offset not in _ROOT_MODES:
-        raise ValueError(f"root_offset must be 'replace' or 'add', got {root_offset!r}")
-    return root_offset
-
-
 def parse_bvh_string(
     text: str, name: str = "<string>", root_offset: str = "replace"
 ) -> tuple[Skeleton, Motion]:
     """Parse the text of a BVH file; see `load_bvh`. `name` is used in error messages."""
-    _check_root_mode(root_offset)
+    check_root_mode(root_offset)
     if text.startswith("\ufeff"):
         text = text[1:]
     text = text.replace("\r\n", "\n").replace("\r", "\n")
@@ -458,7 +400,7 @@ def parse_bvh_string(
     for i, node in enumerate(nodes):
         rot_cols = []
         for c in node.channels:
-            axis = _AXIS[c[0].lower()]
+            axis = _npquat.AXIS[c[0].lower()]
             if c.endswith("position"):
                 if i == 0:
                     if root_offset == "add":
@@ -477,7 +419,7 @@ def parse_bvh_string(
             bones.append(i)
             cols.append(rot_cols)
     for axes, (bones, cols) in groups.items():
-        rotations[:, bones] = _euler_to_quat(data[:, np.asarray(cols)], axes)
+        rotations[:, bones] = _npquat.from_euler(data[:, np.asarray(cols)], axes)
 
     skeleton = Skeleton(
         names,
@@ -507,7 +449,7 @@ def load_bvh(path: str | os.PathLike, root_offset: str = "replace") -> tuple[Ske
     **Raises:** `BVHError` (a `ValueError`) naming the file, the line and what was expected;
     `OSError` when the file cannot be read.
     """
-    _check_root_mode(root_offset)
+    check_root_mode(root_offset)
     raw = Path(path).read_bytes()
     try:
         text = raw.decode("utf-8-sig")
@@ -518,240 +460,14 @@ def load_bvh(path: str | os.PathLike, root_offset: str = "replace") -> tuple[Ske
 
 
 # ----------------------------------------------------------------------------------------------
-# writing
-
-
-def _fmt(x) -> str:
-    """Shortest decimal that reads back as the same number, never in exponent notation."""
-    return np.format_float_positional(x + x.dtype.type(0), trim="-")
-
-
-def _layout(skeleton: Skeleton, translations: np.ndarray | None, where: str):
-    """Channel names per bone: the skeleton's own, or a default for skeletons built in code."""
-    nb = skeleton.num_bones
-    if skeleton.channels is not None:
-        layout = []
-        for i, chans in enumerate(skeleton.channels):
-            canon = []
-            for c in chans:
-                cc = _CANONICAL.get(c.lower())
-                if cc is None:
-                    raise BVHError(
-                        f"bone {skeleton.names[i]!r} has unknown channel {c!r}; expected one "
-                        f"of {', '.join(CHANNEL_NAMES)}",
-                        where,
-                    )
-                if cc in canon:
-                    raise BVHError(f"bone {skeleton.names[i]!r} lists {cc} twice", where)
-                canon.append(cc)
-            if skeleton.end_sites[i] and canon:
-                raise BVHError(f"End Site {skeleton.names[i]!r} has channels {chans}", where)
-            layout.append(tuple(canon))
-        return layout
-    offsets = np.asarray(skeleton.offsets, dtype=np.float64)
-    layout = []
-    for i in range(nb):
-        if skeleton.end_sites[i]:
-            layout.append(())
-        elif i == 0:
-            layout.append(_DEFAULT_ROOT_CHANNELS)
-        elif translations is not None and not np.allclose(
-            translations[:, i], offsets[i], rtol=1e-6, atol=1e-9
-        ):
-            layout.append(_POSITION_CHANNELS + _DEFAULT_JOINT_CHANNELS)
-        else:
-            layout.append(_DEFAULT_JOINT_CHANNELS)
-    return layout
-
-
-def _wrap(deg: np.ndarray) -> np.ndarray:
-    """Angles in degrees wrapped to (-180, 180]."""
-    return 180.0 - np.mod(180.0 - deg, 360.0)
-
-
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    q = np.where(n > 0, q / np.where(n > 0, n, 1.0), np.array([1.0, 0.0, 0.0, 0.0]))
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
-
-
-def _to_euler(q: np.ndarray, order: str) -> np.ndarray:
-    """Intrinsic Euler angles in degrees: numpy twin of `quat.to_euler(q, order, degrees=True)`.
-
-    Same formulas and gimbal-lock rule (middle angle in [-90, 90], at lock the last angle is 0);
-    numpy so that saving neither compiles nor depends on the x64 flag.
-    """
-    m = _quat_to_matrix(np.asarray(q, dtype=np.float64))
-    i, j, k = (_AXIS[c] for c in order)
-    s = 1.0 if (j - i) % 3 == 1 else -1.0
-    b = np.arctan2(s * m[..., i, k], np.sqrt(m[..., i, i] ** 2 + m[..., i, j] ** 2))
-    locked = np.sqrt(m[..., i, i] ** 2 + m[..., i, j] ** 2) < 1e-7
-    a = np.where(
-        locked,
-        np.arctan2(s * m[..., k, j], m[..., j, j]),
-        np.arctan2(-s * m[..., j, k], m[..., k, k]),
-    )
-    c = np.where(locked, 0.0, np.arctan2(-s * m[..., i, j], m[..., i, i]))
-    return np.rad2deg(np.stack([a, b, c], axis=-1))
-
-
-def _quat_to_angles(q: np.ndarray, axes: str) -> tuple[np.ndarray, np.ndarray]:
-    """Angles (degrees) about `axes` of rotations `q (frames, 4)`, and the largest residual
-    angle about the axes that have no channel (0 when all three are present)."""
-    full = axes + "".join(a for a in "xyz" if a not in axes)
-    ang = _to_euler(q, full)
-    if len(axes) == 3:
-        return ang, np.zeros(len(q))
-    if len(axes) == 2:
-        # R_i(a) R_j(b) with |b| > 90 comes back as (a + 180, 180 - b, 180): take the other
-        # of the two Euler solutions, the one with no rotation about the missing axis.
-        flip = np.abs(ang[:, 2]) > 90.0
-        alt = np.stack([ang[:, 0] + 180.0, 180.0 - ang[:, 1], ang[:, 2] + 180.0], axis=-1)
-        ang = np.where(flip[:, None], _wrap(alt), ang)
-    residual = np.abs(_wrap(ang[:, len(axes) :])).max(axis=-1, initial=0.0)
-    return ang[:, : len(axes)], residual
+# writing (the channel layouts and Euler angles are in _bvh_write.py)
 
 
 def format_bvh_string(
     skeleton: Skeleton, motion: Motion, root_offset: str = "replace", decimals: int = 6
 ) -> str:
     """The text of a BVH file for a skeleton and motion; see `save_bvh`."""
-    return _format(skeleton, motion, root_offset, decimals, "<string>")
-
-
-def _format(skeleton: Skeleton, motion: Motion, root_offset: str, decimals: int, where: str):
-    _check_root_mode(root_offset)
-    if not isinstance(decimals, int) or not 0 <= decimals <= 17:
-        raise ValueError(f"decimals must be an integer from 0 to 17, got {decimals!r}")
-    nb = skeleton.num_bones
-    pose = motion.pose
-    rot = np.asarray(pose.rotations)
-    if rot.ndim != 3 or rot.shape[1] != nb:
-        raise BVHError(
-            f"the motion's rotations have shape {rot.shape}, expected (frames, {nb}, 4) for "
-            "this skeleton",
-            where,
-        )
-    frames = rot.shape[0]
-    root = np.asarray(pose.root_position, dtype=np.float64)
-    trans = None if pose.translations is None else np.asarray(pose.translations, np.float64)
-    offsets_native = np.asarray(skeleton.offsets)
-    offsets = offsets_native.astype(np.float64)
-    for what, arr in (
-        ("rotations", rot),
-        ("root_position", root),
-        ("translations", trans),
-        ("offsets", offsets[None]),
-    ):
-        if arr is None:
-            continue
-        bad = ~np.isfinite(arr)
-        if bad.any():
-            idx = np.argwhere(bad)[0]
-            if what == "root_position":
-                at = f"at frame {idx[0]}"
-            elif what == "offsets":
-                at = f"of bone {skeleton.names[idx[1]]!r}"
-            else:
-                at = f"of bone {skeleton.names[idx[1]]!r} at frame {idx[0]}"
-            raise BVHError(f"cannot save non-finite {what} (NaN or inf) {at}", where)
-    bad_names = [n for n in skeleton.names if not _NAME_OK.fullmatch(n)]
-    if bad_names:
-        raise BVHError(
-            f"bone name {bad_names[0]!r} cannot be written to BVH (braces, tabs, newlines or "
-            "repeated spaces)",
-            where,
-        )
-    layout = _layout(skeleton, trans, where)
-    children: list[list[int]] = [[] for _ in range(nb)]
-    for i, p in enumerate(skeleton.parents):
-        if p >= 0:
-            children[p].append(i)
-    for i in range(nb):
-        if skeleton.end_sites[i] and children[i]:
-            raise BVHError(f"End Site {skeleton.names[i]!r} has children", where)
-
-    scale = max(1.0, float(np.abs(offsets).max(initial=0.0)), float(np.abs(root).max(initial=0)))
-    pos_tol = 1e-5 * scale
-
-    def columns(i: int) -> list[np.ndarray]:
-        name = skeleton.names[i]
-        out = []
-        chans = layout[i]
-        present = {c[0].lower() for c in chans if c.endswith("position")}
-        if i == 0:
-            base = root
-            target = root - offsets[0] if root_offset == "add" else root
-        else:
-            base = trans[:, i] if trans is not None else np.broadcast_to(offsets[i], (frames, 3))
-            target = base
-        for a, axis in enumerate("xyz"):
-            if axis not in present:
-                dev = np.abs(base[:, a] - offsets[i, a]) if frames else np.zeros(0)
-                if dev.size and dev.max() > pos_tol:
-                    k = int(dev.argmax())
-                    what = "root_position" if i == 0 else "translation"
-                    raise BVHError(
-                        f"bone {name!r} has no {axis.upper()}position channel, but its "
-                        f"{what} differs from its OFFSET by {dev[k]:.6g} at frame {k}",
-                        where,
-                    )
-        axes = "".join(c[0].lower() for c in chans if c.endswith("rotation"))
-        if axes:
-            angles, residual = _quat_to_angles(rot[:, i], axes)
-        else:
-            angles = np.zeros((frames, 0))
-            w = np.abs(rot[:, i, 0]) / np.maximum(np.linalg.norm(rot[:, i], axis=-1), 1e-300)
-            residual = np.rad2deg(2.0 * np.arccos(np.clip(w, 0.0, 1.0)))
-        if frames and not skeleton.end_sites[i] and residual.max() > 1e-3:
-            k = int(residual.argmax())
-            raise BVHError(
-                f"bone {name!r} has rotation channels only about {axes.upper() or 'no axes'}, "
-                f"but its rotation at frame {k} turns {residual[k]:.6g} degrees about another "
-                "axis",
-                where,
-            )
-        for c in chans:
-            a = _AXIS[c[0].lower()]
-            if c.endswith("position"):
-                out.append(target[:, a])
-            else:
-                out.append(angles[:, axes.index(c[0].lower())])
-        return out
-
-    lines = ["HIERARCHY"]
-    cols: list[np.ndarray] = []
-    stack: list[tuple[int, int, bool]] = [(0, 0, True)]
-    while stack:
-        i, depth, opening = stack.pop()
-        ind = "\t" * depth
-        if not opening:
-            lines.append(f"{ind}}}")
-            continue
-        off = " ".join(_fmt(v) for v in offsets_native[i])
-        if skeleton.end_sites[i]:
-            lines += [f"{ind}End Site", f"{ind}{{", f"{ind}\tOFFSET {off}", f"{ind}}}"]
-            continue
-        lines += [f"{ind}{'ROOT' if i == 0 else 'JOINT'} {skeleton.names[i]}", f"{ind}{{"]
-        lines.append(f"{ind}\tOFFSET {off}")
-        lines.append(" ".join([f"{ind}\tCHANNELS {len(layout[i])}", *layout[i]]).rstrip())
-        cols += columns(i)
-        stack.append((i, depth, False))
-        stack += [(c, depth + 1, True) for c in reversed(children[i])]
-    lines += ["MOTION", f"Frames: {frames}", f"Frame Time: {_fmt(np.float64(1.0 / motion.fps))}"]
-    if cols and frames:
-        data = np.round(np.stack(cols, axis=-1), decimals) + 0.0  # + 0.0 turns -0.0 into 0.0
-        row = " ".join([f"%.{decimals}f"] * data.shape[1])
-        lines += [row % tuple(r) for r in data.tolist()]
-    elif frames:
-        lines += [""] * frames
-    return "\n".join(lines) + "\n"
+    return format_text(skeleton, motion, root_offset, decimals, "<string>")
 
 
 def save_bvh(
@@ -783,5 +499,5 @@ def save_bvh(
     if the file cannot be written. In both cases an existing file is left untouched.
     """
     where = os.fspath(path)
-    text = _format(skeleton, motion, root_offset, decimals, where)
+    text = format_text(skeleton, motion, root_offset, decimals, where)
     atomic_write(path, text.encode("utf-8"), "BVH file")

@@ -14,10 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import _npquat
+from .._atomic import atomic_write
 from ..mesh import Character
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
-from ._binary import Reader, Writer, atomic_write, quat_slerp, quat_to_matrix
+from ._binary import Reader, Writer
 
 __all__ = ["load_ikf", "save_ikf", "IKF_MAGIC", "IKF_VERSION"]
 
@@ -120,7 +122,7 @@ def save_ikf(
         w.u32(int(first[i]))
         w.u32(_BONE_END_SITE if skeleton.end_sites[i] else 0)
         m = np.eye(4)
-        m[:3, :3] = quat_to_matrix(rest[i].astype(np.float64) / np.linalg.norm(rest[i]))
+        m[:3, :3] = _npquat.to_matrix(rest[i])  # normalised in float64
         m[:3, 3] = offsets[i]
         m = m.astype(dt)
         m[:3, 3] = offsets[i]  # exact, whatever the matrix arithmetic did
@@ -250,7 +252,7 @@ def load_ikf(path: str | os.PathLike) -> Character:
         qn = float(np.linalg.norm(q.astype(np.float64)))
         if abs(qn - 1) > 1e-3:
             raise r.error(f"{f}.local_frame", f"rotation quaternion has norm {qn:.6g}, not 1", at_q)
-        err = np.abs(quat_to_matrix(q.astype(np.float64) / qn) - m[:3, :3]).max()
+        err = np.abs(_npquat.to_matrix(q) - m[:3, :3]).max()
         if err > (1e-5 if size == 8 else 1e-4):
             raise r.error(
                 f"{f}.initial_transform",
@@ -361,5 +363,5 @@ def _resample(times, disp, rot, fps):
     k = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 2)
     u = np.clip((t - times[k]) / (times[k + 1] - times[k]), 0.0, 1.0)
     d = disp[k] + u[:, None, None] * (disp[k + 1] - disp[k])
-    q = quat_slerp(rot[k].astype(np.float64), rot[k + 1].astype(np.float64), u[:, None])
+    q = _npquat.slerp(rot[k], rot[k + 1], u[:, None])
     return d.astype(disp.dtype), q.astype(rot.dtype)

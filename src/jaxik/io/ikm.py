@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .._atomic import atomic_write
 from ..mesh import Mesh, normalize_weights
 from ..skeleton import Skeleton
-from ._binary import Reader, Writer, atomic_write
+from ._binary import Reader, Writer
 
 __all__ = ["load_ikm", "save_ikm", "IKM_MAGIC", "IKM_VERSION"]
 

@@ -7,13 +7,13 @@ import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ..pose import Motion, Pose
-from ._param import _AbstractParam, norm
+from ._param import AbstractParam, norm
 from ._problem import OrientationTarget, PositionTarget, Problem
 from ._results import RESULTS
-from ._solvers import AbstractIKSolver, LevenbergMarquardt
+from ._solvers import AbstractIKSolver, AbstractIKState, LevenbergMarquardt
 
 __all__ = ["Solution", "solve", "solve_clip"]
 
@@ -41,17 +41,17 @@ class Solution(eqx.Module):
 
 
 class _Carry(eqx.Module):
-    x: Array
-    state: object
-    steps: Array
-    done: Array
+    x: Float[Array, " n"]
+    state: AbstractIKState  # its array leaves; the rest is closed over
+    steps: Int[Array, ""]
+    done: Bool[Array, ""]
     result: RESULTS
-    best_x: Array
-    best_cost: Array
-    history: Array | None
+    best_x: Float[Array, " n"]
+    best_cost: Float[Array, ""]
+    history: Float[Array, " steps"] | None
 
 
-def _run(param: _AbstractParam, solver: AbstractIKSolver, max_steps: int, history: bool):
+def _run(param: AbstractParam, solver: AbstractIKSolver, max_steps: int, history: bool):
     """Drive `solver` on `param` with `lax.while_loop`; returns the best `x` found.
 
     A solver may return a `fresh` (unevaluated) state from `init`: the loop's first pass then
@@ -136,8 +136,7 @@ def _objective_grad(vjp_arg, solver, x):
     problem, pose0 = vjp_arg
     param = solver.parameterise(problem, pose0)
     r, J, _ = param.linearise(x)
-    g = J.T @ r
-    return g + param.rest_weight * x if param.has_rest else g
+    return param.gradient(r, J, x)
 
 
 @_solve_x.def_fwd

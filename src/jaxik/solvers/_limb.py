@@ -27,11 +27,11 @@ from .. import quat
 from ..fk import Transforms, fk_pose
 from ..pose import Pose
 from ..skeleton import Skeleton
-from ._param import _AbstractParam
+from ._param import AbstractParam
 from ._problem import OrientationTarget, PositionTarget
-from ._solvers import AbstractIKSolver, _cost
+from ._solvers import AbstractIKState, AbstractStoppingSolver
 
-__all__ = ["AnalyticLimb", "solve_limb"]
+__all__ = ["AnalyticLimb", "solve_limb", "two_bone"]
 
 
 def _unit(v: Array) -> Array:
@@ -79,7 +79,8 @@ def two_bone(
     swivel: Float[Array, ""],
     hinge: Float[Array, " 3"],
 ) -> tuple[Array, Array, Array]:
-    """New local rotations of the upper and lower bones putting the end joint at `target`.
+    """New local rotations of the upper and lower bones putting the end joint at `target`
+    (the closed form of paper eq. 4 on one limb; `solve_limb` and `WholeBody` build on it).
 
     **Arguments:** the upper bone's parent world rotation and the upper joint's world
     position; the current local rotations; the link vectors (upper->lower in the upper frame,
@@ -120,7 +121,8 @@ def two_bone(
     return new_upper, new_lower, reachable
 
 
-def _chain(skeleton: Skeleton, limb: Sequence[str | int]) -> tuple[int, int, int]:
+def limb_chain(skeleton: Skeleton, limb: Sequence[str | int]) -> tuple[int, int, int]:
+    """The bone indices of `(upper, lower, end)`, checked to be a parent-child chain."""
     if len(limb) != 3:
         raise ValueError(f"a limb is three bones (upper, lower, end), got {limb!r}")
     u, m, e = (skeleton.index(b) for b in limb)
@@ -130,7 +132,7 @@ def _chain(skeleton: Skeleton, limb: Sequence[str | int]) -> tuple[int, int, int
     return u, m, e
 
 
-def _limbs_pose(
+def place_limbs(
     skeleton: Skeleton,
     pose: Pose,
     pose_for_axis: Pose,
@@ -211,11 +213,11 @@ def solve_limb(
 
     **Returns:** `(pose, reachable)`; only the limb's local rotations change.
     """
-    limb = _chain(skeleton, limb)
+    limb = limb_chain(skeleton, limb)
     er = None if end_rotation is None else jnp.asarray(end_rotation)
     dt = pose.rotations.dtype
     world = fk_pose(skeleton, pose)
-    new, ok = _limbs_pose(
+    new, ok = place_limbs(
         skeleton,
         pose,
         pose,
@@ -229,7 +231,7 @@ def solve_limb(
     return new, ok[0]
 
 
-class _EvalState(eqx.Module):
+class _LimbState(AbstractIKState):
     r: Float[Array, " m"]
     err: Float[Array, " targets"]
     cost: Float[Array, ""]
@@ -237,7 +239,7 @@ class _EvalState(eqx.Module):
     fresh: Bool[Array, ""]
 
 
-class AnalyticLimb(AbstractIKSolver):
+class AnalyticLimb(AbstractStoppingSolver):
     """The closed-form limb solve as an IK solver: `solve(problem, pose0, AnalyticLimb(limb))`.
 
     The problem must hold one `PositionTarget` on the limb's end bone (and optionally one
@@ -248,15 +250,11 @@ class AnalyticLimb(AbstractIKSolver):
     limb: tuple[str | int, str | int, str | int] = eqx.field(static=True)
     swivel: float = 0.0
     hinge: tuple[float, float, float] | None = eqx.field(static=True, default=None)
-    atol: float = 1e-8
-    rtol: float = 0.0
-    ftol: float = 0.0
-    reach_tol: float = 1e-3
 
-    def _targets(self, param: _AbstractParam):
+    def _targets(self, param: AbstractParam):
         problem = param.problem
         sk = problem.skeleton
-        u, m, e = _chain(sk, self.limb)
+        u, m, e = limb_chain(sk, self.limb)
         pos = ori = None
         for bone, t in zip(problem.target_bones, problem.targets, strict=True):
             if bone == e and isinstance(t, PositionTarget) and pos is None:
@@ -282,7 +280,7 @@ class AnalyticLimb(AbstractIKSolver):
         r, err = jax.eval_shape(param.evaluate, x)
         z = jnp.zeros((), x.dtype)
         false = jnp.asarray(False)
-        return _EvalState(
+        return _LimbState(
             jnp.zeros(r.shape, r.dtype), jnp.zeros(err.shape, err.dtype), z, false, ~false
         )
 
@@ -292,7 +290,7 @@ class AnalyticLimb(AbstractIKSolver):
         sk = param.problem.skeleton
         er = None if ori is None else ori.rotation
         dt = pose0.rotations.dtype
-        pose, _ = _limbs_pose(
+        pose, _ = place_limbs(
             sk,
             pose0,
             pose0,
@@ -312,5 +310,4 @@ class AnalyticLimb(AbstractIKSolver):
                 x_new = x_new.at[off + 3 * slot[b] : off + 3 * slot[b] + 3].set(v)
         x_new = jnp.where(state.fresh, x, x_new)
         r, err = param.evaluate(x_new)
-        cost = _cost(r, x_new, param.rest_weight)
-        return x_new, _EvalState(r, err, cost, ~state.fresh, jnp.asarray(False))
+        return x_new, _LimbState(r, err, param.cost(r, x_new), ~state.fresh, jnp.asarray(False))

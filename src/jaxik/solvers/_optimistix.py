@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, PyTree
 
-from ._param import _AbstractParam
+from ._param import AbstractParam
 from ._results import RESULTS
-from ._solvers import AbstractIKSolver
+from ._solvers import AbstractIKState, AbstractStoppingSolver
 
 __all__ = ["Optimistix"]
 
@@ -20,7 +18,7 @@ __all__ = ["Optimistix"]
 class _Residual(eqx.Module):
     """The full residual `[r; sqrt(lam) x]` as an optimistix function `fn(y, args)`."""
 
-    param: _AbstractParam
+    param: AbstractParam
     scalar: bool = eqx.field(static=True)
 
     def __call__(self, y, args):
@@ -33,17 +31,17 @@ class _Residual(eqx.Module):
         return r, None
 
 
-class _OptxState(eqx.Module):
-    inner: Any
+class _OptxState(AbstractIKState):
+    inner: PyTree  # the optimistix solver's own state
     r: Float[Array, " m"]
     err: Float[Array, " targets"]
     cost: Float[Array, ""]
     stalled: Bool[Array, ""]
     failed: Bool[Array, ""]
-    fresh: Bool[Array, ""] = eqx.field(default_factory=lambda: jnp.asarray(False))
+    fresh: Bool[Array, ""]
 
 
-class Optimistix(AbstractIKSolver):
+class Optimistix(AbstractStoppingSolver):
     """Run an optimistix solver on the same residuals, through the same driver loop.
 
     The reference checker for the hand-written solvers: `Optimistix(optx.LevenbergMarquardt(
@@ -54,20 +52,13 @@ class Optimistix(AbstractIKSolver):
     """
 
     solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser
-    atol: float = 1e-8
-    rtol: float = 0.0
-    ftol: float = 0.0
-    reach_tol: float = 1e-3
 
     def _fn(self, param):
         return _Residual(param, isinstance(self.solver, optx.AbstractMinimiser))
 
     def _info(self, param, y):
         r, err = param.evaluate(y)
-        cost = 0.5 * jnp.sum(r * r)
-        if param.has_rest:
-            cost = cost + 0.5 * param.rest_weight * jnp.sum(y * y)
-        return r, err, cost
+        return r, err, param.cost(r, y)
 
     def init(self, param, x):
         fn = self._fn(param)
@@ -75,7 +66,7 @@ class Optimistix(AbstractIKSolver):
         inner = self.solver.init(fn, x, None, {}, f_struct, aux_struct, frozenset())
         r, err, cost = self._info(param, x)
         false = jnp.asarray(False)
-        return _OptxState(inner, r, err, cost, false, false)
+        return _OptxState(inner, r, err, cost, false, false, false)
 
     def step(self, param, x, state):
         fn = self._fn(param)
@@ -83,7 +74,7 @@ class Optimistix(AbstractIKSolver):
         done, res = self.solver.terminate(fn, y, None, {}, inner, frozenset())
         failed = res != optx.RESULTS.successful
         r, err, cost = self._info(param, y)
-        return y, _OptxState(inner, r, err, cost, done | failed, failed)
+        return y, _OptxState(inner, r, err, cost, done | failed, failed, jnp.asarray(False))
 
     def terminate(self, param, x, state):
         done, result = super().terminate(param, x, state)

@@ -1,11 +1,9 @@
 """Parameterisations: map a flat parameter vector `x` to a pose, residuals and Jacobians.
 
-`_FullBody` is the general one (root translation plus one tangent displacement per free bone);
-`WholeBody` (in `_wholebody.py`) builds another on top of it. Solvers and the driver only see
-the `_AbstractParam` interface.
+`FullBody` is the general one (root translation plus one tangent displacement per free bone);
+`WholeBodyParam` (in `_wholebody.py`) builds another on top of it. Solvers and the driver only
+see the `AbstractParam` interface; `solver.parameterise(problem, pose0)` makes one.
 """
-
-from __future__ import annotations
 
 import abc
 
@@ -13,6 +11,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from equinox import AbstractVar
 from jaxtyping import Array
 
 from .. import quat
@@ -44,16 +43,18 @@ def effective_rtol(rtol: float, dtype) -> float:
     return max(float(rtol), 10.0 * _eps(dtype))
 
 
-class _AbstractParam(eqx.Module):
+class AbstractParam(eqx.Module):
     """The interface solvers see: parameters `x` of size `n`, residual rows `r(x)`.
 
-    The objective is `0.5 |r(x)|^2 + 0.5 rest_weight |x|^2`; the rest term is left to the
-    solvers (it has the Jacobian `sqrt(rest_weight) I`, so it is cheaper to handle in closed form).
+    `x = 0` is the initial pose `pose0`. The objective is
+    `0.5 |r(x)|^2 + 0.5 rest_weight |x|^2`; the rest term is left to the solvers (it has the
+    Jacobian `sqrt(rest_weight) I`, so it is cheaper to handle in closed form). Made by
+    `solver.parameterise(problem, pose0)`.
     """
 
-    n: eqx.AbstractVar[int]
-    problem: eqx.AbstractVar[Problem]
-    pose0: eqx.AbstractVar[Pose]
+    n: AbstractVar[int]
+    problem: AbstractVar[Problem]
+    pose0: AbstractVar[Pose]
 
     @abc.abstractmethod
     def to_pose(self, x: Array) -> Pose: ...
@@ -65,6 +66,10 @@ class _AbstractParam(eqx.Module):
     @abc.abstractmethod
     def linearise(self, x: Array) -> tuple[Array, Array, Array]:
         """Residual `(m,)`, Jacobian `(m, n)` and scaled per-target errors at `x`."""
+
+    def residual_rows(self, x: Array) -> Array:
+        """The residual rows `(m,)` at `x`."""
+        return self.evaluate(x)[0]
 
     def evaluate_with_pose(self, x: Array) -> tuple[Pose, Array, Array]:
         """The pose at `x` with its residual rows and scaled errors (one pass)."""
@@ -89,9 +94,18 @@ class _AbstractParam(eqx.Module):
     def weights(self) -> Array:
         return jnp.stack([t.weight for t in self.problem.targets]).astype(self.dtype)
 
-    def objective(self, x: Array) -> Array:
-        r, _ = self.evaluate(x)
+    def cost(self, r: Array, x: Array) -> Array:
+        """The objective at `x` from its residual rows `r`."""
         return 0.5 * (jnp.sum(r * r) + self.rest_weight * jnp.sum(x * x))
+
+    def gradient(self, r: Array, J: Array, x: Array) -> Array:
+        """The objective's gradient `J^T r + rest_weight x` from the linearisation at `x`."""
+        g = J.T @ r
+        return g + self.rest_weight * x if self.has_rest else g
+
+    def objective(self, x: Array) -> Array:
+        """`0.5 |r(x)|^2 + 0.5 rest_weight |x|^2`."""
+        return self.cost(self.evaluate(x)[0], x)
 
     def inputs_finite(self) -> Array:
         leaves = [self.pose0.root_position, self.pose0.rotations, self.problem.rest_weight]
@@ -164,7 +178,7 @@ def _limit_rows(rest: Array, q: Array, axis: Array, cone, lo, hi, weight) -> Arr
     return jnp.concatenate([over_cone, outside])
 
 
-class _FullBody(_AbstractParam):
+class FullBody(AbstractParam):
     """Root translation (3, if free) and a displacement `v_j` per free bone (3 each).
 
     FK runs on the reduced tree of target bones and their ancestors only: the other bones
@@ -339,9 +353,6 @@ class _FullBody(_AbstractParam):
     def evaluate(self, x: Array) -> tuple[Array, Array]:
         r, err, _ = self._residual(x)
         return r, err
-
-    def residual_rows(self, x: Array) -> Array:
-        return self.evaluate(x)[0]
 
     def evaluate_pose(self, pose: Pose) -> tuple[Array, Array]:
         """Residual rows and scaled per-target errors of any pose (same skeleton)."""

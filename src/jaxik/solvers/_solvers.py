@@ -1,29 +1,35 @@
-"""Jacobian IK solvers: one `init / step / terminate` shape, driven by `_driver.run`.
+"""Jacobian IK solvers: one `init / step / terminate` shape, driven by `_driver.py`'s loop.
 
 Every solver minimises `0.5 |r(x)|^2 + 0.5 lam |x|^2` (`lam` = the problem's `rest_weight`).
 The classic IK steps (Buss 2004; Buss & Kim 2005) are written for the residual stacked with
 the rest rows, `[r; sqrt(lam) x]` with Jacobian `[J; sqrt(lam) I]`, so that with `lam = 0`
 they are exactly the textbook formulas.
+
+The linearised family (transpose, pseudo-inverse, DLS, SDLS, Gauss-Newton, LM) shares one
+`init / step` body (`_AbstractLinearised`): each solver supplies its step `direction` and, for
+the two that only take steps lowering the objective, a step rule (GN's halving, LM's damping).
 """
 
-from __future__ import annotations
-
 import abc
-from typing import Any
+from typing import Generic, TypeVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import jax.tree_util as jtu
 import numpy as np
+from equinox import AbstractVar
 from jaxtyping import Array, Bool, Float
 
-from ._param import _AbstractParam, _FullBody, effective_atol, effective_rtol
+from ._param import AbstractParam, FullBody, effective_atol, effective_rtol
 from ._problem import Problem
 from ._results import RESULTS
 
 __all__ = [
+    "AbstractIKState",
     "AbstractIKSolver",
+    "AbstractStoppingSolver",
     "JacobianTranspose",
     "PseudoInverse",
     "DampedLeastSquares",
@@ -33,41 +39,74 @@ __all__ = [
 ]
 
 
-class AbstractIKSolver(eqx.Module):
-    """Base of all IK solvers: hyperparameters here, loop state in a separate Module.
+class AbstractIKState(eqx.Module):
+    """What the driver loop and `terminate` read from any solver's loop state.
 
-    `init(param, x0) -> state`, `step(param, x, state) -> (x, state)`,
-    `terminate(param, x, state) -> (done, result)`. Every state carries the residual `r`,
-    the scaled per-target errors `err` and the objective `cost` at the current `x`, a
-    `stalled` flag (the last step was negligible) and a `fresh` flag: `init` may return an
-    unevaluated state, and the first `step` then only evaluates `x0` (the driver does not
-    count it). That keeps a single copy of FK + Jacobian in the compiled loop.
-
-    Concrete solvers define the float fields `atol` (target tolerance: position error over
-    the problem's scale, or radians), `rtol` (a step below `rtol * (1 + |x|)` has stalled),
-    `ftol` (so has a step changing the objective by less than this fraction: slow progress
-    towards an unreachable target), `reach_tol` (see `terminate`) and, where a rest term
-    applies, `rest_rtol` (stop once the targets are within `reach_tol` and a step improves
-    the objective by less than this fraction; 0 runs to full convergence, as exact implicit
-    gradients need), after their own hyperparameters, so that the main hyperparameter can be
-    given positionally (`DampedLeastSquares(0.1)`).
+    - `err`: `(targets,)` scaled per-target errors at the current `x` (position error over the
+      problem's scale, or radians).
+    - `cost`: the objective at the current `x`.
+    - `stalled`: the last step was negligible.
+    - `fresh`: not evaluated yet: `init` may return such a state, and the first `step` then
+      only evaluates `x0` (the driver does not count it). That keeps a single copy of FK and
+      the Jacobian in the compiled loop.
     """
 
-    def parameterise(self, problem: Problem, pose0) -> _AbstractParam:
-        return _FullBody(problem, pose0)
+    err: AbstractVar[Float[Array, " targets"]]
+    cost: AbstractVar[Float[Array, ""]]
+    stalled: AbstractVar[Bool[Array, ""]]
+    fresh: AbstractVar[Bool[Array, ""]]
+
+
+class AbstractIKSolver(eqx.Module):
+    """Base of all IK solvers, what `solve` drives: hyperparameters here, loop state in a
+    separate `AbstractIKState`.
+
+    `parameterise(problem, pose0) -> AbstractParam` (the full body by default),
+    `init(param, x0) -> state`, `step(param, x, state) -> (x, state)`,
+    `terminate(param, x, state) -> (done, result)`. A solver with its own tolerances derives
+    from `AbstractStoppingSolver`; `WholeBody` derives from this class directly (its inner
+    solver's tolerances apply).
+    """
+
+    def parameterise(self, problem: Problem, pose0) -> AbstractParam:
+        """The parameterisation this solver works on (`x = 0` is `pose0`)."""
+        return FullBody(problem, pose0)
 
     @abc.abstractmethod
-    def init(self, param: _AbstractParam, x: Array) -> Any: ...
+    def init(self, param: AbstractParam, x: Array) -> AbstractIKState: ...
 
     @abc.abstractmethod
-    def step(self, param: _AbstractParam, x: Array, state: Any) -> tuple[Array, Any]: ...
+    def step(
+        self, param: AbstractParam, x: Array, state: AbstractIKState
+    ) -> tuple[Array, AbstractIKState]: ...
 
-    def terminate(self, param: _AbstractParam, x: Array, state: Any):
+    @abc.abstractmethod
+    def terminate(
+        self, param: AbstractParam, x: Array, state: AbstractIKState
+    ) -> tuple[Bool[Array, ""], RESULTS]: ...
+
+
+class AbstractStoppingSolver(AbstractIKSolver):
+    """An IK solver with its own stopping rule: the tolerances every such solver shares and the
+    `terminate` built on them.
+
+    The tolerances are keyword-only, so a solver's own main hyperparameter can be given
+    positionally (`DampedLeastSquares(0.1, atol=1e-6)`):
+    - `atol`: target tolerance (position error over the problem's scale, or radians), floored
+      at 100 eps of the dtype; the solve stops once every active target is within it.
+    - `reach_tol`: a stalled solve short of `atol` is `unreachable`, except that with a rest
+      term (which keeps targets off by design) every active target within `reach_tol` is a
+      success.
+    """
+
+    atol: float = eqx.field(default=1e-8, kw_only=True)
+    reach_tol: float = eqx.field(default=1e-3, kw_only=True)
+
+    def terminate(self, param: AbstractParam, x: Array, state: AbstractIKState):
         """Done when every active target is within `atol`, or when the steps have stalled.
 
-        A stalled solve short of `atol` is `unreachable`, except that with a rest term (which
-        keeps targets off by design) every active target within `reach_tol` is a success.
-        A `fresh` state (not evaluated yet) is never done.
+        A stalled solve short of `atol` is `unreachable`, except that with a rest term every
+        active target within `reach_tol` is a success. A `fresh` state is never done.
         """
         active = param.weights() > 0
         atol = effective_atol(self.atol, param.dtype)
@@ -81,10 +120,6 @@ class AbstractIKSolver(eqx.Module):
         return done, result
 
 
-def _cost(r: Array, x: Array, lam: Array) -> Array:
-    return 0.5 * (jnp.sum(r * r) + lam * jnp.sum(x * x))
-
-
 def _small_step(dx: Array, x: Array, rtol: float) -> Array:
     return jnp.max(jnp.abs(dx)) <= rtol * (1.0 + jnp.max(jnp.abs(x)))
 
@@ -95,49 +130,6 @@ def _small_change(cost_old: Array, cost_new: Array, rtol: float) -> Array:
     return jnp.abs(cost_old - cost_new) <= rtol * cost_old
 
 
-def _stalled(dx, x, cost_old, cost_new, solver) -> Array:
-    rtol = effective_rtol(solver.rtol, x.dtype)
-    ftol = effective_rtol(solver.ftol, x.dtype)
-    return _small_step(dx, x, rtol) | _small_change(cost_old, cost_new, ftol)
-
-
-def _rest_settled(param, solver, err: Array, cost_old: Array, cost_new: Array) -> Array:
-    """With a rest term: every active target within `reach_tol` and the objective improving
-    by less than `rest_rtol` a step. A small rest weight is only balanced by second-order
-    terms of the target residuals, so the last digits of the compromise come at a slow linear
-    rate; they are not worth tens of steps (and within vmap every frame waits for the slowest).
-    """
-    if not param.has_rest or not solver.rest_rtol > 0:
-        return jnp.asarray(False)
-    active = param.weights() > 0
-    close = jnp.all(
-        (err <= max(solver.reach_tol, effective_atol(solver.atol, err.dtype))) | ~active
-    )
-    return close & _small_change(cost_old, cost_new, solver.rest_rtol)
-
-
-def _trial(param, solver, x, dx, state, ok):
-    """Evaluate `x + dx` and keep it where it lowers the objective (and `ok(cost)`); the
-    first (`fresh`) pass only evaluates `x0`. Returns `(x, fields, stalled, accept, cost)`
-    with `fields` the new `(r, J, err, cost)` of the state."""
-    fresh = state.fresh
-    xc = x + dx
-    rc, jc, errc = param.linearise(xc)
-    cost_c = _cost(rc, xc, param.rest_weight)
-    accept = fresh | (ok(cost_c) & (cost_c <= state.cost) & jnp.isfinite(cost_c))
-    stalled = (
-        _small_step(dx, x, effective_rtol(solver.rtol, x.dtype))
-        | (accept & _small_change(state.cost, cost_c, effective_rtol(solver.ftol, x.dtype)))
-        | (accept & _rest_settled(param, solver, errc, state.cost, cost_c))
-    ) & ~fresh
-
-    def pick(a, b):
-        return jnp.where(accept, a, b)
-
-    fields = (pick(rc, state.r), pick(jc, state.J), pick(errc, state.err), pick(cost_c, state.cost))
-    return pick(xc, x), fields, stalled, accept, cost_c
-
-
 def _clip_step(dx: Array, max_step: float | None) -> Array:
     if max_step is None:
         return dx
@@ -145,12 +137,7 @@ def _clip_step(dx: Array, max_step: float | None) -> Array:
     return dx * jnp.minimum(1.0, max_step / jnp.where(big > 0, big, 1.0))
 
 
-def _gradient(param: _AbstractParam, r: Array, J: Array, x: Array) -> Array:
-    g = J.T @ r
-    return g + param.rest_weight * x if param.has_rest else g
-
-
-def _damped_step(param: _AbstractParam, r: Array, J: Array, x: Array, mu: Array) -> Array:
+def _damped_step(param: AbstractParam, r: Array, J: Array, x: Array, mu: Array) -> Array:
     """`dx = -(J^T J + (lam + mu) I)^-1 (J^T r + lam x)`, in row space when `m <= n`.
 
     Row space (`m x m` Cholesky): `dx = -J^T A^-1 (r - (lam/c) J x) - (lam/c) x` with
@@ -172,10 +159,10 @@ def _damped_step(param: _AbstractParam, r: Array, J: Array, x: Array, mu: Array)
         return dx
     c = mu + lam if param.has_rest else mu
     a = J.T @ J + c * jnp.eye(n, dtype=J.dtype)
-    return -jsl.cho_solve(jsl.cho_factor(a), _gradient(param, r, J, x))
+    return -jsl.cho_solve(jsl.cho_factor(a), param.gradient(r, J, x))
 
 
-def _augmented(param: _AbstractParam, r: Array, J: Array, x: Array) -> tuple[Array, Array]:
+def _augmented(param: AbstractParam, r: Array, J: Array, x: Array) -> tuple[Array, Array]:
     """The residual and Jacobian with the rest rows stacked under them."""
     if not param.has_rest:
         return r, J
@@ -186,64 +173,161 @@ def _augmented(param: _AbstractParam, r: Array, J: Array, x: Array) -> tuple[Arr
     )
 
 
-class _LinState(eqx.Module):
+_Rule = TypeVar("_Rule")
+
+
+class _LinState(AbstractIKState, Generic[_Rule]):
+    """The linearisation at the current `x` and the step rule's own state (`None` for the
+    plain steps)."""
+
     r: Float[Array, " m"]
     J: Float[Array, "m n"]
     err: Float[Array, " targets"]
     cost: Float[Array, ""]
     stalled: Bool[Array, ""]
     fresh: Bool[Array, ""]
+    rule: _Rule
 
 
-def _fresh_state(param: _AbstractParam, x: Array, cls=None, **extra):
-    """An unevaluated state of the right shapes (the first step evaluates `x0`)."""
-    r, err = jax.eval_shape(param.evaluate, x)
-    z = jnp.zeros((), x.dtype)
-    return (cls or _LinState)(
-        jnp.zeros(r.shape, r.dtype),
-        jnp.zeros((r.shape[0], x.shape[0]), r.dtype),
-        jnp.zeros(err.shape, err.dtype),
-        z + jnp.inf,
-        jnp.asarray(False),
-        jnp.asarray(True),
-        **extra,
-    )
+def _all_finite(tree) -> Array:
+    leaves = jtu.tree_leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves]))
 
 
-class _AbstractLinearised(AbstractIKSolver):
-    """A solver whose step is a function of the linearisation `(r, J)` at the current `x`."""
+class _AbstractLinearised(AbstractStoppingSolver, Generic[_Rule]):
+    """A solver whose step is a function of the linearisation `(r, J)` at the current `x`.
+
+    One `init / step` body: propose `dx`, evaluate `x + dx` (residual, Jacobian, errors: the
+    only FK of the loop), take the step or not, detect a stall. The textbook steps take every
+    step; a solver with a step rule (`admits`, `rule_update`) takes only those that do not
+    raise the objective, and adapts its rule to the outcome.
+
+    Tolerances besides `atol` and `reach_tol` (keyword-only):
+    - `rtol`: a step below `rtol * (1 + |x|)` has stalled;
+    - `ftol`: so has a taken step changing the objective by less than this fraction (slow
+      progress towards an unreachable target);
+    - `rest_rtol`: with a rest term, stop once every active target is within `reach_tol` and a
+      step improves the objective by less than this fraction; 0 runs to full convergence, as
+      exact implicit gradients need.
+    """
+
+    rtol: float = eqx.field(default=1e-10, kw_only=True)
+    ftol: float = eqx.field(default=1e-6, kw_only=True)
+    rest_rtol: float = eqx.field(default=1e-3, kw_only=True)
 
     @abc.abstractmethod
-    def direction(self, param: _AbstractParam, r: Array, J: Array, x: Array) -> Array:
+    def direction(self, param: AbstractParam, r: Array, J: Array, x: Array) -> Array:
         """The step `dx` from the linearisation at `x`."""
 
+    def rule_init(self, x: Array) -> _Rule:
+        """The step rule's initial state; `None`: no rule, every step is taken."""
+        return None  # type: ignore[return-value]
+
+    def propose(self, param: AbstractParam, x: Array, state: _LinState[_Rule]) -> Array:
+        """The step to try from `x` (the rule may scale or damp it)."""
+        return self.direction(param, state.r, state.J, x)
+
+    def admits(
+        self, param: AbstractParam, x: Array, dx: Array, state: _LinState[_Rule], cost: Array
+    ) -> Bool[Array, ""] | None:
+        """`None`: every step is taken, even one raising the objective (the textbook steps).
+        Otherwise a step is taken where this holds and its objective `cost` is finite and no
+        higher than the current one."""
+        return None
+
+    def rule_update(
+        self,
+        param: AbstractParam,
+        x: Array,
+        dx: Array,
+        old: _LinState[_Rule],
+        new: _LinState[_Rule],
+        accept: Bool[Array, ""],
+        cost: Array,
+    ) -> _Rule:
+        """The rule's state after the trial step `dx` from `old` (objective `cost`), taken
+        where `accept`; `new` is the state after it, holding the old rule."""
+        return old.rule
+
     def init(self, param, x):
-        return _fresh_state(param, x)
+        """An unevaluated state of the right shapes (the first step evaluates `x0`)."""
+        r, err = jax.eval_shape(param.evaluate, x)
+        return _LinState(
+            jnp.zeros(r.shape, r.dtype),
+            jnp.zeros((r.shape[0], x.shape[0]), r.dtype),
+            jnp.zeros(err.shape, err.dtype),
+            jnp.zeros((), x.dtype) + jnp.inf,
+            jnp.asarray(False),
+            jnp.asarray(True),
+            self.rule_init(x),
+        )
 
     def step(self, param, x, state):
-        dx = jnp.where(state.fresh, 0.0, self.direction(param, state.r, state.J, x))
-        x_new = x + dx
-        r, J, err = param.linearise(x_new)
-        cost = _cost(r, x_new, param.rest_weight)
-        stalled = _stalled(dx, x, state.cost, cost, self)
-        stalled = (stalled | _rest_settled(param, self, err, state.cost, cost)) & ~state.fresh
-        return x_new, _LinState(r, J, err, cost, stalled, jnp.asarray(False))
+        fresh = state.fresh
+        dx = jnp.where(fresh, 0.0, self.propose(param, x, state))
+        x_try = x + dx
+        r, J, err = param.linearise(x_try)
+        cost = param.cost(r, x_try)
+        ok = self.admits(param, x, dx, state, cost)
+        if ok is None:
+            accept = None
+            new = _LinState(r, J, err, cost, state.stalled, fresh, state.rule)
+            x_new = x_try
+        else:
+            accept = fresh | (ok & (cost <= state.cost) & jnp.isfinite(cost))
+
+            def pick(a, b):
+                return jnp.where(accept, a, b)
+
+            new = _LinState(
+                pick(r, state.r),
+                pick(J, state.J),
+                pick(err, state.err),
+                pick(cost, state.cost),
+                state.stalled,
+                fresh,
+                state.rule,
+            )
+            x_new = pick(x_try, x)
+        settled = _small_change(state.cost, cost, effective_rtol(self.ftol, x.dtype))
+        settled = settled | self._rest_settled(param, err, state.cost, cost)
+        if accept is not None:
+            settled = accept & settled
+        stalled = _small_step(dx, x, effective_rtol(self.rtol, x.dtype)) | settled
+        rule = new.rule
+        if accept is not None:
+            rule = self.rule_update(param, x, dx, state, new, accept, cost)
+            # a rule state no longer finite (LM's damping after many rejected steps) is a stall
+            stalled = stalled | ~_all_finite(rule)
+        stalled = stalled & ~fresh
+        return x_new, _LinState(new.r, new.J, new.err, new.cost, stalled, jnp.asarray(False), rule)
+
+    def _rest_settled(self, param, err: Array, cost_old: Array, cost_new: Array) -> Array:
+        """With a rest term: every active target within `reach_tol` and the objective
+        improving by less than `rest_rtol` a step. A small rest weight is only balanced by
+        second-order terms of the target residuals, so the last digits of the compromise come
+        at a slow linear rate; they are not worth tens of steps (and within vmap every frame
+        waits for the slowest)."""
+        if not param.has_rest or not self.rest_rtol > 0:
+            return jnp.asarray(False)
+        active = param.weights() > 0
+        tol = max(self.reach_tol, effective_atol(self.atol, err.dtype))
+        close = jnp.all((err <= tol) | ~active)
+        return close & _small_change(cost_old, cost_new, self.rest_rtol)
 
 
-class JacobianTranspose(_AbstractLinearised):
+class JacobianTranspose(_AbstractLinearised[None]):
     """Jacobian transpose with Buss's step size: `dx = -alpha J^T r`,
     `alpha = <e, J J^T e> / |J J^T e|^2` (the exact line minimum of the linearised error, which
     therefore never increases). Cheap per step but slow to converge: give it many steps.
     """
 
-    atol: float = 1e-8
-    rtol: float = 1e-12
-    ftol: float = 1e-12
-    reach_tol: float = 1e-3
-    rest_rtol: float = 1e-3
+    # linear convergence: a step or a change of the objective is small long before the end
+    rtol: float = eqx.field(default=1e-12, kw_only=True)
+    ftol: float = eqx.field(default=1e-12, kw_only=True)
 
     def direction(self, param, r, J, x):
-        g = _gradient(param, r, J, x)
+        g = param.gradient(r, J, x)
         jg = J @ g
         den = jnp.sum(jg * jg)
         if param.has_rest:
@@ -253,7 +337,7 @@ class JacobianTranspose(_AbstractLinearised):
         return -alpha * g
 
 
-class PseudoInverse(_AbstractLinearised):
+class PseudoInverse(_AbstractLinearised[None]):
     """Moore-Penrose pseudo-inverse step (paper eq. 3) by SVD: `dx = -J^+ r`, singular values
     below `rcond * s_max` cut. `max_step` caps the largest parameter change of one step
     (`None`: no cap).
@@ -261,11 +345,6 @@ class PseudoInverse(_AbstractLinearised):
 
     rcond: float = 1e-6
     max_step: float | None = 1.0
-    atol: float = 1e-8
-    rtol: float = 1e-10
-    ftol: float = 1e-6
-    reach_tol: float = 1e-3
-    rest_rtol: float = 1e-3
 
     def direction(self, param, r, J, x):
         ra, ja = _augmented(param, r, J, x)
@@ -276,7 +355,7 @@ class PseudoInverse(_AbstractLinearised):
         return _clip_step(dx, self.max_step)
 
 
-class DampedLeastSquares(_AbstractLinearised):
+class DampedLeastSquares(_AbstractLinearised[None]):
     """Damped least squares: `dx = -J^T (J J^T + damping^2 I)^-1 r`.
 
     Bounded at singular poses: `|dx| <= |r| / (2 damping)`. Tends to the pseudo-inverse as
@@ -284,11 +363,6 @@ class DampedLeastSquares(_AbstractLinearised):
     """
 
     damping: float = 1e-2
-    atol: float = 1e-8
-    rtol: float = 1e-10
-    ftol: float = 1e-6
-    reach_tol: float = 1e-3
-    rest_rtol: float = 1e-3
 
     def __check_init__(self):
         if not self.damping > 0:
@@ -298,7 +372,7 @@ class DampedLeastSquares(_AbstractLinearised):
         return _damped_step(param, r, J, x, jnp.asarray(self.damping**2, J.dtype))
 
 
-class SelectivelyDampedLeastSquares(_AbstractLinearised):
+class SelectivelyDampedLeastSquares(_AbstractLinearised[None]):
     """Buss & Kim (2005) selectively damped least squares.
 
     Each singular direction `i` of `J` gets its own clamp `gamma_i = min(1, N_i / M_i)
@@ -309,11 +383,6 @@ class SelectivelyDampedLeastSquares(_AbstractLinearised):
 
     gamma_max: float = float(np.pi / 8)
     rcond: float = 1e-10
-    atol: float = 1e-8
-    rtol: float = 1e-10
-    ftol: float = 1e-6
-    reach_tol: float = 1e-3
-    rest_rtol: float = 1e-3
 
     def direction(self, param, r, J, x):
         ra, ja = _augmented(param, r, J, x)
@@ -344,11 +413,11 @@ def _clamp_max_abs(w: Array, d) -> Array:
     return w * jnp.minimum(1.0, d / jnp.where(big > 0, big, 1.0))
 
 
-class _GNState(_LinState):
+class _Halving(eqx.Module):
     alpha: Float[Array, ""]  # step-length factor (halved after a rejected step)
 
 
-class GaussNewton(_AbstractLinearised):
+class GaussNewton(_AbstractLinearised[_Halving]):
     """Gauss-Newton: `dx = -(J^T J + lam I)^+ (J^T r + lam x)`, the minimum-norm step when
     the problem is under-determined (row-space Cholesky with a `ridge * mean(diag J J^T)`
     regulariser), with step halving: a step that raises the objective is not taken and the
@@ -359,11 +428,6 @@ class GaussNewton(_AbstractLinearised):
 
     ridge: float = 1e-12
     max_step: float | None = 1.0
-    atol: float = 1e-8
-    rtol: float = 1e-10
-    ftol: float = 1e-6
-    reach_tol: float = 1e-3
-    rest_rtol: float = 1e-3
 
     def direction(self, param, r, J, x):
         scale = jnp.sum(J * J) / J.shape[0]
@@ -372,23 +436,26 @@ class GaussNewton(_AbstractLinearised):
         mu = ridge * scale + jnp.finfo(J.dtype).tiny
         return _clip_step(_damped_step(param, r, J, x, mu), self.max_step)
 
-    def init(self, param, x):
-        return _fresh_state(param, x, _GNState, alpha=jnp.ones((), x.dtype))
+    def rule_init(self, x):
+        return _Halving(jnp.ones((), x.dtype))
 
-    def step(self, param, x, state):
-        dx = self.direction(param, state.r, state.J, x)
-        dx = jnp.where(state.fresh, 0.0, state.alpha * dx)
-        x, fields, stalled, accept, _ = _trial(param, self, x, dx, state, lambda c: True)
-        alpha = jnp.where(accept, jnp.minimum(1.0, 2.0 * state.alpha), 0.5 * state.alpha)
-        return x, _GNState(*fields, stalled, jnp.asarray(False), alpha)
+    def propose(self, param, x, state):
+        return state.rule.alpha * self.direction(param, state.r, state.J, x)
 
+    def admits(self, param, x, dx, state, cost):
+        return jnp.asarray(True)  # any step that does not raise the objective
 
-class _LMState(_LinState):
-    mu: Float[Array, ""]
-    nu: Float[Array, ""]
+    def rule_update(self, param, x, dx, old, new, accept, cost):
+        alpha = old.rule.alpha
+        return _Halving(jnp.where(accept, jnp.minimum(1.0, 2.0 * alpha), 0.5 * alpha))
 
 
-class LevenbergMarquardt(AbstractIKSolver):
+class _Nielsen(eqx.Module):
+    mu: Float[Array, ""]  # damping
+    nu: Float[Array, ""]  # its growth factor after a rejected step
+
+
+class LevenbergMarquardt(_AbstractLinearised[_Nielsen]):
     """Levenberg-Marquardt with Nielsen's damping update (accept/reject by gain ratio).
 
     `dx = -(J^T J + (lam + mu) I)^-1 (J^T r + lam x)`; `mu` starts at
@@ -398,32 +465,36 @@ class LevenbergMarquardt(AbstractIKSolver):
     """
 
     damping: float = 1e-6
-    atol: float = 1e-8
-    rtol: float = 1e-10
-    ftol: float = 1e-6
-    reach_tol: float = 1e-3
-    rest_rtol: float = 1e-3
 
-    def init(self, param, x):
+    def direction(self, param, r, J, x):
+        """The damped step with `mu = damping * max(diag(J^T J))`, LM's first step."""
+        return _damped_step(param, r, J, x, self._initial_mu(J))
+
+    def _initial_mu(self, J: Array) -> Array:
+        diag = jnp.max(jnp.sum(J * J, axis=0), initial=0.0)
+        return self.damping * jnp.maximum(diag, jnp.finfo(J.dtype).eps)
+
+    def _predicted(self, param, x, dx, state) -> Array:
+        """The decrease of the objective the damped model predicts for `dx`."""
+        g = param.gradient(state.r, state.J, x)
+        return 0.5 * (state.rule.mu * jnp.sum(dx * dx) - jnp.sum(g * dx))
+
+    def rule_init(self, x):
         one = jnp.ones((), x.dtype)
-        return _fresh_state(param, x, _LMState, mu=one, nu=2 * one)
+        return _Nielsen(one, 2 * one)
 
-    def step(self, param, x, state):
-        fresh = state.fresh
-        g = _gradient(param, state.r, state.J, x)
-        dx = jnp.where(fresh, 0.0, _damped_step(param, state.r, state.J, x, state.mu))
-        pred = 0.5 * (state.mu * jnp.sum(dx * dx) - jnp.sum(g * dx))
-        old_cost = state.cost
-        x, fields, stalled, accept, cost_c = _trial(
-            param, self, x, dx, state, lambda c: (pred > 0) & (c < old_cost)
-        )
-        gain = (old_cost - cost_c) / jnp.where(pred > 0, pred, 1.0)
-        tiny = jnp.finfo(state.mu.dtype).tiny
-        mu_acc = state.mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
-        mu = jnp.where(accept, jnp.maximum(mu_acc, tiny), state.mu * state.nu)
-        diag = jnp.max(jnp.sum(fields[1] * fields[1], axis=0), initial=0.0)
-        mu0 = self.damping * jnp.maximum(diag, jnp.finfo(x.dtype).eps)
-        mu = jnp.where(fresh, mu0, mu)
-        nu = jnp.where(accept, 2.0, 2.0 * state.nu)
-        stalled = stalled | (~jnp.isfinite(mu) & ~fresh)
-        return x, _LMState(*fields, stalled, jnp.asarray(False), mu, nu)
+    def propose(self, param, x, state):
+        return _damped_step(param, state.r, state.J, x, state.rule.mu)
+
+    def admits(self, param, x, dx, state, cost):
+        return (self._predicted(param, x, dx, state) > 0) & (cost < state.cost)
+
+    def rule_update(self, param, x, dx, old, new, accept, cost):
+        mu, nu = old.rule.mu, old.rule.nu
+        pred = self._predicted(param, x, dx, old)
+        gain = (old.cost - cost) / jnp.where(pred > 0, pred, 1.0)
+        mu_acc = mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
+        mu_new = jnp.where(accept, jnp.maximum(mu_acc, jnp.finfo(mu.dtype).tiny), mu * nu)
+        # the first pass (`fresh`) only evaluates x0: the damping starts from its Jacobian
+        mu_new = jnp.where(old.fresh, self._initial_mu(new.J), mu_new)
+        return _Nielsen(mu_new, jnp.where(accept, 2.0, 2.0 * nu))

@@ -5,7 +5,7 @@ the spine bones), and a swivel angle per solved limb: 13 for four limbs instead 
 of the full body. For any value of them the limbs with a position target on their end bone
 are placed by `two_bone` (exactly, when reachable); the residual is then that of the whole
 `Problem` at the resulting pose, so unreachable limbs pull the pelvis, and other targets
-(the head, a toe) are met by the pelvis and chest. An inner Jacobian solver (Gauss-Newton by
+(the head, a toe) are met by the pelvis and chest. An inner Jacobian solver (Levenberg-Marquardt by
 default; the paper uses the transpose or the pseudo-inverse) optimises these parameters, with
 an autodiff Jacobian (forward mode: few parameters).
 """
@@ -25,8 +25,8 @@ from .. import _npquat, quat
 from ..fk import fk_pose
 from ..pose import Pose
 from ..skeleton import Skeleton
-from ._limb import _chain, _limbs_pose
-from ._param import _AbstractParam, _FullBody
+from ._limb import limb_chain, place_limbs
+from ._param import AbstractParam, FullBody
 from ._problem import OrientationTarget, PositionTarget, Problem
 from ._solvers import AbstractIKSolver, LevenbergMarquardt
 
@@ -215,9 +215,8 @@ def _hinges_from_rest(skeleton, limbs, rot, pos, xp):
         h = xp.where(norm > 1e-9 * xp.sqrt(xp.sum(link * link)), h, xp.cross(link, up))
         h = h / xp.maximum(xp.sqrt(xp.sum(h * h)), 1e-30)
         q = rot[u]
-        conj = q * xp.asarray([1.0, -1.0, -1.0, -1.0], dt)
-        # into the upper bone's frame
-        out[name] = _npquat.rotate(conj, h) if xp is np else quat.rotate(conj, h)
+        xq = _npquat if xp is np else quat
+        out[name] = xq.rotate(xq.conjugate(q), h)  # into the upper bone's frame
     return out
 
 
@@ -239,10 +238,14 @@ def _up_axis(skeleton: Skeleton) -> int:
 # ----------------------------------------------------------------------------------------------
 
 
-class _WholeBodyParam(_AbstractParam):
+class WholeBodyParam(AbstractParam):
+    """`WholeBody`'s parameters: root translation (if free), pelvis and chest rotations (if
+    not locked) and one swivel angle per placed limb; residuals are the full body's
+    (`full`) at the pose with the limbs placed in closed form."""
+
     problem: Problem
     pose0: Pose
-    full: _FullBody
+    full: FullBody
     n: int = eqx.field(static=True)
     pelvis: int = eqx.field(static=True)  # -1 when not a parameter
     spine: tuple[int, ...] = eqx.field(static=True)
@@ -250,7 +253,7 @@ class _WholeBodyParam(_AbstractParam):
     hinges: tuple  # arrays: axes in the upper bones' frames
 
     def __init__(self, problem: Problem, pose0: Pose, limbmap: LimbMap):
-        self.full = _FullBody(problem, pose0)
+        self.full = FullBody(problem, pose0)
         self.problem = problem
         self.pose0 = self.full.pose0
         sk = problem.skeleton
@@ -260,11 +263,11 @@ class _WholeBodyParam(_AbstractParam):
         spine = tuple(sk.index(b) for b in limbmap.spine)
         self.spine = tuple(b for b in spine if b not in locked and b != pelvis)
         limbs, hinges = [], []
-        chains = {name: _chain(sk, chain) for name, chain in limbmap.limbs().items()}
+        chains = {name: limb_chain(sk, chain) for name, chain in limbmap.limbs().items()}
         missing = {k: v for k, v in chains.items() if limbmap.hinge(k) is None}
         defaults = _default_hinges(sk, missing) if missing else {}
         for name, chain in limbmap.limbs().items():
-            u, m, e = _chain(sk, chain)
+            u, m, e = limb_chain(sk, chain)
             pos = [
                 k
                 for k, (b, t) in enumerate(zip(problem.target_bones, problem.targets, strict=True))
@@ -321,7 +324,7 @@ class _WholeBodyParam(_AbstractParam):
             return pose
         world = fk_pose(self.problem.skeleton, pose)
         tg = self.problem.targets
-        solved, _ = _limbs_pose(
+        solved, _ = place_limbs(
             self.problem.skeleton,
             pose,
             pose0,
@@ -379,26 +382,15 @@ class WholeBody(AbstractIKSolver):
     limbs: LimbMap | None = None
     solver: AbstractIKSolver = LevenbergMarquardt()
 
-    @property
-    def atol(self):
-        return self.solver.atol
-
-    @property
-    def rtol(self):
-        return self.solver.rtol
-
-    @property
-    def reach_tol(self):
-        return self.solver.reach_tol
-
-    @property
-    def ftol(self):
-        return self.solver.ftol
+    def __check_init__(self):
+        if not isinstance(self.solver, AbstractIKSolver):
+            raise ValueError(f"WholeBody solver must be an IK solver, got {self.solver!r}")
 
     def parameterise(self, problem, pose0):
         limbs = self.limbs if self.limbs is not None else guess_limbs(problem.skeleton)
-        return _WholeBodyParam(problem, pose0, limbs)
+        return WholeBodyParam(problem, pose0, limbs)
 
+    # the inner solver runs on WholeBody's parameters, with its own state and stopping rule
     def init(self, param, x):
         return self.solver.init(param, x)
 

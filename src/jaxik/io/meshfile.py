@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .._atomic import atomic_write
 from ..mesh import Character, Mesh, rest_world_transforms, vertex_normals
 from ..skeleton import Skeleton
-from ._binary import FormatError, atomic_write
+from ._binary import FormatError
 
 __all__ = [
     "load_mesh",

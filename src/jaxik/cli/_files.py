@@ -1,4 +1,4 @@
-"""The `jaxik convert` and `jaxik render` commands.
+"""`jaxik convert` and `jaxik render`.
 
     jaxik convert IN OUT [--animation NAME] [--fps F] [--mesh]
         between .bvh, .ikf (+ .ikm beside it) and .gltf/.glb, chosen by suffix
@@ -9,9 +9,7 @@
         than are drawn, and for every GIF, one line on stderr says what is drawn and how fast
         the GIF plays.
 
-`register(subparsers)` adds both to an argparse subparsers object; each sets `func` to a
-handler taking the parsed arguments and returning an exit code. A user error (missing file,
-malformed file, bad option) prints one line `jaxik: error: ...` on stderr and returns 2.
+Both read only the suffixes they can write (.bvh, .ikf, .gltf, .glb).
 """
 
 from __future__ import annotations
@@ -19,14 +17,30 @@ from __future__ import annotations
 import argparse
 import sys
 
-__all__ = ["register", "add_convert", "run_convert", "add_render", "run_render", "parse_frames"]
+from ._common import CLIError, add_command, load, x64
+
+__all__ = ["add_parser"]
 
 
-class _UserError(ValueError):
-    pass
+def add_parser(subparsers) -> None:
+    """Add `convert` and `render` to the `jaxik` subcommands."""
+    add_command(
+        subparsers,
+        "convert",
+        "convert between .bvh, .ikf (+ .ikm) and .gltf/.glb",
+        _add_convert,
+        _run_convert,
+    )
+    add_command(
+        subparsers,
+        "render",
+        "draw a skeleton (or skinned mesh) as a PNG filmstrip or a GIF",
+        _add_render,
+        _run_render,
+    )
 
 
-def parse_frames(text: str | None):
+def _parse_frames(text: str | None):
     """`a:b`, `a:b:step`, `a:` or `:b` -> a slice (b exclusive); `n` -> frame n; None -> None."""
     if text is None:
         return None
@@ -34,57 +48,22 @@ def parse_frames(text: str | None):
     try:
         nums = [int(p) if p.strip() else None for p in parts]
     except ValueError:
-        raise _UserError(f"--frames {text!r}: expected a:b, a:b:step or a frame number") from None
+        raise CLIError(f"--frames {text!r}: expected a:b, a:b:step or a frame number") from None
     if len(nums) == 1:
         if nums[0] is None:
-            raise _UserError(f"--frames {text!r}: expected a:b, a:b:step or a frame number")
+            raise CLIError(f"--frames {text!r}: expected a:b, a:b:step or a frame number")
         return nums[0]
     if len(nums) > 3:
-        raise _UserError(f"--frames {text!r}: expected a:b, a:b:step or a frame number")
+        raise CLIError(f"--frames {text!r}: expected a:b, a:b:step or a frame number")
     if len(nums) == 3 and nums[2] is not None and nums[2] <= 0:
-        raise _UserError(f"--frames {text!r}: the step must be positive")
+        raise CLIError(f"--frames {text!r}: the step must be positive")
     return slice(*nums)
-
-
-def _guard(run):
-    """Turn user errors into one line on stderr and exit code 2."""
-
-    def handler(args: argparse.Namespace) -> int:
-        from .io._binary import FormatError
-
-        try:
-            return run(args)
-        except FileNotFoundError as e:
-            msg = f"no such file: {e.filename}" if e.filename else str(e)
-        except IsADirectoryError as e:
-            msg = f"{e.filename} is a folder, not a file"
-        except (_UserError, FormatError, ValueError) as e:
-            msg = str(e)
-        except OSError as e:
-            msg = f"{e.filename or ''}: {e.strerror or e}".lstrip(": ")
-        print(f"jaxik: error: {msg.splitlines()[0] if msg else 'failed'}", file=sys.stderr)
-        return 2
-
-    handler.__name__ = run.__name__
-    return handler
-
-
-def _x64():
-    import jax
-
-    return jax.enable_x64(True)
-
-
-def _load(path: str, fps: float | None = None):
-    from .io.mesh import load_character
-
-    return load_character(path, fps=fps)
 
 
 # ---- convert ---------------------------------------------------------------------------------
 
 
-def add_convert(p: argparse.ArgumentParser) -> None:
+def _add_convert(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", help="a .bvh, .ikf, .gltf or .glb file")
     p.add_argument("output", help="the file to write: .bvh, .ikf (+ .ikm), .gltf or .glb")
     p.add_argument("--animation", help="which animation to write to .bvh/.ikf (default: first)")
@@ -94,24 +73,25 @@ def add_convert(p: argparse.ArgumentParser) -> None:
     )
 
 
-def run_convert(args: argparse.Namespace) -> int:
+def _run_convert(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from .io.mesh import CHARACTER_SUFFIXES, save_character
+    from ..io import save_character
+    from ..io.meshfile import CHARACTER_SUFFIXES
 
     out = Path(args.output)
     if out.suffix.lower() not in CHARACTER_SUFFIXES:
-        raise _UserError(f"cannot write {args.output}: use one of {', '.join(CHARACTER_SUFFIXES)}")
+        raise CLIError(f"cannot write {args.output}: use one of {', '.join(CHARACTER_SUFFIXES)}")
     if args.fps is not None and not args.fps > 0:
-        raise _UserError(f"--fps {args.fps}: must be positive")
-    with _x64():
-        char = _load(args.input, args.fps)
-        if args.animation is not None:
-            char.animation(args.animation)  # raises, listing the names
+        raise CLIError(f"--fps {args.fps}: must be positive")
+    with x64():
+        loaded = load(
+            args.input, animation=args.animation, fps=args.fps, other_suffixes_as_bvh=False
+        )
+        char, m = loaded.character, loaded.motion
         if args.mesh:
             char = char.with_body()
         written = save_character(out, char, animation=args.animation)
-    m = char.motion if args.animation is None else char.animation(args.animation)
     frames = f"{m.num_frames} frames at {m.fps:g} fps" if m is not None else "rest pose"
     extra = f", {len(char.meshes)} mesh{'es' * (len(char.meshes) != 1)}" if char.meshes else ""
     print(
@@ -123,7 +103,7 @@ def run_convert(args: argparse.Namespace) -> int:
 # ---- render ----------------------------------------------------------------------------------
 
 
-def add_render(p: argparse.ArgumentParser) -> None:
+def _add_render(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", help="a .bvh, .ikf, .gltf or .glb file")
     p.add_argument("-o", "--output", required=True, help="OUT.png (filmstrip) or OUT.gif")
     p.add_argument(
@@ -178,20 +158,20 @@ def _drawing_note(idx: list[int], selected: int, total: int, gif_fps: float | No
     return f"render: {'; '.join(parts)}" if parts else None
 
 
-def run_render(args: argparse.Namespace) -> int:
+def _run_render(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from .viz import gif_frame_rate, render, select_frames
+    from ..viz import gif_frame_rate, render, select_frames
 
     suffix = Path(args.output).suffix.lower()
     if suffix not in (".png", ".gif"):
-        raise _UserError(f"cannot write {args.output}: render writes .png or .gif")
+        raise CLIError(f"cannot write {args.output}: render writes .png or .gif")
     if args.max_frames is not None and args.max_frames < 1:
-        raise _UserError(f"--max-frames {args.max_frames}: must be at least 1")
-    frames = parse_frames(args.frames)
-    char = _load(args.input)
+        raise CLIError(f"--max-frames {args.max_frames}: must be at least 1")
+    frames = _parse_frames(args.frames)
+    loaded = load(args.input, animation=args.animation, other_suffixes_as_bvh=False)
+    char, motion = loaded.character, loaded.motion
     most = args.max_frames or (120 if suffix == ".gif" else 6)
-    motion = char.animation(args.animation) if char.animations else None
     total = motion.num_frames if motion is not None else 1
     selected = len(select_frames(frames, total))
     idx = select_frames(frames, total, most)
@@ -213,26 +193,3 @@ def run_render(args: argparse.Namespace) -> int:
         print(note, file=sys.stderr)
     print(f"wrote {path}")
     return 0
-
-
-# ---- wiring ----------------------------------------------------------------------------------
-
-
-def register(subparsers) -> None:
-    """Add `convert` and `render` to an argparse subparsers object (`func` = handler)."""
-    p = subparsers.add_parser(
-        "convert",
-        help="convert between BVH, .ikf/.ikm and glTF",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    add_convert(p)
-    p.set_defaults(func=_guard(run_convert))
-    p = subparsers.add_parser(
-        "render",
-        help="draw a skeleton (and mesh) to PNG or GIF",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    add_render(p)
-    p.set_defaults(func=_guard(run_render))

@@ -1,4 +1,4 @@
-"""The `jaxik edit` and `jaxik demo` commands (wired into `jaxik.cli.COMMANDS`)."""
+"""`jaxik edit` (reach, pin and lock on a BVH clip) and `jaxik demo` (the main job)."""
 
 from __future__ import annotations
 
@@ -6,23 +6,38 @@ import argparse
 import re
 import sys
 
-__all__ = ["add_edit", "run_edit", "add_demo", "run_demo_command", "parse_reach", "parse_pin"]
+from ._common import CLIError, add_command, load
+
+__all__ = ["add_parser"]
+
+
+def add_parser(subparsers) -> None:
+    """Add `edit` and `demo` to the `jaxik` subcommands."""
+    add_command(
+        subparsers,
+        "edit",
+        "edit a BVH: reach targets, pinned bones, locked bones (displacement maps)",
+        _add_edit,
+        _run_edit,
+    )
+    add_command(
+        subparsers,
+        "demo",
+        "the main job: the built-in character's hand reaches mid-walk, feet planted",
+        _add_demo,
+        _run_demo,
+    )
+
 
 _REACH = re.compile(r"^(?P<bone>[^@]+)@(?P<a>-?\d+)(?::(?P<b>-?\d+))?=(?P<xyz>.+)$")
 _PIN = re.compile(r"^(?P<bone>[^@]+)@(?P<a>-?\d+):(?P<b>-?\d+)$")
 
 
-def _error(message: str) -> Exception:
-    from .cli import CLIError
-
-    return CLIError(message)
-
-
-def parse_reach(text: str) -> tuple[str, int | tuple[int, int], tuple[float, float, float]]:
+def _parse_reach(text: str) -> tuple[str, int | tuple[int, int], tuple[float, float, float]]:
     """`BONE@FRAME=x,y,z` -> (bone, frame, position); `BONE@A:B=x,y,z` -> (bone, (A, B), ...)."""
     m = _REACH.match(text.strip())
     if not m:
-        raise _error(
+        raise CLIError(
             f"--reach {text!r}: expected BONE@FRAME=x,y,z or BONE@START:STOP=x,y,z, "
             "e.g. RightHand@120=10,150,30"
         )
@@ -30,18 +45,20 @@ def parse_reach(text: str) -> tuple[str, int | tuple[int, int], tuple[float, flo
     try:
         xyz = tuple(float(p) for p in parts)
     except ValueError:
-        raise _error(f"--reach {text!r}: coordinates {m['xyz']!r} are not three numbers") from None
+        raise CLIError(
+            f"--reach {text!r}: coordinates {m['xyz']!r} are not three numbers"
+        ) from None
     if len(xyz) != 3 or not all(abs(v) < float("inf") for v in xyz):
-        raise _error(f"--reach {text!r}: coordinates {m['xyz']!r} are not three finite numbers")
+        raise CLIError(f"--reach {text!r}: coordinates {m['xyz']!r} are not three finite numbers")
     frame = int(m["a"]) if m["b"] is None else (int(m["a"]), int(m["b"]))
     return m["bone"], frame, xyz
 
 
-def parse_pin(text: str) -> tuple[str, int, int]:
+def _parse_pin(text: str) -> tuple[str, int, int]:
     """`BONE@START:STOP` -> (bone, start, stop), stop exclusive."""
     m = _PIN.match(text.strip())
     if not m:
-        raise _error(f"--pin {text!r}: expected BONE@START:STOP, e.g. LeftFoot@30:60")
+        raise CLIError(f"--pin {text!r}: expected BONE@START:STOP, e.g. LeftFoot@30:60")
     return m["bone"], int(m["a"]), int(m["b"])
 
 
@@ -53,7 +70,7 @@ def _add_up(p: argparse.ArgumentParser) -> None:
     )
 
 
-def add_edit(p: argparse.ArgumentParser) -> None:
+def _add_edit(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", help="the BVH file to edit")
     p.add_argument("-o", "--output", required=True, help="the edited BVH file to write")
     p.add_argument(
@@ -113,36 +130,38 @@ def _moves(skeleton, motion, up) -> bool:
     import jax
     import numpy as np
 
-    from .fk import fk
+    from ..fk import fk
 
     pos = np.asarray(jax.jit(fk)(skeleton, motion.pose).positions)
     return bool(np.ptp(pos, axis=0).max() > 0.1 * up.height)
 
 
 def _constraints(args, skeleton, motion, up, log):
-    from .editing import Lock, Pin, Reach, contact_bones, detect_contacts
+    from ..editing import Lock, Pin, Reach, contact_bones, detect_contacts
 
     n = motion.num_frames
     ease = None
     if args.ease is not None:
         if not args.ease >= 0 or args.ease == float("inf"):
-            raise _error(f"--ease {args.ease:g}: must be a non-negative number of seconds")
+            raise CLIError(f"--ease {args.ease:g}: must be a non-negative number of seconds")
         ease = args.ease * motion.fps
     out = []
     for text in args.reach:
-        bone, frame, xyz = parse_reach(text)
+        bone, frame, xyz = _parse_reach(text)
         skeleton.index(bone)
         a, b = (frame, frame + 1) if isinstance(frame, int) else frame
         if isinstance(frame, int) and not 0 <= frame < n:
-            raise _error(f"--reach {text!r}: frame {frame} is out of range 0..{n - 1}")
+            raise CLIError(f"--reach {text!r}: frame {frame} is out of range 0..{n - 1}")
         if not (0 <= a < b <= n):
-            raise _error(f"--reach {text!r}: frames {a}:{b} must satisfy 0 <= start < stop <= {n}")
+            raise CLIError(
+                f"--reach {text!r}: frames {a}:{b} must satisfy 0 <= start < stop <= {n}"
+            )
         out.append(Reach(bone, frame, xyz, ease=ease))
     for text in args.pin:
-        bone, a, b = parse_pin(text)
+        bone, a, b = _parse_pin(text)
         skeleton.index(bone)
         if not (0 <= a < b <= n):
-            raise _error(f"--pin {text!r}: frames {a}:{b} must satisfy 0 <= start < stop <= {n}")
+            raise CLIError(f"--pin {text!r}: frames {a}:{b} must satisfy 0 <= start < stop <= {n}")
         out.append(Pin(bone, (a, b)))
     for bone in args.lock:
         skeleton.index(bone)
@@ -151,7 +170,7 @@ def _constraints(args, skeleton, motion, up, log):
         try:
             feet = contact_bones(skeleton)
         except ValueError as e:
-            raise _error(f"--keep-contacts: {e}") from None
+            raise CLIError(f"--keep-contacts: {e}") from None
         pins = detect_contacts(skeleton, motion, feet, up_axis=up)
         frames = sum(p.frames[1] - p.frames[0] for p in pins)
         log(
@@ -165,7 +184,7 @@ def _constraints(args, skeleton, motion, up, log):
             )
         out.extend(pins)
     if not any(not isinstance(c, Lock) for c in out):
-        raise _error("nothing to edit: give at least one --reach, --pin or --keep-contacts")
+        raise CLIError("nothing to edit: give at least one --reach, --pin or --keep-contacts")
     return out
 
 
@@ -179,19 +198,18 @@ def _window(report, fps: float, n: int) -> tuple[int, int]:
     return max(0, a - pad), min(n, b + pad)
 
 
-def run_edit(args: argparse.Namespace) -> int:
-    from .cli import _load
-    from .editing import UnreachableError, edit
-    from .ground import estimate_up
-    from .io import save_bvh
+def _run_edit(args: argparse.Namespace) -> int:
+    from ..editing import UnreachableError, edit
+    from ..ground import estimate_up
+    from ..io import save_bvh
 
     def log(text: str) -> None:
         print(text, file=sys.stderr)
 
-    loaded = _load(args.input)
+    loaded = load(args.input)
     skeleton, motion = loaded.skeleton, loaded.motion
     if motion is None or motion.num_frames < 2:
-        raise _error(f"{args.input} has no animation to edit (it needs at least 2 frames)")
+        raise CLIError(f"{args.input} has no animation to edit (it needs at least 2 frames)")
     up = estimate_up(skeleton, motion, args.up)
     constraints = _constraints(args, skeleton, motion, up, log)
     try:
@@ -225,10 +243,12 @@ def run_edit(args: argparse.Namespace) -> int:
         return 1
     save_bvh(args.output, skeleton, result.motion)
     if args.layer:
-        result.layer.save(args.layer)
+        from ..io import save_layer
+
+        save_layer(result.layer, args.layer)
     if args.plot:
-        from . import viz
-        from .viz import plot_edit_curves
+        from .. import viz
+        from ..viz import plot_edit_curves
 
         reach = next((c for c in constraints if hasattr(c, "frame")), None)
         bone = skeleton.index(reach.bone) if reach else skeleton.index(constraints[0].bone)
@@ -255,7 +275,7 @@ def run_edit(args: argparse.Namespace) -> int:
     return 0 if rep.converged else 1
 
 
-def add_demo(p: argparse.ArgumentParser) -> None:
+def _add_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="jaxik-demo", help="output folder (default ./jaxik-demo)")
     p.add_argument("--input", metavar="FILE.bvh", help="edit this BVH instead of the built-in walk")
     p.add_argument("--frames", type=int, help="use only the first N frames of the input")
@@ -263,14 +283,14 @@ def add_demo(p: argparse.ArgumentParser) -> None:
     _add_up(p)
 
 
-def run_demo_command(args: argparse.Namespace) -> int:
-    from .demo import run_demo
+def _run_demo(args: argparse.Namespace) -> int:
+    from ..demo import run_demo
 
     if args.input is not None:
         from pathlib import Path
 
         if not Path(args.input).is_file():
-            raise _error(f"no such file: {args.input}")
+            raise CLIError(f"no such file: {args.input}")
     summary = run_demo(
         args.out, args.input, frames=args.frames, gif=not args.no_gif, up_axis=args.up
     )

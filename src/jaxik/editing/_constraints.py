@@ -1,0 +1,219 @@
+"""Edit constraints: reaches, pins and locks, with their windows and ease; foot contacts."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import jax
+import numpy as np
+
+from ..fk import fk
+from ..pose import Motion
+from ..skeleton import Skeleton
+
+if TYPE_CHECKING:
+    from ..ground import Up
+
+
+def _frame_range(frames, what: str) -> tuple[int, int]:
+    """`frame`, `(start, stop)`, `range` or `slice` -> `(start, stop)`, stop exclusive."""
+    if isinstance(frames, int | np.integer):
+        return int(frames), int(frames) + 1
+    if isinstance(frames, range | slice):
+        if frames.step not in (None, 1):
+            raise ValueError(f"{what} frames must be contiguous, got step {frames.step}")
+        if frames.start is None or frames.stop is None:
+            raise ValueError(f"{what} frames need a start and a stop")
+        frames = (frames.start, frames.stop)
+    try:
+        a, b = (int(f) for f in frames)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} frames must be a frame or (start, stop), got {frames}") from None
+    if a >= b:
+        raise ValueError(f"{what} frames {a}:{b}: start must be below stop (stop is exclusive)")
+    return a, b
+
+
+def ease_frames(ease, what: str) -> float | None:
+    if ease is None:
+        return None
+    e = float(ease)
+    if not (np.isfinite(e) and e >= 0):
+        raise ValueError(f"{what} ease must be a non-negative number of frames, got {ease}")
+    return e
+
+
+@dataclasses.dataclass(frozen=True)
+class Reach:
+    """Put `bone` at world `position` (optionally with world `rotation`, wxyz) for a while.
+
+    **Arguments:**
+    - `bone`: name or index.
+    - `frame`: one frame, or `(start, stop)` (stop exclusive): the target is held over it.
+    - `position`: world position, in the skeleton's units.
+    - `rotation`: optional world rotation, wxyz.
+    - `ease`: frames over which the bone blends from its own path to the target before
+      `start` and back after `stop - 1`; `None` takes the edit's default (0.5 s at the clip's
+      fps); less than 3 frames counts as 3. Outside the frames plus ease the edit leaves the
+      motion exactly as it was.
+    """
+
+    bone: str | int
+    frame: int | tuple[int, int]
+    position: tuple[float, float, float]
+    rotation: tuple[float, float, float, float] | None = None
+    ease: float | None = None
+
+    def __post_init__(self):
+        what = f"Reach({self.bone!r})"
+        a, b = _frame_range(self.frame, what)
+        object.__setattr__(self, "frame", a if b == a + 1 else (a, b))
+        object.__setattr__(self, "position", _vec(self.position, 3, f"{what}.position"))
+        object.__setattr__(self, "ease", ease_frames(self.ease, what))
+        if self.rotation is not None:
+            r = _vec(self.rotation, 4, f"{what}.rotation")
+            n = math.sqrt(sum(x * x for x in r))
+            if n < 1e-8:
+                raise ValueError(f"{what}.rotation is a zero quaternion")
+            object.__setattr__(self, "rotation", tuple(x / n for x in r))
+
+    @property
+    def frames(self) -> tuple[int, int]:
+        """The held frames as `(start, stop)`, stop exclusive."""
+        return _frame_range(self.frame, "Reach")
+
+    @property
+    def name(self) -> str:
+        a, b = self.frames
+        at = f"{a}" if b == a + 1 else f"{a}:{b}"
+        return f"Reach {self.bone}@{at}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Pin:
+    """Hold `bone` in place over frames `start <= f < stop` (a foot plant).
+
+    `position=None` keeps the bone where it is in the original motion, frame by frame, so the
+    edit cannot drag it: such a pin asks for no change, so it only matters where another
+    constraint edits the motion. A `position` holds the bone at that one world point over the
+    whole range (which also removes sliding, e.g. pass the mean of the original positions);
+    it blends in and out over `ease` frames like a `Reach`. Pins of neighbouring bones (ankle
+    and toe) stay consistent with the default; fixed points must be chosen consistently by
+    the caller, or they may be unreachable together.
+    """
+
+    bone: str | int
+    frames: tuple[int, int]
+    position: tuple[float, float, float] | None = None
+    ease: float | None = None
+
+    def __post_init__(self):
+        what = f"Pin({self.bone!r})"
+        object.__setattr__(self, "frames", _frame_range(self.frames, what))
+        object.__setattr__(self, "ease", ease_frames(self.ease, what))
+        if self.position is not None:
+            object.__setattr__(self, "position", _vec(self.position, 3, f"{what}.position"))
+
+    @property
+    def name(self) -> str:
+        a, b = self.frames
+        return f"Pin {self.bone}@{a}:{b}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Lock:
+    """Never edit the local rotation of `bone` (the paper's lock function)."""
+
+    bone: str | int
+
+    @property
+    def name(self) -> str:
+        return f"Lock {self.bone}"
+
+
+def _vec(x, n: int, what: str) -> tuple[float, ...]:
+    a = np.asarray(x, dtype=np.float64).ravel()
+    if a.shape != (n,):
+        raise ValueError(f"{what} needs {n} numbers, got {np.asarray(x).tolist()}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} has a non-finite value: {a.tolist()}")
+    return tuple(float(v) for v in a)
+
+
+def contact_bones(skeleton: Skeleton) -> list[str]:
+    """The bones that touch the ground in a walk: both feet (leg ends) and their toes.
+
+    The toes keep a planted foot flat, not just the ankle in place. Raises `ValueError` when
+    the skeleton has no legs that `jaxik.solvers.guess_limbs` recognises.
+    """
+    from ..solvers import guess_limbs
+
+    limbs = guess_limbs(skeleton)
+    legs = [leg for leg in (limbs.left_leg, limbs.right_leg) if leg]
+    if not legs:
+        raise ValueError("no legs found (no bones named like LeftFoot / foot.L / L_Ankle)")
+    names = [skeleton.names[skeleton.index(leg[-1])] for leg in legs]
+    for f in list(names):
+        for c in skeleton.children(f):
+            if not skeleton.end_sites[c]:
+                names.append(skeleton.names[c])
+    return names
+
+
+def detect_contacts(
+    skeleton: Skeleton,
+    motion: Motion,
+    bones: Sequence[str | int] | None = None,
+    *,
+    height_tol: float | None = None,
+    speed_tol: float | None = None,
+    min_frames: int = 3,
+    up_axis: int | str | Up | None = None,
+) -> list[Pin]:
+    """Find ground-contact ranges of `bones` (low and slow) and return them as `Pin`s.
+
+    A frame is in contact when the bone is within `height_tol` of its own low level in the
+    clip (its 2nd-percentile height, so one glitched frame does not set it) and moves slower
+    than `speed_tol`. Defaults are relative to the character's standing height `H` and the
+    up axis, both decided from the motion (`jaxik.ground.estimate_up`; `up_axis` overrides
+    the axis): `height_tol = 0.02 H`, `speed_tol = 0.3 H` per second. Ranges shorter than
+    `min_frames` are dropped. `bones=None` takes `contact_bones(skeleton)`.
+
+    **Returns:** one `Pin` (position `None`: the bone stays on its original path) per contact range.
+    """
+    from ..ground import estimate_up
+
+    bones = contact_bones(skeleton) if bones is None else bones
+    up = estimate_up(skeleton, motion, up_axis)
+    h = up.height
+    height_tol = 0.02 * h if height_tol is None else float(height_tol)
+    speed_tol = 0.3 * h if speed_tol is None else float(speed_tol)
+    idx = [skeleton.index(b) for b in bones]
+    n = motion.num_frames
+    if n == 0:
+        return []
+    pos = np.asarray(jax.jit(fk)(skeleton, motion.pose).positions)[:, idx]
+    pins: list[Pin] = []
+    for k, b in enumerate(idx):
+        p = pos[:, k]
+        height = p[:, up.axis]
+        vel = np.zeros(n)
+        if n > 1:
+            d = np.linalg.norm(np.diff(p, axis=0), axis=-1) * motion.fps
+            vel[1:-1] = np.maximum(d[:-1], d[1:]) * 0.5 + np.minimum(d[:-1], d[1:]) * 0.5
+            vel[0], vel[-1] = d[0], d[-1]
+        low = np.percentile(height, 2)
+        contact = (height <= low + height_tol) & (vel <= speed_tol)
+        for start, stop in true_runs(contact):
+            if stop - start >= min_frames:
+                pins.append(Pin(skeleton.names[b], (start, stop)))
+    return pins
+
+
+def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    padded = np.concatenate([[False], mask, [False]])
+    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]

@@ -1,0 +1,383 @@
+"""`edit`: the level loop of a hierarchical displacement edit (solve IK at the constrained
+frames, fit a B-spline level to the displacements, apply it, stop when every constraint
+holds) and its final report; the method is described in `jaxik.editing`."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import quat
+from .._bspline_basis import refine_points
+from .._bspline_fits import evaluate_padded, fit_qi_grouped, weight_groups
+from ..bspline import (
+    BSpline,
+)
+from ..fk import fk
+from ..pose import Motion, Pose
+from ..skeleton import Skeleton
+from ._constraints import Lock, Pin, Reach, ease_frames, true_runs
+from ._layers import DisplacementLayer, displace
+from ._plan import (
+    ROOT_COARSER,
+    Constraints,
+    Plan,
+    cell_mask,
+    constraint_errors,
+    default_solver,
+    ik_length_scale,
+    limb_end_bones,
+    plan_edit,
+    reachability,
+    root_acceleration,
+)
+from ._report import ConstraintReport, Edit, EditReport, LevelReport, UnreachableError
+
+if TYPE_CHECKING:
+    from ..ground import Up
+
+
+def edit(
+    skeleton: Skeleton,
+    motion: Motion,
+    constraints: Sequence[Reach | Pin | Lock],
+    *,
+    ease: float | None = None,
+    up_axis: int | str | Up | None = None,
+    max_root_shift: float | None = None,
+    root_weight: float = 1.0,
+    check_reach: bool = True,
+    base_cells: int | None = None,
+    max_levels: int | None = None,
+    tol: float | None = None,
+    solver=None,
+    ik_steps: int = 30,
+    rest_weight: float = 1e-3,
+    progress: Callable[[LevelReport], None] | None = None,
+) -> Edit:
+    """Edit a motion so that constraints hold, with a hierarchical displacement map.
+
+    **Arguments:**
+    - `skeleton`, `motion`: the base motion.
+    - `constraints`: `Reach`, `Pin` and `Lock` objects.
+    - `ease`: default blend in/out, in frames, for constraints without their own; default
+      0.5 s at the clip's fps (at least 3 frames). Outside every target's frames plus ease the
+      edit is exactly zero on every channel.
+    - `up_axis`: `"X"`/`"Y"`/`"Z"` (or 0/1/2) to override the up axis; by default it and the
+      standing height come from the motion (`jaxik.ground.estimate_up`).
+    - `max_root_shift`: about the farthest the root may move for the edit (the IK samples
+      are capped; the fitted curve may pass it by a few per cent); default 10 % of the
+      standing height. Targets beyond the chain's length plus this from the root are
+      unreachable.
+    - `root_weight`: IK weight of the pull that keeps the root where it is (a target weighs 1,
+      a joint's pull `rest_weight`), so the joints do the reaching; 0 lets the root move as
+      freely as the joints (up to `max_root_shift`).
+    - `check_reach`: raise `UnreachableError` before solving when a target is out of reach;
+      `False` solves anyway (the report marks the failures).
+    - `base_cells`: cells of the coarsest level; default a cell width of a third of the
+      smallest ease, so the coarsest level is one smooth bump the width of the blend.
+    - `max_levels`: most levels to fit. Cells double per level up to about one cell per frame;
+      levels past that refit the remaining error at that finest size. Default: up to 4 such
+      extra passes.
+    - `tol`: stop once every constraint is within this distance; default `1e-3` of the
+      standing height.
+    - `solver`: the IK solver for the solved frames; default the paper's whole-body solver
+      (`jaxik.solvers.WholeBody`, limbs in closed form) when every target is on a hand or
+      foot (or a pinned toe) of an unlocked limb that `guess_limbs` recognises,
+      Levenberg-Marquardt otherwise.
+    - `ik_steps`: IK iterations per level.
+    - `rest_weight`: pull of the IK towards the current pose (minimal displacement).
+    - `progress`: called with each level's report as it finishes.
+
+    **Returns:** `Edit(motion, layer, report)`; `report.converged` is true only when every
+    constraint holds, and `report.failed` names those that do not.
+    """
+    from ..ground import estimate_up
+
+    t_start = time.perf_counter()
+    n = motion.num_frames
+    if n < 2:
+        raise ValueError("edit needs a motion of at least 2 frames")
+    up = estimate_up(skeleton, motion, up_axis)
+    height = up.height
+    tol = 1e-3 * height if tol is None else float(tol)
+    if not tol >= 0:
+        raise ValueError(f"tol must be a non-negative length, got {tol}")
+    if not rest_weight >= 0:
+        raise ValueError(f"rest_weight must be a non-negative number, got {rest_weight!r}")
+    if not root_weight >= 0:
+        raise ValueError(f"root_weight must be a non-negative number, got {root_weight!r}")
+    default_ease = 0.5 * motion.fps if ease is None else ease_frames(ease, "edit")
+    max_root_shift = 0.1 * height if max_root_shift is None else float(max_root_shift)
+    if not max_root_shift >= 0:
+        raise ValueError(f"max_root_shift must be a non-negative length, got {max_root_shift}")
+
+    if solver is None:
+        solver = default_solver(skeleton, constraints)
+    world = jax.jit(fk)(skeleton, motion.pose)
+    world_pos = np.asarray(world.positions, np.float64)
+    world_rot = np.asarray(world.rotations, np.float64)
+    plan = plan_edit(
+        skeleton,
+        motion,
+        constraints,
+        world_pos,
+        world_rot,
+        default_ease,
+        root_weight,
+        limb_end_bones(skeleton, solver),
+    )
+    unreachable = reachability(skeleton, plan, world_pos, max_root_shift, tol)
+    if unreachable and check_reach:
+        raise UnreachableError(unreachable)
+    cons, locked = plan.cons, plan.locked
+
+    if base_cells is None:
+        base_cells = max(1, math.ceil((n - 1) / max(plan.min_ease / 3.0, 1.0)))
+    if base_cells < 1:
+        raise ValueError(f"base_cells must be at least 1, got {base_cells}")
+    finest = base_cells
+    while finest < n - 1:
+        finest *= 2
+    if max_levels is None:
+        # double up to about one cell per frame, then up to 4 more passes at that finest level
+        max_levels = int(round(math.log2(finest / base_cells))) + 5
+    if max_levels < 1:
+        raise ValueError(f"max_levels must be at least 1, got {max_levels}")
+
+    frames = plan.frames
+    ik_scale = ik_length_scale(skeleton)
+    dtype = motion.pose.rotations.dtype
+    pull = jnp.asarray(rest_weight, dtype)  # data: no recompile
+    cap = jnp.asarray(max_root_shift, dtype)
+    input_root = jnp.asarray(motion.pose.root_position[frames], dtype) if len(frames) else None
+    hold = jnp.asarray(plan.hold, dtype)
+    times = jnp.asarray(frames, dtype)
+    t_end = float(n - 1)
+    all_frames = jnp.arange(n, dtype=dtype)
+
+    current = motion
+    levels: list[BSpline] = []
+    reports: list[LevelReport] = []
+    initial = 0.0
+    if len(frames):
+        err = np.asarray(_errors(skeleton, current.pose[frames], cons) * hold)
+        initial = float(err.max())
+        channel_weights = _channel_weights(skeleton, cons, locked)
+        columns, group = weight_groups(channel_weights, channel_weights.shape[1])
+        weights = jnp.asarray(columns, dtype)
+    converged = initial <= tol
+    level = 0
+    while not converged and level < max_levels:
+        t0 = time.perf_counter()
+        cells = min(base_cells * 2**level, finest)
+        sub = current.pose[frames]
+        solved = _solve_frames(skeleton, cons, sub, locked, solver, ik_steps, pull, ik_scale)
+        jax.block_until_ready(solved.rotations)
+        t_ik = time.perf_counter() - t0
+        m = np.int32(cells)
+        mask = jnp.asarray(cell_mask(plan.support, cells, finest, dtype), dtype)
+        fit_args = (sub, solved, input_root, cap, times, weights, group)
+        cp = _fit_level(*fit_args, m, finest, t_end) * mask[:, None]
+        root_cells = max(base_cells, cells // ROOT_COARSER)
+        if root_cells < cells:
+            # The root is fitted on a lattice 4 times coarser (never coarser than the coarsest)
+            # and refined exactly to this one: the root displacement stays a sum of smooth
+            # bumps (a root curve as fine as the joints' is what makes the whole body pop),
+            # while later levels can still correct it. The same compiled fit (cells are data).
+            coarse = _fit_level(*fit_args, np.int32(root_cells), finest, t_end)
+            keep = cell_mask(plan.support, root_cells, finest, dtype)[: root_cells + 3, None]
+            root = np.asarray(coarse)[: root_cells + 3, :3] * keep
+            for _ in range(round(math.log2(cells // root_cells))):
+                root = refine_points(root, np)
+            cp = np.array(cp)  # host: shapes change per level, so no eager device op compiles
+            cp[: cells + 3, :3] = root
+            cp = jnp.asarray(cp)
+        # Safeguard: a level may overshoot where constraints of different frames compete;
+        # halve it until the worst error does not grow (or drop it), so levels never hurt.
+        prev = reports[-1].max_error if reports else initial
+        for scale in (1.0, 0.5, 0.25, 0.0):
+            trial = _apply_curve(sub, cp * scale, m, times, t_end)
+            err = np.asarray(_errors(skeleton, trial, cons) * hold)
+            if err.max() <= prev or scale == 0.0:
+                break
+        if scale > 0.0:
+            cp = cp * scale
+            levels.append(BSpline(np.asarray(cp)[: cells + 3], 0.0, t_end))  # host slice
+            current = Motion(_apply_curve(current.pose, cp, m, all_frames, t_end), current.fps)
+        else:
+            err = np.asarray(_errors(skeleton, sub, cons) * hold)
+        rep = LevelReport(
+            level,
+            cells,
+            float(err.max()),
+            float(err[plan.hold].mean()) if plan.hold.any() else 0.0,
+            time.perf_counter() - t0,
+            t_ik,
+            scale,
+        )
+        reports.append(rep)
+        if progress is not None:
+            progress(rep)
+        converged = rep.max_error <= tol
+        level += 1
+
+    if not levels:  # already satisfied: an empty (zero) layer
+        levels.append(
+            BSpline(
+                jnp.zeros((base_cells + 3, 3 + 3 * skeleton.num_bones), dtype), 0.0, float(n - 1)
+            )
+        )
+    layer = DisplacementLayer(tuple(levels), skeleton.names, n, motion.fps)
+    report = _final_report(
+        skeleton, motion, current, plan, unreachable, world_pos, tol, up, max_root_shift
+    )
+    report = dataclasses.replace(
+        report,
+        levels=tuple(reports),
+        initial_max_error=initial,
+        constrained_frames=len(frames),
+        seconds=time.perf_counter() - t_start,
+    )
+    return Edit(current, layer, report)
+
+
+def _final_report(
+    skeleton, before: Motion, after: Motion, plan: Plan, unreachable, world_pos, tol, up, cap
+) -> EditReport:
+    after_pos = np.asarray(jax.jit(fk)(skeleton, after.pose).positions, np.float64)
+    flagged = {c.name: c for c in unreachable}
+    out = []
+    for c, b, (a, stop), e in plan.items:
+        if e is None:
+            target = world_pos[a:stop, b]
+        else:
+            target = np.asarray(c.position)
+        err = float(np.linalg.norm(after_pos[a:stop, b] - target, axis=-1).max())
+        d = flagged.get(c.name)
+        out.append(
+            ConstraintReport(
+                c.name,
+                skeleton.names[b],
+                (a, stop),
+                err,
+                err <= tol,
+                d.distance if d else float("nan"),
+                d.limit if d else float("nan"),
+            )
+        )
+    r0 = np.asarray(before.pose.root_position, np.float64)
+    r1 = np.asarray(after.pose.root_position, np.float64)
+    same = np.all(
+        np.asarray(before.pose.rotations) == np.asarray(after.pose.rotations), axis=(1, 2)
+    ) & np.all(r0 == r1, axis=1)
+    inside = np.flatnonzero(plan.support)
+    return EditReport(
+        levels=(),
+        initial_max_error=0.0,
+        tol=tol,
+        converged=all(c.holds for c in out),
+        constrained_frames=0,
+        seconds=0.0,
+        constraints=tuple(out),
+        unchanged_frames=int(same.sum()),
+        num_frames=before.num_frames,
+        windows=tuple(true_runs(plan.support)),
+        root_shift=float(np.linalg.norm(r1 - r0, axis=-1).max()),
+        root_accel=root_acceleration(r1, inside),
+        root_accel_original=root_acceleration(r0, inside),
+        up=up.describe(),
+        height=up.height,
+        max_root_shift=cap,
+    )
+
+
+def _channel_weights(skeleton: Skeleton, cons: Constraints, locked) -> np.ndarray:
+    """Per solved frame and displacement channel, whether the IK there determines it.
+
+    A bone's rotation is determined at a frame only if it lies on the path from the root to a
+    bone constrained at that frame; elsewhere the IK leaves it alone (a zero that says
+    nothing), and counting that zero would fight the constraints of other frames (a foot pin
+    next to a hand reach would pull the arm back). So those samples get weight 0, and each
+    channel is fitted from the frames that constrain it. Root translation is determined at
+    every solved frame.
+    """
+    active = np.zeros((cons.pos_weights.shape[0], skeleton.num_bones), bool)
+    pw, rw = np.asarray(cons.pos_weights) > 0, np.asarray(cons.rot_weights) > 0
+    for bones, w in ((cons.pos_bones, pw), (cons.rot_bones, rw)):
+        for k, b in enumerate(bones):
+            for j in (b, *skeleton.ancestors(b)):
+                active[:, j] |= w[:, k]
+    active[:, list(locked)] = False
+    root = np.ones((cons.pos_weights.shape[0], 3))
+    return np.concatenate([root, np.repeat(active, 3, axis=1).astype(float)], axis=1)
+
+
+@functools.partial(jax.jit, static_argnames=("size", "t_end"))
+def _fit_level(sub, solved, input_root, cap, times, weights, group, cells, size, t_end):
+    """One level's control points from the IK displacement samples, `(size + 3, channels)`.
+
+    The root's total displacement from `input_root` is first limited to `cap`. Every channel
+    is fitted from its own samples (`weights[:, group[c]]`); channels sharing a weight
+    pattern share the local solves. `cells` is traced and the buffer padded to the finest
+    lattice (`size`), so all levels of an edit run one compiled function; rows past
+    `cells + 2` are zero.
+    """
+    total = solved.root_position - input_root
+    norm = jnp.sqrt(jnp.sum(total * total, axis=-1, keepdims=True))
+    limited = total * jnp.minimum(1.0, cap / jnp.maximum(norm, jnp.finfo(norm.dtype).tiny))
+    d_root = input_root + limited - sub.root_position
+    d_rot = quat.difference(sub.rotations, solved.rotations)
+    values = jnp.concatenate([d_root, d_rot.reshape(d_rot.shape[0], -1)], axis=1)
+    rcond = 1000 * jnp.finfo(values.dtype).eps
+    return fit_qi_grouped(times, values, weights, group, 0.0, t_end, rcond, cells, size)
+
+
+@functools.partial(jax.jit, static_argnames=("t_end",))
+def _apply_curve(pose, control_points, cells, frames, t_end):
+    """`pose (+) curve(frames)` for poses with a leading frame axis matching `frames`."""
+    flat = evaluate_padded(control_points, cells, 0.0, t_end, frames)
+    rot = flat[:, 3:].reshape(flat.shape[0], -1, 3)
+    return displace(pose, flat[:, :3], rot)
+
+
+@eqx.filter_jit
+def _solve_frames(
+    skeleton, cons: Constraints, sub: Pose, locked, solver, steps, rest_weight, scale
+):
+    """IK at every solved frame at once, each from its current pose.
+
+    Module-level and jitted on its arguments (the constraint arrays are data), so repeated
+    edits with the same solved frames, bones and solver reuse one compilation. The root-stay
+    target pulls the root towards where it is with `root_weight`, far above the joints' pull
+    (`rest_weight`), so the joints do the reaching and the root moves only for what they cannot
+    reach; as it pulls towards the current pose, not the input, later levels can move the root
+    further and the constraints are still met exactly (up to `max_root_shift`).
+    """
+    from .. import solvers as ik
+
+    targets = (
+        [
+            ik.PositionTarget(b, cons.positions[:, k], weight=cons.pos_weights[:, k])
+            for k, b in enumerate(cons.pos_bones)
+        ]
+        + [
+            ik.OrientationTarget(b, cons.rotations[:, k], weight=cons.rot_weights[:, k])
+            for k, b in enumerate(cons.rot_bones)
+        ]
+        + [ik.PositionTarget(0, fk(skeleton, sub).positions[:, 0], weight=cons.root_weights)]
+    )
+    problem = ik.Problem(skeleton, targets, locked=locked, rest_weight=rest_weight, scale=scale)
+    return ik.solve_clip(problem, Motion(sub, 1.0), solver, max_steps=steps).pose
+
+
+_errors = jax.jit(constraint_errors)

@@ -1,0 +1,350 @@
+"""Planning an edit: constraints as per-frame targets with their ease, the frames to solve,
+where the edit may be non-zero, reachability, and the IK solver to use."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+
+from .. import quat
+from ..fk import fk
+from ..pose import Motion, Pose
+from ..skeleton import Skeleton
+from ._constraints import Lock, Pin, Reach
+from ._report import ConstraintReport
+
+if TYPE_CHECKING:
+    pass
+
+
+class Constraints(eqx.Module):
+    """All constraints as dense per-frame arrays over the frames solved by IK.
+
+    Which frames those are is not part of it (the plan keeps them): the IK compiled for one
+    window serves a window of the same length anywhere in the clip.
+    """
+
+    pos_bones: tuple[int, ...] = eqx.field(static=True)
+    positions: Array  # (F, P, 3)
+    pos_weights: Array  # (F, P) 1 where active
+    rot_bones: tuple[int, ...] = eqx.field(static=True)
+    rotations: Array  # (F, R, 4)
+    rot_weights: Array  # (F, R)
+    root_weights: Array  # (F,) weight of the root-stay target (the root where it is)
+
+
+@dataclasses.dataclass
+class Plan:
+    cons: Constraints
+    locked: tuple[int, ...]
+    frames: np.ndarray  # (F,) the solved frames, sorted
+    support: np.ndarray  # (n,) bool: frames the edit may change
+    hold: np.ndarray  # (F, P) bool: samples that are constraints (not ease)
+    items: list  # (constraint, bone index, (a, b), ease or None for a pass-through pin)
+    # `items` are the caller's constraints; the arrays also hold the limb ends they imply
+    min_ease: float
+
+
+def _ease_weight(f: np.ndarray, a: int, b: int, e: float) -> np.ndarray:
+    """1 on `[a, b)`, a raised cosine to 0 over `e` frames on each side, 0 beyond."""
+    f = np.asarray(f, np.float64)
+    s = np.zeros_like(f)
+    s[(f >= a) & (f <= b - 1)] = 1.0
+    if e > 0:
+        for dist in (a - f, f - (b - 1)):
+            ramp = (dist > 0) & (dist < e)
+            s[ramp] = 0.5 + 0.5 * np.cos(np.pi * dist[ramp] / e)
+    return s
+
+
+# How much coarser than a level's lattice the root's displacement is fitted.
+ROOT_COARSER = 4
+
+# The narrowest ease: a cubic B-spline bump on a one-frame lattice spans 4 frames, and the
+# frames where the edit must be exactly zero may not fall inside any surviving basis function.
+_MIN_EASE = 3.0
+
+
+def plan_edit(
+    skeleton: Skeleton,
+    motion: Motion,
+    constraints,
+    world_pos: np.ndarray,
+    world_rot: np.ndarray,
+    default_ease: float,
+    root_weight: float,
+    limb_ends: frozenset[int] = frozenset(),
+) -> Plan:
+    n = motion.num_frames
+    items, locked = [], []
+    for c in constraints:
+        if isinstance(c, Reach):
+            a, b = c.frames
+            if a < 0 or b > n:
+                at = f"frame {a}" if b == a + 1 else f"frames {a}:{b}"
+                raise ValueError(f"{c.name}: {at} outside the motion's frames 0..{n - 1}")
+            e = default_ease if c.ease is None else c.ease
+            items.append((c, skeleton.index(c.bone), (a, b), max(e, _MIN_EASE)))
+        elif isinstance(c, Pin):
+            a, b = c.frames
+            if a < 0 or b > n:
+                raise ValueError(f"{c.name}: frames {a}:{b} are outside the motion's 0:{n}")
+            e = None
+            if c.position is not None:
+                e = max(default_ease if c.ease is None else c.ease, _MIN_EASE)
+            items.append((c, skeleton.index(c.bone), (a, b), e))
+        elif isinstance(c, Lock):
+            locked.append(skeleton.index(c.bone))
+        else:
+            raise ValueError(f"unknown constraint {c!r}: use Reach, Pin or Lock")
+    if not items:
+        raise ValueError("edit needs at least one Reach or Pin constraint")
+    # A bone held on its path below a limb end (a toe, a finger) holds the limb end too: the
+    # closed-form limb solve places the end bone, and only through it the bones below.
+    implied = []
+    for _, b, frames, e in items:
+        p = skeleton.parents[b]
+        if e is None and b not in limb_ends and p in limb_ends:
+            implied.append((Pin(skeleton.names[p], frames), p, frames, None))
+    items_reported = list(items)
+    items = items + implied
+
+    all_frames = np.arange(n)
+    support = np.zeros(n, bool)
+    for _, _, (a, b), e in items:
+        if e is not None:
+            support |= _ease_weight(all_frames, a, b, e) > 0
+    frames = np.flatnonzero(support)
+    slot = {int(f): k for k, f in enumerate(frames)}
+    pos_bones = tuple(sorted({b for _, b, _, _ in items}))
+    # a pin that keeps the original path keeps the bone's orientation too (a planted foot
+    # stays flat, so its toes need not pull it round)
+    rot_bones = tuple(
+        sorted({b for c, b, _, e in items if e is None or getattr(c, "rotation", None) is not None})
+    )
+    F, P, R = len(frames), len(pos_bones), len(rot_bones)
+    # targets that are off at a frame sit where the bone is in the input (their weight is 0;
+    # a closed-form limb solve must not read a meaningless target)
+    positions = world_pos[frames][:, list(pos_bones)].copy()
+    pw = np.zeros((F, P))
+    hold = np.zeros((F, P), bool)
+    rotations = world_rot[frames][:, list(rot_bones)].copy()
+    rw = np.zeros((F, R))
+    # pass-through pins first, so that a target of the same bone at a frame overrides them
+    _check_overlaps(skeleton, items)
+    # Pass-through pins first; a target then overrides them where its ease weight is above 0,
+    # and where two targets of one bone blend into each other the stronger one holds the frame
+    # (so a reach held at a frame is never replaced by another's ease).
+    strength = np.zeros((F, P))
+    order = sorted(items, key=lambda it: it[3] is not None)
+    for c, b, (a, e_stop), e in order:
+        k = pos_bones.index(b)
+        if e is None:
+            r = rot_bones.index(b)
+            for f in range(a, e_stop):
+                if f in slot:
+                    positions[slot[f], k] = world_pos[f, b]
+                    pw[slot[f], k] = hold[slot[f], k] = 1.0
+                    rotations[slot[f], r] = world_rot[f, b]
+                    rw[slot[f], r] = 1.0
+            continue
+        s = _ease_weight(frames, a, e_stop, e)
+        on = s > strength[:, k]
+        strength[on, k] = s[on]
+        target = np.asarray(c.position)
+        positions[on, k] = (1 - s[on, None]) * world_pos[frames[on], b] + s[on, None] * target
+        pw[on, k] = 1.0
+        hold[on, k] = s[on] >= 1.0
+        if b in rot_bones:
+            r = rot_bones.index(b)
+            rotation = getattr(c, "rotation", None)
+            if rotation is None:
+                rw[on, r] = 0.0  # this target leaves the bone's orientation free
+            else:
+                q = np.asarray(
+                    quat.slerp(world_rot[frames[on], b], np.asarray(rotation), s[on, None])
+                )
+                rotations[on, r] = q
+                rw[on, r] = 1.0
+    root_w = np.full(F, float(root_weight))
+    if 0 in pos_bones:  # a target on the root itself: the root-stay pull must not fight it
+        root_w[pw[:, pos_bones.index(0)] > 0] = 0.0
+    dtype = motion.pose.rotations.dtype
+    cons = Constraints(
+        pos_bones,
+        jnp.asarray(positions, dtype),
+        jnp.asarray(pw, dtype),
+        rot_bones,
+        jnp.asarray(rotations, dtype),
+        jnp.asarray(rw, dtype),
+        jnp.asarray(root_w, dtype),
+    )
+    eases = [e for *_, e in items if e is not None]
+    return Plan(
+        cons=cons,
+        frames=frames,
+        locked=tuple(sorted(set(locked))),
+        support=support,
+        hold=hold,
+        items=items_reported,
+        min_ease=min(eases, default=default_ease),
+    )
+
+
+def _check_overlaps(skeleton: Skeleton, items) -> None:
+    """Two targets of one bone held over common frames contradict each other: name them."""
+    held = [(c, b, fr) for c, b, fr, e in items if e is not None]
+    for i, (c1, b1, (a1, e1)) in enumerate(held):
+        for c2, b2, (a2, e2) in held[i + 1 :]:
+            lo, hi = max(a1, a2), min(e1, e2)
+            if b1 == b2 and lo < hi:
+                raise ValueError(
+                    f"{c1.name} and {c2.name} both hold {skeleton.names[b1]} at frames "
+                    f"{lo}:{hi}; give them separate frames"
+                )
+
+
+def reachability(skeleton, plan: Plan, world_pos, max_root_shift, tol) -> list[ConstraintReport]:
+    """Targets farther from the root than the chain's length plus the root shift allows."""
+    out = []
+    for c, b, (a, stop), e in plan.items:
+        if e is None or c.position is None:
+            continue
+        path = [b, *skeleton.ancestors(b)][:-1]  # the bones between the root and the target
+        parents = [skeleton.parents[j] for j in path]
+        f = np.arange(a, stop)
+        links = np.linalg.norm(world_pos[f][:, path] - world_pos[f][:, parents], axis=-1)
+        limit = links.sum(axis=1) + max_root_shift
+        dist = np.linalg.norm(np.asarray(c.position) - world_pos[f, 0], axis=-1)
+        worst = int(np.argmax(dist - limit))
+        if dist[worst] > limit[worst] + tol:
+            out.append(
+                ConstraintReport(
+                    c.name,
+                    skeleton.names[b],
+                    (a, stop),
+                    float("nan"),
+                    False,
+                    float(dist[worst]),
+                    float(limit[worst]),
+                )
+            )
+    return out
+
+
+def cell_mask(support: np.ndarray, cells: int, size: int, dtype=np.float64) -> np.ndarray:
+    """`(size + 3,)`: 1 for the control points whose basis function stays inside `support`.
+
+    Control point row `k` (`phi_{k-1}`) is non-zero only on frames `((k - 3) h, (k + 1) h)`,
+    `h` the cell width in frames; keeping only those whose span holds no frame outside the
+    support makes the level exactly zero there, whatever its data (the closed span, so a
+    rounding of the evaluation point at a knot cannot leak a tiny value).
+    """
+    n = len(support)
+    h = (n - 1) / cells
+    # where the evaluation (in `dtype`) may put a frame next to a knot in the wrong cell
+    slack = max(1e-6, 8 * float(np.finfo(dtype).eps) * n)
+    outside = np.concatenate([[0], np.cumsum(~support)])
+    k = np.arange(cells + 3)
+    lo = np.clip(np.ceil((k - 3) * h - slack).astype(int), 0, n)
+    hi = np.clip(np.floor((k + 1) * h + slack).astype(int) + 1, 0, n)
+    mask = np.zeros(size + 3)
+    mask[: cells + 3] = (outside[np.maximum(hi, lo)] - outside[lo]) == 0
+    return mask
+
+
+def ik_length_scale(skeleton: Skeleton) -> float:
+    """The length the IK measures position errors in: twice the longest root-to-leaf chain.
+
+    About the standing height of a human, and a property of the skeleton alone (its rest
+    offsets' lengths, whatever their directions), so every clip of a skeleton, of any length
+    or pose, runs one compiled IK (the scale is a static part of the problem).
+    """
+    off = np.linalg.norm(np.asarray(skeleton.offsets, np.float64), axis=-1)
+    reach = np.zeros(skeleton.num_bones)
+    for i, p in enumerate(skeleton.parents):
+        if p >= 0:
+            reach[i] = reach[p] + off[i]
+    scale = 2.0 * float(reach.max())
+    if not (np.isfinite(scale) and scale > 0):
+        return 1.0
+    # three significant digits: a unit, and the same one for a skeleton whose offsets differ
+    # only by rounding (turned rest frames, a file written and read back)
+    return float(f"{scale:.3g}")
+
+
+def default_solver(skeleton: Skeleton, constraints):
+    """The paper's whole-body solver when it can meet every constraint, else LM.
+
+    Limbs in closed form are what make a reach read as a reach: a joint-space least-squares
+    step spreads the motion over every joint in proportion to its lever arm, so the spine,
+    with the longest, bends most and the head dips for a hand that only had to rise. But
+    `WholeBody` moves only the root, pelvis, chest and its two-bone limbs, so it is chosen
+    only when every target is on a limb end (a pin that keeps the path may also sit one bone
+    below one: a toe) of a limb with no locked bone; a reach of the head, an elbow or a
+    finger, or a locked arm, goes to Levenberg-Marquardt, which bends any joint.
+    """
+    from .. import solvers as ik
+
+    try:
+        limbs = ik.guess_limbs(skeleton)
+    except ValueError:
+        return ik.LevenbergMarquardt()
+    chains = {
+        skeleton.index(ch[-1]): [skeleton.index(b) for b in ch] for ch in limbs.limbs().values()
+    }
+    locked = {skeleton.index(c.bone) for c in constraints if isinstance(c, Lock)}
+    for c in constraints:
+        if isinstance(c, Lock):
+            continue
+        b = skeleton.index(c.bone)
+        end = b
+        if end not in chains and isinstance(c, Pin) and c.position is None:
+            end = skeleton.parents[b]
+        if end not in chains or locked & set(chains[end]):
+            return ik.LevenbergMarquardt()
+    # without `hinges` WholeBody derives them from the rest offsets as data, not as static
+    # numbers: takes of one rig whose offsets differ (or whose rest frames are turned) then
+    # share one compiled IK
+    return ik.WholeBody(
+        ik.LimbMap(
+            limbs.pelvis,
+            limbs.spine,
+            limbs.left_leg,
+            limbs.right_leg,
+            limbs.left_arm,
+            limbs.right_arm,
+        )
+    )
+
+
+def limb_end_bones(skeleton: Skeleton, solver) -> frozenset[int]:
+    """The end bones a `WholeBody` solver places in closed form (none for another solver)."""
+    from .. import solvers as ik
+
+    if not isinstance(solver, ik.WholeBody):
+        return frozenset()
+    limbs = solver.limbs if solver.limbs is not None else ik.guess_limbs(skeleton)
+    return frozenset(skeleton.index(chain[-1]) for chain in limbs.limbs().values())
+
+
+def root_acceleration(root: np.ndarray, frames: np.ndarray) -> float:
+    """Largest per-frame acceleration `|p[f+1] - 2 p[f] + p[f-1]|` at the interior `frames`."""
+    f = frames[(frames > 0) & (frames < len(root) - 1)]
+    if not len(f):
+        return 0.0
+    acc = root[f + 1] - 2 * root[f] + root[f - 1]
+    return float(np.linalg.norm(acc, axis=-1).max())
+
+
+def constraint_errors(skeleton: Skeleton, pose: Pose, cons: Constraints) -> Array:
+    """Per solved frame and target bone, the position error (0 where there is no target)."""
+    world = fk(skeleton, pose)
+    p = world.positions[:, list(cons.pos_bones)]
+    e = jnp.sqrt(jnp.sum((p - cons.positions) ** 2, axis=-1)) * cons.pos_weights
+    return e

@@ -1,0 +1,149 @@
+"""What an edit reports: each constraint's error, the levels, the unchanged frames, the root."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+from ..pose import Motion
+from ._layers import DisplacementLayer
+
+if TYPE_CHECKING:
+    pass
+
+
+@dataclasses.dataclass(frozen=True)
+class LevelReport:
+    level: int
+    cells: int
+    max_error: float
+    mean_error: float
+    seconds: float
+    ik_seconds: float
+    step: float = 1.0  # 1 = the level as fitted; < 1 = damped by the safeguard; 0 = dropped
+
+
+@dataclasses.dataclass(frozen=True)
+class ConstraintReport:
+    """One constraint's outcome: its worst position error over its frames, and whether it holds.
+
+    For a `Reach` the frames are the held ones (not the ease); for a `Pin` all of its frames.
+    The error is the position's (a target's rotation is not checked here). For a target found
+    out of reach before solving, `limit` is the farthest the chain can reach from the root
+    (chain length plus the allowed root shift) and `distance` the target's distance from the
+    root; both are `nan` otherwise.
+    """
+
+    name: str
+    bone: str
+    frames: tuple[int, int]
+    max_error: float
+    holds: bool
+    distance: float = float("nan")
+    limit: float = float("nan")
+
+    @property
+    def reachable(self) -> bool:
+        return not self.distance > self.limit
+
+
+@dataclasses.dataclass(frozen=True)
+class EditReport:
+    """What an edit did: per level the error and time; per constraint its error; locality.
+
+    **Fields:** `levels` (`LevelReport`s), `initial_max_error`, `tol`, `converged` (every
+    constraint within `tol`), `constrained_frames` (frames solved by IK), `seconds`;
+    `constraints` (`ConstraintReport`s), `unchanged_frames` of `num_frames` (frames whose
+    every channel is exactly as in the input), `windows` (frame ranges `(start, stop)` where
+    the edit may differ from zero), `root_shift` (largest root displacement), `root_accel` and
+    `root_accel_original` (largest per-frame root acceleration inside the windows, edited and
+    input), `up` (how the up axis was decided) and `height` (standing height used for the
+    defaults), `max_root_shift`.
+    """
+
+    levels: tuple[LevelReport, ...]
+    initial_max_error: float
+    tol: float
+    converged: bool
+    constrained_frames: int
+    seconds: float
+    constraints: tuple[ConstraintReport, ...] = ()
+    unchanged_frames: int = 0
+    num_frames: int = 0
+    windows: tuple[tuple[int, int], ...] = ()
+    root_shift: float = 0.0
+    root_accel: float = 0.0
+    root_accel_original: float = 0.0
+    up: str = ""
+    height: float = float("nan")
+    max_root_shift: float = float("nan")
+
+    @property
+    def failed(self) -> tuple[ConstraintReport, ...]:
+        """The constraints that do not hold."""
+        return tuple(c for c in self.constraints if not c.holds)
+
+    def table(self) -> str:
+        rows = [
+            "| level | cells | step | max error | mean error | IK s | level s |",
+            "|---:|---:|---:|---:|---:|---:|---:|",
+            f"| start | - | - | {self.initial_max_error:.3g} | - | - | - |",
+        ]
+        for lv in self.levels:
+            rows.append(
+                f"| {lv.level} | {lv.cells} | {lv.step:g} | {lv.max_error:.3g} | "
+                f"{lv.mean_error:.3g} | "
+                f"{lv.ik_seconds:.3f} | {lv.seconds:.3f} |"
+            )
+        return "\n".join(rows)
+
+    def constraint_table(self) -> str:
+        """Every constraint with its final error and whether it holds, as a markdown table."""
+        rows = ["| constraint | frames | max error | holds |", "|---|---|---:|---|"]
+        for c in self.constraints:
+            a, b = c.frames
+            rows.append(
+                f"| {c.name} | {a}:{b} | {c.max_error:.3g} | {'yes' if c.holds else 'NO'} |"
+            )
+        return "\n".join(rows)
+
+    def summary(self) -> str:
+        """A few lines: convergence, failures by name, locality and the root's smoothness."""
+        spans = ", ".join(f"{a}:{b}" for a, b in self.windows) or "none"
+        lines = [
+            f"converged: {self.converged} (tolerance {self.tol:.3g}); up axis {self.up}, "
+            f"height {self.height:.4g}",
+            f"frames the edit leaves exactly unchanged: {self.unchanged_frames} of "
+            f"{self.num_frames} (edit windows {spans})",
+            f"root: largest shift {self.root_shift:.3g} (cap {self.max_root_shift:.3g}); "
+            f"largest per-frame acceleration in the windows {self.root_accel:.3g} "
+            f"(input {self.root_accel_original:.3g})",
+        ]
+        if self.failed:
+            lines.append(
+                "failed: " + "; ".join(f"{c.name} (error {c.max_error:.3g})" for c in self.failed)
+            )
+        return "\n".join(lines)
+
+
+class UnreachableError(ValueError):
+    """Targets that no pose can meet, found before solving; `constraints` names them."""
+
+    def __init__(self, constraints: Sequence[ConstraintReport]):
+        self.constraints = tuple(constraints)
+        parts = [
+            f"{c.name}: the target is {c.distance:.4g} from the root, but the chain reaches "
+            f"at most {c.limit:.4g} (bone lengths plus the allowed root shift)"
+            for c in self.constraints
+        ]
+        super().__init__("unreachable: " + "; ".join(parts))
+
+
+@dataclasses.dataclass(frozen=True)
+class Edit:
+    """The edited motion, the displacement layer that makes it, and the report."""
+
+    motion: Motion
+    layer: DisplacementLayer
+    report: EditReport

@@ -1,0 +1,271 @@
+"""The glTF 2.0 container: GLB chunks or JSON, buffers and typed, validated accessors; the
+codes and the normal helper the writer shares."""
+
+from __future__ import annotations
+
+import base64
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from ._binary import FormatError
+
+GLB_MAGIC = b"glTF"
+CHUNK_JSON = 0x4E4F534A
+CHUNK_BIN = 0x004E4942
+# componentType -> numpy dtype, accessor type -> components per element
+COMPONENTS = {5120: "i1", 5121: "u1", 5122: "i2", 5123: "u2", 5125: "u4", 5126: "f4"}
+TYPES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+
+
+class GltfFile:
+    """A glTF file read from `path`: the parsed JSON, the buffers' bytes, and typed access
+    that raises `FormatError` naming the field."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        raw = path.read_bytes()
+        self.bin_offset: int | None = None
+        if raw[:4] == GLB_MAGIC or path.suffix.lower() == ".glb":
+            self.doc, self.bin = self._parse_glb(raw)
+        else:
+            try:
+                self.doc = json.loads(raw.decode("utf-8-sig"))
+            except (UnicodeDecodeError, json.JSONDecodeError) as e:
+                raise self.error(f"not valid glTF JSON ({e})", "json") from None
+            self.bin = None
+        if not isinstance(self.doc, dict):
+            raise self.error("the JSON is not an object", "json")
+        version = str(self.require(self.doc, "asset", dict, "asset").get("version", ""))
+        if not version.startswith("2."):
+            raise self.error(f"unsupported glTF version {version!r} (need 2.x)", "asset.version")
+        self.buffers = [self._buffer(i) for i in range(len(self.doc.get("buffers", [])))]
+        self._cache: dict[int, np.ndarray] = {}
+
+    def error(self, message: str, field: str, offset: int | None = None) -> FormatError:
+        return FormatError(message, path=self.path, field=field, offset=offset)
+
+    def _parse_glb(self, raw: bytes):
+        if len(raw) < 12:
+            raise self.error(
+                f"file of {len(raw)} bytes is shorter than the 12-byte GLB header", "header", 0
+            )
+        magic, version, length = struct.unpack_from("<4sII", raw, 0)
+        if magic != GLB_MAGIC:
+            raise self.error(f"bad magic {magic!r}, expected {GLB_MAGIC!r}", "header.magic", 0)
+        if version != 2:
+            raise self.error(f"unsupported GLB version {version} (need 2)", "header.version", 4)
+        if length != len(raw):
+            raise self.error(
+                f"header says {length} bytes but the file has {len(raw)} (truncated?)",
+                "header.length",
+                8,
+            )
+        pos, chunks = 12, []
+        while pos < len(raw):
+            if pos + 8 > len(raw):
+                raise self.error("truncated chunk header", f"chunks[{len(chunks)}]", pos)
+            clen, ctype = struct.unpack_from("<II", raw, pos)
+            if pos + 8 + clen > len(raw):
+                raise self.error(
+                    f"chunk of {clen} bytes does not fit the {len(raw) - pos - 8} bytes left",
+                    f"chunks[{len(chunks)}].length",
+                    pos,
+                )
+            chunks.append((ctype, pos + 8, raw[pos + 8 : pos + 8 + clen]))
+            pos += 8 + clen
+        if not chunks or chunks[0][0] != CHUNK_JSON:
+            raise self.error("the first chunk is not JSON", "chunks[0].type", 16)
+        try:
+            doc = json.loads(chunks[0][2].decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise self.error(f"JSON chunk is not valid JSON ({e})", "chunks[0]", 20) from None
+        binary = None
+        for ctype, start, data in chunks[1:]:
+            if ctype == CHUNK_BIN:
+                binary, self.bin_offset = data, start
+                break
+        return doc, binary
+
+    def require(self, obj: dict, key: str, kind, field: str):
+        if key not in obj:
+            raise self.error(f"missing required property {key!r}", field)
+        value = obj[key]
+        if kind is int and isinstance(value, bool) or not isinstance(value, kind):
+            raise self.error(f"expected {kind.__name__}, got {type(value).__name__}", field)
+        return value
+
+    def index(self, obj: dict, key: str, collection: str, field: str) -> int:
+        i = self.require(obj, key, int, f"{field}.{key}")
+        n = len(self.doc.get(collection, []))
+        if not 0 <= i < n:
+            raise self.error(f"index {i} out of range for {n} {collection}", f"{field}.{key}")
+        return i
+
+    def _buffer(self, i: int) -> bytes:
+        b = self.doc["buffers"][i]
+        field = f"buffers[{i}]"
+        length = self.require(b, "byteLength", int, f"{field}.byteLength")
+        uri = b.get("uri")
+        if uri is None:
+            if i != 0 or self.bin is None:
+                raise self.error("buffer without uri needs the GLB BIN chunk", field)
+            data = self.bin
+        elif uri.startswith("data:"):
+            try:
+                data = base64.b64decode(uri.split(",", 1)[1], validate=True)
+            except (IndexError, ValueError) as e:
+                raise self.error(f"bad base64 data URI ({e})", f"{field}.uri") from None
+        else:
+            from urllib.parse import unquote
+
+            target = self.path.parent / unquote(uri)
+            try:
+                data = target.read_bytes()
+            except OSError as e:
+                raise self.error(
+                    f"cannot read buffer file {target} ({e.strerror})", f"{field}.uri"
+                ) from None
+        if len(data) < length:
+            raise self.error(
+                f"byteLength {length} but only {len(data)} bytes are present (truncated?)",
+                f"{field}.byteLength",
+            )
+        return data
+
+    def file_offset(self, buffer: int, offset: int) -> int | None:
+        uri = self.doc["buffers"][buffer].get("uri")
+        return self.bin_offset + offset if uri is None and self.bin_offset is not None else None
+
+    def accessor(self, i: int, field: str) -> np.ndarray:
+        """Accessor `i` as `(count, components)` (float64 for floats and normalized ints)."""
+        if i in self._cache:
+            return self._cache[i]
+        n_acc = len(self.doc.get("accessors", []))
+        if not isinstance(i, int) or not 0 <= i < n_acc:
+            raise self.error(f"accessor index {i} out of range for {n_acc} accessors", field)
+        a = self.doc["accessors"][i]
+        af = f"accessors[{i}]"
+        ctype = self.require(a, "componentType", int, f"{af}.componentType")
+        if ctype not in COMPONENTS:
+            raise self.error(f"unknown componentType {ctype}", f"{af}.componentType")
+        atype = self.require(a, "type", str, f"{af}.type")
+        if atype not in TYPES:
+            raise self.error(f"unknown type {atype!r}", f"{af}.type")
+        count = self.require(a, "count", int, f"{af}.count")
+        if count < 1:
+            raise self.error(f"count {count} must be at least 1", f"{af}.count")
+        dt = np.dtype(COMPONENTS[ctype]).newbyteorder("<")
+        ncomp = TYPES[atype]
+        if "bufferView" in a:
+            out = self._view_data(a, af, dt, ncomp, count)
+        else:
+            out = np.zeros((count, ncomp), dt)
+        if "sparse" in a:
+            out = self._sparse(a, af, out, dt, ncomp, count)
+        if a.get("normalized", False):
+            out = self._denormalize(out)
+        elif dt.kind == "f":
+            out = out.astype(np.float64)
+        else:
+            out = out.astype(np.int64)
+        if out.dtype.kind == "f" and not np.all(np.isfinite(out)):
+            bad = int(np.argwhere(~np.isfinite(out))[0][0])
+            raise self.error(f"non-finite value (NaN or inf) in element {bad}", af)
+        self._cache[i] = out
+        return out
+
+    def _view_data(self, a, af, dt, ncomp, count):
+        v = self.index(a, "bufferView", "bufferViews", af)
+        view = self.doc["bufferViews"][v]
+        vf = f"bufferViews[{v}]"
+        b = self.index(view, "buffer", "buffers", vf)
+        vlen = self.require(view, "byteLength", int, f"{vf}.byteLength")
+        voff = view.get("byteOffset", 0)
+        buf = self.buffers[b]
+        if voff < 0 or voff + vlen > len(buf):
+            raise self.error(
+                f"bytes {voff}..{voff + vlen} do not fit buffer {b} of {len(buf)} bytes",
+                vf,
+                self.file_offset(b, voff),
+            )
+        aoff = a.get("byteOffset", 0)
+        elem = dt.itemsize * ncomp
+        if a["type"].startswith("MAT") and dt.itemsize < 4:
+            raise self.error("padded matrix layouts are not supported", f"{af}.type")
+        stride = view.get("byteStride", elem) or elem
+        if stride < elem:
+            raise self.error(
+                f"byteStride {stride} is smaller than the element size {elem}", f"{vf}.byteStride"
+            )
+        need = aoff + stride * (count - 1) + elem
+        if aoff < 0 or need > vlen:
+            raise self.error(
+                f"count {count} x stride {stride} from offset {aoff} needs {need} bytes but the "
+                f"view has {vlen}",
+                f"{af}.count",
+                self.file_offset(b, voff + aoff),
+            )
+        start = voff + aoff
+        if stride == elem:
+            return np.frombuffer(buf, dt, count * ncomp, start).reshape(count, ncomp).copy()
+        rows = np.frombuffer(buf, np.uint8, stride * (count - 1) + elem, start)
+        idx = (np.arange(count)[:, None] * stride + np.arange(elem)[None, :]).reshape(-1)
+        return rows[idx].view(dt).reshape(count, ncomp).copy()
+
+    def _sparse(self, a, af, out, dt, ncomp, count):
+        sp = a["sparse"]
+        sf = f"{af}.sparse"
+        n = self.require(sp, "count", int, f"{sf}.count")
+        if not 1 <= n <= count:
+            raise self.error(f"sparse count {n} out of range 1..{count}", f"{sf}.count")
+        ind, val = sp.get("indices", {}), sp.get("values", {})
+        ictype = ind.get("componentType")
+        if ictype not in (5121, 5123, 5125):
+            raise self.error(
+                f"bad sparse index componentType {ictype}", f"{sf}.indices.componentType"
+            )
+        fake_i = {
+            "bufferView": ind.get("bufferView"),
+            "byteOffset": ind.get("byteOffset", 0),
+            "type": "SCALAR",
+        }
+        fake_v = {
+            "bufferView": val.get("bufferView"),
+            "byteOffset": val.get("byteOffset", 0),
+            "type": a["type"],
+        }
+        idx = self._view_data(
+            fake_i, f"{sf}.indices", np.dtype(COMPONENTS[ictype]).newbyteorder("<"), 1, n
+        )
+        vals = self._view_data(fake_v, f"{sf}.values", dt, ncomp, n)
+        idx = idx[:, 0].astype(np.int64)
+        if idx.max() >= count:
+            raise self.error(
+                f"sparse index {int(idx.max())} out of range for count {count}", f"{sf}.indices"
+            )
+        out = out.copy()
+        out[idx] = vals
+        return out
+
+    @staticmethod
+    def _denormalize(x):
+        kind = x.dtype
+        if kind == np.uint8:
+            return x / 255.0
+        if kind == np.uint16:
+            return x / 65535.0
+        if kind == np.int8:
+            return np.maximum(x / 127.0, -1.0)
+        if kind == np.int16:
+            return np.maximum(x / 32767.0, -1.0)
+        return x.astype(np.float64)
+
+
+def unit_rows(n: np.ndarray) -> np.ndarray:
+    """Rows of `n (..., 3)` scaled to unit length; zero rows become +z (normals of both the
+    reader and the writer)."""
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    return np.where(norm > 1e-30, n / np.where(norm > 1e-30, norm, 1.0), np.array([0.0, 0.0, 1.0]))
