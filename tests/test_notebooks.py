@@ -34,3 +34,24 @@ def test_notebook_executes(path, monkeypatch):
     ]
     assert not errors, errors
     assert any(cell.get("outputs") for cell in nb.cells if cell.cell_type == "code")
+
+
+def test_generated_notebooks_match_their_generator():
+    """tools/make_notebooks.py writes two notebooks; its code cells are what is committed."""
+    import importlib.util
+    import json
+
+    nbformat = pytest.importorskip("nbformat")
+    del nbformat
+    tool = Path(__file__).resolve().parents[1] / "tools" / "make_notebooks.py"
+    spec = importlib.util.spec_from_file_location("make_notebooks", tool)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    for make, name in [
+        (module.motion_editing, "motion_editing"),
+        (module.differentiable_fitting, "differentiable_motion_fitting"),
+    ]:
+        made = ["".join(c["source"]) for c in make()["cells"]]
+        path = next(p for p in NOTEBOOKS if p.stem == name)
+        kept = ["".join(c["source"]) for c in json.loads(path.read_text())["cells"]]
+        assert made == kept, f"{path.name} differs from tools/make_notebooks.py"

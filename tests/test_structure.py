@@ -49,12 +49,14 @@ MARKER = "# internal:"
 
 
 def _layer(module: str) -> int | None:
+    """The layer of a module: the longest prefix in LAYERS naming it or a package above it
+    (`jaxik` itself matches only the package's `__init__`)."""
     best = None
     for k, (_, prefixes) in enumerate(LAYERS):
         for p in prefixes:
-            if module == p or module.startswith(p + "."):
-                if best is None or len(p) > best[1]:
-                    best = (k, len(p))
+            inside = module == p or (p != "jaxik" and module.startswith(p + "."))
+            if inside and (best is None or len(p) > best[1]):
+                best = (k, len(p))
     return None if best is None else best[0]
 
 
@@ -76,14 +78,22 @@ def _imports(tree: ast.AST, package: str):
             else:
                 target = node.module or ""
             names = [a.name for a in node.names]
-            if node.module is None:  # from . import x: x is a module
+            if node.module is None:  # from . import x: x is a module, or a name of the package
                 for name in names:
-                    yield node.lineno, f"{target}.{name}", []
+                    if _is_module(f"{target}.{name}"):
+                        yield node.lineno, f"{target}.{name}", []
+                    else:
+                        yield node.lineno, target, [name]
             else:
                 yield node.lineno, target, names
         elif isinstance(node, ast.Import):
             for a in node.names:
                 yield node.lineno, a.name, []
+
+
+def _is_module(dotted: str) -> bool:
+    path = SRC.joinpath(*dotted.split("."))
+    return path.with_suffix(".py").exists() or (path / "__init__.py").exists()
 
 
 def _private(dotted: str) -> bool:
@@ -142,12 +152,27 @@ def test_no_underscored_name_crosses_a_file():
                 bad.append(
                     f"{path.relative_to(REPO)}:{node.lineno}: uses {node.value.id}.{node.attr}"
                 )
+            if (
+                isinstance(node, ast.Call)
+                and isinstance(node.func, ast.Name)
+                and node.func.id in ("getattr", "setattr", "hasattr")
+                and len(node.args) > 1
+                and isinstance(node.args[1], ast.Constant)
+                and isinstance(node.args[1].value, str)
+                and node.args[1].value.startswith("_")
+                and not node.args[1].value.startswith("__")
+                and isinstance(node.args[0], ast.Name)
+                and node.args[0].id in aliases
+            ):
+                bad.append(
+                    f"{path.relative_to(REPO)}:{node.lineno}: {node.func.id} of a private name"
+                )
     assert not bad, "underscored names used across files:\n" + "\n".join(bad)
 
 
 def _client_code():
-    """(where, source lines) of tests, benchmarks and notebook code cells."""
-    for folder in ("tests", "benchmarks"):
+    """(where, source) of tests, benchmarks, tools and notebook code cells."""
+    for folder in ("tests", "benchmarks", "tools"):
         for path in sorted((REPO / folder).rglob("*.py")):
             yield str(path.relative_to(REPO)), path.read_text()
     for path in sorted((REPO / "notebooks").glob("*.ipynb")):
@@ -169,8 +194,21 @@ def test_tests_benchmarks_and_notebooks_use_public_api():
             if not target.startswith("jaxik"):
                 continue
             private = _private(target) or any(_private(n) for n in names)
-            if private and not lines[line - 2].strip().startswith(MARKER):
+            marked = line > 1 and lines[line - 2].strip().startswith(MARKER)
+            if private and not marked:
                 bad.append(f"{where}:{line}: {lines[line - 1].strip()}")
+        for node in ast.walk(ast.parse(text)):  # jaxik.demo._foot_bones and the like
+            if isinstance(node, ast.Attribute) and node.attr.startswith("_"):
+                chain, value = [node.attr], node.value
+                while isinstance(value, ast.Attribute):
+                    chain.append(value.attr)
+                    value = value.value
+                if (
+                    isinstance(value, ast.Name)
+                    and value.id == "jaxik"
+                    and not node.attr.startswith("__")
+                ):
+                    bad.append(f"{where}:{node.lineno}: jaxik.{'.'.join(reversed(chain))}")
     assert not bad, "private imports (mark a twin check with '# internal: why'):\n" + "\n".join(bad)
 
 
@@ -234,3 +272,22 @@ def test_top_level_verbs_are_functions_and_their_namespaces_are_modules(name):
     namespace = {"fk": None, "solve": "solvers", "edit": "editing", "skin": "skinning"}[name]
     if namespace:
         assert isinstance(getattr(jaxik, namespace), types.ModuleType)
+
+
+@pytest.mark.parametrize(
+    "module, name, home",
+    [
+        ("jaxik.bspline", "fit_displacement", "jaxik.editing"),
+        ("jaxik.editing", "load_layer", "jaxik.io"),
+        ("jaxik.demo", "plot_edit_curves", "jaxik.viz"),
+    ],
+)
+def test_a_name_with_a_new_home_says_where_it_lives(module, name, home):
+    import importlib
+
+    mod = importlib.import_module(module)
+    with pytest.raises(ImportError, match=f"{home}.{name}"):
+        exec(f"from {module} import {name}", {})
+    assert getattr(importlib.import_module(home), name)
+    with pytest.raises(AttributeError):
+        mod.no_such_name  # noqa: B018

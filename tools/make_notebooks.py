@@ -39,7 +39,7 @@ import jax
 import numpy as np
 import matplotlib.pyplot as plt
 from jaxik import fk
-from jaxik.character import default_character
+from jaxik.examples import default_character
 from jaxik.editing import Reach, detect_contacts, edit
 from jaxik.io import load_bvh
 from jaxik.demo import reach_target
@@ -50,7 +50,8 @@ if path is not None:
     motion = motion[:600]
     hand, feet = "RightHand", ["LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase"]
 else:
-    skeleton, motion = default_character(150, 30.0)
+    walker = default_character(150, 30.0)
+    skeleton, motion = walker.skeleton, walker.motion
     hand, feet = "RightHand", ["LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase"]
 from jaxik.ground import estimate_up
 up = estimate_up(skeleton, motion)  # from the motion, not the rest pose
@@ -88,7 +89,7 @@ assert all(b <= a * (1 + 1e-6) for a, b in zip(errs[1:], errs[2:])), "error grew
             "the displacement is exactly zero."
         ),
         new_code_cell(
-            '''from jaxik.demo import plot_edit_curves
+            '''from jaxik.viz import plot_edit_curves
 hi = skeleton.index(hand)
 chain = [skeleton.parents[skeleton.parents[hi]], skeleton.parents[hi]]
 window = (frame - motion.fps, frame + motion.fps)
@@ -137,11 +138,13 @@ import jax.numpy as jnp
 import numpy as np
 import matplotlib.pyplot as plt
 from jaxik import Pose, Skeleton, fk, quat
-from jaxik.bspline import BSpline, evaluate_displacement
-from jaxik.character import default_character
+from jaxik.bspline import BSpline
+from jaxik.editing import evaluate_displacement
+from jaxik.examples import default_character
 
 jax.config.update("jax_enable_x64", True)
-skeleton, motion = default_character(90, 30.0)
+walker = default_character(90, 30.0)
+skeleton, motion = walker.skeleton, walker.motion
 n, nb = motion.num_frames, skeleton.num_bones
 frames = jnp.arange(n, dtype=jnp.float64)
 rng = np.random.default_rng(0)

@@ -531,7 +531,7 @@ class Ends(NamedTuple):
     rows `m + 1, m + 2` keep coefficients 4 and 5 of window `m`'s. Their own windows, cut by
     the end of the clip, hold one or two cells: fitted there alone, a step or a glitch at the
     first frame made them overshoot by more than the step (cmu_01_01's frame 0 at 1,280 cells:
-    an error of 1.22 against 0.37 for global least squares; 0.37 now).
+    an error of 1.22 where global least squares has 0.37, as these rows have).
     """
 
     rows: Array  # (7, n) or (7, n, C): the rows, applied to the moments of the windows `at`

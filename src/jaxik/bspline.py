@@ -521,3 +521,19 @@ def fit_multilevel(
             keep = int(met[0]) + 1
             phis, residuals = phis[:keep], residuals[:keep]
     return MultilevelBSpline(tuple(BSpline(phi, t0, t1) for phi in phis), residuals)
+
+
+# Names whose home is another module (pose displacement curves are editing's concept). They raise an
+# ImportError naming it: `from ... import` turns an AttributeError into a bare
+# "cannot import name".
+_HOMES = {
+    "fit_displacement": "jaxik.editing",
+    "fit_displacement_multilevel": "jaxik.editing",
+    "evaluate_displacement": "jaxik.editing",
+}
+
+
+def __getattr__(name: str):
+    if name in _HOMES:
+        raise ImportError(f"{__name__}.{name} is {_HOMES[name]}.{name}", name=__name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -327,3 +327,15 @@ def run_demo(
     log(f"  levels used: {len(rep.levels)}, converged: {rep.converged}, tol {rep.tol:.2e}")
     log(f"  wrote {', '.join(summary['files'])} in {summary['seconds']:.1f} s")
     return summary
+
+
+# Names whose home is another module (pictures live in jaxik.viz). They raise an
+# ImportError naming it: `from ... import` turns an AttributeError into a bare
+# "cannot import name".
+_HOMES = {"plot_edit_curves": "jaxik.viz"}
+
+
+def __getattr__(name: str):
+    if name in _HOMES:
+        raise ImportError(f"{__name__}.{name} is {_HOMES[name]}.{name}", name=__name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

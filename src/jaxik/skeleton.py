@@ -194,8 +194,9 @@ class Skeleton(eqx.Module):
         """World rotations `(bones, 4)` and positions `(bones, 3)` of the rest pose, in float64
         numpy (no compilation, independent of JAX's x64 flag).
 
-        The root sits at the origin, or at its rest translation `offsets[0]` with
-        `root_offset=True` (where glTF rigs bind their meshes). Composed level by level, the
+        The root sits at the origin (as `Pose.rest` puts it), or at its rest translation
+        `offsets[0]` with `root_offset=True` (`mesh.rest_pose`, where glTF rigs bind their
+        meshes). Composed level by level, the
         same convention as `jaxik.fk`.
         """
         off = np.asarray(self.offsets, dtype=np.float64)

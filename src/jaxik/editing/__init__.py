@@ -48,3 +48,15 @@ __all__ = [
     "evaluate_displacement",
     "Keyframes",
 ]
+
+
+# Names whose home is another module (layer files are read and written by jaxik.io). They raise an
+# ImportError naming it: `from ... import` turns an AttributeError into a bare
+# "cannot import name".
+_HOMES = {"load_layer": "jaxik.io", "save_layer": "jaxik.io"}
+
+
+def __getattr__(name: str):
+    if name in _HOMES:
+        raise ImportError(f"{__name__}.{name} is {_HOMES[name]}.{name}", name=__name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -2,8 +2,9 @@
 
 `Problem` (targets, locked bones, rest term) + a solver -> `solve(problem, pose0, solver)`
 or `solve_clip(problem, motion, solver)` -> `Solution`. Writing a solver: derive from
-`AbstractStoppingSolver` (or `AbstractIKSolver`), work on an `AbstractParam`, keep the loop
-state in an `AbstractIKState`. See docs/ik.md.
+`AbstractStoppingSolver` (tolerances and the shared `terminate`), or from `AbstractIKSolver`
+and write `terminate` too; work on an `AbstractParam`, keep the loop state in an
+`AbstractIKState`. See docs/ik.md.
 """
 
 from ._driver import Solution as Solution
