@@ -39,6 +39,7 @@ LAYERS = [
     ("editing", ["jaxik.editing"]),
     ("files", ["jaxik.io"]),
     ("pictures", ["jaxik.examples", "jaxik._editplot", "jaxik.viz"]),
+    ("batch", ["jaxik.batch"]),
     ("apps", ["jaxik.demo", "jaxik.cli"]),
     ("face", ["jaxik"]),
 ]

@@ -72,8 +72,8 @@ from .solvers import solve as solve
 from .solvers import solve_clip as solve_clip
 from .solvers import solve_limb as solve_limb
 
-# Loaded on first use: `viz` imports matplotlib, `demo` and `cli` the whole application.
-_LAZY = ("viz", "demo", "cli")
+# Loaded on first use: `viz` imports matplotlib, `batch`, `demo` and `cli` the application.
+_LAZY = ("viz", "demo", "cli", "batch")
 
 
 def __getattr__(name: str):

@@ -7,6 +7,7 @@
     jaxik edit IN.bvh -o OUT.bvh --reach RightHand@120=x,y,z [--pin LeftFoot@30:60]
                                      [--keep-contacts] [--lock Spine] [--plot curves.png]
     jaxik demo [--out DIR]           the main job on the built-in character
+    jaxik batch fk IN_DIR OUT_DIR    world positions of every clip of a library (.npz)
 
 Layout: `_common.py` holds what commands share (`CLIError`, the file loader `load`, the x64
 switch); each command module (`_inspect.py`: info, fk; `_files.py`: convert, render;

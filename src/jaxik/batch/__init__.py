@@ -1,0 +1,34 @@
+"""Jobs over whole mocap libraries: `run(FK(), in_dir, out_dir)` is what `jaxik batch fk`
+does.
+
+The engine (`run`) finds every .bvh/.ikf/.gltf/.glb under a folder, splits the files between
+processes, runs the job on each clip with few compilations, writes every output atomically,
+records what is done in `manifest.json` (so `resume=True` skips it), never lets one bad file
+stop the run (its path and message are in the summary) and ends with a `Summary`.
+"""
+
+from ._engine import Outcome as Outcome
+from ._engine import Summary as Summary
+from ._engine import compilations as compilations
+from ._engine import run as run
+from ._fk import FK as FK
+from ._fk import fk_frames as fk_frames
+from ._library import Clip as Clip
+from ._library import Manifest as Manifest
+from ._library import find_clips as find_clips
+from ._library import output_name as output_name
+from ._library import partition as partition
+
+__all__ = [
+    "run",
+    "FK",
+    "fk_frames",
+    "Summary",
+    "Outcome",
+    "Clip",
+    "Manifest",
+    "find_clips",
+    "partition",
+    "output_name",
+    "compilations",
+]

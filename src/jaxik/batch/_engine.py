@@ -1,0 +1,320 @@
+"""The batch engine: run one job over every clip of a library, in one process or several, with
+few compilations, atomic per-clip outputs, a resumable manifest, a progress bar and a summary.
+
+A job is an object with a `name`, `run_clip(character, clip, out_dir) -> Outcome` and
+optionally `programs()` (how many of its own programs this process has compiled); the
+engine finds the clips, splits them between processes, skips what `--resume` finds done,
+catches each clip's failure (reported by path and message, the run goes on), and counts XLA
+compilations (JAX's own monitoring events) so a run can show it compiled a handful of
+programs, not one per clip.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from .._atomic import atomic_write
+from ._library import MANIFEST, Clip, Manifest, find_clips, partition
+
+__all__ = ["Outcome", "Summary", "run", "compilations"]
+
+
+@dataclasses.dataclass
+class Outcome:
+    """What a job did with one clip: files written (relative to the output folder), frames
+    processed, and figures for the summary (summed over clips, e.g. skate before/after)."""
+
+    outputs: list[str]
+    frames: int
+    metrics: dict[str, float] = dataclasses.field(default_factory=dict)
+    info: dict = dataclasses.field(default_factory=dict)  # kept in the manifest and index
+
+
+@dataclasses.dataclass
+class Summary:
+    """The end of a run: clips done, failed (path and message) and skipped, frames, seconds,
+    compilations, and the jobs' summed figures."""
+
+    job: str
+    done: int = 0
+    failed: list[tuple[str, str]] = dataclasses.field(default_factory=list)
+    skipped: int = 0
+    frames: int = 0
+    seconds: float = 0.0
+    compilations: int = 0
+    programs: int = 0
+    processes: int = 1
+    metrics: dict[str, float] = dataclasses.field(default_factory=dict)
+
+    def merge(self, other: Summary) -> None:
+        self.done += other.done
+        self.failed += other.failed
+        self.skipped += other.skipped
+        self.frames += other.frames
+        self.compilations += other.compilations
+        self.programs += other.programs
+        for k, v in other.metrics.items():
+            self.metrics[k] = self.metrics.get(k, 0.0) + v
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+    def text(self) -> str:
+        lines = [
+            f"jaxik batch {self.job}: {self.done} done, {len(self.failed)} failed, "
+            f"{self.skipped} skipped (already done); {self.frames:,} frames in "
+            f"{self.seconds:.1f} s ({self.frames_per_second:,.0f} frames/s, "
+            f"{self.processes} process{'es' if self.processes > 1 else ''}); "
+            f"{self.programs} job program{'s' if self.programs != 1 else ''} compiled "
+            f"({self.compilations} XLA compilations in all, with file reading's small ones)"
+        ]
+        for k, v in sorted(self.metrics.items()):
+            lines.append(f"  {k}: {v:.6g}")
+        for rel, message in self.failed:
+            lines.append(f"  failed: {rel}: {message}")
+        return "\n".join(lines)
+
+
+# -- compilation count ---------------------------------------------------------------------
+
+_COMPILES = [0]
+_LISTENING = [False]
+
+
+def _listen() -> None:
+    if _LISTENING[0]:
+        return
+    import jax
+
+    def on_event(event: str, duration: float, **kwargs) -> None:
+        if event == "/jax/core/compile/backend_compile_duration":
+            _COMPILES[0] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(on_event)
+    _LISTENING[0] = True
+
+
+def compilations() -> int:
+    """XLA backend compilations in this process since the engine first ran (persistent-cache
+    hits do not count)."""
+    _listen()
+    return _COMPILES[0]
+
+
+# -- one process -----------------------------------------------------------------------------
+
+
+def _manifests(out_dir: Path, job: str) -> list[Manifest]:
+    found = [Manifest(out_dir, job)]
+    for p in sorted(out_dir.glob("manifest-*.json")):
+        found.append(Manifest(out_dir, job, p.name))
+    return found
+
+
+def _load(clip: Clip):
+    from ..io import load_character
+
+    return load_character(clip.path)
+
+
+def _one_process(
+    job,
+    in_dir: Path,
+    out_dir: Path,
+    index: int,
+    count: int,
+    resume: bool,
+    report: Callable[[str, int, str], None] | None,
+) -> Summary:
+    """Run `job` over this process's share of the library."""
+    start = time.perf_counter()
+    before = compilations()
+    programs = job.programs() if hasattr(job, "programs") else 0
+    clips = partition(find_clips(in_dir, exclude=out_dir), index, count)
+    name = MANIFEST if count == 1 else f"manifest-{index}-of-{count}.json"
+    previous = _manifests(out_dir, job.name) if resume else []
+    mine = Manifest(out_dir, job.name, name)
+    if not resume:
+        mine.entries = {}
+    summary = Summary(job.name)
+    for clip in clips:
+        if resume and any(m.is_done(clip, out_dir) for m in previous):
+            for m in previous:
+                if m.is_done(clip, out_dir):
+                    mine.entries[clip.rel] = m.entries[clip.rel]
+            summary.skipped += 1
+            if report:
+                report(clip.rel, 0, "skipped")
+            continue
+        t0 = time.perf_counter()
+        try:
+            outcome = job.run_clip(_load(clip), clip, out_dir)
+        except KeyboardInterrupt:
+            raise
+        except Exception as e:  # one bad clip never stops the run
+            message = str(e) or type(e).__name__
+            if clip.rel not in message and str(clip.path) not in message:
+                message = f"{type(e).__name__}: {message}"
+            summary.failed.append((clip.rel, message))
+            mine.record(clip, status="failed", message=message)
+            if report:
+                report(clip.rel, 0, "failed")
+            continue
+        summary.done += 1
+        summary.frames += outcome.frames
+        for k, v in outcome.metrics.items():
+            summary.metrics[k] = summary.metrics.get(k, 0.0) + v
+        mine.record(
+            clip,
+            status="done",
+            outputs=outcome.outputs,
+            frames=outcome.frames,
+            seconds=round(time.perf_counter() - t0, 4),
+            **outcome.info,
+        )
+        if report:
+            report(clip.rel, outcome.frames, "done")
+    mine.save()
+    summary.compilations = compilations() - before
+    if hasattr(job, "programs"):
+        summary.programs = job.programs() - programs
+    summary.seconds = time.perf_counter() - start
+    return summary
+
+
+def _worker(job, in_dir, out_dir, index, count, resume, queue):
+    """A spawned process: its share of the clips, progress through `queue`."""
+
+    def report(rel, frames, status):
+        queue.put((rel, frames, status))
+
+    return _one_process(job, in_dir, out_dir, index, count, resume, report)
+
+
+# -- the run ---------------------------------------------------------------------------------
+
+
+class _Bar:
+    """tqdm over clips, with frames/s; silent when `enabled` is False."""
+
+    def __init__(self, total: int, job: str, enabled: bool):
+        self.bar = None
+        self.frames = 0
+        self.t0 = time.perf_counter()
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=f"batch {job}", unit="clip", file=sys.stderr)
+
+    def update(self, rel: str, frames: int, status: str) -> None:
+        self.frames += frames
+        if self.bar is not None:
+            rate = self.frames / max(time.perf_counter() - self.t0, 1e-9)
+            self.bar.set_postfix_str(f"{rate:,.0f} frames/s, {status} {rel}", refresh=False)
+            self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run(
+    job,
+    in_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    resume: bool = False,
+    jobs: int = 1,
+    progress: bool = False,
+    process: tuple[int, int] | None = None,
+) -> Summary:
+    """Run `job` over every clip under `in_dir`, writing under `out_dir`.
+
+    **Arguments:**
+    - `job`: e.g. `jaxik.batch.FK()`.
+    - `resume`: skip clips the manifest records as done from the same content (with their
+      outputs present); changed and failed clips are done again.
+    - `jobs`: local processes (spawned; each compiles for itself and takes a share of the
+      files, largest first to the least loaded).
+    - `progress`: a progress bar on stderr (clips, frames/s, ETA).
+    - `process`: `(index, count)` of this process in a multi-process job started elsewhere
+      (e.g. one per host with `jax.distributed`); it handles only its share and writes its own
+      manifest, `manifest-INDEX-of-COUNT.json`. `None`: this run is the whole job.
+
+    **Returns:** a `Summary`; `out_dir/index.json` lists every clip done with its outputs
+    (written by the whole job, not by one share of it).
+    """
+    in_dir, out_dir = Path(in_dir), Path(out_dir)
+    if jobs < 1:
+        raise ValueError(f"jobs must be at least 1, got {jobs}")
+    clips = find_clips(in_dir, exclude=out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    if process is not None:
+        index, count = process
+        bar = _Bar(len(partition(clips, index, count)), job.name, progress)
+        try:
+            summary = _one_process(job, in_dir, out_dir, index, count, resume, bar.update)
+        finally:
+            bar.close()
+        summary.processes = 1
+        return summary
+    bar = _Bar(len(clips), job.name, progress)
+    try:
+        if jobs == 1:
+            summary = _one_process(job, in_dir, out_dir, 0, 1, resume, bar.update)
+        else:
+            summary = _spawned(job, in_dir, out_dir, jobs, resume, bar)
+    finally:
+        bar.close()
+    summary.processes = jobs
+    summary.seconds = time.perf_counter() - start
+    _write_index(out_dir, job.name, clips)
+    return summary
+
+
+def _spawned(job, in_dir, out_dir, jobs, resume, bar) -> Summary:
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Manager() as manager:
+        queue = manager.Queue()
+        with ctx.Pool(jobs) as pool:
+            pending = pool.starmap_async(
+                _worker, [(job, in_dir, out_dir, k, jobs, resume, queue) for k in range(jobs)]
+            )
+            while not pending.ready() or not queue.empty():
+                try:
+                    bar.update(*queue.get(timeout=0.2))
+                except Exception:  # queue.Empty (from the manager's module)
+                    continue
+            parts = pending.get()
+    summary = Summary(job.name)
+    for part in parts:
+        summary.merge(part)
+    merged = Manifest(out_dir, job.name)
+    merged.entries = {}
+    shares = sorted(out_dir.glob(f"manifest-*-of-{jobs}.json"))
+    merged.merge(Manifest(out_dir, job.name, p.name) for p in shares)
+    merged.save()
+    for p in shares:
+        p.unlink()
+    return summary
+
+
+def _write_index(out_dir: Path, job: str, clips: Sequence[Clip]) -> None:
+    manifest = Manifest(out_dir, job)
+    present = {c.rel for c in clips}
+    done = [
+        {"clip": rel, **{k: v for k, v in e.items() if k not in ("digest", "status")}}
+        for rel, e in sorted(manifest.entries.items())
+        if e.get("status") == "done" and rel in present
+    ]
+    index = {"job": job, "clips": done}
+    atomic_write(out_dir / "index.json", json.dumps(index, indent=1).encode(), "index")

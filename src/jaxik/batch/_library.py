@@ -1,0 +1,130 @@
+"""A mocap library on disk: the clips under a folder, how they are split between processes,
+and the manifest that makes a stopped run resumable."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import re
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+from .._atomic import atomic_write
+
+__all__ = ["Clip", "find_clips", "partition", "Manifest", "output_name", "SUFFIXES"]
+
+SUFFIXES = (".bvh", ".ikf", ".gltf", ".glb")
+MANIFEST = "manifest.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class Clip:
+    """One input file: its path, its path relative to the library, its size and content hash
+    (what `--resume` compares)."""
+
+    path: Path
+    rel: str
+    size: int
+    digest: str
+
+
+def _digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def find_clips(
+    root: str | os.PathLike, suffixes: Sequence[str] = SUFFIXES, exclude: Path | None = None
+) -> list[Clip]:
+    """Every file under `root` (recursively, sorted, hidden files and folders skipped) whose
+    suffix is one of `suffixes`; `exclude` is a folder to leave out (the output folder when it
+    lies inside the library)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise NotADirectoryError(f"{root} is not a folder")
+    wanted = {s.lower() for s in suffixes}
+    ex = None if exclude is None else Path(exclude).resolve()
+    clips = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        here = Path(dirpath)
+        dirnames[:] = sorted(
+            d for d in dirnames if not d.startswith(".") and (here / d).resolve() != ex
+        )
+        for name in sorted(filenames):
+            p = here / name
+            if name.startswith(".") or p.suffix.lower() not in wanted:
+                continue
+            clips.append(Clip(p, p.relative_to(root).as_posix(), p.stat().st_size, _digest(p)))
+    return sorted(clips, key=lambda c: c.rel)
+
+
+def partition(clips: Sequence[Clip], index: int, count: int) -> list[Clip]:
+    """The clips process `index` of `count` handles: the largest file goes to the least loaded
+    process (by bytes, a proxy for parsing time), deterministically on every process."""
+    if not 0 <= index < count:
+        raise ValueError(f"process index {index} is not in 0..{count - 1}")
+    loads = [0] * count
+    mine = []
+    for clip in sorted(clips, key=lambda c: (-c.size, c.rel)):
+        k = min(range(count), key=lambda j: (loads[j], j))
+        loads[k] += clip.size
+        if k == index:
+            mine.append(clip)
+    return sorted(mine, key=lambda c: c.rel)
+
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def output_name(rel: str, animation: str | None, suffix: str) -> str:
+    """Where a clip's output goes, relative to the output folder: the input's relative path
+    with `suffix` appended (`walks/01_01.bvh` -> `walks/01_01.bvh.npz`, so `a.bvh` and
+    `a.glb` do not collide), and the animation's name for files holding several."""
+    if animation is None:
+        return rel + suffix
+    return f"{rel}.{_UNSAFE.sub('_', animation).strip('_') or 'animation'}{suffix}"
+
+
+class Manifest:
+    """What a run has done, per input: its hash, status, outputs and figures. Saved atomically
+    after every clip, so a stopped run loses at most the clip in progress."""
+
+    def __init__(self, out_dir: Path, job: str, name: str = MANIFEST):
+        self.path = Path(out_dir) / name
+        self.job = job
+        self.entries: dict[str, dict] = {}
+        if self.path.exists():
+            try:
+                data = json.loads(self.path.read_text())
+            except (OSError, json.JSONDecodeError):
+                data = {}  # unreadable: start over (the outputs are rewritten atomically)
+            if data.get("job") == job:
+                self.entries = dict(data.get("clips", {}))
+
+    def is_done(self, clip: Clip, out_dir: Path) -> bool:
+        """True when `clip` was done from the same content and its outputs are all there."""
+        e = self.entries.get(clip.rel)
+        return bool(
+            e
+            and e.get("status") == "done"
+            and e.get("digest") == clip.digest
+            and all((Path(out_dir) / o).exists() for o in e.get("outputs", ()))
+        )
+
+    def record(self, clip: Clip, **entry) -> None:
+        self.entries[clip.rel] = {"digest": clip.digest, **entry}
+        self.save()
+
+    def merge(self, others: Iterable[Manifest]) -> None:
+        for m in others:
+            self.entries.update(m.entries)
+
+    def save(self) -> None:
+        data = {"job": self.job, "clips": dict(sorted(self.entries.items()))}
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(self.path, json.dumps(data, indent=1).encode(), "manifest")

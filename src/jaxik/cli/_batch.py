@@ -1,0 +1,71 @@
+"""`jaxik batch JOB IN_DIR OUT_DIR`: a job over every clip of a library (`jaxik.batch`)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ._common import CLIError, add_command
+
+__all__ = ["add_parser"]
+
+
+def add_parser(subparsers) -> None:
+    """Add `batch` (with its jobs as sub-subcommands) to the `jaxik` subcommands."""
+    add_command(
+        subparsers,
+        "batch",
+        "run a job over every .bvh/.ikf/.gltf/.glb under a folder (resumable, multi-process)",
+        _add_batch,
+        _run_batch,
+    )
+
+
+def _common_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", help="the library: a folder, searched recursively")
+    p.add_argument("output", help="the output folder (created; mirrors the library's layout)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="skip clips already done from the same content (per the output's manifest.json)",
+    )
+    p.add_argument(
+        "--jobs", type=int, default=1, help="local processes sharing the files (default 1)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _add_batch(p: argparse.ArgumentParser) -> None:
+    jobs = p.add_subparsers(dest="job", metavar="JOB", required=True)
+    fk = jobs.add_parser(
+        "fk",
+        help="world positions of every clip as .npz (one per clip, plus index.json)",
+        description="World positions (and with --rotations, world rotations) of every frame "
+        "of every clip, as float32 .npz files mirroring the library, plus index.json.",
+    )
+    _common_options(fk)
+    fk.add_argument("--rotations", action="store_true", help="also write world rotations")
+    fk.add_argument(
+        "--chunk", type=int, default=4096, help="frames per FK call (bounds memory; default 4096)"
+    )
+
+
+def _run_batch(args: argparse.Namespace) -> int:
+    from .. import batch
+
+    src, out = Path(args.input), Path(args.output)
+    if not src.is_dir():
+        raise CLIError(f"{src} is not a folder" if src.exists() else f"no such folder: {src}")
+    if args.jobs < 1:
+        raise CLIError(f"--jobs must be at least 1, got {args.jobs}")
+    if args.job == "fk":
+        if args.chunk < 1:
+            raise CLIError(f"--chunk must be a positive number of frames, got {args.chunk}")
+        job = batch.FK(rotations=args.rotations, chunk=args.chunk)
+    else:  # pragma: no cover - argparse only offers the jobs above
+        raise CLIError(f"unknown job {args.job!r}")
+    progress = not args.no_progress and sys.stderr.isatty()
+    summary = batch.run(job, src, out, resume=args.resume, jobs=args.jobs, progress=progress)
+    print(summary.text())
+    return 1 if summary.failed else 0

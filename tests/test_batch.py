@@ -1,0 +1,165 @@
+"""`jaxik.batch` / `jaxik batch fk` on a library built here from the shared BVH files: clips cut
+to varied lengths and renamed, one corrupted, one of another skeleton."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from conftest import shared_file
+from jaxik import batch, fk
+from jaxik.cli import main
+from jaxik.io import load_bvh, save_bvh
+
+CMU = shared_file("bvh", "cmu_01_01.bvh")
+OTHER = shared_file("bvh", "rokoko_jesse_dance.bvh")
+pytestmark = pytest.mark.skipif(
+    CMU is None or OTHER is None, reason="needs the shared BVH files (../shared/data/bvh)"
+)
+CHUNK = 256  # small chunks so the test clips span several
+
+
+@pytest.fixture(scope="module")
+def library(tmp_path_factory):
+    root = tmp_path_factory.mktemp("library")
+    sk, m = load_bvh(CMU)
+    (root / "walks" / "deep").mkdir(parents=True)
+    lengths = {"walks/a.bvh": 100, "walks/deep/b.bvh": 300, "c.bvh": 700}
+    for rel, n in lengths.items():
+        save_bvh(root / rel, sk, m[40 : 40 + n])
+    other_sk, other_m = load_bvh(OTHER)
+    save_bvh(root / "other.bvh", other_sk, other_m[:150])
+    text = (root / "c.bvh").read_text().splitlines()
+    (root / "broken.bvh").write_text("\n".join(text[:40] + ["ROOT oops {"]))
+    (root / "notes.txt").write_text("not a clip")
+    return root, {**lengths, "other.bvh": 150}
+
+
+@pytest.fixture(scope="module")
+def first_run(library, tmp_path_factory):
+    root, _ = library
+    out = tmp_path_factory.mktemp("out")
+    return out, batch.run(batch.FK(chunk=CHUNK), root, out)
+
+
+def test_every_good_clip_is_done_and_the_bad_one_is_named(library, first_run):
+    root, lengths = library
+    out, summary = first_run
+    assert summary.done == len(lengths) and summary.skipped == 0
+    assert [rel for rel, _ in summary.failed] == ["broken.bvh"]
+    message = summary.failed[0][1]
+    assert "broken.bvh" in message and ":41:" in message, message  # file and line
+    assert summary.frames == sum(lengths.values())
+    index = json.loads((out / "index.json").read_text())
+    assert sorted(c["clip"] for c in index["clips"]) == sorted(lengths)
+    assert "broken.bvh" in summary.text() and "4 done, 1 failed" in summary.text()
+
+
+def test_positions_equal_fk_of_each_clip(library, first_run):
+    root, lengths = library
+    out, _ = first_run
+    program = jax.jit(fk)
+    for rel, n in lengths.items():
+        sk, m = load_bvh(root / rel)
+        want = np.asarray(program(sk, m.pose).positions)
+        with np.load(out / (rel + ".npz")) as z:
+            got = z["positions"]
+            assert list(z["bones"]) == list(sk.names)
+            assert float(z["fps"]) == pytest.approx(m.fps)
+        assert got.shape == (n, sk.num_bones, 3) and got.dtype == np.float32
+        scale = np.ptp(want, axis=(0, 1)).max()
+        np.testing.assert_allclose(got, want, rtol=0, atol=2e-6 * scale, err_msg=rel)
+
+
+def test_one_program_per_rig_whatever_the_clip_lengths(first_run):
+    _, summary = first_run
+    # two bone trees (the CMU cuts and the other rig), one chunk size each
+    assert summary.programs == 2, summary.text()
+
+
+def test_resume_skips_done_clips_and_redoes_a_changed_one(library, first_run, tmp_path):
+    root, lengths = library
+    out, _ = first_run
+    again = batch.run(batch.FK(chunk=CHUNK), root, out, resume=True)
+    assert again.done == 0 and again.skipped == len(lengths) and len(again.failed) == 1
+    assert again.programs == 0
+    # change one clip (same name, other frames): only it is done again
+    sk, m = load_bvh(CMU)
+    save_bvh(root / "walks" / "a.bvh", sk, m[500:580])
+    before = (out / "c.bvh.npz").stat().st_mtime_ns
+    third = batch.run(batch.FK(chunk=CHUNK), root, out, resume=True)
+    assert third.done == 1 and third.skipped == len(lengths) - 1
+    with np.load(out / "walks" / "a.bvh.npz") as z:
+        assert z["positions"].shape[0] == 80
+    assert (out / "c.bvh.npz").stat().st_mtime_ns == before  # untouched
+    lengths["walks/a.bvh"] = 80
+
+
+def test_two_processes_write_what_one_does(library, first_run, tmp_path):
+    root, lengths = library
+    out, _ = first_run
+    two = tmp_path / "two"
+    summary = batch.run(batch.FK(chunk=CHUNK), root, two, jobs=2)
+    assert summary.done == len(lengths) and summary.processes == 2
+    assert not list(two.glob("manifest-*.json"))  # the shares merged into manifest.json
+    manifest = json.loads((two / "manifest.json").read_text())
+    assert sorted(manifest["clips"]) == sorted([*lengths, "broken.bvh"])
+    for rel in lengths:
+        with np.load(out / (rel + ".npz")) as a, np.load(two / (rel + ".npz")) as b:
+            np.testing.assert_array_equal(a["positions"], b["positions"])
+
+
+def test_partition_balances_bytes_and_covers_every_clip(library):
+    root, _ = library
+    clips = batch.find_clips(root)
+    assert [c.rel for c in clips] == sorted(c.rel for c in clips)
+    assert "notes.txt" not in {c.rel for c in clips}
+    shares = [batch.partition(clips, k, 3) for k in range(3)]
+    assert sorted(c.rel for s in shares for c in s) == [c.rel for c in clips]
+    with pytest.raises(ValueError, match="process index 3"):
+        batch.partition(clips, 3, 3)
+
+
+def test_frames_split_over_two_devices_equal_one_device(library):
+    """The same chunked FK with the chunk sharded over two (forced) CPU devices."""
+    root, _ = library
+    code = textwrap.dedent(
+        f"""
+        import jax, numpy as np
+        from jaxik import batch
+        from jaxik.io import load_bvh
+        assert len(jax.local_devices()) == 2
+        sk, m = load_bvh({str(root / "c.bvh")!r})
+        pos, rot = batch.fk_frames(sk, m.pose, 256, rotations=True)
+        np.savez({str(root / "two_devices.npz")!r}, pos=pos, rot=rot)
+        """
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    sk, m = load_bvh(root / "c.bvh")
+    pos, rot = batch.fk_frames(sk, m.pose, 256, rotations=True)
+    with np.load(root / "two_devices.npz") as z:
+        np.testing.assert_allclose(z["pos"], pos, rtol=0, atol=1e-5 * np.abs(pos).max())
+        np.testing.assert_allclose(z["rot"], rot, rtol=0, atol=1e-6)
+    (root / "two_devices.npz").unlink()
+
+
+def test_command_line(library, tmp_path, capsys):
+    root, lengths = library
+    out = tmp_path / "cli"
+    assert main(["batch", "fk", str(root), str(out), "--chunk", "256", "--rotations"]) == 1
+    text = capsys.readouterr().out
+    assert "failed: broken.bvh" in text and f"{len(lengths)} done" in text
+    with np.load(out / "c.bvh.npz") as z:
+        assert z["rotations"].shape == (700, z["positions"].shape[1], 4)
+    assert main(["batch", "fk", str(root / "missing"), str(out)]) == 2
+    assert "no such folder" in capsys.readouterr().err
+    assert main(["batch", "fk", str(root), str(out), "--jobs", "0"]) == 2
