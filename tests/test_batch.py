@@ -163,3 +163,49 @@ def test_command_line(library, tmp_path, capsys):
     assert main(["batch", "fk", str(root / "missing"), str(out)]) == 2
     assert "no such folder" in capsys.readouterr().err
     assert main(["batch", "fk", str(root), str(out), "--jobs", "0"]) == 2
+
+
+def test_two_hosts_through_jax_distributed_write_what_one_process_does(
+    library, first_run, tmp_path
+):
+    """Two processes on loopback joined by `jax.distributed`, two CPU devices each: the same
+    files as one process, one manifest and one index."""
+    import socket
+
+    root, lengths = library
+    out, _ = first_run
+    hosts = tmp_path / "hosts"
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-c",
+                "import sys; from jaxik.cli import main; sys.exit(main(sys.argv[1:]))",
+                "batch", "fk", str(root), str(hosts), "--chunk", str(CHUNK),
+                "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                "--process-id", str(k),
+            ],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for k in range(2)
+    ]  # fmt: skip
+    results = [p.communicate(timeout=300) for p in procs]
+    # exit 1: each share names its failed clip only if the bad file is in it
+    codes = sorted(p.returncode for p in procs)
+    assert codes == [0, 1], results
+    assert sum("failed: broken.bvh" in o for o, _ in results) == 1
+    manifest = json.loads((hosts / "manifest.json").read_text())
+    assert sorted(manifest["clips"]) == sorted([*lengths, "broken.bvh"])
+    assert not list(hosts.glob("manifest-*.json"))
+    index = json.loads((hosts / "index.json").read_text())
+    assert sorted(c["clip"] for c in index["clips"]) == sorted(lengths)
+    for rel in lengths:
+        with np.load(out / (rel + ".npz")) as a, np.load(hosts / (rel + ".npz")) as b:
+            np.testing.assert_allclose(b["positions"], a["positions"], rtol=0, atol=1e-4)

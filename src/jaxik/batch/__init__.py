@@ -10,6 +10,7 @@ stop the run (its path and message are in the summary) and ends with a `Summary`
 from ._engine import Outcome as Outcome
 from ._engine import Summary as Summary
 from ._engine import compilations as compilations
+from ._engine import distributed as distributed
 from ._engine import run as run
 from ._fk import FK as FK
 from ._fk import fk_frames as fk_frames
@@ -31,4 +32,5 @@ __all__ = [
     "partition",
     "output_name",
     "compilations",
+    "distributed",
 ]

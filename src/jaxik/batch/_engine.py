@@ -23,7 +23,7 @@ from pathlib import Path
 from .._atomic import atomic_write
 from ._library import MANIFEST, Clip, Manifest, find_clips, partition
 
-__all__ = ["Outcome", "Summary", "run", "compilations"]
+__all__ = ["Outcome", "Summary", "run", "compilations", "distributed"]
 
 
 @dataclasses.dataclass
@@ -182,6 +182,7 @@ def _one_process(
         )
         if report:
             report(clip.rel, outcome.frames, "done")
+    mine.complete = True
     mine.save()
     summary.compilations = compilations() - before
     if hasattr(job, "programs"):
@@ -197,6 +198,21 @@ def _worker(job, in_dir, out_dir, index, count, resume, queue):
         queue.put((rel, frames, status))
 
     return _one_process(job, in_dir, out_dir, index, count, resume, report)
+
+
+def distributed(
+    coordinator: str | None = None, processes: int | None = None, process_id: int | None = None
+) -> tuple[int, int]:
+    """Join a multi-process job through JAX's distributed runtime and return this process's
+    `(index, count)` for `run(..., process=...)`. With no arguments the cluster environment
+    JAX understands (SLURM, Open MPI, Kubernetes, cloud TPU) says who is who."""
+    import jax
+
+    given = [coordinator, processes, process_id]
+    if any(g is not None for g in given) and not all(g is not None for g in given):
+        raise ValueError("give the coordinator, the process count and this process's id, or none")
+    jax.distributed.initialize(coordinator, processes, process_id)
+    return jax.process_index(), jax.process_count()
 
 
 # -- the run ---------------------------------------------------------------------------------
@@ -235,6 +251,7 @@ def run(
     jobs: int = 1,
     progress: bool = False,
     process: tuple[int, int] | None = None,
+    wait: float = 3600.0,
 ) -> Summary:
     """Run `job` over every clip under `in_dir`, writing under `out_dir`.
 
@@ -246,8 +263,11 @@ def run(
       files, largest first to the least loaded).
     - `progress`: a progress bar on stderr (clips, frames/s, ETA).
     - `process`: `(index, count)` of this process in a multi-process job started elsewhere
-      (e.g. one per host with `jax.distributed`); it handles only its share and writes its own
-      manifest, `manifest-INDEX-of-COUNT.json`. `None`: this run is the whole job.
+      (e.g. one per host with `jax.distributed`, see `distributed`); it handles only its share
+      and writes its own manifest, `manifest-INDEX-of-COUNT.json`; process 0 then waits for
+      every share (the output folder must be shared), merges them into `manifest.json` and
+      writes `index.json`. `None`: this run is the whole job.
+    - `wait`: how long process 0 waits for the other shares, in seconds.
 
     **Returns:** a `Summary`; `out_dir/index.json` lists every clip done with its outputs
     (written by the whole job, not by one share of it).
@@ -266,6 +286,9 @@ def run(
         finally:
             bar.close()
         summary.processes = 1
+        if index == 0:
+            _gather(out_dir, job.name, count, wait)
+            _write_index(out_dir, job.name, clips)
         return summary
     bar = _Bar(len(clips), job.name, progress)
     try:
@@ -298,14 +321,35 @@ def _spawned(job, in_dir, out_dir, jobs, resume, bar) -> Summary:
     summary = Summary(job.name)
     for part in parts:
         summary.merge(part)
-    merged = Manifest(out_dir, job.name)
-    merged.entries = {}
-    shares = sorted(out_dir.glob(f"manifest-*-of-{jobs}.json"))
-    merged.merge(Manifest(out_dir, job.name, p.name) for p in shares)
-    merged.save()
-    for p in shares:
-        p.unlink()
+    _gather(out_dir, job.name, jobs, 0.0)
     return summary
+
+
+def _gather(out_dir: Path, job: str, count: int, wait: float) -> None:
+    """Merge the `count` processes' manifest shares into `manifest.json` once every share is
+    complete (polling up to `wait` seconds), then remove the shares."""
+    if count == 1:
+        return  # a single process writes manifest.json itself
+    names = [f"manifest-{k}-of-{count}.json" for k in range(count)]
+    deadline = time.monotonic() + wait
+    while True:
+        shares = [Manifest(out_dir, job, n) for n in names]
+        missing = [n for n, m in zip(names, shares, strict=True) if not m.complete]
+        if not missing:
+            break
+        if time.monotonic() > deadline:
+            raise TimeoutError(
+                f"{out_dir}: shares {', '.join(missing)} did not finish within {wait:.0f} s; "
+                "rerun with --resume to finish them"
+            )
+        time.sleep(0.5)
+    merged = Manifest(out_dir, job)
+    merged.entries = {}
+    merged.merge(shares)
+    merged.complete = True
+    merged.save()
+    for n in names:
+        (out_dir / n).unlink()
 
 
 def _write_index(out_dir: Path, job: str, clips: Sequence[Clip]) -> None:

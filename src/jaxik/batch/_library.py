@@ -98,6 +98,7 @@ class Manifest:
         self.path = Path(out_dir) / name
         self.job = job
         self.entries: dict[str, dict] = {}
+        self.complete = False  # a process's share says so when it has finished
         if self.path.exists():
             try:
                 data = json.loads(self.path.read_text())
@@ -105,6 +106,7 @@ class Manifest:
                 data = {}  # unreadable: start over (the outputs are rewritten atomically)
             if data.get("job") == job:
                 self.entries = dict(data.get("clips", {}))
+                self.complete = bool(data.get("complete", False))
 
     def is_done(self, clip: Clip, out_dir: Path) -> bool:
         """True when `clip` was done from the same content and its outputs are all there."""
@@ -125,6 +127,10 @@ class Manifest:
             self.entries.update(m.entries)
 
     def save(self) -> None:
-        data = {"job": self.job, "clips": dict(sorted(self.entries.items()))}
+        data = {
+            "job": self.job,
+            "complete": self.complete,
+            "clips": dict(sorted(self.entries.items())),
+        }
         self.path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write(self.path, json.dumps(data, indent=1).encode(), "manifest")

@@ -34,6 +34,18 @@ def _common_options(p: argparse.ArgumentParser) -> None:
         "--jobs", type=int, default=1, help="local processes sharing the files (default 1)"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_argument_group(
+        "several hosts (jax.distributed; the output folder must be shared between them)"
+    )
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="join a multi-process job; without the three options below, the cluster "
+        "environment (SLURM, Open MPI, ...) says who is who",
+    )
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
+    g.add_argument("--num-processes", type=int, help="processes in the job")
+    g.add_argument("--process-id", type=int, help="this process's id, 0 .. N-1")
 
 
 def _add_batch(p: argparse.ArgumentParser) -> None:
@@ -66,6 +78,14 @@ def _run_batch(args: argparse.Namespace) -> int:
     else:  # pragma: no cover - argparse only offers the jobs above
         raise CLIError(f"unknown job {args.job!r}")
     progress = not args.no_progress and sys.stderr.isatty()
-    summary = batch.run(job, src, out, resume=args.resume, jobs=args.jobs, progress=progress)
+    process = None
+    named = (args.coordinator, args.num_processes, args.process_id)
+    if args.distributed or any(v is not None for v in named):
+        if args.jobs != 1:
+            raise CLIError("--jobs and --distributed do not combine: start one process per share")
+        process = batch.distributed(*named)
+    summary = batch.run(
+        job, src, out, resume=args.resume, jobs=args.jobs, progress=progress, process=process
+    )
     print(summary.text())
     return 1 if summary.failed else 0
