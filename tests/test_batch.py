@@ -13,15 +13,15 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import shared_file
+from conftest import BVH_DIR
 from jaxik import batch, fk
 from jaxik.cli import main
 from jaxik.io import load_bvh, save_bvh
 
-CMU = shared_file("bvh", "cmu_01_01.bvh")
-OTHER = shared_file("bvh", "rokoko_jesse_dance.bvh")
+CMU = BVH_DIR / "cmu_01_01.bvh"
+OTHER = BVH_DIR / "rokoko_jesse_dance.bvh"
 pytestmark = pytest.mark.skipif(
-    CMU is None or OTHER is None, reason="needs the shared BVH files (../shared/data/bvh)"
+    not (CMU.exists() and OTHER.exists()), reason=f"needs {CMU} and {OTHER} (shared data)"
 )
 CHUNK = 256  # small chunks so the test clips span several
 
