@@ -74,6 +74,19 @@ def timeit(f, repeats):
     return float(np.median(ts)), float(np.min(ts))
 
 
+def interleaved(fns: dict, rounds: int, repeats: dict) -> dict:
+    """Median and best wall time of each callable, timed in alternating rounds so that a load
+    change on a shared machine hits every figure alike."""
+    ts = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, f in fns.items():
+            for _ in range(repeats.get(k, 1)):
+                t = time.perf_counter()
+                jax.block_until_ready(f())
+                ts[k].append(time.perf_counter() - t)
+    return {k: (float(np.median(v)), float(np.min(v))) for k, v in ts.items()}
+
+
 def _deep_row(rng, depth: int, frames: int, scan_depth: int) -> dict:
     parents = [-1] + list(range(depth - 1)) + [int(rng.integers(0, depth)) for _ in range(12)]
     nb = len(parents)
@@ -160,12 +173,17 @@ def main(argv=None):
     wr, wp = numpy_fk(skel.parents, np.asarray(skel.offsets), root, rot)
     err = float(np.abs(np.asarray(out.positions) - wp).max())
 
-    fk_med, fk_min = timeit(lambda: fk_c(skel, pose), args.repeats)
-    g_med, _ = timeit(
-        lambda: grad_c(skel.offsets, pose.rotations, pose.root_position), args.repeats
+    off = np.asarray(skel.offsets)
+    times = interleaved(
+        {
+            "fk": lambda: fk_c(skel, pose),
+            "grad": lambda: grad_c(skel.offsets, pose.rotations, pose.root_position),
+            "numpy": lambda: numpy_fk(skel.parents, off, root, rot),
+        },
+        rounds=max(1, args.repeats // 2),
+        repeats={"fk": 2, "grad": 2},
     )
-    np_med, _ = timeit(lambda: numpy_fk(skel.parents, np.asarray(skel.offsets), root, rot), 3)
-
+    (fk_med, fk_min), (g_med, g_min), (np_med, np_min) = times["fk"], times["grad"], times["numpy"]
     res = {
         "clip": what,
         "frames": n,
@@ -177,17 +195,21 @@ def main(argv=None):
         "fk_frames_per_s": n / fk_med,
         "fk_frames_per_s_best": n / fk_min,
         "grad_frames_per_s": n / g_med,
+        "grad_frames_per_s_best": n / g_min,
         "numpy_frames_per_s": n / np_med,
+        "numpy_frames_per_s_best": n / np_min,
         "ratio_vs_numpy": np_med / fk_med,
+        "ratio_vs_numpy_best": np_min / fk_min,
         "compile_fk_s": compile_fk,
         "compile_grad_s": compile_grad,
         "max_abs_diff_vs_numpy": err,
     }
     print(f"FK benchmark: {what} tiled to {n:,} frames, float32, {res['devices']}")
-    print(f"  jaxik fk            {res['fk_frames_per_s'] / 1e6:8.2f} M frames/s (median)")
-    print(f"  numpy quaternion FK {res['numpy_frames_per_s'] / 1e6:8.2f} M frames/s (baseline)")
-    print(f"  ratio               {res['ratio_vs_numpy']:8.1f} x")
-    print(f"  grad of loss        {res['grad_frames_per_s'] / 1e6:8.2f} M frames/s")
+    print("  (median / best of interleaved rounds)")
+    print(f"  jaxik fk            {n / fk_med / 1e6:8.2f} / {n / fk_min / 1e6:.2f} M frames/s")
+    print(f"  numpy quaternion FK {n / np_med / 1e6:8.2f} / {n / np_min / 1e6:.2f} M frames/s")
+    print(f"  ratio               {np_med / fk_med:8.1f} / {np_min / fk_min:.1f} x")
+    print(f"  grad of loss        {n / g_med / 1e6:8.2f} / {n / g_min / 1e6:.2f} M frames/s")
     print(f"  compile fk          {compile_fk:8.2f} s   compile grad {compile_grad:.2f} s")
     print(f"  max |fk - numpy|    {err:.2e}")
     res["deep_trees"] = deep_trees()

@@ -183,3 +183,103 @@ def test_deep_tree_gradient_equals_the_serial_fk_gradient():
     want = jax.grad(lambda *a: loss(fk_serial, *a), argnums=(0, 1, 2))(q, root, sk.offsets)
     for g, w in zip(got, want, strict=True):
         np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------------------------
+# long clips: FK runs over chunks of a few thousand frames (a scan), padded where the frame
+# count has no exact split; both sides must equal the bone-by-bone fk_serial
+
+
+def _long_clip(rng, sk, frames):
+    n = sk.num_bones
+    q = rng.permutation(random_quaternions(rng, frames * n)).reshape(frames, n, 4)
+    return q, rng.normal(size=(frames, 3)), rng.normal(size=(frames, n, 3))
+
+
+@pytest.mark.parametrize("batch", [(4, 5_000), (20_011,)])  # an exact split; a prime, padded
+def test_long_clip_matches_serial(tree, batch):
+    rng = np.random.default_rng(7)
+    n = tree.num_bones
+    q, root, tr = _long_clip(rng, tree, int(np.prod(batch)))
+    q, root, tr = q.reshape(*batch, n, 4), root.reshape(*batch, 3), tr.reshape(*batch, n, 3)
+    for pose in (Pose(root, q), Pose(root, q, tr)):
+        out, ser = jax.jit(fk)(tree, pose), jax.jit(fk_serial)(tree, pose)
+        assert out.positions.shape == (*batch, n, 3)
+        np.testing.assert_allclose(out.positions, ser.positions, atol=1e-11)
+        np.testing.assert_allclose(out.rotations, ser.rotations, atol=1e-12)
+    sk32 = Skeleton(tree.names, tree.parents, np.asarray(tree.offsets, np.float32))
+    out32 = jax.jit(fk)(sk32, Pose(root.astype(np.float32), q.astype(np.float32)))
+    assert out32.positions.dtype == jnp.float32
+    ref = fk_serial(tree, Pose(root, q)).positions
+    np.testing.assert_allclose(out32.positions, ref, atol=2e-4)
+
+
+def _long_loss(f, sk, target, weights):
+    def loss(q, root, offsets):
+        world = f(Skeleton(sk.names, sk.parents, offsets), Pose(root, q))
+        return jnp.sum((world.positions - target) ** 2) + jnp.sum(world.rotations * weights)
+
+    return loss
+
+
+@pytest.mark.parametrize("deep", [False, True])
+def test_long_clip_gradient_jvp_equal_serial_and_finite_differences(tree, deep):
+    """d loss / d (rotations, root, offsets) over a long clip (padded chunks; for a deep tree
+    the level scan) equals autodiff of fk_serial in float64 and within float32 rounding in
+    float32; a directional central difference agrees; forward mode (`jax.jvp`) equals
+    fk_serial's."""
+    rng = np.random.default_rng(11)
+    sk = deep_tree(rng, 20) if deep else tree
+    frames, n = 20_011, sk.num_bones
+    q, root, _ = _long_clip(rng, sk, frames)
+    target, weights = rng.normal(size=(frames, n, 3)), rng.normal(size=(frames, n, 4))
+    args = (jnp.asarray(q), jnp.asarray(root), sk.offsets)
+    loss = _long_loss(fk, sk, target, weights)
+    got = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(*args)
+    # fk_serial runs op by op: under jit XLA fuses its 20-bone chain and compiles for minutes
+    want = jax.grad(_long_loss(fk_serial, sk, target, weights), argnums=(0, 1, 2))(*args)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-8)
+    # a directional derivative by central differences, independent of autodiff
+    v = tuple(rng.normal(size=np.shape(a)) for a in args)
+    h, jl = 1e-6, jax.jit(loss)
+    up = (a + h * d for a, d in zip(args, v, strict=True))
+    down = (a - h * d for a, d in zip(args, v, strict=True))
+    fd = jl(*up) - jl(*down)
+    ad = sum(float(jnp.sum(g * d)) for g, d in zip(got, v, strict=True))
+    np.testing.assert_allclose(float(fd) / (2 * h), ad, rtol=1e-6)
+    # float32: the same gradient within float32 rounding
+    args32 = tuple(jnp.asarray(a, jnp.float32) for a in args)
+    got32 = jax.jit(
+        jax.grad(
+            _long_loss(fk, sk, target.astype(np.float32), weights.astype(np.float32)),
+            argnums=(0, 1, 2),
+        )
+    )(*args32)
+    for g, w in zip(got32, want, strict=True):
+        assert g.dtype == jnp.float32
+        np.testing.assert_allclose(g, w, atol=2e-3 * float(jnp.abs(w).max()))
+
+    # forward mode
+    def pos(f):
+        return lambda q, root, off: f(Skeleton(sk.names, sk.parents, off), Pose(root, q)).positions
+
+    _, t_got = jax.jit(lambda *a: jax.jvp(pos(fk), a, v))(*args)
+    _, t_want = jax.jvp(pos(fk_serial), args, v)
+    np.testing.assert_allclose(t_got, t_want, rtol=1e-10, atol=1e-9)
+
+
+def test_jacfwd_equals_jacrev_through_fk(tree):
+    """Forward and reverse mode through `fk` agree (solvers and editing may use either)."""
+    from jaxik import quat
+
+    rng = np.random.default_rng(12)
+    base = random_quaternions(rng, 3 * tree.num_bones).reshape(3, tree.num_bones, 4)
+    root = rng.normal(size=(3, 3))
+
+    def positions(v):
+        pose = Pose(root, quat.multiply(base, quat.exp(v.reshape(3, -1, 3))))
+        return fk(tree, pose).positions
+
+    v0 = jnp.asarray(rng.normal(size=3 * tree.num_bones * 3) * 0.1)
+    np.testing.assert_allclose(jax.jacfwd(positions)(v0), jax.jacrev(positions)(v0), atol=1e-12)

@@ -11,8 +11,12 @@ Why level-parallel and laid out this way (measured on XLA:CPU, see benchmarks/RE
 - an unrolled per-bone chain fused by XLA compiles for minutes and runs slowly, so levels are
   separated by `lax.optimization_barrier`;
 - inside, quaternion components are separate planes shaped `(bones_in_level, frames)` with the
-  long frame axis last, so every elementwise op streams contiguous memory;
-- each level keeps its own arrays (no scatter into one buffer), which keeps the gradient fast.
+  long frame axis last and bones in depth order, so every elementwise op streams contiguous
+  memory and each level's bones are a slice;
+- each level keeps its own arrays (no scatter into one buffer), which keeps the gradient fast;
+- a long clip runs in chunks of a few thousand frames (a `lax.scan`, each chunk recomputed in
+  the backward pass), so each chunk's planes stay in cache: about twice as fast as FK over the
+  whole clip at once, and its gradient about 1.7x (100,000 frames of 31 bones).
 Trees deeper than `SCAN_DEPTH` (tails, ropes, long spines) run the same compose as one
 `lax.scan` over levels padded to the widest level: unrolled, the gradient's compile time grows
 faster than the depth (11-17 s at 20 levels, minutes at 40), while the scan compiles once
@@ -74,27 +78,37 @@ class Transforms(eqx.Module):
         return jnp.concatenate([top, bottom], axis=-2)
 
 
-def _as_slice(idx: tuple[int, ...]) -> slice | np.ndarray:
+def _as_index(idx) -> slice | np.ndarray:
+    """A static index as a slice where it is a contiguous range (no gather), else an array."""
+    idx = tuple(int(i) for i in idx)
     if len(idx) and idx == tuple(range(idx[0], idx[0] + len(idx))):
         return slice(idx[0], idx[0] + len(idx))
     return np.asarray(idx, dtype=np.int32)
 
 
-def _plan(skeleton: Skeleton):
-    """Static per-level index data: bones of each level, and their parents' slots one level up."""
-    slot = {}
-    plan = []
-    for level in skeleton.levels:
-        for k, b in enumerate(level):
-            slot[b] = k
-        parents = tuple(slot[skeleton.parents[b]] for b in level) if plan else ()
-        plan.append((_as_slice(level), _as_slice(parents) if plan else None))
-    order = skeleton.depth_order
-    inverse = np.argsort(np.asarray(order))
-    restore = (
-        None if order == tuple(range(len(order))) else _as_slice(tuple(int(i) for i in inverse))
-    )
-    return plan, restore
+class _DepthPlan(NamedTuple):
+    """Bones reordered by depth (`order`: stored index of each row; `restore`: back), and per
+    level its rows and its parents' rows within the level above (`None` for the root level)."""
+
+    order: slice | np.ndarray
+    restore: slice | np.ndarray
+    levels: tuple[tuple[slice, np.ndarray | None], ...]
+
+
+@functools.lru_cache(maxsize=128)
+def _depth_plan(parents: tuple[int, ...]) -> _DepthPlan:
+    levels = tree_levels(parents)
+    order = [b for level in levels for b in level]
+    row = {b: i for i, b in enumerate(order)}
+    plan, start = [], 0
+    for d, level in enumerate(levels):
+        prev = start - len(levels[d - 1]) if d else 0
+        # Parents as a gather even where contiguous: measured, its transpose (a scatter-add in
+        # cache) makes the gradient faster than the pad-and-add of a slice.
+        par = np.asarray([row[parents[b]] - prev for b in level], np.int32) if d else None
+        plan.append((slice(start, start + len(level)), par))
+        start += len(level)
+    return _DepthPlan(_as_index(order), _as_index(np.argsort(order)), tuple(plan))
 
 
 def planar_multiply(a, b):
@@ -123,8 +137,100 @@ def planar_rotate(q, v):
     )
 
 
-def _take(planes, idx):
-    return tuple(p[idx] for p in planes)
+# Frames per chunk: about this many bone-frames (2,000 frames of 31 bones, 1 MB of float32
+# input), so that a chunk's planes stay in cache between the level passes over them. Measured
+# at 100,000 frames: 1,000-6,000 frames per chunk run within noise of each other.
+_CHUNK_BONE_FRAMES = 1 << 16
+
+
+def _chunks(n: int, bones: int) -> tuple[int, int]:
+    """How `n` frames are split: `(chunks, frames per chunk)`, `chunks * size >= n`.
+
+    An exact split (no padding) is taken where one exists with chunks of at least half the
+    target size: padding costs one more copy of the clip in and one of the result out."""
+    target = max(256, _CHUNK_BONE_FRAMES // bones)
+    if n <= target:
+        return 1, n
+    m = -(-n // target)
+    for k in range(m, 2 * m + 1):
+        if n % k == 0:
+            return k, n // k
+    return m, -(-n // m)
+
+
+def _planes(x, order):
+    """`(m, bones, k)` -> `(bones, k, m)`, rows in depth order."""
+    m, nb, k = x.shape
+    return x.reshape(m, nb * k).T.reshape(nb, k, m)[order]
+
+
+def _fk_levels(parents: tuple[int, ...], rot, root, off):
+    """Level compose of one chunk: `rot (m, bones, 4)`, `root (m, 3)`, `off (bones, 3)` or
+    `(m, bones, 3)` -> world rotations `(m, bones, 4)` and positions `(m, bones, 3)`."""
+    plan = _depth_plan(parents)
+    x = _planes(rot, plan.order)
+    q = tuple(x[:, c] for c in range(4))  # each (bones, m), depth order
+    if off.ndim == 3:
+        t = _planes(off, plan.order)
+        o = tuple(t[:, c] for c in range(3))
+    else:
+        o = tuple(off[plan.order].T[:, :, None])  # each (bones, 1)
+    out_r, out_p = [], []
+    for depth, (rows, par) in enumerate(plan.levels):
+        qd = tuple(c[rows] for c in q)
+        if depth == 0:
+            r = qd
+            p = tuple(root[:, c][None, :] for c in range(3))
+        else:
+            pr = tuple(c[par] for c in out_r[-1])
+            pp = tuple(c[par] for c in out_p[-1])
+            od = tuple(jnp.broadcast_to(c[rows], qd[0].shape) for c in o)
+            r = planar_multiply(pr, qd)
+            d = planar_rotate(pr, od)
+            p = tuple(pp[c] + d[c] for c in range(3))
+        r, p = jax.lax.optimization_barrier((r, p))
+        out_r.append(r)
+        out_p.append(p)
+    rot_w = jnp.stack([jnp.concatenate([lv[c] for lv in out_r]) for c in range(4)], -1)
+    pos_w = jnp.stack([jnp.concatenate([lv[c] for lv in out_p]) for c in range(3)], -1)
+    # (bones, m, c) in depth order -> (m, bones, c) in stored order
+    return jnp.moveaxis(rot_w[plan.restore], 1, 0), jnp.moveaxis(pos_w[plan.restore], 1, 0)
+
+
+def _fk_chunked(body, rot, root, off):
+    """Run `body` (one chunk's FK) over the frames in chunks, as a `lax.scan`.
+
+    Measured on XLA:CPU (100,000 frames, benchmarks/RESULTS.md): a chunk's planes stay in
+    cache across the level passes, which about halves the time of FK over the whole clip at
+    once. Each chunk is rematerialised in the backward pass (`jax.checkpoint`), so the gradient
+    recomputes it in cache instead of reading saved intermediates back from memory. Chunks come
+    from a reshape (scan `xs`), never a `dynamic_slice`: the transpose of a slice of the whole
+    clip would add a clip-sized zero array per chunk."""
+    n, nb = rot.shape[:2]
+    chunks, size = _chunks(n, nb)
+    if chunks == 1:
+        return body(rot, root, off)
+    pad = chunks * size - n
+    per_frame = off.ndim == 3
+    if pad:
+        rot = jnp.concatenate(
+            [rot, jnp.broadcast_to(jnp.asarray([1, 0, 0, 0], rot.dtype), (pad, nb, 4))]
+        )
+        root = jnp.pad(root, ((0, pad), (0, 0)))
+        off = jnp.pad(off, ((0, pad), (0, 0), (0, 0))) if per_frame else off
+    step = jax.checkpoint(body)
+    xs = (
+        rot.reshape(chunks, size, nb, 4),
+        root.reshape(chunks, size, 3),
+        off.reshape(chunks, size, nb, 3) if per_frame else None,
+    )
+
+    def chunk(_, x):
+        return None, step(x[0], x[1], x[2] if per_frame else off)
+
+    _, (rot_w, pos_w) = jax.lax.scan(chunk, None, xs)
+    rot_w, pos_w = rot_w.reshape(chunks * size, nb, 4), pos_w.reshape(chunks * size, nb, 3)
+    return (rot_w[:n], pos_w[:n]) if pad else (rot_w, pos_w)
 
 
 def fk(skeleton: Skeleton, pose: Pose) -> Transforms:
@@ -145,48 +251,20 @@ def fk(skeleton: Skeleton, pose: Pose) -> Transforms:
     batch = rot.shape[:-2]
     n = math.prod(batch)
     dtype = jnp.result_type(rot.dtype, root.dtype, skeleton.offsets.dtype)
-    # components first, frames last: (4, bones, n) and (3, n)
-    q_planes = jnp.moveaxis(rot.reshape(n, nb, 4).astype(dtype), (1, 2), (1, 0))
-    q_planes = tuple(q_planes[c] for c in range(4))  # each (bones, n)
-    p_root = root.reshape(n, 3).astype(dtype).T
+    rot = rot.reshape(n, nb, 4).astype(dtype)
+    root = root.reshape(n, 3).astype(dtype)
     if pose.translations is None:
-        off = skeleton.offsets.astype(dtype).T[:, :, None]  # (3, bones, 1)
+        off = skeleton.offsets.astype(dtype)
     else:
-        off = jnp.moveaxis(pose.translations.reshape(n, nb, 3).astype(dtype), (1, 2), (1, 0))
-
+        off = pose.translations.reshape(n, nb, 3).astype(dtype)
     if len(skeleton.levels) > SCAN_DEPTH:
-        rot_w, pos_w = _fk_scan(skeleton, q_planes, p_root, off)
-        rot_w = jnp.moveaxis(rot_w, 1, 0).reshape(*batch, nb, 4)
-        pos_w = jnp.moveaxis(pos_w, 1, 0).reshape(*batch, nb, 3)
-        return Transforms(rot_w, pos_w)
-    plan, restore = _plan(skeleton)
-    out_r, out_p = [], []
-    prev_r = prev_p = None
-    for depth, (bones, parents) in enumerate(plan):
-        q = _take(q_planes, bones)
-        if depth == 0:
-            r = q
-            p = tuple(p_root[c][None, :] for c in range(3))
-        else:
-            pr = _take(prev_r, parents)
-            pp = _take(prev_p, parents)
-            o = tuple(jnp.broadcast_to(off[c][bones], q[0].shape) for c in range(3))
-            r = planar_multiply(pr, q)
-            d = planar_rotate(pr, o)
-            p = tuple(pp[c] + d[c] for c in range(3))
-        r, p = jax.lax.optimization_barrier((r, p))
-        out_r.append(r)
-        out_p.append(p)
-        prev_r, prev_p = r, p
-
-    rot_w = jnp.stack([jnp.concatenate([lv[c] for lv in out_r], axis=0) for c in range(4)], -1)
-    pos_w = jnp.stack([jnp.concatenate([lv[c] for lv in out_p], axis=0) for c in range(3)], -1)
-    if restore is not None:
-        rot_w, pos_w = rot_w[restore], pos_w[restore]
-    # (bones, n, c) -> (*batch, bones, c)
-    rot_w = jnp.moveaxis(rot_w, 1, 0).reshape(*batch, nb, 4)
-    pos_w = jnp.moveaxis(pos_w, 1, 0).reshape(*batch, nb, 3)
-    return Transforms(rot_w, pos_w)
+        # Not chunked: measured (10,000 frames, 20 and 40 levels), chunks made the scan's
+        # gradient 15-25 % faster but its FK up to 15 % slower; no clear win.
+        rot_w, pos_w = _fk_scan(skeleton.parents, rot, root, off)
+    else:
+        body = functools.partial(_fk_levels, skeleton.parents)
+        rot_w, pos_w = _fk_chunked(body, rot, root, off)
+    return Transforms(rot_w.reshape(*batch, nb, 4), pos_w.reshape(*batch, nb, 3))
 
 
 class LevelPlan(NamedTuple):
@@ -229,14 +307,19 @@ def level_plan(parents: tuple[int, ...]) -> LevelPlan:
     return LevelPlan(width, bones, slots, valid, flat)
 
 
-def _fk_scan(skeleton: Skeleton, q_planes, p_root, off):
-    """The level compose as a scan; returns world `(bones, n, 4)` and `(bones, n, 3)`."""
-    plan = level_plan(skeleton.parents)
-    width, bones, parents, flat = plan.width, plan.bones, plan.parent_slots, plan.flat
-    q_all = jnp.stack(q_planes)  # (4, bones, n)
-    root = bones[0]
-    r0 = q_all[:, root]  # (4, W, n); slots past the roots are padding
-    p0 = jnp.broadcast_to(p_root[:, None, :], (3, width, p_root.shape[-1]))
+def _fk_scan(parents: tuple[int, ...], rot, root, off):
+    """The level compose as a scan over padded levels (same arguments and results as
+    `_fk_levels`)."""
+    plan = level_plan(parents)
+    width, bones, slots_up, flat = plan.width, plan.bones, plan.parent_slots, plan.flat
+    m, nb = rot.shape[:2]
+    q_all = jnp.moveaxis(rot, 0, -1).transpose(1, 0, 2)  # (4, bones, m)
+    if off.ndim == 3:
+        off = jnp.moveaxis(off, 0, -1).transpose(1, 0, 2)  # (3, bones, m)
+    else:
+        off = off.T[:, :, None]  # (3, bones, 1)
+    r0 = q_all[:, bones[0]]  # (4, W, m); slots past the roots are padding
+    p0 = jnp.broadcast_to(root.T[:, None, :], (3, width, m))
 
     def level(carry, idx):
         prev_r, prev_p = carry
@@ -250,14 +333,14 @@ def _fk_scan(skeleton: Skeleton, q_planes, p_root, off):
         p = jnp.stack([pp[c] + d[c] for c in range(3)])
         return (r, p), (r, p)
 
-    _, (rs, ps) = jax.lax.scan(level, (r0, p0), (jnp.asarray(bones[1:]), jnp.asarray(parents[1:])))
-    n = p_root.shape[-1]
-    rs = jnp.concatenate([r0[None], rs], axis=0)  # (levels, 4, W, n)
+    xs = (jnp.asarray(bones[1:]), jnp.asarray(slots_up[1:]))
+    _, (rs, ps) = jax.lax.scan(level, (r0, p0), xs)
+    rs = jnp.concatenate([r0[None], rs], axis=0)  # (levels, 4, W, m)
     ps = jnp.concatenate([p0[None], ps], axis=0)
-    slots = len(skeleton.levels) * width
-    rot = jnp.moveaxis(rs, 1, -1).reshape(slots, n, 4)[flat]  # (bones, n, 4)
-    pos = jnp.moveaxis(ps, 1, -1).reshape(slots, n, 3)[flat]
-    return rot, pos
+    slots = bones.size
+    rot_w = jnp.moveaxis(rs, 1, -1).reshape(slots, m, 4)[flat]  # (bones, m, 4)
+    pos_w = jnp.moveaxis(ps, 1, -1).reshape(slots, m, 3)[flat]
+    return jnp.moveaxis(rot_w, 1, 0), jnp.moveaxis(pos_w, 1, 0)
 
 
 def compose_pose(
