@@ -187,7 +187,17 @@ def test_deep_tree_gradient_equals_the_serial_fk_gradient():
 
 # ----------------------------------------------------------------------------------------------
 # long clips: FK runs over chunks of a few thousand frames (a scan), padded where the frame
-# count has no exact split; both sides must equal the bone-by-bone fk_serial
+# count has no exact split; both sides must equal the bone-by-bone fk_serial. The tests make
+# chunks small (the chunk rule's floor, 256 frames) so that clips of ~1,000 frames have several.
+
+
+@pytest.fixture
+def small_chunks(monkeypatch):
+    import importlib
+
+    module = importlib.import_module("jaxik.fk")  # `jaxik.fk` the attribute is the function
+    monkeypatch.setattr(module, "CHUNK_BONE_FRAMES", 1)
+    return 256
 
 
 def _long_clip(rng, sk, frames):
@@ -196,8 +206,8 @@ def _long_clip(rng, sk, frames):
     return q, rng.normal(size=(frames, 3)), rng.normal(size=(frames, n, 3))
 
 
-@pytest.mark.parametrize("batch", [(4, 5_000), (20_011,)])  # an exact split; a prime, padded
-def test_long_clip_matches_serial(tree, batch):
+@pytest.mark.parametrize("batch", [(4, 256), (1_009,)])  # an exact split; a prime, padded
+def test_long_clip_matches_serial(tree, batch, small_chunks):
     rng = np.random.default_rng(7)
     n = tree.num_bones
     q, root, tr = _long_clip(rng, tree, int(np.prod(batch)))
@@ -223,14 +233,14 @@ def _long_loss(f, sk, target, weights):
 
 
 @pytest.mark.parametrize("deep", [False, True])
-def test_long_clip_gradient_jvp_equal_serial_and_finite_differences(tree, deep):
+def test_long_clip_gradient_jvp_equal_serial_and_finite_differences(tree, deep, small_chunks):
     """d loss / d (rotations, root, offsets) over a long clip (padded chunks; for a deep tree
     the level scan) equals autodiff of fk_serial in float64 and within float32 rounding in
     float32; a directional central difference agrees; forward mode (`jax.jvp`) equals
     fk_serial's."""
     rng = np.random.default_rng(11)
     sk = deep_tree(rng, 20) if deep else tree
-    frames, n = 20_011, sk.num_bones
+    frames, n = 1_009, sk.num_bones
     q, root, _ = _long_clip(rng, sk, frames)
     target, weights = rng.normal(size=(frames, n, 3)), rng.normal(size=(frames, n, 4))
     args = (jnp.asarray(q), jnp.asarray(root), sk.offsets)

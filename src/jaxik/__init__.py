@@ -7,9 +7,9 @@ Everything a newcomer needs is one hop from here: the classes (`Skeleton`, `Pose
 `jaxik.examples`, and `jaxik.viz`, imported on first use since it loads matplotlib).
 
 `jaxik.fk` is the FK function, which hides the module `jaxik/fk.py` of the same name; every
-public name of that module is here too (`fk_pose`, `fk_serial`, `fk_matrices`,
-`world_positions`, `Transforms`, `SCAN_DEPTH`), and `from jaxik.fk import ...` still reads the
-module. docs/architecture.md maps the modules.
+public name of that module is here too (`fk_pose`, `compose_pose`, `fk_serial`,
+`fk_matrices`, `world_positions`, `Transforms`, `SCAN_DEPTH`, `CHUNK_BONE_FRAMES`), and
+`from jaxik.fk import ...` still reads the module. docs/architecture.md maps the modules.
 """
 
 from importlib import import_module
@@ -36,8 +36,10 @@ from .editing import apply_layers as apply_layers
 from .editing import detect_contacts as detect_contacts
 from .editing import edit as edit
 from .examples import default_character as default_character
+from .fk import CHUNK_BONE_FRAMES as CHUNK_BONE_FRAMES
 from .fk import SCAN_DEPTH as SCAN_DEPTH
 from .fk import Transforms as Transforms
+from .fk import compose_pose as compose_pose
 from .fk import fk as fk
 from .fk import fk_matrices as fk_matrices
 from .fk import fk_pose as fk_pose

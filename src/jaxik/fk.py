@@ -47,11 +47,8 @@ __all__ = [
     "fk_matrices",
     "world_positions",
     "compose_pose",
-    "level_plan",
-    "LevelPlan",
-    "planar_multiply",
-    "planar_rotate",
     "SCAN_DEPTH",
+    "CHUNK_BONE_FRAMES",
 ]
 
 # Trees with more depth levels than this run FK as a scan over levels. Measured (10,000 frames,
@@ -140,7 +137,7 @@ def planar_rotate(q, v):
 # Frames per chunk: about this many bone-frames (2,000 frames of 31 bones, 1 MB of float32
 # input), so that a chunk's planes stay in cache between the level passes over them. Measured
 # at 100,000 frames: 1,000-6,000 frames per chunk run within noise of each other.
-_CHUNK_BONE_FRAMES = 1 << 16
+CHUNK_BONE_FRAMES = 1 << 16
 
 
 def _chunks(n: int, bones: int) -> tuple[int, int]:
@@ -148,7 +145,7 @@ def _chunks(n: int, bones: int) -> tuple[int, int]:
 
     An exact split (no padding) is taken where one exists with chunks of at least half the
     target size: padding costs one more copy of the clip in and one of the result out."""
-    target = max(256, _CHUNK_BONE_FRAMES // bones)
+    target = max(256, CHUNK_BONE_FRAMES // bones)
     if n <= target:
         return 1, n
     m = -(-n // target)
