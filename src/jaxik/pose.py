@@ -8,7 +8,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from . import quat
-from .skeleton import Skeleton
+from .skeleton import Skeleton, as_array
 
 __all__ = ["Pose", "Motion"]
 
@@ -35,8 +35,8 @@ class Pose(eqx.Module):
         rotations: Float[ArrayLike, "*batch bones 4"],
         translations: Float[ArrayLike, "*batch bones 3"] | None = None,
     ):
-        root_position = jnp.asarray(root_position)
-        rotations = jnp.asarray(rotations)
+        root_position = as_array(root_position)
+        rotations = as_array(rotations)
         if rotations.ndim < 2 or rotations.shape[-1] != 4:
             raise ValueError(f"rotations must have shape (*batch, bones, 4), got {rotations.shape}")
         if root_position.shape[-1:] != (3,):
@@ -49,7 +49,7 @@ class Pose(eqx.Module):
                 f"rotations {rotations.shape[:-2]}"
             )
         if translations is not None:
-            translations = jnp.asarray(translations)
+            translations = as_array(translations)
             if translations.shape != (*rotations.shape[:-1], 3):
                 raise ValueError(
                     f"translations must have shape {(*rotations.shape[:-1], 3)}, "

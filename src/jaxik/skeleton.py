@@ -5,13 +5,24 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from . import _npquat
 
-__all__ = ["Skeleton", "tree_levels"]
+__all__ = ["Skeleton", "tree_levels", "as_array"]
+
+
+def as_array(x) -> Array:
+    """`jnp.asarray` that compiles nothing for numpy input: it is cast in numpy to the dtype
+    JAX uses (float64 to float32 unless x64 is on) and moved with `jax.device_put`, where
+    `jnp.asarray` compiles a small program per shape (measured, jax 0.10), which a library of
+    clips of many lengths would pay once per clip."""
+    if isinstance(x, np.ndarray | np.generic):
+        return jax.device_put(np.asarray(x, jax.dtypes.canonicalize_dtype(x.dtype)))
+    return jnp.asarray(x)
 
 
 def tree_levels(parents: Sequence[int]) -> tuple[tuple[int, ...], ...]:
@@ -104,7 +115,7 @@ class Skeleton(eqx.Module):
         parents = tuple(int(p) for p in parents)
         _validate(names, parents)
         n = len(names)
-        offsets = jnp.asarray(offsets)
+        offsets = as_array(offsets)
         if not jnp.issubdtype(offsets.dtype, jnp.floating):
             offsets = offsets.astype(jnp.result_type(float))
         if offsets.shape != (n, 3):
@@ -112,7 +123,9 @@ class Skeleton(eqx.Module):
         if rest_rotations is None:
             rest = np.zeros((n, 4), dtype=offsets.dtype)
             rest[:, 0] = 1.0
-            rest_rotations = jnp.asarray(rest)
+            rest_rotations = as_array(rest)
+        if isinstance(rest_rotations, np.ndarray):
+            rest_rotations = as_array(rest_rotations.astype(offsets.dtype, copy=False))
         rest_rotations = jnp.asarray(rest_rotations, dtype=offsets.dtype)
         if rest_rotations.shape != (n, 4):
             raise ValueError(f"rest_rotations must have shape ({n}, 4), got {rest_rotations.shape}")
