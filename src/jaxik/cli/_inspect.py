@@ -106,9 +106,7 @@ def _run_info(args: argparse.Namespace) -> int:
             f"translations:    {'every bone' if moved else 'the root only'}",
         ]
     out += ["", "bone tree (channels):" if skeleton.channels is not None else "bone tree:"]
-    depth = [0] * skeleton.num_bones
-    for i, p in enumerate(skeleton.parents):
-        depth[i] = 0 if p < 0 else depth[p] + 1
+    depth = {b: d for d, level in enumerate(skeleton.levels) for b in level}
     # bones are stored depth first as in the file, so storage order is the tree order
     for i in range(skeleton.num_bones):
         if skeleton.channels is None:
