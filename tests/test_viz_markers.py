@@ -227,3 +227,51 @@ def test_gif_frame_rate():
     assert gif_frame_rate([0], 24.0, fps=10) == 10.0
     with pytest.raises(ValueError, match="positive"):
         gif_frame_rate([0, 1], 30.0, fps=-1)
+
+
+def test_edit_curves_draw_euler_angles_without_branch_jumps():
+    """A shoulder swinging through the ZYX gimbal region: frame-by-frame Euler angles jump by
+    about 180 degrees there, the drawn curves do not, and every frame's drawn triple is still
+    the same rotation."""
+    import jax.numpy as jnp
+
+    from jaxik import quat
+    from jaxik.viz import continuous_euler
+
+    t = np.linspace(0.0, 1.0, 200)
+    # yaw sweeps, pitch rises through 90 degrees and back, roll drifts: a smooth path
+    angles = np.stack([1.2 * np.sin(2 * t), 1.9 * np.sin(np.pi * t), 0.8 * t], axis=-1)
+    q = quat.from_euler(jnp.asarray(angles), "zyx")
+    raw = np.asarray(quat.to_euler(q, "zyx"))
+    assert np.abs(np.diff(raw, axis=0)).max() > np.deg2rad(90)  # the conversion jumps
+    smooth = continuous_euler(raw)
+    assert np.abs(np.diff(smooth, axis=0)).max() < np.deg2rad(10)
+    back = np.asarray(quat.from_euler(jnp.asarray(smooth), "zyx"))
+    same = np.minimum(np.abs(back - np.asarray(q)).max(-1), np.abs(back + np.asarray(q)).max(-1))
+    assert same.max() < 1e-9
+
+
+def test_edited_curves_lie_on_the_original_outside_the_edit():
+    """Anchored to the original's curves: frames the edit leaves alone are drawn exactly as
+    the original's; an edited stretch crossing the singularity has one jump at most; every
+    drawn triple is the edited rotation."""
+    import jax.numpy as jnp
+
+    from jaxik import quat
+    from jaxik.viz import continuous_euler
+
+    t = np.linspace(0.0, 1.0, 200)
+    before = np.stack([0.4 * np.sin(3 * t), 0.9 * np.sin(np.pi * t), 0.3 * t], axis=-1)
+    bump = np.where((t > 0.3) & (t < 0.7), np.sin(np.pi * (t - 0.3) / 0.4) ** 2, 0.0)
+    after = before + bump[:, None] * np.array([0.5, 1.2, -0.4])  # pitch past 90 degrees
+    qb, qa = quat.from_euler(jnp.asarray(before), "zyx"), quat.from_euler(jnp.asarray(after), "zyx")
+    eb = continuous_euler(quat.to_euler(qb, "zyx"))
+    same = np.abs(np.sum(np.asarray(qb) * np.asarray(qa), axis=-1)) > 1.0 - 1e-9
+    assert same.sum() > 100 and (~same).sum() > 50
+    ea = continuous_euler(quat.to_euler(qa, "zyx"), anchor=eb, same=same)
+    np.testing.assert_array_equal(ea[same], eb[same])
+    jumps = np.abs(np.diff(ea, axis=0)).max(-1) > np.deg2rad(20)
+    assert jumps.sum() <= 1
+    back = np.asarray(quat.from_euler(jnp.asarray(ea), "zyx"))
+    ok = np.minimum(np.abs(back - np.asarray(qa)).max(-1), np.abs(back + np.asarray(qa)).max(-1))
+    assert ok.max() < 1e-9

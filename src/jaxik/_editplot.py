@@ -7,7 +7,74 @@ import numpy as np
 
 from . import quat
 
-__all__ = ["plot_edit_curves"]
+__all__ = ["plot_edit_curves", "continuous_euler"]
+
+
+def _follow(e: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Each frame's Euler triple (of its two, and its full turns) nearest the frame before,
+    beginning next to `start`."""
+    out = np.empty_like(e)
+    prev, turn = start, 2.0 * np.pi
+    for k in range(len(e)):
+        best = None
+        for cand in (e[k], e[k] + np.array([np.pi, np.pi - 2.0 * e[k, 1], np.pi])):
+            cand = cand + turn * np.round((prev - cand) / turn)
+            dist = np.abs(cand - prev).sum()
+            if best is None or dist < best[0]:
+                best = (dist, cand)
+        out[k] = prev = best[1]
+    return out
+
+
+def continuous_euler(angles, anchor=None, same=None) -> np.ndarray:
+    """Euler angles `(frames, 3)` (radians, Tait-Bryan) made continuous over time.
+
+    Every rotation has two Euler triples, `(a, b, c)` and `(a + pi, pi - b, c + pi)`, and each
+    angle is defined up to full turns. A conversion frame by frame picks the triple with the
+    middle angle in [-90, 90] degrees and angles in (-180, 180], so a joint passing near those
+    bounds is drawn with jumps of 180 or 360 degrees that it never made. Here each frame takes
+    the triple, and the full turns, nearest the previous frame's.
+
+    With `anchor` (the drawn angles of another motion, e.g. the original) and `same` (a bool
+    per frame: the rotation equals the anchor's), those frames take the anchor's triple, and
+    each stretch between them follows continuously from both ends, switching once where the
+    two meet most closely: an edit's curves then lie on the original's outside the edit, and
+    where the edited path crosses the Euler singularity (so that no continuous choice can
+    come back to the original's triple) the one jump is where it costs least.
+    """
+    e = np.asarray(angles, np.float64)
+    if len(e) == 0:
+        return e.copy()
+    if anchor is None:
+        return _follow(e, e[0])
+    anchor = np.asarray(anchor, np.float64)
+    same = np.asarray(same, bool)
+    out = np.where(same[:, None], anchor, e)
+    k, n = 0, len(e)
+    while k < n:
+        if same[k]:
+            k += 1
+            continue
+        j = k
+        while j < n and not same[j]:
+            j += 1
+        seg = e[k:j]
+        fwd = _follow(seg, out[k - 1] if k else seg[0])
+        if j == n:
+            out[k:j] = fwd
+        else:
+            back = _follow(seg[::-1], out[j])[::-1]
+            if k == 0:
+                out[k:j] = back
+            else:
+                # out[k:k+s] from the left, the rest from the right; the jump at the switch
+                left = np.concatenate([out[k - 1][None], fwd])
+                right = np.concatenate([back, out[j][None]])
+                s = int(np.argmin(np.abs(left - right).sum(-1)))
+                out[k : k + s] = fwd[:s]
+                out[k + s : j] = back[s:]
+        k = j
+    return out
 
 
 def plot_edit_curves(skeleton, before, after, edit_result, bones, frame, window=None):
@@ -30,13 +97,11 @@ def plot_edit_curves(skeleton, before, after, edit_result, bones, frame, window=
     axes = fig.subplots(3, 1, sharex=True)
     colors = ["tab:blue", "tab:orange", "tab:green"]
     for bone, style in zip(bones, ["-", "--"], strict=False):
-        # unwrapped over time, so an angle passing 180 degrees is not drawn as a jump
-        qb = np.rad2deg(
-            np.unwrap(np.asarray(quat.to_euler(before.pose.rotations[a:b, bone], "zyx")), axis=0)
-        )
-        qa = np.rad2deg(
-            np.unwrap(np.asarray(quat.to_euler(after.pose.rotations[a:b, bone], "zyx")), axis=0)
-        )
+        rb, ra = before.pose.rotations[a:b, bone], after.pose.rotations[a:b, bone]
+        eb = continuous_euler(quat.to_euler(rb, "zyx"))
+        same = np.abs(np.sum(np.asarray(rb) * np.asarray(ra), axis=-1)) > 1.0 - 1e-9
+        ea = continuous_euler(quat.to_euler(ra, "zyx"), anchor=eb, same=same)
+        qb, qa = np.rad2deg(eb), np.rad2deg(ea)
         for c in range(3):
             axes[0].plot(t, qb[:, c], style, color=colors[c], alpha=0.35, lw=1)
             axes[0].plot(

@@ -29,7 +29,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from mpl_toolkits.mplot3d import proj3d  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection  # noqa: E402
 
-from ._editplot import plot_edit_curves  # noqa: E402
+from ._editplot import continuous_euler, plot_edit_curves  # noqa: E402
 from .fk import fk  # noqa: E402
 from .ground import estimate_up  # noqa: E402
 from .mesh import Character, Mesh, capsules  # noqa: E402
@@ -47,6 +47,7 @@ __all__ = [
     "select_frames",
     "gif_frame_rate",
     "plot_edit_curves",
+    "continuous_euler",
 ]
 
 _COLORS = ("#1f5fa8", "#c2452d", "#2e8540", "#7a4fa3", "#b8860b", "#3a3a3a")
