@@ -4,7 +4,8 @@ Everything a newcomer needs is one hop from here: the classes (`Skeleton`, `Pose
 `Character`, `Mesh`, ...), the verbs (`fk`, `solve`, `solve_clip`, `edit`, `skin`,
 `load_bvh`, ...) and the namespaces, one per concept (`jaxik.solvers`, `jaxik.editing`,
 `jaxik.bspline`, `jaxik.skinning`, `jaxik.io`, `jaxik.quat`, `jaxik.ground`,
-`jaxik.examples`, and `jaxik.viz`, imported on first use since it loads matplotlib).
+`jaxik.examples`; `jaxik.viz` and `jaxik.batch` are imported on first use, since they load
+matplotlib and the batch engine).
 
 `jaxik.fk` is the FK function, which hides the module `jaxik/fk.py` of the same name; every
 public name of that module is here too (`fk_pose`, `compose_pose`, `fk_serial`,
