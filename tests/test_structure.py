@@ -23,6 +23,7 @@ LAYERS = [
         [
             "jaxik._atomic",
             "jaxik._version",
+            "jaxik._moved",
             "jaxik._npquat",
             "jaxik.quat",
             "jaxik.skeleton",

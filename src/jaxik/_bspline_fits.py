@@ -256,3 +256,12 @@ def fit_multilevel_jit(
         stop = jnp.where(jnp.any(met), first, levels - 1)
         residuals = jnp.where(jnp.arange(levels) > stop, residuals[stop], residuals)
     return phis, residuals
+
+
+METHODS = ("quasi_interpolant", "ba")
+
+
+def check_method(method) -> None:
+    """ValueError unless `method` names a fit (`jaxik.bspline.Method`)."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")

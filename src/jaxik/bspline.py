@@ -62,12 +62,14 @@ from ._bspline_basis import (
     refine_jit,
 )
 from ._bspline_fits import (
+    check_method,
     fit_ba_jit,
     fit_multilevel_jit,
     fit_qi_grouped_jit,
     fit_qi_jit,
     weight_groups,
 )
+from ._moved import moved
 
 __all__ = [
     "BSpline",
@@ -78,7 +80,6 @@ __all__ = [
 ]
 
 Method = Literal["quasi_interpolant", "ba"]
-_METHODS = ("quasi_interpolant", "ba")
 
 # With `levels=None` and a tolerance, never build more levels than this.
 _MAX_LEVELS = 16
@@ -347,11 +348,6 @@ def _check_cells(name: str, cells) -> int:
     return int(cells)
 
 
-def _check_method(method) -> None:
-    if method not in _METHODS:
-        raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
-
-
 def _default_rcond(dtype) -> float:
     # Rounding leaves dependent directions with relative pivots of a few hundred eps at most;
     # real data in a window give pivots far above this in float64 (the smallest in a dense
@@ -487,7 +483,7 @@ def fit_multilevel(
     (None if not computed).
     """
     base_cells = _check_cells("base_cells", base_cells)
-    _check_method(method)
+    check_method(method)
     if levels is None and tol is None:
         raise ValueError("give levels, tol or both")
     if tol is not None and is_concrete(tol) and not float(tol) >= 0:
@@ -523,17 +519,12 @@ def fit_multilevel(
     return MultilevelBSpline(tuple(BSpline(phi, t0, t1) for phi in phis), residuals)
 
 
-# Names whose home is another module (pose displacement curves are editing's concept). They raise an
-# ImportError naming it: `from ... import` turns an AttributeError into a bare
-# "cannot import name".
-_HOMES = {
-    "fit_displacement": "jaxik.editing",
-    "fit_displacement_multilevel": "jaxik.editing",
-    "evaluate_displacement": "jaxik.editing",
-}
-
-
-def __getattr__(name: str):
-    if name in _HOMES:
-        raise ImportError(f"{__name__}.{name} is {_HOMES[name]}.{name}", name=__name__)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+# Pose displacement curves are editing's concept.
+__getattr__ = moved(
+    __name__,
+    {
+        "fit_displacement": "jaxik.editing",
+        "fit_displacement_multilevel": "jaxik.editing",
+        "evaluate_displacement": "jaxik.editing",
+    },
+)

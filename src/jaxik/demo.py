@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._moved import moved
+
 __all__ = ["run_demo", "reach_target"]
 
 
@@ -329,13 +331,5 @@ def run_demo(
     return summary
 
 
-# Names whose home is another module (pictures live in jaxik.viz). They raise an
-# ImportError naming it: `from ... import` turns an AttributeError into a bare
-# "cannot import name".
-_HOMES = {"plot_edit_curves": "jaxik.viz"}
-
-
-def __getattr__(name: str):
-    if name in _HOMES:
-        raise ImportError(f"{__name__}.{name} is {_HOMES[name]}.{name}", name=__name__)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+# Pictures live in jaxik.viz.
+__getattr__ = moved(__name__, {"plot_edit_curves": "jaxik.viz"})

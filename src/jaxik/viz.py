@@ -81,10 +81,6 @@ def _as_frames(pose_or_motion) -> Pose:
     return pose
 
 
-def _num_frames(pose_or_motion) -> int:
-    return _as_frames(pose_or_motion).batch_shape[0]
-
-
 def _describe_frames(frames: slice) -> str:
     """A slice in the words of `--frames`: `frames 5:2`, `frames 0:100:4`, `frames :3`."""
     a, b, c = ("" if v is None else str(v) for v in (frames.start, frames.stop, frames.step))

@@ -19,6 +19,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from queue import Empty
 
 from .._atomic import atomic_write
 from ._library import MANIFEST, Clip, Manifest, find_clips, partition
@@ -146,10 +147,9 @@ def _one_process(
         mine.entries = {}
     summary = Summary(job.name)
     for clip in clips:
-        if resume and any(m.is_done(clip, out_dir) for m in previous):
-            for m in previous:
-                if m.is_done(clip, out_dir):
-                    mine.entries[clip.rel] = m.entries[clip.rel]
+        done = next((m for m in previous if m.is_done(clip, out_dir)), None)
+        if done is not None:
+            mine.entries[clip.rel] = done.entries[clip.rel]
             summary.skipped += 1
             if report:
                 report(clip.rel, 0, "skipped")
@@ -168,10 +168,7 @@ def _one_process(
             if report:
                 report(clip.rel, 0, "failed")
             continue
-        summary.done += 1
-        summary.frames += outcome.frames
-        for k, v in outcome.metrics.items():
-            summary.metrics[k] = summary.metrics.get(k, 0.0) + v
+        summary.merge(Summary(job.name, done=1, frames=outcome.frames, metrics=outcome.metrics))
         mine.record(
             clip,
             status="done",
@@ -315,7 +312,7 @@ def _spawned(job, in_dir, out_dir, jobs, resume, bar) -> Summary:
             while not pending.ready() or not queue.empty():
                 try:
                     bar.update(*queue.get(timeout=0.2))
-                except Exception:  # queue.Empty (from the manager's module)
+                except Empty:
                     continue
             parts = pending.get()
     summary = Summary(job.name)

@@ -10,6 +10,7 @@ along the frame axis.
 
 from __future__ import annotations
 
+import functools
 import io
 from pathlib import Path
 
@@ -26,6 +27,7 @@ CHUNK = 4096
 SHORT = 512  # clips up to this many frames run in one chunk of this size
 
 
+@functools.cache
 def _fk_program():
     import jax
 
@@ -34,7 +36,6 @@ def _fk_program():
     return jax.jit(fk)
 
 
-_PROGRAM = []
 # (tree structure, chunk shapes) of every FK call so far: each compiles once, so its size is
 # the number of FK programs this process compiled
 _SIGNATURES: set = set()
@@ -59,9 +60,7 @@ def fk_frames(skeleton, pose: Pose, chunk: int = CHUNK, *, rotations: bool = Fal
     import jax
     import jax.numpy as jnp
 
-    if not _PROGRAM:
-        _PROGRAM.append(_fk_program())
-    program = _PROGRAM[0]
+    program = _fk_program()
     n = pose.rotations.shape[0]
     size = min(chunk, SHORT) if n <= SHORT else chunk
     dtype = jnp.float32
@@ -79,9 +78,10 @@ def fk_frames(skeleton, pose: Pose, chunk: int = CHUNK, *, rotations: bool = Fal
         if sharding is not None:
             parts = [None if p is None else jax.device_put(p, sharding) for p in parts]
         args = (sk, Pose(parts[1], parts[0], parts[2]))
-        _SIGNATURES.add(
-            (jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
-        )
+        if a == 0:  # every chunk of a clip has the first one's shapes
+            _SIGNATURES.add(
+                (jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
+            )
         world = program(*args)
         pos_out[a:b] = np.asarray(world.positions)[: b - a]
         if rotations:

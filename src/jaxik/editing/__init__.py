@@ -15,6 +15,7 @@ motion data): it can be applied, scaled, saved and loaded, and applied to anothe
 same skeleton.
 """
 
+from .._moved import moved
 from ._constraints import Lock, Pin, Reach, contact_bones, detect_contacts
 from ._edit import edit
 from ._keyframes import Keyframes
@@ -50,13 +51,5 @@ __all__ = [
 ]
 
 
-# Names whose home is another module (layer files are read and written by jaxik.io). They raise an
-# ImportError naming it: `from ... import` turns an AttributeError into a bare
-# "cannot import name".
-_HOMES = {"load_layer": "jaxik.io", "save_layer": "jaxik.io"}
-
-
-def __getattr__(name: str):
-    if name in _HOMES:
-        raise ImportError(f"{__name__}.{name} is {_HOMES[name]}.{name}", name=__name__)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+# Layer files are read and written by jaxik.io.
+__getattr__ = moved(__name__, {"load_layer": "jaxik.io", "save_layer": "jaxik.io"})

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, get_args
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -14,6 +14,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .. import quat
+from .._bspline_fits import check_method
 from ..bspline import (
     BSpline,
     Method,
@@ -205,8 +206,7 @@ def fit_displacement(
     A `BSpline` with `3 + 3 * bones` channels (root first, then bones in order); read it back
     with `evaluate_displacement`.
     """
-    if method not in get_args(Method):
-        raise ValueError(f"method must be one of {get_args(Method)}, got {method!r}")
+    check_method(method)
     flat = _flatten_pose(root, rotations, jnp.shape(times))
     fit = fit_quasi_interpolant if method == "quasi_interpolant" else fit_ba
     return fit(times, flat, cells, weights, t0=t0, t1=t1)

@@ -100,6 +100,17 @@ def _ikm_beside(path: Path) -> Path:
     return path.with_suffix(".ikm")
 
 
+def _character_suffix(path: Path, verb: str) -> str:
+    """`path`'s lower-case suffix, or a ValueError naming the suffixes characters use."""
+    suffix = path.suffix.lower()
+    if suffix not in CHARACTER_SUFFIXES:
+        raise ValueError(
+            f"{path}: cannot {verb} {suffix or 'files without a suffix'!r}; "
+            f"use one of {', '.join(CHARACTER_SUFFIXES)}"
+        )
+    return suffix
+
+
 def load_character(path: str | os.PathLike, *, fps: float | None = None) -> Character:
     """Read a character from .bvh, .ikf (with the .ikm of the same stem, if any), .gltf or .glb.
 
@@ -107,12 +118,7 @@ def load_character(path: str | os.PathLike, *, fps: float | None = None) -> Char
     **Returns:** a `Character`; a BVH file's motion is named after the file.
     """
     path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix not in CHARACTER_SUFFIXES:
-        raise ValueError(
-            f"{path}: cannot read {suffix or 'files without a suffix'!r}; "
-            f"use one of {', '.join(CHARACTER_SUFFIXES)}"
-        )
+    suffix = _character_suffix(path, "read")
     if not path.exists():
         raise FileNotFoundError(f"no such file: {path}")
     if suffix == ".bvh":
@@ -150,12 +156,7 @@ def save_character(
     from ..pose import Motion, Pose
 
     path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix not in CHARACTER_SUFFIXES:
-        raise ValueError(
-            f"{path}: cannot write {suffix or 'files without a suffix'!r}; "
-            f"use one of {', '.join(CHARACTER_SUFFIXES)}"
-        )
+    suffix = _character_suffix(path, "write")
     if suffix in (".gltf", ".glb"):
         from .gltf import save_gltf
 
