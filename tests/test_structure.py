@@ -41,7 +41,7 @@ LAYERS = [
     ("files", ["jaxik.io"]),
     ("pictures", ["jaxik.examples", "jaxik._editplot", "jaxik.viz"]),
     ("batch", ["jaxik.batch"]),
-    ("apps", ["jaxik.demo", "jaxik.cli"]),
+    ("apps", ["jaxik.demo", "jaxik.cli", "jaxik.studio"]),
     ("face", ["jaxik"]),
 ]
 MAX_LINES = 700

@@ -75,8 +75,9 @@ from .solvers import solve as solve
 from .solvers import solve_clip as solve_clip
 from .solvers import solve_limb as solve_limb
 
-# Loaded on first use: `viz` imports matplotlib, `batch`, `demo` and `cli` the application.
-_LAZY = ("viz", "demo", "cli", "batch")
+# Loaded on first use: `viz` imports matplotlib, `batch`, `demo`, `cli` and `studio` the
+# applications.
+_LAZY = ("viz", "demo", "cli", "batch", "studio")
 
 
 def __getattr__(name: str):

@@ -7,13 +7,13 @@ import os
 import sys
 from collections.abc import Sequence
 
-from . import _batch, _edit, _files, _inspect
+from . import _batch, _edit, _files, _inspect, _studio
 from ._common import CLIError, error_message
 
 __all__ = ["main", "build_parser"]
 
 # each adds its commands, in the order `jaxik --help` lists them
-COMMAND_MODULES = (_inspect, _files, _edit, _batch)
+COMMAND_MODULES = (_inspect, _files, _edit, _batch, _studio)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,222 @@
+"""The studio's 3D scene in viser: ground grid, skinned meshes, bones, joints, ghost, gizmo.
+
+It draws what `Document.display` returns and turns clicks into a bone choice; it holds no
+document state of its own.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from ._document import Document
+from ._model import Display
+
+__all__ = ["Scene", "nearest_joint"]
+
+UP = {0: "+x", 1: "+y", 2: "+z"}
+PLANE = {0: "yz", 1: "xz", 2: "xy"}  # the grid's plane for each up axis
+BONE = (235, 235, 235)
+JOINT = (250, 250, 250)
+SELECTED = (255, 200, 40)
+LOCKED = (230, 40, 40)
+TARGET = (255, 120, 20)
+GHOST = (120, 160, 255)
+SKIN = (170, 185, 205)
+
+
+def nearest_joint(positions: np.ndarray, origin, direction, radius: float) -> int | None:
+    """The joint nearest the ray `origin + t direction` (t > 0), if it passes within
+    `radius` of one; clicking near a joint, through the mesh, selects it."""
+    d = np.asarray(direction, np.float64)
+    d = d / max(np.linalg.norm(d), 1e-12)
+    rel = positions - np.asarray(origin, np.float64)
+    t = rel @ d
+    dist = np.linalg.norm(rel - t[:, None] * d, axis=-1)
+    dist[t <= 0] = np.inf
+    k = int(np.argmin(dist))
+    return k if dist[k] <= radius else None
+
+
+def _segments(doc: Document, positions: np.ndarray) -> np.ndarray:
+    parents = np.asarray(doc.skeleton.parents)
+    child = np.nonzero(parents >= 0)[0]
+    return np.stack([positions[parents[child]], positions[child]], axis=1).astype(np.float32)
+
+
+class Scene:
+    """The viser scene nodes of one document; `build` after a file opens, `draw` per change."""
+
+    def __init__(self, server, on_pick):
+        self.server = server
+        self.on_pick = on_pick  # called with a bone index
+        self.nodes: list = []
+        self.meshes: list = []
+        self.gizmo = None
+        self.dragging = False
+        self.show_mesh = True
+        self.show_ghost = False
+        self.ik = True
+
+    def build(self, doc: Document, on_gizmo) -> None:
+        """Create every node for `doc`'s character (removing the previous file's)."""
+        for node in self.nodes:
+            node.remove()
+        self.nodes, self.meshes = [], []
+        scene = self.server.scene
+        up = doc.up
+        h = up.height if np.isfinite(up.height) and up.height > 0 else 1.0
+        self.height = h
+        scene.set_up_direction(UP[up.axis])
+        world = doc.display()
+        root = np.asarray(doc.motion.pose.root_position, np.float64)
+        center = np.median(root, axis=0)
+        center[up.axis] = up.floor
+        span = float(np.ptp(root, axis=0).max()) + 3 * h
+        self.nodes.append(
+            scene.add_grid(
+                "/ground",
+                width=span,
+                height=span,
+                plane=PLANE[up.axis],
+                cell_size=h / 10,
+                section_size=h / 2,
+                position=tuple(center),
+                infinite_grid=False,
+            )
+        )
+        for k, (mesh, verts) in enumerate(zip(doc.meshes, world.vertices, strict=True)):
+            node = scene.add_mesh_simple(
+                f"/character/mesh{k}",
+                verts.astype(np.float32),
+                np.asarray(mesh.faces, np.uint32),
+                color=SKIN,
+                opacity=0.4,
+                side="double",
+            )
+            node.on_click(self._clicked)
+            self.meshes.append(node)
+        self.nodes += self.meshes
+        self.bones = scene.add_line_segments(
+            "/character/bones", _segments(doc, world.positions), BONE, thickness=0.012 * h
+        )
+        ball = trimesh.creation.icosphere(subdivisions=1, radius=0.03 * h)
+        n = doc.skeleton.num_bones
+        self.joints = scene.add_batched_meshes_simple(
+            "/character/joints",
+            np.asarray(ball.vertices, np.float32),
+            np.asarray(ball.faces, np.uint32),
+            batched_wxyzs=np.tile([1.0, 0, 0, 0], (n, 1)),
+            batched_positions=world.positions.astype(np.float32),
+            batched_colors=np.tile(JOINT, (n, 1)).astype(np.uint8),
+            batched_scales=np.ones(n, np.float32),
+            lod="off",
+        )
+        self.joints.on_click(self._clicked)
+        self.ghost = scene.add_line_segments(
+            "/ghost", _segments(doc, world.positions), GHOST, thickness=0.008 * h, visible=False
+        )
+        mark = trimesh.creation.icosphere(subdivisions=1, radius=0.035 * h)
+        self.targets = scene.add_batched_meshes_simple(
+            "/targets",
+            np.asarray(mark.vertices, np.float32),
+            np.asarray(mark.faces, np.uint32),
+            batched_wxyzs=np.zeros((0, 4), np.float32),
+            batched_positions=np.zeros((0, 3), np.float32),
+            batched_colors=TARGET,
+            lod="off",
+        )
+        self.gizmo = scene.add_transform_controls(
+            "/gizmo", scale=0.25 * h, depth_test=False, visible=False
+        )
+        self.gizmo.on_drag_start(lambda _: self._drag(True))
+        self.gizmo.on_drag_end(lambda event: (self._drag(False), on_gizmo(event, True)))
+        self.gizmo.on_update(lambda event: on_gizmo(event, False))
+        self.nodes += [self.bones, self.joints, self.ghost, self.targets, self.gizmo]
+        self.doc = doc
+        self._aim(doc, world.positions, h)
+
+    def _aim(self, doc: Document, positions: np.ndarray, h: float) -> None:
+        """Frame the character from the front-side, for new tabs and every open tab."""
+        up = doc.up.axis
+        look = positions.mean(axis=0)
+        side = np.zeros(3)
+        side[(up + 1) % 3], side[(up + 2) % 3] = 1.0, 1.0
+        eye = look + 1.8 * h * side / np.linalg.norm(side)
+        eye[up] += 0.6 * h
+        cams = [self.server.initial_camera] + [c.camera for c in self.server.get_clients().values()]
+        for cam in cams:
+            cam.near, cam.far = 0.01 * h, 200.0 * h
+            cam.look_at = tuple(look)
+            cam.position = tuple(eye)
+
+    def _drag(self, on: bool) -> None:
+        self.dragging = on
+
+    def _clicked(self, event) -> None:
+        if not hasattr(self, "last"):
+            return
+        k = nearest_joint(
+            self.last.positions, event.ray_origin, event.ray_direction, 0.08 * self.height
+        )
+        if k is not None:
+            self.on_pick(k)
+
+    def set_mode(self, ik: bool) -> None:
+        """IK moves the bone (translation handles), FK turns the joint (rotation rings)."""
+        self.ik = ik
+        if self.gizmo is None:
+            return
+        self.gizmo.disable_rotations = ik
+        self.gizmo.disable_axes = not ik
+        self.gizmo.disable_sliders = not ik
+
+    def draw(self, doc: Document, display: Display, *, move_gizmo: bool = True) -> None:
+        """Send one frame: meshes, bones, joints (selected yellow, locked red), the frame's
+        targets, the ghost of the original motion and the gizmo at the selected bone."""
+        self.last = display
+        sk = doc.skeleton
+        colors = np.tile(JOINT, (sk.num_bones, 1)).astype(np.uint8)
+        scales = np.ones(sk.num_bones, np.float32)
+        for name in doc.locks:
+            colors[sk.index(name)] = LOCKED
+            scales[sk.index(name)] = 1.5
+        if doc.selection is not None:
+            colors[sk.index(doc.selection)] = SELECTED
+            scales[sk.index(doc.selection)] = 1.8  # out of the body, so it shows
+        seg = _segments(doc, display.positions)
+        seg_colors = np.tile(np.asarray(BONE, np.uint8), (len(seg), 2, 1))
+        parents = np.asarray(sk.parents)
+        child = np.nonzero(parents >= 0)[0]
+        locked = np.isin(child, [sk.index(b) for b in doc.locks])
+        seg_colors[locked] = LOCKED
+        here = [t for t in doc.targets if t.frame == display.frame]
+        with self.server.atomic():
+            for node, verts in zip(self.meshes, display.vertices, strict=True):
+                node.vertices = verts.astype(np.float32)
+                node.visible = self.show_mesh
+            self.bones.points = seg
+            self.bones.colors = seg_colors
+            self.joints.batched_positions = display.positions.astype(np.float32)
+            self.joints.batched_colors = colors
+            self.joints.batched_scales = scales
+            self.targets.batched_positions = np.asarray(
+                [t.position for t in here], np.float32
+            ).reshape(-1, 3)
+            self.targets.batched_wxyzs = np.tile([1.0, 0, 0, 0], (len(here), 1)).astype(np.float32)
+            self.ghost.visible = self.show_ghost
+            if self.show_ghost:
+                ghost = doc.display(display.frame, ghost=True)
+                self.ghost.points = _segments(doc, ghost.positions)
+            if doc.selection is None:
+                self.gizmo.visible = False
+            elif move_gizmo and not self.dragging:
+                b = sk.index(doc.selection)
+                self.gizmo.position = tuple(float(x) for x in display.positions[b])
+                # IK moves along the world axes; FK turns about the joint's own
+                self.gizmo.wxyz = (
+                    (1.0, 0.0, 0.0, 0.0)
+                    if self.ik
+                    else tuple(float(x) for x in display.rotations[b])
+                )
+                self.gizmo.visible = doc.selection not in doc.locks

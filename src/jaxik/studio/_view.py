@@ -1,0 +1,501 @@
+"""The studio's panels in viser, and the glue: GUI events become `Document` actions, every
+document change redraws the scene and refreshes the panels.
+
+viser's scene and GUI are shared by every connected browser tab, so two tabs show one
+document. GUI callbacks run on viser's worker threads; the document serialises actions, and
+gizmo drags are coalesced (only the newest position waiting is solved), so a slow frame never
+builds a queue behind the pointer.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+from .. import quat
+from .._atomic import atomic_write
+from ._document import Document
+from ._files import UPLOAD_LIMIT, export, read_upload
+from ._live import draw, solve_live
+from ._model import StudioError
+from ._scene import Scene
+
+__all__ = ["StudioView"]
+
+MODES = ("IK: move the bone", "FK: rotate the joint")
+NONE = "(no bone)"
+
+
+def _from_user(event) -> bool:
+    """GUI callbacks also fire when the server sets a value; only a browser's event is a
+    user action."""
+    return getattr(event, "client", None) is not None
+
+
+class StudioView:
+    """Panels and scene over one document. `out_dir` receives exports; `state_file`, when
+    given, is rewritten (atomically) with `Document.state()` after every change."""
+
+    def __init__(
+        self,
+        server,
+        doc: Document,
+        out_dir: str | Path,
+        *,
+        upload_limit: int = UPLOAD_LIMIT,
+        state_file: str | Path | None = None,
+    ):
+        self.server = server
+        self.doc = doc
+        self.out_dir = Path(out_dir)
+        self.upload_limit = int(upload_limit)
+        self.state_file = None if state_file is None else Path(state_file)
+        self.note = "starting"
+        self.error = ""
+        self._playing = False
+        self._drag_lock = threading.Lock()
+        self._drag_next = None
+        self._drag_busy = False
+        self._layers_shown = None
+        self._layer_handles: list = []
+        self.scene = Scene(server, self._pick)
+        self._build_gui()
+        self.scene.build(doc, self._gizmo)
+        self.scene.set_mode(True)
+        doc.subscribe(self._changed)
+        self._refresh("file")
+
+    # -- panels -------------------------------------------------------------------------------
+
+    def _build_gui(self) -> None:
+        gui = self.server.gui
+        gui.set_panel_label("jaxik studio")
+        self.status = gui.add_markdown("")
+        self.undo = gui.add_button("Undo", disabled=True)
+        self.redo = gui.add_button("Redo", disabled=True)
+        self.undo.on_click(self._guarded(lambda e: self.doc.undo()))
+        self.redo.on_click(self._guarded(lambda e: self.doc.redo()))
+        with gui.add_folder("Timeline"):
+            self.frame = gui.add_slider("Frame", 0, 1, 1, 0)
+            self.play = gui.add_button("Play")
+            self.ghost = gui.add_checkbox("Ghost of the original", False)
+            self.mesh = gui.add_checkbox("Mesh", True)
+        self.frame.on_update(self._guarded(self._frame_moved))
+        self.play.on_click(self._guarded(lambda e: self._toggle_play()))
+        self.ghost.on_update(self._guarded(lambda e: self._show(ghost=self.ghost.value)))
+        self.mesh.on_update(self._guarded(lambda e: self._show(mesh=self.mesh.value)))
+        with gui.add_folder("Bone"):
+            self.bone = gui.add_dropdown("Bone", (NONE,), initial_value=NONE)
+            self.mode = gui.add_dropdown("Mode", MODES, initial_value=MODES[0])
+            self.lock = gui.add_button("Lock", disabled=True)
+            self.locks = gui.add_markdown("")
+        self.bone.on_update(self._guarded(self._bone_chosen))
+        self.mode.on_update(self._guarded(lambda e: self._mode_changed()))
+        self.lock.on_click(self._guarded(lambda e: self.doc.toggle_lock()))
+        with gui.add_folder("IK"):
+            self.target = gui.add_vector3("Target", (0.0, 0.0, 0.0), step=0.01, disabled=True)
+            self.window = gui.add_number("Window (frames each side)", 0, min=0, step=1)
+            self.ease = gui.add_number("Ease (s)", 0.5, min=0.0, step=0.05)
+            self.contacts = gui.add_checkbox("Feet stay on their contacts", True)
+            self.remove = gui.add_button("Remove target", disabled=True)
+            self.apply = gui.add_button("Apply to the clip", disabled=True, color="green")
+            self.target_list = gui.add_markdown("")
+        self.target.on_update(self._guarded(self._target_typed))
+        self.window.on_update(self._guarded(self._timing))
+        self.ease.on_update(self._guarded(self._timing))
+        self.contacts.on_update(
+            self._guarded(lambda e: _from_user(e) and self.doc.set_keep_contacts(e.target.value))
+        )
+        self.remove.on_click(self._guarded(lambda e: self.doc.remove_target()))
+        self.apply.on_click(self._guarded(lambda e: self._apply()))
+        with gui.add_folder("Edit curves", expand_by_default=False):
+            self.curves = gui.add_image(np.zeros((8, 8, 3), np.uint8), visible=False)
+            self.report = gui.add_markdown("Apply an IK edit to see its curves.")
+        with gui.add_folder("FK"):
+            self.angles = [gui.add_slider(f"{a} rotation", -180.0, 180.0, 0.5, 0.0) for a in "XYZ"]
+            self.key = gui.add_button("Key", disabled=True)
+            self.take_from = gui.add_number("Take keys from frame", 0, min=0, step=1)
+            self.take_to = gui.add_number("to frame", 1, min=1, step=1)
+            self.take_every = gui.add_number("every", 10, min=1, step=1)
+            self.take_at = gui.add_number("landing at frame", 0, min=0, step=1)
+            self.take_sub = gui.add_checkbox("Only the bone and its children", True)
+            self.take = gui.add_button("Take keys from the loaded motion")
+            self.take_file = gui.add_upload_button("Take keys from a file", mime_type="*/*")
+        for s in self.angles:
+            s.on_update(self._guarded(self._angle_moved))
+        self.key.on_click(self._guarded(lambda e: self.doc.key()))
+        self.take.on_click(self._guarded(lambda e: self._take_keys()))
+        self.take_file.on_upload(self._guarded(lambda e: self._upload(e, "keys")))
+        with gui.add_folder("Layers"):
+            self.layer_box = gui.add_folder("Layers over the base motion")
+        with gui.add_folder("File"):
+            self.open = gui.add_upload_button("Open a character (.bvh .glb .gltf .ikf)")
+            self.add_layer = gui.add_upload_button("Add a layer (.json .npz)")
+            self.export_name = gui.add_text("Export name", "motion")
+            self.exports = {
+                kind: gui.add_button(f"Export {label}")
+                for kind, label in (
+                    ("bvh", "BVH"),
+                    ("glb", "GLB"),
+                    ("ikf", ".ikf (+ .ikm)"),
+                    ("layers", "layers (.json)"),
+                )
+            }
+            self.out_note = gui.add_markdown(f"Exports go to `{self.out_dir.resolve()}`")
+        self.open.on_upload(self._guarded(lambda e: self._upload(e, "open")))
+        self.add_layer.on_upload(self._guarded(lambda e: self._upload(e, "layer")))
+        for kind, button in self.exports.items():
+            button.on_click(self._guarded(lambda e, kind=kind: self._export(kind)))
+
+    # -- errors -------------------------------------------------------------------------------
+
+    def _guarded(self, fn):
+        """A callback whose user errors show in the status panel and as a notification."""
+
+        def run(event):
+            try:
+                fn(event)
+            except (StudioError, ValueError) as e:
+                self._fail(str(e), getattr(event, "client", None))
+            except Exception as e:  # a bug: keep the studio alive and say what happened
+                traceback.print_exc()
+                self._fail(f"internal error: {type(e).__name__}: {e}", None)
+
+        return run
+
+    def _fail(self, text: str, client) -> None:
+        self.error = " ".join(text.split())
+        self.show_status()
+        for c in [client] if client is not None else self.server.get_clients().values():
+            c.add_notification("jaxik studio", self.error, color="red", auto_close_seconds=8)
+
+    # -- events ---------------------------------------------------------------------------------
+
+    def _pick(self, bone: int) -> None:
+        self._guarded(lambda e: self.doc.select(bone))(None)
+
+    def _bone_chosen(self, event) -> None:
+        if not _from_user(event):
+            return
+        name = self._bone_names.get(self.bone.value)
+        self.doc.select(name)
+
+    def _frame_moved(self, event) -> None:
+        if _from_user(event):
+            self.doc.set_frame(int(self.frame.value))
+
+    def _mode_changed(self) -> None:
+        self.scene.set_mode(self.mode.value == MODES[0])
+        self._redraw()
+
+    def _show(self, *, ghost=None, mesh=None) -> None:
+        if ghost is not None:
+            self.scene.show_ghost = bool(ghost)
+        if mesh is not None:
+            self.scene.show_mesh = bool(mesh)
+        self._redraw()
+
+    def _target_typed(self, event) -> None:
+        if _from_user(event) and self.doc.selection is not None:
+            self.doc.set_target(self.target.value, **self._timing_values())
+
+    def _timing_values(self) -> dict:
+        return {"window": int(self.window.value), "ease": float(self.ease.value)}
+
+    def _timing(self, event) -> None:
+        doc = self.doc
+        if not _from_user(event) or doc.selection is None:
+            return
+        if any(t.bone == doc.selection and t.frame == doc.frame for t in doc.targets):
+            v = self._timing_values()
+            doc.set_timing(v["window"], v["ease"])
+
+    def _angle_moved(self, event) -> None:
+        if _from_user(event) and self.doc.selection is not None:
+            self.doc.rotate([s.value for s in self.angles], degrees=True)
+
+    def _gizmo(self, event, end: bool) -> None:
+        if event.client is not None:
+            self.drag(tuple(event.target.position), tuple(event.target.wxyz), end=end)
+
+    def drag(self, position, wxyz=(1.0, 0.0, 0.0, 0.0), *, end: bool = False) -> None:
+        """A gizmo update of the selected bone: in IK mode re-solve the frame with the bone
+        at `position`, in FK mode turn the joint to world rotation `wxyz`; `end` closes the
+        drag's undo step. Only the newest update waiting is processed, so updates arriving
+        faster than they are solved are dropped rather than queued."""
+        if self.doc.selection is None:
+            return
+        with self._drag_lock:
+            self._drag_next = (position, wxyz, end)
+            if self._drag_busy:
+                return
+            self._drag_busy = True
+        try:
+            while True:
+                with self._drag_lock:
+                    job, self._drag_next = self._drag_next, None
+                    if job is None:
+                        self._drag_busy = False
+                        return
+                self._guarded(lambda e, job=job: self._drag_to(*job))(None)
+        finally:
+            with self._drag_lock:
+                self._drag_busy = False
+
+    def _drag_to(self, position, wxyz, end: bool) -> None:
+        doc = self.doc
+        if self.mode.value == MODES[0]:
+            doc.set_target(position, drag=True, **self._timing_values())
+        else:
+            sk = doc.skeleton
+            b = sk.index(doc.selection)
+            p = sk.parents[b]
+            parent = self.scene.last.rotations[p] if p >= 0 else np.array([1.0, 0, 0, 0])
+            local = quat.multiply(quat.conjugate(parent), np.asarray(wxyz))
+            doc.rotate(np.asarray(local))
+        if end:
+            doc.end_drag()
+
+    def _toggle_play(self) -> None:
+        if self._playing:
+            self._playing = False
+            return
+        self._playing = True
+        self.play.label = "Pause"
+        threading.Thread(target=self._play_loop, daemon=True, name="jaxik-play").start()
+
+    def _play_loop(self) -> None:
+        doc = self.doc
+        start, t0 = doc.frame, time.perf_counter()
+        try:
+            while self._playing:
+                f = (start + int((time.perf_counter() - t0) * doc.fps)) % doc.num_frames
+                if f != doc.frame:
+                    doc.set_frame(f)
+                time.sleep(1 / 120)
+        finally:
+            self._playing = False
+            self.play.label = "Play"
+
+    def _take_keys(self) -> None:
+        doc = self.doc
+        bones = None
+        if self.take_sub.value and doc.selection is not None:
+            sk = doc.skeleton
+            root = sk.index(doc.selection)
+            bones = [n for i, n in enumerate(sk.names) if root in _ancestors(sk, i)]
+        a = int(self.take_from.value)
+        b = min(int(self.take_to.value), doc.num_frames)
+        layer = doc.take_keys(
+            frames=(a, b), every=int(self.take_every.value), at=int(self.take_at.value), bones=bones
+        )
+        self._say(f"{layer.name}: keys of frames {a}:{b}")
+
+    def _upload(self, event, purpose: str) -> None:
+        if not _from_user(event):
+            return
+        f = event.target.value
+        self._say(read_upload(self.doc, purpose, f.name, f.content, self.upload_limit))
+
+    def _export(self, kind: str) -> None:
+        paths = export(self.doc, kind, self.out_dir, self.export_name.value)
+        self._say("wrote " + ", ".join(p.name for p in paths))
+
+    def _apply(self) -> None:
+        self.apply.disabled = True
+        self._say("applying the edit to the clip (the first apply compiles the edit)")
+        try:
+            self.doc.apply()
+        finally:
+            self.apply.disabled = not self.doc.targets
+        self._curves()
+
+    def _curves(self) -> None:
+        """The joint-angle and displacement curves of the last apply (the paper's Figs. 11-12)."""
+        applied = self.doc.applied
+        if applied is None:
+            return
+        from ..viz import plot_edit_curves
+
+        after = applied.result.motion
+        fig = plot_edit_curves(
+            self.doc.skeleton, applied.before, after, applied.result, applied.bones, applied.frame
+        )
+        fig.canvas.draw()
+        rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+        self.curves.image = np.ascontiguousarray(rgb)
+        self.curves.visible = True
+        self.report.content = applied.result.report.constraint_table()
+
+    def _say(self, text: str) -> None:
+        self.error = ""
+        self.doc.message = text
+        self.show_status()
+
+    # -- refresh --------------------------------------------------------------------------------
+
+    def _changed(self, what: str) -> None:
+        try:
+            self._refresh(what)
+        except Exception:  # a drawing bug must not break the action that caused it
+            traceback.print_exc()
+
+    def _refresh(self, what: str) -> None:
+        doc = self.doc
+        if what == "file":
+            self.scene.build(doc, self._gizmo)
+            self.scene.set_mode(self.mode.value == MODES[0])
+            sk = doc.skeleton
+            depth = [0] * sk.num_bones
+            for i, p in enumerate(sk.parents):
+                depth[i] = depth[p] + 1 if p >= 0 else 0
+            labels = ["· " * d + n for d, n in zip(depth, sk.names, strict=True)]
+            self._bone_names = {NONE: None, **dict(zip(labels, sk.names, strict=True))}
+            self._bone_labels = {n: lab for lab, n in self._bone_names.items()}
+            self.bone.options = tuple(self._bone_names)
+            self.frame.max = max(1, doc.num_frames - 1)
+            self.take_to.value = doc.num_frames
+            self._layers_shown = None
+        self._panels()  # ends with the status, which rewrites the state file
+        self._redraw()
+
+    def _write_state(self) -> None:
+        if self.state_file is not None:
+            state = {**self.doc.state(), "note": self.note, "error": self.error}
+            atomic_write(self.state_file, json.dumps(state, indent=1).encode())
+
+    def _redraw(self) -> None:
+        doc = self.doc
+        self.scene.draw(doc, doc.display())
+
+    def _panels(self) -> None:
+        doc = self.doc
+        sel = doc.selection
+        self.frame.value = doc.frame
+        self.bone.value = self._bone_labels.get(sel, NONE)
+        self.undo.disabled = not doc.history.undo_steps
+        self.redo.disabled = not doc.history.redo_steps
+        self.undo.label = f"Undo {doc.history.next_undo}" if doc.history.undo_steps else "Undo"
+        self.lock.disabled = sel is None
+        self.lock.label = (
+            "Lock" if sel is None else (f"Unlock {sel}" if sel in doc.locks else f"Lock {sel}")
+        )
+        self.locks.content = "Locked: " + (", ".join(sorted(doc.locks)) or "none")
+        self.contacts.value = doc.keep_contacts
+        here = next((t for t in doc.targets if (t.bone, t.frame) == (sel, doc.frame)), None)
+        self.target.disabled = sel is None or sel in doc.locks
+        if sel is not None:
+            pos = here.position if here else doc.display().positions[doc.skeleton.index(sel)]
+            self.target.value = tuple(round(float(x), 4) for x in pos)
+            order = doc.rotation_order(sel)
+            for s, axis, a in zip(self.angles, order, doc.euler(sel), strict=True):
+                s.label = f"{axis.upper()} rotation"
+                s.value = round(a, 1)
+        if here is not None:
+            self.window.value = here.window
+            if here.ease is not None:
+                self.ease.value = here.ease
+        self.remove.disabled = here is None
+        self.apply.disabled = not doc.targets
+        self.key.disabled = not doc.pending
+        self.target_list.content = "Targets: " + (
+            ", ".join(
+                f"{t.bone}@{t.frame}" + (f"±{t.window}" if t.window else "") for t in doc.targets
+            )
+            or "none"
+        )
+        self._layer_panel()
+        self.show_status()
+
+    def _layer_panel(self) -> None:
+        doc = self.doc
+        if self._layers_shown == doc.layers:
+            return
+        for h in self._layer_handles:
+            h.remove()
+        self._layer_handles = []
+        with self.layer_box:
+            if not doc.layers:
+                self._layer_handles.append(self.server.gui.add_markdown("No layers yet."))
+            for i, lay in enumerate(doc.layers):
+                on = self.server.gui.add_checkbox(f"{i + 1}. {lay.name}", lay.enabled)
+                w = self.server.gui.add_slider(f"weight {i + 1}", 0.0, 2.0, 0.05, lay.weight)
+                rm = self.server.gui.add_button(f"Delete {lay.name}")
+                on.on_update(
+                    self._guarded(lambda e, i=i: _from_user(e) and self.doc.toggle_layer(i))
+                )
+                w.on_update(
+                    self._guarded(
+                        lambda e, i=i: (
+                            _from_user(e) and self.doc.set_layer_weight(i, e.target.value)
+                        )
+                    )
+                )
+                rm.on_click(self._guarded(lambda e, i=i: self.doc.delete_layer(i)))
+                self._layer_handles += [on, w, rm]
+        self._layers_shown = doc.layers
+
+    def show_status(self) -> None:
+        doc = self.doc
+        lines = [
+            f"**{Path(doc.source).name}**: {doc.skeleton.num_bones} bones, {doc.num_frames} "
+            f"frames at {doc.fps:.4g} fps; up {doc.up.describe()}",
+            f"*{self.note}*",
+        ]
+        if self.error:
+            lines.append(f"**Error:** {self.error}")
+        elif doc.message:
+            lines.append(doc.message)
+        self.status.content = "\n\n".join(lines)
+        self._write_state()
+
+    # -- start-up -------------------------------------------------------------------------------
+
+    def warm_up(self, apply: bool = True) -> threading.Thread:
+        """Compile in the background, with a note in the status panel: the drawing and the
+        live IK of a hand, then (with `apply`) an apply of a hand reach on a copy of the
+        document, so the first real apply of a hand reuses its programs."""
+
+        def run():
+            doc = self.doc
+            t = time.perf_counter()
+            try:
+                self._note("compiling the live IK in the background...")
+                pose = doc.motion.frame(doc.frame)
+                draw(doc.skeleton, doc.meshes, pose)
+                hand = [e for e in doc.limb_ends if "hand" in e.lower() or "wrist" in e.lower()]
+                if hand:
+                    world = np.asarray(draw(doc.skeleton, (), pose)[0])
+                    at = {hand[-1]: tuple(world[doc.skeleton.index(hand[-1])])}
+                    solve_live(doc.skeleton, pose, at, set(), doc.limb_ends, doc.locks)
+                    if apply and doc.num_frames > 1:
+                        self._note("live IK ready; compiling apply in the background...")
+                        trial = Document(doc.character, doc.source)
+                        trial.set_frame(doc.num_frames // 2)
+                        p = trial.display().positions[doc.skeleton.index(hand[-1])]
+                        trial.set_target(p + 0.01 * doc.up.height, hand[-1])
+                        trial.apply()
+                self._note(f"ready (compiled in {time.perf_counter() - t:.1f} s)")
+            except Exception as e:  # the studio still works: programs compile on first use
+                self._note(f"background compilation stopped: {e}")
+
+        thread = threading.Thread(target=run, daemon=True, name="jaxik-warm-up")
+        thread.start()
+        return thread
+
+    def _note(self, text: str) -> None:
+        self.note = text
+        self.show_status()
+
+
+def _ancestors(skeleton, bone: int) -> set[int]:
+    out = {bone}
+    while skeleton.parents[bone] >= 0:
+        bone = skeleton.parents[bone]
+        out.add(bone)
+    return out
