@@ -83,6 +83,7 @@ class Scene:
                 section_size=h / 2,
                 position=tuple(center),
                 infinite_grid=False,
+                fade_distance=2.0 * span,  # in scene units: a centimetre rig fades at 100
             )
         )
         for k, (mesh, verts) in enumerate(zip(doc.meshes, world.vertices, strict=True)):
