@@ -47,8 +47,9 @@ def solve_live(
 
     Every limb end is a target (switched off, weight 0, unless reached or held), so the
     problem's structure, and its compiled program, is the same from frame to frame and from
-    one drag update to the next: one compilation per set of locks and non-limb targets.
-    `default_solver` picks the whole-body solver (limbs in closed form) when it applies.
+    one drag update to the next. `default_solver` picks the whole-body solver (limbs in
+    closed form) unless a reached bone is not a limb end or its limb has a locked bone (then
+    Levenberg-Marquardt): one compilation per set of locks, non-limb targets and solver.
     """
     world0 = np.asarray(draw(skeleton, (), pose0)[0])
     goals = []

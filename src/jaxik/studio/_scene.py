@@ -130,9 +130,7 @@ class Scene:
         self.gizmo = scene.add_transform_controls(
             "/gizmo", scale=0.25 * h, depth_test=False, visible=False
         )
-        self.gizmo.on_drag_start(lambda _: self._drag(True))
-        self.gizmo.on_drag_end(lambda event: (self._drag(False), on_gizmo(event, True)))
-        self.gizmo.on_update(lambda event: on_gizmo(event, False))
+        self.gizmo.on_update(lambda event: self._gizmo_event(event, on_gizmo))
         self.nodes += [self.bones, self.joints, self.ghost, self.targets, self.gizmo]
         self.doc = doc
         self._aim(doc, world.positions, h)
@@ -151,8 +149,14 @@ class Scene:
             cam.look_at = tuple(look)
             cam.position = tuple(eye)
 
-    def _drag(self, on: bool) -> None:
-        self.dragging = on
+    def _gizmo_event(self, event, on_gizmo) -> None:
+        """The gizmo's drag phases: while it is held, `draw` leaves it where the pointer is."""
+        phase = getattr(event, "phase", "update")
+        if phase == "start":
+            self.dragging = True
+        elif phase == "end":
+            self.dragging = False
+        on_gizmo(event, phase == "end")
 
     def _clicked(self, event) -> None:
         if not hasattr(self, "last"):
