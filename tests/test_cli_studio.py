@@ -101,6 +101,14 @@ def test_gizmo_drags_go_through_the_view_to_the_document(tmp_path):
         after = doc.display()
         angle = jaxik.quat.angle_between(after.rotations[b], world_rot)
         assert float(angle) < 1e-4, float(angle)
+
+        # a click on the scene: a ray from a camera through a joint selects that joint, a
+        # ray that misses every joint selects nothing
+        knee = doc.display().positions[sk.index("RightLeg")].astype(np.float64)
+        eye = knee + np.array([2.0, 0.5, 3.0])
+        assert view.scene.click(eye, knee - eye) == sk.index("RightLeg")
+        assert doc.selection == "RightLeg"
+        assert view.scene.click(eye, eye - knee) is None and doc.selection == "RightLeg"
         assert list(doc.pending) == ["LeftForeArm"] and not doc.targets[1:]
     finally:
         view.server.stop()

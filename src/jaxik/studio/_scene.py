@@ -159,13 +159,17 @@ class Scene:
         on_gizmo(event, phase == "end")
 
     def _clicked(self, event) -> None:
+        self.click(event.ray_origin, event.ray_direction)
+
+    def click(self, origin, direction) -> int | None:
+        """A click along the ray `origin + t direction` (from the browser's camera): picks
+        the joint the ray passes nearest, within 8 % of the height; returns it (or None)."""
         if not hasattr(self, "last"):
-            return
-        k = nearest_joint(
-            self.last.positions, event.ray_origin, event.ray_direction, 0.08 * self.height
-        )
+            return None
+        k = nearest_joint(self.last.positions, origin, direction, 0.08 * self.height)
         if k is not None:
             self.on_pick(k)
+        return k
 
     def set_mode(self, ik: bool) -> None:
         """IK moves the bone (translation handles), FK turns the joint (rotation rings)."""
