@@ -5,6 +5,12 @@ Run: `python -m benchmarks.bench_batch [--clips 200] [--min-frames 600] [--max-f
 The library (clips of random length, tiled from the CMU, Rigify and zombie takes, three rigs)
 is written once to a temporary folder. Prints frames/s for the clip-by-clip baseline (each new
 clip length compiles again), `batch fk` with 1 and with 2 processes, and the compilations.
+
+`--cleanup N` (N clips of `--cleanup-min`..`--cleanup-max` frames, a library of its own) also
+times `batch cleanup` end to end (read, contacts, windowed edits, write BVH) against the same
+work clip by clip with one `jaxik edit`-style call per clip (`edit` on the whole clip with the
+same pins: every new clip length and contact layout compiles again), with the skate before and
+after. `--skip-fk` leaves out the FK part.
 """
 
 from __future__ import annotations
@@ -69,48 +75,145 @@ def clip_by_clip(folder: Path, out: Path) -> tuple[float, int]:
     return time.perf_counter() - t0, batch.compilations() - before
 
 
+def cleanup_clip_by_clip(folder: Path, out: Path) -> dict:
+    """The baseline: per clip, what `jaxik edit` does with the same pins, one `edit` call on the
+    whole clip."""
+    from jaxik.editing import contact_bones, detect_contacts, edit
+    from jaxik.fk import fk
+    from jaxik.ground import estimate_up
+
+    ease = batch.Cleanup().options["ease"]
+    t0 = time.perf_counter()
+    before = batch.compilations()
+    frames, skate0, skate1, failed = 0, 0.0, 0.0, 0
+    for path in sorted(folder.rglob("*.bvh")):
+        sk, m = load_bvh(path)
+        try:
+            up = estimate_up(sk, m)
+            contacts = detect_contacts(sk, m, contact_bones(sk), up_axis=up)
+            pos = np.asarray(jax.jit(fk)(sk, m.pose).positions)
+            e = max(3, round(ease * m.fps))
+            pins = batch.plant_pins(sk, pos, contacts, up, float(e))
+            if pins:
+                r = edit(sk, m, pins, ease=float(e), up_axis=up, tol=5e-4 * up.height, ik_steps=5)
+                motion = r.motion
+            else:
+                motion = m
+        except ValueError:
+            failed += 1
+            continue
+        target = out / path.relative_to(folder)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        save_bvh(target, sk, motion)
+        after = np.asarray(jax.jit(fk)(sk, motion.pose).positions)
+        skate0 += batch.foot_skate(sk, pos, contacts, up.axis).sum() / up.height
+        skate1 += batch.foot_skate(sk, after, contacts, up.axis).sum() / up.height
+        frames += m.num_frames
+    return {
+        "seconds": time.perf_counter() - t0,
+        "frames": frames,
+        "compilations": batch.compilations() - before,
+        "skate_before": skate0,
+        "skate_after": skate1,
+        "failed": failed,
+    }
+
+
+def bench_cleanup(tmp: Path, clips: int, lo: int, hi: int, figures: dict) -> None:
+    lib = tmp / "cleanup-library"
+    frames = make_library(lib, clips, lo, hi, seed=1)
+    print(f"cleanup library: {clips} clips, {frames:,} frames")
+    cmd = [
+        sys.executable,
+        "-c",
+        "import sys, json; from jaxik import batch; "
+        f"s = batch.run(batch.Cleanup(), {str(lib)!r}, {str(tmp / 'cleaned')!r}); "
+        "print(s.text(), file=sys.stderr); print(json.dumps([s.seconds, s.frames, s.programs, "
+        "s.compilations, len(s.failed), s.metrics]))",
+    ]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    print(done.stderr.strip())
+    secs, n, programs, compiles, failed, metrics = json.loads(done.stdout.splitlines()[-1])
+    base = cleanup_clip_by_clip(lib, tmp / "cleaned-baseline")
+    print(
+        f"cleanup clip by clip (one edit per clip): {base['seconds']:.1f} s, "
+        f"{base['frames'] / base['seconds']:,.0f} frames/s, {base['compilations']} XLA "
+        f"compilations; skate {base['skate_before']:.3f} -> {base['skate_after']:.3f} heights"
+    )
+    print(
+        f"batch cleanup, 1 process: {secs:.1f} s, {n / secs:,.0f} frames/s "
+        f"({base['seconds'] / secs:.2f}x clip by clip), {programs} window edits compiled, "
+        f"{compiles} XLA compilations, {failed} failed; skate "
+        f"{metrics.get('skate before (heights)', 0):.3f} -> "
+        f"{metrics.get('skate after (heights)', 0):.3f} heights"
+    )
+    figures["cleanup"] = {
+        "clips": clips,
+        "frames": frames,
+        "batch_s": secs,
+        "batch_programs": programs,
+        "batch_compilations": compiles,
+        "batch_failed": failed,
+        "batch_metrics": metrics,
+        "baseline": base,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--clips", type=int, default=200)
     ap.add_argument("--min-frames", type=int, default=600)
     ap.add_argument("--max-frames", type=int, default=6000)
     ap.add_argument("--json", type=Path, help="also write the figures here")
+    ap.add_argument("--cleanup", type=int, default=0, metavar="CLIPS", help="also bench cleanup")
+    ap.add_argument("--cleanup-min", type=int, default=600)
+    ap.add_argument("--cleanup-max", type=int, default=2400)
+    ap.add_argument("--skip-fk", action="store_true", help="only the cleanup part")
     args = ap.parse_args()
+    figures: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        lib = tmp / "library"
-        t0 = time.perf_counter()
-        frames = make_library(lib, args.clips, args.min_frames, args.max_frames)
-        print(f"library: {args.clips} clips, {frames:,} frames ({time.perf_counter() - t0:.0f} s)")
-        base_s, base_compiles = clip_by_clip(lib, tmp / "baseline")
-        print(
-            f"clip by clip: {base_s:.1f} s, {frames / base_s:,.0f} frames/s, "
-            f"{base_compiles} XLA compilations"
-        )
-        figures = {"clips": args.clips, "frames": frames, "baseline_s": base_s}
-        for jobs in (1, 2):
-            # a fresh process per run, as a user starts it (no programs compiled before)
-            cmd = [
-                sys.executable,
-                "-c",
-                "import sys, json; from jaxik import batch; "
-                f"s = batch.run(batch.FK(), {str(lib)!r}, {str(tmp / f'out{jobs}')!r}, "
-                f"jobs={jobs}); print(json.dumps([s.seconds, s.frames, s.programs, "
-                "s.compilations, len(s.failed)]))",
-            ]
-            done = subprocess.run(cmd, capture_output=True, text=True, check=True)
-            secs, n, programs, compiles, failed = json.loads(done.stdout.splitlines()[-1])
-            assert n == frames and failed == 0, done.stdout
-            print(
-                f"batch fk, {jobs} process{'es' if jobs > 1 else ''}: {secs:.1f} s, "
-                f"{n / secs:,.0f} frames/s ({base_s / secs:.2f}x clip by clip), "
-                f"{programs} FK programs, {compiles} XLA compilations"
-            )
-            figures[f"jobs{jobs}_s"] = secs
-            figures[f"jobs{jobs}_programs"] = programs
+        if args.cleanup:
+            bench_cleanup(tmp, args.cleanup, args.cleanup_min, args.cleanup_max, figures)
+        if not args.skip_fk:
+            bench_fk(tmp, args, figures)
     figures.update(machine=platform.processor() or platform.machine(), jax=jax.__version__)
     if args.json:
         args.json.write_text(json.dumps(figures, indent=1))
+
+
+def bench_fk(tmp: Path, args, figures: dict) -> None:
+    """`batch fk` with 1 and 2 processes against FK clip by clip."""
+    lib = tmp / "library"
+    t0 = time.perf_counter()
+    frames = make_library(lib, args.clips, args.min_frames, args.max_frames)
+    print(f"library: {args.clips} clips, {frames:,} frames ({time.perf_counter() - t0:.0f} s)")
+    base_s, base_compiles = clip_by_clip(lib, tmp / "baseline")
+    print(
+        f"clip by clip: {base_s:.1f} s, {frames / base_s:,.0f} frames/s, "
+        f"{base_compiles} XLA compilations"
+    )
+    figures.update(clips=args.clips, frames=frames, baseline_s=base_s)
+    for jobs in (1, 2):
+        # a fresh process per run, as a user starts it (no programs compiled before)
+        cmd = [
+            sys.executable,
+            "-c",
+            "import sys, json; from jaxik import batch; "
+            f"s = batch.run(batch.FK(), {str(lib)!r}, {str(tmp / f'out{jobs}')!r}, "
+            f"jobs={jobs}); print(json.dumps([s.seconds, s.frames, s.programs, "
+            "s.compilations, len(s.failed)]))",
+        ]
+        done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        secs, n, programs, compiles, failed = json.loads(done.stdout.splitlines()[-1])
+        assert n == frames and failed == 0, done.stdout
+        print(
+            f"batch fk, {jobs} process{'es' if jobs > 1 else ''}: {secs:.1f} s, "
+            f"{n / secs:,.0f} frames/s ({base_s / secs:.2f}x clip by clip), "
+            f"{programs} FK programs, {compiles} XLA compilations"
+        )
+        figures[f"jobs{jobs}_s"] = secs
+        figures[f"jobs{jobs}_programs"] = programs
 
 
 if __name__ == "__main__":

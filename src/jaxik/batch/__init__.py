@@ -1,5 +1,6 @@
 """Jobs over whole mocap libraries: `run(FK(), in_dir, out_dir)` is what `jaxik batch fk`
-does.
+does, `run(Cleanup(), in_dir, out_dir)` what `jaxik batch cleanup` does (foot skate removed,
+BVH out).
 
 The engine (`run`) finds every .bvh/.ikf/.gltf/.glb under a folder, splits the files between
 processes, runs the job on each clip with few compilations, writes every output atomically,
@@ -7,6 +8,12 @@ records what is done in `manifest.json` (so `resume=True` skips it), never lets 
 stop the run (its path and message are in the summary) and ends with a `Summary`.
 """
 
+from ._cleanup import Cleanup as Cleanup
+from ._cleanup import CleanupResult as CleanupResult
+from ._cleanup import cleanup_clip as cleanup_clip
+from ._cleanup import find_contacts as find_contacts
+from ._cleanup import foot_skate as foot_skate
+from ._cleanup import plant_pins as plant_pins
 from ._engine import Outcome as Outcome
 from ._engine import Summary as Summary
 from ._engine import compilations as compilations
@@ -24,6 +31,12 @@ __all__ = [
     "run",
     "FK",
     "fk_frames",
+    "Cleanup",
+    "CleanupResult",
+    "cleanup_clip",
+    "find_contacts",
+    "foot_skate",
+    "plant_pins",
     "Summary",
     "Outcome",
     "Clip",

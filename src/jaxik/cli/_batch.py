@@ -62,6 +62,42 @@ def _add_batch(p: argparse.ArgumentParser) -> None:
         "--chunk", type=int, default=4096, help="frames per FK call (bounds memory; default 4096)"
     )
 
+    cl = jobs.add_parser(
+        "cleanup",
+        help="foot-skate cleanup of every clip, written as BVH (plus index.json)",
+        description="Hold every planted foot (and toe) still at one point over its detected "
+        "ground contact with a displacement-map edit (jaxik.edit), changing nothing outside "
+        "the contacts and their ease; write each clip as BVH mirroring the library, with its "
+        "foot skate (horizontal travel of the feet during contacts) before and after in "
+        "index.json and the summary.",
+    )
+    _common_options(cl)
+    cl.add_argument(
+        "--ease",
+        type=float,
+        default=0.15,
+        metavar="SECONDS",
+        help="blend each hold in and out over this long (default 0.15 s; at least 3 frames)",
+    )
+    cl.add_argument(
+        "--tol",
+        type=float,
+        default=5e-4,
+        metavar="HEIGHTS",
+        help="how close a held bone must come to its point, in standing heights (default 0.0005)",
+    )
+    cl.add_argument(
+        "--window",
+        type=int,
+        default=512,
+        help="frames per edit: clips are edited in overlapping windows of this many frames, "
+        "so a library compiles once per rig (default 512)",
+    )
+    cl.add_argument(
+        "--overlap", type=int, default=32, help="frames neighbouring windows share (default 32)"
+    )
+    cl.add_argument("--ik-steps", type=int, default=5, help="IK iterations per level (default 5)")
+
 
 def _run_batch(args: argparse.Namespace) -> int:
     from .. import batch
@@ -75,6 +111,17 @@ def _run_batch(args: argparse.Namespace) -> int:
         if args.chunk < 1:
             raise CLIError(f"--chunk must be a positive number of frames, got {args.chunk}")
         job = batch.FK(rotations=args.rotations, chunk=args.chunk)
+    elif args.job == "cleanup":
+        try:
+            job = batch.Cleanup(
+                window=args.window,
+                overlap=args.overlap,
+                ease=args.ease,
+                tol=args.tol,
+                ik_steps=args.ik_steps,
+            )
+        except ValueError as e:
+            raise CLIError(str(e)) from None
     else:  # pragma: no cover - argparse only offers the jobs above
         raise CLIError(f"unknown job {args.job!r}")
     progress = not args.no_progress and sys.stderr.isatty()

@@ -458,8 +458,8 @@ class StudioView:
 
     def warm_up(self, apply: bool = True) -> threading.Thread:
         """Compile in the background, with a note in the status panel: the drawing and the
-        live IK of a hand, then (with `apply`) an apply of a hand reach on a copy of the
-        document, so the first real apply of a hand reuses its programs."""
+        live IK of a hand, then (with `apply`) an apply of a reach of each hand on a copy of
+        the document."""
 
         def run():
             doc = self.doc
@@ -473,12 +473,17 @@ class StudioView:
                     world = np.asarray(draw(doc.skeleton, (), pose)[0])
                     at = {hand[-1]: tuple(world[doc.skeleton.index(hand[-1])])}
                     solve_live(doc.skeleton, pose, at, set(), doc.limb_ends, doc.locks)
-                    if apply and doc.num_frames > 1:
-                        self._note("live IK ready; compiling apply in the background...")
+                    # an apply of each hand on a copy of the document: the first real
+                    # apply of a hand then reuses most of its programs
+                    for k, end in enumerate(hand[::-1] if apply and doc.num_frames > 1 else []):
+                        self._note(
+                            f"live IK ready; compiling apply in the background ({k + 1} of "
+                            f"{len(hand)})..."
+                        )
                         trial = Document(doc.character, doc.source)
                         trial.set_frame(doc.num_frames // 2)
-                        p = trial.display().positions[doc.skeleton.index(hand[-1])]
-                        trial.set_target(p + 0.01 * doc.up.height, hand[-1])
+                        p = trial.display().positions[doc.skeleton.index(end)]
+                        trial.set_target(p + 0.01 * doc.up.height, end)
                         trial.apply()
                 self._note(f"ready (compiled in {time.perf_counter() - t:.1f} s)")
             except Exception as e:  # the studio still works: programs compile on first use

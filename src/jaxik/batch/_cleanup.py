@@ -1,0 +1,463 @@
+"""`batch cleanup`: foot-skate cleanup of every clip, written back as BVH.
+
+Each foot plant (a run of frames where the foot or its toe is in ground contact, as
+`jaxik.detect_contacts` decides) becomes `Pin`s with a `position`: the foot bone held at one
+point (the mean of its original positions over its contact frames, lowered to its ground
+level) and the toe at the point the mean foot-to-toe offset puts it, so the two are held
+rigidly consistent. `jaxik.edit` then moves the motion onto those pins with its locality and
+smoothness guarantees: outside the pins' frames plus their ease every channel of every frame
+is bit-for-bit the input.
+
+**Few compilations.** `edit` compiles for the shape of its motion, of its solved frames and
+of its fit's weight patterns, so editing each clip whole would compile once per clip length
+and contact layout. A clip is instead cut into fixed windows of `window` frames (a shorter
+clip padded by repeating its last frame), overlapping by `overlap` frames and cross-faded
+there. Every window is edited as the same layout: its frames, then a still tail (its last
+frame repeated) holding one dummy pin per contact bone, where the pinned bone already is
+(those pins are met before the first step: they change nothing, and a frame outside every
+support separates them from the window, so nothing of the tail reaches it). The dummies
+give every window the same weight patterns, and the first one is lengthened so that every
+window solves the same number of frames. So a rig compiles one set of edit programs, whatever
+its clips' lengths and contacts. Contacts and skate are measured on chunked FK
+(`fk_frames`), which compiles once per rig too.
+
+**Skate**, the figure written per clip: for every contact `(bone, start, stop)` found on the
+*input*, the horizontal path length of that bone over its contact frames,
+`sum_{f=start}^{stop-2} |h(p[f+1]) - h(p[f])|`, `h` dropping the up axis component; a clip's
+skate is the sum over its contacts, measured on the input (`before`) and on the cleaned motion
+(`after`) over the same frames, in the file's units and in standing heights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..editing import Pin, contact_bones, edit
+from ..ground import estimate_up
+from ..pose import Motion, Pose
+from ._engine import Outcome, compilations
+from ._fk import fk_frames
+from ._library import Clip, output_name
+
+__all__ = ["Cleanup", "CleanupResult", "cleanup_clip", "find_contacts", "foot_skate", "plant_pins"]
+
+WINDOW = 512
+OVERLAP = 32
+EASE = 0.15  # seconds: a skate correction is a fraction of a foot; it needs no long blend
+# a pinned bone within this fraction of the standing height of its point: edit's default
+# (1e-3) leaves a wobble of that size, which adds up over a long contact
+TOL = 5e-4
+UP_FRAMES = 2000  # frames the up axis and height are estimated from (ground.estimate_up's cap)
+
+
+def find_contacts(
+    skeleton,
+    positions: np.ndarray,
+    fps: float,
+    up,
+    bones=None,
+    *,
+    height_tol: float | None = None,
+    speed_tol: float | None = None,
+    min_frames: int = 3,
+) -> list[Pin]:
+    """`jaxik.detect_contacts` on world positions already computed (`(frames, bones, 3)`):
+    the same rule (low: within `height_tol` of the bone's 2nd-percentile height; slow: under
+    `speed_tol`), defaults (0.02 and 0.3 standing heights per second) and result, without a
+    FK compiled for the clip's length."""
+    bones = contact_bones(skeleton) if bones is None else bones
+    h = up.height
+    height_tol = 0.02 * h if height_tol is None else float(height_tol)
+    speed_tol = 0.3 * h if speed_tol is None else float(speed_tol)
+    n = positions.shape[0]
+    pins: list[Pin] = []
+    if n == 0:
+        return pins
+    for name in bones:
+        b = skeleton.index(name)
+        p = positions[:, b]
+        height = p[:, up.axis]
+        vel = np.zeros(n)
+        if n > 1:
+            d = np.linalg.norm(np.diff(p, axis=0), axis=-1) * fps
+            vel[1:-1] = np.maximum(d[:-1], d[1:]) * 0.5 + np.minimum(d[:-1], d[1:]) * 0.5
+            vel[0], vel[-1] = d[0], d[-1]
+        low = np.percentile(height, 2)
+        contact = (height <= low + height_tol) & (vel <= speed_tol)
+        for start, stop in _runs(contact):
+            if stop - start >= min_frames:
+                pins.append(Pin(skeleton.names[b], (start, stop)))
+    return pins
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """`(start, stop)` of every run of True."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def foot_skate(skeleton, positions: np.ndarray, contacts, up_axis: int) -> np.ndarray:
+    """Per contact (a `Pin` naming a bone and its frames), the bone's horizontal path length
+    over those frames in `positions (frames, bones, 3)`, in the positions' units."""
+    out = np.zeros(len(contacts))
+    for k, c in enumerate(contacts):
+        a, b = c.frames
+        p = np.delete(np.asarray(positions[a:b, skeleton.index(c.bone)], np.float64), up_axis, 1)
+        out[k] = np.linalg.norm(np.diff(p, axis=0), axis=-1).sum()
+    return out
+
+
+def _merged(runs, gap: int) -> list[tuple[int, int]]:
+    """Runs closer than `gap` frames joined into one."""
+    out: list[tuple[int, int]] = []
+    for a, b in runs:
+        if out and a - out[-1][1] < gap:
+            out[-1] = (out[-1][0], b)
+        else:
+            out.append((a, b))
+    return out
+
+
+def plant_pins(skeleton, positions: np.ndarray, contacts, up, ease: float) -> list[Pin]:
+    """`Pin`s that hold each planted foot at one point (see the module's docstring).
+
+    A plant is a run of frames where a foot or one of its toes is in contact (runs less than
+    `ease` frames apart joined: a foot that lifts for a frame or two is still planted, and
+    two points held that close together could not both be met). Each of the foot and its
+    toes that touches the ground in the plant is pinned over the whole plant: the foot at the
+    mean of its positions there with the up component at its ground level (its 2nd-percentile
+    height in the clip, the level `detect_contacts` measures from), a toe at the foot's point
+    plus the mean foot-to-toe offset (scaled to the mean bone length), so the two can hold
+    at once. (Pinned over their own frames instead, one bone would ease back to its original
+    path while the other is still held, and the two targets would pull the foot apart.) A
+    toe without a planted foot (on tiptoe) is held at its own mean position, likewise lowered
+    to its ground level; a foot whose toe stays up is held alone.
+    """
+    n = positions.shape[0]
+    gap = max(1, int(round(ease)))
+    names = {skeleton.index(c.bone) for c in contacts}
+    pins = []
+    for foot in sorted(b for b in names if skeleton.parents[b] not in names):
+        toes = [b for b in sorted(names) if skeleton.parents[b] == foot]
+        group = [foot, *toes]
+        mask = np.zeros(n, bool)
+        for c in contacts:
+            if skeleton.index(c.bone) in group:
+                mask[c.frames[0] : c.frames[1]] = True
+        for a, b in _merged(_runs(mask), gap):
+            touching = [
+                bone
+                for bone in group
+                if any(skeleton.index(c.bone) == bone and a <= c.frames[0] < b for c in contacts)
+            ]
+            held = {}
+            for bone in touching:
+                point = positions[a:b, bone].astype(np.float64).mean(axis=0)
+                point[up.axis] = np.percentile(positions[:, bone, up.axis], 2)
+                held[bone] = point
+            if foot in held:
+                for toe in touching[1:]:
+                    d = (positions[a:b, toe] - positions[a:b, foot]).astype(np.float64)
+                    mean = d.mean(axis=0)
+                    norm = np.linalg.norm(mean)
+                    if norm > 0:
+                        mean *= np.linalg.norm(d, axis=-1).mean() / norm
+                    held[toe] = held[foot] + mean
+            for bone in touching:
+                pins.append(Pin(skeleton.names[bone], (a, b), tuple(held[bone]), ease=ease))
+    return pins
+
+
+@dataclasses.dataclass(frozen=True)
+class CleanupResult:
+    """A cleaned clip: `motion`; the `contacts` found on the input (`Pin`s without position)
+    and the `pins` held; per contact its skate (horizontal path length) `before` and `after`;
+    `height` (standing height) and `up_axis`; `converged` (every window's edit met every
+    pin within its tolerance); `windows` (edits run) and `compiled` (those of them that
+    compiled anything: a new rig or layout; 0 once the rig's programs exist)."""
+
+    motion: Motion
+    contacts: list
+    pins: list
+    before: np.ndarray
+    after: np.ndarray
+    height: float
+    up_axis: int
+    converged: bool
+    windows: int
+    compiled: int
+
+    @property
+    def skate_before(self) -> float:
+        return float(self.before.sum())
+
+    @property
+    def skate_after(self) -> float:
+        return float(self.after.sum())
+
+
+def _window_starts(n: int, window: int, overlap: int) -> list[int]:
+    if n <= window:
+        return [0]
+    starts = list(range(0, n - window, window - overlap))
+    return starts + [n - window] if starts[-1] != n - window else starts
+
+
+def _support(frames: int, pins, ease: int) -> np.ndarray:
+    """Frames a set of positioned pins lets the edit change (`edit`'s rule: the held frames
+    and `ease - 1` frames either side, with an integer ease)."""
+    f = np.arange(frames)
+    mask = np.zeros(frames, bool)
+    for p in pins:
+        a, b = p.frames
+        mask |= (f > a - ease) & (f < b - 1 + ease)
+    return mask
+
+
+def _layout(window: int, ease: int, bones: int) -> tuple[int, int]:
+    """`(frames, solved)` of every window's edit: the window, its ease past the end, a free
+    frame, then the dummy pins (each 1 frame and 2 of ease either side, a free frame between),
+    the first lengthened by up to the whole window."""
+    solved = window + ease - 1 + 5 * bones
+    frames = 2 * window + 2 * ease + 6 * bones + 2
+    return frames, solved
+
+
+def _blend(ra, qa, rb, qb, w: np.ndarray):
+    """Cross-fade two edits of the same frames (root `r*`, rotations `q*`): `w` 0 gives `a`,
+    1 gives `b` (root linear, rotations normalised-linear on the shorter arc). Frames where
+    both agree are kept as they are, so frames neither edit changed stay bit-identical."""
+    sign = np.where(np.sum(qa * qb, axis=-1, keepdims=True) < 0, -1.0, 1.0)
+    q = (1 - w[:, None, None]) * qa + w[:, None, None] * sign * qb
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    r = (1 - w[:, None]) * ra + w[:, None] * rb
+    same = np.all(qa == qb, axis=(1, 2)) & np.all(ra == rb, axis=1)
+    q[same], r[same] = qa[same], ra[same]
+    return r.astype(ra.dtype), q.astype(qa.dtype)
+
+
+def cleanup_clip(
+    skeleton,
+    motion: Motion,
+    *,
+    window: int = WINDOW,
+    overlap: int = OVERLAP,
+    ease: float = EASE,
+    tol: float = TOL,
+    ik_steps: int = 5,
+    up_axis=None,
+) -> CleanupResult:
+    """Remove foot skate from one clip: the single-clip form of `Cleanup` (same result).
+
+    **Arguments:**
+    - `skeleton`, `motion`: the clip; its feet are `contact_bones(skeleton)`.
+    - `window`, `overlap`: frames per edit and frames shared (cross-faded) by neighbours.
+    - `ease`: seconds over which a pin blends in and out (at least 3 frames, whole frames).
+    - `tol`: how close a pinned bone must come to its point, in standing heights.
+    - `ik_steps`: IK iterations per edit level.
+    - `up_axis`: overrides the up axis (default: from the motion, `jaxik.ground.estimate_up`
+      on `UP_FRAMES` evenly spread frames, repeated for a shorter clip so every clip's
+      estimate has one shape).
+
+    **Returns:** a `CleanupResult`.
+    """
+    if window < 16:
+        raise ValueError(f"window must be at least 16 frames, got {window}")
+    if not 0 <= overlap < window // 2:
+        raise ValueError(f"overlap must be in 0..{window // 2 - 1} frames, got {overlap}")
+    n = motion.num_frames
+    if n < 2:
+        raise ValueError("cleanup needs a motion of at least 2 frames")
+    rot = np.asarray(motion.pose.rotations)
+    root = np.asarray(motion.pose.root_position)
+    trans = None if motion.pose.translations is None else np.asarray(motion.pose.translations)
+
+    def pose(idx) -> Pose:  # indexed on the host: a device gather would compile per length
+        return Pose(root[idx], rot[idx], None if trans is None else trans[idx])
+
+    spread = np.linspace(0, n - 1, UP_FRAMES).round().astype(int)
+    up = estimate_up(skeleton, Motion(pose(spread), motion.fps), up_axis)
+    positions, _ = fk_frames(skeleton, pose(slice(None)))
+    bones = contact_bones(skeleton)
+    contacts = find_contacts(skeleton, positions, motion.fps, up, bones)
+    e = max(3, int(round(ease * motion.fps)))
+    pins = plant_pins(skeleton, positions, contacts, up, float(e))
+    before = foot_skate(skeleton, positions, contacts, up.axis)
+    if not pins:
+        return CleanupResult(
+            Motion(pose(slice(None)), motion.fps),
+            contacts,
+            pins,
+            before,
+            before.copy(),
+            up.height,
+            up.axis,
+            True,
+            0,
+            0,
+        )
+    frames, solved = _layout(window, e, len(bones))
+    # the coarsest cell about a third of the ease (edit's default), its count a multiple of a
+    # power of two just covering the frames, so the finest lattice (cells doubling up to one
+    # per frame) is no larger than it must be and the same for every window
+    doublings = max(0, math.floor(math.log2(e / 3.0)))
+    base = math.ceil((frames - 1) / 2**doublings)
+    out_root, out_rot = root.copy(), rot.copy()
+    converged, runs, compiled = True, 0, 0
+    covered = 0  # frames [0, covered) hold their final values, except the next overlap
+    for s in _window_starts(n, window, overlap):
+        stop = min(s + window, n)
+        local = [
+            Pin(p.bone, (max(p.frames[0], s) - s, min(p.frames[1], stop) - s), p.position, p.ease)
+            for p in pins
+            if p.frames[0] < stop and p.frames[1] > s
+        ]
+        if not local:
+            new_root, new_rot = root[s:stop], rot[s:stop]
+        else:
+            idx = np.concatenate([np.arange(s, stop), np.full(frames - (stop - s), stop - 1)])
+            sub = pose(idx)
+            have = int(_support(frames, local, e).sum())
+            dummies, at = [], window + e + 3
+            for k, name in enumerate(bones):
+                length = 1 + (solved - 5 * len(bones) - have if k == 0 else 0)
+                still = tuple(float(x) for x in positions[stop - 1, skeleton.index(name)])
+                dummies.append(Pin(name, (at, at + length), still, ease=3.0))
+                at += length + 5
+            before_edit = compilations()
+            result = edit(
+                skeleton,
+                Motion(sub, motion.fps),
+                local + dummies,
+                ease=float(e),
+                up_axis=up,
+                base_cells=base,
+                tol=tol * up.height,
+                ik_steps=ik_steps,
+            )
+            rep = result.report
+            converged &= rep.converged
+            runs += 1
+            compiled += compilations() > before_edit
+            done = result.motion.pose  # sliced on the host: on the device it compiles per length
+            new_root = np.asarray(done.root_position, root.dtype)[: stop - s]
+            new_rot = np.asarray(done.rotations, rot.dtype)[: stop - s]
+        shared = max(0, covered - s)
+        if shared:
+            w = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, shared + 1) / (shared + 1))
+            out_root[s:covered], out_rot[s:covered] = _blend(
+                out_root[s:covered], out_rot[s:covered], new_root[:shared], new_rot[:shared], w
+            )
+        out_root[s + shared : stop] = new_root[shared:]
+        out_rot[s + shared : stop] = new_rot[shared:]
+        covered = stop
+    cleaned = Motion(Pose(out_root, out_rot, trans), motion.fps)
+    after_pos, _ = fk_frames(skeleton, cleaned.pose)
+    after = foot_skate(skeleton, after_pos, contacts, up.axis)
+    return CleanupResult(
+        cleaned,
+        contacts,
+        pins,
+        before,
+        after,
+        up.height,
+        up.axis,
+        converged,
+        runs,
+        compiled,
+    )
+
+
+# window edits in this process that compiled (a rig's first, or a new layout)
+_COMPILED = [0]
+
+
+class Cleanup:
+    """The `batch cleanup` job: every clip with its feet held still on their contacts
+    (`cleanup_clip`), written as BVH mirroring the library (`walks/a.bvh` -> `walks/a.bvh`;
+    other formats and files of several animations get `.bvh` appended, as `output_name`
+    says). The manifest and `index.json` list per clip its contacts and skate before and
+    after (file units and standing heights); the summary sums them.
+
+    **Arguments:** as `cleanup_clip`.
+    """
+
+    name = "cleanup"
+
+    @staticmethod
+    def programs() -> int:
+        """Window edits in this process so far that compiled (one set of edit programs each:
+        one per rig and window layout; measured with `compilations`, not assumed)."""
+        return _COMPILED[0]
+
+    def __init__(
+        self,
+        *,
+        window: int = WINDOW,
+        overlap: int = OVERLAP,
+        ease: float = EASE,
+        tol: float = TOL,
+        ik_steps: int = 5,
+    ):
+        if window < 16:
+            raise ValueError(f"window must be at least 16 frames, got {window}")
+        if not 0 <= overlap < window // 2:
+            raise ValueError(f"overlap must be in 0..{window // 2 - 1} frames, got {overlap}")
+        if not (ease >= 0 and math.isfinite(ease)):
+            raise ValueError(f"ease must be a non-negative number of seconds, got {ease}")
+        if ik_steps < 1:
+            raise ValueError(f"ik_steps must be at least 1, got {ik_steps}")
+        self.options = dict(window=int(window), overlap=int(overlap), ease=float(ease))
+        if not tol > 0:
+            raise ValueError(f"tol must be a positive fraction of the height, got {tol}")
+        self.options.update(tol=float(tol), ik_steps=int(ik_steps))
+
+    def run_clip(self, character, clip: Clip, out_dir: Path) -> Outcome:
+        from ..io import save_bvh
+
+        if not character.animations:
+            raise ValueError(f"{clip.rel} has no motion, only a rest pose")
+        several = len(character.animations) > 1
+        sk = character.skeleton
+        outputs, frames, motions = [], 0, []
+        metrics = {"contacts": 0.0, "skate before (heights)": 0.0, "skate after (heights)": 0.0}
+        for name, motion in character.animations.items():
+            r = cleanup_clip(sk, motion, **self.options)
+            _COMPILED[0] += r.compiled
+            if several or not clip.rel.lower().endswith(".bvh"):
+                rel = output_name(clip.rel, name if several else None, ".bvh")
+            else:
+                rel = clip.rel
+            path = Path(out_dir) / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            save_bvh(path, sk, r.motion)
+            outputs.append(rel)
+            frames += motion.num_frames
+            worst = float(r.after.max() / r.height) if len(r.after) else 0.0
+            motions.append(
+                {
+                    "animation": name,
+                    "frames": motion.num_frames,
+                    "contacts": len(r.contacts),
+                    "skate_before": round(r.skate_before, 6),
+                    "skate_after": round(r.skate_after, 6),
+                    "skate_before_heights": round(r.skate_before / r.height, 6),
+                    "skate_after_heights": round(r.skate_after / r.height, 6),
+                    "worst_contact_after_heights": round(worst, 6),
+                    "height": round(r.height, 6),
+                    "converged": r.converged,
+                    "windows": r.windows,
+                    "windows_compiled": r.compiled,
+                }
+            )
+            metrics["contacts"] += len(r.contacts)
+            metrics["skate before (heights)"] += r.skate_before / r.height
+            metrics["skate after (heights)"] += r.skate_after / r.height
+            metrics["clips not converged"] = metrics.get("clips not converged", 0.0) + (
+                not r.converged
+            )
+        return Outcome(outputs, frames, metrics, info={"bones": sk.num_bones, "motions": motions})
