@@ -220,3 +220,40 @@ def test_default_solver_is_whole_body_only_where_it_can_meet_every_target():
         [Pin("LeftToeBase", (0, 5), position=(0.0, 0.0, 0.0))],
     ):
         assert isinstance(default_solver(sk, cons), ik.LevenbergMarquardt), cons
+
+
+def test_a_reach_with_a_rotation_holds_it_and_blends_into_it():
+    """A Reach with a world rotation held over frames: the plan's rotation targets are the
+    rotation at the held frames and, over the ease, the slerp (numpy, in the test) from the
+    bone's own rotation by the ease weight, which rises from 0 to 1."""
+    # internal: the plan is where the blended rotation targets show
+    from jaxik.editing._plan import plan_edit
+    from jaxik.fk import fk
+
+    c = default_character(90, 30.0)
+    sk, m = c.skeleton, c.motion
+    world = fk(sk, m.pose)
+    pos, rot = np.asarray(world.positions, np.float64), np.asarray(world.rotations, np.float64)
+    q = np.array([np.cos(0.4), 0.0, np.sin(0.4), 0.0])
+    hand = sk.index("RightHand")
+    plan = plan_edit(
+        sk, m, [Reach("RightHand", (40, 46), (0.2, 1.3, 0.5), q, 8.0)], pos, rot, 15.0, 1.0
+    )
+    r = plan.cons.rot_bones.index(hand)
+    got = np.asarray(plan.cons.rotations[:, r])
+    for i, f in enumerate(plan.frames):
+        if 40 <= f < 46:
+            assert abs(abs(got[i] @ q) - 1) < 1e-6, f
+    before = [i for i, f in enumerate(plan.frames) if f < 40]
+    assert len(before) >= 3
+    dots = [abs(got[i] @ q) for i in before]
+    assert np.all(np.diff(dots) >= -1e-9)  # nearer the held frames, nearer the rotation
+    # each eased target lies on the arc from the bone's own rotation to q
+    for i in before:
+        own = rot[plan.frames[i], hand]
+        own = own * np.sign(own @ q)
+        full = np.arccos(np.clip(abs(own @ q), -1, 1))
+        part = np.arccos(np.clip(abs(own @ got[i]), -1, 1)) + np.arccos(
+            np.clip(abs(got[i] @ q), -1, 1)
+        )
+        assert abs(part - full) < 1e-5

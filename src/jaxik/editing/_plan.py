@@ -167,7 +167,7 @@ def plan_edit(
                 rw[on, r] = 0.0  # this target leaves the bone's orientation free
             else:
                 q = np.asarray(
-                    quat.slerp(world_rot[frames[on], b], np.asarray(rotation), s[on, None])
+                    quat.slerp(world_rot[frames[on], b], np.asarray(rotation), s[on])
                 )
                 rotations[on, r] = q
                 rw[on, r] = 1.0
