@@ -122,6 +122,31 @@ def test_a_second_edit_compiles_nothing(walk_edit):
     assert np.linalg.norm(after[40, hand] - moved[0].position) <= second.report.tol
 
 
+def test_an_edit_at_other_frames_with_the_hands_swapped_compiles_nothing(walk_edit):
+    """The hands swapped and the frames moved (one window cut by the clip's end): the solved
+    frames differ in number a little and the weight patterns differ, but both are padded to
+    the same buckets, so the IK and the fit compiled by the first edit serve this one too."""
+    sk, m, before, _, reaches, pins, first = walk_edit
+    moved = [
+        Reach("LeftHand", 37, tuple(before[37, sk.index("LeftHand")] + [0.05, 0.3, 0.2])),
+        Reach("RightHand", 106, tuple(before[106, sk.index("RightHand")] + [0.05, 0.3, 0.2])),
+    ]
+    compiles = []
+
+    def listen(event, seconds, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(seconds)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        second = edit(sk, m, [*moved, *pins, Lock("Neck"), Lock("Head")])
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert second.report.constrained_frames != first.report.constrained_frames
+    assert second.report.converged
+    assert compiles == [], f"{len(compiles)} compilations in an edit of the same shape bucket"
+
+
 def test_flat_skeleton_edits():
     """A skeleton with no vertical extent (height 0) scales by its largest extent instead."""
     sk = Skeleton(["root", "a", "b"], [-1, 0, 1], np.array([[0.0, 0, 0], [1, 0, 0], [1, 0, 0]]))

@@ -39,6 +39,7 @@ from ._plan import (
     plan_edit,
     reachability,
     root_acceleration,
+    solve_bucket,
 )
 from ._report import ConstraintReport, Edit, EditReport, LevelReport, UnreachableError
 
@@ -172,8 +173,12 @@ def edit(
     if len(frames):
         err = np.asarray(_errors(skeleton, current.pose[frames], cons) * hold)
         initial = float(err.max())
-        channel_weights = _channel_weights(skeleton, cons, locked)
+        channel_weights = _channel_weights(skeleton, cons, locked) * plan.valid[:, None]
         columns, group = weight_groups(channel_weights, channel_weights.shape[1])
+        # the count of weight patterns is a shape of the fit: padded with unused zero
+        # columns to a bucket, so edits of other frames or bones reuse one compiled fit
+        spare = solve_bucket(columns.shape[1]) - columns.shape[1]
+        columns = np.concatenate([columns, np.zeros((columns.shape[0], spare))], axis=1)
         weights = jnp.asarray(columns, dtype)
     converged = initial <= tol
     level = 0
@@ -245,7 +250,7 @@ def edit(
         report,
         levels=tuple(reports),
         initial_max_error=initial,
-        constrained_frames=len(frames),
+        constrained_frames=int(plan.valid.sum()),
         seconds=time.perf_counter() - t_start,
     )
     return Edit(current, layer, report)

@@ -45,6 +45,7 @@ class Plan:
     frames: np.ndarray  # (F,) the solved frames, sorted
     support: np.ndarray  # (n,) bool: frames the edit may change
     hold: np.ndarray  # (F, P) bool: samples that are constraints (not ease)
+    valid: np.ndarray  # (F,) bool: False on the rows that only pad F to its bucket
     items: list  # (constraint, bone index, (a, b), ease or None for a pass-through pin)
     # `items` are the caller's constraints; the arrays also hold the limb ends they imply
     min_ease: float
@@ -60,6 +61,19 @@ def _ease_weight(f: np.ndarray, a: int, b: int, e: float) -> np.ndarray:
             ramp = (dist > 0) & (dist < e)
             s[ramp] = 0.5 + 0.5 * np.cos(np.pi * dist[ramp] / e)
     return s
+
+
+def solve_bucket(count: int) -> int:
+    """The number of IK rows `count` solved frames are padded to: 8, then 1, 1.25, 1.5 or
+    1.75 times a power of two, so edits whose windows differ a little share one compiled IK
+    and fit (at most a quarter more rows solved)."""
+    if count <= 8:
+        return 8
+    k = 2 ** (int(count - 1).bit_length() - 1)
+    for step in (1.0, 1.25, 1.5, 1.75, 2.0):
+        if count <= int(k * step):
+            return int(k * step)
+    return 2 * k
 
 
 # How much coarser than a level's lattice the root's displacement is fitted.
@@ -121,7 +135,10 @@ def plan_edit(
             support |= _ease_weight(all_frames, a, b, e) > 0
     frames = np.flatnonzero(support)
     slot = {int(f): k for k, f in enumerate(frames)}
-    pos_bones = tuple(sorted({b for _, b, _, _ in items}))
+    # Every limb end the solver places in closed form is a target, off (weight 0) where no
+    # constraint is on it, so a reach of one hand and a reach of the other share one
+    # compiled IK: an end without a target keeps its limb's rotations all the same.
+    pos_bones = tuple(sorted({b for _, b, _, _ in items} | set(limb_ends)))
     # a pin that keeps the original path keeps the bone's orientation too (a planted foot
     # stays flat, so its toes need not pull it round)
     rot_bones = tuple(
@@ -166,14 +183,26 @@ def plan_edit(
             if rotation is None:
                 rw[on, r] = 0.0  # this target leaves the bone's orientation free
             else:
-                q = np.asarray(
-                    quat.slerp(world_rot[frames[on], b], np.asarray(rotation), s[on])
-                )
+                q = np.asarray(quat.slerp(world_rot[frames[on], b], np.asarray(rotation), s[on]))
                 rotations[on, r] = q
                 rw[on, r] = 1.0
     root_w = np.full(F, float(root_weight))
     if 0 in pos_bones:  # a target on the root itself: the root-stay pull must not fight it
         root_w[pw[:, pos_bones.index(0)] > 0] = 0.0
+    # Pad the rows to a bucket with copies of the last solved frame that ask for nothing: no
+    # target, no root-stay pull (so their IK changes nothing) and, in the fit, no weight.
+    pad = solve_bucket(F) - F if F else 0
+    valid = np.r_[np.ones(F, bool), np.zeros(pad, bool)]
+    if pad:
+        frames = np.r_[frames, np.repeat(frames[-1:], pad)]
+        positions, rotations = (
+            np.concatenate([x, np.repeat(x[-1:], pad, 0)]) for x in (positions, rotations)
+        )
+        pw, rw, hold, strength = (
+            np.concatenate([x, np.zeros((pad, x.shape[1]), x.dtype)])
+            for x in (pw, rw, hold, strength)
+        )
+        root_w = np.r_[root_w, np.zeros(pad)]
     dtype = motion.pose.rotations.dtype
     cons = Constraints(
         pos_bones,
@@ -191,6 +220,7 @@ def plan_edit(
         locked=tuple(sorted(set(locked))),
         support=support,
         hold=hold,
+        valid=valid,
         items=items_reported,
         min_ease=min(eases, default=default_ease),
     )

@@ -458,8 +458,8 @@ class StudioView:
 
     def warm_up(self, apply: bool = True) -> threading.Thread:
         """Compile in the background, with a note in the status panel: the drawing and the
-        live IK of a hand, then (with `apply`) an apply of a reach of each hand on a copy of
-        the document."""
+        live IK of a hand, then (with `apply`) an apply of a reach of that hand on a copy of
+        the document (another bone's first apply compiles its own)."""
 
         def run():
             doc = self.doc
@@ -473,13 +473,10 @@ class StudioView:
                     world = np.asarray(draw(doc.skeleton, (), pose)[0])
                     at = {hand[-1]: tuple(world[doc.skeleton.index(hand[-1])])}
                     solve_live(doc.skeleton, pose, at, set(), doc.limb_ends, doc.locks)
-                    # an apply of each hand on a copy of the document: the first real
-                    # apply of a hand then reuses most of its programs
-                    for k, end in enumerate(hand[::-1] if apply and doc.num_frames > 1 else []):
-                        self._note(
-                            f"live IK ready; compiling apply in the background ({k + 1} of "
-                            f"{len(hand)})..."
-                        )
+                    # an apply of a reach of the hand on a copy of the document: the
+                    # first real apply of that hand then reuses most of its programs
+                    for end in hand[-1:] if apply and doc.num_frames > 1 else []:
+                        self._note(f"live IK ready; compiling apply ({end}) in the background...")
                         trial = Document(doc.character, doc.source)
                         trial.set_frame(doc.num_frames // 2)
                         p = trial.display().positions[doc.skeleton.index(end)]
