@@ -778,40 +778,34 @@ def cmu_cut():
 
 
 @pytest.mark.slow
-def test_cmu_live_ik_and_apply(cmu_cut):
+def test_cmu_live_ik_with_a_lock(cmu_cut):
+    """On a real clip: the live solve reaches the target with the chest locked and the
+    feet on their contacts (the apply is tested on the walker; edits of this clip in
+    tests/test_editing_real_more.py)."""
     doc = Document(cmu_cut, source="cmu_01_01.bvh")
     sk = doc.skeleton
     # the chest locked, the arm free: the whole-body solver (limbs in closed form) runs
     locks = ("Spine1",)
     doc.set_lock(locks[0])
-    frame = 60
+    pins = doc.contacts()
+    assert pins, "the walk has foot contacts"
+    frame = (pins[0].frames[0] + pins[0].frames[1]) // 2  # a frame with a planted foot
     doc.set_frame(frame)
     world = positions(sk, doc.motion.frame(frame))
     hand = sk.index("LeftHand")
     target = world[hand] + np.array([0.0, 2.0, 1.0])  # CMU units, about 6 cm each
     doc.set_target(target, "LeftHand", window=3, ease=0.1)
     height = doc.up.height
-    live = positions(sk, doc.pose_at(frame))
+    pose = doc.pose_at(frame)
+    live = positions(sk, pose)
     assert np.linalg.norm(live[hand] - target) < 1e-3 * height
-    before = doc.motion
-    layer = doc.apply()
-    after = doc.motion
-    assert_motion_close(after, layer.layer.apply(before), atol=1e-7)
-    reached = positions(sk, after.frame(frame))[hand]
-    assert np.linalg.norm(reached - target) < 2.5e-3 * height
     lock = sk.index(locks[0])
-    assert quat_gap(after.pose.rotations[:, lock], before.pose.rotations[:, lock]).max() < 1e-6
-    t = Target("LeftHand", frame, tuple(target), 3, 0.1)
-    ease = t.ease * doc.fps
-    frames = np.arange(doc.num_frames)
-    outside = (frames <= frame - t.window - ease) | (frames >= frame + t.window + ease)
-    np.testing.assert_array_equal(
-        np.asarray(after.pose.rotations)[outside], np.asarray(before.pose.rotations)[outside]
-    )
-    np.testing.assert_array_equal(
-        np.asarray(after.pose.root_position)[outside],
-        np.asarray(before.pose.root_position)[outside],
-    )
+    before = doc.motion.frame(frame)
+    assert quat_gap(pose.rotations[lock], before.rotations[lock]).max() < 1e-6
+    held = [p for p in pins if p.frames[0] <= frame < p.frames[1]]
+    for pin in held:
+        b = sk.index(pin.bone)
+        assert np.linalg.norm(live[b] - world[b]) < 1e-3 * height, pin.bone
 
 
 @pytest.mark.slow
