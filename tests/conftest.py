@@ -20,11 +20,34 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 # cache (compile-count tests would see cache hits, and a stale cache could hide a change).
 os.environ["JAXIK_COMPILATION_CACHE"] = "off"
 
+# One compilation cache for this run, shared by the xdist workers and the subprocesses the
+# tests start: many files compile the same programs (FK, skinning and edits of the built-in
+# walker), and each is then compiled once. It is new for every run (made by the first process
+# to load this file, removed by it at exit), so no earlier run's programs are ever read, and
+# a compile-count test only sees fewer compilations, never a stale program.
+# JAXIK_TEST_COMPILATION_CACHE=off compiles everything in every process.
+_OWN_CACHE = False
+if os.environ.get("JAXIK_TEST_COMPILATION_CACHE", "").lower() != "off":
+    if "JAXIK_TEST_CACHE_DIR" not in os.environ:
+        import tempfile
+
+        os.environ["JAXIK_TEST_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxik-test-jax-")
+        _OWN_CACHE = True
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ["JAXIK_TEST_CACHE_DIR"]
+
 import jax  # noqa: E402  (after XLA_FLAGS)
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
+    if _OWN_CACHE:
+        import atexit
+        import shutil
+
+        atexit.register(shutil.rmtree, os.environ["JAXIK_TEST_CACHE_DIR"], True)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("JAXIK_SHARED_DATA", REPO.parent / "shared" / "data"))
