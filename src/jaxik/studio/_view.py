@@ -231,7 +231,9 @@ class StudioView:
         if self.doc.selection is None:
             return
         with self._drag_lock:
-            self._drag_next = (position, wxyz, end)
+            # an end waiting is never dropped: the newer update closes the drag instead
+            ended = end or (self._drag_next is not None and self._drag_next[2])
+            self._drag_next = (position, wxyz, ended)
             if self._drag_busy:
                 return
             self._drag_busy = True
@@ -313,6 +315,7 @@ class StudioView:
             self.doc.apply()
         finally:
             self.apply.disabled = not self.doc.targets
+        self.ghost.value = True  # the result with the original as a ghost
         self._curves()
 
     def _curves(self) -> None:
