@@ -175,11 +175,17 @@ def test_select_lock_frame_target_apply(studio, page):
     shot = _canvas(page)
 
     # lock it: the document records it and the bone turns red
-    page.get_by_role("button", name="Lock RightHand").click()
+    page.get_by_role("button", name="Lock RightHand", exact=True).click()
     studio.wait(lambda s: s["locks"] == ["RightHand"], "the lock")
     shot = _changed(shot, page, "lock")
-    page.get_by_role("button", name="Unlock RightHand").click()
-    studio.wait(lambda s: s["locks"] == [], "the unlock")
+
+    # a second tab shows the same document, and its action reaches the first tab
+    other = page.context.browser.new_page()
+    other.goto(studio.url)
+    other.get_by_role("button", name="Unlock RightHand", exact=True).click(timeout=60000)
+    studio.wait(lambda s: s["locks"] == [], "the unlock from the second tab")
+    page.get_by_role("button", name="Lock RightHand", exact=True).wait_for(timeout=30000)
+    other.close()
 
     # move the frame slider (its number box)
     _type(page, "Frame", [40])
