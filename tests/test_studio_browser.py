@@ -209,9 +209,9 @@ def test_select_lock_frame_target_apply(studio, page):
 
     # apply to the clip: a layer is made from the target, and the curves appear
     page.get_by_role("button", name="Apply to the clip").click()
-    state = studio.wait(lambda s: s["layers"], "the apply", timeout=240)
+    state = studio.wait(lambda s: s["layers"] and "IK edit" in s["message"], "the apply", 240)
     assert state["targets"] == [] and state["layers"][0]["kind"] == "edit"
-    assert "holds" in state["message"], state["message"]
+    assert "every constraint holds" in state["message"], state["message"]
     page.get_by_text("Edit curves", exact=True).click()
     page.wait_for_selector("img", timeout=30000)
     page.get_by_text("Ghost of the original", exact=True).click()
@@ -230,3 +230,36 @@ def test_select_lock_frame_target_apply(studio, page):
     page.get_by_role("button", name=re.compile("^Undo apply")).click()
     state = studio.wait(lambda s: not s["layers"], "the undo")
     assert len(state["targets"]) == 1
+
+
+def test_errors_show_in_the_page_by_name_and_change_nothing(studio, page, tmp_path):
+    """An unreachable target and a broken upload: the page names the problem (the target's
+    bone and distance, the file and line), and the document is as it was."""
+    page.wait_for_selector("text=ready", timeout=180000)
+    before = studio.wait(lambda s: s["selection"] == "RightHand", "the selection")
+    far = [v + 100.0 for v in before["targets"][0]["position"]] if before["targets"] else None
+    if far is None:
+        x, y, z = (float(b.input_value()) for b in _row_inputs(page, "Target").all()[:3])
+        far = [x, y + 100.0, z]
+    _type(page, "Target", far)
+    state = studio.wait(
+        lambda s: any(np.allclose(t["position"], far, atol=1e-3) for t in s["targets"]),
+        "the far target",
+    )
+    page.get_by_role("button", name="Apply to the clip").click()
+    page.get_by_text(re.compile("unreachable: Reach RightHand")).first.wait_for(timeout=60000)
+    after = studio.wait(lambda s: s["error"].startswith("unreachable"), "the error")
+    assert after["layers"] == state["layers"] and after["targets"] == state["targets"]
+
+    bad = tmp_path / "broken.bvh"
+    bad.write_text("HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 zero\n")
+    row = page.get_by_text("Open a character (.bvh .glb .gltf .ikf)", exact=True)
+    with page.expect_file_chooser() as chooser:
+        row.click()
+    chooser.value.set_files(str(bad))
+    page.get_by_text(re.compile(r"broken\.bvh:4: expected 3 numbers after OFFSET")).first.wait_for(
+        timeout=30000
+    )
+    last = studio.wait(lambda s: "broken.bvh" in s["error"], "the upload error")
+    assert last["source"] == state["source"] and last["frames"] == state["frames"]
+    assert last["targets"] == state["targets"]
