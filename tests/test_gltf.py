@@ -880,3 +880,33 @@ def test_blender_imports_same_joint_positions(tmp_path, loaded):
                     np.testing.assert_allclose(
                         heads[n], frames[int(f), b], atol=1e-5, err_msg=f"frame {f}: {n}"
                     )
+
+
+def test_buffer_files_outside_the_gltf_folder_are_refused(tmp_path):
+    """A buffer file in (or below) the glTF's folder is read; an absolute path or `..` out
+    of the folder is refused by name (an uploaded glTF could otherwise read any file)."""
+    from jaxik import default_character
+
+    c = default_character(10, 30.0)
+    save_gltf(tmp_path / "a.gltf", c)
+    doc = json.loads((tmp_path / "a.gltf").read_text())
+    blob = base64.b64decode(doc["buffers"][0]["uri"].split(",", 1)[1])
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "buf.bin").write_bytes(blob)
+    outside = tmp_path.parent / f"{tmp_path.name}-buf.bin"
+    outside.write_bytes(blob)
+    for uri, ok in (
+        ("sub/buf.bin", True),
+        (f"../{outside.name}", False),
+        (str(outside), False),
+        (f"file://{outside}", False),
+    ):
+        doc["buffers"][0]["uri"] = uri
+        (tmp_path / "a.gltf").write_text(json.dumps(doc))
+        if ok:
+            got = load_gltf(tmp_path / "a.gltf")
+            assert got.skeleton.names == c.skeleton.names
+        else:
+            with pytest.raises(ValueError, match="outside the file's folder"):
+                load_gltf(tmp_path / "a.gltf")
+    outside.unlink()

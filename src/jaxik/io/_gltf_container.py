@@ -121,7 +121,18 @@ class GltfFile:
         else:
             from urllib.parse import unquote
 
-            target = self.path.parent / unquote(uri)
+            # A buffer file sits in the glTF's folder or below it: an absolute path, another
+            # scheme or `..` out of the folder would read a file the glTF does not own (an
+            # uploaded file could name any file of the machine).
+            name = unquote(uri)
+            folder = self.path.parent.resolve()
+            target = (folder / name).resolve()
+            if ":" in name.split("/", 1)[0] or not target.is_relative_to(folder):
+                raise self.error(
+                    f"buffer uri {uri!r} is outside the file's folder (only files in it, or "
+                    "data: URIs, are read)",
+                    f"{field}.uri",
+                )
             try:
                 data = target.read_bytes()
             except OSError as e:
