@@ -97,6 +97,14 @@ def test_layer_bad_files(walk, tmp_path):
         load_layer(p)
     with pytest.raises(ValueError, match=r"\.txt"):
         load_layer(tmp_path / "x.txt")
+    # a corrupt .npz, and one holding Python objects: named, never unpickled
+    z = tmp_path / "bad.npz"
+    z.write_bytes(b"PK\x03\x04 not really a zip file")
+    with pytest.raises(ValueError, match=r"bad.npz: not a displacement layer file"):
+        load_layer(z)
+    np.savez(z, meta=np.array([{"levels": []}], dtype=object))
+    with pytest.raises(ValueError, match=r"bad.npz: .*Python objects, which are never loaded"):
+        load_layer(z)
     # an existing file survives a failed save
     target = tmp_path / "keep.json"
     target.write_text("old")

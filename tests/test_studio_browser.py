@@ -236,14 +236,16 @@ def test_errors_show_in_the_page_by_name_and_change_nothing(studio, page, tmp_pa
     """An unreachable target and a broken upload: the page names the problem (the target's
     bone and distance, the file and line), and the document is as it was."""
     page.wait_for_selector("text=ready", timeout=180000)
-    before = studio.wait(lambda s: s["selection"] == "RightHand", "the selection")
-    far = [v + 100.0 for v in before["targets"][0]["position"]] if before["targets"] else None
-    if far is None:
-        x, y, z = (float(b.input_value()) for b in _row_inputs(page, "Target").all()[:3])
-        far = [x, y + 100.0, z]
+    if studio.state()["selection"] != "RightHand":  # run on its own, it selects the hand
+        page.get_by_label("Bone", exact=True).first.click()
+        page.get_by_role("option", name="RightHand", exact=False).first.click()
+        studio.wait(lambda s: s["selection"] == "RightHand", "the selection")
+    x, y, z = (float(b.input_value()) for b in _row_inputs(page, "Target").all()[:3])
+    far = [round(x, 3), round(y + 100.0, 3), round(z, 3)]  # 100 m up: out of any reach
     _type(page, "Target", far)
+    # the boxes show rounded numbers: x and z may keep the unrounded value they had
     state = studio.wait(
-        lambda s: any(np.allclose(t["position"], far, atol=1e-3) for t in s["targets"]),
+        lambda s: any(np.allclose(t["position"], far, atol=0.01) for t in s["targets"]),
         "the far target",
     )
     page.get_by_role("button", name="Apply to the clip").click()

@@ -433,15 +433,18 @@ def test_apply_keeps_locks_and_frames_outside_the_ease(applied):
 
 def test_apply_undo_brings_the_targets_back(applied):
     doc, layer, before, targets, state = applied
+    assert doc.last_apply is not None and doc.last_apply.layer is layer
     doc.undo()
     try:
         assert doc.targets == targets and doc.layers == ()
         assert content(doc.state()) == content(state)
         assert_motion_close(doc.motion, before, atol=0.0)
+        assert doc.last_apply is None  # its curves are not shown for an edit undone
     finally:
         doc.redo()
     assert doc.layers == (layer,) and doc.layers[0].layer is layer.layer
     assert doc.targets == ()
+    assert doc.last_apply is not None and doc.last_apply.layer is doc.layers[0]
 
 
 def test_live_ik_over_applied_layers(applied):

@@ -524,7 +524,8 @@ def save_figure(fig: Figure, path: str | os.PathLike, dpi: int | None = None) ->
     return atomic_write(path, buf.getvalue())
 
 
-def _rgb(fig: Figure) -> np.ndarray:
+def figure_rgb(fig: Figure) -> np.ndarray:
+    """The pixels of a matplotlib figure, `(height, width, 3)` uint8 (drawn with Agg)."""
     canvas = FigureCanvasAgg(fig) if not isinstance(fig.canvas, FigureCanvasAgg) else fig.canvas
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
@@ -603,7 +604,9 @@ def save_gif(
                     part.set_visible(marker.shows(f))
             head = f"frame {f}" if labels is None else f"{labels[c]}  frame {f}"
             ax.set_title(head, fontsize=9)
-        images.append(Image.fromarray(_rgb(fig)).quantize(colors=128, dither=Image.Dither.NONE))
+        images.append(
+            Image.fromarray(figure_rgb(fig)).quantize(colors=128, dither=Image.Dither.NONE)
+        )
     buf = io.BytesIO()
     # whole centiseconds (what GIF stores), so the file plays at exactly `rate`
     duration = 10 * round(100.0 / rate)

@@ -26,7 +26,8 @@ class Constraints(eqx.Module):
     """All constraints as dense per-frame arrays over the frames solved by IK.
 
     Which frames those are is not part of it (the plan keeps them): the IK compiled for one
-    window serves a window of the same length anywhere in the clip.
+    window serves any window whose solved frames pad to the same bucket, anywhere in the
+    clip.
     """
 
     pos_bones: tuple[int, ...] = eqx.field(static=True)
@@ -42,7 +43,7 @@ class Constraints(eqx.Module):
 class Plan:
     cons: Constraints
     locked: tuple[int, ...]
-    frames: np.ndarray  # (F,) the solved frames, sorted
+    frames: np.ndarray  # (F,) the solved frames, sorted, then the last repeated as padding
     support: np.ndarray  # (n,) bool: frames the edit may change
     hold: np.ndarray  # (F, P) bool: samples that are constraints (not ease)
     valid: np.ndarray  # (F,) bool: False on the rows that only pad F to its bucket
@@ -64,16 +65,14 @@ def _ease_weight(f: np.ndarray, a: int, b: int, e: float) -> np.ndarray:
 
 
 def solve_bucket(count: int) -> int:
-    """The number of IK rows `count` solved frames are padded to: 8, then 1, 1.25, 1.5 or
-    1.75 times a power of two, so edits whose windows differ a little share one compiled IK
-    and fit (at most a quarter more rows solved)."""
+    """What a count is padded to: 8, then 1.25, 1.5, 1.75 or 2 times a power of two. The
+    solved frames (IK rows) and the fit's weight patterns are padded so, so that edits whose
+    windows or constraints differ a little share one compiled IK and fit (at most a quarter
+    more rows)."""
     if count <= 8:
         return 8
     k = 2 ** (int(count - 1).bit_length() - 1)
-    for step in (1.0, 1.25, 1.5, 1.75, 2.0):
-        if count <= int(k * step):
-            return int(k * step)
-    return 2 * k
+    return next(int(k * step) for step in (1.25, 1.5, 1.75, 2.0) if count <= int(k * step))
 
 
 # How much coarser than a level's lattice the root's displacement is fitted.

@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -45,11 +46,13 @@ def load_layer(path: str | os.PathLike) -> DisplacementLayer:
         return DisplacementLayer.from_dict(d, str(path))
     if path.suffix.lower() == ".npz":
         try:
-            with np.load(path, allow_pickle=False) as z:
+            with np.load(io.BytesIO(path.read_bytes()), allow_pickle=False) as z:
                 meta = json.loads(str(z["meta"]))
                 for k, lv in enumerate(meta["levels"]):
                     lv["control_points"] = z[f"level{k}"]
-        except (OSError, KeyError, ValueError) as e:
-            raise ValueError(f"{path}: not a displacement layer file ({e})") from None
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as e:
+            # numpy's own advice for object arrays (load them with pickle) is not for us
+            why = "it holds Python objects, which are never loaded" if "pickle" in str(e) else e
+            raise ValueError(f"{path}: not a displacement layer file ({why})") from None
         return DisplacementLayer.from_dict(meta, str(path))
     raise ValueError(f"{path}: a layer is read from .json or .npz, not {path.suffix!r}")

@@ -41,7 +41,7 @@ from ._model import Applied, Display, History, Layer, State, StudioError, Target
 
 __all__ = ["Document"]
 
-HISTORY = 100  # undo steps kept (the issue asks for at least 50)
+HISTORY = 100  # undo steps kept: a session of small drags and keys goes back a long way
 
 
 # One lock around each whole action (it reads the state, then commits a new one), so two
@@ -132,8 +132,20 @@ class Document:
         self._listeners.append(callback)
 
     def _changed(self, what: str) -> None:
-        for cb in list(self._listeners):
-            cb(what)
+        # listeners run holding the lock, so one view refresh never interleaves another's
+        with self._lock:
+            for cb in list(self._listeners):
+                cb(what)
+
+    def locked(self):
+        """The document's lock, to read several things as one state (`with doc.locked():`)."""
+        return self._lock
+
+    @property
+    def last_apply(self) -> Applied | None:
+        """The last apply, while its layer is in the document (None after it is undone)."""
+        a = self.applied
+        return a if a is not None and any(lay is a.layer for lay in self.layers) else None
 
     # -- history ------------------------------------------------------------------------------
 
@@ -623,7 +635,8 @@ class Document:
         reaches = [t.reach(n, fps) for t in self.targets]
         cons: list = list(reaches)
         if self.keep_contacts:
-            cons += pins_clear_of(self.skeleton, self.contacts(), reaches, max(3.0, 0.5 * fps))
+            default = max(3.0, 0.5 * fps)  # the edit's default ease, in frames
+            cons += pins_clear_of(self.skeleton, self.contacts(), reaches, default)
         cons += [Lock(b) for b in sorted(self.locks)]
         return cons
 
@@ -650,7 +663,7 @@ class Document:
             dataclasses.replace(self._state, layers=(*self.layers, new), targets=()),
             f"apply {len(self.targets)} target(s)",
         )
-        self.applied = Applied(result, before, self.frame, bones)
+        self.applied = Applied(result, before, self.frame, bones, new)
         failed = result.report.failed
         self.message = (
             "failed: " + "; ".join(f"{c.name} (error {c.max_error:.3g})" for c in failed)

@@ -140,8 +140,10 @@ def export(doc: Document, kind: str, folder: str | Path, name: str | None = None
     folder.mkdir(parents=True, exist_ok=True)
     stem = Path(safe_name(name or Path(doc.source).stem or "motion", "motion"))
     stem = stem.stem if stem.suffix.lower() in (*EXPORTS.values(), ".ikm", ".gltf") else stem.name
-    sk, motion = doc.skeleton, doc.motion
-    anim = stem or "motion"
+    with doc.locked():  # one character and motion, even if another tab opens a file
+        sk, motion, meshes, bare, up = doc.skeleton, doc.motion, doc.meshes, doc.bare, doc.up
+        layers = doc.layers
+    anim = stem
     try:
         if kind == "bvh":
             path = _inside(folder, stem + ".bvh")
@@ -149,22 +151,21 @@ def export(doc: Document, kind: str, folder: str | Path, name: str | None = None
             return [path]
         if kind == "glb":
             path = _inside(folder, stem + ".glb")
-            meshes = () if doc.bare else doc.meshes
-            save_gltf(path, sk, {anim: motion}, meshes=meshes)
+            save_gltf(path, sk, {anim: motion}, meshes=() if bare else meshes)
             return [path]
         if kind == "ikf":
             path = _inside(folder, stem + ".ikf")
-            save_ikf(path, sk, motion, up_axis=doc.up.axis, animation_name=anim)
+            save_ikf(path, sk, motion, up_axis=up.axis, animation_name=anim)
             out = [path]
-            if not doc.bare:
+            if not bare:
                 mesh_path = _inside(folder, stem + ".ikm")
-                save_ikm(mesh_path, doc.meshes, sk)
+                save_ikm(mesh_path, meshes, sk)
                 out.append(mesh_path)
             return out
         from ..io import save_layer
 
         out = []
-        for k, lay in enumerate(doc.layers):
+        for k, lay in enumerate(layers):
             active = lay.active()
             if active is None:
                 continue

@@ -119,15 +119,16 @@ def pins_clear_of(
     skeleton: Skeleton, pins: Sequence[Pin], reaches: Sequence[Reach], ease: float
 ) -> list[Pin]:
     """The contact pins that do not fight a reach: a pin of the reached bone, its parent or
-    a child is dropped where its frames come within `ease` frames of the reach's."""
+    a child is dropped where its frames come within the reach's ease (its own, or `ease`
+    frames when it has none) of the reach's frames."""
     out = []
     for pin in pins:
         b = skeleton.index(pin.bone)
         family = {b, skeleton.parents[b], *skeleton.children(b)}
         clash = any(
             skeleton.index(r.bone) in family
-            and pin.frames[0] < r.frames[1] + ease
-            and r.frames[0] - ease < pin.frames[1]
+            and pin.frames[0] < r.frames[1] + (ease if r.ease is None else r.ease)
+            and r.frames[0] - (ease if r.ease is None else r.ease) < pin.frames[1]
             for r in reaches
         )
         if not clash:

@@ -106,12 +106,15 @@ class Display:
 
 @dataclasses.dataclass(frozen=True)
 class Applied:
-    """The last "apply": the edit, the motion before it and the frame it was made at."""
+    """The last "apply": the edit, the motion before it, the frame it was made at, the
+    joints its curves show, and the layer it made (undo removes that layer, and with it the
+    curves)."""
 
     result: Edit
     before: Motion
     frame: int
     bones: tuple[int, ...]
+    layer: object = None
 
 
 class History:

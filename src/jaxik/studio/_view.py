@@ -63,6 +63,8 @@ class StudioView:
         self._drag_busy = False
         self._layers_shown = None
         self._layer_handles: list = []
+        self._curves_of = None
+        self._player = None
         self.scene = Scene(server, self._pick)
         self._build_gui()
         self.scene.build(doc, self._gizmo)
@@ -158,6 +160,8 @@ class StudioView:
         """A callback whose user errors show in the status panel and as a notification."""
 
         def run(event):
+            if _from_user(event):
+                self.error = ""  # a new action: the last one's error no longer applies
             try:
                 fn(event)
             except (StudioError, ValueError) as e:
@@ -264,12 +268,16 @@ class StudioView:
             doc.end_drag()
 
     def _toggle_play(self) -> None:
-        if self._playing:
-            self._playing = False
-            return
-        self._playing = True
+        with self._drag_lock:  # two quick clicks start one player
+            if self._playing:
+                self._playing = False
+                return
+            if self._player is not None and self._player.is_alive():
+                return
+            self._playing = True
+            self._player = threading.Thread(target=self._play_loop, daemon=True, name="jaxik-play")
         self.play.label = "Pause"
-        threading.Thread(target=self._play_loop, daemon=True, name="jaxik-play").start()
+        self._player.start()
 
     def _play_loop(self) -> None:
         doc = self.doc
@@ -290,7 +298,7 @@ class StudioView:
         if self.take_sub.value and doc.selection is not None:
             sk = doc.skeleton
             root = sk.index(doc.selection)
-            bones = [n for i, n in enumerate(sk.names) if root in _ancestors(sk, i)]
+            bones = [n for i, n in enumerate(sk.names) if i == root or root in sk.ancestors(i)]
         a = int(self.take_from.value)
         b = min(int(self.take_to.value), doc.num_frames)
         layer = doc.take_keys(
@@ -316,24 +324,22 @@ class StudioView:
         finally:
             self.apply.disabled = not self.doc.targets
         self.ghost.value = True  # the result with the original as a ghost
-        self._curves()
 
     def _curves(self) -> None:
         """The joint-angle and displacement curves of the last apply (the paper's Figs. 11-12)."""
-        applied = self.doc.applied
+        applied = self.doc.last_apply
         if applied is None:
             return
-        from ..viz import plot_edit_curves
+        from ..viz import figure_rgb, plot_edit_curves
 
         after = applied.result.motion
         fig = plot_edit_curves(
             self.doc.skeleton, applied.before, after, applied.result, applied.bones, applied.frame
         )
-        fig.canvas.draw()
-        rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
-        self.curves.image = np.ascontiguousarray(rgb)
+        self.curves.image = figure_rgb(fig)
         self.curves.visible = True
         self.report.content = applied.result.report.constraint_table()
+        self._curves_of = applied
 
     def _say(self, text: str) -> None:
         self.error = ""
@@ -374,7 +380,8 @@ class StudioView:
 
     def _redraw(self) -> None:
         doc = self.doc
-        self.scene.draw(doc, doc.display())
+        with doc.locked():
+            self.scene.draw(doc, doc.display())
 
     def _panels(self) -> None:
         doc = self.doc
@@ -398,7 +405,7 @@ class StudioView:
             order = doc.rotation_order(sel)
             for s, axis, a in zip(self.angles, order, doc.euler(sel), strict=True):
                 s.label = f"{axis.upper()} rotation"
-                s.value = round(a, 1)
+                s.value = float(a)  # unrounded: moving one slider sends the others back
         if here is not None:
             self.window.value = here.window
             if here.ease is not None:
@@ -413,11 +420,24 @@ class StudioView:
             or "none"
         )
         self._layer_panel()
+        applied = doc.last_apply
+        if applied is None and self._curves_of is not None:  # its layer was undone
+            self.curves.visible = False
+            self.report.content = "Apply an IK edit to see its curves."
+            self._curves_of = None
+        elif applied is not None and applied is not self._curves_of:
+            self._curves()
         self.show_status()
 
     def _layer_panel(self) -> None:
+        """The layer rows: rebuilt when layers come or go, otherwise updated in place (so a
+        weight slider being dragged is not replaced under the pointer)."""
         doc = self.doc
-        if self._layers_shown == doc.layers:
+        shape = tuple((id(lay.layer), lay.name) for lay in doc.layers)
+        if self._layers_shown == shape:
+            for k, lay in enumerate(doc.layers):
+                on, w, _ = self._layer_handles[3 * k : 3 * k + 3]
+                on.value, w.value = lay.enabled, lay.weight
             return
         for h in self._layer_handles:
             h.remove()
@@ -435,13 +455,14 @@ class StudioView:
                 w.on_update(
                     self._guarded(
                         lambda e, i=i: (
-                            _from_user(e) and self.doc.set_layer_weight(i, e.target.value)
+                            _from_user(e)
+                            and self.doc.set_layer_weight(i, e.target.value, drag=True)
                         )
                     )
                 )
                 rm.on_click(self._guarded(lambda e, i=i: self.doc.delete_layer(i)))
                 self._layer_handles += [on, w, rm]
-        self._layers_shown = doc.layers
+        self._layers_shown = shape
 
     def show_status(self) -> None:
         doc = self.doc
@@ -496,11 +517,3 @@ class StudioView:
     def _note(self, text: str) -> None:
         self.note = text
         self.show_status()
-
-
-def _ancestors(skeleton, bone: int) -> set[int]:
-    out = {bone}
-    while skeleton.parents[bone] >= 0:
-        bone = skeleton.parents[bone]
-        out.add(bone)
-    return out
