@@ -658,7 +658,8 @@ class Document:
             raise StudioError(f"apply failed: {e}") from None
         name = self._new_name("IK edit")
         new = Layer(name, result.layer, "edit", report=result.report)
-        bones = self._curve_bones()
+        # the joints the edit panel draws curves of: the first target's two parents
+        bones = tuple(reversed(self.skeleton.ancestors(self.targets[0].bone)[:2])) or (0,)
         self._commit(
             dataclasses.replace(self._state, layers=(*self.layers, new), targets=()),
             f"apply {len(self.targets)} target(s)",
@@ -672,19 +673,6 @@ class Document:
         )
         self._changed("message")
         return new
-
-    def _curve_bones(self) -> tuple[int, ...]:
-        """The joints whose curves the edit panel draws: the first target's two parents."""
-        sk = self.skeleton
-        b = sk.index(self.targets[0].bone)
-        out = []
-        for _ in range(2):
-            p = sk.parents[b]
-            if p < 0:
-                break
-            out.insert(0, p)
-            b = p
-        return tuple(out) or (0,)
 
     # -- state for scripts, tests and the view ----------------------------------------------
 
