@@ -34,6 +34,7 @@ bench: $(TEST_STAMP)
 	$(BIN)/python -m benchmarks.bench_ik
 	$(BIN)/python -m benchmarks.bench_edit
 	$(BIN)/python -m benchmarks.bench_skinning
+	$(BIN)/python -m benchmarks.bench_studio
 
 lint: $(TEST_STAMP)
 	$(BIN)/ruff format --check src tests benchmarks
