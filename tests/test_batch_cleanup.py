@@ -150,13 +150,17 @@ def test_the_batch_writes_what_the_single_clip_function_gives(library, first_run
         assert r.converged, rel
 
 
-def test_find_contacts_equals_detect_contacts(library):
+def test_contacts_from_given_positions_equal_those_from_the_motion(library):
+    """`detect_contacts(..., positions=)` (what the job calls, with the chunked FK's
+    positions) finds the same contacts as from the motion alone."""
     root, lengths = library
     for rel in lengths:
         sk, m = load_bvh(root / rel)
         up = estimate_up(sk, m)
-        mine = batch.find_contacts(sk, _positions(sk, m), m.fps, up)
+        mine = detect_contacts(sk, m, up_axis=up, positions=_positions(sk, m))
         assert mine == detect_contacts(sk, m, up_axis=up), rel
+    with pytest.raises(ValueError, match="positions have 3 frames"):
+        detect_contacts(sk, m, up_axis=up, positions=_positions(sk, m)[:3])
 
 
 def test_compilations_are_one_set_per_rig_whatever_the_clip_lengths(library, first_run):

@@ -11,7 +11,6 @@ stop the run (its path and message are in the summary) and ends with a `Summary`
 from ._cleanup import Cleanup as Cleanup
 from ._cleanup import CleanupResult as CleanupResult
 from ._cleanup import cleanup_clip as cleanup_clip
-from ._cleanup import find_contacts as find_contacts
 from ._cleanup import foot_skate as foot_skate
 from ._cleanup import plant_pins as plant_pins
 from ._engine import Outcome as Outcome
@@ -34,7 +33,6 @@ __all__ = [
     "Cleanup",
     "CleanupResult",
     "cleanup_clip",
-    "find_contacts",
     "foot_skate",
     "plant_pins",
     "Summary",

@@ -36,14 +36,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..editing import Pin, contact_bones, edit
+from ..editing import Pin, contact_bones, detect_contacts, edit
 from ..ground import estimate_up
 from ..pose import Motion, Pose
 from ._engine import Outcome, compilations
 from ._fk import fk_frames
 from ._library import Clip, output_name
 
-__all__ = ["Cleanup", "CleanupResult", "cleanup_clip", "find_contacts", "foot_skate", "plant_pins"]
+__all__ = ["Cleanup", "CleanupResult", "cleanup_clip", "foot_skate", "plant_pins"]
 
 WINDOW = 512
 OVERLAP = 32
@@ -52,46 +52,6 @@ EASE = 0.15  # seconds: a skate correction is a fraction of a foot; it needs no 
 # (1e-3) leaves a wobble of that size, which adds up over a long contact
 TOL = 5e-4
 UP_FRAMES = 2000  # frames the up axis and height are estimated from (ground.estimate_up's cap)
-
-
-def find_contacts(
-    skeleton,
-    positions: np.ndarray,
-    fps: float,
-    up,
-    bones=None,
-    *,
-    height_tol: float | None = None,
-    speed_tol: float | None = None,
-    min_frames: int = 3,
-) -> list[Pin]:
-    """`jaxik.detect_contacts` on world positions already computed (`(frames, bones, 3)`):
-    the same rule (low: within `height_tol` of the bone's 2nd-percentile height; slow: under
-    `speed_tol`), defaults (0.02 and 0.3 standing heights per second) and result, without a
-    FK compiled for the clip's length."""
-    bones = contact_bones(skeleton) if bones is None else bones
-    h = up.height
-    height_tol = 0.02 * h if height_tol is None else float(height_tol)
-    speed_tol = 0.3 * h if speed_tol is None else float(speed_tol)
-    n = positions.shape[0]
-    pins: list[Pin] = []
-    if n == 0:
-        return pins
-    for name in bones:
-        b = skeleton.index(name)
-        p = positions[:, b]
-        height = p[:, up.axis]
-        vel = np.zeros(n)
-        if n > 1:
-            d = np.linalg.norm(np.diff(p, axis=0), axis=-1) * fps
-            vel[1:-1] = np.maximum(d[:-1], d[1:]) * 0.5 + np.minimum(d[:-1], d[1:]) * 0.5
-            vel[0], vel[-1] = d[0], d[-1]
-        low = np.percentile(height, 2)
-        contact = (height <= low + height_tol) & (vel <= speed_tol)
-        for start, stop in _runs(contact):
-            if stop - start >= min_frames:
-                pins.append(Pin(skeleton.names[b], (start, stop)))
-    return pins
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -283,7 +243,7 @@ def cleanup_clip(
     up = estimate_up(skeleton, Motion(pose(spread), motion.fps), up_axis)
     positions, _ = fk_frames(skeleton, pose(slice(None)))
     bones = contact_bones(skeleton)
-    contacts = find_contacts(skeleton, positions, motion.fps, up, bones)
+    contacts = detect_contacts(skeleton, motion, bones, up_axis=up, positions=positions)
     e = max(3, int(round(ease * motion.fps)))
     pins = plant_pins(skeleton, positions, contacts, up, float(e))
     before = foot_skate(skeleton, positions, contacts, up.axis)

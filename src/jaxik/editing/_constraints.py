@@ -172,6 +172,7 @@ def detect_contacts(
     speed_tol: float | None = None,
     min_frames: int = 3,
     up_axis: int | str | Up | None = None,
+    positions: np.ndarray | None = None,
 ) -> list[Pin]:
     """Find ground-contact ranges of `bones` (low and slow) and return them as `Pin`s.
 
@@ -180,7 +181,9 @@ def detect_contacts(
     than `speed_tol`. Defaults are relative to the character's standing height `H` and the
     up axis, both decided from the motion (`jaxik.ground.estimate_up`; `up_axis` overrides
     the axis): `height_tol = 0.02 H`, `speed_tol = 0.3 H` per second. Ranges shorter than
-    `min_frames` are dropped. `bones=None` takes `contact_bones(skeleton)`.
+    `min_frames` are dropped. `bones=None` takes `contact_bones(skeleton)`. `positions`:
+    the motion's world positions `(frames, bones, 3)` when already computed (no FK is run;
+    with an `Up` as `up_axis` nothing compiles, as a batch over clips of many lengths wants).
 
     **Returns:** one `Pin` (position `None`: the bone stays on its original path) per contact range.
     """
@@ -195,7 +198,11 @@ def detect_contacts(
     n = motion.num_frames
     if n == 0:
         return []
-    pos = np.asarray(jax.jit(fk)(skeleton, motion.pose).positions)[:, idx]
+    if positions is None:
+        positions = jax.jit(fk)(skeleton, motion.pose).positions
+    pos = np.asarray(positions)[:, idx]
+    if pos.shape[0] != n:
+        raise ValueError(f"positions have {pos.shape[0]} frames, the motion {n}")
     pins: list[Pin] = []
     for k, b in enumerate(idx):
         p = pos[:, k]
