@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 from collections import Counter
-from collections.abc import Sequence
 from dataclasses import replace
 
 from ._common import CLIError, add_command, load, x64
@@ -43,10 +42,6 @@ def _add_info(p: argparse.ArgumentParser) -> None:
         choices=("X", "Y", "Z"),
         help="the up axis to measure the height along (default: decided from the motion)",
     )
-
-
-def _rotation_order(channels: Sequence[str]) -> str:
-    return "".join(c[0].upper() for c in channels if c.endswith("rotation"))
 
 
 def _run_info(args: argparse.Namespace) -> int:
@@ -88,8 +83,10 @@ def _run_info(args: argparse.Namespace) -> int:
         verts = sum(int(m.vertices.shape[0]) for m in char.meshes)
         out.append(f"meshes:          {len(char.meshes)} ({verts} vertices)")
     if skeleton.channels is not None:
+        from ..io import rotation_axes
+
         channels = skeleton.channels
-        orders = Counter(_rotation_order(channels[i]) or "none" for i in joints)
+        orders = Counter(rotation_axes(channels[i]).upper() or "none" for i in joints)
         n_pos = sum(
             1 for i in joints[1:] if any(c.endswith("position") for c in channels[i])
         )  # non-root joints with position channels

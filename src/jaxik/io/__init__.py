@@ -5,6 +5,7 @@ Plain numpy (trimesh for plain meshes): nothing here is traced.
 """
 
 from ._binary import FormatError as FormatError
+from ._bvh_spec import rotation_axes as rotation_axes
 from .bvh import BVHError as BVHError
 from .bvh import format_bvh_string as format_bvh_string
 from .bvh import load_bvh as load_bvh

@@ -25,6 +25,12 @@ class BVHError(ValueError):
         super().__init__(f"{where}: {reason}" if where else reason)
 
 
+def rotation_axes(channels) -> str:
+    """The rotation axes of one bone's BVH channels, in file order and lower case
+    (`Zrotation Xrotation Yrotation` -> "zxy"); "" for a bone without rotation channels."""
+    return "".join(c[0].lower() for c in channels if c.lower().endswith("rotation"))
+
+
 def check_root_mode(root_offset: str) -> str:
     """`root_offset` if it is one of `ROOT_MODES`, else a `ValueError` naming it."""
     if root_offset not in ROOT_MODES:

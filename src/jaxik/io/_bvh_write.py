@@ -9,7 +9,7 @@ import numpy as np
 from .. import _npquat
 from ..pose import Motion
 from ..skeleton import Skeleton
-from ._bvh_spec import CANONICAL, CHANNEL_NAMES, BVHError, check_root_mode
+from ._bvh_spec import CANONICAL, CHANNEL_NAMES, BVHError, check_root_mode, rotation_axes
 
 _POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
 _DEFAULT_JOINT_CHANNELS = ("Zrotation", "Yrotation", "Xrotation")
@@ -162,7 +162,7 @@ def format_text(
                         f"{what} differs from its OFFSET by {dev[k]:.6g} at frame {k}",
                         where,
                     )
-        axes = "".join(c[0].lower() for c in chans if c.endswith("rotation"))
+        axes = rotation_axes(chans)
         if axes:
             angles, residual = _quat_to_angles(rot[:, i], axes)
         else:

@@ -30,7 +30,7 @@ from .. import _npquat
 from .._atomic import atomic_write
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
-from ._bvh_spec import CANONICAL, CHANNEL_NAMES, BVHError, check_root_mode
+from ._bvh_spec import CANONICAL, CHANNEL_NAMES, BVHError, check_root_mode, rotation_axes
 from ._bvh_write import format_text
 
 __all__ = [
@@ -250,7 +250,7 @@ def _name_bones(nodes: list[_Node], lex: _Lexer) -> list[str]:
 
 
 def _rotation_axes(node: _Node) -> str:
-    return "".join(c[0].lower() for c in node.channels if c.endswith("rotation"))
+    return rotation_axes(node.channels)
 
 
 def _next_content(lines: list[str], row: int) -> int:

@@ -11,6 +11,7 @@ import numpy as np
 from .. import solvers as ik
 from ..editing import Keyframes, Lock, Pin, Reach, default_solver
 from ..fk import fk_pose
+from ..io import rotation_axes
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
 from ..skinning import skin
@@ -77,8 +78,7 @@ def solve_live(
 def rotation_order(skeleton: Skeleton, bone: int) -> str:
     """A bone's Euler order from its BVH channels (`Zrotation Xrotation Yrotation` -> "zxy");
     "zyx" for a bone without three rotation channels."""
-    chans = skeleton.channels[bone] if skeleton.channels is not None else ()
-    order = "".join(c[0].lower() for c in chans if c.lower().endswith("rotation"))
+    order = rotation_axes(skeleton.channels[bone]) if skeleton.channels is not None else ""
     return order if len(order) == 3 and len(set(order)) == 3 else "zyx"
 
 
