@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 import pytest
 
+from jaxik.batch import compilations
 from jaxik.editing import Lock, Pin, Reach, detect_contacts, edit
 from jaxik.examples import default_character
 from jaxik.fk import fk_serial
@@ -104,19 +104,11 @@ def test_a_second_edit_compiles_nothing(walk_edit):
     moved = [
         Reach(r.bone, r.frame, tuple(np.asarray(r.position) + [0.05, -0.05, 0.0])) for r in reaches
     ]
-    compiles = []
-
-    def listen(event, seconds, **_):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(seconds)
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
-        second = edit(sk, m, [*moved, *pins, Lock("Neck"), Lock("Head")])
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
+    before_compiles = compilations()
+    second = edit(sk, m, [*moved, *pins, Lock("Neck"), Lock("Head")])
+    compiles = compilations() - before_compiles
     assert second.report.converged and len(second.report.levels) > 1
-    assert compiles == [], f"{len(compiles)} compilations in a repeated edit"
+    assert compiles == 0, f"{compiles} compilations in a repeated edit"
     hand = sk.index("RightHand")
     after = _positions(sk, second.motion)
     assert np.linalg.norm(after[40, hand] - moved[0].position) <= second.report.tol
@@ -131,20 +123,12 @@ def test_an_edit_at_other_frames_with_the_hands_swapped_compiles_nothing(walk_ed
         Reach("LeftHand", 37, tuple(before[37, sk.index("LeftHand")] + [0.05, 0.3, 0.2])),
         Reach("RightHand", 106, tuple(before[106, sk.index("RightHand")] + [0.05, 0.3, 0.2])),
     ]
-    compiles = []
-
-    def listen(event, seconds, **_):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(seconds)
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
-        second = edit(sk, m, [*moved, *pins, Lock("Neck"), Lock("Head")])
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
+    before_compiles = compilations()
+    second = edit(sk, m, [*moved, *pins, Lock("Neck"), Lock("Head")])
+    compiles = compilations() - before_compiles
     assert second.report.constrained_frames != first.report.constrained_frames
     assert second.report.converged
-    assert compiles == [], f"{len(compiles)} compilations in an edit of the same shape bucket"
+    assert compiles == 0, f"{compiles} compilations in an edit of the same shape bucket"
 
 
 def test_flat_skeleton_edits():
