@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from ..editing import Pin, contact_bones, detect_contacts, edit
+from ..editing._constraints import true_runs
 from ..ground import estimate_up
 from ..pose import Motion, Pose
 from ._engine import Outcome, compilations
@@ -52,12 +53,6 @@ EASE = 0.15  # seconds: a skate correction is a fraction of a foot; it needs no 
 # (1e-3) leaves a wobble of that size, which adds up over a long contact
 TOL = 5e-4
 UP_FRAMES = 2000  # frames the up axis and height are estimated from (ground.estimate_up's cap)
-
-
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """`(start, stop)` of every run of True."""
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
-    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
 def foot_skate(skeleton, positions: np.ndarray, contacts, up_axis: int) -> np.ndarray:
@@ -108,7 +103,7 @@ def plant_pins(skeleton, positions: np.ndarray, contacts, up, ease: float) -> li
         for c in contacts:
             if skeleton.index(c.bone) in group:
                 mask[c.frames[0] : c.frames[1]] = True
-        for a, b in _merged(_runs(mask), gap):
+        for a, b in _merged(true_runs(mask), gap):
             touching = [
                 bone
                 for bone in group
