@@ -1,6 +1,7 @@
 """Jobs over whole mocap libraries: `run(FK(), in_dir, out_dir)` is what `jaxik batch fk`
 does, `run(Cleanup(), in_dir, out_dir)` what `jaxik batch cleanup` does (foot skate removed,
-BVH out).
+BVH out), `run(IK(skeleton), in_dir, out_dir)` what `jaxik batch ik` does (a skeleton fitted
+to joint trajectories, BVH and residuals out).
 
 The engine (`run`) finds every .bvh/.ikf/.gltf/.glb under a folder, splits the files between
 processes, runs the job on each clip with few compilations, writes every output atomically,
@@ -20,11 +21,18 @@ from ._engine import distributed as distributed
 from ._engine import run as run
 from ._fk import FK as FK
 from ._fk import fk_frames as fk_frames
+from ._ik import IK as IK
+from ._ik import IKResult as IKResult
+from ._ik import fit_clip as fit_clip
+from ._ik import initial_pose as initial_pose
 from ._library import Clip as Clip
 from ._library import Manifest as Manifest
 from ._library import find_clips as find_clips
 from ._library import output_name as output_name
 from ._library import partition as partition
+from ._trajectories import Trajectories as Trajectories
+from ._trajectories import match_joints as match_joints
+from ._trajectories import read_trajectories as read_trajectories
 
 __all__ = [
     "run",
@@ -35,6 +43,13 @@ __all__ = [
     "cleanup_clip",
     "foot_skate",
     "plant_pins",
+    "IK",
+    "IKResult",
+    "fit_clip",
+    "initial_pose",
+    "Trajectories",
+    "read_trajectories",
+    "match_joints",
     "Summary",
     "Outcome",
     "Clip",

@@ -1,12 +1,14 @@
 """The batch engine: run one job over every clip of a library, in one process or several, with
 few compilations, atomic per-clip outputs, a resumable manifest, a progress bar and a summary.
 
-A job is an object with a `name`, `run_clip(character, clip, out_dir) -> Outcome` and
-optionally `programs()` (how many of its own programs this process has compiled); the
-engine finds the clips, splits them between processes, skips what `--resume` finds done,
-catches each clip's failure (reported by path and message, the run goes on), and counts XLA
-compilations (JAX's own monitoring events) so a run can show it compiled a handful of
-programs, not one per clip.
+A job is an object with a `name`, `run_clip(data, clip, out_dir) -> Outcome` and
+optionally `programs()` (how many of its own programs this process has compiled),
+`suffixes` (the files it reads; default `.bvh .ikf .gltf .glb`) and `load(clip)` (what
+`run_clip` receives; default the clip's `jaxik.io.load_character`). The engine finds the
+clips, splits them between processes, skips what `--resume` finds done, catches each clip's
+failure (reported by path and message, the run goes on), and counts XLA compilations (JAX's
+own monitoring events) so a run can show it compiled a handful of programs, not one per
+clip.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from pathlib import Path
 from queue import Empty
 
 from .._atomic import atomic_write
-from ._library import MANIFEST, Clip, Manifest, find_clips, partition
+from ._library import MANIFEST, SUFFIXES, Clip, Manifest, find_clips, partition
 
 __all__ = ["Outcome", "Summary", "run", "compilations", "distributed"]
 
@@ -41,7 +43,8 @@ class Outcome:
 @dataclasses.dataclass
 class Summary:
     """The end of a run: clips done, failed (path and message) and skipped, frames, seconds,
-    compilations, and the jobs' summed figures."""
+    compilations, and the jobs' figures (summed over clips; those named `max ...` take the
+    largest)."""
 
     job: str
     done: int = 0
@@ -62,7 +65,10 @@ class Summary:
         self.compilations += other.compilations
         self.programs += other.programs
         for k, v in other.metrics.items():
-            self.metrics[k] = self.metrics.get(k, 0.0) + v
+            if k in self.metrics and k.startswith("max "):
+                self.metrics[k] = max(self.metrics[k], v)
+            else:
+                self.metrics[k] = self.metrics.get(k, 0.0) + v
 
     @property
     def frames_per_second(self) -> float:
@@ -120,10 +126,16 @@ def _manifests(out_dir: Path, job: str) -> list[Manifest]:
     return found
 
 
-def _load(clip: Clip):
+def _load(job, clip: Clip):
+    if hasattr(job, "load"):
+        return job.load(clip)
     from ..io import load_character
 
     return load_character(clip.path)
+
+
+def _clips(job, in_dir: Path, out_dir: Path) -> list[Clip]:
+    return find_clips(in_dir, getattr(job, "suffixes", SUFFIXES), exclude=out_dir)
 
 
 def _one_process(
@@ -139,7 +151,7 @@ def _one_process(
     start = time.perf_counter()
     before = compilations()
     programs = job.programs() if hasattr(job, "programs") else 0
-    clips = partition(find_clips(in_dir, exclude=out_dir), index, count)
+    clips = partition(_clips(job, in_dir, out_dir), index, count)
     name = MANIFEST if count == 1 else f"manifest-{index}-of-{count}.json"
     previous = _manifests(out_dir, job.name) if resume else []
     mine = Manifest(out_dir, job.name, name)
@@ -156,7 +168,7 @@ def _one_process(
             continue
         t0 = time.perf_counter()
         try:
-            outcome = job.run_clip(_load(clip), clip, out_dir)
+            outcome = job.run_clip(_load(job, clip), clip, out_dir)
         except KeyboardInterrupt:
             raise
         except Exception as e:  # one bad clip never stops the run
@@ -272,7 +284,7 @@ def run(
     in_dir, out_dir = Path(in_dir), Path(out_dir)
     if jobs < 1:
         raise ValueError(f"jobs must be at least 1, got {jobs}")
-    clips = find_clips(in_dir, exclude=out_dir)
+    clips = _clips(job, in_dir, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     if process is not None:

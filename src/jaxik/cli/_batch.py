@@ -16,7 +16,7 @@ def add_parser(subparsers) -> None:
     add_command(
         subparsers,
         "batch",
-        "run a job over every .bvh/.ikf/.gltf/.glb under a folder (resumable, multi-process)",
+        "run a job over every clip under a folder (fk, cleanup, ik; resumable, multi-process)",
         _add_batch,
         _run_batch,
     )
@@ -98,6 +98,48 @@ def _add_batch(p: argparse.ArgumentParser) -> None:
     )
     cl.add_argument("--ik-steps", type=int, default=5, help="IK iterations per level (default 5)")
 
+    ik = jobs.add_parser(
+        "ik",
+        help="fit a skeleton to joint trajectories (.npz/.csv), written as BVH with residuals",
+        description="Fit the skeleton's rotations and root to every trajectory file of the "
+        "library: .npz (positions (frames, joints, 3) with names, as batch fk writes, or one "
+        "(frames, 3) array per joint), .csv (columns NAME.x NAME.y NAME.z, optional frame or "
+        "time column; an empty cell is a missing joint), or another rig's .bvh/.ikf/.gltf/.glb "
+        "(its joints' world positions). Joints match bones by name (namespace, case and "
+        "separators aside) or through --map. Each clip is written as BVH with its residuals "
+        "(.residuals.npz), and index.json lists the residuals per clip.",
+    )
+    _common_options(ik)
+    ik.add_argument(
+        "--skeleton", required=True, metavar="FILE", help="the rig to fit (.bvh, .ikf, .gltf, .glb)"
+    )
+    ik.add_argument(
+        "--map",
+        metavar="JSON",
+        help='a JSON object of joint names to bone names ({"left_wrist": "LeftHand", ...}; '
+        "null leaves a joint out)",
+    )
+    ik.add_argument(
+        "--scale",
+        default="1",
+        help="multiply the positions by this (e.g. 100 for metres onto a centimetre rig), or "
+        "'auto' for the skeleton's bone lengths over the trajectories' (default 1)",
+    )
+    ik.add_argument(
+        "--fps", type=float, help="frame rate when the files do not give one (default 30)"
+    )
+    ik.add_argument(
+        "--window", type=int, default=256, help="frames per solve (one compiled program; 256)"
+    )
+    ik.add_argument("--steps", type=int, default=20, help="solver iterations per frame (20)")
+    ik.add_argument(
+        "--tol",
+        type=float,
+        default=0.01,
+        metavar="SIZES",
+        help="residual, in skeleton sizes, beyond which a frame counts as off (default 0.01)",
+    )
+
 
 def _run_batch(args: argparse.Namespace) -> int:
     from .. import batch
@@ -122,6 +164,8 @@ def _run_batch(args: argparse.Namespace) -> int:
             )
         except ValueError as e:
             raise CLIError(str(e)) from None
+    elif args.job == "ik":
+        job = _ik_job(args)
     else:  # pragma: no cover - argparse only offers the jobs above
         raise CLIError(f"unknown job {args.job!r}")
     progress = not args.no_progress and sys.stderr.isatty()
@@ -136,3 +180,54 @@ def _run_batch(args: argparse.Namespace) -> int:
     )
     print(summary.text())
     return 1 if summary.failed else 0
+
+
+def _ik_job(args: argparse.Namespace):
+    import json
+
+    from .. import batch
+    from ..io import load_character
+
+    path = Path(args.skeleton)
+    try:
+        skeleton = load_character(path).skeleton
+    except (OSError, ValueError) as e:
+        raise CLIError(f"--skeleton: {e}") from None
+    mapping = None
+    if args.map:
+        try:
+            mapping = json.loads(Path(args.map).read_text())
+        except OSError as e:
+            raise CLIError(f"--map: cannot read {args.map}: {e.strerror or e}") from None
+        except json.JSONDecodeError as e:
+            raise CLIError(f"--map: {args.map} line {e.lineno}: not JSON ({e.msg})") from None
+        bad = not isinstance(mapping, dict) or any(
+            not isinstance(k, str) or not (v is None or isinstance(v, str))
+            for k, v in mapping.items()
+        )
+        if bad:
+            raise CLIError(f"--map: {args.map} must be a JSON object of joint names to bone names")
+        unknown = sorted(v for v in mapping.values() if v and v not in skeleton.names)
+        if unknown:
+            raise CLIError(
+                f"--map: {args.map} names bones the skeleton {path.name} lacks: "
+                f"{', '.join(unknown[:5])}"
+            )
+    scale = args.scale
+    if scale != "auto":
+        try:
+            scale = float(scale)
+        except ValueError:
+            raise CLIError(f"--scale must be a positive number or 'auto', got {scale!r}") from None
+    try:
+        return batch.IK(
+            skeleton,
+            mapping=mapping,
+            scale=scale,
+            fps=args.fps,
+            window=args.window,
+            steps=args.steps,
+            tol=args.tol,
+        )
+    except ValueError as e:
+        raise CLIError(str(e)) from None

@@ -1,0 +1,528 @@
+"""`batch ik`: a skeleton's rotations fitted to joint trajectories, written as BVH.
+
+**The fit** of one clip (`fit_clip`) has two stages:
+
+1. *A closed-form start.* The root gets the rigid rotation and translation that best carry
+   the rest pose's matched joints onto the frame's (Kabsch); then bone by bone, parents first,
+   each bone turns so that the rest directions to its nearest matched descendants point at
+   their targets (Kabsch again, on unit directions, with a small pull towards not turning, so
+   one direction gives the shortest arc and none leaves the bone as its parent carries it).
+   On trajectories of the same rig this already reproduces the pose; it starts every frame
+   near its answer, facing the right way, so the solver below never has to turn a body round.
+2. *Least squares.* `solve_clip` (Levenberg-Marquardt by default) moves every bone and the
+   root to minimise the distance of each matched bone to its target, with a light pull
+   towards the start (`rest_weight`, which fixes the twists positions cannot see). Frames run
+   in fixed windows of `window` frames (the last one padded), so a rig and joint set compile
+   one program, whatever the clips' lengths.
+
+A joint missing at a frame (NaN, or an empty CSV cell) is left out of that frame's fit.
+Joints are matched to bones by name (`match_joints`), or through a `mapping`.
+
+**Residuals**, per frame and joint: the distance from the fitted bone to its target, in the
+skeleton's units and in skeleton sizes (the rest pose's largest extent).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import io
+import math
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from .. import _npquat
+from .._atomic import atomic_write
+from ..pose import Motion, Pose
+from ._engine import Outcome, compilations
+from ._fk import fk_frames
+from ._library import SUFFIXES, Clip, output_name
+from ._trajectories import TRAJECTORY_SUFFIXES, Trajectories, match_joints, read_trajectories
+
+__all__ = ["IK", "IKResult", "fit_clip", "initial_pose"]
+
+WINDOW = 256
+SHORT = 32  # clips up to this many frames run in one window of this size
+STEPS = 20
+REST_WEIGHT = 1e-5
+_EPS = 1e-10  # the pull towards not turning, against unit-weight directions
+
+
+def _size(skeleton) -> float:
+    """The rest pose's largest extent: a length scale that does not depend on which way the
+    rest pose lies."""
+    return float(np.ptp(skeleton.rest_world_positions(), axis=0).max()) or 1.0
+
+
+def _anchors(skeleton, matched: set[int]) -> list[list[int]]:
+    """Per bone, its nearest matched descendants: for each child, the child if matched, else
+    the first matched bones down that child's branch."""
+    out: list[list[int]] = []
+    for b in range(skeleton.num_bones):
+        found: list[int] = []
+        stack = list(skeleton.children(b))
+        while stack:
+            c = stack.pop()
+            if c in matched:
+                found.append(c)
+            else:
+                stack.extend(skeleton.children(c))
+        out.append(sorted(found))
+    return out
+
+
+def _kabsch(u: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Per frame, the rotation matrix `R` maximising `sum_k w_k v_k . R u_k + eps tr(R)`
+    (`u, v (frames, k, 3)` directions, `w (frames, k)`): with one direction the shortest arc,
+    with none the identity."""
+    k = np.einsum("fk,fki,fkj->fij", w, u, v) + _EPS * np.eye(3)
+    uu, _, vt = np.linalg.svd(k)
+    r = np.einsum("fij,fjk->fik", vt.transpose(0, 2, 1), uu.transpose(0, 2, 1))
+    flip = np.linalg.det(r) < 0
+    if flip.any():
+        d = np.ones((len(r), 3))
+        d[flip, 2] = -1.0
+        r = np.einsum("fij,fj,fjk->fik", vt.transpose(0, 2, 1), d, uu.transpose(0, 2, 1))
+    return r
+
+
+def _unit(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = np.linalg.norm(x, axis=-1, keepdims=True)
+    ok = n[..., 0] > 0
+    return np.where(n > 0, x / np.where(n > 0, n, 1.0), 0.0), ok
+
+
+def _filled(skeleton, t: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Targets with each gap of a bone seen at other frames filled in: its offset from its
+    nearest matched ancestor interpolated linearly over time (held at the ends). Parents come
+    first, so an ancestor's own gaps are already filled."""
+    t = t.copy()
+    seen = valid.any(0)
+    frames = np.arange(len(t))
+    for b in range(skeleton.num_bones):
+        gap = ~valid[:, b]
+        if not seen[b] or not gap.any():
+            continue
+        a = next((a for a in skeleton.ancestors(b) if seen[a]), None)
+        base = 0.0 if a is None else t[:, a]
+        rel = t[:, b] - base
+        ok = valid[:, b] & (True if a is None else np.isfinite(t[:, a]).all(-1))
+        if not ok.any():
+            continue
+        for k in range(3):
+            rel[gap, k] = np.interp(frames[gap], frames[ok], rel[ok, k])
+        t[gap, b] = (rel + base)[gap]
+    return t
+
+
+def initial_pose(skeleton, targets: np.ndarray) -> Pose:
+    """The closed-form start of the fit (stage 1 above) for `targets (frames, bones, 3)`, NaN
+    where a bone has no target at a frame. numpy float64, no compilation.
+
+    A bone missing at some frames but seen at others is first filled in over its gaps (its
+    offset from its nearest matched ancestor, interpolated in time), so that its parent does
+    not turn towards a grandchild as if the bone between kept its rest pose."""
+    t = np.asarray(targets, np.float64)
+    frames, nb = t.shape[:2]
+    valid = np.isfinite(t).all(-1)
+    if not valid.all() and valid.any():
+        t = _filled(skeleton, t, valid)
+        valid = np.isfinite(t).all(-1)
+    t = np.where(valid[..., None], t, 0.0)
+    matched = set(np.flatnonzero(valid.any(0)).tolist())
+    rest_rot, rest_pos = skeleton.rest_world()
+    local_rest = _npquat.normalize(np.asarray(skeleton.rest_rotations, np.float64))
+    off = np.asarray(skeleton.offsets, np.float64)
+    size = _size(skeleton)
+    anchors = _anchors(skeleton, matched)
+
+    # the root: the rigid motion carrying the rest pose's matched bones onto the targets
+    w = valid.astype(np.float64)
+    count = np.maximum(w.sum(1, keepdims=True), 1.0)
+    c_t = (w[..., None] * t).sum(1) / count
+    c_r = (w[..., None] * rest_pos[None]).sum(1) / count
+    a = rest_pos[None] - c_r[:, None]
+    b = t - c_t[:, None]
+    k = np.einsum("fk,fki,fkj->fij", w, a, b) + 1e-12 * size * size * np.eye(3)
+    uu, _, vt = np.linalg.svd(k)
+    r = np.einsum("fij,fjk->fik", vt.transpose(0, 2, 1), uu.transpose(0, 2, 1))
+    flip = np.linalg.det(r) < 0
+    if flip.any():
+        d = np.ones((frames, 3))
+        d[flip, 2] = -1.0
+        r = np.einsum("fij,fj,fjk->fik", vt.transpose(0, 2, 1), d, uu.transpose(0, 2, 1))
+    rigid = _npquat.from_matrix(r)
+    root = c_t - np.einsum("fij,fj->fi", r, c_r)
+    if 0 in matched:
+        root = np.where(valid[:, :1], t[:, 0], root)
+
+    world_rot = np.empty((frames, nb, 4))
+    world_pos = np.empty((frames, nb, 3))
+    local = np.empty((frames, nb, 4))
+    for bone in range(nb):
+        p = skeleton.parents[bone]
+        if p < 0:
+            default = _npquat.multiply(rigid, local_rest[bone])
+            world_pos[:, bone] = root
+        else:
+            default = _npquat.multiply(world_rot[:, p], local_rest[bone])
+            world_pos[:, bone] = world_pos[:, p] + _npquat.rotate(world_rot[:, p], off[bone])
+        ds = anchors[bone]
+        turned = default
+        if ds:
+            # the rest directions to the anchors, in this bone's frame, then in the world
+            o = _npquat.rotate(_npquat.conjugate(rest_rot[bone]), rest_pos[ds] - rest_pos[bone])
+            u, ok_u = _unit(_npquat.rotate(default[:, None], o[None]))
+            v, ok_v = _unit(t[:, ds] - world_pos[:, bone, None])
+            ok = ok_v & ok_u & valid[:, ds] & (np.linalg.norm(o, axis=-1) > 1e-9 * size)
+            if ok.any():
+                turn = _npquat.from_matrix(_kabsch(u, v, ok.astype(np.float64)))
+                turned = _npquat.normalize(_npquat.multiply(turn, default))
+        world_rot[:, bone] = turned
+        local[:, bone] = (
+            turned if p < 0 else _npquat.multiply(_npquat.conjugate(world_rot[:, p]), turned)
+        )
+    return Pose(root, _npquat.normalize(local))
+
+
+@functools.cache
+def _program(steps: int):
+    import equinox as eqx
+
+    from ..solvers import solve_clip
+
+    @eqx.filter_jit
+    def fit(problem, pose, solver):
+        return solve_clip(problem, pose, solver, max_steps=steps).pose
+
+    return fit
+
+
+@dataclasses.dataclass
+class IKResult:
+    """One clip fitted.
+
+    - `motion`: the fitted motion.
+    - `residuals (frames, joints)`: the distance of each matched bone to its target, NaN where
+      the joint is missing.
+    - `joints`, `bones`: the matched joint and bone names, in the same order; `ignored`: the
+      joints matching no bone, or never seen.
+    - `scale`: what the trajectories were multiplied by; `size`: the skeleton's rest extent.
+    - `mismatch`: the largest relative difference between a matched segment's length in the
+      rest pose and in the scaled trajectories (median over frames).
+    - `windows`: the windows solved; `compiled`: how many of them compiled.
+    """
+
+    motion: Motion
+    residuals: np.ndarray
+    joints: tuple[str, ...]
+    bones: tuple[str, ...]
+    ignored: tuple[str, ...]
+    scale: float
+    size: float
+    mismatch: float
+    windows: int
+    compiled: int
+
+    def rms(self) -> float:
+        r = self.residuals[np.isfinite(self.residuals)]
+        return float(np.sqrt(np.mean(r * r))) if r.size else 0.0
+
+    def max(self) -> float:
+        r = self.residuals[np.isfinite(self.residuals)]
+        return float(r.max()) if r.size else 0.0
+
+    def frames_over(self, tol: float) -> int:
+        """Frames where some joint is further than `tol` (skeleton units) from its target."""
+        return int((np.nan_to_num(self.residuals, nan=0.0) > tol).any(1).sum())
+
+
+def _segments(skeleton, bones: list[int]) -> list[tuple[int, int]]:
+    """Pairs (matched bone, its nearest matched ancestor)."""
+    chosen = set(bones)
+    out = []
+    for b in bones:
+        for a in skeleton.ancestors(b):
+            if a in chosen:
+                out.append((a, b))
+                break
+    return out
+
+
+def _lengths(skeleton, targets: np.ndarray, pairs) -> tuple[np.ndarray, np.ndarray]:
+    """Per segment, its rest length and its median length in `targets (frames, bones, 3)`."""
+    rest = skeleton.rest_world_positions()
+    r = np.asarray([np.linalg.norm(rest[b] - rest[a]) for a, b in pairs])
+    d = np.linalg.norm(
+        targets[:, [b for _, b in pairs]] - targets[:, [a for a, _ in pairs]], axis=-1
+    )
+    with np.errstate(all="ignore"):
+        m = np.asarray(
+            [
+                np.nanmedian(d[:, k]) if np.isfinite(d[:, k]).any() else np.nan
+                for k in range(len(pairs))
+            ]
+        )
+    return r, m
+
+
+def fit_clip(
+    skeleton,
+    trajectories: Trajectories,
+    *,
+    mapping: Mapping[str, str | None] | None = None,
+    scale: float | str = 1.0,
+    fps: float | None = None,
+    window: int = WINDOW,
+    steps: int = STEPS,
+    rest_weight: float = REST_WEIGHT,
+    solver=None,
+    source: str = "trajectories",
+) -> IKResult:
+    """Fit `skeleton`'s rotations (and root position) to `trajectories` (see the module's
+    docstring).
+
+    **Arguments:**
+    - `mapping`: `{joint: bone}` for joints whose names do not match (see `match_joints`).
+    - `scale`: factor the positions are multiplied by before fitting (e.g. 100 for metres onto
+      a centimetre rig), or `"auto"`: the median ratio of the skeleton's segment lengths to
+      the trajectories'.
+    - `fps`: the motion's rate when the trajectories do not carry one (default 30).
+    - `window`: frames per `solve_clip` call; `steps`: solver iterations per frame.
+    - `rest_weight`: the pull towards the closed-form start; `solver`: default
+      `LevenbergMarquardt()`.
+    - `source`: the name used in error messages (the file).
+    """
+    from ..solvers import LevenbergMarquardt, PositionTarget, Problem
+
+    if window < 1 or steps < 1:
+        raise ValueError(f"window and steps must be positive, got {window} and {steps}")
+    pairs, ignored = match_joints(skeleton, trajectories.names, mapping, source)
+    n = trajectories.num_frames
+    if n == 0:
+        raise ValueError(f"{source}: no frames")
+    # A joint never seen stays a target, off at every frame: clips of a library that lack a
+    # joint here and there share one program. It is reported with the unmatched ones.
+    seen = np.isfinite(trajectories.positions).all(-1).any(0)
+    ignored += [trajectories.names[j] for j, _ in pairs if not seen[j]]
+    if not any(seen[j] for j, _ in pairs):
+        raise ValueError(f"{source}: no matched joint has a finite position at any frame")
+    bones = [b for _, b in pairs]
+    raw = trajectories.positions[:, [j for j, _ in pairs]]
+    full = np.full((n, skeleton.num_bones, 3), np.nan)
+    full[:, bones] = raw
+    segs = _segments(skeleton, bones)
+    rest_len, traj_len = _lengths(skeleton, full, segs)
+    size = _size(skeleton)
+    use = (rest_len > 1e-6 * size) & np.isfinite(traj_len) & (traj_len > 0)
+    if scale == "auto":
+        if not use.any():
+            raise ValueError(
+                f"{source}: scale 'auto' needs two matched joints on one branch of the "
+                "skeleton at some distance; give the scale"
+            )
+        factor = float(np.median(rest_len[use] / traj_len[use]))
+    else:
+        factor = float(scale)
+        if not (math.isfinite(factor) and factor > 0):
+            raise ValueError(f"scale must be a positive number or 'auto', got {scale!r}")
+    mismatch = (
+        float(np.max(np.abs(factor * traj_len[use] / rest_len[use] - 1.0))) if use.any() else 0.0
+    )
+    full *= factor
+    start = initial_pose(skeleton, full)
+    valid = np.isfinite(full[:, bones]).all(-1)
+    goal = np.where(valid[..., None], full[:, bones], 0.0)
+
+    import jax.numpy as jnp
+
+    solver = LevenbergMarquardt() if solver is None else solver
+    program = _program(int(steps))
+    size_w = min(window, SHORT) if n <= SHORT else window
+    dtype = jnp.result_type(float)
+    sk = skeleton
+    out_root = np.empty((n, 3))
+    out_rot = np.empty((n, skeleton.num_bones, 4))
+    windows = compiled = 0
+    for a in range(0, n, size_w):
+        b = min(a + size_w, n)
+        idx = np.minimum(np.arange(a, a + size_w), n - 1)  # pad with the last frame
+        targets = [
+            PositionTarget(
+                bone, jnp.asarray(goal[idx, k], dtype), jnp.asarray(valid[idx, k], dtype)
+            )
+            for k, bone in enumerate(bones)
+        ]
+        problem = Problem(sk, targets, rest_weight=rest_weight, scale=size)
+        pose0 = Pose(
+            jnp.asarray(start.root_position[idx], dtype), jnp.asarray(start.rotations[idx], dtype)
+        )
+        before = compilations()
+        pose = program(problem, pose0, solver)
+        compiled += compilations() > before
+        windows += 1
+        out_root[a:b] = np.asarray(pose.root_position)[: b - a]
+        out_rot[a:b] = np.asarray(pose.rotations)[: b - a]
+    motion = Motion(Pose(out_root, _npquat.normalize(out_rot)), fps or trajectories.fps or 30.0)
+    fitted, _ = fk_frames(skeleton, motion.pose)
+    res = np.linalg.norm(np.asarray(fitted, np.float64)[:, bones] - full[:, bones], axis=-1)
+    res = np.where(valid, res, np.nan)
+    shown = [k for k, (j, _) in enumerate(pairs) if seen[j]]
+    res, pairs = res[:, shown], [pairs[k] for k in shown]
+    bones = [b for _, b in pairs]
+    return IKResult(
+        motion,
+        res,
+        tuple(trajectories.names[j] for j, _ in pairs),
+        tuple(skeleton.names[b] for b in bones),
+        tuple(ignored),
+        factor,
+        size,
+        mismatch,
+        windows,
+        compiled,
+    )
+
+
+def _npz_bytes(**arrays) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+# windows in this process whose solve compiled (a rig's first, or a new joint set)
+_COMPILED = [0]
+
+
+class IK:
+    """The `batch ik` job: every trajectory file fitted onto one skeleton (`fit_clip`),
+    written as BVH (`a.npz` -> `a.npz.bvh`, as `output_name` says) with its residuals
+    (`a.npz.residuals.npz`: `residuals (frames, joints)`, `joints`, `bones`). The manifest and
+    `index.json` list per clip the joints used and left out, the scale, the bone-length
+    mismatch and the residuals (RMS, 95th percentile, largest, the worst joint, frames off by
+    more than `tol`), in skeleton units and sizes; the summary adds them up.
+
+    **Arguments:**
+    - `skeleton`: the `Skeleton` to fit (`jaxik.io.load_character(path).skeleton`; the
+      output BVH keeps its channel layout).
+    - `tol`: the residual, as a fraction of the skeleton's size, beyond which a frame counts
+      as off (default 0.01).
+    - the rest as `fit_clip`.
+    """
+
+    name = "ik"
+    suffixes = TRAJECTORY_SUFFIXES + SUFFIXES
+
+    @staticmethod
+    def programs() -> int:
+        """Windows in this process so far whose solve compiled (one per rig, joint set and
+        window size; measured with `compilations`)."""
+        return _COMPILED[0]
+
+    def __init__(
+        self,
+        skeleton,
+        *,
+        mapping: Mapping[str, str | None] | None = None,
+        scale: float | str = 1.0,
+        fps: float | None = None,
+        window: int = WINDOW,
+        steps: int = STEPS,
+        rest_weight: float = REST_WEIGHT,
+        tol: float = 0.01,
+    ):
+        if window < 1:
+            raise ValueError(f"window must be a positive number of frames, got {window}")
+        if steps < 1:
+            raise ValueError(f"steps must be at least 1, got {steps}")
+        if scale != "auto" and not (isinstance(scale, int | float) and scale > 0):
+            raise ValueError(f"scale must be a positive number or 'auto', got {scale!r}")
+        if fps is not None and not (math.isfinite(fps) and fps > 0):
+            raise ValueError(f"fps must be a positive number, got {fps}")
+        if not (math.isfinite(tol) and tol > 0):
+            raise ValueError(f"tol must be a positive fraction of the skeleton's size, got {tol}")
+        if rest_weight < 0:
+            raise ValueError(f"rest_weight must be non-negative, got {rest_weight}")
+        self.skeleton = skeleton
+        self.tol = float(tol)
+        self.options = dict(
+            mapping=dict(mapping or {}),
+            scale=scale,
+            fps=fps,
+            window=int(window),
+            steps=int(steps),
+            rest_weight=float(rest_weight),
+        )
+
+    def load(self, clip: Clip):
+        return read_trajectories(clip.path)
+
+    def run_clip(self, trajectories, clip: Clip, out_dir: Path) -> Outcome:
+        from ..io import save_bvh
+
+        sk = self.skeleton
+        several = len(trajectories) > 1
+        outputs, frames, motions = [], 0, []
+        metrics = {"joint frames": 0.0, "frames off": 0.0}
+        for name, traj in trajectories.items():
+            r = fit_clip(sk, traj, source=clip.rel, **self.options)
+            _COMPILED[0] += r.compiled
+            rel = output_name(clip.rel, name if several else None, ".bvh")
+            res_rel = output_name(clip.rel, name if several else None, ".residuals.npz")
+            for target in (rel, res_rel):
+                (Path(out_dir) / target).parent.mkdir(parents=True, exist_ok=True)
+            save_bvh(Path(out_dir) / rel, sk, _with_offsets(sk, r.motion))
+            atomic_write(
+                Path(out_dir) / res_rel,
+                _npz_bytes(
+                    residuals=r.residuals.astype(np.float32),
+                    joints=np.asarray(r.joints),
+                    bones=np.asarray(r.bones),
+                ),
+                "residuals",
+            )
+            outputs += [rel, res_rel]
+            frames += traj.num_frames
+            finite = r.residuals[np.isfinite(r.residuals)]
+            worst = np.nan_to_num(r.residuals, nan=-1.0).max(0)
+            off = r.frames_over(self.tol * r.size)
+            motions.append(
+                {
+                    "animation": name,
+                    "frames": traj.num_frames,
+                    "joints": len(r.joints),
+                    "ignored": list(r.ignored),
+                    "scale": round(r.scale, 9),
+                    "length_mismatch": round(r.mismatch, 6),
+                    "size": round(r.size, 6),
+                    "residual_rms": round(r.rms(), 6),
+                    "residual_p95": round(float(np.percentile(finite, 95)), 6)
+                    if finite.size
+                    else 0.0,
+                    "residual_max": round(r.max(), 6),
+                    "residual_max_sizes": round(r.max() / r.size, 6),
+                    "worst_joint": r.joints[int(worst.argmax())],
+                    "frames_off": off,
+                    "windows": r.windows,
+                    "windows_compiled": r.compiled,
+                }
+            )
+            metrics["joint frames"] += float(finite.size)
+            metrics["frames off"] += off
+            metrics["max residual (sizes)"] = max(
+                metrics.get("max residual (sizes)", 0.0), r.max() / r.size
+            )
+        return Outcome(outputs, frames, metrics, info={"motions": motions})
+
+
+def _with_offsets(skeleton, motion: Motion) -> Motion:
+    """The motion with the skeleton's offsets as translations when the skeleton has position
+    channels below the root (a BVH then writes them; the fit keeps every bone's length)."""
+    chans = skeleton.channels
+    if chans is None or not any(c.endswith("position") for cs in chans[1:] for c in cs):
+        return motion
+    off = np.asarray(skeleton.offsets, np.float64)
+    trans = np.broadcast_to(off, (motion.num_frames, *off.shape)).copy()
+    return Motion(Pose(motion.pose.root_position, motion.pose.rotations, trans), motion.fps)

@@ -1,0 +1,257 @@
+"""Joint trajectories, the input of `batch ik`: named 3D positions per frame, read from `.npz`
+or `.csv` (a pose estimator's output, another rig's joints), or computed from a character
+file's motion; and how their names are matched to a skeleton's bones."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import math
+import os
+import re
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["Trajectories", "read_trajectories", "match_joints", "TRAJECTORY_SUFFIXES"]
+
+TRAJECTORY_SUFFIXES = (".npz", ".csv")
+_NAME_KEYS = ("names", "joints", "bones")
+_TIME_COLUMNS = ("frame", "time", "t", "timestamp", "seconds")
+_AXIS_COLUMN = re.compile(r"^(.*?)[\s._:/-]*\(?([xyzXYZ])\)?$")
+
+
+@dataclasses.dataclass(frozen=True)
+class Trajectories:
+    """Named joint positions over a clip.
+
+    - `names`: one name per joint.
+    - `positions`: `(frames, joints, 3)` float64; NaN where a joint is missing at a frame
+      (an occluded keypoint): such a frame's fit leaves that joint out.
+    - `fps`: frames per second, `None` when the file does not say.
+    """
+
+    names: tuple[str, ...]
+    positions: np.ndarray
+    fps: float | None = None
+
+    def __post_init__(self):
+        p = self.positions
+        if p.ndim != 3 or p.shape[2] != 3 or p.shape[1] != len(self.names):
+            raise ValueError(
+                f"positions must be (frames, {len(self.names)} joints, 3), got {p.shape}"
+            )
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.positions.shape[0])
+
+
+def _fail(path, message: str) -> ValueError:
+    return ValueError(f"{path}: {message}")
+
+
+def _fps(value, path) -> float | None:
+    if value is None:
+        return None
+    fps = float(np.asarray(value).reshape(-1)[0]) if np.size(value) else float("nan")
+    if not (math.isfinite(fps) and fps > 0):
+        raise _fail(path, f"fps must be a positive number, got {fps}")
+    return fps
+
+
+def _npz(path: Path) -> Trajectories:
+    raw = path.read_bytes()  # one read: the file may change under a resumed run
+    try:
+        data = np.load(io.BytesIO(raw), allow_pickle=False)
+        arrays = {k: data[k] for k in data.files}
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
+        msg = str(e)
+        if "allow_pickle" in msg or "Object arrays" in msg:
+            msg = "it holds Python objects (pickled data), which are not read"
+        raise _fail(path, f"not a readable .npz of joint positions: {msg}") from None
+    fps = _fps(arrays.pop("fps", None), path)
+    if "positions" in arrays:
+        pos = np.asarray(arrays["positions"])
+        key = next((k for k in _NAME_KEYS if k in arrays), None)
+        if key is None:
+            raise _fail(path, f"'positions' needs the joints' names beside it ({_NAME_KEYS})")
+        names = tuple(str(n) for n in np.asarray(arrays[key]).reshape(-1))
+        if pos.ndim != 3 or pos.shape[2] != 3 or pos.shape[1] != len(names):
+            raise _fail(
+                path,
+                f"'positions' must be (frames, {len(names)} joints, 3) for the "
+                f"{len(names)} names in {key!r}, got {pos.shape}",
+            )
+    else:
+        joints = {k: np.asarray(v) for k, v in arrays.items() if np.asarray(v).ndim == 2}
+        joints = {k: v for k, v in joints.items() if v.shape[1] == 3}
+        if not joints:
+            raise _fail(
+                path,
+                "found no joint positions: expected 'positions' (frames, joints, 3) with "
+                "'names', or one (frames, 3) array per joint",
+            )
+        lengths = {v.shape[0] for v in joints.values()}
+        if len(lengths) > 1:
+            raise _fail(path, f"the joints' arrays have different frame counts {sorted(lengths)}")
+        names = tuple(joints)
+        pos = np.stack([joints[n] for n in names], axis=1)
+    if not np.issubdtype(pos.dtype, np.number):
+        raise _fail(path, f"positions are {pos.dtype}, not numbers")
+    return Trajectories(names, np.asarray(pos, np.float64), fps)
+
+
+def _csv(path: Path) -> Trajectories:
+    text = path.read_bytes().decode("utf-8-sig", errors="replace")
+    rows = [(k + 1, r) for k, r in enumerate(csv.reader(io.StringIO(text)))]
+    rows = [(k, r) for k, r in rows if r and not r[0].lstrip().startswith("#")]
+    if not rows:
+        raise _fail(path, "empty file, expected a header of joint columns (Hips.x, Hips.y, ...)")
+    header_line, header = rows[0]
+    header = [h.strip() for h in header]
+    time_col = None
+    joints: dict[str, dict[str, int]] = {}
+    for c, h in enumerate(header):
+        if h.lower() in _TIME_COLUMNS and time_col is None:
+            time_col = c
+            continue
+        m = _AXIS_COLUMN.match(h)
+        if not m or not m.group(1):
+            raise _fail(
+                path,
+                f"line {header_line}: column {c + 1} {h!r} is not a joint coordinate "
+                "(NAME.x, NAME_y, NAME:z, ...) nor a frame/time column",
+            )
+        axes = joints.setdefault(m.group(1), {})
+        axis = m.group(2).lower()
+        if axis in axes:
+            raise _fail(path, f"line {header_line}: {m.group(1)} has two {axis} columns")
+        axes[axis] = c
+    incomplete = [n for n, a in joints.items() if set(a) != {"x", "y", "z"}]
+    if incomplete:
+        n = incomplete[0]
+        raise _fail(
+            path, f"line {header_line}: joint {n!r} has columns {sorted(joints[n])}, needs x, y, z"
+        )
+    if not joints:
+        raise _fail(path, f"line {header_line}: no joint columns")
+    data = np.empty((len(rows) - 1, len(header)))
+    for i, (line, r) in enumerate(rows[1:]):
+        if len(r) != len(header):
+            raise _fail(path, f"line {line}: {len(r)} values, the header has {len(header)}")
+        for c, v in enumerate(r):
+            v = v.strip()
+            try:
+                data[i, c] = float(v) if v else math.nan  # an empty cell: a missing joint
+            except ValueError:
+                raise _fail(path, f"line {line}: {header[c]} is {v!r}, not a number") from None
+    names = tuple(joints)
+    cols = np.asarray([[joints[n][a] for a in "xyz"] for n in names])
+    fps = None
+    if time_col is not None and header[time_col].lower() != "frame" and len(data) > 1:
+        dt = np.diff(data[:, time_col])
+        step = float(np.median(dt)) if np.isfinite(dt).all() else math.nan
+        if not step > 0:
+            raise _fail(path, f"the {header[time_col]!r} column does not increase")
+        fps = 1.0 / step
+    return Trajectories(names, data[:, cols], fps)
+
+
+def read_trajectories(path: str | os.PathLike) -> dict[str | None, Trajectories]:
+    """The joint trajectories in a file, by animation (`None` for a file of one clip).
+
+    - `.npz`: `positions (frames, joints, 3)` with the joints' `names` (or `joints`, or
+      `bones`, as `batch fk` writes), or one `(frames, 3)` array per joint named by its key;
+      optional `fps`. Never unpickled.
+    - `.csv`: a header of coordinate columns `NAME.x, NAME.y, NAME.z` (also `_x`, `:x`, ` x`,
+      `(x)`), optionally a `frame` or `time` column (seconds: sets the fps); one row per frame;
+      an empty cell is a missing joint.
+    - `.bvh`, `.ikf`, `.gltf`, `.glb`: every bone's world positions over each animation
+      (another rig's joints).
+
+    **Raises:** `ValueError` naming the file (and the line, for CSV) and what is wrong.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        return {None: _npz(path)}
+    if suffix == ".csv":
+        return {None: _csv(path)}
+    from ..io import load_character
+    from ._fk import fk_frames
+
+    character = load_character(path)
+    if not character.animations:
+        raise _fail(path, "has no motion, only a rest pose")
+    sk = character.skeleton
+    several = len(character.animations) > 1
+    out: dict[str | None, Trajectories] = {}
+    for name, motion in character.animations.items():
+        pos, _ = fk_frames(sk, motion.pose)
+        out[name if several else None] = Trajectories(
+            sk.names, np.asarray(pos, np.float64), float(motion.fps)
+        )
+    return out
+
+
+def _key(name: str) -> str:
+    """A name as matching compares it: no namespace (`mixamorig:`), case or separators."""
+    return re.sub(r"[^0-9a-z]", "", name.rsplit(":", 1)[-1].lower())
+
+
+def match_joints(
+    skeleton, names, mapping: Mapping[str, str | None] | None = None, source: str = "trajectories"
+) -> tuple[list[tuple[int, int]], list[str]]:
+    """Pairs `(joint index, bone index)` of the trajectories' joints that name a bone, and the
+    names of the joints left out.
+
+    A joint matches the bone of its exact name, else the one bone whose name is the same
+    without namespace, case and separators (`mixamorig:LeftArm` = `left_arm`). `mapping`
+    (`{joint: bone}`, a bone of `None` or `""` leaves the joint out) comes first.
+
+    **Raises:** `ValueError` when a mapping names a bone the skeleton lacks, two joints land
+    on one bone, or no joint names a bone.
+    """
+    mapping = dict(mapping or {})
+    bones = {n: i for i, n in enumerate(skeleton.names)}
+    keyed: dict[str, list[int]] = {}
+    for i, n in enumerate(skeleton.names):
+        keyed.setdefault(_key(n), []).append(i)
+    pairs, ignored, taken = [], [], {}
+    for j, name in enumerate(names):
+        if name in mapping:
+            target = mapping[name]
+            if not target:
+                ignored.append(name)
+                continue
+            if target not in bones:
+                raise ValueError(
+                    f"the mapping sends {name!r} to {target!r}, which is not a bone of the "
+                    f"skeleton (bones: {', '.join(skeleton.names[:8])}, ...)"
+                )
+            b = bones[target]
+        elif name in bones:
+            b = bones[name]
+        elif len(keyed.get(_key(name), ())) == 1:
+            b = keyed[_key(name)][0]
+        else:
+            ignored.append(name)
+            continue
+        if b in taken:
+            raise ValueError(
+                f"{source}: joints {taken[b]!r} and {name!r} both match bone "
+                f"{skeleton.names[b]!r}; map one of them elsewhere (or to null)"
+            )
+        taken[b] = name
+        pairs.append((j, b))
+    if not pairs:
+        shown = ", ".join(list(names)[:6]) + (", ..." if len(names) > 6 else "")
+        raise ValueError(
+            f"{source}: none of the {len(names)} joints ({shown}) names a bone of the skeleton "
+            f"({', '.join(skeleton.names[:6])}, ...); give a mapping of joint names to bones"
+        )
+    return pairs, ignored
