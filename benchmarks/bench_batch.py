@@ -11,6 +11,11 @@ times `batch cleanup` end to end (read, contacts, windowed edits, write BVH) aga
 work clip by clip with one `jaxik edit`-style call per clip (`edit` on the whole clip with the
 same pins: every new clip length and contact layout compiles again), with the skate before and
 after. `--skip-fk` leaves out the FK part.
+
+`--ik N` (N trajectory files of `--ik-min`..`--ik-max` frames: the CMU take's joint positions
+with 0.5 % of its size of noise and 5 % of the joints missing at random, as a pose estimator
+gives) times `batch ik` onto the CMU rig end to end (read .npz, fit, write BVH and residuals)
+against the same fit clip by clip in one window per clip (every new length compiles again).
 """
 
 from __future__ import annotations
@@ -159,6 +164,70 @@ def bench_cleanup(tmp: Path, clips: int, lo: int, hi: int, figures: dict) -> Non
     }
 
 
+def make_trajectories(folder: Path, clips: int, lo: int, hi: int, seed: int = 2):
+    """`clips` .npz trajectory files from the CMU take; returns (skeleton, frames)."""
+    rng = np.random.default_rng(seed)
+    sk, m = load_bvh(BVH / SOURCES[0])
+    pos, _ = batch.fk_frames(sk, m.pose)
+    size = float(np.ptp(sk.rest_world_positions(), axis=0).max())
+    folder.mkdir(parents=True, exist_ok=True)
+    total = 0
+    for k in range(clips):
+        n = int(rng.integers(lo, hi + 1))
+        p = pos[(int(rng.integers(m.num_frames)) + np.arange(n)) % m.num_frames].astype(float)
+        p += rng.normal(scale=0.005 * size, size=p.shape)
+        p[rng.random(p.shape[:2]) < 0.05] = np.nan
+        np.savez(folder / f"take{k:04d}.npz", positions=p, names=np.asarray(sk.names), fps=m.fps)
+        total += n
+    return sk, total
+
+
+def bench_ik(tmp: Path, clips: int, lo: int, hi: int, figures: dict) -> None:
+    lib = tmp / "trajectories"
+    sk, frames = make_trajectories(lib, clips, lo, hi)
+    print(f"ik library: {clips} trajectory files, {frames:,} frames")
+    cmd = [
+        sys.executable,
+        "-c",
+        "import sys, json; from jaxik import batch; from jaxik.io import load_bvh; "
+        f"sk = load_bvh({str(BVH / SOURCES[0])!r})[0]; "
+        f"s = batch.run(batch.IK(sk), {str(lib)!r}, {str(tmp / 'fitted')!r}); "
+        "print(s.text(), file=sys.stderr); print(json.dumps([s.seconds, s.frames, s.programs, "
+        "s.compilations, len(s.failed), s.metrics]))",
+    ]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    print(done.stderr.strip())
+    secs, n, programs, compiles, failed, metrics = json.loads(done.stdout.splitlines()[-1])
+    t0 = time.perf_counter()
+    before = batch.compilations()
+    worst = 0.0
+    for path in sorted(lib.glob("*.npz")):
+        traj = batch.read_trajectories(path)[None]
+        r = batch.fit_clip(sk, traj, window=traj.num_frames)
+        worst = max(worst, r.max() / r.size)
+    base_s, base_compiles = time.perf_counter() - t0, batch.compilations() - before
+    print(
+        f"ik clip by clip (one window per clip): {base_s:.1f} s, {frames / base_s:,.0f} "
+        f"frames/s, {base_compiles} XLA compilations, largest residual {worst:.4f} sizes"
+    )
+    print(
+        f"batch ik, 1 process: {secs:.1f} s, {n / secs:,.0f} frames/s "
+        f"({base_s / secs:.2f}x clip by clip), {programs} window fits compiled, "
+        f"{compiles} XLA compilations, {failed} failed; largest residual "
+        f"{metrics.get('max residual (sizes)', 0):.4f} sizes"
+    )
+    figures["ik"] = {
+        "clips": clips,
+        "frames": frames,
+        "batch_s": secs,
+        "batch_programs": programs,
+        "batch_compilations": compiles,
+        "batch_metrics": metrics,
+        "baseline_s": base_s,
+        "baseline_compilations": base_compiles,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--clips", type=int, default=200)
@@ -168,13 +237,18 @@ def main() -> None:
     ap.add_argument("--cleanup", type=int, default=0, metavar="CLIPS", help="also bench cleanup")
     ap.add_argument("--cleanup-min", type=int, default=600)
     ap.add_argument("--cleanup-max", type=int, default=2400)
-    ap.add_argument("--skip-fk", action="store_true", help="only the cleanup part")
+    ap.add_argument("--ik", type=int, default=0, metavar="CLIPS", help="also bench batch ik")
+    ap.add_argument("--ik-min", type=int, default=300)
+    ap.add_argument("--ik-max", type=int, default=3000)
+    ap.add_argument("--skip-fk", action="store_true", help="only the cleanup and ik parts")
     args = ap.parse_args()
     figures: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         if args.cleanup:
             bench_cleanup(tmp, args.cleanup, args.cleanup_min, args.cleanup_max, figures)
+        if args.ik:
+            bench_ik(tmp, args.ik, args.ik_min, args.ik_max, figures)
         if not args.skip_fk:
             bench_fk(tmp, args, figures)
     figures.update(machine=platform.processor() or platform.machine(), jax=jax.__version__)

@@ -45,7 +45,7 @@ __all__ = ["IK", "IKResult", "fit_clip", "initial_pose"]
 
 WINDOW = 256
 SHORT = 32  # clips up to this many frames run in one window of this size
-STEPS = 20
+STEPS = 5  # from the closed-form start, 5 steps give 99.9 % of what 20 do (cross-rig walk)
 REST_WEIGHT = 1e-5
 _EPS = 1e-10  # the pull towards not turning, against unit-weight directions
 

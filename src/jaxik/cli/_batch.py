@@ -131,7 +131,7 @@ def _add_batch(p: argparse.ArgumentParser) -> None:
     ik.add_argument(
         "--window", type=int, default=256, help="frames per solve (one compiled program; 256)"
     )
-    ik.add_argument("--steps", type=int, default=20, help="solver iterations per frame (20)")
+    ik.add_argument("--steps", type=int, default=5, help="solver iterations per frame (5)")
     ik.add_argument(
         "--tol",
         type=float,
