@@ -234,7 +234,9 @@ def test_batch_ik_writes_what_fit_clip_gives_and_names_the_bad_file(walk, ik_lib
     assert summary.done == 3 and [r for r, _ in summary.failed] == ["broken.csv"]
     assert "broken.csv" in summary.failed[0][1] and "line 2" in summary.failed[0][1]
     assert summary.frames == 100 + 30 + 70
-    assert summary.programs <= 1  # one window size and joint set: compiled at most once
+    # one joint set, two window sizes (64 and the 30-frame clip's 32): at most two programs,
+    # fewer when earlier tests compiled them
+    assert summary.programs <= 2
     index = {c["clip"]: c for c in json.loads((out / "index.json").read_text())["clips"]}
     assert set(index) == {"a.npz", "sub/b.csv", "rig.bvh"}
     for rel, n in (("a.npz", 100), ("sub/b.csv", 30)):
@@ -255,6 +257,11 @@ def test_batch_ik_writes_what_fit_clip_gives_and_names_the_bad_file(walk, ik_lib
         assert entry["residual_max"] == pytest.approx(expect.max(), abs=1e-6)
     again = batch.run(job, ik_library, out, resume=True)
     assert again.skipped == 3 and again.done == 0
+    # other settings (here the frame rate the BVH is written at) redo every clip
+    other = batch.run(batch.IK(sk, window=WINDOW, fps=60.0), ik_library, out, resume=True)
+    assert other.skipped == 0 and other.done == 3
+    assert load_bvh(out / "sub/b.csv.bvh")[1].fps == pytest.approx(60.0)  # a frame column
+    assert load_bvh(out / "a.npz.bvh")[1].fps == pytest.approx(m.fps)  # the file's own rate
 
 
 def test_the_command_checks_its_options_before_running(walk, ik_library, tmp_path, capsys):

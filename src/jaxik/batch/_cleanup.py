@@ -371,6 +371,9 @@ class Cleanup:
             raise ValueError(f"tol must be a positive fraction of the height, got {tol}")
         self.options.update(tol=float(tol), ik_steps=int(ik_steps))
 
+    def settings(self) -> dict:
+        return dict(self.options)
+
     def run_clip(self, character, clip: Clip, out_dir: Path) -> Outcome:
         from ..io import save_bvh
 

@@ -3,12 +3,13 @@ few compilations, atomic per-clip outputs, a resumable manifest, a progress bar 
 
 A job is an object with a `name`, `run_clip(data, clip, out_dir) -> Outcome` and
 optionally `programs()` (how many of its own programs this process has compiled),
-`suffixes` (the files it reads; default `.bvh .ikf .gltf .glb`) and `load(clip)` (what
-`run_clip` receives; default the clip's `jaxik.io.load_character`). The engine finds the
-clips, splits them between processes, skips what `--resume` finds done, catches each clip's
-failure (reported by path and message, the run goes on), and counts XLA compilations (JAX's
-own monitoring events) so a run can show it compiled a handful of programs, not one per
-clip.
+`suffixes` (the files it reads; default `.bvh .ikf .gltf .glb`), `load(clip)` (what
+`run_clip` receives; default the clip's `jaxik.io.load_character`) and `settings()` (what
+its outputs depend on besides the input: a resumed run redoes clips done with others). The
+engine finds the clips, splits them between processes, skips what `--resume` finds done,
+catches each clip's failure (reported by path and message, the run goes on), and counts XLA
+compilations (JAX's own monitoring events) so a run can show it compiled a handful of
+programs, not one per clip.
 """
 
 from __future__ import annotations
@@ -24,7 +25,15 @@ from pathlib import Path
 from queue import Empty
 
 from .._atomic import atomic_write
-from ._library import MANIFEST, SUFFIXES, Clip, Manifest, find_clips, partition
+from ._library import (
+    MANIFEST,
+    SUFFIXES,
+    Clip,
+    Manifest,
+    find_clips,
+    partition,
+    settings_digest,
+)
 
 __all__ = ["Outcome", "Summary", "run", "compilations", "distributed"]
 
@@ -158,8 +167,9 @@ def _one_process(
     if not resume:
         mine.entries = {}
     summary = Summary(job.name)
+    settings = settings_digest(job)
     for clip in clips:
-        done = next((m for m in previous if m.is_done(clip, out_dir)), None)
+        done = next((m for m in previous if m.is_done(clip, out_dir, settings)), None)
         if done is not None:
             mine.entries[clip.rel] = done.entries[clip.rel]
             summary.skipped += 1
@@ -184,6 +194,7 @@ def _one_process(
         mine.record(
             clip,
             status="done",
+            settings=settings,
             outputs=outcome.outputs,
             frames=outcome.frames,
             seconds=round(time.perf_counter() - t0, 4),
@@ -365,7 +376,7 @@ def _write_index(out_dir: Path, job: str, clips: Sequence[Clip]) -> None:
     manifest = Manifest(out_dir, job)
     present = {c.rel for c in clips}
     done = [
-        {"clip": rel, **{k: v for k, v in e.items() if k not in ("digest", "status")}}
+        {"clip": rel, **{k: v for k, v in e.items() if k not in ("digest", "status", "settings")}}
         for rel, e in sorted(manifest.entries.items())
         if e.get("status") == "done" and rel in present
     ]

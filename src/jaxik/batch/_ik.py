@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import io
 import math
 from collections.abc import Mapping
@@ -365,7 +366,7 @@ def fit_clip(
         windows += 1
         out_root[a:b] = np.asarray(pose.root_position)[: b - a]
         out_rot[a:b] = np.asarray(pose.rotations)[: b - a]
-    motion = Motion(Pose(out_root, _npquat.normalize(out_rot)), fps or trajectories.fps or 30.0)
+    motion = Motion(Pose(out_root, _npquat.normalize(out_rot)), trajectories.fps or fps or 30.0)
     fitted, _ = fk_frames(skeleton, motion.pose)
     res = np.linalg.norm(np.asarray(fitted, np.float64)[:, bones] - full[:, bones], axis=-1)
     res = np.where(valid, res, np.nan)
@@ -458,6 +459,13 @@ class IK:
 
     def load(self, clip: Clip):
         return read_trajectories(clip.path)
+
+    def settings(self) -> dict:
+        sk = self.skeleton
+        rig = hashlib.sha256(repr((sk.names, sk.parents, sk.channels)).encode())
+        for a in (sk.offsets, sk.rest_rotations):
+            rig.update(np.asarray(a, np.float64).tobytes())
+        return {**self.options, "tol": self.tol, "skeleton": rig.hexdigest()}
 
     def run_clip(self, trajectories, clip: Clip, out_dir: Path) -> Outcome:
         from ..io import save_bvh

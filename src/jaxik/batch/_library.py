@@ -13,7 +13,15 @@ from pathlib import Path
 
 from .._atomic import atomic_write
 
-__all__ = ["Clip", "find_clips", "partition", "Manifest", "output_name", "SUFFIXES"]
+__all__ = [
+    "Clip",
+    "find_clips",
+    "partition",
+    "Manifest",
+    "output_name",
+    "settings_digest",
+    "SUFFIXES",
+]
 
 SUFFIXES = (".bvh", ".ikf", ".gltf", ".glb")
 MANIFEST = "manifest.json"
@@ -78,6 +86,16 @@ def partition(clips: Sequence[Clip], index: int, count: int) -> list[Clip]:
     return sorted(mine, key=lambda c: c.rel)
 
 
+def settings_digest(job) -> str | None:
+    """A hash of what a job's outputs depend on besides its input (`job.settings()`: options,
+    the skeleton it fits), so `--resume` redoes clips done with other settings; `None` for a
+    job without settings."""
+    if not hasattr(job, "settings"):
+        return None
+    text = json.dumps(job.settings(), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 
@@ -108,13 +126,15 @@ class Manifest:
                 self.entries = dict(data.get("clips", {}))
                 self.complete = bool(data.get("complete", False))
 
-    def is_done(self, clip: Clip, out_dir: Path) -> bool:
-        """True when `clip` was done from the same content and its outputs are all there."""
+    def is_done(self, clip: Clip, out_dir: Path, settings: str | None = None) -> bool:
+        """True when `clip` was done from the same content with the same job settings (their
+        digest, `settings_digest`) and its outputs are all there."""
         e = self.entries.get(clip.rel)
         return bool(
             e
             and e.get("status") == "done"
             and e.get("digest") == clip.digest
+            and e.get("settings") == settings
             and all((Path(out_dir) / o).exists() for o in e.get("outputs", ()))
         )
 
