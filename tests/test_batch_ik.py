@@ -166,7 +166,7 @@ def test_metres_with_scale_give_the_same_fit(walk, same_rig_fit):
     )
 
 
-def test_missing_joints_are_left_out_frame_by_frame(walk):
+def test_missing_joints_are_left_out_frame_by_frame(walk, same_rig_fit):
     sk, m, pos = walk
     gappy = pos.copy()
     foot = sk.index("LeftFoot")

@@ -3,6 +3,7 @@ world positions, round trips, messy-but-valid syntax, and bad input that must ra
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 import time
@@ -15,10 +16,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+# internal: reads of a few bytes, so that small files span many blocks (BLOCK)
+import jaxik.io._bvh_motion as bvh_motion
 import jaxik.io.bvh as bvh_module
 from conftest import random_quaternions, shared_file
+
+# internal: the reader's Euler conversion over the whole file, as the reader always did it
+from jaxik import _npquat
 from jaxik.fk import fk
 from jaxik.io import BVHError, format_bvh_string, load_bvh, parse_bvh_string, save_bvh
+from jaxik.io.bvh import iter_bvh
 from jaxik.pose import Motion, Pose
 from jaxik.skeleton import Skeleton
 
@@ -765,3 +772,288 @@ def test_mutated_files_raise_only_bvh_error(data):
         parse_bvh_string("".join(parts))
     except BVHError as e:
         assert re.match(r"<string>:\d+: ", str(e))
+
+
+# ---- the block reader: same values and messages as a whole-file, token-by-token read --------
+
+
+def old_pose(path: Path):
+    """The MOTION block as the reader always read it, whole: every token through float()
+    (np.array of strings), every rotation order converted over all frames at once."""
+    joints, data, _ = reference_read(path)
+    nb = len(joints)
+    root = np.tile(joints[0]["offset"], (len(data), 1))
+    rotations = np.tile([1.0, 0, 0, 0], (len(data), nb, 1))
+    translations = None
+    col = 0
+    for i, j in enumerate(joints):
+        rot, axes = [], ""
+        for c in j["channels"]:
+            axis = "XYZ".index(c[0].upper())
+            if c.lower().endswith("position"):
+                if i == 0:
+                    root[:, axis] = data[:, col]
+                else:
+                    if translations is None:
+                        translations = np.tile([jj["offset"] for jj in joints], (len(data), 1, 1))
+                    translations[:, i, axis] = data[:, col]
+            else:
+                rot.append(col)
+                axes += c[0].lower()
+            col += 1
+        if rot:
+            rotations[:, i] = _npquat.from_euler(data[:, rot], axes)
+    return root, rotations, translations
+
+
+def bits(a) -> np.ndarray:
+    return np.asarray(a, np.float64).view(np.uint64)
+
+
+def same_pose_bits(pose, root, rotations, translations) -> None:
+    np.testing.assert_array_equal(bits(pose.root_position), bits(root))
+    np.testing.assert_array_equal(bits(pose.rotations), bits(rotations))
+    assert (pose.translations is None) == (translations is None)
+    if translations is not None:
+        np.testing.assert_array_equal(bits(pose.translations), bits(translations))
+
+
+def chunks_pose(path, chunk, **kw) -> Pose:
+    parts = list(iter_bvh(path, chunk, **kw))
+    assert all(len(p.rotations) == chunk for p in parts[:-1])
+    t = [p.translations for p in parts]
+    return Pose(
+        np.concatenate([p.root_position for p in parts]),
+        np.concatenate([p.rotations for p in parts]),
+        None if t[0] is None else np.concatenate(t),
+    )
+
+
+@pytest.mark.parametrize("name", ALL_FILES)
+def test_values_are_bit_identical_to_a_whole_file_token_by_token_read(loaded, name):
+    path = shared_file("bvh", name)
+    _, motion, _ = loaded(name)
+    want = old_pose(path)
+    same_pose_bits(motion.pose, *want)
+    same_pose_bits(chunks_pose(path, 1000), *want)
+
+
+POSITIONS = """HIERARCHY
+ROOT base
+{
+OFFSET 0 0 0
+CHANNELS 3 Xposition Yposition Zposition
+JOINT child
+{
+OFFSET 0 1 0
+CHANNELS 3 Xposition Yposition Zposition
+End Site
+{
+OFFSET 0 1 0
+}
+}
+}
+MOTION
+Frames: %d
+Frame Time: 0.1
+"""
+TOKENS_OK = ["1e-05", "-0", "+1", ".5", "5.", "007", "-0.0", "1E+3", "2.5e2", "-.25e-1"]
+
+
+def odd_text(rng, frames: int, tokens: tuple[str, ...], seps: tuple[str, ...]):
+    """MOTION rows of 6 values with tabs, runs of spaces, trailing blanks, blank lines and
+    every line end, and the values float() reads from them."""
+    values, out = [], [POSITIONS % frames]
+    seps, ends = [" ", "\t", "  ", " \t ", *seps], ["\n", "\r\n", "\r"]
+    for _ in range(frames):
+        toks = [
+            str(rng.choice(TOKENS_OK + list(tokens))) if rng.random() < 0.4 else repr(float(v))
+            for v in rng.normal(size=6) * 10.0 ** rng.integers(-6, 6)
+        ]
+        values.append([float(t) for t in toks])
+        row = "".join(t + str(rng.choice(seps)) for t in toks)[: -1 if rng.random() < 0.5 else None]
+        out.append(row + str(rng.choice(ends)))
+        if rng.random() < 0.2:
+            out.append(str(rng.choice(["", " ", "\t "])) + str(rng.choice(ends)))
+    return "".join(out), np.asarray(values)
+
+
+@pytest.mark.parametrize("block", [1, 7, 64, None])
+@pytest.mark.parametrize(
+    "tokens, seps", [((), ()), (("1_000", "\u0661\u0662"), ()), ((), ("\x0b", "\x0c"))]
+)
+def test_odd_formatting_reads_what_float_reads(tmp_path, monkeypatch, block, tokens, seps):
+    # "1_000" and Arabic-Indic digits are numbers to float(), vertical tab and form feed are
+    # white space to str.split: blocks holding them go the exact way, the others numpy's
+    if block:
+        monkeypatch.setattr(bvh_motion, "BLOCK", block)
+    text, values = odd_text(np.random.default_rng(block or 0), 40, tokens, seps)
+    path = tmp_path / "odd.bvh"
+    path.write_bytes(text.encode())
+    poses = [parse_bvh_string(text)[1].pose, load_bvh(path)[1].pose]
+    poses += [chunks_pose(path, chunk) for chunk in (1, 3, 40)]
+    for pose in poses:
+        np.testing.assert_array_equal(bits(pose.root_position), bits(values[:, :3]))
+        np.testing.assert_array_equal(bits(pose.translations[:, 1]), bits(values[:, 3:]))
+
+
+@pytest.mark.parametrize("space", ["\u00a0", "\x85"])
+@pytest.mark.parametrize("encoding", ["utf-8", "latin-1"])
+def test_other_white_space_in_the_motion_block_of_either_encoding(tmp_path, space, encoding):
+    """White space str.split knows (no-break space, NEL) between values, decoded as the whole
+    file is: Latin-1 where the bytes are not UTF-8, found only in the MOTION block."""
+    text = POSITIONS % 2 + f"1{space}2 3 4 5 6\n7 8 9 10 11{space}12\n"
+    path = tmp_path / "space.bvh"
+    path.write_bytes(text.encode(encoding))
+    for pose in (load_bvh(path)[1].pose, chunks_pose(path, 1)):
+        np.testing.assert_array_equal(pose.root_position, [[1, 2, 3], [7, 8, 9]])
+
+
+def test_every_short_token_reads_as_float_reads_it():
+    """Every token of up to 4 characters of "1.+-eE" (and a few others): the value float()
+    gives, or the message naming the token."""
+    head = POSITIONS.replace("CHANNELS 3 Xposition Yposition Zposition", "CHANNELS 1 Xposition")
+    head = head.replace("CHANNELS 1 Xposition", "CHANNELS 3 Xposition Yposition Zposition", 1)
+    alphabet = "1.+-eE"
+    tokens = ["".join(t) for n in range(1, 5) for t in itertools.product(alphabet, repeat=n)]
+    tokens += ["nan", "-inf", "infinity", "1e999", "0x10", "1,5", "1_0", "_1", "1__0", "\u0661"]
+    for tok in tokens:
+        text = head % 1 + f"0 0 0 {tok}\n"
+        try:
+            want = float(tok)
+        except ValueError:
+            with pytest.raises(
+                BVHError, match=re.escape(f"expected a number for child Xposition, got {tok!r}")
+            ):
+                parse_bvh_string(text)
+            continue
+        if not np.isfinite(want):
+            with pytest.raises(
+                BVHError, match=re.escape(f"child Xposition is {tok!r}, expected a finite")
+            ):
+                parse_bvh_string(text)
+            continue
+        _, m = parse_bvh_string(text)
+        assert bits(m.pose.translations[0, 1, 0]) == bits(want), tok
+
+
+# two problems: the message load_bvh always gave (the row count first, then a row of the wrong
+# length, then a token that is not a number, then a non-finite value), wherever each is
+ROWS = ["1 2 3 10 20 30 40 50 60", "4 5 6 15 25 35 45 55 65"] * 3
+TWO_PROBLEMS = {
+    "nan, then a short row": ({0: "1 2 3 nan 20 30 40 50 60", 5: "4 5 6"}, 6, 24, "frame 5 has 3"),
+    "a bad token, then a short row": (
+        {1: "4 x 6 15 25 35 45 55 65", 4: "1"},
+        6,
+        23,
+        "frame 4 has 1",
+    ),
+    "nan, then a bad token": (
+        {0: "nan " + ROWS[0][2:], 5: "4 5 6 15 25 35 45 55 q"},
+        6,
+        24,
+        "got 'q'",
+    ),
+    "inf, then 1e999": ({1: "4 5 inf " + ROWS[1][6:], 3: "1e999 " + ROWS[3][2:]}, 6, 20, "'inf'"),
+    "a short row, then too few": ({0: "1"}, 7, 24, "expected 7 frames"),
+    "a bad token, then too many": ({1: "4 x 6 15 25 35 45 55 65"}, 5, 24, "more data rows"),
+}
+
+
+@pytest.mark.parametrize("case", list(TWO_PROBLEMS))
+@pytest.mark.parametrize("block, end", [(16, "\r\n"), (None, "\n")])
+def test_the_gravest_problem_is_reported_wherever_it_is(tmp_path, monkeypatch, case, block, end):
+    if block:
+        monkeypatch.setattr(bvh_motion, "BLOCK", block)
+    edits, frames, line, expected = TWO_PROBLEMS[case]
+    rows = [edits.get(k, r) for k, r in enumerate(ROWS)]
+    head = SMALL.split("Frames:")[0] + f"Frames: {frames}\nFrame Time: 0.5\n"
+    path = tmp_path / "two.bvh"
+    last = "" if block else "\n"  # the last line ends without a line end: it counts all the same
+    path.write_bytes((head + "\n".join(rows) + last).replace("\n", end).encode())
+    for read in (lambda: load_bvh(path), lambda: list(iter_bvh(path, 1))):
+        with pytest.raises(BVHError) as info:
+            read()
+        assert info.value.line == line and expected in str(info.value), str(info.value)
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_chunks_raise_what_load_bvh_raises(case, tmp_path):
+    content, line, expected = BAD[case]
+    path = tmp_path / "bad.bvh"
+    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    with pytest.raises(BVHError) as info:
+        list(iter_bvh(path, 1))
+    assert str(info.value).startswith(f"{path}:{line}: ") and expected in str(info.value)
+
+
+def test_chunks_of_files_with_boms_crlf_and_no_channels(tmp_path):
+    path = tmp_path / "bom.bvh"
+    path.write_bytes(b"\xef\xbb\xbf" + SMALL.replace("\n", "\r\n").encode())
+    sk, m = load_bvh(path)
+    chunks = iter_bvh(path, 1)
+    assert chunks.skeleton.names == sk.names and chunks.num_frames == 2 and chunks.fps == m.fps
+    for _ in range(2):  # each pass reads the file again
+        same_pose_bits(chunks_pose(path, 1), m.pose.root_position, m.pose.rotations, None)
+    text = "HIERARCHY\nROOT a\n{\nOFFSET 1 2 3\n}\nMOTION\nFrames: 3\nFrame Time: 1\n\n\n\n"
+    path.write_text(text)
+    parts = list(iter_bvh(path, 2))
+    assert [len(p.rotations) for p in parts] == [2, 1]
+    np.testing.assert_array_equal(parts[1].root_position, [[1, 2, 3]])
+    with pytest.raises(ValueError, match="chunk"):
+        iter_bvh(path, 0)
+
+
+def test_chunked_reading_is_bounded_by_the_chunk(tmp_path):
+    """Peak memory while reading 4096-frame chunks (numpy arrays) is the same for a take 4
+    times longer; load_bvh's grows with it."""
+    import tracemalloc
+
+    rows = "\n".join(ROWS[:2]) + "\n"
+    peaks = {}
+    for frames in (20_000, 80_000):
+        path = tmp_path / f"long{frames}.bvh"
+        path.write_text(
+            SMALL.split("Frames:")[0]
+            + f"Frames: {frames}\nFrame Time: 0.01\n"
+            + rows * (frames // 2)
+        )
+        for how, read in (
+            ("chunks", lambda p=path: sum(len(x[1]) for x in iter_bvh(p, 4096).arrays())),
+            ("whole", lambda p=path: load_bvh(p)),
+        ):
+            tracemalloc.start()
+            read()
+            peaks[how, frames] = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+    assert peaks["chunks", 80_000] < 1.3 * peaks["chunks", 20_000], peaks
+    assert peaks["whole", 80_000] > 3 * peaks["whole", 20_000], peaks
+    assert peaks["chunks", 80_000] < peaks["whole", 80_000] / 2, peaks
+
+
+def test_batch_fk_streams_a_bvh_file_to_the_same_npz(tmp_path):
+    """`batch fk`'s chunk-by-chunk path (FK.load, then run_clip) writes what FK of the whole
+    loaded clip writes."""
+    from jaxik.batch import FK, find_clips
+    from jaxik.io import load_character
+
+    lib = tmp_path / "lib"
+    lib.mkdir()
+    sk, m = load_bvh(shared_file("bvh", "fairmotion_sinusoidal.bvh"))
+    save_bvh(lib / "a.bvh", sk, m)
+    (clip,) = find_clips(lib)
+    job = FK(rotations=True, chunk=64)
+    streamed = job.load(clip)
+    assert streamed.num_frames == m.num_frames
+    a = job.run_clip(streamed, clip, tmp_path / "stream")
+    b = job.run_clip(load_character(clip.path), clip, tmp_path / "whole")
+    assert a.outputs == b.outputs and a.frames == b.frames and a.info == b.info
+    with (
+        np.load(tmp_path / "stream" / a.outputs[0]) as x,
+        np.load(tmp_path / "whole" / b.outputs[0]) as y,
+    ):
+        assert x.files == y.files
+        for k in x.files:
+            assert x[k].dtype == y[k].dtype
+            np.testing.assert_array_equal(x[k], y[k])
+    assert sorted(os.listdir(tmp_path / "stream")) == ["a.bvh.npz"]  # no temporary left

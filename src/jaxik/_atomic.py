@@ -1,17 +1,23 @@
 """Atomic file writes: every file jaxik saves (formats, layers, pictures, reports) goes
-through `atomic_write`, so a failed save never leaves half a file or loses the old one."""
+through `atomic_write` (bytes in hand) or `atomic_file` (an output written as it is computed),
+so a failed save never leaves half a file or loses the old one."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
-__all__ = ["atomic_write"]
+__all__ = ["atomic_write", "atomic_file"]
 
 
-def atomic_write(path: str | os.PathLike, data: bytes, what: str = "file") -> Path:
-    """Write `data` to `path` atomically: a temporary file in the same folder, then `os.replace`.
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike, what: str = "file") -> Iterator[BinaryIO]:
+    """A new binary file (open for writing and reading back) that replaces `path` once the
+    block ends without an exception: a temporary file in the same folder, then `os.replace`.
 
     A crash or an exception leaves either the old file or the new one, never half of one. The
     new file keeps an existing file's permissions (or gets the umask's defaults), and an
@@ -25,22 +31,41 @@ def atomic_write(path: str | os.PathLike, data: bytes, what: str = "file") -> Pa
         os.umask(umask)
         mode = 0o666 & ~umask
     folder = path.parent if str(path.parent) else Path(".")
+
+    def failed(e: OSError) -> OSError:
+        return OSError(e.errno, f"cannot save {what}: {e.strerror}", os.fspath(path))
+
     tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
+        try:
+            fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
+        except OSError as e:
+            raise failed(e) from e
+        with os.fdopen(fd, "w+b") as f:
+            yield f
+            try:
+                f.flush()
+                os.fsync(f.fileno())
+            except OSError as e:
+                raise failed(e) from e
+        try:
+            os.chmod(tmp, mode)
+            os.replace(tmp, path)
+        except OSError as e:
+            raise failed(e) from e
         tmp = None
-    except OSError as e:
-        raise OSError(e.errno, f"cannot save {what}: {e.strerror}", os.fspath(path)) from e
     finally:
         if tmp is not None:
-            try:
+            with contextlib.suppress(OSError):
                 os.unlink(tmp)
-            except OSError:
-                pass
+
+
+def atomic_write(path: str | os.PathLike, data: bytes, what: str = "file") -> Path:
+    """Write `data` to `path` atomically (see `atomic_file`)."""
+    path = Path(path)
+    with atomic_file(path, what) as f:
+        try:
+            f.write(data)
+        except OSError as e:
+            raise OSError(e.errno, f"cannot save {what}: {e.strerror}", os.fspath(path)) from e
     return path

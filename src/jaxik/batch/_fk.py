@@ -2,21 +2,27 @@
 
 Frames are independent in FK, so a clip runs as fixed-size chunks of frames (the last one
 padded by repeating its final frame): every clip of a rig compiles one program (two with the
-short-clip size), whatever its length, and memory is bounded by the chunk. The skeleton is an
-argument of the jitted FK, not a constant in it, so rigs with the same bone tree but other
-proportions share the program too. With several local devices each chunk is split over them
-along the frame axis.
+short-clip size), whatever its length. A BVH file is read chunk by chunk (`iter_bvh`) and its
+`.npz` written as the chunks come, so a long take's memory is bounded by the chunk, not by the
+take; other formats are loaded whole. The skeleton is an argument of the jitted FK, not a
+constant in it, so rigs with the same bone tree but other proportions share the program too.
+With several local devices each chunk is split over them along the frame axis.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import io
+import shutil
+import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from .._atomic import atomic_write
+from .._atomic import atomic_file, atomic_write
+from ..io.bvh import BVHChunks, iter_bvh
 from ..pose import Pose
 from ._engine import Outcome
 from ._library import Clip, output_name
@@ -54,38 +60,60 @@ def _sharding(frames: int):
     return NamedSharding(Mesh(np.asarray(devices), ("frames",)), PartitionSpec("frames"))
 
 
-def fk_frames(skeleton, pose: Pose, chunk: int = CHUNK, *, rotations: bool = False):
-    """World positions `(frames, bones, 3)` (and rotations `(frames, bones, 4)`) of a clip's
-    pose, computed in chunks of `chunk` frames (numpy float32 out)."""
-    import jax
-    import jax.numpy as jnp
+class _Chunked:
+    """The jitted FK of one rig at one chunk size, called chunk by chunk (float32 numpy in and
+    out); a short chunk is padded by repeating its last frame."""
 
-    program = _fk_program()
-    n = pose.rotations.shape[0]
-    size = min(chunk, SHORT) if n <= SHORT else chunk
-    dtype = jnp.float32
-    rot = np.asarray(pose.rotations, np.float32)
-    root = np.asarray(pose.root_position, np.float32)
-    trans = None if pose.translations is None else np.asarray(pose.translations, np.float32)
-    sk = jax.tree.map(lambda a: jnp.asarray(a, dtype), skeleton)
-    sharding = _sharding(size)
-    pos_out = np.empty((n, skeleton.num_bones, 3), np.float32)
-    rot_out = np.empty((n, skeleton.num_bones, 4), np.float32) if rotations else None
-    for a in range(0, n, size):
-        b = min(a + size, n)
-        idx = np.minimum(np.arange(a, a + size), n - 1)  # pad with the last frame
-        parts = [rot[idx], root[idx], None if trans is None else trans[idx]]
-        if sharding is not None:
-            parts = [None if p is None else jax.device_put(p, sharding) for p in parts]
-        args = (sk, Pose(parts[1], parts[0], parts[2]))
-        if a == 0:  # every chunk of a clip has the first one's shapes
+    def __init__(self, skeleton, frames: int, chunk: int):
+        import jax
+        import jax.numpy as jnp
+
+        self.program = _fk_program()
+        self.size = min(chunk, SHORT) if frames <= SHORT else chunk
+        self.skeleton = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), skeleton)
+        self.sharding = _sharding(self.size)
+        self.first = True
+
+    def __call__(self, rot, root, trans, rotations: bool):
+        import jax
+
+        m = len(rot)
+        if m < self.size:
+            idx = np.minimum(np.arange(self.size), m - 1)
+            rot, root = rot[idx], root[idx]
+            trans = None if trans is None else trans[idx]
+        parts = [rot, root, trans]
+        if self.sharding is not None:
+            parts = [None if p is None else jax.device_put(p, self.sharding) for p in parts]
+        args = (self.skeleton, Pose(parts[1], parts[0], parts[2]))
+        if self.first:  # every chunk of a clip has the first one's shapes
+            self.first = False
             _SIGNATURES.add(
                 (jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
             )
-        world = program(*args)
-        pos_out[a:b] = np.asarray(world.positions)[: b - a]
-        if rotations:
-            rot_out[a:b] = np.asarray(world.rotations)[: b - a]
+        world = self.program(*args)
+        pos = np.asarray(world.positions)[:m]
+        return pos, (np.asarray(world.rotations)[:m] if rotations else None)
+
+
+def _f32(a):
+    return None if a is None else np.asarray(a, np.float32)
+
+
+def fk_frames(skeleton, pose: Pose, chunk: int = CHUNK, *, rotations: bool = False):
+    """World positions `(frames, bones, 3)` (and rotations `(frames, bones, 4)`) of a clip's
+    pose, computed in chunks of `chunk` frames (numpy float32 out)."""
+    n = pose.rotations.shape[0]
+    run = _Chunked(skeleton, n, chunk)
+    rot, root, trans = _f32(pose.rotations), _f32(pose.root_position), _f32(pose.translations)
+    pos_out = np.empty((n, skeleton.num_bones, 3), np.float32)
+    rot_out = np.empty((n, skeleton.num_bones, 4), np.float32) if rotations else None
+    for a in range(0, n, run.size):
+        b = min(a + run.size, n)
+        pos, r = run(rot[a:b], root[a:b], None if trans is None else trans[a:b], rotations)
+        pos_out[a:b] = pos
+        if rot_out is not None:
+            rot_out[a:b] = r
     return pos_out, rot_out
 
 
@@ -95,12 +123,18 @@ def _npz(**arrays) -> bytes:
     return buf.getvalue()
 
 
+def _npy_header(member, shape, dtype) -> None:
+    header = {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False}
+    np.lib.format.write_array_header_1_0(member, {**header, "shape": tuple(shape)})
+
+
 class FK:
     """The `batch fk` job: one `.npz` per clip (per animation for files holding several) with
     `positions (frames, bones, 3)` float32 world positions, `rotations (frames, bones, 4)`
     (wxyz) with `rotations=True`, and `bones`, `parents`, `fps`.
 
-    **Arguments:** `rotations` to write world rotations too; `chunk` frames per FK call.
+    **Arguments:** `rotations` to write world rotations too; `chunk` frames per FK call (and
+    per read of a BVH file: what bounds memory on a long take).
     """
 
     name = "fk"
@@ -116,7 +150,60 @@ class FK:
         self.rotations = bool(rotations)
         self.chunk = int(chunk)
 
+    def load(self, clip: Clip):
+        """What `run_clip` takes for `clip`: a BVH file opened to be read `chunk` frames at a
+        time (`jaxik.io.bvh.iter_bvh`), so that a long take's memory is bounded by the chunk;
+        a file of another format loaded whole (`jaxik.io.load_character`)."""
+        if clip.path.suffix.lower() == ".bvh":
+            return iter_bvh(clip.path, self.chunk)
+        from ..io import load_character
+
+        return load_character(clip.path)
+
+    def _run_stream(self, clip_in: BVHChunks, clip: Clip, out_dir: Path) -> Outcome:
+        """A BVH file chunk by chunk: FK of each chunk written to the `.npz` as it comes
+        (rotations through a temporary file, a zip member being written at a time)."""
+        sk, n = clip_in.skeleton, clip_in.num_frames
+        run = _Chunked(sk, n, self.chunk)
+        rel = output_name(clip.rel, None, ".npz")
+        path = Path(out_dir) / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with contextlib.ExitStack() as stack:
+            f = stack.enter_context(atomic_file(path, "positions"))
+            spool = tempfile.TemporaryFile(dir=path.parent) if self.rotations else None
+            if spool is not None:
+                stack.enter_context(spool)
+            zf = stack.enter_context(zipfile.ZipFile(f, "w", zipfile.ZIP_STORED))
+            with zf.open("positions.npy", "w", force_zip64=True) as member:
+                _npy_header(member, (n, sk.num_bones, 3), "<f4")
+                done = 0
+                for root, rot, trans in clip_in.arrays():
+                    pos, r = run(_f32(rot), _f32(root), _f32(trans), self.rotations)
+                    member.write(np.ascontiguousarray(pos, "<f4").data)
+                    if spool is not None:
+                        spool.write(np.ascontiguousarray(r, "<f4").data)
+                    done += len(pos)
+            if done != n:  # the reader checks the row count; this guards the header's shape
+                raise ValueError(f"{clip.rel}: read {done} frames, the file declares {n}")
+            small = {
+                "bones": np.asarray(sk.names),
+                "parents": np.asarray(sk.parents, np.int32),
+                "fps": np.float64(clip_in.fps),
+            }
+            for key, value in small.items():
+                with zf.open(f"{key}.npy", "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, value)
+            if spool is not None:
+                spool.seek(0)
+                with zf.open("rotations.npy", "w", force_zip64=True) as member:
+                    _npy_header(member, (n, sk.num_bones, 4), "<f4")
+                    shutil.copyfileobj(spool, member, 1 << 20)
+        motions = [{"animation": Path(clip_in.path).stem, "frames": n, "fps": clip_in.fps}]
+        return Outcome([rel], n, info={"bones": sk.num_bones, "motions": motions})
+
     def run_clip(self, character, clip: Clip, out_dir: Path) -> Outcome:
+        if isinstance(character, BVHChunks):
+            return self._run_stream(character, clip, out_dir)
         if not character.animations:
             raise ValueError(f"{clip.rel} has no motion, only a rest pose")
         several = len(character.animations) > 1

@@ -12,30 +12,35 @@ Conventions (see docs/bvh.md):
 - End Sites become leaf bones with `end_sites=True`, identity rotations and channels `()`, named
   `<Parent>_End` (`<Parent>_End2`, ... where that name is taken).
 
-Parsing and writing are plain numpy: nothing here is traced or jitted. This module reads and
-holds the public functions; the writer's channel layouts and Euler angles are in `_bvh_write.py`.
+Parsing and writing are plain numpy: nothing here is traced or jitted. This module reads the
+hierarchy and holds the public functions; the MOTION rows are read block by block in
+`_bvh_motion.py` (so `iter_bvh` can hand out a long take in chunks), the writer's channel
+layouts and Euler angles are in `_bvh_write.py`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import re
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from .. import _npquat
 from .._atomic import atomic_write
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
-from ._bvh_spec import CANONICAL, CHANNEL_NAMES, BVHError, check_root_mode, rotation_axes
+from ._bvh_motion import PoseLayout, Text, motion_rows, show
+from ._bvh_spec import CANONICAL, CHANNEL_NAMES, BVHError, check_root_mode
 from ._bvh_write import format_text
 
 __all__ = [
     "BVHError",
+    "BVHChunks",
     "load_bvh",
+    "iter_bvh",
     "save_bvh",
     "parse_bvh_string",
     "format_bvh_string",
@@ -46,11 +51,6 @@ _TOKEN = re.compile(r"[{}]|[^\s{}]+")
 _BINARY = re.compile(r"[\x00-\x08\x0e-\x1f\x7f]")
 _FRAMES = re.compile(r"^\s*frames\s*:\s*(.*?)\s*$", re.IGNORECASE)
 _FRAME_TIME = re.compile(r"^\s*frame\s+time\s*:\s*(.*?)\s*$", re.IGNORECASE)
-
-
-def _show(token: str) -> str:
-    """A token quoted for an error message, shortened if long."""
-    return repr(token if len(token) <= 40 else token[:37] + "...")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -71,10 +71,12 @@ class _Node:
 
 @dataclass
 class _Lexer:
-    """Tokens of the hierarchy, read line by line so the MOTION block is never tokenised."""
+    """Tokens of the hierarchy, read line by line so the MOTION block is never tokenised;
+    `fill` appends the next block's lines to `lines` (False at the end of the file)."""
 
     lines: list[str]
     path: str
+    fill: Callable[[], bool] = lambda: False
     row: int = 0
     buf: list[tuple[str, int]] = field(default_factory=list)
 
@@ -82,7 +84,7 @@ class _Lexer:
         return BVHError(reason, self.path, line if line is not None else max(self.row, 1))
 
     def peek(self) -> tuple[str, int] | None:
-        while not self.buf and self.row < len(self.lines):
+        while not self.buf and (self.row < len(self.lines) or self.fill()):
             self.row += 1
             self.buf = [(t, self.row) for t in reversed(_TOKEN.findall(self.lines[self.row - 1]))]
         return self.buf[-1] if self.buf else None
@@ -96,7 +98,7 @@ class _Lexer:
     def expect(self, word: str, after: str) -> int:
         tok, line = self.next(f"{word!r} {after}")
         if tok.lower() != word.lower():
-            raise self.error(f"expected {word!r} {after}, got {_show(tok)}", line)
+            raise self.error(f"expected {word!r} {after}, got {show(tok)}", line)
         return line
 
     def number(self, what: str) -> float:
@@ -104,9 +106,9 @@ class _Lexer:
         try:
             value = float(tok)
         except ValueError:
-            raise self.error(f"expected {what}, got {_show(tok)}", line) from None
+            raise self.error(f"expected {what}, got {show(tok)}", line) from None
         if not np.isfinite(value):
-            raise self.error(f"expected {what}, got {_show(tok)} (not a finite number)", line)
+            raise self.error(f"expected {what}, got {show(tok)} (not a finite number)", line)
         return value
 
     def name(self, keyword: str, line: int) -> str:
@@ -135,7 +137,7 @@ def _parse_channels(lex: _Lexer, node: _Node, line: int) -> None:
         raise lex.error(f"CHANNELS {what} must come before its child joints", line)
     tok, tline = lex.next("a channel count after CHANNELS")
     if not (tok.isascii() and tok.isdigit()):
-        raise lex.error(f"expected a channel count after CHANNELS, got {_show(tok)}", tline)
+        raise lex.error(f"expected a channel count after CHANNELS, got {show(tok)}", tline)
     count = int(tok)
     if count > 6:
         raise lex.error(f"CHANNELS {count} {what}: at most 6 channels are possible", tline)
@@ -147,11 +149,11 @@ def _parse_channels(lex: _Lexer, node: _Node, line: int) -> None:
             if tok.upper() in ("JOINT", "END", "OFFSET", "CHANNELS", "MOTION", "}", "{"):
                 raise lex.error(
                     f"expected {count} channel names after CHANNELS {count} {what}, got only "
-                    f"{k} before {_show(tok)}",
+                    f"{k} before {show(tok)}",
                     tline,
                 )
             raise lex.error(
-                f"unknown channel name {_show(tok)} {what}; expected one of "
+                f"unknown channel name {show(tok)} {what}; expected one of "
                 f"{', '.join(CHANNEL_NAMES)}",
                 tline,
             )
@@ -211,16 +213,16 @@ def _parse_hierarchy(lex: _Lexer) -> list[_Node]:
             )
             raise lex.error(
                 f"expected {expected} in {_describe(cur)} (opened at line {cur.line}), "
-                f"got {_show(tok)}",
+                f"got {show(tok)}",
                 line,
             )
     tok, line = lex.next("'MOTION' after the hierarchy")
     if tok.upper() == "ROOT":
         raise lex.error("a second ROOT: files with several skeletons are not supported", line)
     if tok.upper() != "MOTION":
-        raise lex.error(f"expected 'MOTION' after the hierarchy, got {_show(tok)}", line)
+        raise lex.error(f"expected 'MOTION' after the hierarchy, got {show(tok)}", line)
     if lex.buf:  # the rest of the MOTION line; peek() would read on into the next one
-        raise lex.error(f"unexpected {_show(lex.buf[-1][0])} after MOTION", line)
+        raise lex.error(f"unexpected {show(lex.buf[-1][0])} after MOTION", line)
     return nodes
 
 
@@ -249,50 +251,46 @@ def _name_bones(nodes: list[_Node], lex: _Lexer) -> list[str]:
     return names
 
 
-def _rotation_axes(node: _Node) -> str:
-    return rotation_axes(node.channels)
-
-
-def _next_content(lines: list[str], row: int) -> int:
-    while row < len(lines) and not lines[row].strip():
+def _next_content(lex: _Lexer, row: int) -> int:
+    while (row < len(lex.lines) or lex.fill()) and not lex.lines[row].strip():
         row += 1
     return row
 
 
 def _parse_motion_header(lex: _Lexer) -> tuple[int, float, int]:
     lines, path = lex.lines, lex.path
-    row = _next_content(lines, lex.row)
+    row = _next_content(lex, lex.row)
     if row >= len(lines):
         raise BVHError("unexpected end of file, expected 'Frames: <count>'", path, len(lines))
     m = _FRAMES.match(lines[row])
     if not m:
         got = lines[row].strip()
-        raise BVHError(f"expected 'Frames: <count>', got {_show(got)}", path, row + 1)
+        raise BVHError(f"expected 'Frames: <count>', got {show(got)}", path, row + 1)
     try:
         frames = int(m.group(1))
     except ValueError:
         raise BVHError(
-            f"expected an integer frame count after 'Frames:', got {_show(m.group(1))}",
+            f"expected an integer frame count after 'Frames:', got {show(m.group(1))}",
             path,
             row + 1,
         ) from None
     if frames < 0:
         raise BVHError(f"the frame count must be 0 or more, got {frames}", path, row + 1)
     frames_line = row + 1
-    row = _next_content(lines, row + 1)
+    row = _next_content(lex, row + 1)
     if row >= len(lines):
         raise BVHError("unexpected end of file, expected 'Frame Time: <seconds>'", path, len(lines))
     m = _FRAME_TIME.match(lines[row])
     if not m:
         got = lines[row].strip()
-        raise BVHError(f"expected 'Frame Time: <seconds>', got {_show(got)}", path, row + 1)
+        raise BVHError(f"expected 'Frame Time: <seconds>', got {show(got)}", path, row + 1)
     try:
         dt = float(m.group(1))
     except ValueError:
         dt = float("nan")
     if not (np.isfinite(dt) and dt > 0 and np.isfinite(1.0 / dt)):
         raise BVHError(
-            f"expected a positive number of seconds after 'Frame Time:', got {_show(m.group(1))}",
+            f"expected a positive number of seconds after 'Frame Time:', got {show(m.group(1))}",
             path,
             row + 1,
         )
@@ -300,135 +298,106 @@ def _parse_motion_header(lex: _Lexer) -> tuple[int, float, int]:
     return frames, dt, frames_line
 
 
-def _parse_motion_data(
-    lex: _Lexer, frames: int, frames_line: int, columns: list[str]
-) -> np.ndarray:
-    """The MOTION rows as a `(frames, channels)` float64 array, checked row by row."""
-    path, lines, start = lex.path, lex.lines, lex.row
-    nchan = len(columns)
-    rows: list[list[str]] = []
-    numbers: list[int] = []
-    for k in range(start, len(lines)):
-        toks = lines[k].split()
-        if toks:
-            rows.append(toks)
-            numbers.append(k + 1)
-    if nchan == 0 and not rows and len(lines) - start >= frames:
-        return np.zeros((frames, 0))  # no channels: one (blank) line per frame
-    if len(rows) < frames:
-        raise BVHError(
-            f"expected {frames} frames ('Frames:' at line {frames_line}), but the file ends "
-            f"after {len(rows)}",
-            path,
-            len(lines),
-        )
-    if len(rows) > frames:
-        raise BVHError(
-            f"more data rows than the {frames} frames declared at line {frames_line}",
-            path,
-            numbers[frames],
-        )
-    counts = np.fromiter(map(len, rows), dtype=np.int64, count=len(rows))
-    bad = np.flatnonzero(counts != nchan)
-    if bad.size:
-        k = int(bad[0])
-        raise BVHError(
-            f"frame {k} has {counts[k]} values, expected {nchan} (one per channel)",
-            path,
-            numbers[k],
-        )
-    flat = list(itertools.chain.from_iterable(rows))
-    try:
-        data = np.array(flat, dtype=np.float64).reshape(frames, nchan)
-    except ValueError:
-        data = np.empty((frames, nchan))  # the slow path, only to say where the bad token is
-        for k, toks in enumerate(rows):
-            for c, tok in enumerate(toks):
-                try:
-                    data[k, c] = float(tok)
-                except ValueError:
-                    raise BVHError(
-                        f"frame {k}: expected a number for {columns[c]}, got {_show(tok)}",
-                        path,
-                        numbers[k],
-                    ) from None
-    finite = np.isfinite(data)
-    if not finite.all():
-        k, c = (int(i) for i in np.argwhere(~finite)[0])
-        raise BVHError(
-            f"frame {k}: {columns[c]} is {_show(rows[k][c])}, expected a finite number",
-            path,
-            numbers[k],
-        )
-    return data
+@dataclass
+class _Head:
+    """What precedes the MOTION rows, and where they start."""
+
+    skeleton: Skeleton
+    layout: PoseLayout
+    frames: int
+    dt: float
+    frames_line: int
+    columns: list[str]
+    line: int  # lines before the first row (the one after 'Frame Time:')
+    rest: list[bytes]  # the blocks already read, from that row on
+
+
+def _read_head(text: Text, blocks: Iterator[bytes], name: str, root_offset: str) -> _Head:
+    """The hierarchy and the MOTION header, read from the first blocks of the text."""
+    lines: list[str] = []
+    read: list[tuple[int, bytes]] = []  # each block read: (index of its first line, block)
+    chars = [0]
+
+    def fill() -> bool:
+        block = next(blocks, None)
+        if block is None:
+            return False
+        part = text.decode(block, first=not read)
+        read.append((len(lines), block))
+        chars[0] += len(part)
+        new = part.split("\n")
+        if part.endswith("\n"):
+            new.pop()
+        lines.extend(new)
+        return True
+
+    lex = _Lexer(lines, name, fill)
+    while chars[0] < 65536 and fill():
+        pass
+    prefix = "\n".join(lines)[:65536]
+    binary = _BINARY.search(prefix)
+    if binary:
+        line = prefix.count("\n", 0, binary.start()) + 1
+        byte = ord(binary.group())
+        raise BVHError(f"binary data (byte 0x{byte:02x}), this is not a text BVH file", name, line)
+    # a file of only white space is reported by the hierarchy's first token ("empty file")
+    nodes = _parse_hierarchy(lex)
+    names = _name_bones(nodes, lex)
+    frames, dt, frames_line = _parse_motion_header(lex)
+
+    rest: list[bytes] = []
+    for k, (first, block) in enumerate(read):
+        if first <= lex.row < (read[k + 1][0] if k + 1 < len(read) else len(lines)):
+            pos = 0
+            for _ in range(lex.row - first):
+                pos = block.index(b"\n", pos) + 1
+            rest = [block[pos:]] + [b for _, b in read[k + 1 :]]
+            break
+    offsets = np.asarray([node.offset for node in nodes], dtype=np.float64)
+    channels = [node.channels for node in nodes]
+    skeleton = Skeleton(
+        names,
+        [node.parent for node in nodes],
+        offsets,
+        end_sites=[node.end_site for node in nodes],
+        channels=channels,
+    )
+    columns = [f"{names[i]} {c}" for i, node in enumerate(nodes) for c in node.channels]
+    layout = PoseLayout(channels, offsets, root_offset)
+    return _Head(skeleton, layout, frames, dt, frames_line, columns, lex.row, rest)
+
+
+def _rows(head: _Head, text: Text, blocks: Iterator[bytes], name: str) -> Iterator[np.ndarray]:
+    return motion_rows(
+        itertools.chain(head.rest, blocks),
+        text.decode,
+        head.frames,
+        head.frames_line,
+        head.columns,
+        name,
+        head.line,
+    )
+
+
+def _read(text: Text, name: str, root_offset: str) -> tuple[Skeleton, Motion]:
+    check_root_mode(root_offset)
+    with contextlib.closing(text.blocks()) as blocks:
+        head = _read_head(text, blocks, name, root_offset)
+        parts = list(_rows(head, text, blocks, name))
+    nchan = len(head.columns)
+    if nchan and parts:
+        data = parts[0] if len(parts) == 1 else np.concatenate(parts)
+    else:
+        data = np.zeros((head.frames, nchan))  # no rows, or one (blank) line per frame
+    root, rotations, translations = head.layout.arrays(data)
+    return head.skeleton, Motion(Pose(root, rotations, translations), 1.0 / head.dt)
 
 
 def parse_bvh_string(
     text: str, name: str = "<string>", root_offset: str = "replace"
 ) -> tuple[Skeleton, Motion]:
     """Parse the text of a BVH file; see `load_bvh`. `name` is used in error messages."""
-    check_root_mode(root_offset)
-    if text.startswith("\ufeff"):
-        text = text[1:]
-    text = text.replace("\r\n", "\n").replace("\r", "\n")
-    lines = text.split("\n")
-    if lines and not lines[-1]:
-        lines.pop()
-    lex = _Lexer(lines, name)
-    binary = _BINARY.search(text, 0, 65536)
-    if binary:
-        line = text.count("\n", 0, binary.start()) + 1
-        byte = ord(binary.group())
-        raise BVHError(f"binary data (byte 0x{byte:02x}), this is not a text BVH file", name, line)
-    if not text.strip():
-        raise BVHError("empty file, expected 'HIERARCHY'", name, 1)
-
-    nodes = _parse_hierarchy(lex)
-    names = _name_bones(nodes, lex)
-    frames, dt, frames_line = _parse_motion_header(lex)
-    columns = [f"{names[i]} {c}" for i, node in enumerate(nodes) for c in node.channels]
-    data = _parse_motion_data(lex, frames, frames_line, columns)
-
-    nb = len(nodes)
-    offsets = np.asarray([node.offset for node in nodes], dtype=np.float64)
-    root = np.repeat(offsets[:1], frames, axis=0)
-    rotations = np.zeros((frames, nb, 4))
-    rotations[..., 0] = 1.0
-    translations = None
-    groups: dict[str, tuple[list[int], list[list[int]]]] = {}
-    col = 0
-    for i, node in enumerate(nodes):
-        rot_cols = []
-        for c in node.channels:
-            axis = _npquat.AXIS[c[0].lower()]
-            if c.endswith("position"):
-                if i == 0:
-                    if root_offset == "add":
-                        root[:, axis] += data[:, col]
-                    else:
-                        root[:, axis] = data[:, col]
-                else:
-                    if translations is None:
-                        translations = np.repeat(offsets[None], frames, axis=0)
-                    translations[:, i, axis] = data[:, col]
-            else:
-                rot_cols.append(col)
-            col += 1
-        if rot_cols:
-            bones, cols = groups.setdefault(_rotation_axes(node), ([], []))
-            bones.append(i)
-            cols.append(rot_cols)
-    for axes, (bones, cols) in groups.items():
-        rotations[:, bones] = _npquat.from_euler(data[:, np.asarray(cols)], axes)
-
-    skeleton = Skeleton(
-        names,
-        [node.parent for node in nodes],
-        offsets,
-        end_sites=[node.end_site for node in nodes],
-        channels=[node.channels for node in nodes],
-    )
-    return skeleton, Motion(Pose(root, rotations, translations), 1.0 / dt)
+    return _read(Text.of_string(text), name, root_offset)
 
 
 def load_bvh(path: str | os.PathLike, root_offset: str = "replace") -> tuple[Skeleton, Motion]:
@@ -444,19 +413,89 @@ def load_bvh(path: str | os.PathLike, root_offset: str = "replace") -> tuple[Ske
     keeps its channel names in `skeleton.channels`; `motion.pose` has `root_position`
     `(frames, 3)`, `rotations` `(frames, bones, 4)` (wxyz) and `translations`
     `(frames, bones, 3)` or `None`, float64 where x64 is enabled; `motion.fps` is
-    `1 / Frame Time`.
+    `1 / Frame Time`. The text is UTF-8, or Latin-1 where it is not valid UTF-8.
 
     **Raises:** `BVHError` (a `ValueError`) naming the file, the line and what was expected;
     `OSError` when the file cannot be read.
     """
-    check_root_mode(root_offset)
-    raw = Path(path).read_bytes()
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        # old exporters write Latin-1 names; binary data is caught by the parser
-        text = raw.decode("latin-1")
-    return parse_bvh_string(text, os.fspath(path), root_offset)
+    return _read(Text.of_file(path), os.fspath(path), root_offset)
+
+
+class BVHChunks:
+    """A BVH file opened by `iter_bvh`: its skeleton and frame rate, read when it is opened,
+    and its motion, read again from the file `chunk` frames at a time each time it is iterated.
+
+    **Attributes:** `path`, `skeleton`, `fps`, `num_frames` (as declared by `Frames:`),
+    `chunk`.
+
+    Iterating yields `Pose`s of `chunk` frames (the last one shorter) whose concatenation is
+    `load_bvh(path).pose`, with the same checks and messages (`BVHError`): a problem is raised
+    when the chunk holding it is read, or at the end of the file for those `load_bvh` puts
+    first (too few rows), so the chunks before it may have been handed out already.
+    """
+
+    def __init__(self, path: str | os.PathLike, chunk: int = 4096, root_offset: str = "replace"):
+        if chunk < 1:
+            raise ValueError(f"chunk must be a positive number of frames, got {chunk}")
+        check_root_mode(root_offset)
+        self.path, self.chunk = os.fspath(path), int(chunk)
+        text = Text.of_file(path)
+        with contextlib.closing(text.blocks()) as blocks:
+            self._head = _read_head(text, blocks, self.path, root_offset)
+        self._text = text.resumed(text.position)
+        self.skeleton: Skeleton = self._head.skeleton
+        self.fps = 1.0 / self._head.dt
+        self.num_frames = self._head.frames
+
+    def __iter__(self) -> Iterator[Pose]:
+        for arrays in self.arrays():
+            yield Pose(*arrays)
+
+    def arrays(self) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+        """The chunks as numpy float64 arrays `(root_position, rotations, translations or
+        None)`, for numpy consumers (no device transfer)."""
+        head, n = self._head, self.chunk
+        text = self._text.resumed(self._text.start)
+        with contextlib.closing(text.blocks()) as blocks:
+            rows = _rows(head, text, blocks, self.path)
+            if not head.columns:
+                for _ in rows:  # nothing to read but the checks, to the end of the file
+                    pass
+                for a in range(0, head.frames, n):
+                    yield head.layout.arrays(np.zeros((min(n, head.frames - a), 0)))
+                return
+            pending: list[np.ndarray] = []
+            have = 0
+            for block in rows:
+                if len(block):
+                    pending.append(block)
+                    have += len(block)
+                while have >= n:
+                    data = pending[0] if len(pending) == 1 else np.concatenate(pending)
+                    yield head.layout.arrays(data[:n])
+                    pending, have = ([data[n:]] if have > n else []), have - n
+            if have:
+                yield head.layout.arrays(
+                    pending[0] if len(pending) == 1 else np.concatenate(pending)
+                )
+
+
+def iter_bvh(
+    path: str | os.PathLike, chunk: int = 4096, *, root_offset: str = "replace"
+) -> BVHChunks:
+    """Open a BVH file to read its motion in chunks, so a long take is never in memory at
+    once: memory is bounded by `chunk` frames, not by the file.
+
+    **Arguments:** `path`; `chunk` frames per `Pose` handed out; `root_offset` as in
+    `load_bvh`.
+
+    **Returns:** a `BVHChunks` with `skeleton`, `fps` and `num_frames` read now (a bad
+    hierarchy or MOTION header raises `BVHError` here, as `load_bvh` would); iterate it for
+    the `Pose`s, `(chunk, ...)` arrays as in `load_bvh`, each pass reading the file again.
+
+    **Example:** `for pose in iter_bvh("take.bvh", 4096): ...`
+    """
+    return BVHChunks(path, chunk, root_offset)
 
 
 # ----------------------------------------------------------------------------------------------
