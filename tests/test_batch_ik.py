@@ -299,3 +299,51 @@ def test_a_joint_never_seen_is_left_out_and_named(walk, same_rig_fit):
     assert np.nanmax(r.residuals) < 1e-5 * r.size
     with pytest.raises(ValueError, match="no matched joint has a finite position"):
         batch.fit_clip(sk, batch.Trajectories(sk.names, blind * np.nan, m.fps))
+
+
+_TWO_DEVICES = """
+import sys, jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+from jaxik import batch
+from jaxik.io import load_bvh
+sk, m = load_bvh(sys.argv[1])
+pos = np.load(sys.argv[2])
+r = batch.fit_clip(sk, batch.Trajectories(sk.names, pos, m.fps), window=64)
+np.save(sys.argv[3], np.asarray(r.motion.pose.rotations))
+print(len(jax.devices()))
+"""
+
+
+def test_two_host_devices_fit_what_one_does(walk, same_rig_fit, tmp_path):
+    """The frames of a window split over two CPU devices (38 targets: the size at which
+    batched LAPACK kernels hung two host devices on two cores) give the one-device fit."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    sk, m, pos = walk
+    np.save(tmp_path / "pos.npy", pos[:64])
+    (tmp_path / "two.py").write_text(_TWO_DEVICES)
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = dict(os.environ, XLA_FLAGS=flags.strip())
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1] / "src")
+    out = subprocess.run(
+        [
+            sys.executable,
+            str(tmp_path / "two.py"),
+            str(WALK),
+            str(tmp_path / "pos.npy"),
+            str(tmp_path / "rot.npy"),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert out.returncode == 0 and out.stdout.split()[-1] == "2", out.stderr[-2000:]
+    np.testing.assert_allclose(
+        np.load(tmp_path / "rot.npy"),
+        np.asarray(same_rig_fit.motion.pose.rotations)[:64],
+        atol=1e-9,
+    )

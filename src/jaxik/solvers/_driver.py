@@ -298,9 +298,18 @@ def _sharded(one, arrays, pose, base, devices):
         (nd,), ("frames",), axis_types=(jax.sharding.AxisType.Auto,), devices=devices
     )
     dyn_base, static_base = eqx.partition(base, eqx.is_array)
+    # On CPU devices each device's program runs on a thread of XLA's intra-op pool, and the
+    # batched LAPACK kernels (the Cholesky of a vmapped solve) fan out into that same pool:
+    # with as many devices as pool threads every thread waits on work none is free to run,
+    # and the solve hangs (measured with 2 host devices on 2 cores, from about 30 targets).
+    # One frame at a time on each device the kernels get a single matrix and do not fan out.
+    per_frame = devices[0].platform == "cpu"
 
     def local(arr, p, db):
-        return jax.vmap(one, in_axes=(0, 0, None))(arr, p, eqx.combine(db, static_base))
+        b = eqx.combine(db, static_base)
+        if per_frame:
+            return jax.lax.map(lambda a: one(a[0], a[1], b), (arr, p))
+        return jax.vmap(one, in_axes=(0, 0, None))(arr, p, b)
 
     fn = jax.shard_map(
         local,
