@@ -303,11 +303,11 @@ def _sharded(one, arrays, pose, base, devices):
     # with as many devices as pool threads every thread waits on work none is free to run,
     # and the solve hangs (measured with 2 host devices on 2 cores, from about 30 targets).
     # One frame at a time on each device the kernels get a single matrix and do not fan out.
-    per_frame = devices[0].platform == "cpu"
+    one_at_a_time = devices[0].platform == "cpu"
 
     def local(arr, p, db):
         b = eqx.combine(db, static_base)
-        if per_frame:
+        if one_at_a_time:
             return jax.lax.map(lambda a: one(a[0], a[1], b), (arr, p))
         return jax.vmap(one, in_axes=(0, 0, None))(arr, p, b)
 
