@@ -14,6 +14,7 @@ from conftest import shared_file
 from jaxik.demo import reach_target
 from jaxik.editing import Reach, detect_contacts, edit
 from jaxik.examples import default_character
+from jaxik.fk import Transforms
 from jaxik.io import load_bvh
 from jaxik.solvers import guess_limbs
 
@@ -27,30 +28,40 @@ FILES = {
 }
 
 
+def numpy_fk(parents, offsets, root, quats, translations=None):
+    """Bone-by-bone FK in plain numpy (not jaxik's FK), vectorised over any batch axes: world
+    rotations `(*batch, bones, 4)` (wxyz, `R_i = R_parent q_i`) and positions
+    `(*batch, bones, 3)` (`P_i = P_parent + R_parent o_i`, `o_i` the offset or translation)."""
+    q = np.asarray(quats, np.float64)
+    root = np.asarray(root, np.float64)
+    off = np.asarray(offsets, np.float64)
+    tr = None if translations is None else np.asarray(translations, np.float64)
+    rot, pos = np.zeros(q.shape), np.zeros((*q.shape[:-1], 3))
+    for i, p in enumerate(parents):
+        if p < 0:
+            rot[..., i, :], pos[..., i, :] = q[..., i, :], root
+            continue
+        a, b = rot[..., p, :], q[..., i, :]
+        w1, v1, w2, v2 = a[..., :1], a[..., 1:], b[..., :1], b[..., 1:]
+        rot[..., i, :1] = w1 * w2 - np.sum(v1 * v2, -1, keepdims=True)
+        rot[..., i, 1:] = w1 * v2 + w2 * v1 + np.cross(v1, v2)
+        o = off[i] if tr is None else tr[..., i, :]
+        t = 2 * np.cross(v1, o)
+        pos[..., i, :] = pos[..., p, :] + o + w1 * t + np.cross(v1, t)
+    return rot, pos
+
+
+def np_transforms(skeleton, pose) -> Transforms:
+    """World rotations and positions of a pose (any batch axes) by `numpy_fk`, as numpy arrays
+    in a `Transforms`: the forward reference of the tests (an eager jaxik FK compiles its ops
+    anew for every shape)."""
+    arrays = (pose.root_position, pose.rotations, pose.translations)
+    return Transforms(*numpy_fk(skeleton.parents, skeleton.offsets, *arrays))
+
+
 def np_fk(skeleton, motion) -> np.ndarray:
     """World positions `(frames, bones, 3)` bone by bone in plain numpy (not jaxik's FK)."""
-    q = np.asarray(motion.pose.rotations, np.float64)
-    root = np.asarray(motion.pose.root_position, np.float64)
-    off = np.asarray(skeleton.offsets, np.float64)
-    tr = motion.pose.translations
-    tr = None if tr is None else np.asarray(tr, np.float64)
-    n, nb = q.shape[:2]
-    world_q = np.zeros((n, nb, 4))
-    pos = np.zeros((n, nb, 3))
-    for i, p in enumerate(skeleton.parents):
-        if p < 0:
-            world_q[:, i], pos[:, i] = q[:, i], root
-            continue
-        a, b = world_q[:, p], q[:, i]
-        w1, v1, w2, v2 = a[:, :1], a[:, 1:], b[:, :1], b[:, 1:]
-        world_q[:, i] = np.concatenate(
-            [w1 * w2 - np.sum(v1 * v2, -1, keepdims=True), w1 * v2 + w2 * v1 + np.cross(v1, v2)],
-            -1,
-        )
-        o = off[i] if tr is None else tr[:, i]
-        t = 2 * np.cross(v1, o)
-        pos[:, i] = pos[:, p] + o + w1 * t + np.cross(v1, t)
-    return pos
+    return np_transforms(skeleton, motion.pose).positions
 
 
 def clip(name: str, frames: int | None = None):

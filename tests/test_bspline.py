@@ -310,7 +310,9 @@ def test_padded_fit_with_traced_cells_equals_the_static_fit():
 def test_vmap_over_fits_equals_a_loop(dense):
     """Fits batched with `jax.vmap` (over values, weights and times) equal unbatched fits."""
     rng = np.random.default_rng(11)
-    times = np.stack([dense[:500], np.sort(dense[500:1000])])
+    # the shared data set unsorted and sorted: the loop's fits are the shape `fitted_cubic`
+    # compiled
+    times = np.stack([dense, np.sort(dense)])
     values = np.stack([smooth(times[0]), cubic(times[1])])
     weights = rng.uniform(0.2, 1.0, times.shape)
 
@@ -402,13 +404,14 @@ def test_sparse_gradients_are_finite():
     def loss(values):
         return jnp.sum(sparse_fit(t, values, np.ones(4))(GRID * 2) ** 2)
 
+    value_and_grad = jax.jit(jax.value_and_grad(loss))  # the differences' values too
     values = np.random.default_rng(6).normal(size=(4, 2))
-    g = np.asarray(jax.grad(loss)(jnp.asarray(values)))
+    g = np.asarray(value_and_grad(jnp.asarray(values))[1])
     assert np.all(np.isfinite(g))
     ahead, behind = values.copy(), values.copy()
     ahead[2, 1] += 1e-6
     behind[2, 1] -= 1e-6
-    fd = (loss(jnp.asarray(ahead)) - loss(jnp.asarray(behind))) / 2e-6
+    fd = (value_and_grad(jnp.asarray(ahead))[0] - value_and_grad(jnp.asarray(behind))[0]) / 2e-6
     assert g[2, 1] == pytest.approx(float(fd), rel=1e-6)
 
 
@@ -674,13 +677,20 @@ def test_gathered_moments_equal_the_scatter_and_differentiate():
     def loss(values, times):
         return jnp.sum(fit_quasi_interpolant(times, values, 25, t0=0.0, t1=2.0)(GRID / 2) ** 3)
 
-    g_values, g_times = jax.grad(loss, argnums=(0, 1))(jnp.asarray(z), jnp.asarray(t))
+    # one compiled function for the gradient and the differences' values (eager, the
+    # gradient's every op compiles on its own)
+    value_and_grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    g_values, g_times = value_and_grad(jnp.asarray(z), jnp.asarray(t))[1]
+
+    def value(values, times):
+        return value_and_grad(values, times)[0]
+
     for k, (i, j) in enumerate([(100, 0), (401, 1)]):
         dz = np.zeros_like(z)
         dz[i, j] = 1e-6
-        fd = (loss(z + dz, t) - loss(z - dz, t)) / 2e-6
+        fd = (value(z + dz, t) - value(z - dz, t)) / 2e-6
         assert float(g_values[i, j]) == pytest.approx(float(fd), rel=1e-5, abs=1e-9), k
         dt = np.zeros_like(t)
         dt[i] = 1e-7
-        fd = (loss(z, t + dt) - loss(z, t - dt)) / 2e-7
+        fd = (value(z, t + dt) - value(z, t - dt)) / 2e-7
         assert float(g_times[i]) == pytest.approx(float(fd), rel=1e-4, abs=1e-7), k

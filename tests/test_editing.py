@@ -6,20 +6,21 @@ import numpy as np
 import pytest
 
 from jaxik.batch import compilations
-from jaxik.editing import Lock, Pin, Reach, detect_contacts, edit
+from jaxik.editing import Lock, Pin, Reach, UnreachableError, detect_contacts, edit
 from jaxik.examples import default_character
-from jaxik.fk import fk_serial
 from jaxik.io import parse_bvh_string
 from jaxik.io.bvh import format_bvh_string
 from jaxik.pose import Motion, Pose
 from jaxik.skeleton import Skeleton
 from jaxik.solvers import LevenbergMarquardt as LM
+from realclips import np_fk, np_transforms
 
 FEET = ["LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase"]
 
 
 def _positions(sk, motion):
-    return np.asarray(fk_serial(sk, motion.pose).positions)
+    # numpy, bone by bone: an eager jaxik FK compiles its ops anew for every clip length
+    return np_fk(sk, motion)
 
 
 @pytest.fixture(scope="module")
@@ -170,6 +171,38 @@ def test_edit_is_exactly_zero_outside_the_reach_and_its_ease(base_cells):
     np.testing.assert_array_equal(after[: 60 - ease + 1], before[: 60 - ease + 1])
 
 
+def test_unreachable_targets_are_named_before_solving():
+    # the clip and the solver of the test above: its IK, fit and FK compilations serve here
+    c = default_character(241, 30.0)
+    sk, m = c.skeleton, c.motion
+    pos = _positions(sk, m)
+    far = pos[30, 0] + [0.0, 0.5, 5.0]  # 5 m from the hips of a 1.7 m character
+    with pytest.raises(
+        UnreachableError, match=r"Reach RightHand@30: the target is 5\.\d* from the root"
+    ) as e:
+        edit(
+            sk,
+            m,
+            [
+                Reach("RightHand", 30, tuple(far)),
+                Reach("LeftHand", 30, tuple(pos[30, sk.index("LeftHand")])),
+            ],
+        )
+    assert [c.name for c in e.value.constraints] == ["Reach RightHand@30"]
+    c = e.value.constraints[0]
+    assert c.distance > c.limit and not c.reachable
+    # without the check the edit runs, keeps the root within its cap and reports the failure
+    result = edit(
+        sk, m, [Reach("RightHand", 30, tuple(far))], check_reach=False, max_levels=3, solver=LM()
+    )
+    rep = result.report
+    assert not rep.converged and [c.name for c in rep.failed] == ["Reach RightHand@30"]
+    shift = np.linalg.norm(
+        np.asarray(result.motion.pose.root_position - m.pose.root_position), axis=-1
+    )
+    assert shift.max() <= 1.05 * rep.max_root_shift
+
+
 def test_bad_constraints_name_the_problem():
     c = default_character(30, 30.0)
     sk, m = c.skeleton, c.motion
@@ -191,12 +224,11 @@ def test_two_targets_of_one_bone_keep_their_own_held_frames():
     are refused by name."""
     # internal: which samples an edit holds shows only in its plan, not without solving
     from jaxik.editing._plan import plan_edit
-    from jaxik.fk import fk
 
     c = default_character(90, 30.0)
     sk, m = c.skeleton, c.motion
-    world = fk(sk, m.pose)
-    pos, rot = np.asarray(world.positions), np.asarray(world.rotations)
+    world = np_transforms(sk, m.pose)
+    pos, rot = world.positions, world.rotations
     a, b = (0.1, 1.3, 0.5), (0.3, 1.2, 0.6)
     cons = [Reach("RightHand", 40, a), Reach("RightHand", 50, b)]
     plan = plan_edit(sk, m, cons, pos, rot, 15.0, 1.0)
@@ -237,12 +269,11 @@ def test_a_reach_with_a_rotation_holds_it_and_blends_into_it():
     bone's own rotation by the ease weight, which rises from 0 to 1."""
     # internal: the plan is where the blended rotation targets show
     from jaxik.editing._plan import plan_edit
-    from jaxik.fk import fk
 
     c = default_character(90, 30.0)
     sk, m = c.skeleton, c.motion
-    world = fk(sk, m.pose)
-    pos, rot = np.asarray(world.positions, np.float64), np.asarray(world.rotations, np.float64)
+    world = np_transforms(sk, m.pose)
+    pos, rot = world.positions, world.rotations
     q = np.array([np.cos(0.4), 0.0, np.sin(0.4), 0.0])
     hand = sk.index("RightHand")
     plan = plan_edit(

@@ -12,6 +12,7 @@ from conftest import random_quaternions
 from jaxik.fk import fk, fk_matrices, fk_serial
 from jaxik.pose import Pose
 from jaxik.skeleton import Skeleton
+from realclips import numpy_fk
 
 
 def random_tree(rng, n):
@@ -53,10 +54,11 @@ def test_fk_matches_numpy_matrices_and_serial(tree, batch):
     root = rng.normal(size=(*batch, 3))
     pose = Pose(root, q)
     ref = numpy_matrix_fk(tree.parents, np.asarray(tree.offsets), root, q)
-    out = fk(tree, pose)
+    # jitted: eager, every op of the level compose compiles on its own (2 s per batch shape)
+    out, matrices = jax.jit(lambda s, p: (fk(s, p), fk_matrices(s, p)))(tree, pose)
     assert out.positions.shape == (*batch, n, 3) and out.rotations.shape == (*batch, n, 4)
     np.testing.assert_allclose(out.positions, ref[..., :3, 3], atol=1e-10)
-    np.testing.assert_allclose(fk_matrices(tree, pose), ref, atol=1e-10)
+    np.testing.assert_allclose(matrices, ref, atol=1e-10)
     ser = fk_serial(tree, pose)
     np.testing.assert_allclose(out.positions, ser.positions, atol=1e-12)
     np.testing.assert_allclose(out.rotations, ser.rotations, atol=1e-12)
@@ -83,7 +85,7 @@ def test_fk_float32_jit_vmap(tree):
     sk32 = Skeleton(tree.names, tree.parents, np.asarray(tree.offsets, np.float32))
     out = jax.jit(fk)(sk32, Pose(root, q))
     assert out.positions.dtype == jnp.float32
-    vm = jax.vmap(lambda r, qq: fk(sk32, Pose(r, qq)).positions)(root, q)
+    vm = jax.jit(jax.vmap(lambda r, qq: fk(sk32, Pose(r, qq)).positions))(root, q)
     np.testing.assert_allclose(vm, out.positions, atol=1e-5)
     ref = numpy_matrix_fk(tree.parents, np.asarray(tree.offsets), root, q.astype(np.float64))
     np.testing.assert_allclose(out.positions, ref[..., :3, 3], atol=1e-4)
@@ -103,6 +105,20 @@ def _fd(f, x, h=1e-6):
     return g
 
 
+def _fd_loss(params, skeleton, base, root, target):
+    from jaxik import quat
+
+    n = skeleton.num_bones
+    v, off = params[: 3 * n].reshape(n, 3), params[3 * n :].reshape(n, 3)
+    skel = Skeleton(skeleton.names, skeleton.parents, off)
+    pose = Pose(root, quat.multiply(base, quat.exp(v)))
+    return jnp.sum((fk(skel, pose).positions - target) ** 2)
+
+
+# one compilation for both cases (the data are arguments); the finite differences call it too
+_fd_value_and_grad = jax.jit(jax.value_and_grad(_fd_loss))
+
+
 @pytest.mark.parametrize("at_identity", [True, False])
 def test_gradient_through_fk_matches_finite_differences(at_identity):
     from jaxik import quat
@@ -110,20 +126,12 @@ def test_gradient_through_fk_matches_finite_differences(at_identity):
     rng = np.random.default_rng(5)
     sk = random_tree(rng, 9)
     base = quat.identity((9,)) if at_identity else random_quaternions(rng, 9)
-    root = rng.normal(size=3)
-    target = rng.normal(size=(9, 3))
-
-    def loss(params):
-        v, off = params[:27].reshape(9, 3), params[27:].reshape(9, 3)
-        skel = Skeleton(sk.names, sk.parents, off)
-        pose = Pose(root, quat.multiply(base, quat.exp(v)))
-        return jnp.sum((fk(skel, pose).positions - target) ** 2)
-
+    data = (sk, jnp.asarray(base), jnp.asarray(rng.normal(size=3)), rng.normal(size=(9, 3)))
     x0 = np.concatenate([np.zeros(27), np.asarray(sk.offsets).ravel()])
-    g = np.asarray(jax.grad(loss)(x0))
+    g = np.asarray(_fd_value_and_grad(x0, *data)[1])
     assert np.all(np.isfinite(g)) and np.abs(g[:27]).max() > 1e-3
-    jloss = jax.jit(loss)
-    np.testing.assert_allclose(g, _fd(lambda x: float(jloss(x)), x0), rtol=1e-6, atol=1e-6)
+    fd = _fd(lambda x: float(_fd_value_and_grad(x, *data)[0]), x0)
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -154,40 +162,23 @@ def test_deep_trees_match_numpy_matrices(extra):
     n = sk.num_bones
     q = random_quaternions(rng, 6 * n).reshape(2, 3, n, 4)
     root, tr = rng.normal(size=(2, 3, 3)), rng.normal(size=(2, 3, n, 3))
-    out = jax.jit(fk)(sk, Pose(root, q))
+    empty = Pose(np.zeros((0, 3)), np.zeros((0, n, 4)))  # an empty clip
+    # the three in one compiled function: 2.3 s where apart (and the empty clip eager) 4 s
+    out, moved, empty = jax.jit(lambda s, *poses: tuple(fk(s, p) for p in poses))(
+        sk, Pose(root, q), Pose(root, q, tr), empty
+    )
     ref = numpy_matrix_fk(sk.parents, np.asarray(sk.offsets), root, q)
     np.testing.assert_allclose(out.positions, ref[..., :3, 3], atol=1e-9)
     np.testing.assert_allclose(fk_serial(sk, Pose(root, q)).rotations, out.rotations, atol=1e-12)
-    moved = jax.jit(fk)(sk, Pose(root, q, tr))
     ref = numpy_matrix_fk(sk.parents, None, root, q, tr)
     np.testing.assert_allclose(moved.positions, ref[..., :3, 3], atol=1e-9)
-    empty = fk(sk, Pose(np.zeros((0, 3)), np.zeros((0, n, 4))))  # an empty clip
     assert empty.positions.shape == (0, n, 3) and empty.rotations.shape == (0, n, 4)
-
-
-def test_deep_tree_gradient_equals_the_serial_fk_gradient():
-    """d loss / d (rotations, root, offsets) through the scan equals autodiff of the
-    bone-by-bone fk_serial (an independent code path)."""
-    rng = np.random.default_rng(4)
-    sk = deep_tree(rng, 30, branches=6)
-    n = sk.num_bones
-    q = jnp.asarray(random_quaternions(rng, 5 * n).reshape(5, n, 4))
-    root = jnp.asarray(rng.normal(size=(5, 3)))
-    target = jnp.asarray(rng.normal(size=(5, n, 3)))
-
-    def loss(f, q, root, offsets):
-        s = Skeleton(sk.names, sk.parents, offsets)
-        return jnp.sum((f(s, Pose(root, q)).positions - target) ** 2)
-
-    got = jax.jit(jax.grad(lambda *a: loss(fk, *a), argnums=(0, 1, 2)))(q, root, sk.offsets)
-    want = jax.grad(lambda *a: loss(fk_serial, *a), argnums=(0, 1, 2))(q, root, sk.offsets)
-    for g, w in zip(got, want, strict=True):
-        np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-9)
 
 
 # ----------------------------------------------------------------------------------------------
 # long clips: FK runs over chunks of a few thousand frames (a scan), padded where the frame
-# count has no exact split; both sides must equal the bone-by-bone fk_serial. The tests make
+# count has no exact split; both sides must equal a bone-by-bone FK (numpy for values,
+# fk_serial for derivatives). The tests make
 # chunks small (the chunk rule's floor, 256 frames) so that clips of ~1,000 frames have several.
 
 
@@ -212,15 +203,21 @@ def test_long_clip_matches_serial(tree, batch, small_chunks):
     n = tree.num_bones
     q, root, tr = _long_clip(rng, tree, int(np.prod(batch)))
     q, root, tr = q.reshape(*batch, n, 4), root.reshape(*batch, 3), tr.reshape(*batch, n, 3)
-    for pose in (Pose(root, q), Pose(root, q, tr)):
-        out, ser = jax.jit(fk)(tree, pose), jax.jit(fk_serial)(tree, pose)
-        assert out.positions.shape == (*batch, n, 3)
-        np.testing.assert_allclose(out.positions, ser.positions, atol=1e-11)
-        np.testing.assert_allclose(out.rotations, ser.rotations, atol=1e-12)
     sk32 = Skeleton(tree.names, tree.parents, np.asarray(tree.offsets, np.float32))
-    out32 = jax.jit(fk)(sk32, Pose(root.astype(np.float32), q.astype(np.float32)))
+    poses = (Pose(root, q), Pose(root, q, tr))
+    # the three in one compiled function (fewer compilations); the bone-by-bone reference in
+    # numpy (fk_serial jitted compiles for seconds per shape)
+    *outs, out32 = jax.jit(lambda s, s32, p32, *p: (*(fk(s, x) for x in p), fk(s32, p32)))(
+        tree, sk32, Pose(root.astype(np.float32), q.astype(np.float32)), *poses
+    )
+    offsets = np.asarray(tree.offsets)
+    for out, pose in zip(outs, poses, strict=True):
+        ref_rot, ref_pos = numpy_fk(tree.parents, offsets, root, q, pose.translations)
+        assert out.positions.shape == (*batch, n, 3)
+        np.testing.assert_allclose(out.positions, ref_pos, atol=1e-11)
+        np.testing.assert_allclose(out.rotations, ref_rot, atol=1e-12)
     assert out32.positions.dtype == jnp.float32
-    ref = fk_serial(tree, Pose(root, q)).positions
+    ref = numpy_fk(tree.parents, offsets, root, q)[1]
     np.testing.assert_allclose(out32.positions, ref, atol=2e-4)
 
 
@@ -235,27 +232,35 @@ def _long_loss(f, sk, target, weights):
 @pytest.mark.parametrize("deep", [False, True])
 def test_long_clip_gradient_jvp_equal_serial_and_finite_differences(tree, deep, small_chunks):
     """d loss / d (rotations, root, offsets) over a long clip (padded chunks; for a deep tree
-    the level scan) equals autodiff of fk_serial in float64 and within float32 rounding in
-    float32; a directional central difference agrees; forward mode (`jax.jvp`) equals
-    fk_serial's."""
+    the level scan) equals autodiff of the bone-by-bone fk_serial (an independent code path)
+    in float64 and within float32 rounding in float32; a directional central difference
+    agrees; forward mode (`jax.jvp`) equals fk_serial's."""
+    from jaxik.fk import SCAN_DEPTH
+
     rng = np.random.default_rng(11)
-    sk = deep_tree(rng, 20) if deep else tree
+    # 23 bones either way: fk_serial's references run op by op, and each op compiles on first
+    # use (5 s for a clip's gradient); the second case reuses what the first compiled
+    sk = deep_tree(rng, 20, branches=3) if deep else tree
+    assert sk.num_bones == tree.num_bones and (len(sk.levels) > SCAN_DEPTH) == deep
+    assert max(len(level) for level in sk.levels) > 1  # the scan pads narrow levels
     frames, n = 1_009, sk.num_bones
     q, root, _ = _long_clip(rng, sk, frames)
     target, weights = rng.normal(size=(frames, n, 3)), rng.normal(size=(frames, n, 4))
     args = (jnp.asarray(q), jnp.asarray(root), sk.offsets)
     loss = _long_loss(fk, sk, target, weights)
-    got = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(*args)
-    # fk_serial runs op by op: under jit XLA fuses its 20-bone chain and compiles for minutes
+    value_and_grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))
+    got = value_and_grad(*args)[1]
+    # fk_serial runs op by op: under jit XLA fuses its bone chain and compiles for minutes
     want = jax.grad(_long_loss(fk_serial, sk, target, weights), argnums=(0, 1, 2))(*args)
     for g, w in zip(got, want, strict=True):
         np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-8)
-    # a directional derivative by central differences, independent of autodiff
+    # a directional derivative by central differences, independent of autodiff (the loss
+    # values come from the gradient's compiled function: one compilation less)
     v = tuple(rng.normal(size=np.shape(a)) for a in args)
-    h, jl = 1e-6, jax.jit(loss)
+    h = 1e-6
     up = (a + h * d for a, d in zip(args, v, strict=True))
     down = (a - h * d for a, d in zip(args, v, strict=True))
-    fd = jl(*up) - jl(*down)
+    fd = value_and_grad(*up)[0] - value_and_grad(*down)[0]
     ad = sum(float(jnp.sum(g * d)) for g, d in zip(got, v, strict=True))
     np.testing.assert_allclose(float(fd) / (2 * h), ad, rtol=1e-6)
     # float32: the same gradient within float32 rounding
@@ -292,4 +297,6 @@ def test_jacfwd_equals_jacrev_through_fk(tree):
         return fk(tree, pose).positions
 
     v0 = jnp.asarray(rng.normal(size=3 * tree.num_bones * 3) * 0.1)
-    np.testing.assert_allclose(jax.jacfwd(positions)(v0), jax.jacrev(positions)(v0), atol=1e-12)
+    # jitted: eager, every op of both passes compiles on its own (9 s against 2 s)
+    fwd, rev = jax.jit(jax.jacfwd(positions)), jax.jit(jax.jacrev(positions))
+    np.testing.assert_allclose(fwd(v0), rev(v0), atol=1e-12)

@@ -165,9 +165,12 @@ def test_gradients_finite_at_identity_and_pi(name, point):
         return jnp.sum((quat.rotate(quat.from_rotvec(v), v0) - target) ** 2)
 
     loss = loss_rotvec if name.startswith("rotvec") else loss_exp
-    g = np.asarray(jax.grad(loss)(point))
+    # jitted: eager, every op of the gradient compiles on its own
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    g = np.asarray(value_and_grad(point)[1])
     assert np.all(np.isfinite(g))
-    np.testing.assert_allclose(g, _fd_grad(lambda x: float(loss(x)), point), atol=1e-6)
+    fd = _fd_grad(lambda x: float(value_and_grad(x)[0]), point)
+    np.testing.assert_allclose(g, fd, atol=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -177,11 +180,16 @@ def test_gradients_finite_at_identity_and_pi(name, point):
 )
 def test_log_rotvec_gradients_finite(q):
     for f in (quat.log, quat.to_rotvec):
-        g = jax.jacfwd(f)(jnp.asarray(q))
+        g = _JACOBIANS[f.__name__](jnp.asarray(q))
         assert np.all(np.isfinite(np.asarray(g))), f.__name__
-    g = jax.grad(lambda x: quat.angle_between(jnp.asarray([1.0, 0, 0, 0]), x))(jnp.asarray(q))
+    g = _ANGLE_GRAD(jnp.asarray(q))
     assert np.all(np.isfinite(np.asarray(g)))
     assert np.all(np.isfinite(np.asarray(jax.grad(lambda v: quat.safe_norm(v))(jnp.zeros(3)))))
+
+
+# jitted once for the three cases: eager, every op of a derivative compiles on its own
+_JACOBIANS = {f.__name__: jax.jit(jax.jacfwd(f)) for f in (quat.log, quat.to_rotvec)}
+_ANGLE_GRAD = jax.jit(jax.grad(lambda x: quat.angle_between(jnp.asarray([1.0, 0, 0, 0]), x)))
 
 
 def test_log_gradient_matches_finite_differences_near_identity():

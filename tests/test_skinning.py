@@ -383,11 +383,15 @@ def test_out_buffer_is_donated_and_written(limb_mesh, layout):
 
 def _check_gradient(loss, params, rng, also_at=None):
     """Finite gradients (also at `also_at`), directional derivatives equal central differences."""
-    grad = jax.jit(jax.grad(loss))
-    f = jax.jit(loss)
+    # one compiled function gives the gradients and, for the differences, the loss values
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+
+    def f(p):
+        return value_and_grad(p)[0]
+
     if also_at is not None:
-        assert all(np.all(np.isfinite(np.asarray(g))) for g in grad(also_at))
-    grads = grad(params)
+        assert all(np.all(np.isfinite(np.asarray(g))) for g in value_and_grad(also_at)[1])
+    grads = value_and_grad(params)[1]
     for i, g in enumerate(grads):
         assert np.all(np.isfinite(np.asarray(g))), i
         d = jnp.asarray(rng.normal(size=g.shape))

@@ -1,7 +1,7 @@
 """IK on real data (CMU 01_01), clips, and frames sharded across two host devices.
 
-Reachable targets come from FK of the clip 30 frames later; references are FK of the solved
-poses, the optimistix Levenberg-Marquardt solver, and a Python loop of `solve`.
+Reachable targets come from FK of the clip 30 frames later; references are FK (the tests' numpy
+one) of the solved poses, the optimistix Levenberg-Marquardt solver, and a Python loop of `solve`.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import pytest
 
 from conftest import SOLVERS, max_steps, shared_file
 from jaxik import quat
-from jaxik.fk import fk_serial as fk
 from jaxik.solvers import (
     RESULTS,
     LevenbergMarquardt,
@@ -33,6 +32,7 @@ from jaxik.solvers import (
     solve,
     solve_clip,
 )
+from realclips import np_transforms as fk  # the numpy FK of the tests
 
 BONES = ("LeftHand", "RightHand", "LeftFoot", "RightFoot", "Head")
 FRAMES = np.arange(200, 2400, 275)  # 8 frames spread over the take

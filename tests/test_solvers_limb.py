@@ -1,6 +1,6 @@
 """AnalyticLimb (paper eq. 4), WholeBody (the 13-DOF hybrid) and guess_limbs.
 
-References: FK of poses built so the target is reachable by construction (a hip rotation and
+References: FK (numpy) of poses built so the target is reachable by construction (a hip rotation and
 a rotation of the knee about its hinge), the law of cosines in numpy, the hinge geometry.
 """
 
@@ -14,7 +14,6 @@ import pytest
 
 from jaxik import quat
 from jaxik.examples import humanoid
-from jaxik.fk import fk_serial as fk
 from jaxik.pose import Pose
 from jaxik.solvers import (
     RESULTS,
@@ -32,6 +31,7 @@ from jaxik.solvers import (
     solve_limb,
     two_bone,
 )
+from realclips import np_transforms as fk  # the numpy FK of the tests
 
 LEG = ("LeftUpLeg", "LeftLeg", "LeftFoot")
 
@@ -314,7 +314,8 @@ def test_whole_body_reaches_targets(skel, wb_case):
         ),
     )
     start = jax.tree.map(lambda a: jnp.stack([a, a]), pose0)
-    sols = solve_clip(both, start, WholeBody(guess_limbs(skel), inner), max_steps=2000)
+    # the reachable frame converges in about 550 steps; the unreachable one runs all of them
+    sols = solve_clip(both, start, WholeBody(guess_limbs(skel), inner), max_steps=1000)
     sol = jax.tree.map(lambda a: a[0], sols)
     assert sol.result == RESULTS.successful, RESULTS[sol.result]
     errs = _np(sol.target_errors)

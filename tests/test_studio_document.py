@@ -3,7 +3,7 @@ one undo step, the history's limit and drags, live IK and apply respecting targe
 foot contacts, layers added in order, FK keys, files written and read back, and two threads
 acting on one document.
 
-References are computed here: world positions with `jaxik.fk`, layers applied one after the
+References are computed here: world positions by a numpy FK, layers applied one after the
 other with `DisplacementLayer.apply`, Euler angles with scipy, files read back with jaxik's
 loaders. The document is float32, so positions compare within float32 tolerances. Few
 structures compile: the live IK compiles once per set of locks, `jaxik.edit` once per edit.
@@ -22,14 +22,18 @@ import jaxik
 from conftest import shared_file
 from jaxik.examples import walk_cycle
 from jaxik.studio import Document, StudioError, Target, export, read_upload, safe_name
+from realclips import numpy_fk
 
 FRAMES, FPS = 60, 30.0
 LOCKS = ("LeftForeArm", "Spine2")  # the elbow on the reaching arm, and the chest
 
 
 def positions(skeleton, pose) -> np.ndarray:
-    """World joint positions of a pose or a motion's pose (float64 numpy)."""
-    return np.asarray(jaxik.fk(skeleton, pose).positions, np.float64)
+    """World joint positions of a pose or a motion's pose, by the numpy FK of the tests (float64;
+    an eager `jaxik.fk` compiles its ops anew for every shape)."""
+    return numpy_fk(
+        skeleton.parents, skeleton.offsets, pose.root_position, pose.rotations, pose.translations
+    )[1]
 
 
 def quat_gap(a, b) -> np.ndarray:
@@ -151,7 +155,8 @@ def test_each_action_is_one_undo_step_and_undo_redo_restore_it(walker, layered):
             },
         ),
         (
-            lambda: doc.take_keys(frames=(0, FRAMES), every=20, bones=["LeftUpLeg"]),
+            # as many keys as `layered` takes: their fit is already compiled
+            lambda: doc.take_keys(frames=(0, FRAMES), every=10, bones=["LeftUpLeg"]),
             lambda s: {
                 **s,
                 "layers": [
