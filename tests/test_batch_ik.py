@@ -219,7 +219,7 @@ def ik_library(walk, tmp_path_factory):
     (root / "sub").mkdir()
     np.savez(root / "a.npz", positions=pos[:100], names=np.asarray(sk.names), fps=m.fps)
     rows = ["frame," + ",".join(f"{n}.{a}" for n in sk.names for a in "xyz")]
-    rows += [f"{k}," + ",".join(repr(float(v)) for v in pos[k].reshape(-1)) for k in range(30)]
+    rows += [f"{k}," + ",".join(repr(float(v)) for v in pos[k].reshape(-1)) for k in range(40)]
     (root / "sub" / "b.csv").write_text("\n".join(rows) + "\n")
     (root / "broken.csv").write_text("Hips.x,Hips.y,Hips.z\n1,2\n")
     save_bvh(root / "rig.bvh", sk, m[:70])  # another file's joints: here the same rig's
@@ -233,13 +233,12 @@ def test_batch_ik_writes_what_fit_clip_gives_and_names_the_bad_file(walk, ik_lib
     summary = batch.run(job, ik_library, out)
     assert summary.done == 3 and [r for r, _ in summary.failed] == ["broken.csv"]
     assert "broken.csv" in summary.failed[0][1] and "line 2" in summary.failed[0][1]
-    assert summary.frames == 100 + 30 + 70
-    # one joint set, two window sizes (64 and the 30-frame clip's 32): at most two programs,
-    # fewer when earlier tests compiled them
-    assert summary.programs <= 2
+    assert summary.frames == 100 + 40 + 70
+    # one joint set and window size: at most one program (none when earlier tests compiled it)
+    assert summary.programs <= 1
     index = {c["clip"]: c for c in json.loads((out / "index.json").read_text())["clips"]}
     assert set(index) == {"a.npz", "sub/b.csv", "rig.bvh"}
-    for rel, n in (("a.npz", 100), ("sub/b.csv", 30)):
+    for rel, n in (("a.npz", 100), ("sub/b.csv", 40)):
         expect = batch.fit_clip(
             sk, batch.read_trajectories(ik_library / rel)[None], window=WINDOW, fps=120.0
         )
