@@ -28,7 +28,8 @@ def _common_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--resume",
         action="store_true",
-        help="skip clips already done from the same content (per the output's manifest.json)",
+        help="skip clips already done from the same content and job settings (per the "
+        "output's manifest.json)",
     )
     p.add_argument(
         "--jobs", type=int, default=1, help="local processes sharing the files (default 1)"
