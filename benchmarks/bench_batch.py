@@ -41,6 +41,21 @@ BVH = ROOT.parent / "shared" / "data" / "bvh"
 SOURCES = ["cmu_01_01.bvh", "bvhtools_test3_rigify_meters.bvh", "fair1_zombie_zup.bvh"]
 
 
+def fresh_run(job: str, lib: Path, out: Path, jobs: int = 1) -> list:
+    """`batch.run(<job>, lib, out, jobs=jobs)` in a fresh process, as a user starts it (no programs
+    compiled before); prints its summary and returns `[seconds, frames, programs,
+    compilations, failed, metrics]`."""
+    code = (
+        "import sys, json; from jaxik import batch; from jaxik.io import load_bvh; "
+        f"s = batch.run({job}, {str(lib)!r}, {str(out)!r}, jobs={jobs}); "
+        "print(s.text(), file=sys.stderr); print(json.dumps([s.seconds, s.frames, s.programs, "
+        "s.compilations, len(s.failed), s.metrics]))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    print(done.stderr.strip())
+    return json.loads(done.stdout.splitlines()[-1])
+
+
 def make_library(folder: Path, clips: int, lo: int, hi: int, seed: int = 0) -> int:
     """`clips` BVH files of `lo`..`hi` frames (tiled from the sources); returns the frames."""
     rng = np.random.default_rng(seed)
@@ -128,17 +143,9 @@ def bench_cleanup(tmp: Path, clips: int, lo: int, hi: int, figures: dict) -> Non
     lib = tmp / "cleanup-library"
     frames = make_library(lib, clips, lo, hi, seed=1)
     print(f"cleanup library: {clips} clips, {frames:,} frames")
-    cmd = [
-        sys.executable,
-        "-c",
-        "import sys, json; from jaxik import batch; "
-        f"s = batch.run(batch.Cleanup(), {str(lib)!r}, {str(tmp / 'cleaned')!r}); "
-        "print(s.text(), file=sys.stderr); print(json.dumps([s.seconds, s.frames, s.programs, "
-        "s.compilations, len(s.failed), s.metrics]))",
-    ]
-    done = subprocess.run(cmd, capture_output=True, text=True, check=True)
-    print(done.stderr.strip())
-    secs, n, programs, compiles, failed, metrics = json.loads(done.stdout.splitlines()[-1])
+    secs, n, programs, compiles, failed, metrics = fresh_run(
+        "batch.Cleanup()", lib, tmp / "cleaned"
+    )
     base = cleanup_clip_by_clip(lib, tmp / "cleaned-baseline")
     print(
         f"cleanup clip by clip (one edit per clip): {base['seconds']:.1f} s, "
@@ -186,18 +193,9 @@ def bench_ik(tmp: Path, clips: int, lo: int, hi: int, figures: dict) -> None:
     lib = tmp / "trajectories"
     sk, frames = make_trajectories(lib, clips, lo, hi)
     print(f"ik library: {clips} trajectory files, {frames:,} frames")
-    cmd = [
-        sys.executable,
-        "-c",
-        "import sys, json; from jaxik import batch; from jaxik.io import load_bvh; "
-        f"sk = load_bvh({str(BVH / SOURCES[0])!r})[0]; "
-        f"s = batch.run(batch.IK(sk), {str(lib)!r}, {str(tmp / 'fitted')!r}); "
-        "print(s.text(), file=sys.stderr); print(json.dumps([s.seconds, s.frames, s.programs, "
-        "s.compilations, len(s.failed), s.metrics]))",
-    ]
-    done = subprocess.run(cmd, capture_output=True, text=True, check=True)
-    print(done.stderr.strip())
-    secs, n, programs, compiles, failed, metrics = json.loads(done.stdout.splitlines()[-1])
+    secs, n, programs, compiles, failed, metrics = fresh_run(
+        f"batch.IK(load_bvh({str(BVH / SOURCES[0])!r})[0])", lib, tmp / "fitted"
+    )
     t0 = time.perf_counter()
     before = batch.compilations()
     worst = 0.0
@@ -270,17 +268,10 @@ def bench_fk(tmp: Path, args, figures: dict) -> None:
     figures.update(clips=args.clips, frames=frames, baseline_s=base_s)
     for jobs in (1, 2):
         # a fresh process per run, as a user starts it (no programs compiled before)
-        cmd = [
-            sys.executable,
-            "-c",
-            "import sys, json; from jaxik import batch; "
-            f"s = batch.run(batch.FK(), {str(lib)!r}, {str(tmp / f'out{jobs}')!r}, "
-            f"jobs={jobs}); print(json.dumps([s.seconds, s.frames, s.programs, "
-            "s.compilations, len(s.failed)]))",
-        ]
-        done = subprocess.run(cmd, capture_output=True, text=True, check=True)
-        secs, n, programs, compiles, failed = json.loads(done.stdout.splitlines()[-1])
-        assert n == frames and failed == 0, done.stdout
+        secs, n, programs, compiles, failed, _ = fresh_run(
+            "batch.FK()", lib, tmp / f"out{jobs}", jobs
+        )
+        assert n == frames and failed == 0, (n, frames, failed)
         print(
             f"batch fk, {jobs} process{'es' if jobs > 1 else ''}: {secs:.1f} s, "
             f"{n / secs:,.0f} frames/s ({base_s / secs:.2f}x clip by clip), "

@@ -74,11 +74,11 @@ def _anchors(skeleton, matched: set[int]) -> list[list[int]]:
     return out
 
 
-def _kabsch(u: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
+def _kabsch(u: np.ndarray, v: np.ndarray, w: np.ndarray, eps: float = _EPS) -> np.ndarray:
     """Per frame, the rotation matrix `R` maximising `sum_k w_k v_k . R u_k + eps tr(R)`
-    (`u, v (frames, k, 3)` directions, `w (frames, k)`): with one direction the shortest arc,
-    with none the identity."""
-    k = np.einsum("fk,fki,fkj->fij", w, u, v) + _EPS * np.eye(3)
+    (`u, v (frames, k, 3)`, `w (frames, k)`): for unit directions, with one direction the
+    shortest arc, with none the identity."""
+    k = np.einsum("fk,fki,fkj->fij", w, u, v) + eps * np.eye(3)
     uu, _, vt = np.linalg.svd(k)
     r = np.einsum("fij,fjk->fik", vt.transpose(0, 2, 1), uu.transpose(0, 2, 1))
     flip = np.linalg.det(r) < 0
@@ -146,14 +146,7 @@ def initial_pose(skeleton, targets: np.ndarray) -> Pose:
     c_r = (w[..., None] * rest_pos[None]).sum(1) / count
     a = rest_pos[None] - c_r[:, None]
     b = t - c_t[:, None]
-    k = np.einsum("fk,fki,fkj->fij", w, a, b) + 1e-12 * size * size * np.eye(3)
-    uu, _, vt = np.linalg.svd(k)
-    r = np.einsum("fij,fjk->fik", vt.transpose(0, 2, 1), uu.transpose(0, 2, 1))
-    flip = np.linalg.det(r) < 0
-    if flip.any():
-        d = np.ones((frames, 3))
-        d[flip, 2] = -1.0
-        r = np.einsum("fij,fj,fjk->fik", vt.transpose(0, 2, 1), d, uu.transpose(0, 2, 1))
+    r = _kabsch(a, b, w, 1e-12 * size * size)
     rigid = _npquat.from_matrix(r)
     root = c_t - np.einsum("fij,fj->fi", r, c_r)
     if 0 in matched:
