@@ -6,15 +6,48 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+
 # The suite's time is mostly XLA compilation, and most of that is LLVM optimising the
 # generated code (measured: the editing tests take 29 s at -O0, 64 s at the default). Tests
 # check results, not speed, and LLVM without fast-math keeps IEEE semantics at every level, so
 # they compile at -O0; notebooks and subprocesses started by the tests inherit it. Benchmarks
 # and users get the default. Set XLA_FLAGS yourself to override.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-    ).strip()
+#
+# XLA:CPU's fusion emitters (the default in recent jaxlibs) generate MLIR per fusion and compile
+# it through a longer pipeline; the classic emitters give the same IEEE arithmetic, fused
+# differently, for about a quarter less of the suite's CPU time (measured: 250 s). A result
+# that changes with the fusion is a rounding-level decision, which no test may depend on. XLA
+# aborts on a flag it does not know (older jaxlibs lack this one, newer ones may drop it), so
+# the first process tries it in a subprocess and passes its answer on through the environment.
+def _classic_emitters(flags: str) -> str:
+    import subprocess
+    import sys
+
+    flag = "--xla_cpu_use_fusion_emitters=false"
+    if "xla_cpu_use_fusion_emitters" in flags:
+        return ""
+    known = os.environ.get("JAXIK_TEST_CLASSIC_EMITTERS")
+    if known is None:
+        probe = "import jax; jax.jit(lambda x: x + 1)(1.0).block_until_ready()"
+        env = {**os.environ, "XLA_FLAGS": f"{flags} {flag}", "JAX_PLATFORMS": "cpu"}
+        try:
+            ok = (
+                subprocess.run(
+                    [sys.executable, "-c", probe], env=env, capture_output=True, timeout=120
+                ).returncode
+                == 0
+            )
+        except (OSError, subprocess.TimeoutExpired):
+            ok = False
+        known = os.environ["JAXIK_TEST_CLASSIC_EMITTERS"] = "1" if ok else "0"
+    return f" {flag}" if known == "1" else ""
+
+
+_flags = os.environ.get("XLA_FLAGS", "")
+if "xla_backend_optimization_level" not in _flags:
+    _flags += " --xla_backend_optimization_level=0"
+_flags += _classic_emitters(_flags)
+os.environ["XLA_FLAGS"] = _flags.strip()
 
 # Tests call `jaxik.cli.main` in-process: they must not read or fill the user's compilation
 # cache (compile-count tests would see cache hits, and a stale cache could hide a change).

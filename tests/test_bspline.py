@@ -257,23 +257,30 @@ def test_per_channel_weights_equal_separate_fits(dense):
     w[:, 2] = np.where(dense > 2.0, 0.5, 0.0)
     w[:, 3] = 0.0
     w[:, 4] = w[:, 1]  # shares channel 1's pattern
-    curve = fit_quasi_interpolant(dense, values, CELLS, w)
+    # The cut at t = 1.2 leaves a window its samples cover in small part, with a real pivot of
+    # about 1e-9 that amplifies each compilation's rounding to ~1e-7 in its coefficients. The
+    # grouping is what is tested here, so the fits drop directions below 1e-6: the two paths
+    # then agree to ~1e-8 under any fusion.
+    rcond = 1e-6
+    curve = fit_quasi_interpolant(dense, values, CELLS, w, rcond=rcond)
     alone = np.stack(
         [
-            np.asarray(fit_quasi_interpolant(dense, values[:, k], CELLS, w[:, k]).control_points)[
-                :, 0
-            ]
+            np.asarray(
+                fit_quasi_interpolant(
+                    dense, values[:, k], CELLS, w[:, k], rcond=rcond
+                ).control_points
+            )[:, 0]
             for k in range(values.shape[1])
         ],
         axis=1,
     )
     cp = np.asarray(curve.control_points)
-    # windows the samples cover only in part (channel 1 at t = 1.2) are ill-conditioned and
-    # amplify rounding, which depends on how XLA fuses the batched solves: 2e-8 measured
     np.testing.assert_allclose(cp, alone, rtol=0, atol=1e-7)
     assert np.all(cp[:, 3] == 0.0)
     assert np.any(cp[:, 1] != cp[:, 0])  # the weights changed the fit
-    traced = jax.jit(lambda ww: fit_quasi_interpolant(dense, values, CELLS, ww).control_points)
+    traced = jax.jit(
+        lambda ww: fit_quasi_interpolant(dense, values, CELLS, ww, rcond=rcond).control_points
+    )
     np.testing.assert_allclose(np.asarray(traced(w)), alone, rtol=0, atol=1e-7)
 
 
@@ -284,8 +291,10 @@ def test_padded_fit_with_traced_cells_equals_the_static_fit():
     # internal: the traced-cells kernel editing uses, checked against the public fit
     from jaxik._bspline_fits import fit_qi_grouped, weight_groups
 
+    from jaxik.bspline import _default_rcond
+
     size = 48
-    eps = 1000 * np.finfo(float).eps
+    eps = _default_rcond(np.float64)
     fit = jax.jit(lambda t, v, w, g, c: fit_qi_grouped(t, v, w, g, 0.0, 40.0, eps, c, size))
     rng = np.random.default_rng(5)
     t = np.concatenate([np.arange(41.0), rng.uniform(0, 40, 400)])  # frames and scattered

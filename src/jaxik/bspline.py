@@ -29,7 +29,7 @@ the intermediate approximations and the early stop.
 Rank-deficiency rule. Each window's fit is solved in a basis of discrete orthogonal
 polynomials of degree 0..6 of its 7 coefficients, in that order, by an LDL^T factorisation
 that drops a direction whose pivot is at most `rcond` times the largest diagonal entry
-(`rcond` defaults to `1000 eps` of the dtype): its coefficient is set to zero. When the
+(`rcond` defaults to `10^4 eps` of the dtype): its coefficient is set to zero. When the
 samples determine the 7 coefficients this is exactly the local least-squares fit. When they
 do not (few samples, the ends of the clip, a handful of constrained frames), the fit is the
 least-squares one over the lowest-degree polynomials the samples determine: samples at 2
@@ -349,10 +349,13 @@ def _check_cells(name: str, cells) -> int:
 
 
 def _default_rcond(dtype) -> float:
-    # Rounding leaves dependent directions with relative pivots of a few hundred eps at most;
-    # real data in a window give pivots far above this in float64 (the smallest in a dense
-    # window at the clip's end is about 1e-5).
-    return float(1000 * np.finfo(dtype).eps)
+    # Rounding leaves dependent directions with relative pivots of up to about 2,000 eps
+    # (measured: 1,770 eps on frames at the knots, and each XLA fusion choice rounds them
+    # differently), so the floor sits a decade above: a pivot at rounding level must never
+    # decide a window's rank, or two compilations of one fit disagree. Real data in a window
+    # give pivots far above it in float64 (the smallest in a dense window at the clip's end is
+    # about 1e-5; a window its samples cover in part, about 1e-9).
+    return float(1e4 * np.finfo(dtype).eps)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -422,7 +425,7 @@ def fit_quasi_interpolant(
       patterns cost little more than one.
     - `t0`, `t1`: the domain; default the smallest and largest sample time.
     - `rcond`: relative pivot below which a direction of a local fit counts as undetermined;
-      default `1000 eps` of the dtype.
+      default `10^4 eps` of the dtype.
 
     **Returns:**
 
