@@ -290,7 +290,6 @@ def test_padded_fit_with_traced_cells_equals_the_static_fit():
     t = 16 on, only inside 12..20 (partial domain) and nowhere; exactly zero past the curve."""
     # internal: the traced-cells kernel editing uses, checked against the public fit
     from jaxik._bspline_fits import fit_qi_grouped, weight_groups
-
     from jaxik.bspline import _default_rcond
 
     size = 48

@@ -20,8 +20,8 @@ from .. import quat
 from .._bspline_basis import refine_points
 from .._bspline_fits import evaluate_padded, fit_qi_grouped, weight_groups
 from ..bspline import (
-    _default_rcond,
     BSpline,
+    _default_rcond,
 )
 from ..fk import fk
 from ..pose import Motion, Pose
