@@ -289,11 +289,10 @@ def test_padded_fit_with_traced_cells_equals_the_static_fit():
     `fit_quasi_interpolant` on that many cells, for channels constrained everywhere, from
     t = 16 on, only inside 12..20 (partial domain) and nowhere; exactly zero past the curve."""
     # internal: the traced-cells kernel editing uses, checked against the public fit
-    from jaxik._bspline_fits import fit_qi_grouped, weight_groups
-    from jaxik.bspline import _default_rcond
+    from jaxik._bspline_fits import default_rcond, fit_qi_grouped, weight_groups
 
     size = 48
-    eps = _default_rcond(np.float64)
+    eps = default_rcond(np.float64)
     fit = jax.jit(lambda t, v, w, g, c: fit_qi_grouped(t, v, w, g, 0.0, 40.0, eps, c, size))
     rng = np.random.default_rng(5)
     t = np.concatenate([np.arange(41.0), rng.uniform(0, 40, 400)])  # frames and scattered

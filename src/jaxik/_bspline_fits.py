@@ -32,6 +32,16 @@ from ._bspline_qi import (
 )
 
 
+def default_rcond(dtype) -> float:
+    # Rounding leaves dependent directions with relative pivots of up to about 2,000 eps
+    # (measured: 1,770 eps on frames at the knots, and each XLA fusion choice rounds them
+    # differently), so the floor sits a decade above: a pivot at rounding level must never
+    # decide a window's rank, or two compilations of one fit disagree. Real data in a window
+    # give pivots far above it in float64 (the smallest in a dense window at the clip's end is
+    # about 1e-5; a window its samples cover in part, about 1e-9).
+    return float(1e4 * np.finfo(dtype).eps)
+
+
 def _ba_level(times, residual, weights, t0, t1, cells: int) -> Array:
     c, u = locate(times, t0, t1, cells, clamp=True)
     b = bspline_basis(u)

@@ -63,6 +63,7 @@ from ._bspline_basis import (
 )
 from ._bspline_fits import (
     check_method,
+    default_rcond,
     fit_ba_jit,
     fit_multilevel_jit,
     fit_qi_grouped_jit,
@@ -348,16 +349,6 @@ def _check_cells(name: str, cells) -> int:
     return int(cells)
 
 
-def _default_rcond(dtype) -> float:
-    # Rounding leaves dependent directions with relative pivots of up to about 2,000 eps
-    # (measured: 1,770 eps on frames at the knots, and each XLA fusion choice rounds them
-    # differently), so the floor sits a decade above: a pivot at rounding level must never
-    # decide a window's rank, or two compilations of one fit disagree. Real data in a window
-    # give pivots far above it in float64 (the smallest in a dense window at the clip's end is
-    # about 1e-5; a window its samples cover in part, about 1e-9).
-    return float(1e4 * np.finfo(dtype).eps)
-
-
 # ---------------------------------------------------------------------------------------------
 # Public fitting API
 
@@ -433,7 +424,7 @@ def fit_quasi_interpolant(
     """
     cells = _check_cells("cells", cells)
     times, values, weights, t0, t1 = _prepare(times, values, weights, t0, t1, per_channel=True)
-    rcond = _default_rcond(times.dtype) if rcond is None else rcond
+    rcond = default_rcond(times.dtype) if rcond is None else rcond
     rcond = (np if is_concrete(rcond) else jnp).asarray(rcond, times.dtype)
     if weights.ndim == 2:
         columns, group = weight_groups(weights, values.shape[1])
@@ -497,7 +488,7 @@ def fit_multilevel(
         while levels < _MAX_LEVELS and base_cells * 2 ** (levels - 1) < times.shape[0]:
             levels += 1
     levels = _check_cells("levels", levels)
-    rcond = _default_rcond(times.dtype) if rcond is None else rcond
+    rcond = default_rcond(times.dtype) if rcond is None else rcond
     rcond = (np if is_concrete(rcond) else jnp).asarray(rcond, times.dtype)
     tol_array = None if tol is None else (np if is_concrete(tol) else jnp).asarray(tol, times.dtype)
     with_residuals = bool(residuals) or tol is not None

@@ -18,10 +18,9 @@ import numpy as np
 
 from .. import quat
 from .._bspline_basis import refine_points
-from .._bspline_fits import evaluate_padded, fit_qi_grouped, weight_groups
+from .._bspline_fits import default_rcond, evaluate_padded, fit_qi_grouped, weight_groups
 from ..bspline import (
     BSpline,
-    _default_rcond,
 )
 from ..fk import fk
 from ..pose import Motion, Pose
@@ -344,7 +343,7 @@ def _fit_level(sub, solved, input_root, cap, times, weights, group, cells, size,
     d_root = input_root + limited - sub.root_position
     d_rot = quat.difference(sub.rotations, solved.rotations)
     values = jnp.concatenate([d_root, d_rot.reshape(d_rot.shape[0], -1)], axis=1)
-    rcond = _default_rcond(values.dtype)
+    rcond = default_rcond(values.dtype)
     return fit_qi_grouped(times, values, weights, group, 0.0, t_end, rcond, cells, size)
 
 
