@@ -7,10 +7,11 @@ is written once to a temporary folder. Prints frames/s for the clip-by-clip base
 clip length compiles again), `batch fk` with 1 and with 2 processes, and the compilations.
 
 `--cleanup N` (N clips of `--cleanup-min`..`--cleanup-max` frames, a library of its own) also
-times `batch cleanup` end to end (read, contacts, windowed edits, write BVH) against the same
-work clip by clip with one `jaxik edit`-style call per clip (`edit` on the whole clip with the
-same pins: every new clip length and contact layout compiles again), with the skate before and
-after. `--skip-fk` leaves out the FK part.
+times `batch cleanup` end to end (read, contacts, the holds, write BVH): the default leg solve
+with 1 and 2 processes and `--method edit` (windowed edits) with 1, against the same work clip
+by clip with one `jaxik edit`-style call per clip (`edit` on the whole clip with the same pins:
+every new clip length and contact layout compiles again), with the skate before and after.
+`--skip-fk` leaves out the FK part.
 
 `--ik N` (N trajectory files of `--ik-min`..`--ik-max` frames: the CMU take's joint positions
 with 0.5 % of its size of noise and 5 % of the joints missing at random, as a pose estimator
@@ -143,32 +144,39 @@ def bench_cleanup(tmp: Path, clips: int, lo: int, hi: int, figures: dict) -> Non
     lib = tmp / "cleanup-library"
     frames = make_library(lib, clips, lo, hi, seed=1)
     print(f"cleanup library: {clips} clips, {frames:,} frames")
-    secs, n, programs, compiles, failed, metrics = fresh_run(
-        "batch.Cleanup()", lib, tmp / "cleaned"
-    )
+    runs = {}
+    for label, job, jobs in (
+        ("legs, 1 process", "batch.Cleanup()", 1),
+        ("legs, 2 processes", "batch.Cleanup()", 2),
+        ("edit, 1 process", "batch.Cleanup(method='edit')", 1),
+    ):
+        secs, n, programs, compiles, failed, metrics = fresh_run(
+            job, lib, tmp / f"cleaned-{len(runs)}", jobs
+        )
+        runs[label] = {
+            "batch_s": secs,
+            "frames_per_s": n / secs,
+            "programs": programs,
+            "compilations": compiles,
+            "failed": failed,
+            "metrics": metrics,
+        }
     base = cleanup_clip_by_clip(lib, tmp / "cleaned-baseline")
     print(
         f"cleanup clip by clip (one edit per clip): {base['seconds']:.1f} s, "
         f"{base['frames'] / base['seconds']:,.0f} frames/s, {base['compilations']} XLA "
         f"compilations; skate {base['skate_before']:.3f} -> {base['skate_after']:.3f} heights"
     )
-    print(
-        f"batch cleanup, 1 process: {secs:.1f} s, {n / secs:,.0f} frames/s "
-        f"({base['seconds'] / secs:.2f}x clip by clip), {programs} window edits compiled, "
-        f"{compiles} XLA compilations, {failed} failed; skate "
-        f"{metrics.get('skate before (heights)', 0):.3f} -> "
-        f"{metrics.get('skate after (heights)', 0):.3f} heights"
-    )
-    figures["cleanup"] = {
-        "clips": clips,
-        "frames": frames,
-        "batch_s": secs,
-        "batch_programs": programs,
-        "batch_compilations": compiles,
-        "batch_failed": failed,
-        "batch_metrics": metrics,
-        "baseline": base,
-    }
+    for label, r in runs.items():
+        m = r["metrics"]
+        print(
+            f"batch cleanup, {label}: {r['batch_s']:.1f} s, {r['frames_per_s']:,.0f} frames/s "
+            f"({base['seconds'] / r['batch_s']:.2f}x clip by clip), {r['programs']} solves "
+            f"compiled, {r['compilations']} XLA compilations, {r['failed']} failed; skate "
+            f"{m.get('skate before (heights)', 0):.3f} -> {m.get('skate after (heights)', 0):.3f}"
+            f" heights, {m.get('clips not converged', 0):.0f} clips not converged"
+        )
+    figures["cleanup"] = {"clips": clips, "frames": frames, "runs": runs, "baseline": base}
 
 
 def make_trajectories(folder: Path, clips: int, lo: int, hi: int, seed: int = 2):

@@ -1,6 +1,9 @@
-"""`jaxik.batch.Cleanup` / `jaxik batch cleanup` on a library cut from the shared walks: skate
-measured here from FK of the files written, frames outside the holds against the input, the
-batch against the single-clip function, a corrupted file, and the compilations."""
+"""`jaxik.batch.Cleanup` / `jaxik batch cleanup` on a library cut from the shared walks, with
+both methods (the leg solve and the windowed edit): skate measured here from FK of the files
+written, frames outside the holds against the input, the batch against the single-clip
+function, a corrupted file, and the compilations; then the leg solve's own guarantees (only the
+legs and the root's height move, held bones on their points, no pops) and its easing and root
+curves against their definitions."""
 
 from __future__ import annotations
 
@@ -39,12 +42,17 @@ def library(tmp_path_factory):
     return root, {"walks/a.bvh": 600, "walks/b.bvh": 330, "crlf.bvh": 300}
 
 
+@pytest.fixture(scope="module", params=["legs", "edit"])
+def method(request) -> str:
+    return request.param
+
+
 @pytest.fixture(scope="module")
-def first_run(library, tmp_path_factory):
+def first_run(library, tmp_path_factory, method):
     root, _ = library
     out = tmp_path_factory.mktemp("out")
     before = batch.compilations()
-    summary = batch.run(batch.Cleanup(**OPTIONS), root, out)
+    summary = batch.run(batch.Cleanup(**OPTIONS, method=method), root, out)
     return out, summary, batch.compilations() - before
 
 
@@ -96,20 +104,23 @@ def test_skate_during_contacts_drops_below_one_percent_of_the_height(library, fi
         line = index[rel]["motions"][0]
         assert line["contacts"] == len(contacts)
         np.testing.assert_allclose(line["skate_before"], before.sum(), rtol=2e-3)
-        np.testing.assert_allclose(line["skate_after"], after.sum(), rtol=2e-2)
+        # a held bone's path is rounding-level jitter, the file's 6 decimals add their own
+        np.testing.assert_allclose(
+            line["skate_after"], after.sum(), rtol=2e-2, atol=1e-4 * up.height
+        )
     total_before = sum(index[r]["motions"][0]["skate_before_heights"] for r in lengths)
     assert summary.metrics["skate before (heights)"] == pytest.approx(total_before, rel=1e-5)
     assert summary.metrics["skate after (heights)"] < 0.2 * total_before
 
 
 @pytest.fixture(scope="module")
-def single(library):
+def single(library, method):
     """The single-clip function on each clip, as loaded from the library."""
     root, lengths = library
     out = {}
     for rel in lengths:
         sk, m = load_bvh(root / rel)
-        out[rel] = (sk, m, batch.cleanup_clip(sk, m, **OPTIONS))
+        out[rel] = (sk, m, batch.cleanup_clip(sk, m, **OPTIONS, method=method))
     return out
 
 
@@ -142,12 +153,18 @@ def test_frames_outside_the_holds_and_their_ease_are_the_input(library, first_ru
         )
 
 
-def test_the_batch_writes_what_the_single_clip_function_gives(library, first_run, single, tmp_path):
+def test_the_batch_writes_what_the_single_clip_function_gives(
+    library, first_run, single, method, tmp_path
+):
     out, _, _ = first_run
     for rel, (sk, _, r) in single.items():
         save_bvh(tmp_path / "one.bvh", sk, r.motion)
         assert (tmp_path / "one.bvh").read_bytes() == (out / rel).read_bytes(), rel
-        assert r.converged, rel
+        if method == "edit":
+            assert r.converged, rel
+        else:  # a leg pushing off may fall a few mm short where lowering the root cannot help
+            assert r.miss < 5e-3, (rel, r.miss)
+            assert r.converged == (r.miss <= 5e-4), rel
 
 
 def test_contacts_from_given_positions_equal_those_from_the_motion(library):
@@ -163,32 +180,36 @@ def test_contacts_from_given_positions_equal_those_from_the_motion(library):
         detect_contacts(sk, m, up_axis=up, positions=_positions(sk, m)[:3])
 
 
-def test_compilations_are_one_set_per_rig_whatever_the_clip_lengths(library, first_run):
+def test_compilations_are_one_set_per_rig_whatever_the_clip_lengths(library, first_run, method):
     """Two rigs (the CMU cuts and the other scale of the cgspeed walk, whose IK compiles
     for its own length scale): one window edit compiled for each, however many windows and
-    clips; a further library of new lengths compiles nothing."""
+    clips (the leg solve: one program for both); a further library of new lengths compiles
+    nothing."""
     root, _ = library
     out, summary, _ = first_run
     assert summary.programs <= 2, summary.text()
     sk, m = load_bvh(CMU)
-    again = root.parent / (root.name + "-lengths")
+    again = root.parent / f"{root.name}-lengths-{method}"
     again.mkdir()
     for k, (a, n) in enumerate([(120, 280), (200, 450), (130, 700)]):
         save_bvh(again / f"c{k}.bvh", sk, m[a : a + n])
     before = batch.compilations()
-    s = batch.run(batch.Cleanup(**OPTIONS), again, again.parent / (again.name + "-out"))
+    s = batch.run(
+        batch.Cleanup(**OPTIONS, method=method), again, again.parent / (again.name + "-out")
+    )
     assert s.done == 3 and s.programs == 0, s.text()
     # file reading may compile a few small programs of its own; the edits none
     assert batch.compilations() - before <= 6, s.text()
 
 
-def test_resume_and_command_line(library, first_run, tmp_path, capsys):
+def test_resume_and_command_line(library, first_run, method, tmp_path, capsys):
     root, lengths = library
     out, _, _ = first_run
-    again = batch.run(batch.Cleanup(**OPTIONS), root, out, resume=True)
+    again = batch.run(batch.Cleanup(**OPTIONS, method=method), root, out, resume=True)
     assert again.done == 0 and again.skipped == len(lengths)
     cli = tmp_path / "cli"
-    code = main(["batch", "cleanup", str(root), str(cli), "--window", str(WINDOW)])
+    flags = ["--window", str(WINDOW), "--method", method]
+    code = main(["batch", "cleanup", str(root), str(cli), *flags])
     assert code == 1  # the broken file
     text = capsys.readouterr().out
     assert "failed: broken.bvh" in text and f"{len(lengths)} done" in text
@@ -197,3 +218,101 @@ def test_resume_and_command_line(library, first_run, tmp_path, capsys):
         assert (cli / rel).read_bytes() == (out / rel).read_bytes()
     assert main(["batch", "cleanup", str(root), str(cli), "--window", "8"]) == 2
     assert "window" in capsys.readouterr().err
+    if method == "legs":  # the other method's settings: resume redoes every clip
+        other = batch.run(batch.Cleanup(**OPTIONS, method="edit"), root, out, resume=True)
+        assert other.skipped == 0 and other.done == len(lengths)
+
+
+# -- the leg solve ----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def legs_walk():
+    """The CMU walk cut, cleaned by the leg solve, with both FKs."""
+    sk, m = load_bvh(CMU)
+    m = m[100:700]
+    r = batch.cleanup_clip(sk, m, method="legs")
+    return sk, m, r, _positions(sk, m), _positions(sk, r.motion)
+
+
+def test_legs_move_only_the_legs_and_the_roots_height(legs_walk):
+    from jaxik.solvers import guess_limbs
+
+    sk, m, r, _, _ = legs_walk
+    limbs = guess_limbs(sk)
+    legs = {sk.index(b) for leg in (limbs.left_leg, limbs.right_leg) for b in leg}
+    rot0, rot1 = np.asarray(m.pose.rotations), np.asarray(r.motion.pose.rotations)
+    moved = np.flatnonzero(np.any(rot0 != rot1, axis=(0, 2)))
+    assert set(moved.tolist()) == legs  # every leg bone moves somewhere, nothing else
+    d = np.asarray(r.motion.pose.root_position) - np.asarray(m.pose.root_position)
+    up = estimate_up(sk, m)
+    assert np.all(np.delete(d, up.axis, axis=1) == 0)
+    assert d[:, up.axis].max() <= 0 and d[:, up.axis].min() < 0  # lowered where legs fall short
+    assert -d[:, up.axis].min() < 0.05 * up.height
+
+
+def test_legs_hold_each_contact_bone_on_its_point_without_pops(legs_walk):
+    """Held bones on their plant's point over their own contact frames (FK here); no frame's
+    foot step larger than the input's largest (a pop) and the second differences of the foot
+    paths stay of the input's order (the eased targets are C1)."""
+    sk, m, r, p0, p1 = legs_walk
+    up = estimate_up(sk, m)
+    assert r.converged and r.miss <= 5e-4
+    for c in r.contacts:
+        a, b = c.frames
+        pin = next(p for p in r.pins if p.bone == c.bone and p.frames[0] <= a and b <= p.frames[1])
+        err = np.linalg.norm(p1[a:b, sk.index(c.bone)] - np.asarray(pin.position), axis=-1)
+        assert err.max() <= 5e-4 * up.height, (c.bone, c.frames, err.max() / up.height)
+    for bone in batch_contact_bones(sk):
+        k = sk.index(bone)
+        step0 = np.linalg.norm(np.diff(p0[:, k], axis=0), axis=-1)
+        step1 = np.linalg.norm(np.diff(p1[:, k], axis=0), axis=-1)
+        # catching up with the input path after a hold is faster than the input moves, by
+        # 1.3x at most here (the edit: 1.4x); a pop would be many times the largest step
+        assert step1.max() <= 1.5 * step0.max(), (bone, step1.max() / step0.max())
+        acc0 = np.linalg.norm(np.diff(p0[:, k], 2, axis=0), axis=-1)
+        acc1 = np.linalg.norm(np.diff(p1[:, k], 2, axis=0), axis=-1)
+        assert acc1.max() <= 1.5 * acc0.max(), (bone, acc1.max() / acc0.max())
+
+
+def batch_contact_bones(sk):
+    from jaxik.editing import contact_bones
+
+    return contact_bones(sk)
+
+
+def test_plant_weights_and_root_drop_follow_their_definitions():
+    """The ease: 1 on the plant, 0 from `ease` frames off, the quintic smoothstep between
+    (checked against its formula, and its first and second differences vanishing at both
+    ends); nonzero exactly where `edit` may change frames. The root's drop: at least the need
+    everywhere, zero farther than `ease - 1` frames from any need."""
+    # internal: the ease and the root's drop, checked against their definitions
+    from jaxik.batch._legs import plant_weights, root_drop, smoothstep
+
+    x = np.linspace(0, 1, 11)
+    np.testing.assert_allclose(smoothstep(x), 10 * x**3 - 15 * x**4 + 6 * x**5, atol=1e-15)
+    h = 1e-4
+    for end in (0.0, 1.0):
+        d1 = (smoothstep(end + h) - smoothstep(end - h)) / (2 * h)
+        d2 = (smoothstep(end + h) - 2 * smoothstep(end) + smoothstep(end - h)) / h**2
+        assert abs(d1) < 1e-6 and abs(d2) < 1e-2
+    n, ease, plant = 80, 9, (30, 45)
+    s = plant_weights(n, plant, ease)
+    f = np.arange(n)
+    assert np.all(s[30:45] == 1)
+    support = (f > plant[0] - ease) & (f < plant[1] - 1 + ease)
+    assert np.array_equal(s > 0, support)
+    j = np.arange(1, ease)
+    np.testing.assert_allclose(s[30 - j], smoothstep(1 - j / ease))
+    np.testing.assert_allclose(s[44 + j], smoothstep(1 - j / ease))
+    rng = np.random.default_rng(3)
+    need = np.zeros(200)
+    need[rng.choice(200, 12, replace=False)] = rng.uniform(0, 1, 12)
+    need[150:160] = np.linspace(0.2, 0.8, 10)
+    drop = root_drop(need, ease)
+    assert np.all(drop >= need - 1e-12)
+    near = np.zeros(200, bool)
+    for k in np.flatnonzero(need > 0):
+        near[max(0, k - ease + 1) : k + ease] = True
+    assert np.all(drop[~near] == 0) and np.all(drop[need > 0] > 0)
+    assert np.all(root_drop(np.zeros(50), ease) == 0)

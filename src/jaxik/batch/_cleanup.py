@@ -4,20 +4,25 @@ Each foot plant (a run of frames where the foot or its toe is in ground contact,
 `jaxik.detect_contacts` decides) becomes `Pin`s with a `position`: the foot bone held at one
 point (the mean of its original positions over its contact frames, lowered to its ground
 level) and the toe at the point the mean foot-to-toe offset puts it, so the two are held
-rigidly consistent. `jaxik.edit` then moves the motion onto those pins with its locality and
-smoothness guarantees: outside the pins' frames plus their ease every channel of every frame
-is bit-for-bit the input.
+rigidly consistent. Outside the pins' frames plus their ease every channel of every frame
+is bit-for-bit the input. Two methods hold the points:
 
-**Few compilations.** `edit` compiles for the shape of its motion, of its solved frames and
-of its fit's weight patterns, so editing each clip whole would compile once per clip length
-and contact layout. A clip is instead cut into fixed windows of `window` frames (a shorter
-clip padded by repeating its last frame), overlapping by `overlap` frames and cross-faded
-there. Every window is edited as the same layout: its frames, then a still tail (its last
-frame repeated) holding one dummy pin per contact bone, where the pinned bone already is
-(those pins are met before the first step: they change nothing, and a frame outside every
-support separates them from the window, so nothing of the tail reaches it). The dummies
-give every window the same weight patterns, and the first one is lengthened so that every
-window solves the same number of frames. So a rig compiles one set of edit programs, whatever
+- `"legs"` (the default, `_legs.hold_plants`): each contact bone is held over its own
+  contact frames by closed-form leg IK on smoothly eased targets, the root lowered where a
+  leg cannot reach; nothing but the legs and the root's height moves.
+- `"edit"`: `jaxik.edit` moves the motion onto the pins with its locality and smoothness
+  guarantees, the whole body free, on windows as below.
+
+**Few compilations (`"edit"`).** `edit` compiles for the shape of its motion, of its solved
+frames and of its fit's weight patterns, so editing each clip whole would compile once per clip
+length and contact layout. A clip is instead cut into fixed windows of `window` frames (a
+shorter clip padded by repeating its last frame), overlapping by `overlap` frames and cross-
+faded there. Every window is edited as the same layout: its frames, then a still tail (its last
+frame repeated) holding one dummy pin per contact bone, where the pinned bone already is (those
+pins are met before the first step: they change nothing, and a frame outside every support
+separates them from the window, so nothing of the tail reaches it). The dummies give every
+window the same weight patterns, and the first one is lengthened so that every window solves
+the same number of frames. So a rig compiles one set of edit programs, whatever
 its clips' lengths and contacts. Contacts and skate are measured on chunked FK
 (`fk_frames`), which compiles once per rig too.
 
@@ -42,6 +47,7 @@ from ..ground import estimate_up
 from ..pose import Motion, Pose
 from ._engine import Outcome, compilations
 from ._fk import fk_frames
+from ._legs import hold_plants, merged_runs
 from ._library import Clip, output_name
 
 __all__ = ["Cleanup", "CleanupResult", "cleanup_clip", "foot_skate", "plant_pins"]
@@ -52,6 +58,7 @@ EASE = 0.15  # seconds: a skate correction is a fraction of a foot; it needs no 
 # a pinned bone within this fraction of the standing height of its point: edit's default
 # (1e-3) leaves a wobble of that size, which adds up over a long contact
 TOL = 5e-4
+METHODS = ("legs", "edit")
 UP_FRAMES = 2000  # frames the up axis and height are estimated from (ground.estimate_up's cap)
 
 
@@ -59,21 +66,14 @@ def foot_skate(skeleton, positions: np.ndarray, contacts, up_axis: int) -> np.nd
     """Per contact (a `Pin` naming a bone and its frames), the bone's horizontal path length
     over those frames in `positions (frames, bones, 3)`, in the positions' units."""
     out = np.zeros(len(contacts))
+    steps = {}  # per bone: its horizontal step from each frame to the next, computed once
     for k, c in enumerate(contacts):
+        bone = skeleton.index(c.bone)
+        if bone not in steps:
+            p = np.delete(np.asarray(positions[:, bone], np.float64), up_axis, 1)
+            steps[bone] = np.linalg.norm(np.diff(p, axis=0), axis=-1)
         a, b = c.frames
-        p = np.delete(np.asarray(positions[a:b, skeleton.index(c.bone)], np.float64), up_axis, 1)
-        out[k] = np.linalg.norm(np.diff(p, axis=0), axis=-1).sum()
-    return out
-
-
-def _merged(runs, gap: int) -> list[tuple[int, int]]:
-    """Runs closer than `gap` frames joined into one."""
-    out: list[tuple[int, int]] = []
-    for a, b in runs:
-        if out and a - out[-1][1] < gap:
-            out[-1] = (out[-1][0], b)
-        else:
-            out.append((a, b))
+        out[k] = steps[bone][a : b - 1].sum()
     return out
 
 
@@ -94,21 +94,19 @@ def plant_pins(skeleton, positions: np.ndarray, contacts, up, ease: float) -> li
     """
     n = positions.shape[0]
     gap = max(1, int(round(ease)))
-    names = {skeleton.index(c.bone) for c in contacts}
+    # (bone index, start) per contact, looked up once: a bone name's index is not free
+    starts = [(skeleton.index(c.bone), c.frames[0]) for c in contacts]
+    names = {bone for bone, _ in starts}
     pins = []
     for foot in sorted(b for b in names if skeleton.parents[b] not in names):
         toes = [b for b in sorted(names) if skeleton.parents[b] == foot]
         group = [foot, *toes]
         mask = np.zeros(n, bool)
-        for c in contacts:
-            if skeleton.index(c.bone) in group:
+        for (bone, _), c in zip(starts, contacts, strict=True):
+            if bone in group:
                 mask[c.frames[0] : c.frames[1]] = True
-        for a, b in _merged(true_runs(mask), gap):
-            touching = [
-                bone
-                for bone in group
-                if any(skeleton.index(c.bone) == bone and a <= c.frames[0] < b for c in contacts)
-            ]
+        for a, b in merged_runs(true_runs(mask), gap):
+            touching = [bone for bone in group if any(k == bone and a <= f < b for k, f in starts)]
             held = {}
             for bone in touching:
                 point = positions[a:b, bone].astype(np.float64).mean(axis=0)
@@ -131,9 +129,13 @@ def plant_pins(skeleton, positions: np.ndarray, contacts, up, ease: float) -> li
 class CleanupResult:
     """A cleaned clip: `motion`; the `contacts` found on the input (`Pin`s without position)
     and the `pins` held; per contact its skate (horizontal path length) `before` and `after`;
-    `height` (standing height) and `up_axis`; `converged` (every window's edit met every
-    pin within its tolerance); `windows` (edits run) and `compiled` (those of them that
-    compiled anything: a new rig or layout; 0 once the rig's programs exist)."""
+    `height` (standing height) and `up_axis`; `converged` (every contact bone within `tol`
+    of its point over its contact frames, for `method="legs"`; every window's edit met every
+    pin within its tolerance, for `"edit"`); `windows` (edits run) and `compiled` (those of
+    them that compiled anything: a new rig or layout; 0 once the rig's programs exist);
+    `unreachable` ((frame, leg) rows of `"legs"` whose target stayed out of the leg's reach:
+    the leg is straight and aimed at it) and `miss` (the largest distance of a contact bone
+    from its point over its contact frames, in standing heights; `"legs"` only)."""
 
     motion: Motion
     contacts: list
@@ -145,6 +147,8 @@ class CleanupResult:
     converged: bool
     windows: int
     compiled: int
+    unreachable: int = 0
+    miss: float = 0.0
 
     @property
     def skate_before(self) -> float:
@@ -205,6 +209,7 @@ def cleanup_clip(
     tol: float = TOL,
     ik_steps: int = 5,
     up_axis=None,
+    method: str = "legs",
 ) -> CleanupResult:
     """Remove foot skate from one clip: the single-clip form of `Cleanup` (same result).
 
@@ -217,9 +222,15 @@ def cleanup_clip(
     - `up_axis`: overrides the up axis (default: from the motion, `jaxik.ground.estimate_up`
       on `UP_FRAMES` evenly spread frames, repeated for a shorter clip so every clip's
       estimate has one shape).
+    - `method`: `"legs"` holds the plants with closed-form leg IK on the eased foot targets
+      (`_legs`: only the legs move, no windows; `window`, `overlap` and `ik_steps` do not
+      apply); `"edit"` runs `jaxik.edit` on overlapping windows (the whole body may move, with
+      the edit's multilevel displacement map).
 
     **Returns:** a `CleanupResult`.
     """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if window < 16:
         raise ValueError(f"window must be at least 16 frames, got {window}")
     if not 0 <= overlap < window // 2:
@@ -236,7 +247,7 @@ def cleanup_clip(
 
     spread = np.linspace(0, n - 1, UP_FRAMES).round().astype(int)
     up = estimate_up(skeleton, Motion(pose(spread), motion.fps), up_axis)
-    positions, _ = fk_frames(skeleton, pose(slice(None)))
+    positions, world_rot = fk_frames(skeleton, pose(slice(None)), rotations=method == "legs")
     bones = contact_bones(skeleton)
     contacts = detect_contacts(skeleton, motion, bones, up_axis=up, positions=positions)
     e = max(3, int(round(ease * motion.fps)))
@@ -254,6 +265,10 @@ def cleanup_clip(
             True,
             0,
             0,
+        )
+    if method == "legs":
+        return _cleanup_legs(
+            skeleton, motion, pose, positions, world_rot, contacts, pins, before, up, e, tol
         )
     frames, solved = _layout(window, e, len(bones))
     # the coarsest cell about a third of the ease (edit's default), its count a multiple of a
@@ -327,6 +342,57 @@ def cleanup_clip(
     )
 
 
+def _cleanup_legs(skeleton, motion, pose, positions, world_rot, contacts, pins, before, up, e, tol):
+    inp = pose(slice(None))
+    rot = np.asarray(inp.rotations)
+    trans = None if inp.translations is None else np.asarray(inp.translations, np.float64)
+    before_compiles = compilations()
+    root = np.asarray(inp.root_position)
+    new_root, new, changed, unreachable = hold_plants(
+        skeleton,
+        root,
+        rot,
+        trans,
+        positions,
+        world_rot,
+        pins,
+        contacts,
+        e,
+        up.axis,
+    )
+    compiled = int(compilations() > before_compiles)
+    out_rot, out_root = rot.copy(), root.copy()
+    out_rot[changed] = new[changed].astype(rot.dtype)
+    out_root[changed] = new_root[changed].astype(root.dtype)
+    cleaned = Motion(Pose(out_root, out_rot, inp.translations), motion.fps)
+    after_pos, _ = fk_frames(skeleton, cleaned.pose)
+    # each contact bone is held over its own contact frames, at its plant's point
+    miss = 0.0
+    for c in contacts:
+        bone = skeleton.index(c.bone)
+        for p in pins:
+            a, b = c.frames
+            if p.bone == c.bone and p.frames[0] <= a and b <= p.frames[1]:
+                d = after_pos[a:b, bone] - np.asarray(p.position, np.float32)
+                miss = max(miss, float(np.sqrt((d * d).sum(axis=-1)).max()))
+    after = foot_skate(skeleton, after_pos, contacts, up.axis)
+    converged = miss <= tol * up.height
+    return CleanupResult(
+        cleaned,
+        contacts,
+        pins,
+        before,
+        after,
+        up.height,
+        up.axis,
+        converged,
+        0,
+        compiled,
+        unreachable,
+        miss / up.height,
+    )
+
+
 # window edits in this process that compiled (a rig's first, or a new layout)
 _COMPILED = [0]
 
@@ -345,8 +411,9 @@ class Cleanup:
 
     @staticmethod
     def programs() -> int:
-        """Window edits in this process so far that compiled (one set of edit programs each:
-        one per rig and window layout; measured with `compilations`, not assumed)."""
+        """Clip solves in this process so far that compiled: window edits of `"edit"` (one set
+        of edit programs per rig and window layout) and the leg solve of `"legs"` (one program
+        per process, whatever the rig); measured with `compilations`, not assumed."""
         return _COMPILED[0]
 
     def __init__(
@@ -357,7 +424,10 @@ class Cleanup:
         ease: float = EASE,
         tol: float = TOL,
         ik_steps: int = 5,
+        method: str = "legs",
     ):
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
         if window < 16:
             raise ValueError(f"window must be at least 16 frames, got {window}")
         if not 0 <= overlap < window // 2:
@@ -369,7 +439,7 @@ class Cleanup:
         self.options = dict(window=int(window), overlap=int(overlap), ease=float(ease))
         if not tol > 0:
             raise ValueError(f"tol must be a positive fraction of the height, got {tol}")
-        self.options.update(tol=float(tol), ik_steps=int(ik_steps))
+        self.options.update(tol=float(tol), ik_steps=int(ik_steps), method=method)
 
     def settings(self) -> dict:
         return dict(self.options)
@@ -410,6 +480,9 @@ class Cleanup:
                     "converged": r.converged,
                     "windows": r.windows,
                     "windows_compiled": r.compiled,
+                    "method": self.options["method"],
+                    "legs_unreachable": r.unreachable,
+                    "worst_miss_heights": round(r.miss, 6),
                 }
             )
             metrics["contacts"] += len(r.contacts)

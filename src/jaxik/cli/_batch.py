@@ -67,12 +67,21 @@ def _add_batch(p: argparse.ArgumentParser) -> None:
         "cleanup",
         help="foot-skate cleanup of every clip, written as BVH (plus index.json)",
         description="Hold every planted foot (and toe) still at one point over its detected "
-        "ground contact with a displacement-map edit (jaxik.edit), changing nothing outside "
-        "the contacts and their ease; write each clip as BVH mirroring the library, with its "
-        "foot skate (horizontal travel of the feet during contacts) before and after in "
-        "index.json and the summary.",
+        "ground contact, changing nothing outside the contacts and their ease: by default "
+        "with closed-form leg IK on smoothly eased foot targets (the root lowered where a "
+        "leg cannot reach), or with --method edit by a whole-body displacement-map edit "
+        "(jaxik.edit) in overlapping windows. Each clip is written as BVH mirroring the "
+        "library, with its foot skate (horizontal travel of the feet during contacts) before "
+        "and after in index.json and the summary.",
     )
     _common_options(cl)
+    cl.add_argument(
+        "--method",
+        choices=("legs", "edit"),
+        default="legs",
+        help="legs: only the legs (and the root's height) move, fast; edit: jaxik.edit on "
+        "windows, the whole body may move (default legs)",
+    )
     cl.add_argument(
         "--ease",
         type=float,
@@ -91,13 +100,18 @@ def _add_batch(p: argparse.ArgumentParser) -> None:
         "--window",
         type=int,
         default=512,
-        help="frames per edit: clips are edited in overlapping windows of this many frames, "
-        "so a library compiles once per rig (default 512)",
+        help="--method edit: frames per edit; clips are edited in overlapping windows of this "
+        "many frames, so a library compiles once per rig (default 512)",
     )
     cl.add_argument(
         "--overlap", type=int, default=32, help="frames neighbouring windows share (default 32)"
     )
-    cl.add_argument("--ik-steps", type=int, default=5, help="IK iterations per level (default 5)")
+    cl.add_argument(
+        "--ik-steps",
+        type=int,
+        default=5,
+        help="--method edit: IK iterations per level (default 5)",
+    )
 
     ik = jobs.add_parser(
         "ik",
@@ -162,6 +176,7 @@ def _run_batch(args: argparse.Namespace) -> int:
                 ease=args.ease,
                 tol=args.tol,
                 ik_steps=args.ik_steps,
+                method=args.method,
             )
         except ValueError as e:
             raise CLIError(str(e)) from None

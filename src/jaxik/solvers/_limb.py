@@ -57,7 +57,7 @@ def _shortest_arc(u: Array, v: Array) -> Array:
     return quat.normalize(jnp.where(opposite, q_opp, q))
 
 
-def _hinge_axis(a: Array, b: Array, fallback: Array) -> Array:
+def hinge_axis(a: Array, b: Array, fallback: Array) -> Array:
     """The bend plane's normal `a x b` (upper frame) or, for a straight limb, `fallback`
     (projected across `a`; a zero `fallback` picks any perpendicular)."""
     c = jnp.cross(a, b)
@@ -161,7 +161,7 @@ def place_limbs(
     )
     a = off[m]
     b_axis = quat.rotate(pose_for_axis.rotations[m], off[e])
-    h = jax.vmap(_hinge_axis)(a, b_axis, jnp.asarray(hinges, dt))
+    h = jax.vmap(hinge_axis)(a, b_axis, jnp.asarray(hinges, dt))
     qu, ql, ok = jax.vmap(two_bone)(
         parent_rot,
         pos_w[u],

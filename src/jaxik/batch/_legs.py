@@ -1,0 +1,299 @@
+"""Foot plants held by closed-form leg IK: `batch cleanup`'s `method="legs"`.
+
+The whole-body edit (`method="edit"`) solves every constrained frame at every level of its
+multilevel fit; for foot skate, where only the legs need to move and each by a fraction of a
+foot, that is far more than the job needs. Here each leg `(upper, lower, foot)` is solved per
+frame in closed form (`jaxik.solvers.two_bone`, paper eq. 4), after the displacement of its
+foot target has been eased in time:
+
+- **Targets.** For a plant `k` (frames `[a, b)`, the foot held at `P_k`, as `plant_pins`
+  gives), the weight `s_k(t)` is 1 on the plant and falls to 0 over `ease` frames either side
+  with the quintic smoothstep `x^3 (10 - 15 x + 6 x^2)`, so it is nonzero exactly on the frames
+  `edit` would change (`a - ease < t < b - 1 + ease`). The foot's target is
+  `T(t) = p(t) + sum_k s_k(t) (P_k - p(t)) / max(1, sum_k s_k(t))`: the input path `p`
+  blended onto the held point. Where one plant acts, `T = (1 - s) p + s P`, which has the
+  input's first and second derivatives where `s` reaches 0 and zero ones where it reaches 1
+  (both derivatives of the smoothstep vanish there), so the target path is C2 wherever `p`
+  is. A plant that holds only a toe (tiptoe) moves the foot by the toe's displacement.
+- **The foot's orientation.** Where a toe is held with its foot, the foot turns (smallest
+  arc) so that its toe points at the toe's target, which `plant_pins` keeps at the foot's
+  length; otherwise the foot keeps its input world orientation.
+- **The solve.** The hip and the rest of the body are the input's, so each leg's frame is
+  independent: one vmapped closed form over every (frame, leg) row of the frames with a
+  nonzero weight, in fixed chunks, so it compiles once per process whatever the rig. The
+  knee's hinge is the frame's own bend plane, or for a straight knee the clip's mean bend
+  plane (in the thigh's frame, where a knee's hinge is fixed).
+
+Frames with every weight zero are the input bit for bit, and only the legs' bones change. A
+target beyond the leg's reach gets the leg straight and aimed at it; such frames are counted.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from .. import _npquat as nq
+
+__all__ = ["hold_plants", "merged_runs", "plant_weights", "root_drop", "smoothstep"]
+
+CHUNK = 2048  # (frame, leg) rows per call: one compiled shape for every clip and rig
+
+
+def smoothstep(x: np.ndarray) -> np.ndarray:
+    """`x^3 (10 - 15 x + 6 x^2)` on [0, 1]: 0 and 1 at the ends, with zero first and second
+    derivatives there."""
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+
+
+def plant_weights(frames: int, plant: tuple[int, int], ease: int) -> np.ndarray:
+    """`s(t)` of one plant `[a, b)`: 1 on it, eased to 0 over `ease` frames either side."""
+    a, b = plant
+    t = np.arange(frames, dtype=np.float64)
+    before = smoothstep(1.0 - (a - t) / ease)
+    after = smoothstep(1.0 - (t - (b - 1)) / ease)
+    return np.where(t < a, before, np.where(t > b - 1, after, 1.0))
+
+
+@functools.cache
+def _program():
+    import jax
+
+    from .. import quat
+    from ..solvers._limb import hinge_axis, two_bone
+
+    def row(parent_rot, upper_pos, q_upper, q_lower, a, b, target, fallback, goal):
+        hinge = hinge_axis(a, quat.rotate(q_lower, b), fallback)
+        zero = target[0] * 0
+        new_upper, new_lower, ok = two_bone(
+            parent_rot, upper_pos, q_upper, q_lower, a, b, target, zero, hinge
+        )
+        lower_world = quat.multiply(quat.multiply(parent_rot, new_upper), new_lower)
+        foot = quat.multiply(quat.conjugate(lower_world), goal)
+        return new_upper, new_lower, foot, ok
+
+    return jax.jit(jax.vmap(row))
+
+
+def _eased(s: np.ndarray, point: np.ndarray, path: np.ndarray, run) -> np.ndarray:
+    """The displacement `(frames, 3)` taking `path` onto `point` over `run` with weight `s`:
+    `s (point - anchor) + s^3 (anchor - path)`, `anchor` the path's own position at the run's
+    nearer end (its own position inside the run, where this is `point - path`)."""
+    t = np.clip(np.arange(len(s)), run[0], run[1] - 1)
+    anchor = path[t]
+    return s[:, None] * (point - anchor) + (s * s * s)[:, None] * (anchor - path)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
+
+
+def _arc(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Smallest rotations taking the directions `u` to `v` (not opposite: a toe's target is
+    within a fraction of a turn of where it points)."""
+    u, v = _unit(u), _unit(v)
+    q = np.concatenate([1.0 + np.sum(u * v, axis=-1, keepdims=True), np.cross(u, v)], axis=-1)
+    return nq.normalize(q)
+
+
+def _mean_hinge(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The clip's bend-plane normal in the thigh's frame (`a x b` summed over the frames,
+    which weights the clearly bent ones), unit, or zero for a leg that never bends."""
+    c = np.cross(a, b).sum(axis=0)
+    n = np.linalg.norm(c)
+    return c / n if n > 1e-9 * max(1.0, float(np.abs(a).max() * np.abs(b).max())) else c * 0
+
+
+def merged_runs(runs, gap: int) -> list[tuple[int, int]]:
+    """Runs `(start, stop)` closer than `gap` frames joined into one."""
+    out: list[tuple[int, int]] = []
+    for a, b in runs:
+        if out and a - out[-1][1] < gap:
+            out[-1] = (out[-1][0], b)
+        else:
+            out.append((a, b))
+    return out
+
+
+def _own_runs(skeleton, contacts, frames: int, ease: int) -> dict[int, list[tuple[int, int]]]:
+    """Each contact bone's own contact runs, runs less than `ease` frames apart joined (as
+    `plant_pins` joins a plant's)."""
+    from ..editing._constraints import true_runs
+
+    masks: dict[int, np.ndarray] = {}
+    for c in contacts:
+        m = masks.setdefault(skeleton.index(c.bone), np.zeros(frames, bool))
+        m[c.frames[0] : c.frames[1]] = True
+    return {b: merged_runs(true_runs(m), max(1, ease)) for b, m in masks.items()}
+
+
+def _box(x: np.ndarray, w: int, op) -> np.ndarray:
+    """`op` (np.max or np.mean) over the `2 w + 1` frames centred on each frame, the ends
+    padded with zeros."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    padded = np.concatenate([np.zeros(w), x, np.zeros(w)])
+    return op(sliding_window_view(padded, 2 * w + 1), axis=-1)
+
+
+def root_drop(need: np.ndarray, ease: int) -> np.ndarray:
+    """A C1 curve `>= need` at every frame: the largest need within `2 w` frames, averaged
+    twice over `2 w + 1` frames (`w = max(1, (ease - 1) // 4)`), so it spreads at most
+    `ease - 1` frames past the frames that need it (4 `w`). It cannot fall below the need: the
+    first average at a frame within `w` of `t` is over maxima that each include `t`, and the
+    second average at `t` is over such frames only."""
+    if not np.any(need > 0):
+        return np.zeros_like(need)
+    w = max(1, (ease - 1) // 4)
+    return _box(_box(_box(need, 2 * w, np.max), w, np.mean), w, np.mean)
+
+
+def _drop_needed(hip, target, reach, up) -> np.ndarray:
+    """Per frame, the least lowering `d >= 0` of the hip along `up` that brings `target`
+    within `reach` (lowering as far as helps when no lowering is enough)."""
+    v = hip - target
+    h = v @ up
+    disc = h * h - np.sum(v * v, axis=-1) + reach * reach
+    d = np.where(disc >= 0, h - np.sqrt(np.maximum(disc, 0.0)), h)
+    return np.maximum(d, 0.0)
+
+
+def hold_plants(
+    skeleton, root, rotations, translations, positions, world_rot, pins, contacts, ease, up
+):
+    """New root positions and local rotations (float64) holding `pins` with the legs and a
+    lowering of the root where a leg cannot reach.
+
+    `root`, `rotations`, `translations` (or None) are the input's; `positions`, `world_rot` its
+    world positions and rotations; `up` the up axis (0-2). Returns `(root, rotations, changed,
+    unreachable)`: `changed (frames,)` marks the frames that differ, `unreachable` counts
+    (frame, leg) rows still out of reach.
+
+    **Reach.** A leg reaches `|a| + |b|` (thigh and shin lengths) straight. A target is
+    treated as reachable within `c (|a| + |b|)`, `c` the straightest the input's leg ever is
+    (at most 0.9995: a knee is never locked straighter than the input locks it), or the input's
+    own extension at that frame when larger. Where a target is out of that reach, the root
+    is lowered (`root_drop`, smooth in time) until every leg's target is in it; the legs then
+    solve from the lowered hips, and a leg with no plant at such a frame is solved back onto
+    its input foot position, so no free foot moves.
+    """
+    from ..solvers import guess_limbs
+    from ..solvers._limb import limb_chain
+
+    n = rotations.shape[0]
+    out = np.array(rotations, np.float64)
+    limbs = guess_limbs(skeleton)
+    legs = [limb_chain(skeleton, leg) for leg in (limbs.left_leg, limbs.right_leg) if leg]
+    by_bone: dict[int, list] = {}
+    for p in pins:
+        by_bone.setdefault(skeleton.index(p.bone), []).append(p)
+    offsets = np.asarray(skeleton.offsets, np.float64)
+    parents = skeleton.parents
+    u = np.zeros(3)
+    u[up] = 1.0
+
+    def link(bone):
+        return np.broadcast_to(
+            offsets[bone] if translations is None else translations[:, bone], (n, 3)
+        )
+
+    runs = _own_runs(skeleton, contacts, n, ease)
+    plan = []  # per leg: (upper, lower, foot, target (n, 3), goal (n, 4), weight total (n,))
+    for upper, lower, foot in legs:
+        toes = [c for c in by_bone if parents[c] == foot]
+        toe = toes[0] if toes else None
+        p_foot = positions[:, foot].astype(np.float64)
+        p_toe = None if toe is None else positions[:, toe].astype(np.float64)
+        held = {}  # bone -> (weight (n,), displacement with weight (n, 3))
+        for bone, p_bone in ((foot, p_foot), (toe, p_toe)):
+            if bone is None:
+                continue
+            total, d = np.zeros(n), np.zeros((n, 3))
+            for pin in by_bone.get(bone, []):
+                a, b = pin.frames
+                point = np.asarray(pin.position, np.float64)
+                for ra, rb in runs.get(bone, []):
+                    if ra < b and rb > a:  # the bone's own contact inside this plant
+                        run = (max(ra, a), min(rb, b))
+                        s = plant_weights(n, run, ease)
+                        total += s
+                        d += _eased(s, point, p_bone, run)
+            held[bone] = (total, d / np.maximum(1.0, total)[:, None])
+        zero = (np.zeros(n), np.zeros((n, 3)))
+        w_f, a_f = held.get(foot, zero)
+        w_t, a_t = held.get(toe, zero)
+        # a bone not held follows the other rigidly: the foot turns about a held toe as the
+        # heel lifts, the toe rides on a held foot
+        d_foot = a_f + (1.0 - np.minimum(1.0, w_f))[:, None] * a_t
+        d_toe = a_t + (1.0 - np.minimum(1.0, w_t))[:, None] * a_f
+        target = p_foot + d_foot
+        goal = world_rot[:, foot].astype(np.float64)
+        if p_toe is not None:
+            toe_target = p_toe + d_toe
+            # a held toe is met exactly: the ankle's target moves onto the sphere of the
+            # foot's length about the toe's target (between a held ankle and one following
+            # the toe, the blend is nearer the toe than that)
+            length = np.linalg.norm(p_toe - p_foot, axis=-1, keepdims=True)
+            on_sphere = toe_target - length * _unit(toe_target - target)
+            target = target + np.minimum(1.0, w_t)[:, None] * (on_sphere - target)
+            turn = _arc(p_toe - p_foot, toe_target - target)
+            goal = nq.multiply(turn, goal)
+        plan.append((upper, lower, foot, target, goal, w_f + w_t))
+    support = np.zeros(n, bool)
+    for *_, total in plan:
+        support |= total > 0
+    if not support.any():
+        return np.array(root, np.float64), out, support, 0
+    need = np.zeros(n)
+    for upper, lower, foot, target, _, _ in plan:
+        hip = positions[:, upper].astype(np.float64)
+        longest = np.linalg.norm(link(lower), axis=-1) + np.linalg.norm(link(foot), axis=-1)
+        own = np.linalg.norm(hip - positions[:, foot], axis=-1)
+        c = min(0.9995, float(np.max(own / longest)))
+        reach = np.maximum(c * longest, own)
+        need = np.maximum(need, np.where(support, _drop_needed(hip, target, reach, u), 0.0))
+    # smooth and at least the need inside the plants, then faded with the plants' own
+    # weights, so it is zero wherever no weight acts (frames there stay the input's); in the
+    # ease frames, where targets near the input's own path, a leg may fall short of its target
+    weight = np.minimum(1.0, sum(total for *_, total in plan))
+    drop = root_drop(need, ease) * weight
+    changed = support
+    new_root = np.array(root, np.float64) - drop[:, None] * u
+    f = np.flatnonzero(changed)
+    args = [[] for _ in range(9)]
+    for upper, lower, foot, target, goal, _ in plan:
+        par = parents[upper]
+        parent_rot = world_rot[f, par] if par >= 0 else np.tile(nq.IDENTITY, (len(f), 1))
+        a, b = link(lower), link(foot)
+        fallback = np.broadcast_to(_mean_hinge(a, nq.rotate(rotations[:, lower], b)), (len(f), 3))
+        hip = positions[f, upper] - drop[f, None] * u
+        parts = (
+            parent_rot,
+            hip,
+            rotations[f, upper],
+            rotations[f, lower],
+            a[f],
+            b[f],
+            target[f],
+            fallback,
+            goal[f],
+        )
+        for k, x in enumerate(parts):
+            args[k].append(np.asarray(x, np.float32))
+    args = [np.concatenate(x) for x in args]
+    m = len(args[0])
+    program = _program()
+    results = [np.empty((m, 4), np.float32) for _ in range(3)] + [np.empty(m, bool)]
+    for s in range(0, m, CHUNK):
+        e = min(s + CHUNK, m)
+        idx = np.minimum(np.arange(s, s + CHUNK), e - 1)  # the last chunk padded
+        got = program(*(x[idx] for x in args))
+        for r, g in zip(results, got, strict=True):
+            r[s:e] = np.asarray(g)[: e - s]
+    for k, (upper, lower, foot, *_) in enumerate(plan):
+        sl = slice(k * len(f), (k + 1) * len(f))
+        out[f, upper], out[f, lower], out[f, foot] = (r[sl] for r in results[:3])
+    return new_root, out, changed, int((~results[3]).sum())
