@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -42,17 +43,24 @@ BVH = ROOT.parent / "shared" / "data" / "bvh"
 SOURCES = ["cmu_01_01.bvh", "bvhtools_test3_rigify_meters.bvh", "fair1_zombie_zup.bvh"]
 
 
-def fresh_run(job: str, lib: Path, out: Path, jobs: int = 1) -> list:
+def fresh_run(job: str, lib: Path, out: Path, jobs: int = 1, cache: Path | None = None) -> list:
     """`batch.run(<job>, lib, out, jobs=jobs)` in a fresh process, as a user starts it (no programs
-    compiled before); prints its summary and returns `[seconds, frames, programs,
-    compilations, failed, metrics]`."""
+    compiled before, or with `cache` the persistent compilation cache `jaxik` keeps, as the
+    command line's second run has it); prints its summary and returns `[seconds, frames,
+    programs, compilations, failed, metrics]`."""
     code = (
         "import sys, json; from jaxik import batch; from jaxik.io import load_bvh; "
         f"s = batch.run({job}, {str(lib)!r}, {str(out)!r}, jobs={jobs}); "
         "print(s.text(), file=sys.stderr); print(json.dumps([s.seconds, s.frames, s.programs, "
         "s.compilations, len(s.failed), s.metrics]))"
     )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    env = dict(os.environ)
+    if cache is not None:
+        env.update(JAX_COMPILATION_CACHE_DIR=str(cache))
+        env.update(JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.1")
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+    )
     print(done.stderr.strip())
     return json.loads(done.stdout.splitlines()[-1])
 
@@ -287,6 +295,19 @@ def bench_fk(tmp: Path, args, figures: dict) -> None:
         )
         figures[f"jobs{jobs}_s"] = secs
         figures[f"jobs{jobs}_programs"] = programs
+    # as `jaxik batch fk` runs after its first run: the compiled programs on disk
+    cache = tmp / "jax-cache"
+    fresh_run("batch.FK()", lib, tmp / "out-fill", 1, cache)
+    for jobs in (1, 2):
+        secs, n, programs, compiles, failed, _ = fresh_run(
+            "batch.FK()", lib, tmp / f"out-cached{jobs}", jobs, cache
+        )
+        print(
+            f"batch fk, {jobs} process{'es' if jobs > 1 else ''}, programs cached on disk: "
+            f"{secs:.1f} s, {n / secs:,.0f} frames/s ({base_s / secs:.2f}x clip by clip), "
+            f"{compiles} XLA compilations"
+        )
+        figures[f"cached_jobs{jobs}_s"] = secs
 
 
 if __name__ == "__main__":

@@ -26,6 +26,14 @@ def test_up_axis_and_height_from_the_motion(name):
     # the floor is where the lowest bone is in most frames
     low = pos[..., axis].min(axis=1)
     assert np.percentile(low, 1) - 0.05 * up.height <= up.floor <= np.median(low)
+    # the same decision from given positions (here numpy's FK), with no FK of its own
+    given = estimate_up(sk, m, positions=pos)
+    assert (given.axis, given.source) == (up.axis, up.source)
+    np.testing.assert_allclose(
+        [given.height, given.floor], [up.height, up.floor], rtol=1e-9, atol=1e-12 * up.height
+    )
+    with pytest.raises(ValueError, match="positions have shape"):
+        estimate_up(sk, m, positions=pos[:-1])
 
 
 @pytest.mark.parametrize("name", ["rokoko_jesse_dance.bvh", "fair1_zombie_zup.bvh", "builtin"])

@@ -71,13 +71,21 @@ def parse_axis(value) -> int:
     raise ValueError(f"up axis must be X, Y or Z (or 0, 1, 2), got {value!r}")
 
 
-def _positions(skeleton: Skeleton, motion: Motion) -> np.ndarray:
+def _positions(skeleton: Skeleton, motion: Motion, given: np.ndarray | None) -> np.ndarray:
     import jax
 
     from .fk import fk
 
     n = motion.num_frames
     idx = np.unique(np.linspace(0, n - 1, min(n, _MAX_FRAMES)).round().astype(int))
+    if given is not None:
+        given = np.asarray(given)
+        if given.shape != (n, skeleton.num_bones, 3):
+            raise ValueError(
+                f"positions have shape {given.shape}, the motion needs "
+                f"({n}, {skeleton.num_bones}, 3)"
+            )
+        return given[idx].astype(np.float64)
     pose = motion.pose[idx]
     return np.asarray(jax.jit(fk)(skeleton, pose).positions, dtype=np.float64)
 
@@ -134,7 +142,11 @@ def _from_floor(pos: np.ndarray) -> int | None:
 
 
 def estimate_up(
-    skeleton: Skeleton, motion: Motion | None = None, up_axis: int | str | Up | None = None
+    skeleton: Skeleton,
+    motion: Motion | None = None,
+    up_axis: int | str | Up | None = None,
+    *,
+    positions: np.ndarray | None = None,
 ) -> Up:
     """Decide the up axis, standing height and floor of `skeleton` performing `motion`.
 
@@ -143,6 +155,8 @@ def estimate_up(
     - `up_axis`: `"X"`/`"Y"`/`"Z"` or 0/1/2 to override the axis (height and floor still come
       from the motion); an `Up` already decided for this clip is returned as it is, so callers
       that pass it on (`edit`, `detect_contacts`) do not decide again.
+    - `positions`: the motion's world positions `(frames, bones, 3)` when already computed
+      (no FK is run, so nothing compiles: what a batch over many rigs wants).
 
     **Returns:** an `Up`.
 
@@ -160,7 +174,7 @@ def estimate_up(
         source = "given" if given is not None else "from the rest pose"
         alignment = float("nan")
     else:
-        pos = _positions(skeleton, motion)
+        pos = _positions(skeleton, motion, positions)
         axis, source, alignment = given, "given", float("nan")
         if given is None:
             found = _feet_and_head(skeleton)

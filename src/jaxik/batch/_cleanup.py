@@ -220,8 +220,8 @@ def cleanup_clip(
     - `tol`: how close a pinned bone must come to its point, in standing heights.
     - `ik_steps`: IK iterations per edit level.
     - `up_axis`: overrides the up axis (default: from the motion, `jaxik.ground.estimate_up`
-      on `UP_FRAMES` evenly spread frames, repeated for a shorter clip so every clip's
-      estimate has one shape).
+      on the chunked FK's positions of `UP_FRAMES` evenly spread frames, repeated for a
+      shorter clip).
     - `method`: `"legs"` holds the plants with closed-form leg IK on the eased foot targets
       (`_legs`: only the legs move, no windows; `window`, `overlap` and `ik_steps` do not
       apply); `"edit"` runs `jaxik.edit` on overlapping windows (the whole body may move, with
@@ -245,9 +245,11 @@ def cleanup_clip(
     def pose(idx) -> Pose:  # indexed on the host: a device gather would compile per length
         return Pose(root[idx], rot[idx], None if trans is None else trans[idx])
 
-    spread = np.linspace(0, n - 1, UP_FRAMES).round().astype(int)
-    up = estimate_up(skeleton, Motion(pose(spread), motion.fps), up_axis)
     positions, world_rot = fk_frames(skeleton, pose(slice(None)), rotations=method == "legs")
+    spread = np.linspace(0, n - 1, UP_FRAMES).round().astype(int)
+    up = estimate_up(
+        skeleton, Motion(pose(spread), motion.fps), up_axis, positions=positions[spread]
+    )
     bones = contact_bones(skeleton)
     contacts = detect_contacts(skeleton, motion, bones, up_axis=up, positions=positions)
     e = max(3, int(round(ease * motion.fps)))
