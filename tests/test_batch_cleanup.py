@@ -309,6 +309,7 @@ def test_plant_weights_and_root_drop_follow_their_definitions():
     need = np.zeros(200)
     need[rng.choice(200, 12, replace=False)] = rng.uniform(0, 1, 12)
     need[150:160] = np.linspace(0.2, 0.8, 10)
+    need[[0, -1]] = 0.5, 0.7  # at the ends too
     drop = root_drop(need, ease)
     assert np.all(drop >= need - 1e-12)
     near = np.zeros(200, bool)

@@ -132,10 +132,11 @@ def _own_runs(skeleton, contacts, frames: int, ease: int) -> dict[int, list[tupl
 
 def _box(x: np.ndarray, w: int, op) -> np.ndarray:
     """`op` (np.max or np.mean) over the `2 w + 1` frames centred on each frame, the ends
-    padded with zeros."""
+    padded with the end values (zeros would pull an average at a clip's end below the need
+    there)."""
     from numpy.lib.stride_tricks import sliding_window_view
 
-    padded = np.concatenate([np.zeros(w), x, np.zeros(w)])
+    padded = np.pad(x, w, mode="edge")
     return op(sliding_window_view(padded, 2 * w + 1), axis=-1)
 
 
