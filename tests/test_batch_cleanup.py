@@ -317,3 +317,17 @@ def test_plant_weights_and_root_drop_follow_their_definitions():
         near[max(0, k - ease + 1) : k + ease] = True
     assert np.all(drop[~near] == 0) and np.all(drop[need > 0] > 0)
     assert np.all(root_drop(np.zeros(50), ease) == 0)
+
+
+def test_two_processes_write_what_one_does(library, tmp_path):
+    """`jobs=2`: this process takes one share and a spawned one the other, computing in this
+    process's precision; the files are the one-process run's, byte for byte."""
+    root, _ = library
+    walks = root / "walks"
+    one = batch.run(batch.Cleanup(**OPTIONS), walks, tmp_path / "one")
+    two = batch.run(batch.Cleanup(**OPTIONS), walks, tmp_path / "two", jobs=2)
+    assert one.done == two.done == 2 and two.processes == 2
+    for rel in ("a.bvh", "b.bvh"):
+        assert (tmp_path / "two" / rel).read_bytes() == (tmp_path / "one" / rel).read_bytes()
+    index = json.loads((tmp_path / "two" / "index.json").read_text())
+    assert sorted(c["clip"] for c in index["clips"]) == ["a.bvh", "b.bvh"]

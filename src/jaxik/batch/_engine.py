@@ -211,8 +211,13 @@ def _one_process(
     return summary
 
 
-def _worker(job, in_dir, out_dir, index, count, resume, queue):
-    """A spawned process: its share of the clips, progress through `queue`."""
+def _worker(job, in_dir, out_dir, index, count, resume, queue, x64=False):
+    """A spawned process: its share of the clips, progress through `queue`; it computes in
+    the precision the parent does (`jax_enable_x64`), so every share is done alike."""
+    if x64:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
 
     def report(rel, frames, status):
         queue.put((rel, frames, status))
@@ -279,8 +284,8 @@ def run(
     - `job`: e.g. `jaxik.batch.FK()`.
     - `resume`: skip clips the manifest records as done from the same content (with their
       outputs present); changed and failed clips are done again.
-    - `jobs`: local processes (spawned; each compiles for itself and takes a share of the
-      files, largest first to the least loaded).
+    - `jobs`: local processes (this one and `jobs - 1` spawned; each compiles for itself and
+      takes a share of the files, largest first to the least loaded).
     - `progress`: a progress bar on stderr (clips, frames/s, ETA).
     - `process`: `(index, count)` of this process in a multi-process job started elsewhere
       (e.g. one per host with `jax.distributed`, see `distributed`); it handles only its share
@@ -325,19 +330,45 @@ def run(
 
 
 def _spawned(job, in_dir, out_dir, jobs, resume, bar) -> Summary:
+    """`jobs` processes: this one takes share 0 itself (it has imported JAX already, so one
+    process start-up fewer: about 2 s of a 10 s run) while `jobs - 1` spawned ones take the
+    others; a thread passes their progress to the bar."""
+    import threading
+
+    import jax
+
+    x64 = bool(jax.config.jax_enable_x64)
     ctx = multiprocessing.get_context("spawn")
+    lock = threading.Lock()
+
+    def update(*args):
+        with lock:
+            bar.update(*args)
+
     with ctx.Manager() as manager:
         queue = manager.Queue()
-        with ctx.Pool(jobs) as pool:
+        with ctx.Pool(jobs - 1) as pool:
             pending = pool.starmap_async(
-                _worker, [(job, in_dir, out_dir, k, jobs, resume, queue) for k in range(jobs)]
+                _worker,
+                [(job, in_dir, out_dir, k, jobs, resume, queue, x64) for k in range(1, jobs)],
             )
-            while not pending.ready() or not queue.empty():
-                try:
-                    bar.update(*queue.get(timeout=0.2))
-                except Empty:
-                    continue
-            parts = pending.get()
+            stop = threading.Event()
+
+            def drain():
+                while not (stop.is_set() and pending.ready() and queue.empty()):
+                    try:
+                        update(*queue.get(timeout=0.2))
+                    except Empty:
+                        continue
+
+            reader = threading.Thread(target=drain, daemon=True)
+            reader.start()
+            try:
+                own = _one_process(job, in_dir, out_dir, 0, jobs, resume, update)
+                parts = [own, *pending.get()]
+            finally:
+                stop.set()
+                reader.join()
     summary = Summary(job.name)
     for part in parts:
         summary.merge(part)
