@@ -155,16 +155,25 @@ def _one_process(
     count: int,
     resume: bool,
     report: Callable[[str, int, str], None] | None,
+    claim: Callable[[], str | None] | None = None,
 ) -> Summary:
-    """Run `job` over this process's share of the library."""
+    """Run `job` over this process's share of the library: the clips `claim` hands out (the
+    next clip's name, `None` when none is left; local processes share one queue, so a
+    process that started late or got short clips takes more), else its fixed `partition`."""
     start = time.perf_counter()
     before = compilations()
     programs = job.programs() if hasattr(job, "programs") else 0
-    clips = partition(_clips(job, in_dir, out_dir), index, count)
+    if claim is None:
+        clips = partition(_clips(job, in_dir, out_dir), index, count)
+    else:
+        by_rel = {c.rel: c for c in _clips(job, in_dir, out_dir)}
+        clips = (by_rel[rel] for rel in iter(claim, None))
     name = MANIFEST if count == 1 else f"manifest-{index}-of-{count}.json"
     previous = _manifests(out_dir, job.name) if resume else []
     mine = Manifest(out_dir, job.name, name)
-    if not resume:
+    if not resume or claim is not None:
+        # a share of claimed clips records only what it does now: a clip another process
+        # did last time (in a share file an interrupted run left) must not override it
         mine.entries = {}
     summary = Summary(job.name)
     settings = settings_digest(job)
@@ -211,8 +220,18 @@ def _one_process(
     return summary
 
 
-def _worker(job, in_dir, out_dir, index, count, resume, queue, x64=False):
-    """A spawned process: its share of the clips, progress through `queue`; it computes in
+def _claimer(work) -> Callable[[], str | None]:
+    def claim():
+        try:
+            return work.get_nowait()
+        except Empty:
+            return None
+
+    return claim
+
+
+def _worker(job, in_dir, out_dir, index, count, resume, queue, x64, work):
+    """A spawned process: clips claimed from `work`, progress through `queue`; it computes in
     the precision the parent does (`jax_enable_x64`), so every share is done alike."""
     if x64:
         import jax
@@ -222,7 +241,7 @@ def _worker(job, in_dir, out_dir, index, count, resume, queue, x64=False):
     def report(rel, frames, status):
         queue.put((rel, frames, status))
 
-    return _one_process(job, in_dir, out_dir, index, count, resume, report)
+    return _one_process(job, in_dir, out_dir, index, count, resume, report, _claimer(work))
 
 
 def distributed(
@@ -330,9 +349,9 @@ def run(
 
 
 def _spawned(job, in_dir, out_dir, jobs, resume, bar) -> Summary:
-    """`jobs` processes: this one takes share 0 itself (it has imported JAX already, so one
-    process start-up fewer: about 2 s of a 10 s run) while `jobs - 1` spawned ones take the
-    others; a thread passes their progress to the bar."""
+    """`jobs` processes: this one and `jobs - 1` spawned ones claim clips from one queue,
+    largest first (this one starts at once, the others after importing JAX, about 2 s); a
+    thread passes their progress to the bar."""
     import threading
 
     import jax
@@ -346,11 +365,13 @@ def _spawned(job, in_dir, out_dir, jobs, resume, bar) -> Summary:
             bar.update(*args)
 
     with ctx.Manager() as manager:
-        queue = manager.Queue()
+        queue, work = manager.Queue(), manager.Queue()
+        for clip in sorted(_clips(job, in_dir, out_dir), key=lambda c: (-c.size, c.rel)):
+            work.put(clip.rel)
         with ctx.Pool(jobs - 1) as pool:
             pending = pool.starmap_async(
                 _worker,
-                [(job, in_dir, out_dir, k, jobs, resume, queue, x64) for k in range(1, jobs)],
+                [(job, in_dir, out_dir, k, jobs, resume, queue, x64, work) for k in range(1, jobs)],
             )
             stop = threading.Event()
 
@@ -364,7 +385,7 @@ def _spawned(job, in_dir, out_dir, jobs, resume, bar) -> Summary:
             reader = threading.Thread(target=drain, daemon=True)
             reader.start()
             try:
-                own = _one_process(job, in_dir, out_dir, 0, jobs, resume, update)
+                own = _one_process(job, in_dir, out_dir, 0, jobs, resume, update, _claimer(work))
                 parts = [own, *pending.get()]
             finally:
                 stop.set()

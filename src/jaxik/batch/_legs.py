@@ -3,29 +3,37 @@
 The whole-body edit (`method="edit"`) solves every constrained frame at every level of its
 multilevel fit; for foot skate, where only the legs need to move and each by a fraction of a
 foot, that is far more than the job needs. Here each leg `(upper, lower, foot)` is solved per
-frame in closed form (`jaxik.solvers.two_bone`, paper eq. 4), after the displacement of its
-foot target has been eased in time:
+frame in closed form (`two_bone`, paper eq. 4), after its foot's target has been eased in
+time:
 
-- **Targets.** For a plant `k` (frames `[a, b)`, the foot held at `P_k`, as `plant_pins`
-  gives), the weight `s_k(t)` is 1 on the plant and falls to 0 over `ease` frames either side
-  with the quintic smoothstep `x^3 (10 - 15 x + 6 x^2)`, so it is nonzero exactly on the frames
-  `edit` would change (`a - ease < t < b - 1 + ease`). The foot's target is
-  `T(t) = p(t) + sum_k s_k(t) (P_k - p(t)) / max(1, sum_k s_k(t))`: the input path `p`
-  blended onto the held point. Where one plant acts, `T = (1 - s) p + s P`, which has the
-  input's first and second derivatives where `s` reaches 0 and zero ones where it reaches 1
-  (both derivatives of the smoothstep vanish there), so the target path is C2 wherever `p`
-  is. A plant that holds only a toe (tiptoe) moves the foot by the toe's displacement.
-- **The foot's orientation.** Where a toe is held with its foot, the foot turns (smallest
-  arc) so that its toe points at the toe's target, which `plant_pins` keeps at the foot's
-  length; otherwise the foot keeps its input world orientation.
-- **The solve.** The hip and the rest of the body are the input's, so each leg's frame is
-  independent: one vmapped closed form over every (frame, leg) row of the frames with a
-  nonzero weight, in fixed chunks, so it compiles once per process whatever the rig. The
-  knee's hinge is the frame's own bend plane, or for a straight knee the clip's mean bend
-  plane (in the thigh's frame, where a knee's hinge is fixed).
+- **Targets.** Each contact bone (a foot, its first toe) is held over its own contact runs
+  (`detect_contacts`' runs of that bone, joined across gaps shorter than the ease) at its
+  plant's point `P` (`plant_pins`). A run `[a, b)` has the weight `s(t)`: 1 on it, falling to 0
+  over `ease` frames either side with the quintic smoothstep `x^3 (10 - 15 x + 6 x^2)`, so it is
+  nonzero only on frames `edit` would change (`a - ease < t < b - 1 + ease`). The bone's
+  target is `p + s (P - anchor) + s^3 (anchor - p)`, `p` its input path and `anchor` the
+  path at the run's nearer end (inside the run, `P` itself). Easing in, the bone keeps its own
+  approach, shifted by the small offset `P - anchor`, and is drawn onto its end position only
+  late (`s^3`), so a landing foot is not pulled towards the ground early. At the run's ends the
+  target's velocity is zero, matching the hold (C1). Weights of runs closer than two eases add,
+  normalised where they pass 1.
+- **Foot and toe together.** A bone not held follows the other rigidly: the foot turns about a
+  held toe as the heel lifts, the toe rides on a held foot. Where both are held the foot turns
+  (smallest arc) so its toe points at the toe's target, and the ankle's target moves onto the
+  sphere of the foot's length about it, so a held toe is met exactly.
+- **Reach.** A target beyond a leg's reach (its straightest in the input, at most 0.9995 of
+  thigh plus shin) lowers the root: the least lowering each frame needs, made a smooth curve
+  that is at least the need (`root_drop`) and faded with the weights, so it is zero wherever
+  no weight acts. A leg not held at such a frame is solved back onto its input foot position.
+- **The solve.** The rest of the body is the input's, so each leg's frame is independent: one
+  vmapped closed form over every (frame, leg) row of the frames with a nonzero weight, in
+  fixed chunks, so it compiles once per process whatever the rig. The knee's hinge is the
+  frame's own bend plane, or for a straight knee the clip's mean bend plane (in the thigh's
+  frame, where a knee's hinge is fixed).
 
-Frames with every weight zero are the input bit for bit, and only the legs' bones change. A
-target beyond the leg's reach gets the leg straight and aimed at it; such frames are counted.
+Frames with every weight zero are the input bit for bit, and only the legs' bones and the
+root's height change. Where lowering the root cannot bring a target in reach (a horizontal
+shortfall, a leg pushing off), the leg is straight and aimed at it; such rows are counted.
 """
 
 from __future__ import annotations
@@ -294,7 +302,12 @@ def hold_plants(
         got = program(*(x[idx] for x in args))
         for r, g in zip(results, got, strict=True):
             r[s:e] = np.asarray(g)[: e - s]
-    for k, (upper, lower, foot, *_) in enumerate(plan):
+    reached = results[3].copy()
+    for k, (upper, lower, foot, *_, total) in enumerate(plan):
         sl = slice(k * len(f), (k + 1) * len(f))
-        out[f, upper], out[f, lower], out[f, foot] = (r[sl] for r in results[:3])
-    return new_root, out, changed, int((~results[3]).sum())
+        # a leg neither held nor lowered at a frame keeps its input rotations exactly
+        moved = (total[f] > 0) | (drop[f] > 0)
+        g = f[moved]
+        out[g, upper], out[g, lower], out[g, foot] = (r[sl][moved] for r in results[:3])
+        reached[sl] |= ~moved
+    return new_root, out, changed, int((~reached).sum())
