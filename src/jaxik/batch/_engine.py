@@ -303,8 +303,8 @@ def run(
     - `job`: e.g. `jaxik.batch.FK()`.
     - `resume`: skip clips the manifest records as done from the same content (with their
       outputs present); changed and failed clips are done again.
-    - `jobs`: local processes (this one and `jobs - 1` spawned; each compiles for itself and
-      takes a share of the files, largest first to the least loaded).
+    - `jobs`: local processes (this one and `jobs - 1` spawned; each compiles for itself;
+      they claim the files from one queue, largest first).
     - `progress`: a progress bar on stderr (clips, frames/s, ETA).
     - `process`: `(index, count)` of this process in a multi-process job started elsewhere
       (e.g. one per host with `jax.distributed`, see `distributed`); it handles only its share
