@@ -209,3 +209,25 @@ def test_two_hosts_through_jax_distributed_write_what_one_process_does(
     for rel in lengths:
         with np.load(out / (rel + ".npz")) as a, np.load(hosts / (rel + ".npz")) as b:
             np.testing.assert_allclose(b["positions"], a["positions"], rtol=0, atol=1e-4)
+
+
+def test_programs_loaded_from_the_persistent_cache_are_not_counted(tmp_path):
+    """JAX reports a program loaded from its disk cache as a backend compile too; the count
+    must not (a second process with the cache compiles nothing)."""
+    code = (
+        "import jax, jax.numpy as jnp; from jaxik import batch; "
+        f"jax.config.update('jax_compilation_cache_dir', {str(tmp_path)!r}); "
+        "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0); "
+        "b = batch.compilations(); "
+        "jax.jit(lambda x: jnp.sin(x) @ jnp.cos(x).T + 3)(jnp.ones((8, 8))).block_until_ready(); "
+        "print(batch.compilations() - b)"
+    )
+    counts = [
+        int(
+            subprocess.run(
+                [sys.executable, "-c", code], capture_output=True, text=True, check=True
+            ).stdout.split()[-1]
+        )
+        for _ in range(2)
+    ]
+    assert counts[0] >= 1 and counts[1] == 0, counts

@@ -111,8 +111,12 @@ def _listen() -> None:
     import jax
 
     def on_event(event: str, duration: float, **kwargs) -> None:
+        # JAX times a program it loads from the persistent cache as a backend compile too,
+        # after its cache-retrieval event: each retrieval takes one compile back
         if event == "/jax/core/compile/backend_compile_duration":
             _COMPILES[0] += 1
+        elif event == "/jax/compilation_cache/cache_retrieval_time_sec":
+            _COMPILES[0] -= 1
 
     jax.monitoring.register_event_duration_secs_listener(on_event)
     _LISTENING[0] = True
