@@ -160,11 +160,9 @@ def test_the_batch_writes_what_the_single_clip_function_gives(
     for rel, (sk, _, r) in single.items():
         save_bvh(tmp_path / "one.bvh", sk, r.motion)
         assert (tmp_path / "one.bvh").read_bytes() == (out / rel).read_bytes(), rel
-        if method == "edit":
-            assert r.converged, rel
-        else:  # a leg pushing off may fall a few mm short where lowering the root cannot help
-            assert r.miss < 5e-3, (rel, r.miss)
-            assert r.converged == (r.miss <= 5e-4), rel
+        assert r.converged, rel
+        if method == "legs":  # each contact bone on its point (float32 FK), where it is held
+            assert r.miss < 1e-5, (rel, r.miss)
 
 
 def test_contacts_from_given_positions_equal_those_from_the_motion(library):

@@ -159,21 +159,23 @@ def _one_process(
     count: int,
     resume: bool,
     report: Callable[[str, int, str], None] | None,
-    claim: Callable[[], str | None] | None = None,
+    claim: Callable[[], Clip | None] | None = None,
+    previous: list[Manifest] | None = None,
 ) -> Summary:
     """Run `job` over this process's share of the library: the clips `claim` hands out (the
-    next clip's name, `None` when none is left; local processes share one queue, so a
-    process that started late or got short clips takes more), else its fixed `partition`."""
+    next clip, `None` when none is left; local processes share one queue, so a process that
+    started late or got short clips takes more), else its fixed `partition`. `previous`: the
+    manifests `--resume` compares against, read once before any process started writing."""
     start = time.perf_counter()
     before = compilations()
     programs = job.programs() if hasattr(job, "programs") else 0
     if claim is None:
         clips = partition(_clips(job, in_dir, out_dir), index, count)
     else:
-        by_rel = {c.rel: c for c in _clips(job, in_dir, out_dir)}
-        clips = (by_rel[rel] for rel in iter(claim, None))
+        clips = iter(claim, None)
     name = MANIFEST if count == 1 else f"manifest-{index}-of-{count}.json"
-    previous = _manifests(out_dir, job.name) if resume else []
+    if previous is None:
+        previous = _manifests(out_dir, job.name) if resume else []
     mine = Manifest(out_dir, job.name, name)
     if not resume or claim is not None:
         # a share of claimed clips records only what it does now: a clip another process
@@ -234,7 +236,7 @@ def _claimer(work) -> Callable[[], str | None]:
     return claim
 
 
-def _worker(job, in_dir, out_dir, index, count, resume, queue, x64, work):
+def _worker(job, in_dir, out_dir, index, count, resume, queue, x64, work, previous):
     """A spawned process: clips claimed from `work`, progress through `queue`; it computes in
     the precision the parent does (`jax_enable_x64`), so every share is done alike."""
     if x64:
@@ -245,7 +247,8 @@ def _worker(job, in_dir, out_dir, index, count, resume, queue, x64, work):
     def report(rel, frames, status):
         queue.put((rel, frames, status))
 
-    return _one_process(job, in_dir, out_dir, index, count, resume, report, _claimer(work))
+    claim = _claimer(work)
+    return _one_process(job, in_dir, out_dir, index, count, resume, report, claim, previous)
 
 
 def distributed(
@@ -343,7 +346,7 @@ def run(
         if jobs == 1:
             summary = _one_process(job, in_dir, out_dir, 0, 1, resume, bar.update)
         else:
-            summary = _spawned(job, in_dir, out_dir, jobs, resume, bar)
+            summary = _spawned(job, in_dir, out_dir, jobs, resume, bar, clips)
     finally:
         bar.close()
     summary.processes = jobs
@@ -352,15 +355,17 @@ def run(
     return summary
 
 
-def _spawned(job, in_dir, out_dir, jobs, resume, bar) -> Summary:
+def _spawned(job, in_dir, out_dir, jobs, resume, bar, clips) -> Summary:
     """`jobs` processes: this one and `jobs - 1` spawned ones claim clips from one queue,
     largest first (this one starts at once, the others after importing JAX, about 2 s); a
-    thread passes their progress to the bar."""
+    thread passes their progress to the bar. The manifests `--resume` compares against are
+    read here once, before any process writes its share."""
     import threading
 
     import jax
 
     x64 = bool(jax.config.jax_enable_x64)
+    previous = _manifests(out_dir, job.name) if resume else []
     ctx = multiprocessing.get_context("spawn")
     lock = threading.Lock()
 
@@ -370,27 +375,38 @@ def _spawned(job, in_dir, out_dir, jobs, resume, bar) -> Summary:
 
     with ctx.Manager() as manager:
         queue, work = manager.Queue(), manager.Queue()
-        for clip in sorted(_clips(job, in_dir, out_dir), key=lambda c: (-c.size, c.rel)):
-            work.put(clip.rel)
+        for clip in sorted(clips, key=lambda c: (-c.size, c.rel)):
+            work.put(clip)
         with ctx.Pool(jobs - 1) as pool:
+            args = (job, in_dir, out_dir, jobs, resume, queue, x64, work, previous)
             pending = pool.starmap_async(
-                _worker,
-                [(job, in_dir, out_dir, k, jobs, resume, queue, x64, work) for k in range(1, jobs)],
+                _worker, [(*args[:3], k, *args[3:]) for k in range(1, jobs)]
             )
-            stop = threading.Event()
+            stop, abort = threading.Event(), threading.Event()
 
             def drain():
-                while not (stop.is_set() and pending.ready() and queue.empty()):
+                while not abort.is_set() and not (
+                    stop.is_set() and pending.ready() and queue.empty()
+                ):
                     try:
                         update(*queue.get(timeout=0.2))
                     except Empty:
                         continue
+                    except (EOFError, OSError):  # the manager went away (interrupted)
+                        return
 
             reader = threading.Thread(target=drain, daemon=True)
             reader.start()
             try:
-                own = _one_process(job, in_dir, out_dir, 0, jobs, resume, update, _claimer(work))
+                claim = _claimer(work)
+                own = _one_process(job, in_dir, out_dir, 0, jobs, resume, update, claim, previous)
                 parts = [own, *pending.get()]
+            except BaseException:
+                # this share failed or was interrupted: stop the others now rather than
+                # wait for them to empty the queue (Ctrl-C leaves their tasks unfinished)
+                abort.set()
+                pool.terminate()
+                raise
             finally:
                 stop.set()
                 reader.join()

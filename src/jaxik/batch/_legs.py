@@ -20,7 +20,8 @@ time:
 - **Foot and toe together.** A bone not held follows the other rigidly: the foot turns about a
   held toe as the heel lifts, the toe rides on a held foot. Where both are held the foot turns
   (smallest arc) so its toe points at the toe's target, and the ankle's target moves onto the
-  sphere of the foot's length about it, so a held toe is met exactly.
+  sphere of the foot's length about it, so a held toe is met exactly; by the share of the toe's
+  weight the foot's lacks, so a held foot stays on its point while its toe eases out.
 - **Reach.** A target beyond a leg's reach (its straightest in the input, at most 0.9995 of
   thigh plus shin) lowers the root: the least lowering each frame needs, made a smooth curve
   that is at least the need (`root_drop`) and faded with the weights, so it is zero wherever
@@ -33,7 +34,7 @@ time:
 
 Frames with every weight zero are the input bit for bit, and only the legs' bones and the
 root's height change. Where lowering the root cannot bring a target in reach (a horizontal
-shortfall, a leg pushing off), the leg is straight and aimed at it; such rows are counted.
+shortfall), the leg is straight and aimed at it; such rows are counted.
 """
 
 from __future__ import annotations
@@ -151,9 +152,10 @@ def _box(x: np.ndarray, w: int, op) -> np.ndarray:
 def root_drop(need: np.ndarray, ease: int) -> np.ndarray:
     """A C1 curve `>= need` at every frame: the largest need within `2 w` frames, averaged
     twice over `2 w + 1` frames (`w = max(1, (ease - 1) // 4)`), so it spreads at most
-    `ease - 1` frames past the frames that need it (4 `w`). It cannot fall below the need: the
-    first average at a frame within `w` of `t` is over maxima that each include `t`, and the
-    second average at `t` is over such frames only."""
+    `4 w` frames past the frames that need it (`ease - 1` for an ease of 5 frames or more;
+    the caller fades it with the contacts' weights, which bounds it by the ease anyway). It
+    cannot fall below the need: the first average at a frame within `w` of `t` is over maxima
+    that each include `t`, and the second average at `t` is over such frames only."""
     if not np.any(need > 0):
         return np.zeros_like(need)
     w = max(1, (ease - 1) // 4)
@@ -247,7 +249,12 @@ def hold_plants(
             # the toe, the blend is nearer the toe than that)
             length = np.linalg.norm(p_toe - p_foot, axis=-1, keepdims=True)
             on_sphere = toe_target - length * _unit(toe_target - target)
-            target = target + np.minimum(1.0, w_t)[:, None] * (on_sphere - target)
+            # as far as the toe is held beyond the foot: all the way when both are, not at
+            # all while a held foot's toe eases out (the foot stays on its point)
+            wt, wf = np.minimum(1.0, w_t), np.minimum(1.0, w_f)
+            both = 1.0 - wt * wf
+            pull = np.where(wt >= 1.0, 1.0, wt * (1.0 - wf) / np.where(both > 0, both, 1.0))
+            target = target + pull[:, None] * (on_sphere - target)
             turn = _arc(p_toe - p_foot, toe_target - target)
             goal = nq.multiply(turn, goal)
         plan.append((upper, lower, foot, target, goal, w_f + w_t))
