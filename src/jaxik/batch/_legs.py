@@ -244,13 +244,12 @@ def hold_plants(
         goal = world_rot[:, foot].astype(np.float64)
         if p_toe is not None:
             toe_target = p_toe + d_toe
-            # a held toe is met exactly: the ankle's target moves onto the sphere of the
-            # foot's length about the toe's target (between a held ankle and one following
-            # the toe, the blend is nearer the toe than that)
+            # a held toe is met exactly when the ankle's target lies on the sphere of the
+            # foot's length about the toe's target (a blend of the two targets need not):
+            # the target moves onto it as far as the toe is held beyond the foot, all the
+            # way when both are, not at all while a held foot's toe eases out
             length = np.linalg.norm(p_toe - p_foot, axis=-1, keepdims=True)
             on_sphere = toe_target - length * _unit(toe_target - target)
-            # as far as the toe is held beyond the foot: all the way when both are, not at
-            # all while a held foot's toe eases out (the foot stays on its point)
             wt, wf = np.minimum(1.0, w_t), np.minimum(1.0, w_f)
             both = 1.0 - wt * wf
             pull = np.where(wt >= 1.0, 1.0, wt * (1.0 - wf) / np.where(both > 0, both, 1.0))
