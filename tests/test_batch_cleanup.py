@@ -329,3 +329,18 @@ def test_two_processes_write_what_one_does(library, tmp_path):
         assert (tmp_path / "two" / rel).read_bytes() == (tmp_path / "one" / rel).read_bytes()
     index = json.loads((tmp_path / "two" / "index.json").read_text())
     assert sorted(c["clip"] for c in index["clips"]) == ["a.bvh", "b.bvh"]
+
+
+def test_a_rig_without_legs_is_named_as_such():
+    """A rig whose bones name no feet (a sinusoidal chain) fails with what is missing, not
+    with the limb guesser's advice to pass a LimbMap (which the command line cannot)."""
+    from jaxik.editing import contact_bones
+
+    path = BVH_DIR / "fairmotion_sinusoidal.bvh"
+    if not path.exists():
+        pytest.skip(f"needs {path} (shared data)")
+    sk, m = load_bvh(path)
+    with pytest.raises(ValueError, match="no legs found"):
+        contact_bones(sk)
+    with pytest.raises(ValueError, match="no legs found"):
+        batch.cleanup_clip(sk, m)

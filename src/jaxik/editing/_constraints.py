@@ -151,10 +151,14 @@ def contact_bones(skeleton: Skeleton) -> list[str]:
     """
     from ..solvers import guess_limbs
 
-    limbs = guess_limbs(skeleton)
+    message = "no legs found (no bones named like LeftFoot / foot.L / L_Ankle)"
+    try:
+        limbs = guess_limbs(skeleton)
+    except ValueError:  # no limbs at all: the feet are what this needs, say so
+        raise ValueError(message) from None
     legs = [leg for leg in (limbs.left_leg, limbs.right_leg) if leg]
     if not legs:
-        raise ValueError("no legs found (no bones named like LeftFoot / foot.L / L_Ankle)")
+        raise ValueError(message)
     names = [skeleton.names[skeleton.index(leg[-1])] for leg in legs]
     for f in list(names):
         for c in skeleton.children(f):
