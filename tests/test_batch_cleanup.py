@@ -16,6 +16,7 @@ import pytest
 from conftest import BVH_DIR
 from jaxik import batch, detect_contacts, fk
 from jaxik.cli import main
+from jaxik.editing import contact_bones
 from jaxik.ground import estimate_up
 from jaxik.io import load_bvh, save_bvh
 
@@ -261,7 +262,7 @@ def test_legs_hold_each_contact_bone_on_its_point_without_pops(legs_walk):
         pin = next(p for p in r.pins if p.bone == c.bone and p.frames[0] <= a and b <= p.frames[1])
         err = np.linalg.norm(p1[a:b, sk.index(c.bone)] - np.asarray(pin.position), axis=-1)
         assert err.max() <= 5e-4 * up.height, (c.bone, c.frames, err.max() / up.height)
-    for bone in batch_contact_bones(sk):
+    for bone in contact_bones(sk):
         k = sk.index(bone)
         step0 = np.linalg.norm(np.diff(p0[:, k], axis=0), axis=-1)
         step1 = np.linalg.norm(np.diff(p1[:, k], axis=0), axis=-1)
@@ -271,12 +272,6 @@ def test_legs_hold_each_contact_bone_on_its_point_without_pops(legs_walk):
         acc0 = np.linalg.norm(np.diff(p0[:, k], 2, axis=0), axis=-1)
         acc1 = np.linalg.norm(np.diff(p1[:, k], 2, axis=0), axis=-1)
         assert acc1.max() <= 1.5 * acc0.max(), (bone, acc1.max() / acc0.max())
-
-
-def batch_contact_bones(sk):
-    from jaxik.editing import contact_bones
-
-    return contact_bones(sk)
 
 
 def test_plant_weights_and_root_drop_follow_their_definitions():
@@ -334,8 +329,6 @@ def test_two_processes_write_what_one_does(library, tmp_path):
 def test_a_rig_without_legs_is_named_as_such():
     """A rig whose bones name no feet (a sinusoidal chain) fails with what is missing, not
     with the limb guesser's advice to pass a LimbMap (which the command line cannot)."""
-    from jaxik.editing import contact_bones
-
     path = BVH_DIR / "fairmotion_sinusoidal.bvh"
     if not path.exists():
         pytest.skip(f"needs {path} (shared data)")

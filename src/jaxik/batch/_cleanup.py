@@ -268,68 +268,82 @@ def cleanup_clip(
             0,
             0,
         )
+    miss = 0.0
     if method == "legs":
-        return _cleanup_legs(
-            skeleton, motion, pose, positions, world_rot, contacts, pins, before, up, e, tol
+        cleaned, compiled, unreachable = _hold_with_legs(
+            skeleton, motion, pose, positions, world_rot, contacts, pins, up, e
         )
-    frames, solved = _layout(window, e, len(bones))
-    # the coarsest cell about a third of the ease (edit's default), its count a multiple of a
-    # power of two just covering the frames, so the finest lattice (cells doubling up to one
-    # per frame) is no larger than it must be and the same for every window
-    doublings = max(0, math.floor(math.log2(e / 3.0)))
-    base = math.ceil((frames - 1) / 2**doublings)
-    out_root, out_rot = root.copy(), rot.copy()
-    converged, runs, compiled = True, 0, 0
-    covered = 0  # frames [0, covered) hold their final values, except the next overlap
-    for s in _window_starts(n, window, overlap):
-        stop = min(s + window, n)
-        local = [
-            Pin(p.bone, (max(p.frames[0], s) - s, min(p.frames[1], stop) - s), p.position, p.ease)
-            for p in pins
-            if p.frames[0] < stop and p.frames[1] > s
-        ]
-        if not local:
-            new_root, new_rot = root[s:stop], rot[s:stop]
-        else:
-            idx = np.concatenate([np.arange(s, stop), np.full(frames - (stop - s), stop - 1)])
-            sub = pose(idx)
-            have = int(_support(frames, local, e).sum())
-            dummies, at = [], window + e + 3
-            for k, name in enumerate(bones):
-                length = 1 + (solved - 5 * len(bones) - have if k == 0 else 0)
-                still = tuple(float(x) for x in positions[stop - 1, skeleton.index(name)])
-                dummies.append(Pin(name, (at, at + length), still, ease=3.0))
-                at += length + 5
-            before_edit = compilations()
-            result = edit(
-                skeleton,
-                Motion(sub, motion.fps),
-                local + dummies,
-                ease=float(e),
-                up_axis=up,
-                base_cells=base,
-                tol=tol * up.height,
-                ik_steps=ik_steps,
-            )
-            rep = result.report
-            converged &= rep.converged
-            runs += 1
-            compiled += compilations() > before_edit
-            done = result.motion.pose  # sliced on the host: on the device it compiles per length
-            new_root = np.asarray(done.root_position, root.dtype)[: stop - s]
-            new_rot = np.asarray(done.rotations, rot.dtype)[: stop - s]
-        shared = max(0, covered - s)
-        if shared:
-            w = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, shared + 1) / (shared + 1))
-            out_root[s:covered], out_rot[s:covered] = _blend(
-                out_root[s:covered], out_rot[s:covered], new_root[:shared], new_rot[:shared], w
-            )
-        out_root[s + shared : stop] = new_root[shared:]
-        out_rot[s + shared : stop] = new_rot[shared:]
-        covered = stop
-    cleaned = Motion(Pose(out_root, out_rot, trans), motion.fps)
+        runs = 0
+    else:
+        frames, solved = _layout(window, e, len(bones))
+        # the coarsest cell about a third of the ease (edit's default), its count a multiple of a
+        # power of two just covering the frames, so the finest lattice (cells doubling up to one
+        # per frame) is no larger than it must be and the same for every window
+        doublings = max(0, math.floor(math.log2(e / 3.0)))
+        base = math.ceil((frames - 1) / 2**doublings)
+        out_root, out_rot = root.copy(), rot.copy()
+        converged, runs, compiled = True, 0, 0
+        covered = 0  # frames [0, covered) hold their final values, except the next overlap
+        for s in _window_starts(n, window, overlap):
+            stop = min(s + window, n)
+            local = [
+                Pin(
+                    p.bone,
+                    (max(p.frames[0], s) - s, min(p.frames[1], stop) - s),
+                    p.position,
+                    p.ease,
+                )
+                for p in pins
+                if p.frames[0] < stop and p.frames[1] > s
+            ]
+            if not local:
+                new_root, new_rot = root[s:stop], rot[s:stop]
+            else:
+                idx = np.concatenate([np.arange(s, stop), np.full(frames - (stop - s), stop - 1)])
+                sub = pose(idx)
+                have = int(_support(frames, local, e).sum())
+                dummies, at = [], window + e + 3
+                for k, name in enumerate(bones):
+                    length = 1 + (solved - 5 * len(bones) - have if k == 0 else 0)
+                    still = tuple(float(x) for x in positions[stop - 1, skeleton.index(name)])
+                    dummies.append(Pin(name, (at, at + length), still, ease=3.0))
+                    at += length + 5
+                before_edit = compilations()
+                result = edit(
+                    skeleton,
+                    Motion(sub, motion.fps),
+                    local + dummies,
+                    ease=float(e),
+                    up_axis=up,
+                    base_cells=base,
+                    tol=tol * up.height,
+                    ik_steps=ik_steps,
+                )
+                rep = result.report
+                converged &= rep.converged
+                runs += 1
+                compiled += compilations() > before_edit
+                done = (
+                    result.motion.pose
+                )  # sliced on the host: on the device it compiles per length
+                new_root = np.asarray(done.root_position, root.dtype)[: stop - s]
+                new_rot = np.asarray(done.rotations, rot.dtype)[: stop - s]
+            shared = max(0, covered - s)
+            if shared:
+                w = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, shared + 1) / (shared + 1))
+                out_root[s:covered], out_rot[s:covered] = _blend(
+                    out_root[s:covered], out_rot[s:covered], new_root[:shared], new_rot[:shared], w
+                )
+            out_root[s + shared : stop] = new_root[shared:]
+            out_rot[s + shared : stop] = new_rot[shared:]
+            covered = stop
+        cleaned = Motion(Pose(out_root, out_rot, trans), motion.fps)
+        unreachable = 0
     after_pos, _ = fk_frames(skeleton, cleaned.pose)
     after = foot_skate(skeleton, after_pos, contacts, up.axis)
+    if method == "legs":
+        miss = _contact_miss(skeleton, after_pos, contacts, pins) / up.height
+        converged = miss <= tol
     return CleanupResult(
         cleaned,
         contacts,
@@ -341,58 +355,41 @@ def cleanup_clip(
         converged,
         runs,
         compiled,
+        unreachable,
+        miss,
     )
 
 
-def _cleanup_legs(skeleton, motion, pose, positions, world_rot, contacts, pins, before, up, e, tol):
+def _hold_with_legs(skeleton, motion, pose, positions, world_rot, contacts, pins, up, e):
+    """`method="legs"`: the cleaned motion, whether the leg solve compiled, and the (frame,
+    leg) rows left out of reach."""
     inp = pose(slice(None))
     rot = np.asarray(inp.rotations)
     trans = None if inp.translations is None else np.asarray(inp.translations, np.float64)
-    before_compiles = compilations()
     root = np.asarray(inp.root_position)
+    before_compiles = compilations()
     new_root, new, changed, unreachable = hold_plants(
-        skeleton,
-        root,
-        rot,
-        trans,
-        positions,
-        world_rot,
-        pins,
-        contacts,
-        e,
-        up.axis,
+        skeleton, root, rot, trans, positions, world_rot, pins, contacts, e, up.axis
     )
     compiled = int(compilations() > before_compiles)
     out_rot, out_root = rot.copy(), root.copy()
     out_rot[changed] = new[changed].astype(rot.dtype)
     out_root[changed] = new_root[changed].astype(root.dtype)
-    cleaned = Motion(Pose(out_root, out_rot, inp.translations), motion.fps)
-    after_pos, _ = fk_frames(skeleton, cleaned.pose)
-    # each contact bone is held over its own contact frames, at its plant's point
+    return Motion(Pose(out_root, out_rot, inp.translations), motion.fps), compiled, unreachable
+
+
+def _contact_miss(skeleton, positions, contacts, pins) -> float:
+    """The largest distance of a contact bone from its plant's point over its own contact
+    frames (where the leg solve holds it), in the positions' units."""
     miss = 0.0
     for c in contacts:
         bone = skeleton.index(c.bone)
         for p in pins:
             a, b = c.frames
             if p.bone == c.bone and p.frames[0] <= a and b <= p.frames[1]:
-                d = after_pos[a:b, bone] - np.asarray(p.position, np.float32)
+                d = positions[a:b, bone] - np.asarray(p.position, np.float32)
                 miss = max(miss, float(np.sqrt((d * d).sum(axis=-1)).max()))
-    after = foot_skate(skeleton, after_pos, contacts, up.axis)
-    converged = miss <= tol * up.height
-    return CleanupResult(
-        cleaned,
-        contacts,
-        pins,
-        before,
-        after,
-        up.height,
-        up.axis,
-        converged,
-        0,
-        compiled,
-        unreachable,
-        miss / up.height,
-    )
+    return miss
 
 
 # window edits in this process that compiled (a rig's first, or a new layout)

@@ -100,14 +100,6 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.where(n > 0, n, 1.0)
 
 
-def _arc(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Smallest rotations taking the directions `u` to `v` (not opposite: a toe's target is
-    within a fraction of a turn of where it points)."""
-    u, v = _unit(u), _unit(v)
-    q = np.concatenate([1.0 + np.sum(u * v, axis=-1, keepdims=True), np.cross(u, v)], axis=-1)
-    return nq.normalize(q)
-
-
 def _mean_hinge(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The clip's bend-plane normal in the thigh's frame (`a x b` summed over the frames,
     which weights the clearly bent ones), unit, or zero for a leg that never bends."""
@@ -254,7 +246,7 @@ def hold_plants(
             both = 1.0 - wt * wf
             pull = np.where(wt >= 1.0, 1.0, wt * (1.0 - wf) / np.where(both > 0, both, 1.0))
             target = target + pull[:, None] * (on_sphere - target)
-            turn = _arc(p_toe - p_foot, toe_target - target)
+            turn = nq.arc(p_toe - p_foot, toe_target - target)
             goal = nq.multiply(turn, goal)
         plan.append((upper, lower, foot, target, goal, w_f + w_t))
     support = np.zeros(n, bool)
