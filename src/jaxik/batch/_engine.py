@@ -226,7 +226,7 @@ def _one_process(
     return summary
 
 
-def _claimer(work) -> Callable[[], str | None]:
+def _claimer(work) -> Callable[[], Clip | None]:
     def claim():
         try:
             return work.get_nowait()
@@ -378,9 +378,12 @@ def _spawned(job, in_dir, out_dir, jobs, resume, bar, clips) -> Summary:
         for clip in sorted(clips, key=lambda c: (-c.size, c.rel)):
             work.put(clip)
         with ctx.Pool(jobs - 1) as pool:
-            args = (job, in_dir, out_dir, jobs, resume, queue, x64, work, previous)
             pending = pool.starmap_async(
-                _worker, [(*args[:3], k, *args[3:]) for k in range(1, jobs)]
+                _worker,
+                [
+                    (job, in_dir, out_dir, k, jobs, resume, queue, x64, work, previous)
+                    for k in range(1, jobs)
+                ],
             )
             stop, abort = threading.Event(), threading.Event()
 

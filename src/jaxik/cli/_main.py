@@ -54,10 +54,11 @@ def compilation_cache() -> None:
     jax.config.update("jax_compilation_cache_dir", str(folder))
     # JAX keeps only programs that took a second to compile by default; a batch job's FK and
     # leg programs take a fraction of that each, and a process pays all of them at start-up
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+    shortest = 0.1  # seconds
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", shortest)
     # processes this one spawns (`batch --jobs N`) read both from the environment
     os.environ["JAX_COMPILATION_CACHE_DIR"] = str(folder)
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.1"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(shortest)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
