@@ -181,49 +181,60 @@ def _one_process(
         # a share of claimed clips records only what it does now: a clip another process
         # did last time (in a share file an interrupted run left) must not override it
         mine.entries = {}
+    # written at once, so a share an earlier run completed no longer says it is complete
+    mine.complete = False
+    mine.save()
     summary = Summary(job.name)
     settings = settings_digest(job)
-    for clip in clips:
-        done = next((m for m in previous if m.is_done(clip, out_dir, settings)), None)
-        if done is not None:
-            mine.entries[clip.rel] = done.entries[clip.rel]
-            summary.skipped += 1
-            if report:
-                report(clip.rel, 0, "skipped")
-            continue
-        t0 = time.perf_counter()
-        try:
-            outcome = job.run_clip(_load(job, clip), clip, out_dir)
-        except KeyboardInterrupt:
-            raise
-        except Exception as e:  # one bad clip never stops the run
-            message = str(e) or type(e).__name__
-            if clip.rel not in message and str(clip.path) not in message:
-                message = f"{type(e).__name__}: {message}"
-            summary.failed.append((clip.rel, message))
-            mine.record(clip, status="failed", message=message)
-            if report:
-                report(clip.rel, 0, "failed")
-            continue
-        summary.merge(Summary(job.name, done=1, frames=outcome.frames, metrics=outcome.metrics))
-        mine.record(
-            clip,
-            status="done",
-            settings=settings,
-            outputs=outcome.outputs,
-            frames=outcome.frames,
-            seconds=round(time.perf_counter() - t0, 4),
-            **outcome.info,
-        )
-        if report:
-            report(clip.rel, outcome.frames, "done")
-    mine.complete = True
-    mine.save()
+    try:
+        for clip in clips:
+            _one_clip(job, clip, out_dir, settings, previous, mine, summary, report)
+        mine.complete = True
+        mine.save()
+    finally:
+        mine.close()
     summary.compilations = compilations() - before
     if hasattr(job, "programs"):
         summary.programs = job.programs() - programs
     summary.seconds = time.perf_counter() - start
     return summary
+
+
+def _one_clip(job, clip, out_dir, settings, previous, mine, summary, report) -> None:
+    """Do one clip (or skip it, done before), recording it in `mine` and `summary`."""
+    done = next((m for m in previous if m.is_done(clip, out_dir, settings)), None)
+    if done is not None:
+        mine.keep(clip.rel, done.entries[clip.rel])
+        summary.skipped += 1
+        if report:
+            report(clip.rel, 0, "skipped")
+        return
+    t0 = time.perf_counter()
+    try:
+        outcome = job.run_clip(_load(job, clip), clip, out_dir)
+    except KeyboardInterrupt:
+        raise
+    except Exception as e:  # one bad clip never stops the run
+        message = str(e) or type(e).__name__
+        if clip.rel not in message and str(clip.path) not in message:
+            message = f"{type(e).__name__}: {message}"
+        summary.failed.append((clip.rel, message))
+        mine.record(clip, status="failed", message=message)
+        if report:
+            report(clip.rel, 0, "failed")
+        return
+    summary.merge(Summary(job.name, done=1, frames=outcome.frames, metrics=outcome.metrics))
+    mine.record(
+        clip,
+        status="done",
+        settings=settings,
+        outputs=outcome.outputs,
+        frames=outcome.frames,
+        seconds=round(time.perf_counter() - t0, 4),
+        **outcome.info,
+    )
+    if report:
+        report(clip.rel, outcome.frames, "done")
 
 
 def _claimer(work) -> Callable[[], Clip | None]:

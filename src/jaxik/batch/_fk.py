@@ -35,11 +35,10 @@ SHORT = 512  # clips up to this many frames run in one chunk of this size
 
 @functools.cache
 def _fk_program():
-    import jax
-
+    from .. import _xla
     from ..fk import fk
 
-    return jax.jit(fk)
+    return _xla.jit(fk)
 
 
 # (tree structure, chunk shapes) of every FK call so far: each compiles once, so its size is

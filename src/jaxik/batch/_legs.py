@@ -70,7 +70,7 @@ def plant_weights(frames: int, plant: tuple[int, int], ease: int) -> np.ndarray:
 def _program():
     import jax
 
-    from .. import quat
+    from .. import _xla, quat
     from ..solvers._limb import hinge_axis, two_bone
 
     def row(parent_rot, upper_pos, q_upper, q_lower, a, b, target, fallback, goal):
@@ -83,7 +83,7 @@ def _program():
         foot = quat.multiply(quat.conjugate(lower_world), goal)
         return new_upper, new_lower, foot, ok
 
-    return jax.jit(jax.vmap(row))
+    return _xla.jit(jax.vmap(row))
 
 
 def _eased(s: np.ndarray, point: np.ndarray, path: np.ndarray, run) -> np.ndarray:

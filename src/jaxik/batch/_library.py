@@ -4,6 +4,7 @@ and the manifest that makes a stopped run resumable."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -29,13 +30,18 @@ MANIFEST = "manifest.json"
 
 @dataclasses.dataclass(frozen=True)
 class Clip:
-    """One input file: its path, its path relative to the library, its size and content hash
-    (what `--resume` compares)."""
+    """One input file: its path, its path relative to the library, its size, and its content
+    hash (what `--resume` compares)."""
 
     path: Path
     rel: str
     size: int
-    digest: str
+
+    @functools.cached_property
+    def digest(self) -> str:
+        """The file's SHA-256, read when first asked for: by the process that does the clip,
+        so that listing a library reads no file and the hashing is shared out with the work."""
+        return _digest(self.path)
 
 
 def _digest(path: Path) -> str:
@@ -67,7 +73,7 @@ def find_clips(
             p = here / name
             if name.startswith(".") or p.suffix.lower() not in wanted:
                 continue
-            clips.append(Clip(p, p.relative_to(root).as_posix(), p.stat().st_size, _digest(p)))
+            clips.append(Clip(p, p.relative_to(root).as_posix(), p.stat().st_size))
     return sorted(clips, key=lambda c: c.rel)
 
 
@@ -109,14 +115,22 @@ def output_name(rel: str, animation: str | None, suffix: str) -> str:
 
 
 class Manifest:
-    """What a run has done, per input: its hash, status, outputs and figures. Saved atomically
-    after every clip, so a stopped run loses at most the clip in progress."""
+    """What a run has done, per input: its hash, status, outputs and figures.
+
+    `record` appends the clip's entry to a journal beside the manifest (one JSON line,
+    flushed), so a stopped run loses at most the clip in progress, and recording costs the
+    same for the ten-thousandth clip as for the first; `save` writes the whole manifest
+    atomically and removes the journal. Reading a manifest replays its journal (a line cut
+    short by a crash is skipped).
+    """
 
     def __init__(self, out_dir: Path, job: str, name: str = MANIFEST):
         self.path = Path(out_dir) / name
+        self.journal = self.path.with_suffix(".journal")
         self.job = job
         self.entries: dict[str, dict] = {}
         self.complete = False  # a process's share says so when it has finished
+        self._log = None
         if self.path.exists():
             try:
                 data = json.loads(self.path.read_text())
@@ -125,6 +139,21 @@ class Manifest:
             if data.get("job") == job:
                 self.entries = dict(data.get("clips", {}))
                 self.complete = bool(data.get("complete", False))
+        self._replay()
+
+    def _replay(self) -> None:
+        try:
+            lines = self.journal.read_bytes().splitlines()
+        except OSError:
+            return
+        for line in lines:
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue  # the line a crash cut short
+            if isinstance(rec, dict) and rec.get("job") == self.job and "clip" in rec:
+                self.entries[rec["clip"]] = rec.get("entry", {})
+                self.complete = False  # the journal postdates the last whole save
 
     def is_done(self, clip: Clip, out_dir: Path, settings: str | None = None) -> bool:
         """True when `clip` was done from the same content with the same job settings (their
@@ -139,14 +168,25 @@ class Manifest:
         )
 
     def record(self, clip: Clip, **entry) -> None:
-        self.entries[clip.rel] = {"digest": clip.digest, **entry}
-        self.save()
+        """Add `clip`'s entry, appended to the journal at once."""
+        self.keep(clip.rel, {"digest": clip.digest, **entry})
+
+    def keep(self, rel: str, entry: dict) -> None:
+        """Add an entry as it stands (one an earlier run recorded), journalled like `record`."""
+        self.entries[rel] = entry
+        if self._log is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._log = open(self.journal, "ab")  # noqa: SIM115 - closed by save()
+        line = json.dumps({"job": self.job, "clip": rel, "entry": entry}) + "\n"
+        self._log.write(line.encode())
+        self._log.flush()
 
     def merge(self, others: Iterable[Manifest]) -> None:
         for m in others:
             self.entries.update(m.entries)
 
     def save(self) -> None:
+        """Write the whole manifest atomically, then drop the journal it now holds."""
         data = {
             "job": self.job,
             "complete": self.complete,
@@ -154,3 +194,13 @@ class Manifest:
         }
         self.path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write(self.path, json.dumps(data, indent=1).encode(), "manifest")
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+        self.journal.unlink(missing_ok=True)
+
+    def close(self) -> None:
+        """Close the journal without saving (what an interrupted run leaves)."""
+        if self._log is not None:
+            self._log.close()
+            self._log = None
