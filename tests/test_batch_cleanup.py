@@ -27,6 +27,7 @@ pytestmark = pytest.mark.skipif(
 )
 WINDOW = 256  # small windows so a clip spans several (and their cross-fades)
 OPTIONS = dict(window=WINDOW)
+CHUNK = 97  # the leg solve streams its files in chunks this small, so its plants span several
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +54,7 @@ def first_run(library, tmp_path_factory, method):
     root, _ = library
     out = tmp_path_factory.mktemp("out")
     before = batch.compilations()
-    summary = batch.run(batch.Cleanup(**OPTIONS, method=method), root, out)
+    summary = batch.run(batch.Cleanup(**OPTIONS, method=method, chunk=CHUNK), root, out)
     return out, summary, batch.compilations() - before
 
 
@@ -337,3 +338,49 @@ def test_a_rig_without_legs_is_named_as_such():
         contact_bones(sk)
     with pytest.raises(ValueError, match="no legs found"):
         batch.cleanup_clip(sk, m)
+
+
+def test_a_cut_between_takes_starts_new_plants_and_each_is_held(tmp_path):
+    """Two cuts of the walk joined (the feet jump at the join, in contact on both sides):
+    no plant spans the join, and each contact bone is on its point over its own frames
+    right up to it, the other side's ease notwithstanding."""
+    sk, m = load_bvh(CMU)
+    joined = type(m)(m.pose[np.r_[100:400, 900:1200]], m.fps)
+    up = estimate_up(sk, joined)
+    contacts = detect_contacts(sk, joined, up_axis=up)
+    around = [c for c in contacts if 290 <= c.frames[1] <= 300 or 300 <= c.frames[0] <= 310]
+    assert around, "the cuts must have a contact next to the join for this test"
+    r = batch.cleanup_clip(sk, joined)
+    assert not [p for p in r.pins if p.frames[0] < 300 < p.frames[1]], r.pins
+    assert r.converged and r.miss < 1e-5, r.miss
+
+
+def test_streaming_keeps_a_fraction_of_the_whole_clips_memory(tmp_path):
+    """`Cleanup` streams a BVH file (two passes of chunks) and writes what the whole-clip
+    path writes, with well under half its peak of numpy memory."""
+    import tracemalloc
+
+    from jaxik.io import load_character
+
+    sk, m = load_bvh(CMU)
+    idx = np.arange(8000) % m.num_frames
+    lib = tmp_path / "lib"
+    lib.mkdir()
+    save_bvh(lib / "long.bvh", sk, type(m)(m.pose[idx], m.fps))
+    (clip,) = batch.find_clips(lib)
+    job = batch.Cleanup(chunk=512)
+    peaks = {}
+    for how in ("whole", "stream"):
+        out = tmp_path / how
+        out.mkdir()
+        data = load_character(clip.path) if how == "whole" else job.load(clip)
+        job.run_clip(data, clip, out)  # compiled once before measuring
+        tracemalloc.start()
+        data = load_character(clip.path) if how == "whole" else job.load(clip)
+        job.run_clip(data, clip, out)
+        peaks[how] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    assert (tmp_path / "stream" / "long.bvh").read_bytes() == (
+        tmp_path / "whole" / "long.bvh"
+    ).read_bytes()
+    assert peaks["stream"] < 0.5 * peaks["whole"], peaks

@@ -12,6 +12,7 @@ stop the run (its path and message are in the summary) and ends with a `Summary`
 from ._cleanup import Cleanup as Cleanup
 from ._cleanup import CleanupResult as CleanupResult
 from ._cleanup import cleanup_clip as cleanup_clip
+from ._cleanup import cleanup_stream as cleanup_stream
 from ._cleanup import foot_skate as foot_skate
 from ._cleanup import plant_pins as plant_pins
 from ._engine import Outcome as Outcome
@@ -41,6 +42,7 @@ __all__ = [
     "Cleanup",
     "CleanupResult",
     "cleanup_clip",
+    "cleanup_stream",
     "foot_skate",
     "plant_pins",
     "IK",

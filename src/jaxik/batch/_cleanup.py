@@ -44,13 +44,21 @@ import numpy as np
 from ..editing import Pin, contact_bones, detect_contacts, edit
 from ..editing._constraints import true_runs
 from ..ground import estimate_up
+from ..io.bvh import BVHChunks, iter_bvh
 from ..pose import Motion, Pose
 from ._engine import Outcome, compilations
-from ._fk import fk_frames
-from ._legs import hold_plants, merged_runs
+from ._fk import _Chunked, _f32, fk_frames
+from ._legs import BoneColumns, hold_plants, leg_chains, merged_runs
 from ._library import Clip, output_name
 
-__all__ = ["Cleanup", "CleanupResult", "cleanup_clip", "foot_skate", "plant_pins"]
+__all__ = [
+    "Cleanup",
+    "CleanupResult",
+    "cleanup_clip",
+    "cleanup_stream",
+    "foot_skate",
+    "plant_pins",
+]
 
 WINDOW = 512
 OVERLAP = 32
@@ -59,6 +67,12 @@ EASE = 0.15  # seconds: a skate correction is a fraction of a foot; it needs no 
 # (1e-3) leaves a wobble of that size, which adds up over a long contact
 TOL = 5e-4
 METHODS = ("legs", "edit")
+CHUNK = 4096  # frames per read of a streamed clip (and per FK call)
+# contact runs less than an ease apart join into one plant only where the foot is within this
+# many standing heights of where it was (detect_contacts' own height tolerance): a foot that
+# lifts for a frame or two is still planted, one that jumps (a cut between takes, a glitch)
+# is planted anew
+JOIN_NEAR = 0.02
 UP_FRAMES = 2000  # frames the up axis and height are estimated from (ground.estimate_up's cap)
 
 
@@ -82,15 +96,17 @@ def plant_pins(skeleton, positions: np.ndarray, contacts, up, ease: float) -> li
 
     A plant is a run of frames where a foot or one of its toes is in contact (runs less than
     `ease` frames apart joined: a foot that lifts for a frame or two is still planted, and
-    two points held that close together could not both be met). Each of the foot and its
-    toes that touches the ground in the plant is pinned over the whole plant: the foot at the
-    mean of its positions there with the up component at its ground level (its 2nd-percentile
-    height in the clip, the level `detect_contacts` measures from), a toe at the foot's point
-    plus the mean foot-to-toe offset (scaled to the mean bone length), so the two can hold
-    at once. (Pinned over their own frames instead, one bone would ease back to its original
-    path while the other is still held, and the two targets would pull the foot apart.) A
-    toe without a planted foot (on tiptoe) is held at its own mean position, likewise lowered
-    to its ground level; a foot whose toe stays up is held alone.
+    two points held that close together could not both be met; not where the foot has moved
+    more than `JOIN_NEAR` standing heights between them, as at a cut between takes). Each of
+    the foot and its toes that touches the ground in the plant is pinned over the whole
+    plant: the foot at the mean of its positions there with the up component at its ground
+    level (its 2nd-percentile height in the clip, the level `detect_contacts` measures from),
+    a toe at the foot's point plus the mean foot-to-toe offset (scaled to the mean bone
+    length), so the two can hold at once. (Pinned over their own frames instead, one bone
+    would ease back to its original path while the other is still held, and the two targets
+    would pull the foot apart.) A toe without a planted foot (on tiptoe) is held at its own
+    mean position, likewise lowered to its ground level; a foot whose toe stays up is held
+    alone.
     """
     n = positions.shape[0]
     gap = max(1, int(round(ease)))
@@ -105,7 +121,8 @@ def plant_pins(skeleton, positions: np.ndarray, contacts, up, ease: float) -> li
         for (bone, _), c in zip(starts, contacts, strict=True):
             if bone in group:
                 mask[c.frames[0] : c.frames[1]] = True
-        for a, b in merged_runs(true_runs(mask), gap):
+        path = np.asarray(positions[:, foot], np.float64)
+        for a, b in merged_runs(true_runs(mask), gap, path, JOIN_NEAR * up.height):
             touching = [bone for bone in group if any(k == bone and a <= f < b for k, f in starts)]
             held = {}
             for bone in touching:
@@ -127,9 +144,10 @@ def plant_pins(skeleton, positions: np.ndarray, contacts, up, ease: float) -> li
 
 @dataclasses.dataclass(frozen=True)
 class CleanupResult:
-    """A cleaned clip: `motion`; the `contacts` found on the input (`Pin`s without position)
-    and the `pins` held; per contact its skate (horizontal path length) `before` and `after`;
-    `height` (standing height) and `up_axis`; `converged` (every contact bone within `tol`
+    """A cleaned clip: `motion` (None from `cleanup_stream`, which writes it); the `contacts`
+    found on the input (`Pin`s without position) and the `pins` held; per contact its skate
+    (horizontal path length) `before` and `after`; `height` (standing height) and `up_axis`;
+    `converged` (every contact bone within `tol`
     of its point over its contact frames, for `method="legs"`; every window's edit met every
     pin within its tolerance, for `"edit"`); `windows` (edits run) and `compiled` (those of
     them that compiled anything: a new rig or layout; 0 once the rig's programs exist);
@@ -137,7 +155,7 @@ class CleanupResult:
     the leg is straight and aimed at it) and `miss` (the largest distance of a contact bone
     from its point over its contact frames, in standing heights; `"legs"` only)."""
 
-    motion: Motion
+    motion: Motion | None
     contacts: list
     pins: list
     before: np.ndarray
@@ -368,14 +386,147 @@ def _hold_with_legs(skeleton, motion, pose, positions, world_rot, contacts, pins
     trans = None if inp.translations is None else np.asarray(inp.translations, np.float64)
     root = np.asarray(inp.root_position)
     before_compiles = compilations()
-    new_root, new, changed, unreachable = hold_plants(
+    new_root, legs, changed, unreachable = hold_plants(
         skeleton, root, rot, trans, positions, world_rot, pins, contacts, e, up.axis
     )
     compiled = int(compilations() > before_compiles)
     out_rot, out_root = rot.copy(), root.copy()
-    out_rot[changed] = new[changed].astype(rot.dtype)
-    out_root[changed] = new_root[changed].astype(root.dtype)
+    _apply_legs(out_rot, out_root, new_root, legs, changed, 0)
     return Motion(Pose(out_root, out_rot, inp.translations), motion.fps), compiled, unreachable
+
+
+def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_axis=None):
+    """`cleanup_clip(..., method="legs")` of a BVH file opened with `iter_bvh`, written to
+    `path` as it is computed: the same file as `save_bvh` of `cleanup_clip`'s motion, with
+    only the legs' and feet's columns of the clip in memory (about 0.5 KB a frame), not every
+    bone's rotations and positions (several KB a frame).
+
+    The file is read twice, `clip_in.chunk` frames at a time: first for the FK of the
+    contact and leg bones (and of `UP_FRAMES` spread frames, for the up axis), from which the
+    contacts, the pins and the leg solve are computed as `cleanup_clip` computes them; then
+    again, each chunk written with its legs and root replaced, and its FK kept for the skate
+    after. **Returns:** a `CleanupResult` whose `motion` is None (it is in the file).
+    """
+    import jax
+
+    from ..io.bvh import BVHWriter
+
+    sk, n, fps = clip_in.skeleton, clip_in.num_frames, clip_in.fps
+    if n < 2:
+        raise ValueError("cleanup needs a motion of at least 2 frames")
+    nb = sk.num_bones
+    # the dtype load_bvh's arrays have (float32 unless x64), so both paths compute alike
+    dt = jax.dtypes.canonicalize_dtype(np.float64)
+    bones = contact_bones(sk)
+    legs = leg_chains(sk)
+    feet = sorted({sk.index(b) for b in bones} | {b for u, _, f in legs for b in (u, f)})
+    leg_bones = sorted({b for leg in legs for b in leg})
+    turned = sorted({f for *_, f in legs} | {sk.parents[u] for u, *_ in legs if sk.parents[u] >= 0})
+    spread = np.linspace(0, n - 1, UP_FRAMES).round().astype(int)
+    pos = {b: np.empty((n, 3), np.float32) for b in feet}
+    world = {b: np.empty((n, 4), np.float32) for b in turned}
+    rot = {b: np.empty((n, 4), dt) for b in leg_bones}
+    trans, root = None, np.empty((n, 3), dt)
+    spread_pos = np.empty((len(spread), nb, 3), np.float32)
+    spread_pose = [np.empty((len(spread), 3), dt), np.empty((len(spread), nb, 4), dt), None]
+    run = _Chunked(sk, n, clip_in.chunk)
+
+    def chunks():
+        a = 0
+        for r, q, t in clip_in.arrays():
+            r, q, t = r.astype(dt), q.astype(dt), None if t is None else t.astype(dt)
+            yield a, r, q, t
+            a += len(q)
+        if a != n:  # the reader checks the row count; this guards the arrays' size
+            raise ValueError(f"{clip_in.path}: read {a} frames, the file declares {n}")
+
+    for a, r, q, t in chunks():
+        b = a + len(q)
+        p, w = run(_f32(q), _f32(r), _f32(t), True)
+        for bone in feet:
+            pos[bone][a:b] = p[:, bone]
+        for bone in turned:
+            world[bone][a:b] = w[:, bone]
+        for bone in leg_bones:
+            rot[bone][a:b] = q[:, bone]
+        root[a:b] = r
+        if t is not None:
+            if trans is None:
+                trans = {bone: np.empty((n, 3), np.float64) for bone in leg_bones}
+                spread_pose[2] = np.empty((len(spread), nb, 3), dt)
+            for bone in leg_bones:
+                trans[bone][a:b] = t[:, bone]
+        k = np.flatnonzero((spread >= a) & (spread < b))
+        spread_pos[k] = p[spread[k] - a]
+        spread_pose[0][k], spread_pose[1][k] = r[spread[k] - a], q[spread[k] - a]
+        if t is not None:
+            spread_pose[2][k] = t[spread[k] - a]
+    up = estimate_up(sk, Motion(Pose(*spread_pose), fps), up_axis, positions=spread_pos)
+    positions = BoneColumns(n, nb, pos)
+    # detect_contacts reads only the motion's length and rate when given positions and an Up
+    still = Pose(
+        np.broadcast_to(np.zeros(3, dt), (n, 3)), np.broadcast_to(np.eye(1, 4, 0, dt), (n, nb, 4))
+    )
+    contacts = detect_contacts(sk, Motion(still, fps), bones, up_axis=up, positions=positions)
+    e = max(3, int(round(ease * fps)))
+    pins = plant_pins(sk, positions, contacts, up, float(e))
+    before = foot_skate(sk, positions, contacts, up.axis)
+    compiled = unreachable = 0
+    changed = np.zeros(n, bool)
+    if pins:
+        before_compiles = compilations()
+        new_root, new_legs, changed, unreachable = hold_plants(
+            sk,
+            root,
+            BoneColumns(n, nb, rot),
+            None if trans is None else BoneColumns(n, nb, trans),
+            positions,
+            BoneColumns(n, nb, world),
+            pins,
+            contacts,
+            e,
+            up.axis,
+        )
+        compiled = int(compilations() > before_compiles)
+    del pos, world, rot, trans
+    after_cols = {sk.index(b): np.empty((n, 3), np.float32) for b in bones}
+    with BVHWriter(path, sk, n, fps) as writer:
+        for a, r, q, t in chunks():
+            if pins:
+                _apply_legs(q, r, new_root, new_legs, changed, a)
+            writer.write(Pose(r, q, t))
+            p, _ = run(_f32(q), _f32(r), _f32(t), False)
+            for bone, col in after_cols.items():
+                col[a : a + len(q)] = p[:, bone]
+    after_pos = BoneColumns(n, nb, after_cols)
+    after = foot_skate(sk, after_pos, contacts, up.axis) if pins else before.copy()
+    miss = _contact_miss(sk, after_pos, contacts, pins) / up.height if pins else 0.0
+    return CleanupResult(
+        None,
+        contacts,
+        pins,
+        before,
+        after,
+        up.height,
+        up.axis,
+        miss <= tol,
+        0,
+        compiled,
+        unreachable,
+        miss,
+    )
+
+
+def _apply_legs(rot, root, new_root, legs, changed, start: int) -> None:
+    """Write the leg solve's frames `start .. start + len(rot)` into `rot` and `root` (a
+    clip's, or one chunk of it), where `changed`."""
+    sl = slice(start, start + len(rot))
+    rows = np.flatnonzero(changed[sl])
+    if not len(rows):
+        return
+    for bone, q in legs.items():
+        rot[rows, bone] = q[sl][rows].astype(rot.dtype)
+    root[rows] = new_root[sl][rows].astype(root.dtype)
 
 
 def _contact_miss(skeleton, positions, contacts, pins) -> float:
@@ -403,7 +554,10 @@ class Cleanup:
     says). The manifest and `index.json` list per clip its contacts and skate before and
     after (file units and standing heights); the summary sums them.
 
-    **Arguments:** as `cleanup_clip`.
+    **Arguments:** as `cleanup_clip`, and `chunk`: with `method="legs"` a BVH file is read
+    `chunk` frames at a time and its output written as it is computed (`cleanup_stream`), so
+    a long take's memory is its legs' and feet's columns, not the whole clip; other formats,
+    and `method="edit"`, load the clip whole.
     """
 
     name = "cleanup"
@@ -424,7 +578,11 @@ class Cleanup:
         tol: float = TOL,
         ik_steps: int = 5,
         method: str = "legs",
+        chunk: int = CHUNK,
     ):
+        if chunk < 1:
+            raise ValueError(f"chunk must be a positive number of frames, got {chunk}")
+        self.chunk = int(chunk)  # not a setting: the output is the same for every chunk
         if method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
         if window < 16:
@@ -443,18 +601,34 @@ class Cleanup:
     def settings(self) -> dict:
         return dict(self.options)
 
+    def load(self, clip: Clip):
+        """What `run_clip` takes: a BVH file opened to be read in chunks (`iter_bvh`) for
+        `method="legs"`, else the clip loaded whole (`jaxik.io.load_character`)."""
+        if clip.path.suffix.lower() == ".bvh" and self.options["method"] == "legs":
+            return iter_bvh(clip.path, self.chunk)
+        from ..io import load_character
+
+        return load_character(clip.path)
+
     def run_clip(self, character, clip: Clip, out_dir: Path) -> Outcome:
         from ..io import save_bvh
 
+        if isinstance(character, BVHChunks):
+            if character.num_frames == 0:
+                raise ValueError(f"{clip.rel} has no motion, only a rest pose")
+            path = Path(out_dir) / clip.rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            o = self.options
+            r = cleanup_stream(character, path, ease=o["ease"], tol=o["tol"])
+            name = Path(clip.rel).stem
+            return self._outcome([(clip.rel, name, character.num_frames, r)], character)
         if not character.animations:
             raise ValueError(f"{clip.rel} has no motion, only a rest pose")
         several = len(character.animations) > 1
         sk = character.skeleton
-        outputs, frames, motions = [], 0, []
-        metrics = {"contacts": 0.0, "skate before (heights)": 0.0, "skate after (heights)": 0.0}
+        done = []
         for name, motion in character.animations.items():
             r = cleanup_clip(sk, motion, **self.options)
-            _COMPILED[0] += r.compiled
             if several or not clip.rel.lower().endswith(".bvh"):
                 rel = output_name(clip.rel, name if several else None, ".bvh")
             else:
@@ -462,13 +636,23 @@ class Cleanup:
             path = Path(out_dir) / rel
             path.parent.mkdir(parents=True, exist_ok=True)
             save_bvh(path, sk, r.motion)
+            done.append((rel, name, motion.num_frames, r))
+        return self._outcome(done, character)
+
+    def _outcome(self, done, character) -> Outcome:
+        """The `Outcome` of a clip's animations `done`: `(output, animation, frames,
+        CleanupResult)` each."""
+        outputs, frames, motions = [], 0, []
+        metrics = {"contacts": 0.0, "skate before (heights)": 0.0, "skate after (heights)": 0.0}
+        for rel, name, num_frames, r in done:
+            _COMPILED[0] += r.compiled
             outputs.append(rel)
-            frames += motion.num_frames
+            frames += num_frames
             worst = float(r.after.max() / r.height) if len(r.after) else 0.0
             motions.append(
                 {
                     "animation": name,
-                    "frames": motion.num_frames,
+                    "frames": num_frames,
                     "contacts": len(r.contacts),
                     "skate_before": round(r.skate_before, 6),
                     "skate_after": round(r.skate_after, 6),
@@ -490,4 +674,5 @@ class Cleanup:
             metrics["clips not converged"] = metrics.get("clips not converged", 0.0) + (
                 not r.converged
             )
-        return Outcome(outputs, frames, metrics, info={"bones": sk.num_bones, "motions": motions})
+        bones = character.skeleton.num_bones
+        return Outcome(outputs, frames, metrics, info={"bones": bones, "motions": motions})

@@ -86,6 +86,38 @@ def _program():
     return _xla.jit(jax.vmap(row))
 
 
+def leg_chains(skeleton) -> list[tuple[int, int, int]]:
+    """`(upper, lower, foot)` bone indices of each leg `guess_limbs` finds."""
+    from ..solvers import guess_limbs
+    from ..solvers._limb import limb_chain
+
+    limbs = guess_limbs(skeleton)
+    return [limb_chain(skeleton, leg) for leg in (limbs.left_leg, limbs.right_leg) if leg]
+
+
+class BoneColumns:
+    """Some bones' columns of a `(frames, bones, k)` array, indexed as it is for one bone
+    (`a[rows, bone]`, `a[rows, bone, component]`) or a list of bones, with its `shape`: what
+    the leg solve, the contacts and the skate read of a clip streamed from its file, so that
+    only the legs' and feet's columns are kept, not every bone's."""
+
+    def __init__(self, frames: int, bones: int, columns: dict[int, np.ndarray]):
+        self.columns = columns
+        k = next(iter(columns.values())).shape[1:] if columns else (0,)
+        self.shape = (frames, bones, *k)
+
+    def __getitem__(self, key):
+        rows, bone, *rest = key
+        if isinstance(bone, list | tuple | np.ndarray):
+            return np.stack([self[(rows, int(b), *rest)] for b in bone], axis=1)
+        try:
+            col = self.columns[int(bone)]
+        except KeyError:
+            raise KeyError(f"bone {bone} is not among the columns kept") from None
+        out = col[rows]
+        return out[..., rest[0]] if rest else out
+
+
 def _eased(s: np.ndarray, point: np.ndarray, path: np.ndarray, run) -> np.ndarray:
     """The displacement `(frames, 3)` taking `path` onto `point` over `run` with weight `s`:
     `s (point - anchor) + s^3 (anchor - path)`, `anchor` the path's own position at the run's
@@ -108,11 +140,18 @@ def _mean_hinge(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return c / n if n > 1e-9 * max(1.0, float(np.abs(a).max() * np.abs(b).max())) else c * 0
 
 
-def merged_runs(runs, gap: int) -> list[tuple[int, int]]:
-    """Runs `(start, stop)` closer than `gap` frames joined into one."""
+def merged_runs(runs, gap: int, path=None, near: float = 0.0) -> list[tuple[int, int]]:
+    """Runs `(start, stop)` closer than `gap` frames joined into one; with `path (frames,
+    3)`, only where it moves at most `near` from the one run's last frame to the next one's
+    first (a foot that lifts for a frame or two is still planted; one that jumps there, at a
+    cut between takes or a glitch, is not)."""
     out: list[tuple[int, int]] = []
     for a, b in runs:
-        if out and a - out[-1][1] < gap:
+        if (
+            out
+            and a - out[-1][1] < gap
+            and (path is None or np.linalg.norm(path[a] - path[out[-1][1] - 1]) <= near)
+        ):
             out[-1] = (out[-1][0], b)
         else:
             out.append((a, b))
@@ -167,13 +206,16 @@ def _drop_needed(hip, target, reach, up) -> np.ndarray:
 def hold_plants(
     skeleton, root, rotations, translations, positions, world_rot, pins, contacts, ease, up
 ):
-    """New root positions and local rotations (float64) holding `pins` with the legs and a
+    """New root positions and leg rotations (float64) holding `pins` with the legs and a
     lowering of the root where a leg cannot reach.
 
     `root`, `rotations`, `translations` (or None) are the input's; `positions`, `world_rot` its
-    world positions and rotations; `up` the up axis (0-2). Returns `(root, rotations, changed,
-    unreachable)`: `changed (frames,)` marks the frames that differ, `unreachable` counts
-    (frame, leg) rows still out of reach.
+    world positions and rotations; `up` the up axis (0-2). The per-bone arrays may be
+    `BoneColumns` holding only the bones read here: each leg's upper, lower and foot bones
+    (rotations, translations), upper, foot and held toe (positions), foot and the upper's
+    parent (world rotations). Returns `(root, legs, changed, unreachable)`: `legs` maps each
+    leg bone to its new local rotations `(frames, 4)`, `changed (frames,)` marks the frames
+    that differ, `unreachable` counts (frame, leg) rows still out of reach.
 
     **Reach.** A leg reaches `|a| + |b|` (thigh and shin lengths) straight. A target is
     treated as reachable within `c (|a| + |b|)`, `c` the straightest the input's leg ever is
@@ -183,13 +225,9 @@ def hold_plants(
     solve from the lowered hips, and a leg with no plant at such a frame is solved back onto
     its input foot position, so no free foot moves.
     """
-    from ..solvers import guess_limbs
-    from ..solvers._limb import limb_chain
-
     n = rotations.shape[0]
-    out = np.array(rotations, np.float64)
-    limbs = guess_limbs(skeleton)
-    legs = [limb_chain(skeleton, leg) for leg in (limbs.left_leg, limbs.right_leg) if leg]
+    legs = leg_chains(skeleton)
+    out = {b: np.array(rotations[:, b], np.float64) for leg in legs for b in leg}
     by_bone: dict[int, list] = {}
     for p in pins:
         by_bone.setdefault(skeleton.index(p.bone), []).append(p)
@@ -215,6 +253,7 @@ def hold_plants(
             if bone is None:
                 continue
             total, d = np.zeros(n), np.zeros((n, 3))
+            own = []  # (run, its displacement there)
             for pin in by_bone.get(bone, []):
                 a, b = pin.frames
                 point = np.asarray(pin.position, np.float64)
@@ -223,8 +262,15 @@ def hold_plants(
                         run = (max(ra, a), min(rb, b))
                         s = plant_weights(n, run, ease)
                         total += s
-                        d += _eased(s, point, p_bone, run)
-            held[bone] = (total, d / np.maximum(1.0, total)[:, None])
+                        step = _eased(s, point, p_bone, run)
+                        d += step
+                        own.append((run, step[run[0] : run[1]].copy()))
+            d /= np.maximum(1.0, total)[:, None]
+            # over its own contact a bone is on its point: the ease of a plant close by (one
+            # less than two eases away, as across a cut between takes) blends only outside
+            for (ra, rb), step in own:
+                d[ra:rb] = step
+            held[bone] = (total, d)
         zero = (np.zeros(n), np.zeros((n, 3)))
         w_f, a_f = held.get(foot, zero)
         w_t, a_t = held.get(toe, zero)
@@ -306,6 +352,6 @@ def hold_plants(
         # a leg neither held nor lowered at a frame keeps its input rotations exactly
         moved = (total[f] > 0) | (drop[f] > 0)
         g = f[moved]
-        out[g, upper], out[g, lower], out[g, foot] = (r[sl][moved] for r in results[:3])
+        out[upper][g], out[lower][g], out[foot][g] = (r[sl][moved] for r in results[:3])
         reached[sl] |= ~moved
     return new_root, out, changed, int((~reached).sum())

@@ -187,7 +187,8 @@ def detect_contacts(
     the axis): `height_tol = 0.02 H`, `speed_tol = 0.3 H` per second. Ranges shorter than
     `min_frames` are dropped. `bones=None` takes `contact_bones(skeleton)`. `positions`:
     the motion's world positions `(frames, bones, 3)` when already computed (no FK is run;
-    with an `Up` as `up_axis` nothing compiles, as a batch over clips of many lengths wants).
+    with an `Up` as `up_axis` nothing compiles, as a batch over clips of many lengths wants),
+    or an object indexed like them holding at least `bones`' columns.
 
     **Returns:** one `Pin` (position `None`: the bone stays on its original path) per contact range.
     """
@@ -204,7 +205,8 @@ def detect_contacts(
         return []
     if positions is None:
         positions = jax.jit(fk)(skeleton, motion.pose).positions
-    pos = np.asarray(positions)[:, idx]
+    # some bones' columns only (a streamed clip's, `batch.cleanup`) are indexed as they are
+    pos = (positions if hasattr(positions, "columns") else np.asarray(positions))[:, idx]
     if pos.shape[0] != n:
         raise ValueError(f"positions have {pos.shape[0]} frames, the motion {n}")
     pins: list[Pin] = []

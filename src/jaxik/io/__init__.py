@@ -8,6 +8,7 @@ from ._binary import FormatError as FormatError
 from ._bvh_spec import rotation_axes as rotation_axes
 from .bvh import BVHChunks as BVHChunks
 from .bvh import BVHError as BVHError
+from .bvh import BVHWriter as BVHWriter
 from .bvh import format_bvh_string as format_bvh_string
 from .bvh import iter_bvh as iter_bvh
 from .bvh import load_bvh as load_bvh

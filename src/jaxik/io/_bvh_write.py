@@ -1,13 +1,20 @@
-"""Writing BVH: channel layouts, Euler angles from quaternions, the text of a file."""
+"""Writing BVH: channel layouts, Euler angles from quaternions, the text of a file, whole
+(`format_text`) or chunk by chunk (`BVHWriter`), from the same header and row code."""
 
 from __future__ import annotations
 
+import contextlib
+import numbers
+import os
 import re
+from dataclasses import dataclass
+from typing import BinaryIO
 
 import numpy as np
 
 from .. import _npquat
-from ..pose import Motion
+from .._atomic import atomic_file
+from ..pose import Motion, Pose
 from ..skeleton import Skeleton
 from ._bvh_spec import CANONICAL, CHANNEL_NAMES, BVHError, check_root_mode, rotation_axes
 
@@ -82,15 +89,16 @@ def _quat_to_angles(q: np.ndarray, axes: str) -> tuple[np.ndarray, np.ndarray]:
     return ang[:, : len(axes)], residual
 
 
-def format_text(
-    skeleton: Skeleton, motion: Motion, root_offset: str, decimals: int, where: str
-) -> str:
-    """The BVH text of `skeleton` and `motion`, checked; `where` names the target in errors."""
+def _check_options(root_offset: str, decimals: int) -> None:
     check_root_mode(root_offset)
     if not isinstance(decimals, int) or not 0 <= decimals <= 17:
         raise ValueError(f"decimals must be an integer from 0 to 17, got {decimals!r}")
+
+
+def _pose_arrays(skeleton: Skeleton, pose: Pose, start: int, where: str):
+    """`(rotations, root_position, translations or None)` of `pose` as numpy, checked for
+    shape and finite values; `start` is the clip's number of the pose's first frame."""
     nb = skeleton.num_bones
-    pose = motion.pose
     rot = np.asarray(pose.rotations)
     if rot.ndim != 3 or rot.shape[1] != nb:
         raise BVHError(
@@ -98,29 +106,44 @@ def format_text(
             "this skeleton",
             where,
         )
-    frames = rot.shape[0]
     root = np.asarray(pose.root_position, dtype=np.float64)
     trans = None if pose.translations is None else np.asarray(pose.translations, np.float64)
-    offsets_native = np.asarray(skeleton.offsets)
-    offsets = offsets_native.astype(np.float64)
-    for what, arr in (
-        ("rotations", rot),
-        ("root_position", root),
-        ("translations", trans),
-        ("offsets", offsets[None]),
-    ):
+    for what, arr in (("rotations", rot), ("root_position", root), ("translations", trans)):
         if arr is None:
             continue
         bad = ~np.isfinite(arr)
         if bad.any():
             idx = np.argwhere(bad)[0]
-            if what == "root_position":
-                at = f"at frame {idx[0]}"
-            elif what == "offsets":
-                at = f"of bone {skeleton.names[idx[1]]!r}"
-            else:
-                at = f"of bone {skeleton.names[idx[1]]!r} at frame {idx[0]}"
+            at = f"at frame {start + idx[0]}"
+            if what != "root_position":
+                at = f"of bone {skeleton.names[idx[1]]!r} {at}"
             raise BVHError(f"cannot save non-finite {what} (NaN or inf) {at}", where)
+    return rot, root, trans
+
+
+@dataclass
+class _Plan:
+    """What the header and every row of a file share, from the skeleton-level checks."""
+
+    skeleton: Skeleton
+    root_offset: str
+    decimals: int
+    where: str
+    offsets: np.ndarray  # float64; the header writes the skeleton's own dtype
+    children: list[list[int]]
+    order: list[int]  # the joints (not End Sites) depth first: the order of the row's columns
+    # channels per bone, or None for a skeleton without `channels`, whose default layout
+    # depends on the motion's translations
+    layout: list[tuple[str, ...]] | None
+
+
+def _plan(skeleton: Skeleton, root_offset: str, decimals: int, where: str) -> _Plan:
+    """The skeleton-level checks (finite offsets, names BVH can hold, channels, End Sites)."""
+    offsets = np.asarray(skeleton.offsets).astype(np.float64)
+    bad = ~np.isfinite(offsets)
+    if bad.any():
+        name = skeleton.names[np.argwhere(bad)[0][0]]
+        raise BVHError(f"cannot save non-finite offsets (NaN or inf) of bone {name!r}", where)
     bad_names = [n for n in skeleton.names if not _NAME_OK.fullmatch(n)]
     if bad_names:
         raise BVHError(
@@ -128,7 +151,8 @@ def format_text(
             "repeated spaces)",
             where,
         )
-    layout = _layout(skeleton, trans, where)
+    layout = None if skeleton.channels is None else _layout(skeleton, None, where)
+    nb = skeleton.num_bones
     children: list[list[int]] = [[] for _ in range(nb)]
     for i, p in enumerate(skeleton.parents):
         if p >= 0:
@@ -136,57 +160,20 @@ def format_text(
     for i in range(nb):
         if skeleton.end_sites[i] and children[i]:
             raise BVHError(f"End Site {skeleton.names[i]!r} has children", where)
+    order, stack = [], [0]
+    while stack:
+        i = stack.pop()
+        if not skeleton.end_sites[i]:
+            order.append(i)
+            stack += reversed(children[i])
+    return _Plan(skeleton, root_offset, decimals, where, offsets, children, order, layout)
 
-    scale = max(1.0, float(np.abs(offsets).max(initial=0.0)), float(np.abs(root).max(initial=0)))
-    pos_tol = 1e-5 * scale
 
-    def columns(i: int) -> list[np.ndarray]:
-        name = skeleton.names[i]
-        out = []
-        chans = layout[i]
-        present = {c[0].lower() for c in chans if c.endswith("position")}
-        if i == 0:
-            base = root
-            target = root - offsets[0] if root_offset == "add" else root
-        else:
-            base = trans[:, i] if trans is not None else np.broadcast_to(offsets[i], (frames, 3))
-            target = base
-        for a, axis in enumerate("xyz"):
-            if axis not in present:
-                dev = np.abs(base[:, a] - offsets[i, a]) if frames else np.zeros(0)
-                if dev.size and dev.max() > pos_tol:
-                    k = int(dev.argmax())
-                    what = "root_position" if i == 0 else "translation"
-                    raise BVHError(
-                        f"bone {name!r} has no {axis.upper()}position channel, but its "
-                        f"{what} differs from its OFFSET by {dev[k]:.6g} at frame {k}",
-                        where,
-                    )
-        axes = rotation_axes(chans)
-        if axes:
-            angles, residual = _quat_to_angles(rot[:, i], axes)
-        else:
-            angles = np.zeros((frames, 0))
-            w = np.abs(rot[:, i, 0]) / np.maximum(np.linalg.norm(rot[:, i], axis=-1), 1e-300)
-            residual = np.rad2deg(2.0 * np.arccos(np.clip(w, 0.0, 1.0)))
-        if frames and not skeleton.end_sites[i] and residual.max() > 1e-3:
-            k = int(residual.argmax())
-            raise BVHError(
-                f"bone {name!r} has rotation channels only about {axes.upper() or 'no axes'}, "
-                f"but its rotation at frame {k} turns {residual[k]:.6g} degrees about another "
-                "axis",
-                where,
-            )
-        for c in chans:
-            a = _npquat.AXIS[c[0].lower()]
-            if c.endswith("position"):
-                out.append(target[:, a])
-            else:
-                out.append(angles[:, axes.index(c[0].lower())])
-        return out
-
+def _header(plan: _Plan, layout, frames: int, fps: float) -> str:
+    """The text from HIERARCHY to the `Frame Time:` line, newline included."""
+    skeleton = plan.skeleton
+    offsets_native = np.asarray(skeleton.offsets)
     lines = ["HIERARCHY"]
-    cols: list[np.ndarray] = []
     stack: list[tuple[int, int, bool]] = [(0, 0, True)]
     while stack:
         i, depth, opening = stack.pop()
@@ -201,14 +188,222 @@ def format_text(
         lines += [f"{ind}{'ROOT' if i == 0 else 'JOINT'} {skeleton.names[i]}", f"{ind}{{"]
         lines.append(f"{ind}\tOFFSET {off}")
         lines.append(" ".join([f"{ind}\tCHANNELS {len(layout[i])}", *layout[i]]).rstrip())
-        cols += columns(i)
         stack.append((i, depth, False))
-        stack += [(c, depth + 1, True) for c in reversed(children[i])]
-    lines += ["MOTION", f"Frames: {frames}", f"Frame Time: {_fmt(np.float64(1.0 / motion.fps))}"]
-    if cols and frames:
-        data = np.round(np.stack(cols, axis=-1), decimals) + 0.0  # + 0.0 turns -0.0 into 0.0
-        row = " ".join([f"%.{decimals}f"] * data.shape[1])
-        lines += [row % tuple(r) for r in data.tolist()]
-    elif frames:
-        lines += [""] * frames
+        stack += [(c, depth + 1, True) for c in reversed(plan.children[i])]
+    lines += ["MOTION", f"Frames: {frames}", f"Frame Time: {_fmt(np.float64(1.0 / fps))}"]
     return "\n".join(lines) + "\n"
+
+
+def _rows(plan: _Plan, layout, rot, root, trans, start: int, root_max: float) -> str:
+    """The MOTION lines of frames `start, start + 1, ...` (arrays from `_pose_arrays`), each
+    with its newline, checked against `layout`; frame numbers in errors count from `start`.
+    `root_max` is the largest |root_position| the position tolerance scales with."""
+    skeleton, offsets, where = plan.skeleton, plan.offsets, plan.where
+    frames = rot.shape[0]
+    scale = max(1.0, float(np.abs(offsets).max(initial=0.0)), root_max)
+    pos_tol = 1e-5 * scale
+
+    def columns(i: int) -> list[np.ndarray]:
+        name = skeleton.names[i]
+        out = []
+        chans = layout[i]
+        present = {c[0].lower() for c in chans if c.endswith("position")}
+        if i == 0:
+            base = root
+            target = root - offsets[0] if plan.root_offset == "add" else root
+        else:
+            base = trans[:, i] if trans is not None else np.broadcast_to(offsets[i], (frames, 3))
+            target = base
+        for a, axis in enumerate("xyz"):
+            if axis not in present:
+                dev = np.abs(base[:, a] - offsets[i, a]) if frames else np.zeros(0)
+                if dev.size and dev.max() > pos_tol:
+                    k = int(dev.argmax())
+                    what = "root_position" if i == 0 else "translation"
+                    raise BVHError(
+                        f"bone {name!r} has no {axis.upper()}position channel, but its "
+                        f"{what} differs from its OFFSET by {dev[k]:.6g} at frame {start + k}",
+                        where,
+                    )
+        axes = rotation_axes(chans)
+        if axes:
+            angles, residual = _quat_to_angles(rot[:, i], axes)
+        else:
+            angles = np.zeros((frames, 0))
+            w = np.abs(rot[:, i, 0]) / np.maximum(np.linalg.norm(rot[:, i], axis=-1), 1e-300)
+            residual = np.rad2deg(2.0 * np.arccos(np.clip(w, 0.0, 1.0)))
+        if frames and residual.max() > 1e-3:
+            k = int(residual.argmax())
+            raise BVHError(
+                f"bone {name!r} has rotation channels only about {axes.upper() or 'no axes'}, "
+                f"but its rotation at frame {start + k} turns {residual[k]:.6g} degrees about "
+                "another axis",
+                where,
+            )
+        for c in chans:
+            a = _npquat.AXIS[c[0].lower()]
+            if c.endswith("position"):
+                out.append(target[:, a])
+            else:
+                out.append(angles[:, axes.index(c[0].lower())])
+        return out
+
+    cols = [col for i in plan.order for col in columns(i)]
+    if cols and frames:
+        data = np.round(np.stack(cols, axis=-1), plan.decimals) + 0.0  # -0.0 becomes 0.0
+        row = " ".join([f"%.{plan.decimals}f"] * data.shape[1])
+        return "".join([row % tuple(r) + "\n" for r in data.tolist()])
+    return "\n" * frames
+
+
+def format_text(
+    skeleton: Skeleton, motion: Motion, root_offset: str, decimals: int, where: str
+) -> str:
+    """The BVH text of `skeleton` and `motion`, checked; `where` names the target in errors."""
+    _check_options(root_offset, decimals)
+    rot, root, trans = _pose_arrays(skeleton, motion.pose, 0, where)
+    plan = _plan(skeleton, root_offset, decimals, where)
+    layout = plan.layout if plan.layout is not None else _layout(skeleton, trans, where)
+    root_max = float(np.abs(root).max(initial=0))
+    body = _rows(plan, layout, rot, root, trans, 0, root_max)
+    return _header(plan, layout, rot.shape[0], motion.fps) + body
+
+
+class BVHWriter:
+    """A BVH file written chunk by chunk, so a long take is never held whole, as text or as
+    arrays: the file is the one `save_bvh` writes for the concatenated chunks.
+
+    **Arguments:** `path`, `skeleton`, `root_offset` and `decimals` as in `save_bvh`; `frames`,
+    the clip's frame count, which the header declares before the first row; `fps`.
+
+    **Use:** `with BVHWriter(path, skeleton, frames, fps) as w:`, then `w.write(pose)` for
+    consecutive chunks: `Pose`s of `(m, bones, 4)` rotations, `(m, 3)` root positions and
+    translations or `None`. The file replaces `path` when the block ends, and only if it ends
+    without an exception and the chunks hold exactly `frames` frames.
+
+    Each chunk gets `save_bvh`'s checks, its errors numbering frames from the clip's start; a
+    chunk that fails them writes nothing. Two decisions `save_bvh` takes over the whole motion
+    are taken from what has been written: a skeleton without `channels` gets the default
+    layout of the first chunk with frames (position channels on the joints whose translations
+    differ from their offsets there; a later chunk that needs another one raises), and the
+    position tolerance scales with the largest root position so far. Give the skeleton
+    `channels` to fix the layout in advance. Where a motion has several problems, the one
+    reported is the first in the first chunk holding any, which may not be the one `save_bvh`
+    would report first.
+
+    **Raises:** `ValueError` for a bad `frames`, `fps`, `root_offset` or `decimals`, and
+    `BVHError` for a skeleton BVH cannot hold, when it is created; `BVHError` from `write` for
+    a chunk that cannot be written or that goes past `frames`, and at the end of the block
+    when fewer frames were written; `OSError` naming `path` when the file cannot be written.
+    In every case no file is created and an existing one is left untouched.
+
+    **Example:** `with BVHWriter("take.bvh", sk, n, 120.0) as w: for pose in chunks: w.write(pose)`
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        skeleton: Skeleton,
+        frames: int,
+        fps: float,
+        root_offset: str = "replace",
+        decimals: int = 6,
+    ):
+        if isinstance(frames, bool) or not isinstance(frames, numbers.Integral) or frames < 0:
+            raise ValueError(f"frames must be a non-negative integer, got {frames!r}")
+        try:
+            rate = float(fps)
+        except (TypeError, ValueError):
+            rate = float("nan")
+        if not (np.isfinite(rate) and rate > 0):
+            raise ValueError(f"fps must be a positive finite number, got {fps!r}")
+        _check_options(root_offset, decimals)
+        self.path = path
+        self.frames = int(frames)
+        self.fps = rate
+        self._where = os.fspath(path)
+        self._plan = _plan(skeleton, root_offset, decimals, self._where)
+        self._layout = self._plan.layout
+        self._written = 0  # rows in the file, its header written once this is > 0
+        self._root_max = 0.0
+        self._open: contextlib.AbstractContextManager[BinaryIO] | None = None
+        self._file: BinaryIO | None = None
+        self._state = "ready"  # then "open", then "closed"; "broken" after a partial write
+
+    @property
+    def written(self) -> int:
+        """The frames written so far."""
+        return self._written
+
+    def __enter__(self) -> BVHWriter:
+        if self._state != "ready":
+            raise ValueError(f"this BVHWriter for {self._where} has been used; make another")
+        opening = atomic_file(self.path, "BVH file")
+        self._file = opening.__enter__()
+        self._open = opening
+        self._state = "open"
+        return self
+
+    def write(self, pose: Pose) -> None:
+        """Write the next `len(pose)` frames."""
+        if self._state != "open":
+            raise ValueError(
+                f"cannot write to the BVHWriter for {self._where}: "
+                + {
+                    "ready": "it is not open (use it in a `with` block)",
+                    "closed": "it is closed",
+                    "broken": "an earlier write failed part way",
+                }[self._state]
+            )
+        if not isinstance(pose, Pose):
+            raise TypeError(f"BVHWriter.write takes a Pose, got {type(pose).__name__}")
+        plan = self._plan
+        rot, root, trans = _pose_arrays(plan.skeleton, pose, self._written, self._where)
+        m = rot.shape[0]
+        if self._written + m > self.frames:
+            raise BVHError(
+                f"a chunk of {m} frames after {self._written} makes {self._written + m}, the "
+                f"header declares {self.frames}",
+                self._where,
+            )
+        if not m:
+            return
+        layout = self._layout
+        if layout is None:
+            layout = _layout(plan.skeleton, trans, self._where)
+        root_max = max(self._root_max, float(np.abs(root).max()))
+        text = _rows(plan, layout, rot, root, trans, self._written, root_max)
+        if not self._written:
+            text = _header(plan, layout, self.frames, self.fps) + text
+        self._state = "broken"  # until the chunk is all written
+        self._put(self._file, text)
+        self._state = "open"
+        self._layout, self._root_max, self._written = layout, root_max, self._written + m
+
+    def _put(self, file: BinaryIO, text: str) -> None:
+        try:
+            file.write(text.encode("utf-8"))
+        except OSError as e:
+            raise OSError(e.errno, f"cannot save BVH file: {e.strerror}", self._where) from e
+
+    def __exit__(self, exc_type, exc, tb):
+        opened, file, failed = self._open, self._file, self._state == "broken"
+        self._state, self._open, self._file = "closed", None, None
+        if exc_type is None:
+            try:
+                if failed:
+                    raise BVHError("a chunk could not be written whole", self._where)
+                if self._written != self.frames:
+                    raise BVHError(
+                        f"wrote {self._written} frames, the header declares {self.frames}",
+                        self._where,
+                    )
+                if not self.frames:  # no chunk with frames wrote the header
+                    layout = self._layout
+                    if layout is None:
+                        layout = _layout(self._plan.skeleton, None, self._where)
+                    self._put(file, _header(self._plan, layout, 0, self.fps))
+            except BaseException as e:
+                opened.__exit__(type(e), e, e.__traceback__)
+                raise
+        return opened.__exit__(exc_type, exc, tb)

@@ -15,7 +15,7 @@ Conventions (see docs/bvh.md):
 Parsing and writing are plain numpy: nothing here is traced or jitted. This module reads the
 hierarchy and holds the public functions; the MOTION rows are read block by block in
 `_bvh_motion.py` (so `iter_bvh` can hand out a long take in chunks), the writer's channel
-layouts and Euler angles are in `_bvh_write.py`.
+layouts, Euler angles and `BVHWriter` (a long take written in chunks) are in `_bvh_write.py`.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from ..pose import Motion, Pose
 from ..skeleton import Skeleton
 from ._bvh_motion import PoseLayout, Text, motion_rows, show
 from ._bvh_spec import CANONICAL, CHANNEL_NAMES, BVHError, check_root_mode
-from ._bvh_write import format_text
+from ._bvh_write import BVHWriter, format_text
 
 __all__ = [
     "BVHError",
@@ -42,6 +42,7 @@ __all__ = [
     "load_bvh",
     "iter_bvh",
     "save_bvh",
+    "BVHWriter",
     "parse_bvh_string",
     "format_bvh_string",
     "CHANNEL_NAMES",
@@ -536,6 +537,9 @@ def save_bvh(
     **Raises:** `BVHError` if the motion cannot be written (NaN or inf, a rotation or
     translation a joint has no channel for, a name BVH cannot hold); `OSError` naming `path`
     if the file cannot be written. In both cases an existing file is left untouched.
+
+    To write a long take chunk by chunk without holding it whole, use `BVHWriter` (the same
+    bytes, with `frames` given up front).
     """
     where = os.fspath(path)
     text = format_text(skeleton, motion, root_offset, decimals, where)
