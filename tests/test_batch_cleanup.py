@@ -208,7 +208,7 @@ def test_resume_and_command_line(library, first_run, method, tmp_path, capsys):
     again = batch.run(batch.Cleanup(**OPTIONS, method=method), root, out, resume=True)
     assert again.done == 0 and again.skipped == len(lengths)
     cli = tmp_path / "cli"
-    flags = ["--window", str(WINDOW), "--method", method]
+    flags = ["--window", str(WINDOW), "--method", method, "--chunk", "50"]  # other chunks
     code = main(["batch", "cleanup", str(root), str(cli), *flags])
     assert code == 1  # the broken file
     text = capsys.readouterr().out
@@ -218,6 +218,8 @@ def test_resume_and_command_line(library, first_run, method, tmp_path, capsys):
         assert (cli / rel).read_bytes() == (out / rel).read_bytes()
     assert main(["batch", "cleanup", str(root), str(cli), "--window", "8"]) == 2
     assert "window" in capsys.readouterr().err
+    assert main(["batch", "cleanup", str(root), str(cli), "--chunk", "0"]) == 2
+    assert "chunk must be a positive number of frames" in capsys.readouterr().err
     if method == "legs":  # the other method's settings: resume redoes every clip
         other = batch.run(batch.Cleanup(**OPTIONS, method="edit"), root, out, resume=True)
         assert other.skipped == 0 and other.done == len(lengths)

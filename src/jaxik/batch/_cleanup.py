@@ -47,7 +47,7 @@ from ..ground import estimate_up
 from ..io.bvh import BVHChunks, iter_bvh
 from ..pose import Motion, Pose
 from ._engine import Outcome, compilations
-from ._fk import _Chunked, _f32, fk_frames
+from ._fk import ChunkedFK, as_float32, fk_frames
 from ._legs import BoneColumns, hold_plants, leg_chains, merged_runs
 from ._library import Clip, output_name
 
@@ -429,7 +429,7 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
     trans, root = None, np.empty((n, 3), dt)
     spread_pos = np.empty((len(spread), nb, 3), np.float32)
     spread_pose = [np.empty((len(spread), 3), dt), np.empty((len(spread), nb, 4), dt), None]
-    run = _Chunked(sk, n, clip_in.chunk)
+    run = ChunkedFK(sk, n, clip_in.chunk)
 
     def chunks():
         a = 0
@@ -442,7 +442,7 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
 
     for a, r, q, t in chunks():
         b = a + len(q)
-        p, w = run(_f32(q), _f32(r), _f32(t), True)
+        p, w = run(as_float32(q), as_float32(r), as_float32(t), True)
         for bone in feet:
             pos[bone][a:b] = p[:, bone]
         for bone in turned:
@@ -495,7 +495,7 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
             if pins:
                 _apply_legs(q, r, new_root, new_legs, changed, a)
             writer.write(Pose(r, q, t))
-            p, _ = run(_f32(q), _f32(r), _f32(t), False)
+            p, _ = run(as_float32(q), as_float32(r), as_float32(t), False)
             for bone, col in after_cols.items():
                 col[a : a + len(q)] = p[:, bone]
     after_pos = BoneColumns(n, nb, after_cols)

@@ -59,7 +59,7 @@ def _sharding(frames: int):
     return NamedSharding(Mesh(np.asarray(devices), ("frames",)), PartitionSpec("frames"))
 
 
-class _Chunked:
+class ChunkedFK:
     """The jitted FK of one rig at one chunk size, called chunk by chunk (float32 numpy in and
     out); a short chunk is padded by repeating its last frame."""
 
@@ -95,7 +95,7 @@ class _Chunked:
         return pos, (np.asarray(world.rotations)[:m] if rotations else None)
 
 
-def _f32(a):
+def as_float32(a):
     return None if a is None else np.asarray(a, np.float32)
 
 
@@ -103,8 +103,12 @@ def fk_frames(skeleton, pose: Pose, chunk: int = CHUNK, *, rotations: bool = Fal
     """World positions `(frames, bones, 3)` (and rotations `(frames, bones, 4)`) of a clip's
     pose, computed in chunks of `chunk` frames (numpy float32 out)."""
     n = pose.rotations.shape[0]
-    run = _Chunked(skeleton, n, chunk)
-    rot, root, trans = _f32(pose.rotations), _f32(pose.root_position), _f32(pose.translations)
+    run = ChunkedFK(skeleton, n, chunk)
+    rot, root, trans = (
+        as_float32(pose.rotations),
+        as_float32(pose.root_position),
+        as_float32(pose.translations),
+    )
     pos_out = np.empty((n, skeleton.num_bones, 3), np.float32)
     rot_out = np.empty((n, skeleton.num_bones, 4), np.float32) if rotations else None
     for a in range(0, n, run.size):
@@ -163,7 +167,7 @@ class FK:
         """A BVH file chunk by chunk: FK of each chunk written to the `.npz` as it comes
         (rotations through a temporary file, a zip member being written at a time)."""
         sk, n = clip_in.skeleton, clip_in.num_frames
-        run = _Chunked(sk, n, self.chunk)
+        run = ChunkedFK(sk, n, self.chunk)
         rel = output_name(clip.rel, None, ".npz")
         path = Path(out_dir) / rel
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -177,7 +181,9 @@ class FK:
                 _npy_header(member, (n, sk.num_bones, 3), "<f4")
                 done = 0
                 for root, rot, trans in clip_in.arrays():
-                    pos, r = run(_f32(rot), _f32(root), _f32(trans), self.rotations)
+                    pos, r = run(
+                        as_float32(rot), as_float32(root), as_float32(trans), self.rotations
+                    )
                     member.write(np.ascontiguousarray(pos, "<f4").data)
                     if spool is not None:
                         spool.write(np.ascontiguousarray(r, "<f4").data)

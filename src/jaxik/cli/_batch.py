@@ -112,6 +112,13 @@ def _add_batch(p: argparse.ArgumentParser) -> None:
         default=5,
         help="--method edit: IK iterations per level (default 5)",
     )
+    cl.add_argument(
+        "--chunk",
+        type=int,
+        default=4096,
+        help="--method legs: a BVH file is read and written this many frames at a time, "
+        "keeping only its legs' and feet's columns whole (bounds memory; default 4096)",
+    )
 
     ik = jobs.add_parser(
         "ik",
@@ -177,6 +184,7 @@ def _run_batch(args: argparse.Namespace) -> int:
                 tol=args.tol,
                 ik_steps=args.ik_steps,
                 method=args.method,
+                chunk=args.chunk,
             )
         except ValueError as e:
             raise CLIError(str(e)) from None
