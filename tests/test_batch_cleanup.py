@@ -357,32 +357,53 @@ def test_a_cut_between_takes_starts_new_plants_and_each_is_held(tmp_path):
     assert r.converged and r.miss < 1e-5, r.miss
 
 
-def test_streaming_keeps_a_fraction_of_the_whole_clips_memory(tmp_path):
-    """`Cleanup` streams a BVH file (two passes of chunks) and writes what the whole-clip
-    path writes, with well under half its peak of numpy memory."""
+def test_streaming_memory_is_the_chunk_plus_a_few_numbers_a_frame(tmp_path):
+    """`Cleanup` streams a BVH file (two passes of chunks, each solved in a window of its
+    own) and writes what the whole-clip path writes; its peak numpy memory grows by a few
+    numbers a frame with the clip's length (the contact bones' paths, each leg's bend), where
+    the whole clip's grows by every bone's rotations and positions."""
     import tracemalloc
 
     from jaxik.io import load_character
 
     sk, m = load_bvh(CMU)
-    idx = np.arange(8000) % m.num_frames
-    lib = tmp_path / "lib"
-    lib.mkdir()
-    save_bvh(lib / "long.bvh", sk, type(m)(m.pose[idx], m.fps))
-    (clip,) = batch.find_clips(lib)
     job = batch.Cleanup(chunk=512)
     peaks = {}
-    for how in ("whole", "stream"):
-        out = tmp_path / how
-        out.mkdir()
-        data = load_character(clip.path) if how == "whole" else job.load(clip)
-        job.run_clip(data, clip, out)  # compiled once before measuring
-        tracemalloc.start()
-        data = load_character(clip.path) if how == "whole" else job.load(clip)
-        job.run_clip(data, clip, out)
-        peaks[how] = tracemalloc.get_traced_memory()[1]
-        tracemalloc.stop()
-    assert (tmp_path / "stream" / "long.bvh").read_bytes() == (
-        tmp_path / "whole" / "long.bvh"
-    ).read_bytes()
-    assert peaks["stream"] < 0.5 * peaks["whole"], peaks
+    for frames in (3000, 6000):
+        lib = tmp_path / f"lib{frames}"
+        lib.mkdir()
+        idx = np.arange(frames) % m.num_frames
+        save_bvh(lib / "long.bvh", sk, type(m)(m.pose[idx], m.fps))
+        (clip,) = batch.find_clips(lib)
+        for how in ("whole", "stream"):
+            out = tmp_path / f"{how}{frames}"
+            out.mkdir()
+            load = load_character if how == "whole" else lambda p: job.load(clip)
+            tracemalloc.start()
+            job.run_clip(load(clip.path), clip, out)
+            peaks[how, frames] = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+        assert (tmp_path / f"stream{frames}" / "long.bvh").read_bytes() == (
+            tmp_path / f"whole{frames}" / "long.bvh"
+        ).read_bytes()
+    per_frame = {h: (peaks[h, 6000] - peaks[h, 3000]) / 3000 for h in ("whole", "stream")}
+    assert per_frame["stream"] < 400, per_frame  # bytes a frame; about 150 measured
+    assert per_frame["whole"] > 10 * per_frame["stream"], per_frame
+
+
+@pytest.mark.parametrize("chunk", [5, 1000])
+def test_a_stream_in_chunks_smaller_than_its_windows_margin_writes_the_same(
+    library, tmp_path, chunk
+):
+    """Chunks of 5 frames (windows then span many chunks) and one chunk for the clip write
+    the whole-clip path's file, with the same figures."""
+    from jaxik.io import iter_bvh
+
+    root, _ = library
+    sk, m = load_bvh(root / "walks" / "b.bvh")
+    want = batch.cleanup_clip(sk, m)
+    save_bvh(tmp_path / "want.bvh", sk, want.motion)
+    r = batch.cleanup_stream(iter_bvh(root / "walks" / "b.bvh", chunk), tmp_path / "got.bvh")
+    assert (tmp_path / "got.bvh").read_bytes() == (tmp_path / "want.bvh").read_bytes()
+    np.testing.assert_array_equal(r.after, want.after)
+    assert (r.miss, r.unreachable, r.pins) == (want.miss, want.unreachable, want.pins)

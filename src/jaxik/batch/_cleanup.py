@@ -48,7 +48,7 @@ from ..io.bvh import BVHChunks, iter_bvh
 from ..pose import Motion, Pose
 from ._engine import Outcome, compilations
 from ._fk import ChunkedFK, as_float32, fk_frames
-from ._legs import BoneColumns, hold_plants, leg_chains, merged_runs
+from ._legs import BoneColumns, hold_plants, leg_chains, leg_stats, merged_runs
 from ._library import Clip, output_name
 
 __all__ = [
@@ -389,6 +389,7 @@ def _hold_with_legs(skeleton, motion, pose, positions, world_rot, contacts, pins
     new_root, legs, changed, unreachable = hold_plants(
         skeleton, root, rot, trans, positions, world_rot, pins, contacts, e, up.axis
     )
+    unreachable = int(unreachable.sum())
     compiled = int(compilations() > before_compiles)
     out_rot, out_root = rot.copy(), root.copy()
     _apply_legs(out_rot, out_root, new_root, legs, changed, 0)
@@ -397,15 +398,18 @@ def _hold_with_legs(skeleton, motion, pose, positions, world_rot, contacts, pins
 
 def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_axis=None):
     """`cleanup_clip(..., method="legs")` of a BVH file opened with `iter_bvh`, written to
-    `path` as it is computed: the same file as `save_bvh` of `cleanup_clip`'s motion, with
-    only the legs' and feet's columns of the clip in memory (about 0.5 KB a frame), not every
-    bone's rotations and positions (several KB a frame).
+    `path` as it is computed: the same file, byte for byte, as `save_bvh` of `cleanup_clip`'s
+    motion, with memory bounded by the chunk (`clip_in.chunk` frames) but for a few numbers a
+    frame (the contact bones' positions, before and after, and each leg's bend).
 
-    The file is read twice, `clip_in.chunk` frames at a time: first for the FK of the
-    contact and leg bones (and of `UP_FRAMES` spread frames, for the up axis), from which the
-    contacts, the pins and the leg solve are computed as `cleanup_clip` computes them; then
-    again, each chunk written with its legs and root replaced, and its FK kept for the skate
-    after. **Returns:** a `CleanupResult` whose `motion` is None (it is in the file).
+    The file is read twice. First, chunk by chunk, the FK of every frame gives the contact
+    bones' paths (and `UP_FRAMES` spread frames, for the up axis) and each leg's `leg_stats`;
+    from those the contacts and pins follow as in `cleanup_clip`. Then each chunk is solved
+    (`hold_plants`) in a window reaching two eases past it on either side (a frame's solve
+    depends only on the frames within an ease of it), written with its legs and root
+    replaced, and its FK kept for the skate after.
+
+    **Returns:** a `CleanupResult` whose `motion` is None (it is in the file).
     """
     import jax
 
@@ -418,17 +422,15 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
     # the dtype load_bvh's arrays have (float32 unless x64), so both paths compute alike
     dt = jax.dtypes.canonicalize_dtype(np.float64)
     bones = contact_bones(sk)
+    contact = sorted({sk.index(b) for b in bones})
     legs = leg_chains(sk)
-    feet = sorted({sk.index(b) for b in bones} | {b for u, _, f in legs for b in (u, f)})
-    leg_bones = sorted({b for leg in legs for b in leg})
+    near = sorted({b for u, _, f in legs for b in (u, f)})  # positions a window's solve reads
     turned = sorted({f for *_, f in legs} | {sk.parents[u] for u, *_ in legs if sk.parents[u] >= 0})
     spread = np.linspace(0, n - 1, UP_FRAMES).round().astype(int)
-    pos = {b: np.empty((n, 3), np.float32) for b in feet}
-    world = {b: np.empty((n, 4), np.float32) for b in turned}
-    rot = {b: np.empty((n, 4), dt) for b in leg_bones}
-    trans, root = None, np.empty((n, 3), dt)
+    paths = {b: np.empty((n, 3), np.float32) for b in contact}
     spread_pos = np.empty((len(spread), nb, 3), np.float32)
-    spread_pose = [np.empty((len(spread), 3), dt), np.empty((len(spread), nb, 4), dt), None]
+    spread_pose: list = [np.empty((len(spread), 3), dt), np.empty((len(spread), nb, 4), dt), None]
+    stats = None
     run = ChunkedFK(sk, n, clip_in.chunk)
 
     def chunks():
@@ -440,29 +442,24 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
         if a != n:  # the reader checks the row count; this guards the arrays' size
             raise ValueError(f"{clip_in.path}: read {a} frames, the file declares {n}")
 
+    def wide(t):  # translations as the whole-clip path hands them to the leg solve
+        return None if t is None else t.astype(np.float64)
+
     for a, r, q, t in chunks():
         b = a + len(q)
-        p, w = run(as_float32(q), as_float32(r), as_float32(t), True)
-        for bone in feet:
-            pos[bone][a:b] = p[:, bone]
-        for bone in turned:
-            world[bone][a:b] = w[:, bone]
-        for bone in leg_bones:
-            rot[bone][a:b] = q[:, bone]
-        root[a:b] = r
-        if t is not None:
-            if trans is None:
-                trans = {bone: np.empty((n, 3), np.float64) for bone in leg_bones}
-                spread_pose[2] = np.empty((len(spread), nb, 3), dt)
-            for bone in leg_bones:
-                trans[bone][a:b] = t[:, bone]
+        p, _ = run(as_float32(q), as_float32(r), as_float32(t), False)
+        for bone in contact:
+            paths[bone][a:b] = p[:, bone]
+        stats = leg_stats(sk, q, wide(t), p, stats)
         k = np.flatnonzero((spread >= a) & (spread < b))
         spread_pos[k] = p[spread[k] - a]
         spread_pose[0][k], spread_pose[1][k] = r[spread[k] - a], q[spread[k] - a]
         if t is not None:
+            if spread_pose[2] is None:
+                spread_pose[2] = np.empty((len(spread), nb, 3), dt)
             spread_pose[2][k] = t[spread[k] - a]
     up = estimate_up(sk, Motion(Pose(*spread_pose), fps), up_axis, positions=spread_pos)
-    positions = BoneColumns(n, nb, pos)
+    positions = BoneColumns(n, nb, paths)
     # detect_contacts reads only the motion's length and rate when given positions and an Up
     still = Pose(
         np.broadcast_to(np.zeros(3, dt), (n, 3)), np.broadcast_to(np.eye(1, 4, 0, dt), (n, nb, 4))
@@ -471,33 +468,74 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
     e = max(3, int(round(ease * fps)))
     pins = plant_pins(sk, positions, contacts, up, float(e))
     before = foot_skate(sk, positions, contacts, up.axis)
+    margin = 2 * e
+    after_cols = {b: np.empty((n, 3), np.float32) for b in contact}
     compiled = unreachable = 0
-    changed = np.zeros(n, bool)
-    if pins:
-        before_compiles = compilations()
-        new_root, new_legs, changed, unreachable = hold_plants(
+    before_compiles = compilations()
+    kept: list[dict] = []  # the chunks read but not yet written, and the margin before them
+
+    def window(w0: int, w1: int, key: str):
+        parts = [c[key][max(w0, c["a"]) - c["a"] : min(w1, c["b"]) - c["a"]] for c in kept]
+        parts = [x for x in parts if x is not None and len(x)]
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    def solve(c: dict, r_out, q_out) -> None:
+        nonlocal unreachable
+        a, b = c["a"], c["b"]
+        w0, w1 = max(0, a - margin), min(n, b + margin)
+        trans = None if c["t"] is None else window(w0, w1, "t")
+        new_root, new_legs, changed, missed = hold_plants(
             sk,
-            root,
-            BoneColumns(n, nb, rot),
-            None if trans is None else BoneColumns(n, nb, trans),
-            positions,
-            BoneColumns(n, nb, world),
+            window(w0, w1, "r"),
+            window(w0, w1, "q"),
+            wide(trans),
+            BoneColumns(w1 - w0, nb, {bone: window(w0, w1, f"p{bone}") for bone in near}),
+            BoneColumns(w1 - w0, nb, {bone: window(w0, w1, f"w{bone}") for bone in turned}),
             pins,
             contacts,
             e,
             up.axis,
+            start=w0,
+            frames=n,
+            paths=paths,
+            stats=stats,
         )
-        compiled = int(compilations() > before_compiles)
-    del pos, world, rot, trans
-    after_cols = {sk.index(b): np.empty((n, 3), np.float32) for b in bones}
+        centre = slice(a - w0, b - w0)
+        unreachable += int(missed[centre].sum())
+        legs_here = {bone: q[centre] for bone, q in new_legs.items()}
+        _apply_legs(q_out, r_out, new_root[centre], legs_here, changed[centre], 0)
+
     with BVHWriter(path, sk, n, fps) as writer:
+
+        def flush(upto: int) -> None:
+            # write every kept chunk whose window (margin frames past it) has been read
+            while True:
+                todo = [c for c in kept if not c["done"]]
+                if not todo or (todo[0]["b"] + margin > upto and upto < n):
+                    return
+                c = todo[0]
+                r, q = c["r"], c["q"]
+                if pins:  # on copies: the next chunk's window reads this one's input
+                    r, q = r.copy(), q.copy()
+                    solve(c, r, q)
+                writer.write(Pose(r, q, c["t"]))
+                p, _ = run(as_float32(q), as_float32(r), as_float32(c["t"]), False)
+                for bone, col in after_cols.items():
+                    col[c["a"] : c["b"]] = p[:, bone]
+                c["done"] = True
+                # the chunks no window still to come reaches
+                kept[:] = [k for k in kept if k["b"] > c["b"] - margin]
+
         for a, r, q, t in chunks():
-            if pins:
-                _apply_legs(q, r, new_root, new_legs, changed, a)
-            writer.write(Pose(r, q, t))
-            p, _ = run(as_float32(q), as_float32(r), as_float32(t), False)
-            for bone, col in after_cols.items():
-                col[a : a + len(q)] = p[:, bone]
+            p, w = run(as_float32(q), as_float32(r), as_float32(t), True)
+            c = {"a": a, "b": a + len(q), "r": r, "q": q, "t": t, "done": False}
+            c.update({f"p{bone}": p[:, bone].copy() for bone in near})
+            c.update({f"w{bone}": w[:, bone].copy() for bone in turned})
+            kept.append(c)
+            flush(c["b"])
+        flush(n)
+    if pins:
+        compiled = int(compilations() > before_compiles)
     after_pos = BoneColumns(n, nb, after_cols)
     after = foot_skate(sk, after_pos, contacts, up.axis) if pins else before.copy()
     miss = _contact_miss(sk, after_pos, contacts, pins) / up.height if pins else 0.0

@@ -45,7 +45,15 @@ import numpy as np
 
 from .. import _npquat as nq
 
-__all__ = ["hold_plants", "merged_runs", "plant_weights", "root_drop", "smoothstep"]
+__all__ = [
+    "hold_plants",
+    "leg_stats",
+    "LegStats",
+    "merged_runs",
+    "plant_weights",
+    "root_drop",
+    "smoothstep",
+]
 
 CHUNK = 2048  # (frame, leg) rows per call: one compiled shape for every clip and rig
 
@@ -57,10 +65,11 @@ def smoothstep(x: np.ndarray) -> np.ndarray:
     return x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
 
 
-def plant_weights(frames: int, plant: tuple[int, int], ease: int) -> np.ndarray:
-    """`s(t)` of one plant `[a, b)`: 1 on it, eased to 0 over `ease` frames either side."""
+def plant_weights(frames: int, plant: tuple[int, int], ease: int, start: int = 0) -> np.ndarray:
+    """`s(t)` of one plant `[a, b)`: 1 on it, eased to 0 over `ease` frames either side, at
+    the frames `start .. start + frames`."""
     a, b = plant
-    t = np.arange(frames, dtype=np.float64)
+    t = np.arange(start, start + frames, dtype=np.float64)
     before = smoothstep(1.0 - (a - t) / ease)
     after = smoothstep(1.0 - (t - (b - 1)) / ease)
     return np.where(t < a, before, np.where(t > b - 1, after, 1.0))
@@ -118,13 +127,15 @@ class BoneColumns:
         return out[..., rest[0]] if rest else out
 
 
-def _eased(s: np.ndarray, point: np.ndarray, path: np.ndarray, run) -> np.ndarray:
-    """The displacement `(frames, 3)` taking `path` onto `point` over `run` with weight `s`:
-    `s (point - anchor) + s^3 (anchor - path)`, `anchor` the path's own position at the run's
-    nearer end (its own position inside the run, where this is `point - path`)."""
-    t = np.clip(np.arange(len(s)), run[0], run[1] - 1)
-    anchor = path[t]
-    return s[:, None] * (point - anchor) + (s * s * s)[:, None] * (anchor - path)
+def _eased(s: np.ndarray, point: np.ndarray, path: np.ndarray, run, start: int = 0) -> np.ndarray:
+    """The displacement `(frames, 3)` at frames `start .. start + len(s)` taking `path` (the
+    whole clip's) onto `point` over `run` with weight `s`: `s (point - anchor) + s^3 (anchor -
+    path)`, `anchor` the path's own position at the run's nearer end (its own position inside
+    the run, where this is `point - path`)."""
+    t = np.arange(start, start + len(s))
+    anchor = path[np.clip(t, run[0], run[1] - 1)]
+    here = path[t]
+    return s[:, None] * (point - anchor) + (s * s * s)[:, None] * (anchor - here)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -132,12 +143,66 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.where(n > 0, n, 1.0)
 
 
-def _mean_hinge(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The clip's bend-plane normal in the thigh's frame (`a x b` summed over the frames,
-    which weights the clearly bent ones), unit, or zero for a leg that never bends."""
-    c = np.cross(a, b).sum(axis=0)
+def _mean_hinge(cross: np.ndarray, scale: float) -> np.ndarray:
+    """The clip's bend-plane normal in the thigh's frame from `a x b` of every frame (the sum,
+    which weights the clearly bent ones), unit, or zero for a leg that never bends; `scale`
+    is `max |a| * max |b|` over the clip."""
+    c = cross.sum(axis=0)
     n = np.linalg.norm(c)
-    return c / n if n > 1e-9 * max(1.0, float(np.abs(a).max() * np.abs(b).max())) else c * 0
+    return c / n if n > 1e-9 * max(1.0, scale) else c * 0
+
+
+class LegStats:
+    """What the leg solve needs of a leg over the whole clip, gathered a block of frames at a
+    time (`add`), so a streamed clip can be solved window by window: the straightest the
+    input's leg is (`|hip - foot| / (|a| + |b|)`, at most) and the bend-plane normal
+    (`_mean_hinge`), from the same per-frame values whatever the blocks."""
+
+    def __init__(self):
+        self.ratio = 0.0
+        self.cross: list[np.ndarray] = []
+        self.a_max = self.b_max = 0.0
+
+    def add(self, hip, foot_pos, a, b, b_rot) -> None:
+        """A block's hip and foot positions, thigh `a`, shin `b` and the shin turned by the
+        knee `b_rot`."""
+        longest = np.linalg.norm(a, axis=-1) + np.linalg.norm(b, axis=-1)
+        own = np.linalg.norm(hip - foot_pos, axis=-1)
+        if len(own):
+            self.ratio = max(self.ratio, float(np.max(own / longest)))
+            self.a_max = max(self.a_max, float(np.abs(a).max()))
+            self.b_max = max(self.b_max, float(np.abs(b_rot).max()))
+        self.cross.append(np.cross(a, b_rot))
+
+    @property
+    def straightest(self) -> float:
+        return min(0.9995, self.ratio)
+
+    def hinge(self) -> np.ndarray:
+        cross = self.cross[0] if len(self.cross) == 1 else np.concatenate(self.cross)
+        return _mean_hinge(cross, self.a_max * self.b_max)
+
+
+def _links(offsets, translations, n: int):
+    def link(bone):
+        return np.broadcast_to(
+            offsets[bone] if translations is None else translations[:, bone], (n, 3)
+        )
+
+    return link
+
+
+def leg_stats(skeleton, rotations, translations, positions, stats=None) -> list[LegStats]:
+    """Each leg's `LegStats` over the frames given (added to `stats`, from earlier blocks)."""
+    legs = leg_chains(skeleton)
+    stats = [LegStats() for _ in legs] if stats is None else stats
+    n = rotations.shape[0]
+    link = _links(np.asarray(skeleton.offsets, np.float64), translations, n)
+    for st, (upper, lower, foot) in zip(stats, legs, strict=True):
+        hip = positions[:, upper].astype(np.float64)
+        a, b = link(lower), link(foot)
+        st.add(hip, positions[:, foot], a, b, nq.rotate(rotations[:, lower], b))
+    return stats
 
 
 def merged_runs(runs, gap: int, path=None, near: float = 0.0) -> list[tuple[int, int]]:
@@ -204,7 +269,21 @@ def _drop_needed(hip, target, reach, up) -> np.ndarray:
 
 
 def hold_plants(
-    skeleton, root, rotations, translations, positions, world_rot, pins, contacts, ease, up
+    skeleton,
+    root,
+    rotations,
+    translations,
+    positions,
+    world_rot,
+    pins,
+    contacts,
+    ease,
+    up,
+    *,
+    start: int = 0,
+    frames: int | None = None,
+    paths: dict | None = None,
+    stats: list[LegStats] | None = None,
 ):
     """New root positions and leg rotations (float64) holding `pins` with the legs and a
     lowering of the root where a leg cannot reach.
@@ -215,7 +294,13 @@ def hold_plants(
     (rotations, translations), upper, foot and held toe (positions), foot and the upper's
     parent (world rotations). Returns `(root, legs, changed, unreachable)`: `legs` maps each
     leg bone to its new local rotations `(frames, 4)`, `changed (frames,)` marks the frames
-    that differ, `unreachable` counts (frame, leg) rows still out of reach.
+    that differ, `unreachable (frames,)` counts the legs still out of reach at each frame.
+
+    **A window of a clip.** The arrays may hold the frames `start .. start + len(root)` of a
+    clip of `frames` frames; then `paths` gives the contact bones' positions over the whole
+    clip and `stats` the legs' `leg_stats` over it. A frame's result depends on the frames
+    within `ease` of it, so the frames of a window farther than that from its ends (or at the
+    clip's ends) are what the whole clip gives, bit for bit.
 
     **Reach.** A leg reaches `|a| + |b|` (thigh and shin lengths) straight. A target is
     treated as reachable within `c (|a| + |b|)`, `c` the straightest the input's leg ever is
@@ -226,6 +311,7 @@ def hold_plants(
     its input foot position, so no free foot moves.
     """
     n = rotations.shape[0]
+    total_frames = n if frames is None else frames
     legs = leg_chains(skeleton)
     out = {b: np.array(rotations[:, b], np.float64) for leg in legs for b in leg}
     by_bone: dict[int, list] = {}
@@ -235,41 +321,52 @@ def hold_plants(
     parents = skeleton.parents
     u = np.zeros(3)
     u[up] = 1.0
+    link = _links(offsets, translations, n)
+    if stats is None:
+        stats = leg_stats(skeleton, rotations, translations, positions)
 
-    def link(bone):
-        return np.broadcast_to(
-            offsets[bone] if translations is None else translations[:, bone], (n, 3)
-        )
+    def path(bone):  # the whole clip's, float64
+        if paths is None:
+            return positions[:, bone].astype(np.float64)
+        return np.asarray(paths[bone], np.float64)
 
-    runs = _own_runs(skeleton, contacts, n, ease)
+    here = slice(start, start + n)
+    runs = _own_runs(skeleton, contacts, total_frames, ease)
     plan = []  # per leg: (upper, lower, foot, target (n, 3), goal (n, 4), weight total (n,))
     for upper, lower, foot in legs:
         toes = [c for c in by_bone if parents[c] == foot]
         toe = toes[0] if toes else None
+        whole_foot = path(foot) if foot in by_bone else None
         p_foot = positions[:, foot].astype(np.float64)
-        p_toe = None if toe is None else positions[:, toe].astype(np.float64)
+        p_toe = None if toe is None else path(toe)[here]
         held = {}  # bone -> (weight (n,), displacement with weight (n, 3))
-        for bone, p_bone in ((foot, p_foot), (toe, p_toe)):
+        for bone in (foot, toe):
             if bone is None:
                 continue
+            whole = whole_foot if bone == foot else path(toe)
             total, d = np.zeros(n), np.zeros((n, 3))
             own = []  # (run, its displacement there)
             for pin in by_bone.get(bone, []):
                 a, b = pin.frames
                 point = np.asarray(pin.position, np.float64)
                 for ra, rb in runs.get(bone, []):
-                    if ra < b and rb > a:  # the bone's own contact inside this plant
+                    # the bone's own contact inside this plant, if its ease reaches here
+                    if ra < b and rb > a and ra - ease < start + n and rb + ease > start:
                         run = (max(ra, a), min(rb, b))
-                        s = plant_weights(n, run, ease)
-                        total += s
-                        step = _eased(s, point, p_bone, run)
+                        w = plant_weights(n, run, ease, start)
+                        total += w
+                        step = _eased(w, point, whole, run, start)
                         d += step
-                        own.append((run, step[run[0] : run[1]].copy()))
+                        lo, hi = max(run[0], start), min(run[1], start + n)
+                        if lo < hi:
+                            own.append(
+                                (lo - start, hi - start, step[lo - start : hi - start].copy())
+                            )
             d /= np.maximum(1.0, total)[:, None]
             # over its own contact a bone is on its point: the ease of a plant close by (one
             # less than two eases away, as across a cut between takes) blends only outside
-            for (ra, rb), step in own:
-                d[ra:rb] = step
+            for lo, hi, step in own:
+                d[lo:hi] = step
             held[bone] = (total, d)
         zero = (np.zeros(n), np.zeros((n, 3)))
         w_f, a_f = held.get(foot, zero)
@@ -299,14 +396,13 @@ def hold_plants(
     for *_, total in plan:
         support |= total > 0
     if not support.any():
-        return np.array(root, np.float64), out, support, 0
+        return np.array(root, np.float64), out, support, np.zeros(n, np.int64)
     need = np.zeros(n)
-    for upper, lower, foot, target, _, _ in plan:
+    for (upper, lower, foot, target, _, _), st in zip(plan, stats, strict=True):
         hip = positions[:, upper].astype(np.float64)
         longest = np.linalg.norm(link(lower), axis=-1) + np.linalg.norm(link(foot), axis=-1)
         own = np.linalg.norm(hip - positions[:, foot], axis=-1)
-        c = min(0.9995, float(np.max(own / longest)))
-        reach = np.maximum(c * longest, own)
+        reach = np.maximum(st.straightest * longest, own)
         need = np.maximum(need, np.where(support, _drop_needed(hip, target, reach, u), 0.0))
     # smooth and at least the need inside the plants, then faded with the plants' own
     # weights, so it is zero wherever no weight acts (frames there stay the input's); in the
@@ -317,11 +413,11 @@ def hold_plants(
     new_root = np.array(root, np.float64) - drop[:, None] * u
     f = np.flatnonzero(changed)
     args = [[] for _ in range(9)]
-    for upper, lower, foot, target, goal, _ in plan:
+    for (upper, lower, foot, target, goal, _), st in zip(plan, stats, strict=True):
         par = parents[upper]
         parent_rot = world_rot[f, par] if par >= 0 else np.tile(nq.IDENTITY, (len(f), 1))
         a, b = link(lower), link(foot)
-        fallback = np.broadcast_to(_mean_hinge(a, nq.rotate(rotations[:, lower], b)), (len(f), 3))
+        fallback = np.broadcast_to(st.hinge(), (len(f), 3))
         hip = positions[f, upper] - drop[f, None] * u
         parts = (
             parent_rot,
@@ -347,6 +443,7 @@ def hold_plants(
         for r, g in zip(results, got, strict=True):
             r[s:e] = np.asarray(g)[: e - s]
     reached = results[3].copy()
+    unreachable = np.zeros(n, np.int64)
     for k, (upper, lower, foot, *_, total) in enumerate(plan):
         sl = slice(k * len(f), (k + 1) * len(f))
         # a leg neither held nor lowered at a frame keeps its input rotations exactly
@@ -354,4 +451,5 @@ def hold_plants(
         g = f[moved]
         out[upper][g], out[lower][g], out[foot][g] = (r[sl][moved] for r in results[:3])
         reached[sl] |= ~moved
-    return new_root, out, changed, int((~reached).sum())
+        unreachable[f] += ~reached[sl]
+    return new_root, out, changed, unreachable
