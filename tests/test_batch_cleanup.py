@@ -378,9 +378,9 @@ def test_streaming_memory_is_the_chunk_plus_a_few_numbers_a_frame(tmp_path):
         for how in ("whole", "stream"):
             out = tmp_path / f"{how}{frames}"
             out.mkdir()
-            load = load_character if how == "whole" else lambda p: job.load(clip)
             tracemalloc.start()
-            job.run_clip(load(clip.path), clip, out)
+            data = load_character(clip.path) if how == "whole" else job.load(clip)
+            job.run_clip(data, clip, out)
             peaks[how, frames] = tracemalloc.get_traced_memory()[1]
             tracemalloc.stop()
         assert (tmp_path / f"stream{frames}" / "long.bvh").read_bytes() == (
