@@ -3,8 +3,12 @@ files, against the same work done clip by clip with the single-file API, in the 
 
 Run: `python -m benchmarks.bench_batch [--clips 200] [--min-frames 600] [--max-frames 6000]`.
 The library (clips of random length, tiled from the CMU, Rigify and zombie takes, three rigs)
-is written once to a temporary folder. Prints frames/s for the clip-by-clip baseline (each new
-clip length compiles again), `batch fk` with 1 and with 2 processes, and the compilations.
+is written once to a temporary folder (`--joints22`: from the CMU take reduced to LAFAN1's 22
+joints, the issue's "22-joint clips", about 680 bytes a frame). Prints frames/s and MB/s for
+the clip-by-clip baseline (each new clip length compiles again) and `batch fk` with 1 and
+with 2 processes: without a compilation cache, as the command line's first run has it (an
+empty cache, which the run's processes share) and with the programs cached; and the
+compilations.
 
 `--cleanup N` (N clips of `--cleanup-min`..`--cleanup-max` frames, a library of its own) also
 times `batch cleanup` end to end (read, contacts, the holds, write BVH): the default leg solve
@@ -25,6 +29,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -65,14 +70,56 @@ def fresh_run(job: str, lib: Path, out: Path, jobs: int = 1, cache: Path | None 
     return json.loads(done.stdout.splitlines()[-1])
 
 
-def make_library(folder: Path, clips: int, lo: int, hi: int, seed: int = 0) -> int:
-    """`clips` BVH files of `lo`..`hi` frames (tiled from the sources); returns the frames."""
+# CMU's joints without the hands' fingers and thumbs, the hands, the hip joints and the
+# second neck joint: the 22 joints of a LAFAN1 skeleton (the issue's "22-joint clips")
+DROPPED_FOR_22 = (
+    "LeftFingerBase", "LFingers", "LThumb", "RightFingerBase", "RFingers", "RThumb",
+    "LHipJoint", "RHipJoint", "Neck1",
+)  # fmt: skip
+
+
+def rig22(sk, m):
+    """The CMU take on 22 joints: each dropped joint's children hang from its parent at the
+    two offsets' sum (its rotation left out), End Sites of dropped joints dropped too."""
+    from jaxik.skeleton import Skeleton
+
+    drop = {sk.index(b) for b in DROPPED_FOR_22}
+    for i, p in enumerate(sk.parents):  # a dropped joint's End Site goes with it
+        if sk.end_sites[i] and p in drop:
+            drop.add(i)
+    keep = [i for i in range(sk.num_bones) if i not in drop]
+    offsets = np.asarray(sk.offsets, np.float64)
+    new_parent, off = [], []
+    for i in keep:
+        p, o = sk.parents[i], offsets[i].copy()
+        while p in drop:
+            o += offsets[p]
+            p = sk.parents[p]
+        new_parent.append(-1 if p < 0 else keep.index(p))
+        off.append(o)
+    small = Skeleton(
+        [sk.names[i] for i in keep],
+        new_parent,
+        np.asarray(off),
+        end_sites=[sk.end_sites[i] for i in keep],
+        channels=[sk.channels[i] for i in keep],
+    )
+    pose = m.pose
+    rot = np.asarray(pose.rotations)[:, keep]
+    return small, Motion(type(pose)(np.asarray(pose.root_position), rot, None), m.fps)
+
+
+def make_library(
+    folder: Path, clips: int, lo: int, hi: int, seed: int = 0, joints22: bool = False
+) -> int:
+    """`clips` BVH files of `lo`..`hi` frames (tiled from the sources, or with `joints22` from
+    the CMU take on 22 joints); returns the frames."""
     rng = np.random.default_rng(seed)
     takes = []
-    for name in SOURCES:
+    for name in SOURCES[:1] if joints22 else SOURCES:
         if not (BVH / name).exists():
             raise SystemExit(f"needs {BVH / name} (the shared data folder)")
-        takes.append(load_bvh(BVH / name))
+        takes.append(rig22(*load_bvh(BVH / name)) if joints22 else load_bvh(BVH / name))
     total = 0
     for k in range(clips):
         sk, m = takes[k % len(takes)]
@@ -255,6 +302,9 @@ def main() -> None:
     ap.add_argument("--ik-min", type=int, default=300)
     ap.add_argument("--ik-max", type=int, default=3000)
     ap.add_argument("--skip-fk", action="store_true", help="only the cleanup and ik parts")
+    ap.add_argument(
+        "--joints22", action="store_true", help="the fk library from CMU on 22 joints (LAFAN1's)"
+    )
     args = ap.parse_args()
     figures: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -271,43 +321,43 @@ def main() -> None:
 
 
 def bench_fk(tmp: Path, args, figures: dict) -> None:
-    """`batch fk` with 1 and 2 processes against FK clip by clip."""
+    """`batch fk` with 1 and 2 processes against FK clip by clip: without a compilation
+    cache (the Python API in a fresh process), as the command line's first run has it (its
+    cache folder empty: processes of one run share what the others compiled) and as its later
+    runs have it (the programs on disk)."""
     lib = tmp / "library"
     t0 = time.perf_counter()
-    frames = make_library(lib, args.clips, args.min_frames, args.max_frames)
-    print(f"library: {args.clips} clips, {frames:,} frames ({time.perf_counter() - t0:.0f} s)")
+    frames = make_library(lib, args.clips, args.min_frames, args.max_frames, joints22=args.joints22)
+    size = sum(p.stat().st_size for p in lib.rglob("*.bvh"))
+    print(
+        f"library: {args.clips} clips, {frames:,} frames, {size / 1e6:.0f} MB "
+        f"({size / frames:.0f} bytes a frame; {time.perf_counter() - t0:.0f} s)"
+    )
     base_s, base_compiles = clip_by_clip(lib, tmp / "baseline")
     print(
         f"clip by clip: {base_s:.1f} s, {frames / base_s:,.0f} frames/s, "
         f"{base_compiles} XLA compilations"
     )
-    figures.update(clips=args.clips, frames=frames, baseline_s=base_s)
-    for jobs in (1, 2):
-        # a fresh process per run, as a user starts it (no programs compiled before)
-        secs, n, programs, compiles, failed, _ = fresh_run(
-            "batch.FK()", lib, tmp / f"out{jobs}", jobs
-        )
-        assert n == frames and failed == 0, (n, frames, failed)
-        print(
-            f"batch fk, {jobs} process{'es' if jobs > 1 else ''}: {secs:.1f} s, "
-            f"{n / secs:,.0f} frames/s ({base_s / secs:.2f}x clip by clip), "
-            f"{programs} FK programs, {compiles} XLA compilations"
-        )
-        figures[f"jobs{jobs}_s"] = secs
-        figures[f"jobs{jobs}_programs"] = programs
-    # as `jaxik batch fk` runs after its first run: the compiled programs on disk
+    figures.update(clips=args.clips, frames=frames, bytes=size, baseline_s=base_s)
     cache = tmp / "jax-cache"
-    fresh_run("batch.FK()", lib, tmp / "out-fill", 1, cache)
-    for jobs in (1, 2):
-        secs, n, programs, compiles, failed, _ = fresh_run(
-            "batch.FK()", lib, tmp / f"out-cached{jobs}", jobs, cache
-        )
-        print(
-            f"batch fk, {jobs} process{'es' if jobs > 1 else ''}, programs cached on disk: "
-            f"{secs:.1f} s, {n / secs:,.0f} frames/s ({base_s / secs:.2f}x clip by clip), "
-            f"{compiles} XLA compilations"
-        )
-        figures[f"cached_jobs{jobs}_s"] = secs
+    for label, cached in (("no cache", None), ("first run", "empty"), ("programs cached", "full")):
+        for jobs in (1, 2):
+            if cached == "empty" and cache.exists():
+                shutil.rmtree(cache)
+            where = None if cached is None else cache
+            secs, n, programs, compiles, failed, _ = fresh_run(
+                "batch.FK()", lib, tmp / f"out-{label}-{jobs}", jobs, where
+            )
+            assert n == frames and failed == 0, (n, frames, failed)
+            print(
+                f"batch fk, {label}, {jobs} process{'es' if jobs > 1 else ''}: {secs:.1f} s, "
+                f"{n / secs:,.0f} frames/s, {size / secs / 1e6:.0f} MB/s "
+                f"({base_s / secs:.2f}x clip by clip), {programs} FK programs, {compiles} XLA "
+                "compilations"
+            )
+            figures[f"{label} jobs{jobs}_s"] = secs
+        if cached == "empty":  # fill the cache for the next rows, as a first run leaves it
+            fresh_run("batch.FK()", lib, tmp / "out-fill", 1, cache)
 
 
 if __name__ == "__main__":

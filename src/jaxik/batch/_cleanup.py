@@ -35,6 +35,7 @@ skate is the sum over its contacts, measured on the input (`before`) and on the 
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 from pathlib import Path
@@ -48,7 +49,7 @@ from ..io.bvh import BVHChunks, iter_bvh
 from ..pose import Motion, Pose
 from ._engine import Outcome, compilations
 from ._fk import ChunkedFK, as_float32, fk_frames
-from ._legs import BoneColumns, hold_plants, leg_chains, leg_stats, merged_runs
+from ._legs import BoneColumns, Holds, hold_plants, leg_chains, leg_stats, merged_runs
 from ._library import Clip, output_name
 
 __all__ = [
@@ -113,6 +114,8 @@ def plant_pins(skeleton, positions: np.ndarray, contacts, up, ease: float) -> li
     # (bone index, start) per contact, looked up once: a bone name's index is not free
     starts = [(skeleton.index(c.bone), c.frames[0]) for c in contacts]
     names = {bone for bone, _ in starts}
+    begins = {bone: sorted(f for k, f in starts if k == bone) for bone in names}
+    ground: dict[int, float] = {}
     pins = []
     for foot in sorted(b for b in names if skeleton.parents[b] not in names):
         toes = [b for b in sorted(names) if skeleton.parents[b] == foot]
@@ -123,11 +126,18 @@ def plant_pins(skeleton, positions: np.ndarray, contacts, up, ease: float) -> li
                 mask[c.frames[0] : c.frames[1]] = True
         path = np.asarray(positions[:, foot], np.float64)
         for a, b in merged_runs(true_runs(mask), gap, path, JOIN_NEAR * up.height):
-            touching = [bone for bone in group if any(k == bone and a <= f < b for k, f in starts)]
+            # the bones of the group with a contact starting in the plant
+            touching = [
+                bone
+                for bone in group
+                if bisect.bisect_left(begins[bone], b) > bisect.bisect_left(begins[bone], a)
+            ]
             held = {}
             for bone in touching:
                 point = positions[a:b, bone].astype(np.float64).mean(axis=0)
-                point[up.axis] = np.percentile(positions[:, bone, up.axis], 2)
+                if bone not in ground:  # the bone's ground level, once per bone
+                    ground[bone] = np.percentile(positions[:, bone, up.axis], 2)
+                point[up.axis] = ground[bone]
                 held[bone] = point
             if foot in held:
                 for toe in touching[1:]:
@@ -402,9 +412,10 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
     motion, with memory bounded by the chunk (`clip_in.chunk` frames) but for a few numbers a
     frame (the contact bones' positions, before and after, and each leg's bend).
 
-    The file is read twice. First, chunk by chunk, the FK of every frame gives the contact
-    bones' paths (and `UP_FRAMES` spread frames, for the up axis) and each leg's `leg_stats`;
-    from those the contacts and pins follow as in `cleanup_clip`. Then each chunk is solved
+    The file is read twice (once when it is a single chunk, kept for the second pass). First,
+    chunk by chunk, the FK of every frame gives the contact bones' paths (and `UP_FRAMES`
+    spread frames, for the up axis) and each leg's `leg_stats`; from those the contacts and
+    pins follow as in `cleanup_clip`. Then each chunk is solved
     (`hold_plants`) in a window reaching two eases past it on either side (a frame's solve
     depends only on the frames within an ease of it), written with its legs and root
     replaced, and its FK kept for the skate after.
@@ -445,9 +456,14 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
     def wide(t):  # translations as the whole-clip path hands them to the leg solve
         return None if t is None else t.astype(np.float64)
 
+    # a clip of one chunk is read once: its arrays and FK are kept for the second pass
+    one = n <= clip_in.chunk
+    first: list = []
     for a, r, q, t in chunks():
         b = a + len(q)
-        p, _ = run(as_float32(q), as_float32(r), as_float32(t), False)
+        p, w = run(as_float32(q), as_float32(r), as_float32(t), one)
+        if one:
+            first.append((a, r, q, t, p, w))
         for bone in contact:
             paths[bone][a:b] = p[:, bone]
         stats = leg_stats(sk, q, wide(t), p, stats)
@@ -460,15 +476,12 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
             spread_pose[2][k] = t[spread[k] - a]
     up = estimate_up(sk, Motion(Pose(*spread_pose), fps), up_axis, positions=spread_pos)
     positions = BoneColumns(n, nb, paths)
-    # detect_contacts reads only the motion's length and rate when given positions and an Up
-    still = Pose(
-        np.broadcast_to(np.zeros(3, dt), (n, 3)), np.broadcast_to(np.eye(1, 4, 0, dt), (n, nb, 4))
-    )
-    contacts = detect_contacts(sk, Motion(still, fps), bones, up_axis=up, positions=positions)
+    contacts = detect_contacts(sk, _Length(n, fps), bones, up_axis=up, positions=positions)
     e = max(3, int(round(ease * fps)))
     pins = plant_pins(sk, positions, contacts, up, float(e))
     before = foot_skate(sk, positions, contacts, up.axis)
     margin = 2 * e
+    holds = Holds(sk, pins, contacts, n, e)
     after_cols = {b: np.empty((n, 3), np.float32) for b in contact}
     compiled = unreachable = 0
     before_compiles = compilations()
@@ -499,6 +512,7 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
             frames=n,
             paths=paths,
             stats=stats,
+            holds=holds,
         )
         centre = slice(a - w0, b - w0)
         unreachable += int(missed[centre].sum())
@@ -526,8 +540,13 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
                 # the chunks no window still to come reaches
                 kept[:] = [k for k in kept if k["b"] > c["b"] - margin]
 
-        for a, r, q, t in chunks():
-            p, w = run(as_float32(q), as_float32(r), as_float32(t), True)
+        def again():
+            yield from first
+            if not one:
+                for a, r, q, t in chunks():
+                    yield (a, r, q, t, *run(as_float32(q), as_float32(r), as_float32(t), True))
+
+        for a, r, q, t, p, w in again():
             c = {"a": a, "b": a + len(q), "r": r, "q": q, "t": t, "done": False}
             c.update({f"p{bone}": p[:, bone].copy() for bone in near})
             c.update({f"w{bone}": w[:, bone].copy() for bone in turned})
@@ -555,6 +574,14 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
     )
 
 
+class _Length:
+    """What `detect_contacts` reads of a motion when given its positions and an `Up`: its
+    length and rate (a `Motion` would hold a pose of every frame and bone)."""
+
+    def __init__(self, frames: int, fps: float):
+        self.num_frames, self.fps = frames, fps
+
+
 def _apply_legs(rot, root, new_root, legs, changed, start: int) -> None:
     """Write the leg solve's frames `start .. start + len(rot)` into `rot` and `root` (a
     clip's, or one chunk of it), where `changed`."""
@@ -570,14 +597,24 @@ def _apply_legs(rot, root, new_root, legs, changed, start: int) -> None:
 def _contact_miss(skeleton, positions, contacts, pins) -> float:
     """The largest distance of a contact bone from its plant's point over its own contact
     frames (where the leg solve holds it), in the positions' units."""
+    held: dict[str, list] = {}  # per bone, its pins in frame order (they do not overlap)
+    for p in pins:
+        held.setdefault(p.bone, []).append(p)
+    starts = {}
+    for bone, ps in held.items():
+        ps.sort(key=lambda p: p.frames[0])
+        starts[bone] = [p.frames[0] for p in ps]
     miss = 0.0
     for c in contacts:
-        bone = skeleton.index(c.bone)
-        for p in pins:
-            a, b = c.frames
-            if p.bone == c.bone and p.frames[0] <= a and b <= p.frames[1]:
-                d = positions[a:b, bone] - np.asarray(p.position, np.float32)
-                miss = max(miss, float(np.sqrt((d * d).sum(axis=-1)).max()))
+        if c.bone not in held:
+            continue
+        a, b = c.frames
+        k = bisect.bisect_right(starts[c.bone], a) - 1
+        p = held[c.bone][k] if k >= 0 else None
+        if p is not None and p.frames[0] <= a and b <= p.frames[1]:
+            bone = skeleton.index(c.bone)
+            d = positions[a:b, bone] - np.asarray(p.position, np.float32)
+            miss = max(miss, float(np.sqrt((d * d).sum(axis=-1)).max()))
     return miss
 
 
@@ -652,8 +689,6 @@ class Cleanup:
         from ..io import save_bvh
 
         if isinstance(character, BVHChunks):
-            if character.num_frames == 0:
-                raise ValueError(f"{clip.rel} has no motion, only a rest pose")
             path = Path(out_dir) / clip.rel
             path.parent.mkdir(parents=True, exist_ok=True)
             o = self.options

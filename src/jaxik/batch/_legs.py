@@ -39,6 +39,7 @@ shortfall), the leg is straight and aimed at it; such rows are counted.
 
 from __future__ import annotations
 
+import bisect
 import functools
 
 import numpy as np
@@ -47,6 +48,7 @@ from .. import _npquat as nq
 
 __all__ = [
     "hold_plants",
+    "Holds",
     "leg_stats",
     "LegStats",
     "merged_runs",
@@ -133,8 +135,8 @@ def _eased(s: np.ndarray, point: np.ndarray, path: np.ndarray, run, start: int =
     path)`, `anchor` the path's own position at the run's nearer end (its own position inside
     the run, where this is `point - path`)."""
     t = np.arange(start, start + len(s))
-    anchor = path[np.clip(t, run[0], run[1] - 1)]
-    here = path[t]
+    anchor = np.asarray(path[np.clip(t, run[0], run[1] - 1)], np.float64)
+    here = np.asarray(path[start : start + len(s)], np.float64)
     return s[:, None] * (point - anchor) + (s * s * s)[:, None] * (anchor - here)
 
 
@@ -229,10 +231,44 @@ def _own_runs(skeleton, contacts, frames: int, ease: int) -> dict[int, list[tupl
     from ..editing._constraints import true_runs
 
     masks: dict[int, np.ndarray] = {}
+    index = {name: k for k, name in enumerate(skeleton.names)}
     for c in contacts:
-        m = masks.setdefault(skeleton.index(c.bone), np.zeros(frames, bool))
+        m = masks.setdefault(index[c.bone], np.zeros(frames, bool))
         m[c.frames[0] : c.frames[1]] = True
     return {b: merged_runs(true_runs(m), max(1, ease)) for b, m in masks.items()}
+
+
+class Holds:
+    """Each contact bone's held runs: its own contact runs (joined across gaps shorter than
+    the ease) inside each of its plants, with the plant's point, in frame order; computed
+    once per clip, so a window of it picks its runs by bisection, not by a pass over them all.
+    """
+
+    def __init__(self, skeleton, pins, contacts, frames: int, ease: int):
+        runs = _own_runs(skeleton, contacts, frames, ease)
+        self.bones: dict[int, list[tuple[tuple[int, int], np.ndarray]]] = {}
+        for pin in pins:
+            bone = skeleton.index(pin.bone)
+            a, b = pin.frames
+            point = np.asarray(pin.position, np.float64)
+            found = self.bones.setdefault(bone, [])
+            for ra, rb in runs.get(bone, []):
+                if ra < b and rb > a:  # the bone's own contact inside this plant
+                    found.append(((max(ra, a), min(rb, b)), point))
+        for found in self.bones.values():
+            found.sort(key=lambda x: x[0])
+        self._ends = {b: [r[1] for r, _ in f] for b, f in self.bones.items()}
+        self._starts = {b: [r[0] for r, _ in f] for b, f in self.bones.items()}
+
+    def near(self, bone: int, start: int, stop: int, ease: int):
+        """The held runs of `bone` whose weight reaches frames `start .. stop` (nonzero on
+        `(a - ease, b - 1 + ease)` for a run `[a, b)`), in frame order."""
+        if bone not in self.bones:
+            return []
+        # held runs of one bone do not overlap, so their ends are in order with their starts
+        lo = bisect.bisect_right(self._ends[bone], start - ease)
+        hi = bisect.bisect_left(self._starts[bone], stop + ease)
+        return self.bones[bone][lo:hi]
 
 
 def _box(x: np.ndarray, w: int, op) -> np.ndarray:
@@ -284,6 +320,7 @@ def hold_plants(
     frames: int | None = None,
     paths: dict | None = None,
     stats: list[LegStats] | None = None,
+    holds: Holds | None = None,
 ):
     """New root positions and leg rotations (float64) holding `pins` with the legs and a
     lowering of the root where a leg cannot reach.
@@ -314,9 +351,6 @@ def hold_plants(
     total_frames = n if frames is None else frames
     legs = leg_chains(skeleton)
     out = {b: np.array(rotations[:, b], np.float64) for leg in legs for b in leg}
-    by_bone: dict[int, list] = {}
-    for p in pins:
-        by_bone.setdefault(skeleton.index(p.bone), []).append(p)
     offsets = np.asarray(skeleton.offsets, np.float64)
     parents = skeleton.parents
     u = np.zeros(3)
@@ -325,43 +359,36 @@ def hold_plants(
     if stats is None:
         stats = leg_stats(skeleton, rotations, translations, positions)
 
-    def path(bone):  # the whole clip's, float64
-        if paths is None:
-            return positions[:, bone].astype(np.float64)
-        return np.asarray(paths[bone], np.float64)
+    def path(bone):  # the whole clip's (float32, as FK gives it)
+        return positions[:, bone] if paths is None else paths[bone]
 
     here = slice(start, start + n)
-    runs = _own_runs(skeleton, contacts, total_frames, ease)
+    if holds is None:
+        holds = Holds(skeleton, pins, contacts, total_frames, ease)
     plan = []  # per leg: (upper, lower, foot, target (n, 3), goal (n, 4), weight total (n,))
     for upper, lower, foot in legs:
-        toes = [c for c in by_bone if parents[c] == foot]
+        toes = [c for c in holds.bones if parents[c] == foot]
         toe = toes[0] if toes else None
-        whole_foot = path(foot) if foot in by_bone else None
         p_foot = positions[:, foot].astype(np.float64)
-        p_toe = None if toe is None else path(toe)[here]
+        p_toe = None if toe is None else np.asarray(path(toe)[here], np.float64)
         held = {}  # bone -> (weight (n,), displacement with weight (n, 3))
         for bone in (foot, toe):
-            if bone is None:
+            if bone is None or bone not in holds.bones:
                 continue
-            whole = whole_foot if bone == foot else path(toe)
+            whole = path(bone)
             total, d = np.zeros(n), np.zeros((n, 3))
             own = []  # (run, its displacement there)
-            for pin in by_bone.get(bone, []):
-                a, b = pin.frames
-                point = np.asarray(pin.position, np.float64)
-                for ra, rb in runs.get(bone, []):
-                    # the bone's own contact inside this plant, if its ease reaches here
-                    if ra < b and rb > a and ra - ease < start + n and rb + ease > start:
-                        run = (max(ra, a), min(rb, b))
-                        w = plant_weights(n, run, ease, start)
-                        total += w
-                        step = _eased(w, point, whole, run, start)
-                        d += step
-                        lo, hi = max(run[0], start), min(run[1], start + n)
-                        if lo < hi:
-                            own.append(
-                                (lo - start, hi - start, step[lo - start : hi - start].copy())
-                            )
+            for run, point in holds.near(bone, start, start + n, ease):
+                # over the frames its weight reaches only (zero elsewhere): a clip's cost
+                # grows with its runs, not with runs times frames
+                lo, hi = max(start, run[0] - ease), min(start + n, run[1] + ease)
+                w = plant_weights(hi - lo, run, ease, lo)
+                total[lo - start : hi - start] += w
+                step = _eased(w, point, whole, run, lo)
+                d[lo - start : hi - start] += step
+                a, b = max(run[0], start), min(run[1], start + n)
+                if a < b:
+                    own.append((a - start, b - start, step[a - lo : b - lo].copy()))
             d /= np.maximum(1.0, total)[:, None]
             # over its own contact a bone is on its point: the ease of a plant close by (one
             # less than two eases away, as across a cut between takes) blends only outside
