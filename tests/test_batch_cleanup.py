@@ -407,3 +407,30 @@ def test_a_stream_in_chunks_smaller_than_its_windows_margin_writes_the_same(
     assert (tmp_path / "got.bvh").read_bytes() == (tmp_path / "want.bvh").read_bytes()
     np.testing.assert_array_equal(r.after, want.after)
     assert (r.miss, r.unreachable, r.pins) == (want.miss, want.unreachable, want.pins)
+
+
+@pytest.mark.slow
+def test_a_streamed_clips_resident_memory_grows_by_a_few_hundred_bytes_a_frame(tmp_path):
+    """The whole process's peak (JAX's buffers too, which tracemalloc does not see) when
+    cleaning a 4,000-frame clip and then a 40,000-frame one, in chunks of 1,024: every bone's
+    rotations alone, as float32, would add 608 bytes a frame on this rig."""
+    import subprocess
+    import sys
+
+    sk, m = load_bvh(CMU)
+    for n in (4000, 40000):
+        save_bvh(tmp_path / f"c{n}.bvh", sk, type(m)(m.pose[np.arange(n) % m.num_frames], m.fps))
+    code = (
+        "import resource, sys, json; from pathlib import Path; from jaxik import batch; "
+        "from jaxik.io import iter_bvh; t = Path(sys.argv[1]); peaks = []\n"
+        "for n in (4000, 40000):\n"
+        "    batch.cleanup_stream(iter_bvh(t / f'c{n}.bvh', 1024), t / f'o{n}.bvh')\n"
+        "    peaks.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)\n"
+        "print(json.dumps(peaks))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, check=True
+    )
+    peaks = json.loads(done.stdout.splitlines()[-1])
+    per_frame = (peaks[1] - peaks[0]) / 36000
+    assert per_frame < 600, (per_frame, peaks)  # about 370 measured
