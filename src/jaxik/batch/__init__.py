@@ -12,7 +12,6 @@ stop the run (its path and message are in the summary) and ends with a `Summary`
 from ._cleanup import Cleanup as Cleanup
 from ._cleanup import CleanupResult as CleanupResult
 from ._cleanup import cleanup_clip as cleanup_clip
-from ._cleanup import cleanup_stream as cleanup_stream
 from ._cleanup import foot_skate as foot_skate
 from ._cleanup import plant_pins as plant_pins
 from ._engine import Outcome as Outcome
@@ -31,6 +30,7 @@ from ._library import Manifest as Manifest
 from ._library import find_clips as find_clips
 from ._library import output_name as output_name
 from ._library import partition as partition
+from ._stream import cleanup_stream as cleanup_stream
 from ._trajectories import Trajectories as Trajectories
 from ._trajectories import match_joints as match_joints
 from ._trajectories import read_trajectories as read_trajectories

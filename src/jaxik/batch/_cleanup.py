@@ -48,17 +48,18 @@ from ..ground import estimate_up
 from ..io.bvh import BVHChunks, iter_bvh
 from ..pose import Motion, Pose
 from ._engine import Outcome, compilations
-from ._fk import ChunkedFK, as_float32, fk_frames
-from ._legs import BoneColumns, Holds, hold_plants, leg_chains, leg_stats, merged_runs
+from ._fk import fk_frames
+from ._legs import hold_plants, merged_runs
 from ._library import Clip, output_name
 
 __all__ = [
     "Cleanup",
     "CleanupResult",
     "cleanup_clip",
-    "cleanup_stream",
     "foot_skate",
     "plant_pins",
+    "contact_miss",
+    "apply_legs",
 ]
 
 WINDOW = 512
@@ -370,7 +371,7 @@ def cleanup_clip(
     after_pos, _ = fk_frames(skeleton, cleaned.pose)
     after = foot_skate(skeleton, after_pos, contacts, up.axis)
     if method == "legs":
-        miss = _contact_miss(skeleton, after_pos, contacts, pins) / up.height
+        miss = contact_miss(skeleton, after_pos, contacts, pins) / up.height
         converged = miss <= tol
     return CleanupResult(
         cleaned,
@@ -402,187 +403,11 @@ def _hold_with_legs(skeleton, motion, pose, positions, world_rot, contacts, pins
     unreachable = int(unreachable.sum())
     compiled = int(compilations() > before_compiles)
     out_rot, out_root = rot.copy(), root.copy()
-    _apply_legs(out_rot, out_root, new_root, legs, changed, 0)
+    apply_legs(out_rot, out_root, new_root, legs, changed, 0)
     return Motion(Pose(out_root, out_rot, inp.translations), motion.fps), compiled, unreachable
 
 
-def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_axis=None):
-    """`cleanup_clip(..., method="legs")` of a BVH file opened with `iter_bvh`, written to
-    `path` as it is computed: the same file, byte for byte, as `save_bvh` of `cleanup_clip`'s
-    motion, with memory bounded by the chunk (`clip_in.chunk` frames) but for a few numbers a
-    frame (the contact bones' positions, before and after, and each leg's bend).
-
-    The file is read twice (once when it is a single chunk, kept for the second pass). First,
-    chunk by chunk, the FK of every frame gives the contact bones' paths (and `UP_FRAMES`
-    spread frames, for the up axis) and each leg's `leg_stats`; from those the contacts and
-    pins follow as in `cleanup_clip`. Then each chunk is solved
-    (`hold_plants`) in a window reaching two eases past it on either side (a frame's solve
-    depends only on the frames within an ease of it), written with its legs and root
-    replaced, and its FK kept for the skate after.
-
-    **Returns:** a `CleanupResult` whose `motion` is None (it is in the file).
-    """
-    import jax
-
-    from ..io.bvh import BVHWriter
-
-    sk, n, fps = clip_in.skeleton, clip_in.num_frames, clip_in.fps
-    if n < 2:
-        raise ValueError("cleanup needs a motion of at least 2 frames")
-    nb = sk.num_bones
-    # the dtype load_bvh's arrays have (float32 unless x64), so both paths compute alike
-    dt = jax.dtypes.canonicalize_dtype(np.float64)
-    bones = contact_bones(sk)
-    contact = sorted({sk.index(b) for b in bones})
-    legs = leg_chains(sk)
-    near = sorted({b for u, _, f in legs for b in (u, f)})  # positions a window's solve reads
-    turned = sorted({f for *_, f in legs} | {sk.parents[u] for u, *_ in legs if sk.parents[u] >= 0})
-    spread = np.linspace(0, n - 1, UP_FRAMES).round().astype(int)
-    paths = {b: np.empty((n, 3), np.float32) for b in contact}
-    spread_pos = np.empty((len(spread), nb, 3), np.float32)
-    spread_pose: list = [np.empty((len(spread), 3), dt), np.empty((len(spread), nb, 4), dt), None]
-    stats = None
-    run = ChunkedFK(sk, n, clip_in.chunk)
-
-    def chunks():
-        a = 0
-        for r, q, t in clip_in.arrays():
-            r, q, t = r.astype(dt), q.astype(dt), None if t is None else t.astype(dt)
-            yield a, r, q, t
-            a += len(q)
-        if a != n:  # the reader checks the row count; this guards the arrays' size
-            raise ValueError(f"{clip_in.path}: read {a} frames, the file declares {n}")
-
-    def wide(t):  # translations as the whole-clip path hands them to the leg solve
-        return None if t is None else t.astype(np.float64)
-
-    # a clip of one chunk is read once: its arrays and FK are kept for the second pass
-    one = n <= clip_in.chunk
-    first: list = []
-    for a, r, q, t in chunks():
-        b = a + len(q)
-        p, w = run(as_float32(q), as_float32(r), as_float32(t), one)
-        if one:
-            first.append((a, r, q, t, p, w))
-        for bone in contact:
-            paths[bone][a:b] = p[:, bone]
-        stats = leg_stats(sk, q, wide(t), p, stats)
-        k = np.flatnonzero((spread >= a) & (spread < b))
-        spread_pos[k] = p[spread[k] - a]
-        spread_pose[0][k], spread_pose[1][k] = r[spread[k] - a], q[spread[k] - a]
-        if t is not None:
-            if spread_pose[2] is None:
-                spread_pose[2] = np.empty((len(spread), nb, 3), dt)
-            spread_pose[2][k] = t[spread[k] - a]
-    up = estimate_up(sk, Motion(Pose(*spread_pose), fps), up_axis, positions=spread_pos)
-    positions = BoneColumns(n, nb, paths)
-    contacts = detect_contacts(sk, _Length(n, fps), bones, up_axis=up, positions=positions)
-    e = max(3, int(round(ease * fps)))
-    pins = plant_pins(sk, positions, contacts, up, float(e))
-    before = foot_skate(sk, positions, contacts, up.axis)
-    margin = 2 * e
-    holds = Holds(sk, pins, contacts, n, e)
-    after_cols = {b: np.empty((n, 3), np.float32) for b in contact}
-    compiled = unreachable = 0
-    before_compiles = compilations()
-    kept: list[dict] = []  # the chunks read but not yet written, and the margin before them
-
-    def window(w0: int, w1: int, key: str):
-        parts = [c[key][max(w0, c["a"]) - c["a"] : min(w1, c["b"]) - c["a"]] for c in kept]
-        parts = [x for x in parts if x is not None and len(x)]
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
-
-    def solve(c: dict, r_out, q_out) -> None:
-        nonlocal unreachable
-        a, b = c["a"], c["b"]
-        w0, w1 = max(0, a - margin), min(n, b + margin)
-        trans = None if c["t"] is None else window(w0, w1, "t")
-        new_root, new_legs, changed, missed = hold_plants(
-            sk,
-            window(w0, w1, "r"),
-            window(w0, w1, "q"),
-            wide(trans),
-            BoneColumns(w1 - w0, nb, {bone: window(w0, w1, f"p{bone}") for bone in near}),
-            BoneColumns(w1 - w0, nb, {bone: window(w0, w1, f"w{bone}") for bone in turned}),
-            pins,
-            contacts,
-            e,
-            up.axis,
-            start=w0,
-            frames=n,
-            paths=paths,
-            stats=stats,
-            holds=holds,
-        )
-        centre = slice(a - w0, b - w0)
-        unreachable += int(missed[centre].sum())
-        legs_here = {bone: q[centre] for bone, q in new_legs.items()}
-        _apply_legs(q_out, r_out, new_root[centre], legs_here, changed[centre], 0)
-
-    with BVHWriter(path, sk, n, fps) as writer:
-
-        def flush(upto: int) -> None:
-            # write every kept chunk whose window (margin frames past it) has been read
-            while True:
-                todo = [c for c in kept if not c["done"]]
-                if not todo or (todo[0]["b"] + margin > upto and upto < n):
-                    return
-                c = todo[0]
-                r, q = c["r"], c["q"]
-                if pins:  # on copies: the next chunk's window reads this one's input
-                    r, q = r.copy(), q.copy()
-                    solve(c, r, q)
-                writer.write(Pose(r, q, c["t"]))
-                p, _ = run(as_float32(q), as_float32(r), as_float32(c["t"]), False)
-                for bone, col in after_cols.items():
-                    col[c["a"] : c["b"]] = p[:, bone]
-                c["done"] = True
-                # the chunks no window still to come reaches
-                kept[:] = [k for k in kept if k["b"] > c["b"] - margin]
-
-        def again():
-            yield from first
-            if not one:
-                for a, r, q, t in chunks():
-                    yield (a, r, q, t, *run(as_float32(q), as_float32(r), as_float32(t), True))
-
-        for a, r, q, t, p, w in again():
-            c = {"a": a, "b": a + len(q), "r": r, "q": q, "t": t, "done": False}
-            c.update({f"p{bone}": p[:, bone].copy() for bone in near})
-            c.update({f"w{bone}": w[:, bone].copy() for bone in turned})
-            kept.append(c)
-            flush(c["b"])
-        flush(n)
-    if pins:
-        compiled = int(compilations() > before_compiles)
-    after_pos = BoneColumns(n, nb, after_cols)
-    after = foot_skate(sk, after_pos, contacts, up.axis) if pins else before.copy()
-    miss = _contact_miss(sk, after_pos, contacts, pins) / up.height if pins else 0.0
-    return CleanupResult(
-        None,
-        contacts,
-        pins,
-        before,
-        after,
-        up.height,
-        up.axis,
-        miss <= tol,
-        0,
-        compiled,
-        unreachable,
-        miss,
-    )
-
-
-class _Length:
-    """What `detect_contacts` reads of a motion when given its positions and an `Up`: its
-    length and rate (a `Motion` would hold a pose of every frame and bone)."""
-
-    def __init__(self, frames: int, fps: float):
-        self.num_frames, self.fps = frames, fps
-
-
-def _apply_legs(rot, root, new_root, legs, changed, start: int) -> None:
+def apply_legs(rot, root, new_root, legs, changed, start: int) -> None:
     """Write the leg solve's frames `start .. start + len(rot)` into `rot` and `root` (a
     clip's, or one chunk of it), where `changed`."""
     sl = slice(start, start + len(rot))
@@ -594,7 +419,7 @@ def _apply_legs(rot, root, new_root, legs, changed, start: int) -> None:
     root[rows] = new_root[sl][rows].astype(root.dtype)
 
 
-def _contact_miss(skeleton, positions, contacts, pins) -> float:
+def contact_miss(skeleton, positions, contacts, pins) -> float:
     """The largest distance of a contact bone from its plant's point over its own contact
     frames (where the leg solve holds it), in the positions' units."""
     held: dict[str, list] = {}  # per bone, its pins in frame order (they do not overlap)
@@ -692,6 +517,8 @@ class Cleanup:
             path = Path(out_dir) / clip.rel
             path.parent.mkdir(parents=True, exist_ok=True)
             o = self.options
+            from ._stream import cleanup_stream  # it builds on this module
+
             r = cleanup_stream(character, path, ease=o["ease"], tol=o["tol"])
             name = Path(clip.rel).stem
             return self._outcome([(clip.rel, name, character.num_frames, r)], character)
