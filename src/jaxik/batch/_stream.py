@@ -34,10 +34,10 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
     The file is read twice (once when it is a single chunk, kept for the second pass). First,
     chunk by chunk, the FK of every frame gives the contact bones' paths (and `UP_FRAMES`
     spread frames, for the up axis) and each leg's `leg_stats`; from those the contacts and
-    pins follow as in `cleanup_clip`. Then each chunk is solved
-    (`hold_plants`) in a window reaching two eases past it on either side (a frame's solve
-    depends only on the frames within an ease of it), written with its legs and root
-    replaced, and its FK kept for the skate after.
+    pins follow as in `cleanup_clip`. Then each chunk is solved (`hold_plants`) in a window
+    reaching two eases past it on either side (a frame's solve depends only on the frames
+    within an ease of it), written with its legs and root replaced, and its FK kept for the
+    skate after.
 
     **Returns:** a `CleanupResult` whose `motion` is None (it is in the file).
     """
