@@ -60,6 +60,8 @@ __all__ = [
     "plant_pins",
     "contact_miss",
     "apply_legs",
+    "held",
+    "untouched",
 ]
 
 WINDOW = 512
@@ -258,12 +260,7 @@ def cleanup_clip(
 
     **Returns:** a `CleanupResult`.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    if window < 16:
-        raise ValueError(f"window must be at least 16 frames, got {window}")
-    if not 0 <= overlap < window // 2:
-        raise ValueError(f"overlap must be in 0..{window // 2 - 1} frames, got {overlap}")
+    _check(method, window, overlap)
     n = motion.num_frames
     if n < 2:
         raise ValueError("cleanup needs a motion of at least 2 frames")
@@ -285,24 +282,15 @@ def cleanup_clip(
     pins = plant_pins(skeleton, positions, contacts, up, float(e))
     before = foot_skate(skeleton, positions, contacts, up.axis)
     if not pins:
-        return CleanupResult(
-            Motion(pose(slice(None)), motion.fps),
-            contacts,
-            pins,
-            before,
-            before.copy(),
-            up.height,
-            up.axis,
-            True,
-            0,
-            0,
-        )
-    miss = 0.0
+        return untouched(Motion(pose(slice(None)), motion.fps), contacts, before, up)
     if method == "legs":
         cleaned, compiled, unreachable = _hold_with_legs(
             skeleton, motion, pose, positions, world_rot, contacts, pins, up, e
         )
-        runs = 0
+        after_pos, _ = fk_frames(skeleton, cleaned.pose)
+        return held(
+            skeleton, cleaned, after_pos, contacts, pins, before, up, tol, compiled, unreachable
+        )
     else:
         frames, solved = _layout(window, e, len(bones))
         # the coarsest cell about a third of the ease (edit's default), its count a multiple of a
@@ -352,9 +340,8 @@ def cleanup_clip(
                 converged &= rep.converged
                 runs += 1
                 compiled += compilations() > before_edit
-                done = (
-                    result.motion.pose
-                )  # sliced on the host: on the device it compiles per length
+                # sliced on the host: on the device it compiles per length
+                done = result.motion.pose
                 new_root = np.asarray(done.root_position, root.dtype)[: stop - s]
                 new_rot = np.asarray(done.rotations, rot.dtype)[: stop - s]
             shared = max(0, covered - s)
@@ -367,22 +354,46 @@ def cleanup_clip(
             out_rot[s + shared : stop] = new_rot[shared:]
             covered = stop
         cleaned = Motion(Pose(out_root, out_rot, trans), motion.fps)
-        unreachable = 0
     after_pos, _ = fk_frames(skeleton, cleaned.pose)
     after = foot_skate(skeleton, after_pos, contacts, up.axis)
-    if method == "legs":
-        miss = contact_miss(skeleton, after_pos, contacts, pins) / up.height
-        converged = miss <= tol
     return CleanupResult(
-        cleaned,
+        cleaned, contacts, pins, before, after, up.height, up.axis, converged, runs, compiled
+    )
+
+
+def _check(method: str, window: int, overlap: int) -> None:
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if window < 16:
+        raise ValueError(f"window must be at least 16 frames, got {window}")
+    if not 0 <= overlap < window // 2:
+        raise ValueError(f"overlap must be in 0..{window // 2 - 1} frames, got {overlap}")
+
+
+def untouched(motion, contacts, before, up) -> CleanupResult:
+    """The result for a clip with nothing to hold: the input, its skate as it was."""
+    return CleanupResult(
+        motion, contacts, [], before, before.copy(), up.height, up.axis, True, 0, 0
+    )
+
+
+def held(
+    skeleton, motion, after_pos, contacts, pins, before, up, tol, compiled, unreachable
+) -> CleanupResult:
+    """The result of the leg solve (whole or streamed) from the cleaned motion's positions
+    `after_pos`: its skate after, and how far the contact bones miss their points."""
+    after = foot_skate(skeleton, after_pos, contacts, up.axis)
+    miss = contact_miss(skeleton, after_pos, contacts, pins) / up.height
+    return CleanupResult(
+        motion,
         contacts,
         pins,
         before,
         after,
         up.height,
         up.axis,
-        converged,
-        runs,
+        miss <= tol,
+        0,
         compiled,
         unreachable,
         miss,
@@ -483,12 +494,7 @@ class Cleanup:
         if chunk < 1:
             raise ValueError(f"chunk must be a positive number of frames, got {chunk}")
         self.chunk = int(chunk)  # not a setting: the output is the same for every chunk
-        if method not in METHODS:
-            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-        if window < 16:
-            raise ValueError(f"window must be at least 16 frames, got {window}")
-        if not 0 <= overlap < window // 2:
-            raise ValueError(f"overlap must be in 0..{window // 2 - 1} frames, got {overlap}")
+        _check(method, window, overlap)
         if not (ease >= 0 and math.isfinite(ease)):
             raise ValueError(f"ease must be a non-negative number of seconds, got {ease}")
         if ik_steps < 1:

@@ -12,11 +12,11 @@ from ._cleanup import (
     EASE,
     TOL,
     UP_FRAMES,
-    CleanupResult,
     apply_legs,
-    contact_miss,
     foot_skate,
+    held,
     plant_pins,
+    untouched,
 )
 from ._engine import compilations
 from ._fk import ChunkedFK, as_float32
@@ -102,7 +102,7 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
     margin = 2 * e
     holds = Holds(sk, pins, contacts, n, e)
     after_cols = {b: np.empty((n, 3), np.float32) for b in contact}
-    compiled = unreachable = 0
+    unreachable = 0
     before_compiles = compilations()
     kept: list[dict] = []  # the chunks read but not yet written, and the margin before them
 
@@ -172,25 +172,11 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
             kept.append(c)
             flush(c["b"])
         flush(n)
-    if pins:
-        compiled = int(compilations() > before_compiles)
+    if not pins:
+        return untouched(None, contacts, before, up)
+    compiled = int(compilations() > before_compiles)
     after_pos = BoneColumns(n, nb, after_cols)
-    after = foot_skate(sk, after_pos, contacts, up.axis) if pins else before.copy()
-    miss = contact_miss(sk, after_pos, contacts, pins) / up.height if pins else 0.0
-    return CleanupResult(
-        None,
-        contacts,
-        pins,
-        before,
-        after,
-        up.height,
-        up.axis,
-        miss <= tol,
-        0,
-        compiled,
-        unreachable,
-        miss,
-    )
+    return held(sk, None, after_pos, contacts, pins, before, up, tol, compiled, unreachable)
 
 
 class _Length:
