@@ -242,6 +242,9 @@ def test_batch_ik_writes_what_fit_clip_gives_and_names_the_bad_file(walk, ik_lib
         expect = batch.fit_clip(
             sk, batch.read_trajectories(ik_library / rel)[None], window=WINDOW, fps=120.0
         )
+        # written window by window, the file is the one save_bvh writes for the whole fit
+        save_bvh(tmp_path / "whole.bvh", sk, expect.motion)
+        assert (out / f"{rel}.bvh").read_bytes() == (tmp_path / "whole.bvh").read_bytes()
         got_sk, got_m = load_bvh(out / f"{rel}.bvh")
         assert got_m.num_frames == n and got_sk.names == sk.names
         # the written BVH is the fit (to its 6 decimals) and meets the trajectories
@@ -346,3 +349,26 @@ def test_two_host_devices_fit_what_one_does(walk, same_rig_fit, tmp_path):
         np.asarray(same_rig_fit.motion.pose.rotations)[:64],
         atol=1e-9,
     )
+
+
+def test_batch_ik_memory_grows_by_the_targets_not_the_fit(walk, tmp_path):
+    """A clip is fitted and written a window at a time: what `run_clip` allocates grows with
+    the clip by its targets and residuals, about 4.4 floats a joint and frame (37 with the fit,
+    its start and its FK held whole)."""
+    import tracemalloc
+
+    sk, m, pos = walk
+    job = batch.IK(sk, window=WINDOW)
+    rng = np.random.default_rng(3)
+    peaks = {}
+    for n in (150, 600):
+        p = pos[np.arange(n) % len(pos)] + rng.normal(size=(n, *pos.shape[1:])) * 1e-3
+        p[rng.random(p.shape[:2]) < 0.05] = np.nan
+        traj = {None: batch.Trajectories(sk.names, p, m.fps)}
+        job.run_clip(traj, batch.Clip(tmp_path / "x.npz", "x.npz", 0), tmp_path / "warm")
+        tracemalloc.start()
+        job.run_clip(traj, batch.Clip(tmp_path / "x.npz", "x.npz", 0), tmp_path / f"out{n}")
+        peaks[n] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    per_frame = (peaks[600] - peaks[150]) / 450
+    assert per_frame < 8 * 8 * sk.num_bones, (per_frame, peaks)

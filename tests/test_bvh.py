@@ -1033,7 +1033,9 @@ def test_chunked_reading_is_bounded_by_the_chunk(tmp_path):
 
 def test_batch_fk_streams_a_bvh_file_to_the_same_npz(tmp_path):
     """`batch fk`'s chunk-by-chunk path (FK.load, then run_clip) writes what FK of the whole
-    loaded clip writes."""
+    loaded clip writes: the same bytes for any chunk size, and the same values within float32
+    rounding as FK of the loaded clip (the streamed path converts the file's Euler angles in
+    float32 inside its program, the loader in float64)."""
     from jaxik.batch import FK, find_clips
     from jaxik.io import load_character
 
@@ -1046,14 +1048,62 @@ def test_batch_fk_streams_a_bvh_file_to_the_same_npz(tmp_path):
     streamed = job.load(clip)
     assert streamed.num_frames == m.num_frames
     a = job.run_clip(streamed, clip, tmp_path / "stream")
+    other = FK(chunk=1000)  # positions only: a program of its own
+    c = other.run_clip(other.load(clip), clip, tmp_path / "stream1000")
     b = job.run_clip(load_character(clip.path), clip, tmp_path / "whole")
-    assert a.outputs == b.outputs and a.frames == b.frames and a.info == b.info
+    assert a.outputs == b.outputs == c.outputs and a.frames == b.frames and a.info == b.info
     with (
         np.load(tmp_path / "stream" / a.outputs[0]) as x,
+        np.load(tmp_path / "stream1000" / c.outputs[0]) as z,
         np.load(tmp_path / "whole" / b.outputs[0]) as y,
     ):
-        assert x.files == y.files
+        assert x.files == y.files and set(z.files) == set(x.files) - {"rotations"}
         for k in x.files:
             assert x[k].dtype == y[k].dtype
-            np.testing.assert_array_equal(x[k], y[k])
+            if k in z.files:
+                np.testing.assert_array_equal(x[k], z[k])
+            if x[k].dtype.kind == "f" and x[k].ndim == 3:
+                scale = float(np.abs(y[k]).max())
+                eps = float(np.finfo(np.float32).eps)
+                np.testing.assert_allclose(x[k], y[k], rtol=0, atol=16 * eps * scale)
+            else:
+                np.testing.assert_array_equal(x[k], y[k])
     assert sorted(os.listdir(tmp_path / "stream")) == ["a.bvh.npz"]  # no temporary left
+
+
+@pytest.mark.parametrize("root_offset", ["replace", "add"])
+@pytest.mark.parametrize(
+    "text",
+    [MESSY, POSITIONS % 3 + "1 2 3 4 5 6\n-1 0 2 0.5 -3 7\n9 8 7 6 5 4\n"],
+    ids=["messy", "positions"],
+)
+def test_rows_converted_in_jax_equal_the_readers_arrays(tmp_path, text, root_offset):
+    """`batch fk` converts BVH rows to poses inside its XLA program (`rows_pose`, float32):
+    on mixed orders, one- and two-axis joints, position channels on a
+    non-root joint, a joint without channels and both root modes, it gives the reader's
+    float64 arrays to float32 rounding."""
+    import jax
+    import jax.numpy as jnp
+
+    # internal: the JAX twin of PoseLayout.arrays, checked against it
+    from jaxik.batch._fk import rows_pose
+
+    path = tmp_path / "t.bvh"
+    path.write_text(text)
+    chunks = iter_bvh(path, 2, root_offset=root_offset)
+    key = chunks.layout.key()
+    offsets = jnp.asarray(chunks.skeleton.offsets, jnp.float32)
+    convert = jax.jit(lambda d: rows_pose(key, offsets, d))
+    seen = 0
+    for data in chunks.rows():
+        root, rot, trans = chunks.layout.arrays(data)
+        got = convert(jnp.asarray(data, jnp.float32))
+        scale = max(1.0, float(np.abs(root).max()))
+        np.testing.assert_allclose(np.asarray(got.root_position), root, rtol=0, atol=1e-6 * scale)
+        np.testing.assert_allclose(np.asarray(got.rotations), rot, rtol=0, atol=1e-6)
+        assert (got.translations is None) == (trans is None)
+        if trans is not None:
+            np.testing.assert_allclose(np.asarray(got.translations), trans, rtol=0, atol=1e-5)
+        seen += len(data)
+    assert seen == chunks.num_frames
+    assert seen == load_bvh(path, root_offset=root_offset)[1].num_frames

@@ -140,17 +140,33 @@ def arc(c: np.ndarray, d: np.ndarray) -> np.ndarray:
 def from_euler(degrees: np.ndarray, axes: str) -> np.ndarray:
     """Intrinsic rotations about `axes` (one to three of "xyz", in order) of angles in degrees
     `(..., len(axes))`."""
+    half = np.deg2rad(np.asarray(degrees, np.float64)) * 0.5
+    c, s = np.cos(half), np.sin(half)
+    w, v = compose_axes(
+        [c[..., k] for k in range(len(axes))], [s[..., k] for k in range(len(axes))], axes
+    )
+    out = np.empty((*w.shape, 4))
+    out[..., 0] = w
+    for i in range(3):
+        out[..., i + 1] = 0.0 if v[i] is None else v[i]
+    return out
+
+
+def compose_axes(c, s, axes: str):
+    """The product of the rotations about `axes` whose half angles have cosines `c[k]` and sines
+    `s[k]` (one array per axis), as `(w, [x, y, z])` with `None` for a component that is zero.
+
+    Pure arithmetic on the arrays' operators, so numpy and JAX arrays both go through it
+    (`batch fk` converts BVH angles inside its XLA program with it)."""
     # Each factor is (cos, sin * e_axis): composed component by component, with the zero
     # components skipped, it is about twice as fast as general products (BVH loading spends a
     # third of its time here).
-    half = np.deg2rad(np.asarray(degrees, np.float64)) * 0.5
-    c, s = np.cos(half), np.sin(half)
-    w = c[..., 0]
+    w = c[0]
     v: list = [None, None, None]
-    v[AXIS[axes[0]]] = s[..., 0]
+    v[AXIS[axes[0]]] = s[0]
     for k in range(1, len(axes)):
         a = AXIS[axes[k]]
-        ck, sk = c[..., k], s[..., k]
+        ck, sk = c[k], s[k]
         # (w, v) (ck, sk e_a) = (w ck - sk v_a, w sk e_a + ck v + sk (v x e_a))
         b, d = (a + 1) % 3, (a + 2) % 3  # v x e_a has v_d at b and -v_b at d
         new_w = w * ck if v[a] is None else w * ck - sk * v[a]
@@ -160,11 +176,7 @@ def from_euler(degrees: np.ndarray, axes: str) -> np.ndarray:
         new[b] = _sum(None if vb is None else ck * vb, None if vd is None else sk * vd)
         new[d] = _sum(None if vd is None else ck * vd, None if vb is None else -sk * vb)
         w, v = new_w, new
-    out = np.empty((*w.shape, 4))
-    out[..., 0] = w
-    for i in range(3):
-        out[..., i + 1] = 0.0 if v[i] is None else v[i]
-    return out
+    return w, v
 
 
 def _sum(a, b):

@@ -22,6 +22,8 @@ from ._engine import run as run
 from ._fk import FK as FK
 from ._fk import fk_frames as fk_frames
 from ._ik import IK as IK
+from ._ik import Fit as Fit
+from ._ik import FitWindow as FitWindow
 from ._ik import IKResult as IKResult
 from ._ik import fit_clip as fit_clip
 from ._ik import initial_pose as initial_pose
@@ -48,6 +50,8 @@ __all__ = [
     "IK",
     "IKResult",
     "fit_clip",
+    "Fit",
+    "FitWindow",
     "initial_pose",
     "Trajectories",
     "read_trajectories",

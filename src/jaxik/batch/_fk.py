@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import io
+import itertools
 import shutil
 import tempfile
 import zipfile
@@ -34,11 +35,63 @@ SHORT = 512  # clips up to this many frames run in one chunk of this size
 
 
 @functools.cache
-def _fk_program():
+def _fk_program(rotations: bool):
     from .. import _xla
     from ..fk import fk
 
-    return _xla.jit(fk)
+    def run(skeleton, pose):
+        world = fk(skeleton, pose)
+        return world if rotations else world.positions
+
+    return _xla.jit(run)
+
+
+def rows_pose(key: tuple, offsets, data):
+    """`jaxik.io.bvh.PoseLayout.arrays` in JAX, for a layout given by its `key()`: the `Pose`
+    of BVH rows `data (frames, channels)`, computed in `data`'s precision.
+
+    Inside the FK program the Euler conversion fuses with the compose that follows: measured
+    on the 22-joint library, numpy's float64 conversion and the copies to float32 were about
+    a seventh of a `batch fk` run."""
+    import jax.numpy as jnp
+
+    from .. import _npquat
+
+    bones, add, root_cols, moved, groups = key
+    m = data.shape[0]
+    root = [jnp.broadcast_to(offsets[0, a], (m,)) for a in range(3)]
+    for axis, col in root_cols:
+        root[axis] = root[axis] + data[:, col] if add else data[:, col]
+    translations = None
+    if moved:
+        translations = jnp.broadcast_to(offsets, (m, bones, 3))
+        for bone, axis, col in moved:
+            translations = translations.at[:, bone, axis].set(data[:, col])
+    per_bone: list = [None] * bones
+    for axes, members, cols in groups:
+        half = data[:, np.asarray(cols)] * (np.pi / 360.0)  # (frames, members, axes)
+        c, s = jnp.cos(half), jnp.sin(half)
+        k = range(len(axes))
+        w, v = _npquat.compose_axes([c[..., i] for i in k], [s[..., i] for i in k], axes)
+        zero = jnp.zeros_like(w)
+        q = jnp.stack([w, *(zero if x is None else x for x in v)], -1)
+        for j, b in enumerate(members):
+            per_bone[b] = q[:, j]
+    one = jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0, 0.0], data.dtype), (m, 4))
+    rotations = jnp.stack([one if q is None else q for q in per_bone], 1)
+    return Pose(jnp.stack(root, -1), rotations, translations)
+
+
+@functools.cache
+def _rows_program(rotations: bool):
+    from .. import _xla
+    from ..fk import fk
+
+    def run(skeleton, data, key):
+        world = fk(skeleton, rows_pose(key, skeleton.offsets, data))
+        return world if rotations else world.positions
+
+    return _xla.jit(run, static_argnames="key")
 
 
 # (tree structure, chunk shapes) of every FK call so far: each compiles once, so its size is
@@ -59,40 +112,89 @@ def _sharding(frames: int):
     return NamedSharding(Mesh(np.asarray(devices), ("frames",)), PartitionSpec("frames"))
 
 
+def call_size(chunk: int, bones: int) -> int:
+    """Frames per FK call for chunks of `chunk` frames of a rig of `bones`: on the CPU the
+    largest power of two (at least `SHORT`) within `jaxik.fk`'s cache-sized chunk, so that a
+    call's planes stay in cache without the scan `fk` runs over longer inputs; `chunk` itself
+    on other backends.
+
+    Measured (22-joint rig, 2-core CPU): 2,048 frames a call run at 730k frames/s, 4,096 (two
+    scanned chunks in one call) at 500k; and the last call of a clip pads fewer frames."""
+    import jax
+
+    from ..fk import CHUNK_BONE_FRAMES
+
+    if jax.default_backend() != "cpu":
+        return chunk
+    fit = 1 << max(SHORT, CHUNK_BONE_FRAMES // max(bones, 1)).bit_length() - 1
+    return min(chunk, max(fit, SHORT))
+
+
 class ChunkedFK:
-    """The jitted FK of one rig at one chunk size, called chunk by chunk (float32 numpy in and
-    out); a short chunk is padded by repeating its last frame."""
+    """The jitted FK of one rig, called chunk by chunk (float32 numpy in and out): each chunk
+    is run in calls of one size (`call_size`), the last call padded by repeating its last
+    frame, so every clip of a rig compiles one program (two with the short-clip size).
+
+    `submit` starts a chunk and `fetch` waits for it, so that the caller can read the next
+    chunk while XLA computes this one; calling the object does both."""
 
     def __init__(self, skeleton, frames: int, chunk: int):
         import jax
         import jax.numpy as jnp
 
-        self.program = _fk_program()
-        self.size = min(chunk, SHORT) if frames <= SHORT else chunk
+        short = frames <= SHORT
+        self.size = min(chunk, SHORT) if short else call_size(chunk, skeleton.num_bones)
         self.skeleton = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), skeleton)
         self.sharding = _sharding(self.size)
-        self.first = True
+        self.key = None
 
-    def __call__(self, rot, root, trans, rotations: bool):
+    def _calls(self, arrays, program, *, key=None):
         import jax
 
-        m = len(rot)
-        if m < self.size:
-            idx = np.minimum(np.arange(self.size), m - 1)
-            rot, root = rot[idx], root[idx]
-            trans = None if trans is None else trans[idx]
-        parts = [rot, root, trans]
-        if self.sharding is not None:
-            parts = [None if p is None else jax.device_put(p, self.sharding) for p in parts]
-        args = (self.skeleton, Pose(parts[1], parts[0], parts[2]))
-        if self.first:  # every chunk of a clip has the first one's shapes
-            self.first = False
-            _SIGNATURES.add(
-                (jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
-            )
-        world = self.program(*args)
-        pos = np.asarray(world.positions)[:m]
-        return pos, (np.asarray(world.rotations)[:m] if rotations else None)
+        m = len(arrays[0])
+        started = []
+        for a in range(0, m, self.size):
+            b = min(a + self.size, m)
+            idx = None if b - a == self.size else np.minimum(np.arange(a, a + self.size), b - 1)
+            parts = [x if x is None else (x[a:b] if idx is None else x[idx]) for x in arrays]
+            if self.sharding is not None:
+                parts = [x if x is None else jax.device_put(x, self.sharding) for x in parts]
+            args = (self.skeleton, *parts)
+            if key is None:
+                args = (self.skeleton, Pose(parts[1], parts[0], parts[2]))
+            if not started:  # every call of a clip has the first one's shapes
+                leaves = tuple((x.shape, x.dtype) for x in jax.tree.leaves(args))
+                _SIGNATURES.add((jax.tree.structure(args), leaves, program, key))
+            world = program(*args) if key is None else program(*args, key=key)
+            started.append((world, b - a))
+        return started
+
+    def submit(self, rot, root, trans, rotations: bool):
+        """Start FK of one chunk of pose arrays; `fetch` the result."""
+        return self._calls([rot, root, trans], _fk_program(rotations)), rotations
+
+    def submit_rows(self, data, layout, rotations: bool):
+        """Start FK of one chunk of BVH rows `data (frames, channels)` laid out as `layout` (a
+        `PoseLayout`), converted inside the program; `fetch` the result."""
+        if self.key is None:
+            self.key = layout.key()
+        data = np.asarray(data, np.float32)
+        return self._calls([data], _rows_program(rotations), key=self.key), rotations
+
+    @staticmethod
+    def fetch(handle):
+        """`(positions (frames, bones, 3), rotations (frames, bones, 4) or None)` of a chunk
+        `submit` started."""
+        started, rotations = handle
+        pos = [np.asarray(w.positions if rotations else w)[:m] for w, m in started]
+        rot = [np.asarray(w.rotations)[:m] for w, m in started] if rotations else None
+        one = len(started) == 1
+        return (pos[0] if one else np.concatenate(pos)), (
+            None if rot is None else (rot[0] if one else np.concatenate(rot))
+        )
+
+    def __call__(self, rot, root, trans, rotations: bool):
+        return self.fetch(self.submit(rot, root, trans, rotations))
 
 
 def as_float32(a):
@@ -109,15 +211,7 @@ def fk_frames(skeleton, pose: Pose, chunk: int = CHUNK, *, rotations: bool = Fal
         as_float32(pose.root_position),
         as_float32(pose.translations),
     )
-    pos_out = np.empty((n, skeleton.num_bones, 3), np.float32)
-    rot_out = np.empty((n, skeleton.num_bones, 4), np.float32) if rotations else None
-    for a in range(0, n, run.size):
-        b = min(a + run.size, n)
-        pos, r = run(rot[a:b], root[a:b], None if trans is None else trans[a:b], rotations)
-        pos_out[a:b] = pos
-        if rot_out is not None:
-            rot_out[a:b] = r
-    return pos_out, rot_out
+    return run(rot, root, trans, rotations)
 
 
 def _npz(**arrays) -> bytes:
@@ -179,15 +273,19 @@ class FK:
             zf = stack.enter_context(zipfile.ZipFile(f, "w", zipfile.ZIP_STORED))
             with zf.open("positions.npy", "w", force_zip64=True) as member:
                 _npy_header(member, (n, sk.num_bones, 3), "<f4")
-                done = 0
-                for root, rot, trans in clip_in.arrays():
-                    pos, r = run(
-                        as_float32(rot), as_float32(root), as_float32(trans), self.rotations
-                    )
-                    member.write(np.ascontiguousarray(pos, "<f4").data)
-                    if spool is not None:
-                        spool.write(np.ascontiguousarray(r, "<f4").data)
-                    done += len(pos)
+                done, pending = 0, None
+                # one chunk in flight: the next one is read while XLA computes this one
+                for data in itertools.chain(clip_in.rows(), [None]):
+                    started = None
+                    if data is not None:
+                        started = run.submit_rows(data, clip_in.layout, self.rotations)
+                    if pending is not None:
+                        pos, r = run.fetch(pending)
+                        member.write(np.ascontiguousarray(pos, "<f4").data)
+                        if spool is not None:
+                            spool.write(np.ascontiguousarray(r, "<f4").data)
+                        done += len(pos)
+                    pending = started
             if done != n:  # the reader checks the row count; this guards the header's shape
                 raise ValueError(f"{clip.rel}: read {done} frames, the file declares {n}")
             small = {

@@ -31,6 +31,7 @@ import io
 import math
 from collections.abc import Mapping
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -42,7 +43,7 @@ from ._fk import fk_frames
 from ._library import SUFFIXES, Clip, output_name
 from ._trajectories import TRAJECTORY_SUFFIXES, Trajectories, match_joints, read_trajectories
 
-__all__ = ["IK", "IKResult", "fit_clip", "initial_pose"]
+__all__ = ["IK", "IKResult", "Fit", "FitWindow", "fit_clip", "initial_pose"]
 
 WINDOW = 256
 SHORT = 32  # clips up to this many frames run in one window of this size
@@ -95,26 +96,30 @@ def _unit(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(n > 0, x / np.where(n > 0, n, 1.0), 0.0), ok
 
 
-def _filled(skeleton, t: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Targets with each gap of a bone seen at other frames filled in: its offset from its
-    nearest matched ancestor interpolated linearly over time (held at the ends). Parents come
-    first, so an ancestor's own gaps are already filled."""
-    t = t.copy()
+def _filled(skeleton, bones, t: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Targets `t (frames, k, 3)` of `bones` (the bone of each column) with
+    each gap of a bone seen at other frames filled in: its offset from its nearest matched
+    ancestor interpolated linearly over time (held at the ends), in place. Parents come first,
+    so an ancestor's own gaps are already filled."""
     seen = valid.any(0)
+    column = {b: k for k, b in enumerate(bones)}
     frames = np.arange(len(t))
-    for b in range(skeleton.num_bones):
-        gap = ~valid[:, b]
-        if not seen[b] or not gap.any():
+    for k in sorted(range(len(bones)), key=lambda k: bones[k]):
+        b = bones[k]
+        gap = ~valid[:, k]
+        if not seen[k] or not gap.any():
             continue
-        a = next((a for a in skeleton.ancestors(b) if seen[a]), None)
+        a = next(
+            (column[a] for a in skeleton.ancestors(b) if a in column and seen[column[a]]), None
+        )
         base = 0.0 if a is None else t[:, a]
-        rel = t[:, b] - base
-        ok = valid[:, b] & (True if a is None else np.isfinite(t[:, a]).all(-1))
+        rel = t[:, k] - base
+        ok = valid[:, k] & (True if a is None else np.isfinite(t[:, a]).all(-1))
         if not ok.any():
             continue
-        for k in range(3):
-            rel[gap, k] = np.interp(frames[gap], frames[ok], rel[ok, k])
-        t[gap, b] = (rel + base)[gap]
+        for c in range(3):
+            rel[gap, c] = np.interp(frames[gap], frames[ok], rel[ok, c])
+        t[gap, k] = (rel + base)[gap]
     return t
 
 
@@ -126,11 +131,17 @@ def initial_pose(skeleton, targets: np.ndarray) -> Pose:
     offset from its nearest matched ancestor, interpolated in time), so that its parent does
     not turn towards a grandchild as if the bone between kept its rest pose."""
     t = np.asarray(targets, np.float64)
-    frames, nb = t.shape[:2]
     valid = np.isfinite(t).all(-1)
     if not valid.all() and valid.any():
-        t = _filled(skeleton, t, valid)
-        valid = np.isfinite(t).all(-1)
+        t = _filled(skeleton, range(skeleton.num_bones), t.copy(), valid)
+    return _closed_form(skeleton, t)
+
+
+def _closed_form(skeleton, t: np.ndarray) -> Pose:
+    """`initial_pose` of targets whose gaps are filled (NaN only for bones never seen): frame
+    by frame, so a clip's windows give the whole clip's start."""
+    frames, nb = t.shape[:2]
+    valid = np.isfinite(t).all(-1)
     t = np.where(valid[..., None], t, 0.0)
     matched = set(np.flatnonzero(valid.any(0)).tolist())
     rest_rot, rest_pos = skeleton.rest_world()
@@ -198,7 +209,7 @@ def _program(steps: int):
 class IKResult:
     """One clip fitted.
 
-    - `motion`: the fitted motion.
+    - `motion`: the fitted motion (`None` from `batch ik`, which writes it window by window).
     - `residuals (frames, joints)`: the distance of each matched bone to its target, NaN where
       the joint is missing.
     - `joints`, `bones`: the matched joint and bone names, in the same order; `ignored`: the
@@ -209,7 +220,7 @@ class IKResult:
     - `windows`: the windows solved; `compiled`: how many of them compiled.
     """
 
-    motion: Motion
+    motion: Motion | None
     residuals: np.ndarray
     joints: tuple[str, ...]
     bones: tuple[str, ...]
@@ -245,20 +256,18 @@ def _segments(skeleton, bones: list[int]) -> list[tuple[int, int]]:
     return out
 
 
-def _lengths(skeleton, targets: np.ndarray, pairs) -> tuple[np.ndarray, np.ndarray]:
-    """Per segment, its rest length and its median length in `targets (frames, bones, 3)`."""
+def _lengths(skeleton, targets: np.ndarray, bones, pairs) -> tuple[np.ndarray, np.ndarray]:
+    """Per segment, its rest length and its median length in `targets (frames, k, 3)` of
+    `bones` (the bone of each column)."""
     rest = skeleton.rest_world_positions()
+    column = {b: k for k, b in enumerate(bones)}
     r = np.asarray([np.linalg.norm(rest[b] - rest[a]) for a, b in pairs])
-    d = np.linalg.norm(
-        targets[:, [b for _, b in pairs]] - targets[:, [a for a, _ in pairs]], axis=-1
-    )
+    m = np.full(len(pairs), np.nan)
     with np.errstate(all="ignore"):
-        m = np.asarray(
-            [
-                np.nanmedian(d[:, k]) if np.isfinite(d[:, k]).any() else np.nan
-                for k in range(len(pairs))
-            ]
-        )
+        for k, (a, b) in enumerate(pairs):  # a segment at a time: no copy of every target
+            d = np.linalg.norm(targets[:, column[b]] - targets[:, column[a]], axis=-1)
+            if np.isfinite(d).any():
+                m[k] = np.nanmedian(d)
     return r, m
 
 
@@ -289,95 +298,165 @@ def fit_clip(
       `LevenbergMarquardt()`.
     - `source`: the name used in error messages (the file).
     """
-    from ..solvers import LevenbergMarquardt, PositionTarget, Problem
-
-    if window < 1 or steps < 1:
-        raise ValueError(f"window and steps must be positive, got {window} and {steps}")
-    pairs, ignored = match_joints(skeleton, trajectories.names, mapping, source)
-    n = trajectories.num_frames
-    if n == 0:
-        raise ValueError(f"{source}: no frames")
-    # A joint never seen stays a target, off at every frame: clips of a library that lack a
-    # joint here and there share one program. It is reported with the unmatched ones.
-    seen = np.isfinite(trajectories.positions).all(-1).any(0)
-    ignored += [trajectories.names[j] for j, _ in pairs if not seen[j]]
-    if not any(seen[j] for j, _ in pairs):
-        raise ValueError(f"{source}: no matched joint has a finite position at any frame")
-    bones = [b for _, b in pairs]
-    raw = trajectories.positions[:, [j for j, _ in pairs]]
-    full = np.full((n, skeleton.num_bones, 3), np.nan)
-    full[:, bones] = raw
-    segs = _segments(skeleton, bones)
-    rest_len, traj_len = _lengths(skeleton, full, segs)
-    size = _size(skeleton)
-    use = (rest_len > 1e-6 * size) & np.isfinite(traj_len) & (traj_len > 0)
-    if scale == "auto":
-        if not use.any():
-            raise ValueError(
-                f"{source}: scale 'auto' needs two matched joints on one branch of the "
-                "skeleton at some distance; give the scale"
-            )
-        factor = float(np.median(rest_len[use] / traj_len[use]))
-    else:
-        factor = float(scale)
-        if not (math.isfinite(factor) and factor > 0):
-            raise ValueError(f"scale must be a positive number or 'auto', got {scale!r}")
-    mismatch = (
-        float(np.max(np.abs(factor * traj_len[use] / rest_len[use] - 1.0))) if use.any() else 0.0
+    fit = Fit(skeleton, trajectories, mapping=mapping, scale=scale, fps=fps, source=source)
+    parts = list(fit.windows(window=window, steps=steps, rest_weight=rest_weight, solver=solver))
+    motion = Motion(
+        Pose(np.concatenate([p.root for p in parts]), np.concatenate([p.rotations for p in parts])),
+        fit.fps,
     )
-    full *= factor
-    start = initial_pose(skeleton, full)
-    valid = np.isfinite(full[:, bones]).all(-1)
-    goal = np.where(valid[..., None], full[:, bones], 0.0)
+    return fit.result(motion, np.concatenate([p.residuals for p in parts]))
 
-    import jax.numpy as jnp
 
-    solver = LevenbergMarquardt() if solver is None else solver
-    program = _program(int(steps))
-    size_w = min(window, SHORT) if n <= SHORT else window
-    dtype = jnp.result_type(float)
-    sk = skeleton
-    out_root = np.empty((n, 3))
-    out_rot = np.empty((n, skeleton.num_bones, 4))
-    windows = compiled = 0
-    for a in range(0, n, size_w):
-        b = min(a + size_w, n)
-        idx = np.minimum(np.arange(a, a + size_w), n - 1)  # pad with the last frame
-        targets = [
-            PositionTarget(
-                bone, jnp.asarray(goal[idx, k], dtype), jnp.asarray(valid[idx, k], dtype)
-            )
-            for k, bone in enumerate(bones)
-        ]
-        problem = Problem(sk, targets, rest_weight=rest_weight, scale=size)
-        pose0 = Pose(
-            jnp.asarray(start.root_position[idx], dtype), jnp.asarray(start.rotations[idx], dtype)
+class FitWindow(NamedTuple):
+    """One window of a fit: frames `start..start + len`, the fitted `root (m, 3)` and unit
+    local `rotations (m, bones, 4)`, the `residuals (m, joints)` (NaN where a joint is
+    missing), and whether its solve compiled."""
+
+    start: int
+    root: np.ndarray
+    rotations: np.ndarray
+    residuals: np.ndarray
+    compiled: bool
+
+
+class Fit:
+    """A clip's fit prepared: joints matched, the scale found, the targets scaled and their
+    gaps filled for the start, the whole clip's only state (about two float64 positions and a
+    flag per joint and frame). `windows()` then fits the clip a window at a time, so that a
+    long take's fit, start and residual FK are never held whole (`batch ik` writes each
+    window as it comes); `fit_clip` collects them.
+
+    **Attributes:** `pairs` (joint index, bone) used, `ignored` joint names, `scale`, `size`,
+    `mismatch`, `fps`, `num_frames`, `windows_done`, `compiled` (as in `IKResult`)."""
+
+    def __init__(
+        self,
+        skeleton,
+        trajectories: Trajectories,
+        *,
+        mapping=None,
+        scale=1.0,
+        fps=None,
+        source: str = "trajectories",
+    ):
+        pairs, ignored = match_joints(skeleton, trajectories.names, mapping, source)
+        n = trajectories.num_frames
+        if n == 0:
+            raise ValueError(f"{source}: no frames")
+        # A joint never seen stays a target, off at every frame: clips of a library that lack
+        # a joint here and there share one program. It is reported with the unmatched ones.
+        raw = trajectories.positions[:, [j for j, _ in pairs]]
+        valid = np.isfinite(raw).all(-1)
+        seen = valid.any(0)
+        ignored += [trajectories.names[j] for k, (j, _) in enumerate(pairs) if not seen[k]]
+        if not seen.any():
+            raise ValueError(f"{source}: no matched joint has a finite position at any frame")
+        bones = [b for _, b in pairs]
+        segs = _segments(skeleton, bones)
+        rest_len, traj_len = _lengths(skeleton, raw, bones, segs)
+        size = _size(skeleton)
+        use = (rest_len > 1e-6 * size) & np.isfinite(traj_len) & (traj_len > 0)
+        if scale == "auto":
+            if not use.any():
+                raise ValueError(
+                    f"{source}: scale 'auto' needs two matched joints on one branch of the "
+                    "skeleton at some distance; give the scale"
+                )
+            factor = float(np.median(rest_len[use] / traj_len[use]))
+        else:
+            factor = float(scale)
+            if not (math.isfinite(factor) and factor > 0):
+                raise ValueError(f"scale must be a positive number or 'auto', got {scale!r}")
+        self.mismatch = (
+            float(np.max(np.abs(factor * traj_len[use] / rest_len[use] - 1.0)))
+            if use.any()
+            else 0.0
         )
-        before = compilations()
-        pose = program(problem, pose0, solver)
-        compiled += compilations() > before
-        windows += 1
-        out_root[a:b] = np.asarray(pose.root_position)[: b - a]
-        out_rot[a:b] = np.asarray(pose.rotations)[: b - a]
-    motion = Motion(Pose(out_root, _npquat.normalize(out_rot)), trajectories.fps or fps or 30.0)
-    fitted, _ = fk_frames(skeleton, motion.pose)
-    res = np.linalg.norm(np.asarray(fitted, np.float64)[:, bones] - full[:, bones], axis=-1)
-    res = np.where(valid, res, np.nan)
-    shown = [k for k, (j, _) in enumerate(pairs) if seen[j]]
-    res, pairs = res[:, shown], [pairs[k] for k in shown]
-    bones = [b for _, b in pairs]
-    return IKResult(
-        motion,
-        res,
-        tuple(trajectories.names[j] for j, _ in pairs),
-        tuple(skeleton.names[b] for b in bones),
-        tuple(ignored),
-        factor,
-        size,
-        mismatch,
-        windows,
-        compiled,
-    )
+        scaled = raw  # a copy (fancy indexing): scaled and filled in place
+        scaled *= factor
+        if not valid.all():
+            scaled = _filled(skeleton, bones, scaled, valid)
+        self.skeleton, self.pairs, self.names = skeleton, pairs, trajectories.names
+        self.bones, self.seen, self.ignored = bones, seen, tuple(ignored)
+        self.targets, self.valid = scaled, valid  # filled where not valid
+        self.scale, self.size, self.num_frames = factor, size, n
+        self.fps = trajectories.fps or fps or 30.0
+        self.windows_done = self.compiled = 0
+
+    def windows(
+        self,
+        *,
+        window: int = WINDOW,
+        steps: int = STEPS,
+        rest_weight: float = REST_WEIGHT,
+        solver=None,
+    ):
+        """The fit, window by window (`FitWindow`s in order): the closed-form start and
+        `solve_clip` on `window` frames (the last window padded with its last frame), and the
+        residuals from FK of the fitted window."""
+        import jax.numpy as jnp
+
+        from ..solvers import LevenbergMarquardt, PositionTarget, Problem
+
+        if window < 1 or steps < 1:
+            raise ValueError(f"window and steps must be positive, got {window} and {steps}")
+        sk, n, bones = self.skeleton, self.num_frames, self.bones
+        solver = LevenbergMarquardt() if solver is None else solver
+        program = _program(int(steps))
+        size_w = min(window, SHORT) if n <= SHORT else window
+        dtype = jnp.result_type(float)
+        shown = np.flatnonzero(self.seen)
+        for a in range(0, n, size_w):
+            b = min(a + size_w, n)
+            idx = np.minimum(np.arange(a, a + size_w), n - 1)  # pad with the last frame
+            full = np.full((b - a, sk.num_bones, 3), np.nan)
+            full[:, bones] = np.where(self.seen[:, None], self.targets[a:b], np.nan)
+            start = _closed_form(sk, full)
+            valid, goal = (
+                self.valid[idx],
+                np.where(self.valid[idx, :, None], self.targets[idx], 0.0),
+            )
+            targets = [
+                PositionTarget(
+                    bone, jnp.asarray(goal[:, k], dtype), jnp.asarray(valid[:, k], dtype)
+                )
+                for k, bone in enumerate(bones)
+            ]
+            problem = Problem(sk, targets, rest_weight=rest_weight, scale=self.size)
+            pad = np.minimum(np.arange(size_w), b - a - 1)
+            pose0 = Pose(
+                jnp.asarray(start.root_position[pad], dtype),
+                jnp.asarray(start.rotations[pad], dtype),
+            )
+            before = compilations()
+            pose = program(problem, pose0, solver)
+            compiled = compilations() > before
+            self.windows_done += 1
+            self.compiled += compiled
+            root = np.asarray(pose.root_position, np.float64)[: b - a]
+            rot = _npquat.normalize(np.asarray(pose.rotations, np.float64)[: b - a])
+            fitted, _ = fk_frames(sk, Pose(root, rot))
+            res = np.linalg.norm(
+                np.asarray(fitted, np.float64)[:, bones] - self.targets[a:b], axis=-1
+            )
+            res = np.where(self.valid[a:b], res, np.nan)
+            yield FitWindow(a, root, rot, res[:, shown], compiled)
+
+    def result(self, motion: Motion, residuals: np.ndarray) -> IKResult:
+        """The `IKResult` of the fitted `motion` and its windows' `residuals`."""
+        pairs = [p for p, s in zip(self.pairs, self.seen, strict=True) if s]
+        return IKResult(
+            motion,
+            residuals,
+            tuple(self.names[j] for j, _ in pairs),
+            tuple(self.skeleton.names[b] for _, b in pairs),
+            self.ignored,
+            self.scale,
+            self.size,
+            self.mismatch,
+            self.windows_done,
+            self.compiled,
+        )
 
 
 def _npz_bytes(**arrays) -> bytes:
@@ -461,20 +540,28 @@ class IK:
         return {**self.options, "tol": self.tol, "skeleton": rig.hexdigest()}
 
     def run_clip(self, trajectories, clip: Clip, out_dir: Path) -> Outcome:
-        from ..io import save_bvh
+        from ..io import BVHWriter
 
         sk = self.skeleton
         several = len(trajectories) > 1
         outputs, frames, motions = [], 0, []
         metrics = {"joint frames": 0.0, "frames off": 0.0}
+        opts = {k: self.options[k] for k in ("mapping", "scale", "fps")}
+        solve = {k: self.options[k] for k in ("window", "steps", "rest_weight")}
         for name, traj in trajectories.items():
-            r = fit_clip(sk, traj, source=clip.rel, **self.options)
-            _COMPILED[0] += r.compiled
+            fit = Fit(sk, traj, source=clip.rel, **opts)
             rel = output_name(clip.rel, name if several else None, ".bvh")
             res_rel = output_name(clip.rel, name if several else None, ".residuals.npz")
             for target in (rel, res_rel):
                 (Path(out_dir) / target).parent.mkdir(parents=True, exist_ok=True)
-            save_bvh(Path(out_dir) / rel, sk, _with_offsets(sk, r.motion))
+            residuals = []  # the whole clip's only output held: a float per joint and frame
+            with BVHWriter(Path(out_dir) / rel, sk, fit.num_frames, fit.fps) as writer:
+                for w in fit.windows(**solve):
+                    writer.write(_with_offsets(sk, Pose(w.root, w.rotations)))
+                    residuals.append(w.residuals)
+            r = fit.result(None, np.concatenate(residuals))
+            del fit, residuals  # the targets, before the figures' temporaries
+            _COMPILED[0] += r.compiled
             atomic_write(
                 Path(out_dir) / res_rel,
                 _npz_bytes(
@@ -518,12 +605,12 @@ class IK:
         return Outcome(outputs, frames, metrics, info={"motions": motions})
 
 
-def _with_offsets(skeleton, motion: Motion) -> Motion:
-    """The motion with the skeleton's offsets as translations when the skeleton has position
+def _with_offsets(skeleton, pose: Pose) -> Pose:
+    """The pose with the skeleton's offsets as translations when the skeleton has position
     channels below the root (a BVH then writes them; the fit keeps every bone's length)."""
     chans = skeleton.channels
     if chans is None or not any(c.endswith("position") for cs in chans[1:] for c in cs):
-        return motion
+        return pose
     off = np.asarray(skeleton.offsets, np.float64)
-    trans = np.broadcast_to(off, (motion.num_frames, *off.shape)).copy()
-    return Motion(Pose(motion.pose.root_position, motion.pose.rotations, trans), motion.fps)
+    trans = np.broadcast_to(off, (pose.rotations.shape[0], *off.shape)).copy()
+    return Pose(pose.root_position, pose.rotations, trans)

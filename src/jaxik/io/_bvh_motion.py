@@ -275,6 +275,16 @@ class PoseLayout:
                 cols.append(rot_cols)
         self.groups = [(a, np.asarray(b), np.asarray(c)) for a, (b, c) in groups.items()]
 
+    def key(self) -> tuple:
+        """The layout as nested tuples of ints and strings (hashable: a static argument of a
+        jitted program that converts rows itself): `(bones, add, root, moved, groups)` with
+        `groups` as `(axes, bones, columns per bone)`."""
+        groups = tuple(
+            (axes, tuple(int(b) for b in bones), tuple(tuple(int(c) for c in r) for r in cols))
+            for axes, bones, cols in self.groups
+        )
+        return (len(self.offsets), self.add, tuple(self.root), tuple(self.moved), groups)
+
     def arrays(self, data: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """`(root_position (n, 3), rotations (n, bones, 4), translations (n, bones, 3) or
         None)` of the rows `data (n, channels)`."""

@@ -452,9 +452,20 @@ class BVHChunks:
         for arrays in self.arrays():
             yield Pose(*arrays)
 
+    @property
+    def layout(self) -> PoseLayout:
+        """Where each column of `rows()` goes (`PoseLayout.arrays` turns rows into arrays)."""
+        return self._head.layout
+
     def arrays(self) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
         """The chunks as numpy float64 arrays `(root_position, rotations, translations or
         None)`, for numpy consumers (no device transfer)."""
+        for data in self.rows():
+            yield self._head.layout.arrays(data)
+
+    def rows(self) -> Iterator[np.ndarray]:
+        """The chunks as the file's rows `(frames, channels)` float64, before any conversion:
+        for a consumer that converts them itself (`batch fk` does it inside its XLA program)."""
         head, n = self._head, self.chunk
         text = self._text.resumed(self._text.start)
         with contextlib.closing(text.blocks()) as blocks:
@@ -463,7 +474,7 @@ class BVHChunks:
                 for _ in rows:  # nothing to read but the checks, to the end of the file
                     pass
                 for a in range(0, head.frames, n):
-                    yield head.layout.arrays(np.zeros((min(n, head.frames - a), 0)))
+                    yield np.zeros((min(n, head.frames - a), 0))
                 return
             pending: list[np.ndarray] = []
             have = 0
@@ -473,12 +484,10 @@ class BVHChunks:
                     have += len(block)
                 while have >= n:
                     data = pending[0] if len(pending) == 1 else np.concatenate(pending)
-                    yield head.layout.arrays(data[:n])
+                    yield data[:n]
                     pending, have = ([data[n:]] if have > n else []), have - n
             if have:
-                yield head.layout.arrays(
-                    pending[0] if len(pending) == 1 else np.concatenate(pending)
-                )
+                yield pending[0] if len(pending) == 1 else np.concatenate(pending)
 
 
 def iter_bvh(
