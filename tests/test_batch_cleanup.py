@@ -391,22 +391,52 @@ def test_streaming_memory_is_the_chunk_plus_a_few_numbers_a_frame(tmp_path):
     assert per_frame["whole"] > 10 * per_frame["stream"], per_frame
 
 
-@pytest.mark.parametrize("chunk", [5, 1000])
+@pytest.mark.slow
+def test_streamed_window_edits_hold_back_a_window_not_the_clip(tmp_path):
+    """With `method="edit"` a streamed clip keeps its chunk, one window of input and of
+    output held back for the cross-fade, and a few numbers a frame: numpy's peak grows by
+    under a kilobyte a frame (about 390 bytes measured; 6.3 KB for the clip loaded whole)."""
+    import tracemalloc
+
+    sk, m = load_bvh(CMU)
+    job = batch.Cleanup(chunk=256, method="edit", window=WINDOW)
+    peaks = {}
+    for frames in (600, 1800):
+        lib = tmp_path / f"lib{frames}"
+        lib.mkdir()
+        idx = np.arange(frames) % m.num_frames
+        save_bvh(lib / "long.bvh", sk, type(m)(m.pose[idx], m.fps))
+        (clip,) = batch.find_clips(lib)
+        tracemalloc.start()
+        job.run_clip(job.load(clip), clip, tmp_path / f"out{frames}")
+        peaks[frames] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    per_frame = (peaks[1800] - peaks[600]) / 1200
+    assert per_frame < 1000, (per_frame, peaks)
+
+
+@pytest.mark.parametrize("method, chunk", [("legs", 5), ("legs", 1000), ("edit", 5)])
 def test_a_stream_in_chunks_smaller_than_its_windows_margin_writes_the_same(
-    library, tmp_path, chunk
+    library, tmp_path, method, chunk
 ):
     """Chunks of 5 frames (windows then span many chunks) and one chunk for the clip write
-    the whole-clip path's file, with the same figures."""
+    the whole-clip path's file, with the same figures; with the window edits too (two
+    windows and their cross-fade over 330 frames)."""
     from jaxik.io import iter_bvh
 
     root, _ = library
     sk, m = load_bvh(root / "walks" / "b.bvh")
-    want = batch.cleanup_clip(sk, m)
+    opts = dict(method=method, window=WINDOW) if method == "edit" else {}
+    want = batch.cleanup_clip(sk, m, **opts)
     save_bvh(tmp_path / "want.bvh", sk, want.motion)
-    r = batch.cleanup_stream(iter_bvh(root / "walks" / "b.bvh", chunk), tmp_path / "got.bvh")
-    assert (tmp_path / "got.bvh").read_bytes() == (tmp_path / "want.bvh").read_bytes()
+    got = tmp_path / "got.bvh"
+    r = batch.cleanup_stream(iter_bvh(root / "walks" / "b.bvh", chunk), got, **opts)
+    assert got.read_bytes() == (tmp_path / "want.bvh").read_bytes()
     np.testing.assert_array_equal(r.after, want.after)
     assert (r.miss, r.unreachable, r.pins) == (want.miss, want.unreachable, want.pins)
+    assert (r.windows, r.converged) == (want.windows, want.converged)
+    if method == "edit":
+        assert r.windows == 2  # an edit per window: the cross-fade is exercised
 
 
 @pytest.mark.slow

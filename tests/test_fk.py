@@ -221,6 +221,18 @@ def test_long_clip_matches_serial(tree, batch, small_chunks):
     np.testing.assert_allclose(out32.positions, ref, atol=2e-4)
 
 
+def test_chunk_sets_the_scan_and_leaves_the_values(tree):
+    """`fk(..., chunk=k)`: any chunk (an exact split, a padded one, one chunk) gives the
+    bone-by-bone FK's positions and rotations."""
+    rng = np.random.default_rng(11)
+    q, root, _ = _long_clip(rng, tree, 211)  # a prime: chunk 64 pads
+    outs = jax.jit(lambda s, p: [fk(s, p, chunk=c) for c in (64, 211, 10**6)])(tree, Pose(root, q))
+    ref_rot, ref_pos = numpy_fk(tree.parents, np.asarray(tree.offsets), root, q)
+    for out in outs:
+        np.testing.assert_allclose(out.positions, ref_pos, atol=1e-11)
+        np.testing.assert_allclose(out.rotations, ref_rot, atol=1e-12)
+
+
 def _long_loss(f, sk, target, weights):
     def loss(q, root, offsets):
         world = f(Skeleton(sk.names, sk.parents, offsets), Pose(root, q))

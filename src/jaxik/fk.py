@@ -140,12 +140,13 @@ def planar_rotate(q, v):
 CHUNK_BONE_FRAMES = 1 << 16
 
 
-def _chunks(n: int, bones: int) -> tuple[int, int]:
-    """How `n` frames are split: `(chunks, frames per chunk)`, `chunks * size >= n`.
+def _chunks(n: int, bones: int, target: int | None = None) -> tuple[int, int]:
+    """How `n` frames are split: `(chunks, frames per chunk)`, `chunks * size >= n`, in
+    chunks of about `target` frames (default: `CHUNK_BONE_FRAMES` bone-frames).
 
     An exact split (no padding) is taken where one exists with chunks of at least half the
     target size: padding costs one more copy of the clip in and one of the result out."""
-    target = max(256, CHUNK_BONE_FRAMES // bones)
+    target = max(256, CHUNK_BONE_FRAMES // bones) if target is None else max(1, target)
     if n <= target:
         return 1, n
     m = -(-n // target)
@@ -194,7 +195,7 @@ def _fk_levels(parents: tuple[int, ...], rot, root, off):
     return jnp.moveaxis(rot_w[plan.restore], 1, 0), jnp.moveaxis(pos_w[plan.restore], 1, 0)
 
 
-def _fk_chunked(body, rot, root, off):
+def _fk_chunked(body, rot, root, off, target: int | None = None):
     """Run `body` (one chunk's FK) over the frames in chunks, as a `lax.scan`.
 
     Measured on XLA:CPU (100,000 frames, benchmarks/RESULTS.md): a chunk's planes stay in
@@ -204,7 +205,7 @@ def _fk_chunked(body, rot, root, off):
     from a reshape (scan `xs`), never a `dynamic_slice`: the transpose of a slice of the whole
     clip would add a clip-sized zero array per chunk."""
     n, nb = rot.shape[:2]
-    chunks, size = _chunks(n, nb)
+    chunks, size = _chunks(n, nb, target)
     if chunks == 1:
         return body(rot, root, off)
     pad = chunks * size - n
@@ -230,13 +231,18 @@ def _fk_chunked(body, rot, root, off):
     return (rot_w[:n], pos_w[:n]) if pad else (rot_w, pos_w)
 
 
-def fk(skeleton: Skeleton, pose: Pose) -> Transforms:
+def fk(skeleton: Skeleton, pose: Pose, *, chunk: int | None = None) -> Transforms:
     """World rotations and positions of every bone, level by level.
 
     **Arguments:**
     - `skeleton`: the bone tree; its `offsets` may be traced (to fit bone lengths).
     - `pose`: root translation `(*batch, 3)` and local rotations `(*batch, bones, 4)`, any batch
       shape, float32 or float64. Rotations are used as given (normalise them first if needed).
+    - `chunk`: frames per chunk of the scan over a long batch (default: about
+      `CHUNK_BONE_FRAMES` bone-frames, which suits the forward pass and gradient of clips of
+      tens of thousands of frames); a batch of at most `chunk` frames runs as one chunk.
+      Measured on XLA:CPU, inputs of a few thousand frames run 1.5-2x faster as one chunk
+      than scanned in the default chunks (`batch fk` calls it so).
 
     **Returns:** `Transforms` with world rotations `(*batch, bones, 4)` and positions
     `(*batch, bones, 3)`.
@@ -260,7 +266,7 @@ def fk(skeleton: Skeleton, pose: Pose) -> Transforms:
         rot_w, pos_w = _fk_scan(skeleton.parents, rot, root, off)
     else:
         body = functools.partial(_fk_levels, skeleton.parents)
-        rot_w, pos_w = _fk_chunked(body, rot, root, off)
+        rot_w, pos_w = _fk_chunked(body, rot, root, off, chunk)
     return Transforms(rot_w.reshape(*batch, nb, 4), pos_w.reshape(*batch, nb, 3))
 
 

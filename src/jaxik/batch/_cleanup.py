@@ -292,73 +292,126 @@ def cleanup_clip(
             skeleton, cleaned, after_pos, contacts, pins, before, up, tol, compiled, unreachable
         )
     else:
-        frames, solved = _layout(window, e, len(bones))
-        # the coarsest cell about a third of the ease (edit's default), its count a multiple of a
-        # power of two just covering the frames, so the finest lattice (cells doubling up to one
-        # per frame) is no larger than it must be and the same for every window
-        doublings = max(0, math.floor(math.log2(e / 3.0)))
-        base = math.ceil((frames - 1) / 2**doublings)
+        edits = WindowEdits(
+            skeleton, positions, pins, n, motion.fps, window, overlap, e, up, tol, ik_steps
+        )
         out_root, out_rot = root.copy(), rot.copy()
-        converged, runs, compiled = True, 0, 0
         covered = 0  # frames [0, covered) hold their final values, except the next overlap
-        for s in _window_starts(n, window, overlap):
-            stop = min(s + window, n)
-            local = [
-                Pin(
-                    p.bone,
-                    (max(p.frames[0], s) - s, min(p.frames[1], stop) - s),
-                    p.position,
-                    p.ease,
-                )
-                for p in pins
-                if p.frames[0] < stop and p.frames[1] > s
-            ]
-            if not local:
-                new_root, new_rot = root[s:stop], rot[s:stop]
-            else:
-                idx = np.concatenate([np.arange(s, stop), np.full(frames - (stop - s), stop - 1)])
-                sub = pose(idx)
-                have = int(_support(frames, local, e).sum())
-                dummies, at = [], window + e + 3
-                for k, name in enumerate(bones):
-                    length = 1 + (solved - 5 * len(bones) - have if k == 0 else 0)
-                    still = tuple(float(x) for x in positions[stop - 1, skeleton.index(name)])
-                    dummies.append(Pin(name, (at, at + length), still, ease=3.0))
-                    at += length + 5
-                before_edit = compilations()
-                result = edit(
-                    skeleton,
-                    Motion(sub, motion.fps),
-                    local + dummies,
-                    ease=float(e),
-                    up_axis=up,
-                    base_cells=base,
-                    tol=tol * up.height,
-                    ik_steps=ik_steps,
-                )
-                rep = result.report
-                converged &= rep.converged
-                runs += 1
-                compiled += compilations() > before_edit
-                # sliced on the host: on the device it compiles per length
-                done = result.motion.pose
-                new_root = np.asarray(done.root_position, root.dtype)[: stop - s]
-                new_rot = np.asarray(done.rotations, rot.dtype)[: stop - s]
-            shared = max(0, covered - s)
-            if shared:
-                w = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, shared + 1) / (shared + 1))
-                out_root[s:covered], out_rot[s:covered] = _blend(
-                    out_root[s:covered], out_rot[s:covered], new_root[:shared], new_rot[:shared], w
-                )
-            out_root[s + shared : stop] = new_root[shared:]
-            out_rot[s + shared : stop] = new_rot[shared:]
-            covered = stop
+        for a, b in edits.windows():
+            new_root, new_rot = edits.solve(a, b, pose(slice(a, b)))
+            out_root[a:b], out_rot[a:b] = crossfade(
+                out_root[a:covered], out_rot[a:covered], new_root, new_rot
+            )
+            covered = b
         cleaned = Motion(Pose(out_root, out_rot, trans), motion.fps)
+        converged, runs, compiled = edits.converged, edits.runs, edits.compiled
     after_pos, _ = fk_frames(skeleton, cleaned.pose)
     after = foot_skate(skeleton, after_pos, contacts, up.axis)
     return CleanupResult(
         cleaned, contacts, pins, before, after, up.height, up.axis, converged, runs, compiled
     )
+
+
+class WindowEdits:
+    """`method="edit"`: the clip in overlapping windows of `window` frames, each held by one
+    `edit` of the pins that reach it, with dummy pins past its end so that every window has
+    the same layout (one set of programs per rig). `windows()` gives each window's frames;
+    `solve(a, b, pose)` its edit from the input `pose` of those frames (a window no pin
+    reaches is the input), counting `runs`, `compiled` and whether all `converged`; the
+    caller cross-fades neighbours (`crossfade`). `positions` is read at each window's last
+    frame, for the contact bones only."""
+
+    def __init__(
+        self,
+        skeleton,
+        positions,
+        pins,
+        frames: int,
+        fps: float,
+        window: int,
+        overlap: int,
+        ease: int,
+        up,
+        tol: float,
+        ik_steps: int,
+    ):
+        self.skeleton, self.positions, self.pins, self.n, self.fps = (
+            skeleton,
+            positions,
+            pins,
+            frames,
+            fps,
+        )
+        self.window, self.overlap, self.ease, self.up = window, overlap, ease, up
+        self.tol, self.ik_steps = tol, ik_steps
+        self.bones = contact_bones(skeleton)
+        self.frames, self.solved = _layout(window, ease, len(self.bones))
+        # the coarsest cell about a third of the ease (edit's default), its count a multiple of
+        # a power of two just covering the frames, so the finest lattice (cells doubling up to
+        # one per frame) is no larger than it must be and the same for every window
+        doublings = max(0, math.floor(math.log2(ease / 3.0)))
+        self.base = math.ceil((self.frames - 1) / 2**doublings)
+        self.converged, self.runs, self.compiled = True, 0, 0
+
+    def windows(self) -> list[tuple[int, int]]:
+        return [
+            (s, min(s + self.window, self.n))
+            for s in _window_starts(self.n, self.window, self.overlap)
+        ]
+
+    def solve(self, s: int, stop: int, pose: Pose):
+        """`(root (m, 3), rotations (m, bones, 4))` of frames `s..stop` held, from their input
+        `pose` (numpy arrays)."""
+        sk, e = self.skeleton, self.ease
+        local = [
+            Pin(p.bone, (max(p.frames[0], s) - s, min(p.frames[1], stop) - s), p.position, p.ease)
+            for p in self.pins
+            if p.frames[0] < stop and p.frames[1] > s
+        ]
+        root, rot = np.asarray(pose.root_position), np.asarray(pose.rotations)
+        if not local:
+            return root, rot
+        idx = np.concatenate([np.arange(stop - s), np.full(self.frames - (stop - s), stop - s - 1)])
+        trans = pose.translations
+        sub = Pose(root[idx], rot[idx], None if trans is None else np.asarray(trans)[idx])
+        have = int(_support(self.frames, local, e).sum())
+        dummies, at = [], self.window + e + 3
+        for k, name in enumerate(self.bones):
+            length = 1 + (self.solved - 5 * len(self.bones) - have if k == 0 else 0)
+            still = tuple(float(x) for x in self.positions[stop - 1, sk.index(name)])
+            dummies.append(Pin(name, (at, at + length), still, ease=3.0))
+            at += length + 5
+        before_edit = compilations()
+        result = edit(
+            sk,
+            Motion(sub, self.fps),
+            local + dummies,
+            ease=float(e),
+            up_axis=self.up,
+            base_cells=self.base,
+            tol=self.tol * self.up.height,
+            ik_steps=self.ik_steps,
+        )
+        self.converged &= result.report.converged
+        self.runs += 1
+        self.compiled += compilations() > before_edit
+        done = result.motion.pose  # sliced on the host: on the device it compiles per length
+        return (
+            np.asarray(done.root_position, root.dtype)[: stop - s],
+            np.asarray(done.rotations, rot.dtype)[: stop - s],
+        )
+
+
+def crossfade(prev_root, prev_rot, new_root, new_rot):
+    """A window's output from its first frame: its edit (`new_*`) cross-faded over the frames
+    it shares with the windows before (`prev_*`, their output from this window's first frame
+    on: empty where none is shared), then the edit alone."""
+    shared = len(prev_root)
+    if not shared:
+        return new_root, new_rot
+    w = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, shared + 1) / (shared + 1))
+    r, q = _blend(prev_root, prev_rot, new_root[:shared], new_rot[:shared], w)
+    return np.concatenate([r, new_root[shared:]]), np.concatenate([q, new_rot[shared:]])
 
 
 def _check(method: str, window: int, overlap: int) -> None:
@@ -465,10 +518,9 @@ class Cleanup:
     says). The manifest and `index.json` list per clip its contacts and skate before and
     after (file units and standing heights); the summary sums them.
 
-    **Arguments:** as `cleanup_clip`, and `chunk`: with `method="legs"` a BVH file is read
-    `chunk` frames at a time and its output written as it is computed (`cleanup_stream`), so
-    a long take's memory is its legs' and feet's columns, not the whole clip; other formats,
-    and `method="edit"`, load the clip whole.
+    **Arguments:** as `cleanup_clip`, and `chunk`: a BVH file is read `chunk` frames at a
+    time and its output written as it is computed (`cleanup_stream`), so a long take's memory
+    is its legs' and feet's columns, not the whole clip; other formats load the clip whole.
     """
 
     name = "cleanup"
@@ -508,9 +560,9 @@ class Cleanup:
         return dict(self.options)
 
     def load(self, clip: Clip):
-        """What `run_clip` takes: a BVH file opened to be read in chunks (`iter_bvh`) for
-        `method="legs"`, else the clip loaded whole (`jaxik.io.load_character`)."""
-        if clip.path.suffix.lower() == ".bvh" and self.options["method"] == "legs":
+        """What `run_clip` takes: a BVH file opened to be read in chunks (`iter_bvh`), a file
+        of another format loaded whole (`jaxik.io.load_character`)."""
+        if clip.path.suffix.lower() == ".bvh":
             return iter_bvh(clip.path, self.chunk)
         from ..io import load_character
 
@@ -525,7 +577,7 @@ class Cleanup:
             o = self.options
             from ._stream import cleanup_stream  # it builds on this module
 
-            r = cleanup_stream(character, path, ease=o["ease"], tol=o["tol"])
+            r = cleanup_stream(character, path, **o)
             name = Path(clip.rel).stem
             return self._outcome([(clip.rel, name, character.num_frames, r)], character)
         if not character.animations:

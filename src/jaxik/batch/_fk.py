@@ -32,6 +32,11 @@ __all__ = ["FK", "fk_frames"]
 
 CHUNK = 4096
 SHORT = 512  # clips up to this many frames run in one chunk of this size
+# FK calls of up to this many frames run as one chunk, longer ones scanned in chunks of it.
+# Measured (best of three, 2-core CPU): as one chunk, 4,096 frames run at 1.4-1.7 M frames/s
+# on CMU's 38 bones and 1.0-1.2 M on a 22-joint rig, against 1.1 M and 0.75 M in `fk`'s
+# default chunks (1,724 and 2,621 frames); beyond about 16,000 frames the scan pays again.
+SCAN = 8192
 
 
 @functools.cache
@@ -40,7 +45,7 @@ def _fk_program(rotations: bool):
     from ..fk import fk
 
     def run(skeleton, pose):
-        world = fk(skeleton, pose)
+        world = fk(skeleton, pose, chunk=SCAN)
         return world if rotations else world.positions
 
     return _xla.jit(run)
@@ -88,7 +93,7 @@ def _rows_program(rotations: bool):
     from ..fk import fk
 
     def run(skeleton, data, key):
-        world = fk(skeleton, rows_pose(key, skeleton.offsets, data))
+        world = fk(skeleton, rows_pose(key, skeleton.offsets, data), chunk=SCAN)
         return world if rotations else world.positions
 
     return _xla.jit(run, static_argnames="key")
@@ -112,40 +117,25 @@ def _sharding(frames: int):
     return NamedSharding(Mesh(np.asarray(devices), ("frames",)), PartitionSpec("frames"))
 
 
-def call_size(chunk: int, bones: int) -> int:
-    """Frames per FK call for chunks of `chunk` frames of a rig of `bones`: on the CPU the
-    largest power of two (at least `SHORT`) within `jaxik.fk`'s cache-sized chunk, so that a
-    call's planes stay in cache without the scan `fk` runs over longer inputs; `chunk` itself
-    on other backends.
-
-    Measured (22-joint rig, 2-core CPU): 2,048 frames a call run at 730k frames/s, 4,096 (two
-    scanned chunks in one call) at 500k; and the last call of a clip pads fewer frames."""
-    import jax
-
-    from ..fk import CHUNK_BONE_FRAMES
-
-    if jax.default_backend() != "cpu":
-        return chunk
-    fit = 1 << max(SHORT, CHUNK_BONE_FRAMES // max(bones, 1)).bit_length() - 1
-    return min(chunk, max(fit, SHORT))
-
-
 class ChunkedFK:
     """The jitted FK of one rig, called chunk by chunk (float32 numpy in and out): each chunk
-    is run in calls of one size (`call_size`), the last call padded by repeating its last
-    frame, so every clip of a rig compiles one program (two with the short-clip size).
+    is run in calls of one size, the last call padded by repeating its last frame, so every
+    clip of a rig compiles one program (two with the short-clip size).
 
     `submit` starts a chunk and `fetch` waits for it, so that the caller can read the next
-    chunk while XLA computes this one; calling the object does both."""
+    chunk while XLA computes this one; calling the object does both. With `positions_only`
+    the program leaves the world rotations out (about a third faster: `batch fk` without
+    `--rotations`); otherwise they are computed and handed out on request, so that callers
+    asking for both share one program."""
 
-    def __init__(self, skeleton, frames: int, chunk: int):
+    def __init__(self, skeleton, frames: int, chunk: int, *, positions_only: bool = False):
         import jax
         import jax.numpy as jnp
 
-        short = frames <= SHORT
-        self.size = min(chunk, SHORT) if short else call_size(chunk, skeleton.num_bones)
+        self.size = min(chunk, SHORT) if frames <= SHORT else chunk
         self.skeleton = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), skeleton)
         self.sharding = _sharding(self.size)
+        self.full = not positions_only
         self.key = None
 
     def _calls(self, arrays, program, *, key=None):
@@ -169,24 +159,29 @@ class ChunkedFK:
             started.append((world, b - a))
         return started
 
+    def _check(self, rotations: bool) -> None:
+        if rotations and not self.full:
+            raise ValueError("this FK leaves the rotations out (positions_only)")
+
     def submit(self, rot, root, trans, rotations: bool):
         """Start FK of one chunk of pose arrays; `fetch` the result."""
-        return self._calls([rot, root, trans], _fk_program(rotations)), rotations
+        self._check(rotations)
+        return self._calls([rot, root, trans], _fk_program(self.full)), rotations
 
     def submit_rows(self, data, layout, rotations: bool):
         """Start FK of one chunk of BVH rows `data (frames, channels)` laid out as `layout` (a
         `PoseLayout`), converted inside the program; `fetch` the result."""
+        self._check(rotations)
         if self.key is None:
             self.key = layout.key()
         data = np.asarray(data, np.float32)
-        return self._calls([data], _rows_program(rotations), key=self.key), rotations
+        return self._calls([data], _rows_program(self.full), key=self.key), rotations
 
-    @staticmethod
-    def fetch(handle):
+    def fetch(self, handle):
         """`(positions (frames, bones, 3), rotations (frames, bones, 4) or None)` of a chunk
         `submit` started."""
         started, rotations = handle
-        pos = [np.asarray(w.positions if rotations else w)[:m] for w, m in started]
+        pos = [np.asarray(w.positions if self.full else w)[:m] for w, m in started]
         rot = [np.asarray(w.rotations)[:m] for w, m in started] if rotations else None
         one = len(started) == 1
         return (pos[0] if one else np.concatenate(pos)), (
@@ -261,7 +256,7 @@ class FK:
         """A BVH file chunk by chunk: FK of each chunk written to the `.npz` as it comes
         (rotations through a temporary file, a zip member being written at a time)."""
         sk, n = clip_in.skeleton, clip_in.num_frames
-        run = ChunkedFK(sk, n, self.chunk)
+        run = ChunkedFK(sk, n, self.chunk, positions_only=not self.rotations)
         rel = output_name(clip.rel, None, ".npz")
         path = Path(out_dir) / rel
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -1,5 +1,5 @@
-"""`batch cleanup` of a BVH file streamed in chunks (`cleanup_stream`): the leg solve of
-`cleanup_clip(method="legs")`, window by window, with memory bounded by the chunk."""
+"""`batch cleanup` of a BVH file streamed in chunks (`cleanup_stream`): `cleanup_clip`'s leg
+solve or window edits, window by window, with memory bounded by the chunk."""
 
 from __future__ import annotations
 
@@ -10,9 +10,14 @@ from ..ground import estimate_up
 from ..pose import Motion, Pose
 from ._cleanup import (
     EASE,
+    OVERLAP,
     TOL,
     UP_FRAMES,
+    WINDOW,
+    CleanupResult,
+    WindowEdits,
     apply_legs,
+    crossfade,
     foot_skate,
     held,
     plant_pins,
@@ -25,11 +30,23 @@ from ._legs import BoneColumns, Holds, hold_plants, leg_chains, leg_stats
 __all__ = ["cleanup_stream"]
 
 
-def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_axis=None):
-    """`cleanup_clip(..., method="legs")` of a BVH file opened with `iter_bvh`, written to
-    `path` as it is computed: the same file, byte for byte, as `save_bvh` of `cleanup_clip`'s
-    motion, with memory bounded by the chunk (`clip_in.chunk` frames) but for a few numbers a
-    frame (the contact bones' positions, before and after, and each leg's bend).
+def cleanup_stream(
+    clip_in,
+    path,
+    *,
+    ease: float = EASE,
+    tol: float = TOL,
+    up_axis=None,
+    method: str = "legs",
+    window: int = WINDOW,
+    overlap: int = OVERLAP,
+    ik_steps: int = 5,
+):
+    """`cleanup_clip` of a BVH file opened with `iter_bvh`, written to `path` as it is
+    computed: the same file, byte for byte, as `save_bvh` of `cleanup_clip`'s motion, with
+    memory bounded by the chunk (`clip_in.chunk` frames, and with `method="edit"` the window)
+    but for a few numbers a frame (the contact bones' positions, before and after, and each
+    leg's bend).
 
     The file is read twice (once when it is a single chunk, kept for the second pass). First,
     chunk by chunk, the FK of every frame gives the contact bones' paths (and `UP_FRAMES`
@@ -37,7 +54,8 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
     pins follow as in `cleanup_clip`. Then each chunk is solved (`hold_plants`) in a window
     reaching two eases past it on either side (a frame's solve depends only on the frames
     within an ease of it), written with its legs and root replaced, and its FK kept for the
-    skate after.
+    skate after. With `method="edit"` the windows are edited as soon as their frames are
+    read, and the frames before the next window's start, final then, are written.
 
     **Returns:** a `CleanupResult` whose `motion` is None (it is in the file).
     """
@@ -62,6 +80,7 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
     spread_pose: list = [np.empty((len(spread), 3), dt), np.empty((len(spread), nb, 4), dt), None]
     stats = None
     run = ChunkedFK(sk, n, clip_in.chunk)
+    legs_method = method == "legs"
 
     def chunks():
         a = 0
@@ -80,12 +99,13 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
     first: list = []
     for a, r, q, t in chunks():
         b = a + len(q)
-        p, w = run(as_float32(q), as_float32(r), as_float32(t), one)
+        p, w = run(as_float32(q), as_float32(r), as_float32(t), one and legs_method)
         if one:
             first.append((a, r, q, t, p, w))
         for bone in contact:
             paths[bone][a:b] = p[:, bone]
-        stats = leg_stats(sk, q, wide(t), p, stats)
+        if legs_method:
+            stats = leg_stats(sk, q, wide(t), p, stats)
         k = np.flatnonzero((spread >= a) & (spread < b))
         spread_pos[k] = p[spread[k] - a]
         spread_pose[0][k], spread_pose[1][k] = r[spread[k] - a], q[spread[k] - a]
@@ -99,9 +119,32 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
     e = max(3, int(round(ease * fps)))
     pins = plant_pins(sk, positions, contacts, up, float(e))
     before = foot_skate(sk, positions, contacts, up.axis)
-    margin = 2 * e
-    holds = Holds(sk, pins, contacts, n, e)
     after_cols = {b: np.empty((n, 3), np.float32) for b in contact}
+
+    def again():
+        yield from first
+        if not one:
+            for a, r, q, t in chunks():
+                yield (a, r, q, t, *run(as_float32(q), as_float32(r), as_float32(t), legs_method))
+
+    if pins and not legs_method:
+        edits = WindowEdits(sk, positions, pins, n, fps, window, overlap, e, up, tol, ik_steps)
+        _edit_stream(edits, again(), path, sk, run, after_cols)
+        after = foot_skate(sk, BoneColumns(n, nb, after_cols), contacts, up.axis)
+        return CleanupResult(
+            None,
+            contacts,
+            pins,
+            before,
+            after,
+            up.height,
+            up.axis,
+            edits.converged,
+            edits.runs,
+            edits.compiled,
+        )
+    margin = 2 * e
+    holds = Holds(sk, pins, contacts, n, e) if legs_method else None
     unreachable = 0
     before_compiles = compilations()
     kept: list[dict] = []  # the chunks read but not yet written, and the margin before them
@@ -159,16 +202,11 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
                 # the chunks no window still to come reaches
                 kept[:] = [k for k in kept if k["b"] > c["b"] - margin]
 
-        def again():
-            yield from first
-            if not one:
-                for a, r, q, t in chunks():
-                    yield (a, r, q, t, *run(as_float32(q), as_float32(r), as_float32(t), True))
-
         for a, r, q, t, p, w in again():
             c = {"a": a, "b": a + len(q), "r": r, "q": q, "t": t, "done": False}
-            c.update({f"p{bone}": p[:, bone].copy() for bone in near})
-            c.update({f"w{bone}": w[:, bone].copy() for bone in turned})
+            if pins:  # what the leg solve reads (nothing is solved without pins)
+                c.update({f"p{bone}": p[:, bone].copy() for bone in near})
+                c.update({f"w{bone}": w[:, bone].copy() for bone in turned})
             kept.append(c)
             flush(c["b"])
         flush(n)
@@ -177,6 +215,60 @@ def cleanup_stream(clip_in, path, *, ease: float = EASE, tol: float = TOL, up_ax
     compiled = int(compilations() > before_compiles)
     after_pos = BoneColumns(n, nb, after_cols)
     return held(sk, None, after_pos, contacts, pins, before, up, tol, compiled, unreachable)
+
+
+def _edit_stream(edits, chunks, path, sk, run, after_cols) -> None:
+    """`method="edit"` of a streamed clip: each window edited once the chunks `(a, root,
+    rotations, translations, ...)` reach its end, cross-faded with the output held back from
+    the window before, and the frames before the next window's start written (with their FK
+    kept for the skate after)."""
+    from ..io.bvh import BVHWriter
+
+    n = edits.n
+    kept: list[tuple[int, np.ndarray, np.ndarray, np.ndarray | None]] = []  # input not yet done
+    out: list = [0, None, None]  # output frames from out[0] on: held back for the next window
+
+    def frames(a: int, b: int, k: int):
+        parts = [c[k][max(a, c[0]) - c[0] : min(b, c[0] + len(c[1])) - c[0]] for c in kept]
+        parts = [x for x in parts if len(x)]
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    with BVHWriter(path, sk, n, edits.fps) as writer:
+
+        def write(upto: int) -> None:
+            base = out[0]
+            if upto <= base:
+                return
+            r, q = out[1][: upto - base], out[2][: upto - base]
+            t = None if kept[0][3] is None else frames(base, upto, 3)
+            writer.write(Pose(r, q, t))
+            p, _ = run(as_float32(q), as_float32(r), as_float32(t), False)
+            for bone, col in after_cols.items():
+                col[base:upto] = p[:, bone]
+            out[:] = [upto, out[1][upto - base :], out[2][upto - base :]]
+            kept[:] = [c for c in kept if c[0] + len(c[1]) > upto]
+
+        windows = edits.windows()
+        read = 0
+        for a, r, q, t, *_ in chunks:
+            kept.append((a, r, q, t))
+            read = a + len(q)
+            while windows and windows[0][1] <= read:
+                s, stop = windows.pop(0)
+                pose = Pose(
+                    frames(s, stop, 1),
+                    frames(s, stop, 2),
+                    None if t is None else frames(s, stop, 3),
+                )
+                new_root, new_rot = edits.solve(s, stop, pose)
+                if out[1] is None:
+                    out[:] = [s, new_root, new_rot]
+                else:
+                    base = out[0]
+                    seg = crossfade(out[1][s - base :], out[2][s - base :], new_root, new_rot)
+                    out[1] = np.concatenate([out[1][: s - base], seg[0]])
+                    out[2] = np.concatenate([out[2][: s - base], seg[1]])
+                write(windows[0][0] if windows else n)
 
 
 class _Length:
