@@ -372,3 +372,16 @@ def test_batch_ik_memory_grows_by_the_targets_not_the_fit(walk, tmp_path):
         tracemalloc.stop()
     per_frame = (peaks[600] - peaks[150]) / 450
     assert per_frame < 8 * 8 * sk.num_bones, (per_frame, peaks)
+
+
+def test_a_bvh_source_is_read_in_chunks_to_the_loaders_positions(walk, ik_library, monkeypatch):
+    """Another rig's BVH, read chunk by chunk through the chunked FK, gives the world
+    positions of `load_bvh` and `fk_frames` of the whole clip, bit for bit."""
+    # internal: chunks of 16 frames, so the 70-frame file is read in five
+    monkeypatch.setattr("jaxik.batch._fk.CHUNK", 16)
+    sk, m = load_bvh(ik_library / "rig.bvh")
+    (traj,) = batch.read_trajectories(ik_library / "rig.bvh").values()
+    want, _ = batch.fk_frames(sk, m.pose)
+    assert traj.names == sk.names and traj.fps == pytest.approx(m.fps)
+    assert traj.positions.dtype == np.float64
+    np.testing.assert_array_equal(traj.positions, want)

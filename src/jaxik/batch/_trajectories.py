@@ -184,6 +184,8 @@ def read_trajectories(path: str | os.PathLike) -> dict[str | None, Trajectories]
     from ..io import load_character
     from ._fk import fk_frames
 
+    if suffix == ".bvh":
+        return {None: _bvh(path)}
     character = load_character(path)
     if not character.animations:
         raise _fail(path, "has no motion, only a rest pose")
@@ -196,6 +198,27 @@ def read_trajectories(path: str | os.PathLike) -> dict[str | None, Trajectories]
             sk.names, np.asarray(pos, np.float64), float(motion.fps)
         )
     return out
+
+
+def _bvh(path: Path) -> Trajectories:
+    """A BVH file's bones' world positions, read and computed a chunk at a time (`iter_bvh`,
+    the chunked FK): the positions of `load_bvh` and `fk_frames`, without the clip's pose
+    held whole."""
+    from ..io.bvh import iter_bvh
+    from ._fk import CHUNK, ChunkedFK, as_float32
+
+    clip = iter_bvh(path, CHUNK)
+    sk, n = clip.skeleton, clip.num_frames
+    if n == 0:
+        raise _fail(path, "has no motion, only a rest pose")
+    run = ChunkedFK(sk, n, CHUNK)
+    pos = np.empty((n, sk.num_bones, 3))
+    a = 0
+    for root, rot, trans in clip.arrays():
+        p, _ = run(as_float32(rot), as_float32(root), as_float32(trans), False)
+        pos[a : a + len(p)] = p
+        a += len(p)
+    return Trajectories(sk.names, pos, float(clip.fps))
 
 
 def _key(name: str) -> str:
