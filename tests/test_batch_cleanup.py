@@ -415,6 +415,65 @@ def test_streamed_window_edits_hold_back_a_window_not_the_clip(tmp_path):
     assert per_frame < 1000, (per_frame, peaks)
 
 
+@pytest.fixture(scope="module")
+def sliding_spine(tmp_path_factory):
+    """A CMU walk whose LowerBack has position channels and slides: translations below the
+    root, which the streamed edits must hand out with the frames they write."""
+    from jaxik.pose import Motion, Pose
+    from jaxik.skeleton import Skeleton
+
+    sk, m = load_bvh(CMU)
+    m = m[160:320]
+    r, q = np.asarray(m.pose.root_position), np.asarray(m.pose.rotations)
+    j = sk.index("LowerBack")
+    t = np.repeat(np.asarray(sk.offsets)[None], len(q), 0).astype(r.dtype)
+    t[:, j, 1] += 0.05 * np.sin(np.arange(len(q)) / 7.0)
+    ch = list(sk.channels)
+    ch[j] = ("Xposition", "Yposition", "Zposition", *ch[j])
+    rig = Skeleton(sk.names, sk.parents, sk.offsets, end_sites=sk.end_sites, channels=tuple(ch))
+    root = tmp_path_factory.mktemp("sliding")
+    for frames in (65, 160):
+        save_bvh(root / f"s{frames}.bvh", rig, Motion(Pose(r, q, t)[:frames], m.fps))
+    return root
+
+
+def test_streamed_window_bookkeeping_matches_the_whole_clip(sliding_spine, tmp_path, monkeypatch):
+    """The streamed edit windows' bookkeeping (which frames a window reads, the cross-fade
+    with the output held back, the frames written and their translations) for clips of one
+    window and a frame and of several, in chunks from 1 frame to more than the clip: the
+    bytes of the whole-clip path. Each window's edit is replaced by a cheap one that moves the
+    frames by how far the window starts, so neighbours disagree and every cross-fade shows."""
+    # internal: the window edit stubbed, to test the streaming around it in seconds
+    from jaxik.batch._cleanup import WindowEdits
+    from jaxik.io import iter_bvh
+
+    starts = []
+
+    def solve(self, s, stop, pose):
+        starts.append(s)
+        root = np.asarray(pose.root_position) + np.float32(1e-3 * (s + 1))
+        rot = np.asarray(pose.rotations) + np.float32(1e-3 * (s + 1))
+        return root, rot / np.linalg.norm(rot, axis=-1, keepdims=True)
+
+    monkeypatch.setattr(WindowEdits, "solve", solve)
+    opts = dict(method="edit", window=64, overlap=16)
+    for frames, chunks in ((65, (1, 7, 17, 64, 1000)), (160, (5, 16, 17, 50, 100, 1000))):
+        path = sliding_spine / f"s{frames}.bvh"
+        sk, m = load_bvh(path)
+        assert m.pose.translations is not None
+        starts.clear()
+        want = batch.cleanup_clip(sk, m, **opts)
+        assert len(set(starts)) >= 2 and want.pins  # cross-faded windows
+        save_bvh(tmp_path / "want.bvh", sk, want.motion)
+        for chunk in chunks:
+            r = batch.cleanup_stream(iter_bvh(path, chunk), tmp_path / "got.bvh", **opts)
+            same = (tmp_path / "got.bvh").read_bytes() == (tmp_path / "want.bvh").read_bytes()
+            assert same, (frames, chunk)
+            np.testing.assert_array_equal(r.after, want.after)
+    with pytest.raises(ValueError, match="method"):
+        batch.cleanup_stream(iter_bvh(path, 50), tmp_path / "bad.bvh", method="bogus")
+
+
 @pytest.mark.parametrize("method, chunk", [("legs", 5), ("legs", 1000), ("edit", 5)])
 def test_a_stream_in_chunks_smaller_than_its_windows_margin_writes_the_same(
     library, tmp_path, method, chunk

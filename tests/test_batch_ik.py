@@ -385,3 +385,17 @@ def test_a_bvh_source_is_read_in_chunks_to_the_loaders_positions(walk, ik_librar
     assert traj.names == sk.names and traj.fps == pytest.approx(m.fps)
     assert traj.positions.dtype == np.float64
     np.testing.assert_array_equal(traj.positions, want)
+
+
+def test_float32_trajectories_fit_as_their_float64_values(walk):
+    """Positions given in float32 (as `fk_frames` returns them) are fitted in float64, as the
+    same values given in float64: the scale, the start and the fit are the same."""
+    sk, m, pos = walk
+    p32 = (pos[:70] * 0.37).astype(np.float32)
+    a = batch.fit_clip(sk, batch.Trajectories(sk.names, p32, m.fps), scale="auto", window=WINDOW)
+    b = batch.fit_clip(
+        sk, batch.Trajectories(sk.names, p32.astype(np.float64), m.fps), scale="auto", window=WINDOW
+    )
+    assert a.scale == b.scale
+    np.testing.assert_array_equal(a.motion.pose.rotations, b.motion.pose.rotations)
+    np.testing.assert_array_equal(a.residuals, b.residuals)

@@ -242,7 +242,8 @@ def fk(skeleton: Skeleton, pose: Pose, *, chunk: int | None = None) -> Transform
       `CHUNK_BONE_FRAMES` bone-frames, which suits the forward pass and gradient of clips of
       tens of thousands of frames); a batch of at most `chunk` frames runs as one chunk.
       Measured on XLA:CPU, inputs of a few thousand frames run 1.5-2x faster as one chunk
-      than scanned in the default chunks (`batch fk` calls it so).
+      than scanned in the default chunks (`batch fk` calls it so). Trees deeper than
+      `SCAN_DEPTH` levels run their scan over levels unchunked, whatever `chunk` says.
 
     **Returns:** `Transforms` with world rotations `(*batch, bones, 4)` and positions
     `(*batch, bones, 3)`.

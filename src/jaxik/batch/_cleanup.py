@@ -260,7 +260,7 @@ def cleanup_clip(
 
     **Returns:** a `CleanupResult`.
     """
-    _check(method, window, overlap)
+    check_options(method, window, overlap)
     n = motion.num_frames
     if n < 2:
         raise ValueError("cleanup needs a motion of at least 2 frames")
@@ -414,7 +414,8 @@ def crossfade(prev_root, prev_rot, new_root, new_rot):
     return np.concatenate([r, new_root[shared:]]), np.concatenate([q, new_rot[shared:]])
 
 
-def _check(method: str, window: int, overlap: int) -> None:
+def check_options(method: str, window: int, overlap: int) -> None:
+    """A `ValueError` for a method, window or overlap `cleanup_clip` cannot run."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if window < 16:
@@ -546,7 +547,7 @@ class Cleanup:
         if chunk < 1:
             raise ValueError(f"chunk must be a positive number of frames, got {chunk}")
         self.chunk = int(chunk)  # not a setting: the output is the same for every chunk
-        _check(method, window, overlap)
+        check_options(method, window, overlap)
         if not (ease >= 0 and math.isfinite(ease)):
             raise ValueError(f"ease must be a non-negative number of seconds, got {ease}")
         if ik_steps < 1:

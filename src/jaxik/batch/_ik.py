@@ -321,8 +321,8 @@ class FitWindow(NamedTuple):
 
 class Fit:
     """A clip's fit prepared: joints matched, the scale found, the targets scaled and their
-    gaps filled for the start, the whole clip's only state (about two float64 positions and a
-    flag per joint and frame). `windows()` then fits the clip a window at a time, so that a
+    gaps filled for the start, the whole clip's only state (a float64 position and a flag per
+    joint and frame). `windows()` then fits the clip a window at a time, so that a
     long take's fit, start and residual FK are never held whole (`batch ik` writes each
     window as it comes); `fit_clip` collects them.
 
@@ -345,7 +345,9 @@ class Fit:
             raise ValueError(f"{source}: no frames")
         # A joint never seen stays a target, off at every frame: clips of a library that lack
         # a joint here and there share one program. It is reported with the unmatched ones.
-        raw = trajectories.positions[:, [j for j, _ in pairs]]
+        # float64 whatever the input's precision (float32 from `fk_frames`), as the fit's
+        # numpy stages compute
+        raw = np.asarray(trajectories.positions[:, [j for j, _ in pairs]], np.float64)
         valid = np.isfinite(raw).all(-1)
         seen = valid.any(0)
         ignored += [trajectories.names[j] for k, (j, _) in enumerate(pairs) if not seen[k]]
@@ -406,6 +408,7 @@ class Fit:
         size_w = min(window, SHORT) if n <= SHORT else window
         dtype = jnp.result_type(float)
         shown = np.flatnonzero(self.seen)
+        self.windows_done = self.compiled = 0  # this pass's
         for a in range(0, n, size_w):
             b = min(a + size_w, n)
             idx = np.minimum(np.arange(a, a + size_w), n - 1)  # pad with the last frame

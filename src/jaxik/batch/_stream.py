@@ -17,6 +17,7 @@ from ._cleanup import (
     CleanupResult,
     WindowEdits,
     apply_legs,
+    check_options,
     crossfade,
     foot_skate,
     held,
@@ -63,6 +64,7 @@ def cleanup_stream(
 
     from ..io.bvh import BVHWriter
 
+    check_options(method, window, overlap)
     sk, n, fps = clip_in.skeleton, clip_in.num_frames, clip_in.fps
     if n < 2:
         raise ValueError("cleanup needs a motion of at least 2 frames")
@@ -150,7 +152,8 @@ def cleanup_stream(
     kept: list[dict] = []  # the chunks read but not yet written, and the margin before them
 
     def window(w0: int, w1: int, key: str):
-        parts = [c[key][max(w0, c["a"]) - c["a"] : min(w1, c["b"]) - c["a"]] for c in kept]
+        here = [c for c in kept if c["a"] < w1 and c["b"] > w0]  # as in _edit_stream's frames
+        parts = [c[key][max(w0, c["a"]) - c["a"] : min(w1, c["b"]) - c["a"]] for c in here]
         parts = [x for x in parts if x is not None and len(x)]
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
@@ -229,8 +232,9 @@ def _edit_stream(edits, chunks, path, sk, run, after_cols) -> None:
     out: list = [0, None, None]  # output frames from out[0] on: held back for the next window
 
     def frames(a: int, b: int, k: int):
-        parts = [c[k][max(a, c[0]) - c[0] : min(b, c[0] + len(c[1])) - c[0]] for c in kept]
-        parts = [x for x in parts if len(x)]
+        # only the chunks overlapping a..b: a later one's stop would count from its end
+        here = [c for c in kept if c[0] < b and c[0] + len(c[1]) > a]
+        parts = [c[k][max(a, c[0]) - c[0] : min(b, c[0] + len(c[1])) - c[0]] for c in here]
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     with BVHWriter(path, sk, n, edits.fps) as writer:
