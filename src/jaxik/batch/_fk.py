@@ -2,9 +2,10 @@
 
 Frames are independent in FK, so a clip runs as fixed-size chunks of frames (the last one
 padded by repeating its final frame): every clip of a rig compiles one program (two with the
-short-clip size), whatever its length. A BVH file is read chunk by chunk (`iter_bvh`) and its
-`.npz` written as the chunks come, so a long take's memory is bounded by the chunk, not by the
-take; other formats are loaded whole. The skeleton is an argument of the jitted FK, not a
+short-clip size), whatever its length. A BVH file is read chunk by chunk (`iter_bvh`), its
+rows converted to poses inside the FK program (`rows_pose`), and its `.npz` written as the
+chunks come, so a long take's memory is bounded by the chunk, not by the take; other formats
+are loaded whole. The skeleton is an argument of the jitted FK, not a
 constant in it, so rigs with the same bone tree but other proportions share the program too.
 With several local devices each chunk is split over them along the frame axis.
 """
