@@ -100,6 +100,35 @@ def test_csv_and_npz_layouts_read_the_same_positions(tmp_path):
         np.testing.assert_array_equal(t.positions, pos)
 
 
+def test_a_long_csv_is_read_in_blocks_to_the_written_values(tmp_path):
+    """CSVs of 2,500 and 5,000 rows (several blocks, CRLF, comments and a blank line
+    mid-file, empty cells) read back to the values written, and numpy's peak grows by about
+    twice the array's bytes a row (the whole text and a Python float per cell would be about
+    twenty times)."""
+    import tracemalloc
+
+    rng = np.random.default_rng(5)
+    names = [f"j{k}" for k in range(22)]
+    peaks = {}
+    for n in (2500, 5000):
+        pos = rng.normal(size=(n, len(names), 3)) * 100
+        pos[rng.random(pos.shape[:2]) < 0.05] = np.nan
+        lines = ["# exported", "time," + ",".join(f"{j}.{a}" for j in names for a in "xyz")]
+        for k in range(n):
+            lines += [""] if k == 100 else ["# a note"] if k == 2400 else []
+            cells = ("" if np.isnan(v) else repr(float(v)) for v in pos[k].reshape(-1))
+            lines.append(f"{k / 30:.6f}," + ",".join(cells))
+        (tmp_path / "long.csv").write_text("\r\n".join(lines) + "\r\n")
+        tracemalloc.start()
+        got = batch.read_trajectories(tmp_path / "long.csv")[None]
+        peaks[n] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert got.names == tuple(names) and got.fps == pytest.approx(30.0, rel=1e-4)
+        np.testing.assert_array_equal(got.positions, pos)
+    per_row = (peaks[5000] - peaks[2500]) / 2500
+    assert per_row < 3 * pos[0].nbytes, (per_row, pos[0].nbytes)
+
+
 @pytest.mark.parametrize(
     ("text", "message"),
     [

@@ -105,60 +105,99 @@ def _npz(path: Path) -> Trajectories:
     return Trajectories(names, np.asarray(pos, np.float64), fps)
 
 
+_CSV_BLOCK = 1024  # rows parsed (a Python float a cell) before they are packed into an array
+
+
+def _data_rows(reader):
+    """`(line, row)` of a CSV reader's records that are neither blank nor `#` comments."""
+    for r in reader:
+        if r and not r[0].lstrip().startswith("#"):
+            yield reader.line_num, r
+
+
 def _csv(path: Path) -> Trajectories:
-    text = path.read_bytes().decode("utf-8-sig", errors="replace")
-    rows = [(k + 1, r) for k, r in enumerate(csv.reader(io.StringIO(text)))]
-    rows = [(k, r) for k, r in rows if r and not r[0].lstrip().startswith("#")]
-    if not rows:
-        raise _fail(path, "empty file, expected a header of joint columns (Hips.x, Hips.y, ...)")
-    header_line, header = rows[0]
-    header = [h.strip() for h in header]
-    time_col = None
-    joints: dict[str, dict[str, int]] = {}
-    for c, h in enumerate(header):
-        if h.lower() in _TIME_COLUMNS and time_col is None:
-            time_col = c
-            continue
-        m = _AXIS_COLUMN.match(h)
-        if not m or not m.group(1):
+    # Read as a stream of records, packed into arrays a block at a time: a long take's text
+    # and per-cell Python objects (about 10x its array) are never held whole.
+    with open(path, encoding="utf-8-sig", errors="replace", newline="") as f:
+        rows = _data_rows(csv.reader(f))
+        first = next(rows, None)
+        if first is None:
+            raise _fail(
+                path, "empty file, expected a header of joint columns (Hips.x, Hips.y, ...)"
+            )
+        header_line, header = first
+        header = [h.strip() for h in header]
+        time_col = None
+        joints: dict[str, dict[str, int]] = {}
+        for c, h in enumerate(header):
+            if h.lower() in _TIME_COLUMNS and time_col is None:
+                time_col = c
+                continue
+            m = _AXIS_COLUMN.match(h)
+            if not m or not m.group(1):
+                raise _fail(
+                    path,
+                    f"line {header_line}: column {c + 1} {h!r} is not a joint coordinate "
+                    "(NAME.x, NAME_y, NAME:z, ...) nor a frame/time column",
+                )
+            axes = joints.setdefault(m.group(1), {})
+            axis = m.group(2).lower()
+            if axis in axes:
+                raise _fail(path, f"line {header_line}: {m.group(1)} has two {axis} columns")
+            axes[axis] = c
+        incomplete = [n for n, a in joints.items() if set(a) != {"x", "y", "z"}]
+        if incomplete:
+            n = incomplete[0]
             raise _fail(
                 path,
-                f"line {header_line}: column {c + 1} {h!r} is not a joint coordinate "
-                "(NAME.x, NAME_y, NAME:z, ...) nor a frame/time column",
+                f"line {header_line}: joint {n!r} has columns {sorted(joints[n])}, needs x, y, z",
             )
-        axes = joints.setdefault(m.group(1), {})
-        axis = m.group(2).lower()
-        if axis in axes:
-            raise _fail(path, f"line {header_line}: {m.group(1)} has two {axis} columns")
-        axes[axis] = c
-    incomplete = [n for n, a in joints.items() if set(a) != {"x", "y", "z"}]
-    if incomplete:
-        n = incomplete[0]
-        raise _fail(
-            path, f"line {header_line}: joint {n!r} has columns {sorted(joints[n])}, needs x, y, z"
-        )
-    if not joints:
-        raise _fail(path, f"line {header_line}: no joint columns")
-    data = np.empty((len(rows) - 1, len(header)))
-    for i, (line, r) in enumerate(rows[1:]):
-        if len(r) != len(header):
-            raise _fail(path, f"line {line}: {len(r)} values, the header has {len(header)}")
-        for c, v in enumerate(r):
-            v = v.strip()
-            try:
-                data[i, c] = float(v) if v else math.nan  # an empty cell: a missing joint
+        if not joints:
+            raise _fail(path, f"line {header_line}: no joint columns")
+        names = tuple(joints)
+        keep = [joints[n][a] for n in names for a in "xyz"]
+        blocks, times, block = [], [], []
+
+        def pack(rows) -> None:
+            a = np.asarray(rows, np.float64).reshape(len(rows), len(header))
+            blocks.append(a[:, keep])
+            if time_col is not None:
+                times.append(a[:, time_col].copy())  # not a view holding the block
+
+        for line, r in rows:
+            if len(r) != len(header):
+                raise _fail(path, f"line {line}: {len(r)} values, the header has {len(header)}")
+            try:  # an empty cell is a missing joint
+                block.append([float(v) if v.strip() else math.nan for v in r])
             except ValueError:
+                c, v = next((c, v.strip()) for c, v in enumerate(r) if not _number(v))
                 raise _fail(path, f"line {line}: {header[c]} is {v!r}, not a number") from None
-    names = tuple(joints)
-    cols = np.asarray([[joints[n][a] for a in "xyz"] for n in names])
+            if len(block) == _CSV_BLOCK:
+                pack(block)
+                block = []
+        if block or not blocks:
+            pack(block)
+    data = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
     fps = None
     if time_col is not None and header[time_col].lower() != "frame" and len(data) > 1:
-        dt = np.diff(data[:, time_col])
+        dt = np.diff(np.concatenate(times))
         step = float(np.median(dt)) if np.isfinite(dt).all() else math.nan
         if not step > 0:
             raise _fail(path, f"the {header[time_col]!r} column does not increase")
         fps = 1.0 / step
-    return Trajectories(names, data[:, cols], fps)
+    positions = data.reshape(len(data), len(names), 3)
+    return Trajectories(names, positions, fps)
+
+
+def _number(v: str) -> bool:
+    """Whether a CSV cell reads as a number or is empty (a missing joint)."""
+    if not v.strip():
+        return True
+    try:
+        float(v)
+    except ValueError:
+        return False
+    return True
 
 
 def read_trajectories(path: str | os.PathLike) -> dict[str | None, Trajectories]:
