@@ -445,8 +445,9 @@ class Fit:
             res = np.where(self.valid[a:b], res, np.nan)
             yield FitWindow(a, root, rot, res[:, shown], compiled)
 
-    def result(self, motion: Motion, residuals: np.ndarray) -> IKResult:
-        """The `IKResult` of the fitted `motion` and its windows' `residuals`."""
+    def result(self, motion: Motion | None, residuals: np.ndarray) -> IKResult:
+        """The `IKResult` of the fitted `motion` (None where it was written, not kept) and its
+        windows' `residuals`."""
         pairs = [p for p, s in zip(self.pairs, self.seen, strict=True) if s]
         return IKResult(
             motion,
