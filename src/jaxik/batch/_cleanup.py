@@ -335,13 +335,8 @@ class WindowEdits:
         tol: float,
         ik_steps: int,
     ):
-        self.skeleton, self.positions, self.pins, self.n, self.fps = (
-            skeleton,
-            positions,
-            pins,
-            frames,
-            fps,
-        )
+        self.skeleton, self.positions, self.pins = skeleton, positions, pins
+        self.n, self.fps = frames, fps
         self.window, self.overlap, self.ease, self.up = window, overlap, ease, up
         self.tol, self.ik_steps = tol, ik_steps
         self.bones = contact_bones(skeleton)
