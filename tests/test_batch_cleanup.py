@@ -357,6 +357,15 @@ def test_a_cut_between_takes_starts_new_plants_and_each_is_held(tmp_path):
     assert r.converged and r.miss < 1e-5, r.miss
 
 
+def _tiled_clip(folder, sk, m, frames: int):
+    """A library of one clip, `long.bvh`: `m` repeated to `frames` frames."""
+    folder.mkdir()
+    idx = np.arange(frames) % m.num_frames
+    save_bvh(folder / "long.bvh", sk, type(m)(m.pose[idx], m.fps))
+    (clip,) = batch.find_clips(folder)
+    return clip
+
+
 def test_streaming_memory_is_the_chunk_plus_a_few_numbers_a_frame(tmp_path):
     """`Cleanup` streams a BVH file (two passes of chunks, each solved in a window of its
     own) and writes what the whole-clip path writes; its peak numpy memory grows by a few
@@ -370,11 +379,7 @@ def test_streaming_memory_is_the_chunk_plus_a_few_numbers_a_frame(tmp_path):
     job = batch.Cleanup(chunk=512)
     peaks = {}
     for frames in (3000, 6000):
-        lib = tmp_path / f"lib{frames}"
-        lib.mkdir()
-        idx = np.arange(frames) % m.num_frames
-        save_bvh(lib / "long.bvh", sk, type(m)(m.pose[idx], m.fps))
-        (clip,) = batch.find_clips(lib)
+        clip = _tiled_clip(tmp_path / f"lib{frames}", sk, m, frames)
         for how in ("whole", "stream"):
             out = tmp_path / f"{how}{frames}"
             out.mkdir()
@@ -402,11 +407,7 @@ def test_streamed_window_edits_hold_back_a_window_not_the_clip(tmp_path):
     job = batch.Cleanup(chunk=256, method="edit", window=WINDOW)
     peaks = {}
     for frames in (600, 1800):
-        lib = tmp_path / f"lib{frames}"
-        lib.mkdir()
-        idx = np.arange(frames) % m.num_frames
-        save_bvh(lib / "long.bvh", sk, type(m)(m.pose[idx], m.fps))
-        (clip,) = batch.find_clips(lib)
+        clip = _tiled_clip(tmp_path / f"lib{frames}", sk, m, frames)
         tracemalloc.start()
         job.run_clip(job.load(clip), clip, tmp_path / f"out{frames}")
         peaks[frames] = tracemalloc.get_traced_memory()[1]

@@ -304,12 +304,8 @@ def cleanup_clip(
             )
             covered = b
         cleaned = Motion(Pose(out_root, out_rot, trans), motion.fps)
-        converged, runs, compiled = edits.converged, edits.runs, edits.compiled
-    after_pos, _ = fk_frames(skeleton, cleaned.pose)
-    after = foot_skate(skeleton, after_pos, contacts, up.axis)
-    return CleanupResult(
-        cleaned, contacts, pins, before, after, up.height, up.axis, converged, runs, compiled
-    )
+        after_pos, _ = fk_frames(skeleton, cleaned.pose)
+        return edited(skeleton, cleaned, after_pos, contacts, pins, before, up, edits)
 
 
 class WindowEdits:
@@ -395,6 +391,24 @@ class WindowEdits:
             np.asarray(done.root_position, root.dtype)[: stop - s],
             np.asarray(done.rotations, rot.dtype)[: stop - s],
         )
+
+
+def edited(skeleton, motion, after_pos, contacts, pins, before, up, edits) -> CleanupResult:
+    """The result of the window edits (whole or streamed) from the cleaned motion's positions
+    `after_pos`: its skate after, and the edits' figures."""
+    after = foot_skate(skeleton, after_pos, contacts, up.axis)
+    return CleanupResult(
+        motion,
+        contacts,
+        pins,
+        before,
+        after,
+        up.height,
+        up.axis,
+        edits.converged,
+        edits.runs,
+        edits.compiled,
+    )
 
 
 def crossfade(prev_root, prev_rot, new_root, new_rot):

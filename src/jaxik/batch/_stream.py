@@ -14,11 +14,11 @@ from ._cleanup import (
     TOL,
     UP_FRAMES,
     WINDOW,
-    CleanupResult,
     WindowEdits,
     apply_legs,
     check_options,
     crossfade,
+    edited,
     foot_skate,
     held,
     plant_pins,
@@ -132,19 +132,7 @@ def cleanup_stream(
     if pins and not legs_method:
         edits = WindowEdits(sk, positions, pins, n, fps, window, overlap, e, up, tol, ik_steps)
         _edit_stream(edits, again(), path, sk, run, after_cols)
-        after = foot_skate(sk, BoneColumns(n, nb, after_cols), contacts, up.axis)
-        return CleanupResult(
-            None,
-            contacts,
-            pins,
-            before,
-            after,
-            up.height,
-            up.axis,
-            edits.converged,
-            edits.runs,
-            edits.compiled,
-        )
+        return edited(sk, None, BoneColumns(n, nb, after_cols), contacts, pins, before, up, edits)
     margin = 2 * e
     holds = Holds(sk, pins, contacts, n, e) if legs_method else None
     unreachable = 0
@@ -152,10 +140,7 @@ def cleanup_stream(
     kept: list[dict] = []  # the chunks read but not yet written, and the margin before them
 
     def window(w0: int, w1: int, key: str):
-        here = [c for c in kept if c["a"] < w1 and c["b"] > w0]  # as in _edit_stream's frames
-        parts = [c[key][max(w0, c["a"]) - c["a"] : min(w1, c["b"]) - c["a"]] for c in here]
-        parts = [x for x in parts if x is not None and len(x)]
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+        return _span(kept, w0, w1, key)
 
     def solve(c: dict, r_out, q_out) -> None:
         nonlocal unreachable
@@ -197,10 +182,7 @@ def cleanup_stream(
                 if pins:  # on copies: the next chunk's window reads this one's input
                     r, q = r.copy(), q.copy()
                     solve(c, r, q)
-                writer.write(Pose(r, q, c["t"]))
-                p, _ = run(as_float32(q), as_float32(r), as_float32(c["t"]), False)
-                for bone, col in after_cols.items():
-                    col[c["a"] : c["b"]] = p[:, bone]
+                _write(writer, run, after_cols, c["a"], r, q, c["t"])
                 c["done"] = True
                 # the chunks no window still to come reaches
                 kept[:] = [k for k in kept if k["b"] > c["b"] - margin]
@@ -228,14 +210,8 @@ def _edit_stream(edits, chunks, path, sk, run, after_cols) -> None:
     from ..io.bvh import BVHWriter
 
     n = edits.n
-    kept: list[tuple[int, np.ndarray, np.ndarray, np.ndarray | None]] = []  # input not yet done
+    kept: list[dict] = []  # the input not yet written
     out: list = [0, None, None]  # output frames from out[0] on: held back for the next window
-
-    def frames(a: int, b: int, k: int):
-        # only the chunks overlapping a..b: a later one's stop would count from its end
-        here = [c for c in kept if c[0] < b and c[0] + len(c[1]) > a]
-        parts = [c[k][max(a, c[0]) - c[0] : min(b, c[0] + len(c[1])) - c[0]] for c in here]
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     with BVHWriter(path, sk, n, edits.fps) as writer:
 
@@ -244,25 +220,20 @@ def _edit_stream(edits, chunks, path, sk, run, after_cols) -> None:
             if upto <= base:
                 return
             r, q = out[1][: upto - base], out[2][: upto - base]
-            t = None if kept[0][3] is None else frames(base, upto, 3)
-            writer.write(Pose(r, q, t))
-            p, _ = run(as_float32(q), as_float32(r), as_float32(t), False)
-            for bone, col in after_cols.items():
-                col[base:upto] = p[:, bone]
+            t = None if kept[0]["t"] is None else _span(kept, base, upto, "t")
+            _write(writer, run, after_cols, base, r, q, t)
             out[:] = [upto, out[1][upto - base :], out[2][upto - base :]]
-            kept[:] = [c for c in kept if c[0] + len(c[1]) > upto]
+            kept[:] = [c for c in kept if c["b"] > upto]
 
         windows = edits.windows()
-        read = 0
         for a, r, q, t, *_ in chunks:
-            kept.append((a, r, q, t))
-            read = a + len(q)
-            while windows and windows[0][1] <= read:
+            kept.append({"a": a, "b": a + len(q), "r": r, "q": q, "t": t})
+            while windows and windows[0][1] <= a + len(q):
                 s, stop = windows.pop(0)
                 pose = Pose(
-                    frames(s, stop, 1),
-                    frames(s, stop, 2),
-                    None if t is None else frames(s, stop, 3),
+                    _span(kept, s, stop, "r"),
+                    _span(kept, s, stop, "q"),
+                    None if t is None else _span(kept, s, stop, "t"),
                 )
                 new_root, new_rot = edits.solve(s, stop, pose)
                 if out[1] is None:
@@ -273,6 +244,25 @@ def _edit_stream(edits, chunks, path, sk, run, after_cols) -> None:
                     out[1] = np.concatenate([out[1][: s - base], seg[0]])
                     out[2] = np.concatenate([out[2][: s - base], seg[1]])
                 write(windows[0][0] if windows else n)
+
+
+def _span(kept: list[dict], a: int, b: int, key: str):
+    """Frames `a..b` of `key` from the kept chunks (dicts with their first and end frame `a`,
+    `b`), joined. Only the chunks overlapping the range count: a later one's slice stop
+    would count from its end."""
+    here = [c for c in kept if c["a"] < b and c["b"] > a]
+    parts = [c[key][max(a, c["a"]) - c["a"] : min(b, c["b"]) - c["a"]] for c in here]
+    parts = [x for x in parts if x is not None and len(x)]
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
+def _write(writer, run, after_cols: dict, a: int, r, q, t) -> None:
+    """Frames `a..` (root `r`, rotations `q`, translations `t`) written, and the contact
+    bones' positions after them kept for the skate after."""
+    writer.write(Pose(r, q, t))
+    p, _ = run(as_float32(q), as_float32(r), as_float32(t), False)
+    for bone, col in after_cols.items():
+        col[a : a + len(q)] = p[:, bone]
 
 
 class _Length:
