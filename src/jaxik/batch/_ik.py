@@ -27,8 +27,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
-import io
 import math
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import NamedTuple
@@ -36,11 +36,13 @@ from typing import NamedTuple
 import numpy as np
 
 from .. import _npquat
-from .._atomic import atomic_write
+from .._atomic import atomic_file
 from ..pose import Motion, Pose
 from ._engine import Outcome, compilations
 from ._fk import fk_frames
 from ._library import SUFFIXES, Clip, output_name
+from ._scratch import empty, percentile, spans, write_npy_header
+from ._targets import fill_gaps, prepare, size_of
 from ._trajectories import TRAJECTORY_SUFFIXES, Trajectories, match_joints, read_trajectories
 
 __all__ = ["IK", "IKResult", "Fit", "FitWindow", "fit_clip", "initial_pose"]
@@ -50,12 +52,6 @@ SHORT = 32  # clips up to this many frames run in one window of this size
 STEPS = 5  # from the closed-form start, 5 steps give 99.9 % of what 20 do (cross-rig walk)
 REST_WEIGHT = 1e-5
 _EPS = 1e-10  # the pull towards not turning, against unit-weight directions
-
-
-def _size(skeleton) -> float:
-    """The rest pose's largest extent: a length scale that does not depend on which way the
-    rest pose lies."""
-    return float(np.ptp(skeleton.rest_world_positions(), axis=0).max()) or 1.0
 
 
 def _anchors(skeleton, matched: set[int]) -> list[list[int]]:
@@ -96,33 +92,6 @@ def _unit(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(n > 0, x / np.where(n > 0, n, 1.0), 0.0), ok
 
 
-def _filled(skeleton, bones, t: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Targets `t (frames, k, 3)` of `bones` (the bone of each column) with
-    each gap of a bone seen at other frames filled in: its offset from its nearest matched
-    ancestor interpolated linearly over time (held at the ends), in place. Parents come first,
-    so an ancestor's own gaps are already filled."""
-    seen = valid.any(0)
-    column = {b: k for k, b in enumerate(bones)}
-    frames = np.arange(len(t))
-    for k in sorted(range(len(bones)), key=lambda k: bones[k]):
-        b = bones[k]
-        gap = ~valid[:, k]
-        if not seen[k] or not gap.any():
-            continue
-        a = next(
-            (column[a] for a in skeleton.ancestors(b) if a in column and seen[column[a]]), None
-        )
-        base = 0.0 if a is None else t[:, a]
-        rel = t[:, k] - base
-        ok = valid[:, k] & (True if a is None else np.isfinite(t[:, a]).all(-1))
-        if not ok.any():
-            continue
-        for c in range(3):
-            rel[gap, c] = np.interp(frames[gap], frames[ok], rel[ok, c])
-        t[gap, k] = (rel + base)[gap]
-    return t
-
-
 def initial_pose(skeleton, targets: np.ndarray) -> Pose:
     """The closed-form start of the fit (stage 1 above) for `targets (frames, bones, 3)`, NaN
     where a bone has no target at a frame. numpy float64, no compilation.
@@ -133,7 +102,7 @@ def initial_pose(skeleton, targets: np.ndarray) -> Pose:
     t = np.asarray(targets, np.float64)
     valid = np.isfinite(t).all(-1)
     if not valid.all() and valid.any():
-        t = _filled(skeleton, range(skeleton.num_bones), t.copy(), valid)
+        t = fill_gaps(skeleton, list(range(skeleton.num_bones)), t.copy(), valid)
     return _closed_form(skeleton, t)
 
 
@@ -147,7 +116,7 @@ def _closed_form(skeleton, t: np.ndarray) -> Pose:
     rest_rot, rest_pos = skeleton.rest_world()
     local_rest = _npquat.normalize(np.asarray(skeleton.rest_rotations, np.float64))
     off = np.asarray(skeleton.offsets, np.float64)
-    size = _size(skeleton)
+    size = size_of(skeleton)
     anchors = _anchors(skeleton, matched)
 
     # the root: the rigid motion carrying the rest pose's matched bones onto the targets
@@ -231,44 +200,43 @@ class IKResult:
     windows: int
     compiled: int
 
+    # a chunk of frames at a time: the residuals of a long take may be a scratch file's map
     def rms(self) -> float:
-        r = self.residuals[np.isfinite(self.residuals)]
-        return float(np.sqrt(np.mean(r * r))) if r.size else 0.0
+        count, total = 0, 0.0
+        for a, b in spans(len(self.residuals)):
+            r = self.residuals[a:b]
+            r = r[np.isfinite(r)]
+            count, total = count + r.size, total + float(np.sum(r * r))
+        return math.sqrt(total / count) if count else 0.0
 
     def max(self) -> float:
-        r = self.residuals[np.isfinite(self.residuals)]
-        return float(r.max()) if r.size else 0.0
+        return float(self.joint_max().max(initial=0.0))
+
+    def joint_max(self) -> np.ndarray:
+        """Per joint, its largest finite residual (-1 where it has none)."""
+        worst = np.full(self.residuals.shape[1], -1.0)
+        for a, b in spans(len(self.residuals)):
+            r = self.residuals[a:b]
+            worst = np.maximum(worst, np.where(np.isfinite(r), r, -1.0).max(0, initial=-1.0))
+        return worst
+
+    def p95(self) -> float:
+        """The 95th percentile of the finite residuals (0 when none is)."""
+        p = percentile(self.residuals, 95)
+        return 0.0 if math.isnan(p) else p
+
+    def measured(self) -> int:
+        """How many residuals are finite (joint frames fitted)."""
+        return sum(
+            int(np.isfinite(self.residuals[a:b]).sum()) for a, b in spans(len(self.residuals))
+        )
 
     def frames_over(self, tol: float) -> int:
         """Frames where some joint is further than `tol` (skeleton units) from its target."""
-        return int((np.nan_to_num(self.residuals, nan=0.0) > tol).any(1).sum())
-
-
-def _segments(skeleton, bones: list[int]) -> list[tuple[int, int]]:
-    """Pairs (matched bone, its nearest matched ancestor)."""
-    chosen = set(bones)
-    out = []
-    for b in bones:
-        for a in skeleton.ancestors(b):
-            if a in chosen:
-                out.append((a, b))
-                break
-    return out
-
-
-def _lengths(skeleton, targets: np.ndarray, bones, pairs) -> tuple[np.ndarray, np.ndarray]:
-    """Per segment, its rest length and its median length in `targets (frames, k, 3)` of
-    `bones` (the bone of each column)."""
-    rest = skeleton.rest_world_positions()
-    column = {b: k for k, b in enumerate(bones)}
-    r = np.asarray([np.linalg.norm(rest[b] - rest[a]) for a, b in pairs])
-    m = np.full(len(pairs), np.nan)
-    with np.errstate(all="ignore"):
-        for k, (a, b) in enumerate(pairs):  # a segment at a time: no copy of every target
-            d = np.linalg.norm(targets[:, column[b]] - targets[:, column[a]], axis=-1)
-            if np.isfinite(d).any():
-                m[k] = np.nanmedian(d)
-    return r, m
+        return sum(
+            int((np.nan_to_num(self.residuals[a:b], nan=0.0) > tol).any(1).sum())
+            for a, b in spans(len(self.residuals))
+        )
 
 
 def fit_clip(
@@ -322,9 +290,10 @@ class FitWindow(NamedTuple):
 class Fit:
     """A clip's fit prepared: joints matched, the scale found, the targets scaled and their
     gaps filled for the start, the whole clip's only state (a float64 position and a flag per
-    joint and frame). `windows()` then fits the clip a window at a time, so that a
-    long take's fit, start and residual FK are never held whole (`batch ik` writes each
-    window as it comes); `fit_clip` collects them.
+    joint and frame, in scratch files in `scratch` when large: `jaxik.batch._scratch`).
+    `windows()` then fits the clip a window at a time, so that a long take's fit, start and
+    residual FK are never held whole (`batch ik` writes each window as it comes); `fit_clip`
+    collects them.
 
     **Attributes:** `pairs` (joint index, bone) used, `ignored` joint names, `scale`, `size`,
     `mismatch`, `fps`, `num_frames`, `windows_done`, `compiled` (as in `IKResult`)."""
@@ -338,50 +307,25 @@ class Fit:
         scale=1.0,
         fps=None,
         source: str = "trajectories",
+        scratch=None,
     ):
         pairs, ignored = match_joints(skeleton, trajectories.names, mapping, source)
         n = trajectories.num_frames
         if n == 0:
             raise ValueError(f"{source}: no frames")
+        bones = [b for _, b in pairs]
+        prepared = prepare(
+            skeleton, trajectories.positions, [j for j, _ in pairs], bones, scale, source, scratch
+        )
         # A joint never seen stays a target, off at every frame: clips of a library that lack
         # a joint here and there share one program. It is reported with the unmatched ones.
-        # float64 whatever the input's precision (float32 from `fk_frames`), as the fit's
-        # numpy stages compute
-        raw = np.asarray(trajectories.positions[:, [j for j, _ in pairs]], np.float64)
-        valid = np.isfinite(raw).all(-1)
-        seen = valid.any(0)
+        seen = prepared.seen
         ignored += [trajectories.names[j] for k, (j, _) in enumerate(pairs) if not seen[k]]
-        if not seen.any():
-            raise ValueError(f"{source}: no matched joint has a finite position at any frame")
-        bones = [b for _, b in pairs]
-        segs = _segments(skeleton, bones)
-        rest_len, traj_len = _lengths(skeleton, raw, bones, segs)
-        size = _size(skeleton)
-        use = (rest_len > 1e-6 * size) & np.isfinite(traj_len) & (traj_len > 0)
-        if scale == "auto":
-            if not use.any():
-                raise ValueError(
-                    f"{source}: scale 'auto' needs two matched joints on one branch of the "
-                    "skeleton at some distance; give the scale"
-                )
-            factor = float(np.median(rest_len[use] / traj_len[use]))
-        else:
-            factor = float(scale)
-            if not (math.isfinite(factor) and factor > 0):
-                raise ValueError(f"scale must be a positive number or 'auto', got {scale!r}")
-        self.mismatch = (
-            float(np.max(np.abs(factor * traj_len[use] / rest_len[use] - 1.0)))
-            if use.any()
-            else 0.0
-        )
-        scaled = raw  # a copy (fancy indexing): scaled and filled in place
-        scaled *= factor
-        if not valid.all():
-            scaled = _filled(skeleton, bones, scaled, valid)
         self.skeleton, self.pairs, self.names = skeleton, pairs, trajectories.names
         self.bones, self.seen, self.ignored = bones, seen, tuple(ignored)
-        self.targets, self.valid = scaled, valid  # filled where not valid
-        self.scale, self.size, self.num_frames = factor, size, n
+        self.targets, self.valid = prepared.targets, prepared.valid  # filled where not valid
+        self.scale, self.mismatch = prepared.scale, prepared.mismatch
+        self.size, self.num_frames = size_of(skeleton), n
         self.fps = trajectories.fps or fps or 30.0
         self.windows_done = self.compiled = 0
 
@@ -463,10 +407,17 @@ class Fit:
         )
 
 
-def _npz_bytes(**arrays) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return buf.getvalue()
+def _save_residuals(path: Path, r: IKResult) -> None:
+    """`residuals (frames, joints)` float32, `joints`, `bones`: an `.npz` written atomically,
+    the residuals a chunk at a time."""
+    with atomic_file(path, "residuals") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as zf:
+        with zf.open("residuals.npy", "w", force_zip64=True) as member:
+            write_npy_header(member, r.residuals.shape, "<f4")
+            for a, b in spans(len(r.residuals)):
+                member.write(np.ascontiguousarray(r.residuals[a:b], "<f4").data)
+        for key, value in (("joints", r.joints), ("bones", r.bones)):
+            with zf.open(f"{key}.npy", "w") as member:
+                np.lib.format.write_array(member, np.asarray(value))
 
 
 # windows in this process whose solve compiled (a rig's first, or a new joint set)
@@ -534,7 +485,8 @@ class IK:
         )
 
     def load(self, clip: Clip):
-        return read_trajectories(clip.path)
+        """The clip itself: `run_clip` reads it, its scratch files beside the outputs."""
+        return clip
 
     def settings(self) -> dict:
         sk = self.skeleton
@@ -547,38 +499,31 @@ class IK:
         from ..io import BVHWriter
 
         sk = self.skeleton
+        if isinstance(trajectories, Clip):
+            trajectories = read_trajectories(trajectories.path, scratch=out_dir)
         several = len(trajectories) > 1
         outputs, frames, motions = [], 0, []
         metrics = {"joint frames": 0.0, "frames off": 0.0}
         opts = {k: self.options[k] for k in ("mapping", "scale", "fps")}
         solve = {k: self.options[k] for k in ("window", "steps", "rest_weight")}
         for name, traj in trajectories.items():
-            fit = Fit(sk, traj, source=clip.rel, **opts)
             rel = output_name(clip.rel, name if several else None, ".bvh")
             res_rel = output_name(clip.rel, name if several else None, ".residuals.npz")
             for target in (rel, res_rel):
                 (Path(out_dir) / target).parent.mkdir(parents=True, exist_ok=True)
-            residuals = []  # the whole clip's only output held: a float per joint and frame
+            fit = Fit(sk, traj, source=clip.rel, scratch=out_dir, **opts)
+            residuals = empty((fit.num_frames, int(fit.seen.sum())), np.float64, out_dir)
             with BVHWriter(Path(out_dir) / rel, sk, fit.num_frames, fit.fps) as writer:
                 for w in fit.windows(**solve):
                     writer.write(_with_offsets(sk, Pose(w.root, w.rotations)))
-                    residuals.append(w.residuals)
-            r = fit.result(None, np.concatenate(residuals))
-            del fit, residuals  # the targets, before the figures' temporaries
+                    residuals[w.start : w.start + len(w.residuals)] = w.residuals
+            r = fit.result(None, residuals)
+            del fit  # the targets, before the figures
             _COMPILED[0] += r.compiled
-            atomic_write(
-                Path(out_dir) / res_rel,
-                _npz_bytes(
-                    residuals=r.residuals.astype(np.float32),
-                    joints=np.asarray(r.joints),
-                    bones=np.asarray(r.bones),
-                ),
-                "residuals",
-            )
+            _save_residuals(Path(out_dir) / res_rel, r)
             outputs += [rel, res_rel]
             frames += traj.num_frames
-            finite = r.residuals[np.isfinite(r.residuals)]
-            worst = np.nan_to_num(r.residuals, nan=-1.0).max(0)
+            worst = r.joint_max()
             off = r.frames_over(self.tol * r.size)
             motions.append(
                 {
@@ -590,9 +535,7 @@ class IK:
                     "length_mismatch": round(r.mismatch, 6),
                     "size": round(r.size, 6),
                     "residual_rms": round(r.rms(), 6),
-                    "residual_p95": round(float(np.percentile(finite, 95)), 6)
-                    if finite.size
-                    else 0.0,
+                    "residual_p95": round(r.p95(), 6),
                     "residual_max": round(r.max(), 6),
                     "residual_max_sizes": round(r.max() / r.size, 6),
                     "worst_joint": r.joints[int(worst.argmax())],
@@ -601,7 +544,7 @@ class IK:
                     "windows_compiled": r.compiled,
                 }
             )
-            metrics["joint frames"] += float(finite.size)
+            metrics["joint frames"] += float(r.measured())
             metrics["frames off"] += off
             metrics["max residual (sizes)"] = max(
                 metrics.get("max residual (sizes)", 0.0), r.max() / r.size

@@ -10,11 +10,14 @@ import io
 import math
 import os
 import re
+import tempfile
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
+
+from . import _scratch
 
 __all__ = ["Trajectories", "read_trajectories", "match_joints", "TRAJECTORY_SUFFIXES"]
 
@@ -29,8 +32,9 @@ class Trajectories:
     """Named joint positions over a clip.
 
     - `names`: one name per joint.
-    - `positions`: `(frames, joints, 3)` float64; NaN where a joint is missing at a frame
-      (an occluded keypoint): such a frame's fit leaves that joint out.
+    - `positions`: `(frames, joints, 3)` float64 (float32 where a file's float32 array is
+      mapped in place); NaN where a joint is missing at a frame (an occluded keypoint): such
+      a frame's fit leaves that joint out.
     - `fps`: frames per second, `None` when the file does not say.
     """
 
@@ -63,11 +67,14 @@ def _fps(value, path) -> float | None:
     return fps
 
 
-def _npz(path: Path) -> Trajectories:
-    raw = path.read_bytes()  # one read: the file may change under a resumed run
+def _npz(path: Path, scratch) -> Trajectories:
+    big = path.stat().st_size > _scratch.LIMIT
     try:
-        data = np.load(io.BytesIO(raw), allow_pickle=False)
-        arrays = {k: data[k] for k in data.files}
+        if big:  # mapped in place, or streamed into a scratch file: never read whole
+            arrays = _npz_members(path, scratch)
+        else:  # one read: the file may change under a resumed run
+            data = np.load(io.BytesIO(path.read_bytes()), allow_pickle=False)
+            arrays = {k: data[k] for k in data.files}
     except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
         msg = str(e)
         if "allow_pickle" in msg or "Object arrays" in msg:
@@ -75,7 +82,7 @@ def _npz(path: Path) -> Trajectories:
         raise _fail(path, f"not a readable .npz of joint positions: {msg}") from None
     fps = _fps(arrays.pop("fps", None), path)
     if "positions" in arrays:
-        pos = np.asarray(arrays["positions"])
+        pos = arrays["positions"]
         key = next((k for k in _NAME_KEYS if k in arrays), None)
         if key is None:
             raise _fail(path, f"'positions' needs the joints' names beside it ({_NAME_KEYS})")
@@ -86,9 +93,11 @@ def _npz(path: Path) -> Trajectories:
                 f"'positions' must be (frames, {len(names)} joints, 3) for the "
                 f"{len(names)} names in {key!r}, got {pos.shape}",
             )
+        _numbers(pos, path)
+        if not (isinstance(pos, np.memmap) and pos.dtype in (np.float32, np.float64)):
+            pos = _float64(pos, scratch)
     else:
-        joints = {k: np.asarray(v) for k, v in arrays.items() if np.asarray(v).ndim == 2}
-        joints = {k: v for k, v in joints.items() if v.shape[1] == 3}
+        joints = {k: v for k, v in arrays.items() if v.ndim == 2 and v.shape[1] == 3}
         if not joints:
             raise _fail(
                 path,
@@ -99,10 +108,75 @@ def _npz(path: Path) -> Trajectories:
         if len(lengths) > 1:
             raise _fail(path, f"the joints' arrays have different frame counts {sorted(lengths)}")
         names = tuple(joints)
-        pos = np.stack([joints[n] for n in names], axis=1)
-    if not np.issubdtype(pos.dtype, np.number):
-        raise _fail(path, f"positions are {pos.dtype}, not numbers")
-    return Trajectories(names, np.asarray(pos, np.float64), fps)
+        for v in joints.values():
+            _numbers(v, path)
+        n = lengths.pop()
+        pos = _scratch.empty((n, len(names), 3), np.float64, scratch)
+        for a, b in _scratch.spans(n):
+            for k, v in enumerate(joints.values()):
+                pos[a:b, k] = v[a:b]
+    return Trajectories(names, pos, fps)
+
+
+def _numbers(a: np.ndarray, path) -> None:
+    if not np.issubdtype(a.dtype, np.number):
+        raise _fail(path, f"positions are {a.dtype}, not numbers")
+
+
+def _float64(a: np.ndarray, scratch) -> np.ndarray:
+    """`a` as float64, copied a chunk at a time into a scratch array when large."""
+    if a.dtype == np.float64 and not isinstance(a, np.memmap):
+        return a
+    out = _scratch.empty(a.shape, np.float64, scratch)
+    for s, e in _scratch.spans(len(a)):
+        out[s:e] = a[s:e]
+    return out
+
+
+def _npz_members(path: Path, scratch) -> dict[str, np.ndarray]:
+    """A large `.npz`'s arrays without reading them whole: a member stored uncompressed (as
+    `np.savez` and `batch fk` write) mapped where it lies in the file, a compressed one
+    decompressed into a scratch file (or read, when small)."""
+    out = {}
+    with zipfile.ZipFile(path) as zf, open(path, "rb") as raw:
+        for info in zf.infolist():
+            key = info.filename.removesuffix(".npy")
+            with zf.open(info) as member:
+                version = np.lib.format.read_magic(member)
+                read = (
+                    np.lib.format.read_array_header_1_0
+                    if version == (1, 0)
+                    else np.lib.format.read_array_header_2_0
+                )
+                shape, fortran, dtype = read(member)
+                if dtype.hasobject:
+                    raise ValueError("Object arrays cannot be loaded when allow_pickle=False")
+                shape = tuple(shape)
+                nbytes = math.prod(shape) * dtype.itemsize
+                if info.compress_type == zipfile.ZIP_STORED and nbytes:
+                    raw.seek(info.header_offset + 26)
+                    name_len, extra_len = np.frombuffer(raw.read(4), "<u2")
+                    start = info.header_offset + 30 + int(name_len) + int(extra_len)
+                    out[key] = np.memmap(
+                        path,
+                        dtype,
+                        "r",
+                        offset=start + member.tell(),
+                        shape=shape,
+                        order="F" if fortran else "C",
+                    )
+                    continue
+                stored = shape[::-1] if fortran else shape
+                a = _scratch.empty(stored, dtype, scratch)
+                flat = a.reshape(-1).view(np.uint8)
+                done = 0
+                while done < nbytes:
+                    got = member.readinto(memoryview(flat[done : done + (16 << 20)]))
+                    if not got:
+                        raise EOFError(f"member {info.filename!r} ends early")
+                    done += got
+                out[key] = a.T if fortran else a
+    return out
 
 
 _CSV_BLOCK = 1024  # rows parsed (a Python float a cell) before they are packed into an array
@@ -115,9 +189,10 @@ def _data_rows(reader):
             yield reader.line_num, r
 
 
-def _csv(path: Path) -> Trajectories:
+def _csv(path: Path, scratch) -> Trajectories:
     # Read as a stream of records, packed into arrays a block at a time: a long take's text
-    # and per-cell Python objects (about 10x its array) are never held whole.
+    # and per-cell Python objects (about 10x its array) are never held whole, and past
+    # `LIMIT` bytes the blocks go to a scratch file mapped at the end.
     with open(path, encoding="utf-8-sig", errors="replace", newline="") as f:
         rows = _data_rows(csv.reader(f))
         first = next(rows, None)
@@ -155,14 +230,14 @@ def _csv(path: Path) -> Trajectories:
         if not joints:
             raise _fail(path, f"line {header_line}: no joint columns")
         names = tuple(joints)
-        keep = [joints[n][a] for n in names for a in "xyz"]
-        blocks, times, block = [], [], []
+        # the coordinates, then the time column (if any) as the last column
+        keep = [joints[n][a] for n in names for a in "xyz"] + [time_col] * (time_col is not None)
+        blocks, block = [], []
+        spool = _Spool(scratch)
 
         def pack(rows) -> None:
             a = np.asarray(rows, np.float64).reshape(len(rows), len(header))
-            blocks.append(a[:, keep])
-            if time_col is not None:
-                times.append(a[:, time_col].copy())  # not a view holding the block
+            spool.add(blocks, np.ascontiguousarray(a[:, keep]))
 
         for line, r in rows:
             if len(r) != len(header):
@@ -175,18 +250,49 @@ def _csv(path: Path) -> Trajectories:
             if len(block) == _CSV_BLOCK:
                 pack(block)
                 block = []
-        if block or not blocks:
+        if block or not spool.rows:
             pack(block)
-    data = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
-    fps = None
-    if time_col is not None and header[time_col].lower() != "frame" and len(data) > 1:
-        dt = np.diff(np.concatenate(times))
-        step = float(np.median(dt)) if np.isfinite(dt).all() else math.nan
+    data = spool.array(blocks, len(keep))
+    n, fps = len(data), None
+    if time_col is not None and header[time_col].lower() != "frame" and n > 1:
+        times, dt = data[:, -1], _scratch.empty((n - 1,), np.float64, scratch)
+        for a, b in _scratch.spans(n - 1):
+            dt[a:b] = times[a + 1 : b + 1] - times[a:b]
+        finite = all(np.isfinite(dt[a:b]).all() for a, b in _scratch.spans(n - 1))
+        step = _scratch.nanmedian(dt) if finite else math.nan
         if not step > 0:
             raise _fail(path, f"the {header[time_col]!r} column does not increase")
         fps = 1.0 / step
-    positions = data.reshape(len(data), len(names), 3)
+    positions = data[:, : 3 * len(names)].reshape(n, len(names), 3)
     return Trajectories(names, positions, fps)
+
+
+class _Spool:
+    """Blocks of rows kept in a list until they pass `LIMIT` bytes, then appended to a
+    scratch file, which `array` maps."""
+
+    def __init__(self, folder):
+        self.folder, self.file, self.rows, self.nbytes = folder, None, 0, 0
+
+    def add(self, blocks: list, a: np.ndarray) -> None:
+        self.rows += len(a)
+        self.nbytes += a.nbytes
+        if self.file is None and self.nbytes > _scratch.LIMIT:
+            self.file = tempfile.TemporaryFile(dir=self.folder, prefix=".jaxik-scratch-")
+            for b in blocks:
+                self.file.write(b.data)
+            blocks.clear()
+        if self.file is not None:
+            self.file.write(a.data)
+        else:
+            blocks.append(a)
+
+    def array(self, blocks: list, columns: int) -> np.ndarray:
+        if self.file is None:
+            return blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+        with self.file:
+            self.file.flush()
+            return np.memmap(self.file, np.float64, "r", shape=(self.rows, columns))
 
 
 def _number(v: str) -> bool:
@@ -200,7 +306,9 @@ def _number(v: str) -> bool:
     return True
 
 
-def read_trajectories(path: str | os.PathLike) -> dict[str | None, Trajectories]:
+def read_trajectories(
+    path: str | os.PathLike, scratch: str | os.PathLike | None = None
+) -> dict[str | None, Trajectories]:
     """The joint trajectories in a file, by animation (`None` for a file of one clip).
 
     - `.npz`: `positions (frames, joints, 3)` with the joints' `names` (or `joints`, or
@@ -212,19 +320,24 @@ def read_trajectories(path: str | os.PathLike) -> dict[str | None, Trajectories]
     - `.bvh`, `.ikf`, `.gltf`, `.glb`: every bone's world positions over each animation
       (another rig's joints).
 
+    A long take's positions are not held in memory: a large `.npz` member stored
+    uncompressed is mapped where it lies, and the other sources are written into scratch
+    files in `scratch` (default: the system's temporary folder) once they pass
+    `jaxik.batch._scratch.LIMIT` bytes; the arrays are then memory maps.
+
     **Raises:** `ValueError` naming the file (and the line, for CSV) and what is wrong.
     """
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".npz":
-        return {None: _npz(path)}
+        return {None: _npz(path, scratch)}
     if suffix == ".csv":
-        return {None: _csv(path)}
+        return {None: _csv(path, scratch)}
     from ..io import load_character
     from ._fk import fk_frames
 
     if suffix == ".bvh":
-        return {None: _bvh(path)}
+        return {None: _bvh(path, scratch)}
     character = load_character(path)
     if not character.animations:
         raise _fail(path, "has no motion, only a rest pose")
@@ -239,7 +352,7 @@ def read_trajectories(path: str | os.PathLike) -> dict[str | None, Trajectories]
     return out
 
 
-def _bvh(path: Path) -> Trajectories:
+def _bvh(path: Path, scratch) -> Trajectories:
     """A BVH file's bones' world positions, read and computed a chunk at a time (`iter_bvh`,
     the chunked FK): the positions of `load_bvh` and `fk_frames`, without the clip's pose
     held whole."""
@@ -251,7 +364,7 @@ def _bvh(path: Path) -> Trajectories:
     if n == 0:
         raise _fail(path, "has no motion, only a rest pose")
     run = ChunkedFK(sk, n, CHUNK)
-    pos = np.empty((n, sk.num_bones, 3))
+    pos = _scratch.empty((n, sk.num_bones, 3), np.float64, scratch)
     a = 0
     for root, rot, trans in clip.arrays():
         p, _ = run(as_float32(rot), as_float32(root), as_float32(trans), False)

@@ -1,0 +1,149 @@
+"""One long take through `batch ik`: peak resident memory and time with the per-frame arrays
+in scratch files (the default past 32 MiB) against the same fit held in memory, both timed
+in this run, each in a fresh process as a user starts it.
+
+    python -m benchmarks.bench_ik_long [--frames 108000] [--csv]
+
+The take is CMU 01_01 on 22 joints (the LAFAN1 joint set), tiled to `--frames` frames, its
+FK'd joint positions with noise and 5 % of the joints missing, written as `batch fk` writes
+positions (float32, an uncompressed `.npz`); `--csv` adds the same take as a CSV. A short
+take of 1,000 frames gives each configuration's fixed cost (JAX, the compiled fit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jaxik import batch
+from jaxik.io import load_bvh, save_bvh
+
+from .bench_batch import BVH, SOURCES, rig22
+
+# Resident memory is sampled every 20 ms from /proc: anonymous pages (what only swap could
+# page out) apart from file pages (the maps, which the system drops or writes back as it needs).
+_RUN = """
+import json, resource, sys, threading, time
+peak = {{"RssAnon": 0, "RssFile": 0}}
+def sample():
+    while True:
+        for line in open("/proc/self/status"):
+            key = line.split(":")[0]
+            if key in peak:
+                peak[key] = max(peak[key], int(line.split()[1]))
+        time.sleep(0.02)
+threading.Thread(target=sample, daemon=True).start()
+import jaxik.batch._scratch as scratch
+from jaxik import batch
+from jaxik.io import load_bvh, save_bvh
+if {memory}:
+    scratch.LIMIT = 1 << 62  # every array in memory: the baseline
+sk = load_bvh({rig!r})[0]
+t0 = time.perf_counter()
+s = batch.run(batch.IK(sk), {inp!r}, {out!r})
+sec = time.perf_counter() - t0
+time.sleep(0.05)
+rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+anon, files = peak["RssAnon"] / 1024, peak["RssFile"] / 1024
+print(json.dumps([sec, s.frames, rss, anon, files, len(s.failed), s.metrics]))
+"""
+
+
+def run(rig: Path, inp: Path, out: Path, memory: bool) -> dict:
+    code = _RUN.format(memory=memory, rig=str(rig), inp=str(inp), out=str(out))
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if done.returncode:
+        raise SystemExit(done.stderr[-3000:])
+    sec, frames, rss, anon, files, failed, metrics = json.loads(done.stdout.splitlines()[-1])
+    if failed:
+        raise SystemExit(f"{inp}: the fit failed")
+    return {
+        "seconds": sec,
+        "frames": frames,
+        "peak_rss_mb": rss,
+        "peak_anon_mb": anon,
+        "peak_file_mb": files,
+        "metrics": metrics,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=108_000, help="the long take (1 h at 30 fps)")
+    ap.add_argument("--csv", action="store_true", help="also the take as a CSV")
+    ap.add_argument("--json", type=Path, help="also write the figures here")
+    args = ap.parse_args()
+    if not (BVH / SOURCES[0]).exists():
+        raise SystemExit(f"needs {BVH / SOURCES[0]} (the shared data folder)")
+    sk, m = rig22(*load_bvh(BVH / SOURCES[0]))
+    pos = np.asarray(batch.fk_frames(sk, m.pose)[0], np.float64)
+    size = float(np.ptp(sk.rest_world_positions(), axis=0).max())
+    tmp = Path(tempfile.mkdtemp(prefix="jaxik-ik-long-"))
+    figures: dict = {
+        "machine": platform.processor() or platform.machine(),
+        "jax": jax.__version__,
+        "joints": sk.num_bones,
+    }
+    try:
+        rig = tmp / "rig22.bvh"
+        save_bvh(rig, sk, m[:1])
+        rng = np.random.default_rng(7)
+        cases = [("short", "npz", 1000), ("long", "npz", args.frames)]
+        cases += [("long", "csv", args.frames)] if args.csv else []
+        for label, fmt, n in cases:
+            folder = tmp / f"{label}-{fmt}"
+            folder.mkdir()
+            noise = rng.normal(scale=0.003 * size, size=(n, *pos.shape[1:]))
+            p = pos[np.arange(n) % len(pos)] + noise
+            p[rng.random(p.shape[:2]) < 0.05] = np.nan
+            if fmt == "npz":
+                np.savez(
+                    folder / "take.npz",
+                    positions=p.astype(np.float32),
+                    names=np.asarray(sk.names),
+                    fps=30.0,
+                )
+            else:
+                cols = ",".join(f"{j}.{a}" for j in sk.names for a in "xyz")
+                flat = p.reshape(n, -1)
+                np.savetxt(folder / "take.csv", flat, delimiter=",", header=cols, comments="")
+            del p, noise
+            for memory in (True, False):
+                key = f"{label} {fmt}, {'in memory' if memory else 'scratch files'}"
+                out = tmp / f"out-{label}-{fmt}-{memory}"
+                r = run(rig, folder, out, memory)
+                figures[key] = r
+                print(
+                    f"{key}: {r['frames']:,} frames in {r['seconds']:.1f} s "
+                    f"({r['frames'] / r['seconds']:,.0f} frames/s), peak anonymous "
+                    f"{r['peak_anon_mb']:.0f} MB, file pages {r['peak_file_mb']:.0f} MB, "
+                    f"RSS {r['peak_rss_mb']:.0f} MB",
+                    flush=True,
+                )
+                shutil.rmtree(out)
+        for fmt in ("npz", "csv")[: 1 + args.csv]:
+            for how in ("in memory", "scratch files"):
+                grow = (
+                    figures[f"long {fmt}, {how}"]["peak_anon_mb"]
+                    - figures[f"short npz, {how}"]["peak_anon_mb"]
+                )
+                per = grow * 2**20 / (args.frames - 1000)
+                figures[f"anonymous growth, {fmt}, {how}"] = per
+                print(f"{fmt}, {how}: anonymous peak grows {grow:.0f} MB, {per:.0f} bytes a frame")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=1))
+
+
+if __name__ == "__main__":
+    main()
