@@ -11,7 +11,7 @@ import pytest
 
 from conftest import shared_bvh_files, shared_file
 from jaxik.io import FormatError
-from jaxik.io.ikf import IKF_MAGIC, load_ikf, save_ikf
+from jaxik.io.ikf import IKF_MAGIC, iter_ikf, load_ikf, save_ikf
 from jaxik.io.ikm import IKM_MAGIC, load_ikm, save_ikm
 from jaxik.mesh import Mesh, capsules
 from jaxik.pose import Motion, Pose
@@ -342,10 +342,19 @@ def _ikf_bone0_offset() -> int:
         ("parent", r"bones\[0\]\.parent, byte offset 54: parent index 5 out of range"),
         ("child_list", r"children\.indices\[0\].*children of bone 'root'"),
         ("nan_key", r"keys\[1\]\.bones\[0\]\.displacement.*non-finite"),
+        ("nan_time", r"keys\[2\]\.time.*non-finite time"),
+        ("norm", r"keys\[2\]\.bones\[1\]\.rotation.*has norm 2, not 1"),
+        ("order", r"keys\[2\]\.time.*not strictly increasing"),
+        # a late key's non-finite displacement comes before an earlier key's bad norm
+        ("precedence", r"keys\[2\]\.bones\[0\]\.displacement.*non-finite"),
         ("trailing", r"field end.*4 unexpected trailing bytes"),
     ],
 )
-def test_corrupted_ikf_raises_format_error(tmp_path, ikf_bytes, case, match):
+def test_corrupted_ikf_raises_format_error(tmp_path, ikf_bytes, case, match, monkeypatch):
+    """Each corruption named by its field and byte offset, by `load_ikf` and by the chunked
+    reader (`iter_ikf`, checking one key at a time) alike, with the same message."""
+    # internal: the chunked reader checks keys one at a time, so every check crosses chunks
+    monkeypatch.setattr("jaxik.io.ikf._CHECK_KEYS", 1)
     d = bytearray(ikf_bytes)
     b0 = _ikf_bone0_offset()
     name_len = struct.unpack_from("<H", d, b0)[0]
@@ -375,6 +384,16 @@ def test_corrupted_ikf_raises_format_error(tmp_path, ikf_bytes, case, match):
     elif case == "nan_key":
         per = (1 + 7 * 3) * 8
         struct.pack_into("<d", d, len(d) - 2 * per + 8, float("nan"))
+    elif case in ("nan_time", "order"):
+        per = (1 + 7 * 3) * 8
+        struct.pack_into("<d", d, len(d) - per, float("nan") if case == "nan_time" else 0.05)
+    elif case in ("norm", "precedence"):
+        per = (1 + 7 * 3) * 8
+        key = 1 if case == "precedence" else 2
+        rot = len(d) - (3 - key) * per + 8 * (1 + 7 * 1 + 3)  # bone 1's quaternion w
+        struct.pack_into("<d", d, rot, 2.0 * struct.unpack_from("<d", d, rot)[0])
+        if case == "precedence":
+            struct.pack_into("<d", d, len(d) - per + 8, float("inf"))
     elif case == "trailing":
         d += b"\0\0\0\0"
     p = tmp_path / "bad.ikf"
@@ -382,6 +401,47 @@ def test_corrupted_ikf_raises_format_error(tmp_path, ikf_bytes, case, match):
     with pytest.raises(FormatError, match=match) as err:
         load_ikf(p)
     assert str(p) in str(err.value)
+    with pytest.raises(FormatError) as chunked:
+        iter_ikf(p, 1)
+    assert str(chunked.value) == str(err.value)
+
+
+@pytest.mark.parametrize("variant", ["float64", "float32", "left-handed", "uneven"])
+@pytest.mark.parametrize("chunk", [1, 2, 50])
+def test_chunks_of_an_ikf_file_are_load_ikfs_motion(tmp_path, variant, chunk):
+    """`iter_ikf`'s chunks, concatenated, are `load_ikf`'s motion bit for bit (root,
+    rotations, translations) with its skeleton, rate and animation name: in either precision,
+    mirrored from a left-handed file, and resampled from uneven key times."""
+    rng = np.random.default_rng(2)
+    sk, _ = _small()
+    n = 7
+    rot = rng.normal(size=(n, 3, 4))
+    rot /= np.linalg.norm(rot, axis=-1, keepdims=True)
+    trans = np.asarray(sk.offsets) + rng.normal(size=(n, 3, 3)) * 0.1
+    mo = Motion(Pose(rng.normal(size=(n, 3)), rot, trans), 10.0)
+    if variant == "float32":
+        sk = Skeleton(sk.names, sk.parents, np.asarray(sk.offsets, np.float32))
+        mo = Motion(mo.pose.astype(np.float32), mo.fps)
+    p = save_ikf(tmp_path / "t.ikf", sk, mo, animation_name="walk")
+    data = bytearray(p.read_bytes())
+    size = 4 if variant == "float32" else 8
+    if variant == "left-handed":
+        data[18] = 1
+    if variant == "uneven":  # the last key 0.3 s late
+        per = (1 + 7 * 3) * size
+        struct.pack_into("<d", data, len(data) - per, 0.9)
+    p.write_bytes(bytes(data))
+    want = load_ikf(p)
+    got = iter_ikf(p, chunk)
+    assert got.animation == "walk" and got.fps == want.motion.fps
+    assert got.num_frames == want.motion.num_frames == (10 if variant == "uneven" else n)
+    np.testing.assert_array_equal(got.skeleton.offsets, want.skeleton.offsets)
+    np.testing.assert_array_equal(got.skeleton.rest_rotations, want.skeleton.rest_rotations)
+    parts = list(got.arrays())
+    assert max(len(q) for _, q, _ in parts) == min(chunk, got.num_frames)
+    for k, field in enumerate(("root_position", "rotations", "translations")):
+        whole = np.concatenate([part[k] for part in parts])
+        np.testing.assert_array_equal(whole, np.asarray(getattr(want.motion.pose, field)))
 
 
 @pytest.fixture(scope="module")
@@ -500,3 +560,15 @@ def test_plain_mesh_errors(tmp_path):
         load_mesh(bad)
     with pytest.raises(FileNotFoundError):
         load_mesh(tmp_path / "missing.ply")
+
+
+def test_an_ikf_file_cut_short_while_it_is_read_is_named(tmp_path):
+    """The keys are read with positioned reads as the chunks are asked for: a file truncated
+    after it was opened raises a `FormatError` naming it (a memory map would end the process
+    with a bus error)."""
+    sk, mo = _small()
+    p = save_ikf(tmp_path / "t.ikf", sk, mo)
+    chunks = iter_ikf(p, 1)
+    p.write_bytes(p.read_bytes()[:-10])
+    with pytest.raises(FormatError, match=r"t\.ikf.*ends within keys 2\.\.2"):
+        list(chunks.arrays())

@@ -25,6 +25,7 @@ import numpy as np
 
 from .._atomic import atomic_file, atomic_write
 from ..io.bvh import BVHChunks, iter_bvh
+from ..io.ikf import IKFChunks, iter_ikf
 from ..pose import Pose
 from ._engine import Outcome
 from ._library import Clip, output_name
@@ -210,6 +211,19 @@ def fk_frames(skeleton, pose: Pose, chunk: int = CHUNK, *, rotations: bool = Fal
     return run(rot, root, trans, rotations)
 
 
+def open_chunks(path: Path, chunk: int):
+    """A BVH or `.ikf` file opened to be read `chunk` frames at a time (`BVHChunks`,
+    `IKFChunks`), or another format's file loaded whole (`jaxik.io.load_character`)."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".bvh":
+        return iter_bvh(path, chunk)
+    if suffix == ".ikf":
+        return iter_ikf(path, chunk)
+    from ..io import load_character
+
+    return load_character(path)
+
+
 def _npz(**arrays) -> bytes:
     buf = io.BytesIO()
     np.savez(buf, **arrays)
@@ -244,18 +258,17 @@ class FK:
         self.chunk = int(chunk)
 
     def load(self, clip: Clip):
-        """What `run_clip` takes for `clip`: a BVH file opened to be read `chunk` frames at a
-        time (`jaxik.io.bvh.iter_bvh`), so that a long take's memory is bounded by the chunk;
-        a file of another format loaded whole (`jaxik.io.load_character`)."""
-        if clip.path.suffix.lower() == ".bvh":
-            return iter_bvh(clip.path, self.chunk)
-        from ..io import load_character
+        """What `run_clip` takes for `clip`: a BVH or `.ikf` file opened to be read `chunk`
+        frames at a time (`jaxik.io.bvh.iter_bvh`, `jaxik.io.ikf.iter_ikf`), so that a long
+        take's memory is bounded by the chunk; a glTF file loaded whole
+        (`jaxik.io.load_character`)."""
+        return open_chunks(clip.path, self.chunk)
 
-        return load_character(clip.path)
-
-    def _run_stream(self, clip_in: BVHChunks, clip: Clip, out_dir: Path) -> Outcome:
-        """A BVH file chunk by chunk: FK of each chunk written to the `.npz` as it comes
-        (rotations through a temporary file, a zip member being written at a time)."""
+    def _run_stream(self, clip_in, clip: Clip, out_dir: Path) -> Outcome:
+        """A BVH or `.ikf` file chunk by chunk: FK of each chunk written to the `.npz` as it
+        comes (rotations through a temporary file, a zip member being written at a time). A
+        BVH file's rows are converted inside the FK program; an `.ikf` file's quaternions go
+        in as they are."""
         sk, n = clip_in.skeleton, clip_in.num_frames
         run = ChunkedFK(sk, n, self.chunk, positions_only=not self.rotations)
         rel = output_name(clip.rel, None, ".npz")
@@ -270,11 +283,16 @@ class FK:
             with zf.open("positions.npy", "w", force_zip64=True) as member:
                 _npy_header(member, (n, sk.num_bones, 3), "<f4")
                 done, pending = 0, None
+                bvh = isinstance(clip_in, BVHChunks)
                 # one chunk in flight: the next one is read while XLA computes this one
-                for data in itertools.chain(clip_in.rows(), [None]):
+                source = clip_in.rows() if bvh else clip_in.arrays()
+                for data in itertools.chain(source, [None]):
                     started = None
-                    if data is not None:
+                    if data is not None and bvh:
                         started = run.submit_rows(data, clip_in.layout, self.rotations)
+                    elif data is not None:
+                        rot, root, trans = (as_float32(a) for a in (data[1], data[0], data[2]))
+                        started = run.submit(rot, root, trans, self.rotations)
                     if pending is not None:
                         pos, r = run.fetch(pending)
                         member.write(np.ascontiguousarray(pos, "<f4").data)
@@ -297,11 +315,14 @@ class FK:
                 with zf.open("rotations.npy", "w", force_zip64=True) as member:
                     _npy_header(member, (n, sk.num_bones, 4), "<f4")
                     shutil.copyfileobj(spool, member, 1 << 20)
-        motions = [{"animation": Path(clip_in.path).stem, "frames": n, "fps": clip_in.fps}]
+        name = Path(clip_in.path).stem if bvh else clip_in.animation
+        motions = [{"animation": name, "frames": n, "fps": clip_in.fps}]
         return Outcome([rel], n, info={"bones": sk.num_bones, "motions": motions})
 
     def run_clip(self, character, clip: Clip, out_dir: Path) -> Outcome:
-        if isinstance(character, BVHChunks):
+        if isinstance(character, IKFChunks) and not character.num_frames:
+            raise ValueError(f"{clip.rel} has no motion, only a rest pose")
+        if isinstance(character, BVHChunks | IKFChunks):
             return self._run_stream(character, clip, out_dir)
         if not character.animations:
             raise ValueError(f"{clip.rel} has no motion, only a rest pose")

@@ -69,8 +69,9 @@ def cleanup_stream(
     if n < 2:
         raise ValueError("cleanup needs a motion of at least 2 frames")
     nb = sk.num_bones
-    # the dtype load_bvh's arrays have (float32 unless x64), so both paths compute alike
-    dt = jax.dtypes.canonicalize_dtype(np.float64)
+    # the dtype the loaded file's arrays have (load_bvh's float64 or an .ikf file's precision,
+    # float32 unless x64), so both paths compute alike
+    dt = jax.dtypes.canonicalize_dtype(getattr(clip_in, "dtype", np.float64))
     bones = contact_bones(sk)
     contact = sorted({sk.index(b) for b in bones})
     legs = leg_chains(sk)

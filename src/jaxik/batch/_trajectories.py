@@ -336,8 +336,8 @@ def read_trajectories(
     from ..io import load_character
     from ._fk import fk_frames
 
-    if suffix == ".bvh":
-        return {None: _bvh(path, scratch)}
+    if suffix in (".bvh", ".ikf"):
+        return {None: _chunked(path, scratch)}
     character = load_character(path)
     if not character.animations:
         raise _fail(path, "has no motion, only a rest pose")
@@ -352,14 +352,13 @@ def read_trajectories(
     return out
 
 
-def _bvh(path: Path, scratch) -> Trajectories:
-    """A BVH file's bones' world positions, read and computed a chunk at a time (`iter_bvh`,
-    the chunked FK): the positions of `load_bvh` and `fk_frames`, without the clip's pose
-    held whole."""
-    from ..io.bvh import iter_bvh
-    from ._fk import CHUNK, ChunkedFK, as_float32
+def _chunked(path: Path, scratch) -> Trajectories:
+    """A BVH or `.ikf` file's bones' world positions, read and computed a chunk at a time
+    (`iter_bvh`, `iter_ikf`, the chunked FK): the positions of `load_character` and
+    `fk_frames`, without the clip's pose held whole."""
+    from ._fk import CHUNK, ChunkedFK, as_float32, open_chunks
 
-    clip = iter_bvh(path, CHUNK)
+    clip = open_chunks(path, CHUNK)
     sk, n = clip.skeleton, clip.num_frames
     if n == 0:
         raise _fail(path, "has no motion, only a rest pose")

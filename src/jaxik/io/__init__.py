@@ -16,6 +16,8 @@ from .bvh import parse_bvh_string as parse_bvh_string
 from .bvh import save_bvh as save_bvh
 from .gltf import load_gltf as load_gltf
 from .gltf import save_gltf as save_gltf
+from .ikf import IKFChunks as IKFChunks
+from .ikf import iter_ikf as iter_ikf
 from .ikf import load_ikf as load_ikf
 from .ikf import save_ikf as save_ikf
 from .ikm import load_ikm as load_ikm

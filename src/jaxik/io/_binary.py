@@ -99,6 +99,17 @@ class Reader:
         self.pos += n
         return out
 
+    def view(self, dtype, shape: tuple[int, ...], field: str) -> np.ndarray:
+        """A little-endian array of `shape` read in place: a view of the buffer (of a memory
+        map, the file's pages), read-only."""
+        dt = np.dtype(dtype).newbyteorder("<")
+        count = int(np.prod(shape, dtype=np.int64))
+        nbytes = count * dt.itemsize
+        self.need(nbytes, field)
+        out = np.frombuffer(self.data, dtype=dt, count=count, offset=self.pos).reshape(shape)
+        self.pos += nbytes
+        return out
+
     def array(self, dtype, shape: tuple[int, ...], field: str) -> np.ndarray:
         """A little-endian array of `shape`, copied out of the buffer."""
         dt = np.dtype(dtype).newbyteorder("<")

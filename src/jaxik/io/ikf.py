@@ -9,7 +9,10 @@ is atomic, and float64 (or float32) data round-trips bit for bit.
 
 from __future__ import annotations
 
+import dataclasses
+import mmap
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -19,9 +22,9 @@ from .._atomic import atomic_write
 from ..mesh import Character
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
-from ._binary import Reader, Writer
+from ._binary import FormatError, Reader, Writer
 
-__all__ = ["load_ikf", "save_ikf", "IKF_MAGIC", "IKF_VERSION"]
+__all__ = ["load_ikf", "save_ikf", "iter_ikf", "IKFChunks", "IKF_MAGIC", "IKF_VERSION"]
 
 IKF_MAGIC = b"\x89IKF\r\n\x1a\n"
 IKF_VERSION = 1
@@ -162,7 +165,61 @@ def load_ikf(path: str | os.PathLike) -> Character:
     inconsistent children lists or trailing bytes; `OSError` if the file cannot be read.
     """
     path = Path(path)
-    r = Reader(path.read_bytes(), path)
+    head = _parse(path, path.read_bytes())
+    _check_keys(head)
+    motion = None
+    if head.keys:
+        disp, rot = _key_arrays(head, head.block)
+        if not head.uniform:
+            disp, rot = _resample(head.block[:, 0].astype(np.float64), disp, rot, head.fps)
+        motion = Motion(Pose(*_pose(head, disp, rot)), head.fps)
+    anims = {} if motion is None else {head.animation: motion}
+    return Character(
+        _skeleton(head),
+        (),
+        anims,
+        up_axis=head.up,
+        unit=head.unit if head.unit > 0 else None,
+        name=head.name or path.stem,
+    )
+
+
+@dataclasses.dataclass
+class _Head:
+    """An `.ikf` file read up to its keys, and the keys' block `(keys, 1 + 7 bones)` (a view
+    of the file's bytes, not copied)."""
+
+    r: Reader
+    flags: int
+    up: int
+    hand: int
+    unit: float
+    nb: int
+    keys: int
+    fps: float
+    name: str
+    anim_name: str
+    names: list
+    parents: list
+    ends: list
+    mats: list
+    quats: list
+    chans: list
+    at: int  # the keys' byte offset
+    key_size: int
+    size: int
+    block: np.ndarray
+    uniform: bool = True
+
+    @property
+    def animation(self) -> str:
+        return self.anim_name or "motion"
+
+
+def _parse(path: Path, data) -> _Head:
+    """The header, bones and child list read and checked; the keys located (`_check_keys`
+    checks them)."""
+    r = Reader(data, path)
     r.magic(IKF_MAGIC)
     r.version(IKF_VERSION)
     at = r.pos
@@ -299,61 +356,188 @@ def load_ikf(path: str | os.PathLike) -> Character:
             at_keys,
         )
     at = r.pos
-    block = r.array(dt, (keys, 1 + 7 * nb), "keys")
+    block = r.view(dt, (keys, 1 + 7 * nb), "keys")
     if r.remaining:
         raise r.error("end", f"{r.remaining} unexpected trailing bytes after the last key")
-    offsets = np.stack([m[:3, 3] for m in mats])
-    rest = np.stack(quats)
-    motion = None
-    if keys:
-        times = block[:, 0].astype(np.float64)
-        disp = block[:, 1:].reshape(keys, nb, 7)[..., :3]
-        rot = block[:, 1:].reshape(keys, nb, 7)[..., 3:]
-        for what, arr in (("time", block[:, :1]), ("displacement", disp), ("rotation", rot)):
+    return _Head(
+        r, flags, up, hand, unit, nb, keys, fps, name, anim_name,
+        names, parents, ends, mats, quats, chans, at, key_size, size, block,
+    )  # fmt: skip
+
+
+_CHECK_KEYS = 4096  # keys checked at a time: a few MB of temporaries, whatever the take
+
+
+def _check_keys(head: _Head) -> None:
+    """Every key checked a chunk of keys at a time, with `load_ikf`'s messages and order: the
+    first non-finite time, else displacement, else rotation; then a rotation whose norm is
+    not 1; then a time not after the one before. Sets `head.uniform` (keys at `k / fps`)."""
+    r, block, nb, size, at, fps = head.r, head.block, head.nb, head.size, head.at, head.fps
+    chunk = _CHECK_KEYS
+    first: dict[str, tuple] = {}
+    t0, last, worst = None, None, 0.0
+    for a in range(0, head.keys, chunk):
+        rows = block[a : a + chunk]
+        times = rows[:, 0].astype(np.float64)
+        keys = rows[:, 1:].reshape(len(rows), nb, 7)
+        for what, arr in (("time", rows[:, :1]), ("displacement", keys[..., :3]),
+                          ("rotation", keys[..., 3:])):  # fmt: skip
             bad = ~np.isfinite(arr)
-            if bad.any():
-                k = int(np.argwhere(bad)[0][0])
-                b = int(np.argwhere(bad)[0][1]) if arr.ndim == 3 else None
-                col = 0 if b is None else 1 + 7 * b + (0 if what == "displacement" else 3)
-                field = f"keys[{k}].time" if b is None else f"keys[{k}].bones[{b}].{what}"
-                raise r.error(field, f"non-finite {what}", at + (k * (1 + 7 * nb) + col) * size)
-        norms = np.linalg.norm(rot.astype(np.float64), axis=-1)
-        if np.any(np.abs(norms - 1) > 1e-3):
-            k, b = (int(x) for x in np.argwhere(np.abs(norms - 1) > 1e-3)[0])
-            raise r.error(
-                f"keys[{k}].bones[{b}].rotation",
-                f"rotation quaternion has norm {norms[k, b]:.6g}, not 1",
-                at + (k * (1 + 7 * nb) + 4 + 7 * b) * size,
-            )
-        if np.any(np.diff(times) <= 0):
-            k = int(np.argmax(np.diff(times) <= 0)) + 1
-            raise r.error(
-                f"keys[{k}].time", "key times are not strictly increasing", at + k * key_size
-            )
-        if hand == 1:
-            disp, rot = _mirror_z(disp, rot)
-        uniform = np.arange(keys) / fps
-        if keys > 1 and np.abs(times - times[0] - uniform).max() > 1e-6 / fps + 1e-9:
-            disp, rot = _resample(times, disp, rot, fps)
-        root = disp[:, 0].copy()
-        trans = disp.copy() if flags & _FLAG_TRANSLATIONS else None
-        if trans is not None:
-            trans[:, 0] = offsets[0]
-        motion = Motion(Pose(root, rot.copy(), trans), fps)
-    if hand == 1:
+            if what not in first and bad.any():
+                k, b = (int(x) for x in np.argwhere(bad)[0][:2])
+                first[what] = (a + k, None if what == "time" else b)
+        norms = np.linalg.norm(keys[..., 3:].astype(np.float64), axis=-1)
+        off = np.abs(norms - 1) > 1e-3
+        if "norm" not in first and off.any():
+            k, b = (int(x) for x in np.argwhere(off)[0])
+            first["norm"] = (a + k, b, float(norms[k, b]))
+        steps = np.diff(times if last is None else np.concatenate([[last], times]))
+        if "order" not in first and np.any(steps <= 0):
+            first["order"] = (a + int(np.argmax(steps <= 0)) + (last is None),)
+        t0 = times[0] if t0 is None else t0
+        uniform = (a + np.arange(len(rows))) / fps
+        with np.errstate(invalid="ignore"):
+            worst = max(worst, float(np.abs(times - t0 - uniform).max()))
+        last = times[-1]
+    for what in ("time", "displacement", "rotation"):
+        if what in first:
+            k, b = first[what]
+            col = 0 if b is None else 1 + 7 * b + (0 if what == "displacement" else 3)
+            field = f"keys[{k}].time" if b is None else f"keys[{k}].bones[{b}].{what}"
+            raise r.error(field, f"non-finite {what}", at + (k * (1 + 7 * nb) + col) * size)
+    if "norm" in first:
+        k, b, n = first["norm"]
+        raise r.error(
+            f"keys[{k}].bones[{b}].rotation",
+            f"rotation quaternion has norm {n:.6g}, not 1",
+            at + (k * (1 + 7 * nb) + 4 + 7 * b) * size,
+        )
+    if "order" in first:
+        (k,) = first["order"]
+        raise r.error(
+            f"keys[{k}].time", "key times are not strictly increasing", at + k * head.key_size
+        )
+    head.uniform = not (head.keys > 1 and worst > 1e-6 / fps + 1e-9)
+
+
+def _key_arrays(head: _Head, rows: np.ndarray):
+    """Displacements `(m, bones, 3)` and rotations `(m, bones, 4)` of key rows, in our
+    right-handed frame."""
+    keys = rows[:, 1:].reshape(len(rows), head.nb, 7)
+    disp, rot = keys[..., :3], keys[..., 3:]
+    if head.hand == 1:
+        return _mirror_z(disp, rot)
+    return disp, rot
+
+
+def _pose(head: _Head, disp: np.ndarray, rot: np.ndarray):
+    """`(root, rotations, translations or None)` of frames' displacements and rotations."""
+    root = disp[:, 0].copy()
+    trans = disp.copy() if head.flags & _FLAG_TRANSLATIONS else None
+    if trans is not None:
+        trans[:, 0] = head.mats[0][:3, 3]
+    return root, rot.copy(), trans
+
+
+def _skeleton(head: _Head) -> Skeleton:
+    offsets = np.stack([m[:3, 3] for m in head.mats])
+    rest = np.stack(head.quats)
+    if head.hand == 1:
         offsets, rest = _mirror_z(offsets, rest)
-    skeleton = Skeleton(
-        names,
-        parents,
+    return Skeleton(
+        head.names,
+        head.parents,
         offsets,
         rest,
-        end_sites=ends,
-        channels=chans if flags & _FLAG_CHANNELS else None,
+        end_sites=head.ends,
+        channels=head.chans if head.flags & _FLAG_CHANNELS else None,
     )
-    anims = {} if motion is None else {anim_name or "motion": motion}
-    return Character(
-        skeleton, (), anims, up_axis=up, unit=unit if unit > 0 else None, name=name or path.stem
-    )
+
+
+class IKFChunks:
+    """An `.ikf` file's key frames read `chunk` frames at a time from a memory map of the
+    file (`iter_ikf`): `skeleton`, `fps`, `num_frames`, `animation` (its name, as `load_ikf`
+    names it), `dtype` (the file's precision), and `arrays()`, the chunks as
+    `(root_position, rotations, translations or None)` numpy arrays in the file's precision
+    whose concatenation is `load_ikf`'s motion.
+
+    Every key is checked when the file is opened (a pass over the map), with `load_ikf`'s
+    messages. A file whose keys are not at `k / fps` is resampled whole, as `load_ikf` does.
+    """
+
+    def __init__(self, path: str | os.PathLike, chunk: int = 4096):
+        if chunk < 1:
+            raise ValueError(f"chunk must be a positive number of frames, got {chunk}")
+        self.path, self.chunk = os.fspath(path), int(chunk)
+        p = Path(path)
+        with open(p, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            data = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
+        self._head = head = _parse(p, data)  # the map's pages of the header only
+        # the keys read with positioned reads, not through the map: a file cut short while
+        # it is read is then an error naming it, not a bus error ending the process
+        head.block = _KeyRows(p, head.at, head.keys, head.block.shape[1], head.block.dtype)
+        del data
+        _check_keys(head)
+        self.skeleton = _skeleton(head)
+        self.dtype = head.block.dtype.newbyteorder("=")  # the file's precision
+        self.fps = head.fps
+        self.animation = head.animation
+        self.up_axis, self.name = head.up, head.name or p.stem
+        self._whole = None
+        if head.keys and not head.uniform:
+            block = head.block[:]
+            disp, rot = _key_arrays(head, block)
+            times = block[:, 0].astype(np.float64)
+            self._whole = _pose(head, *_resample(times, disp, rot, head.fps))
+        self.num_frames = head.keys if self._whole is None else len(self._whole[0])
+
+    def arrays(self) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+        n, step = self.num_frames, self.chunk
+        for a in range(0, n, step):
+            if self._whole is not None:
+                root, rot, trans = self._whole
+                yield root[a : a + step], rot[a : a + step], _rows(trans, a, step)
+            else:
+                yield _pose(self._head, *_key_arrays(self._head, self._head.block[a : a + step]))
+
+
+class _KeyRows:
+    """An `.ikf` file's key block `(keys, 1 + 7 bones)`, read a slice of keys at a time
+    (`rows[a:b]`, a positioned read of those bytes)."""
+
+    def __init__(self, path: Path, offset: int, keys: int, width: int, dtype):
+        self.path, self.offset, self.dtype = path, offset, np.dtype(dtype)
+        self.shape = (keys, width)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows: slice) -> np.ndarray:
+        a, b, _ = rows.indices(self.shape[0])
+        b = max(a, b)
+        count = (b - a) * self.shape[1]
+        with open(self.path, "rb") as f:
+            f.seek(self.offset + a * self.shape[1] * self.dtype.itemsize)
+            out = np.fromfile(f, self.dtype, count)
+        if len(out) != count:
+            raise FormatError(
+                f"the file ends within keys {a}..{b - 1}: it changed while it was read",
+                path=self.path,
+                field="keys",
+                offset=self.offset + a * self.shape[1] * self.dtype.itemsize,
+            )
+        return out.reshape(b - a, self.shape[1])
+
+
+def _rows(x, a: int, step: int):
+    return None if x is None else x[a : a + step]
+
+
+def iter_ikf(path: str | os.PathLike, chunk: int = 4096) -> IKFChunks:
+    """An `.ikf` file opened to be read `chunk` frames at a time (`IKFChunks`): a long take's
+    memory is the chunk, not the take. **Raises:** `FormatError` as `load_ikf`."""
+    return IKFChunks(path, chunk)
 
 
 def _resample(times, disp, rot, fps):
