@@ -53,6 +53,10 @@ def test_median_and_percentile_are_numpys_a_chunk_at_a_time(monkeypatch):
         checked += finite.size > scratch.CAP
     assert checked > 100  # most trials took the selection, not numpy's own call
     assert np.isnan(scratch.nanmedian(np.full(50, np.nan)))
+    monkeypatch.setattr(scratch, "CAP", 0)
+    for x in ([-1.0, -0.0, -0.0], [-0.0, -0.0], [-0.0, 0.0, -0.0, 5.0]):  # a zero's sign
+        got, want = scratch.nanmedian(np.asarray(x)), np.nanmedian(np.asarray(x))
+        assert got == want and np.signbit(got) == np.signbit(want), x
 
 
 def test_scratch_arrays_are_maps_past_the_limit_and_leave_no_file(tmp_path, monkeypatch):
@@ -167,8 +171,8 @@ def _outputs(out):
 def test_a_long_takes_paths_write_what_memory_does(walk, sources, tmp_path, monkeypatch):
     """Every input layout fitted with every per-frame array in a scratch file, passes of 37
     frames and the selection's statistics: the same BVH bytes, residuals and index figures as
-    the fit in memory; the inputs come back as maps (the stored `.npz` mapped where it lies);
-    no scratch file is left beside the outputs."""
+    the fit in memory; the inputs come back as maps of scratch files; no scratch file is left
+    beside the outputs."""
     sk, m, _ = walk
     job = batch.IK(sk, window=WINDOW, scale="auto")
     batch.run(job, sources, tmp_path / "memory")
@@ -179,8 +183,6 @@ def test_a_long_takes_paths_write_what_memory_does(walk, sources, tmp_path, monk
     for name in ("stored.npz", "packed.npz", "joints.npz", "take.csv", "rig.bvh"):
         (traj,) = batch.read_trajectories(sources / name, tmp_path).values()
         assert isinstance(traj.positions, np.memmap), name
-    (stored,) = batch.read_trajectories(sources / "stored.npz").values()
-    assert str(stored.positions.filename) == str(sources / "stored.npz")
     summary = batch.run(job, sources, tmp_path / "maps")
     assert summary.done == 5 and not summary.failed
     got_motions, got_files = _outputs(tmp_path / "maps")
@@ -220,3 +222,77 @@ def test_a_long_takes_memory_does_not_grow_with_its_frames(walk, tmp_path, monke
         tracemalloc.stop()
     per_frame = (peaks[512] - peaks[128]) / 384
     assert per_frame < 8 * sk.num_bones, (per_frame, peaks)
+
+
+def test_a_large_npz_is_read_as_np_load_reads_it_and_its_damage_named(tmp_path, monkeypatch):
+    """Past the limit, a `.npz` with a member that is not an array and a folder entry reads
+    the arrays `np.load` reads; a member cut short or with a flipped byte is refused naming
+    the file, as the small path refuses it."""
+    import zipfile
+
+    monkeypatch.setattr(scratch, "LIMIT", 0)
+    rng = np.random.default_rng(6)
+    pos = rng.normal(size=(40, 2, 3))
+    np.savez(tmp_path / "a.npz", positions=pos, names=np.asarray(["Hips", "Head"]))
+    with zipfile.ZipFile(tmp_path / "a.npz", "a") as zf:
+        zf.writestr("notes.json", '{"a": 1}')
+        zf.writestr("extra/", "")
+    (got,) = batch.read_trajectories(tmp_path / "a.npz", tmp_path).values()
+    assert isinstance(got.positions, np.memmap) and got.names == ("Hips", "Head")
+    np.testing.assert_array_equal(got.positions, pos)
+    raw = (tmp_path / "a.npz").read_bytes()
+    at = raw.index(pos.tobytes()[:64]) + 100
+    flipped = bytearray(raw)
+    flipped[at] ^= 0xFF
+    (tmp_path / "flipped.npz").write_bytes(bytes(flipped))
+    with zipfile.ZipFile(tmp_path / "short.npz", "w") as zf:
+        with zf.open("positions.npy", "w") as m:
+            scratch.write_npy_header(m, (41, 2, 3), "<f8")  # one frame more than it holds
+            m.write(pos.tobytes())
+        zf.writestr("names.npy", b"")
+    for name, why in (("flipped.npz", "CRC"), ("short.npz", "ends within its array")):
+        with pytest.raises(ValueError, match=rf"{name}: not a readable .npz.*{why}"):
+            batch.read_trajectories(tmp_path / name, tmp_path)
+
+
+def test_a_scratch_file_that_cannot_be_made_names_the_input_and_the_folder(tmp_path, monkeypatch):
+    monkeypatch.setattr(scratch, "LIMIT", 0)
+    pos = np.zeros((10, 1, 3))
+    np.savez(tmp_path / "a.npz", positions=pos, names=np.asarray(["Hips"]))
+    (tmp_path / "a.csv").write_text("Hips.x,Hips.y,Hips.z\n" + "1,2,3\n" * 10)
+    for name in ("a.npz", "a.csv"):
+        with pytest.raises(scratch.ScratchError) as err:
+            batch.read_trajectories(tmp_path / name, tmp_path / "absent")
+        message = str(err.value)
+        assert message.startswith(str(tmp_path / name)) and "absent" in message, message
+        assert "cannot make a scratch file" in message
+
+
+def test_run_clip_makes_its_output_folder_before_its_scratch_files(
+    walk, sources, tmp_path, monkeypatch
+):
+    sk, m, _ = walk
+    monkeypatch.setattr(scratch, "LIMIT", 0)
+    job = batch.IK(sk, window=WINDOW, scale="auto")
+    clip = batch.Clip(sources / "take.csv", "take.csv", 0)
+    out = job.run_clip(job.load(clip), clip, tmp_path / "fresh" / "out")
+    assert out.frames == m.num_frames and (tmp_path / "fresh" / "out" / "take.csv.bvh").exists()
+
+
+def test_a_full_disk_is_an_error_when_the_scratch_file_is_made(tmp_path, monkeypatch):
+    """The file's room is reserved when it is made (`posix_fallocate`): no room is a
+    `ScratchError` then, not a bus error when the map is written later."""
+    import errno
+    import os
+
+    if not hasattr(os, "posix_fallocate"):
+        pytest.skip("this system cannot reserve a file's room")
+
+    def full(fd, offset, length):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(scratch, "LIMIT", 0)
+    monkeypatch.setattr(os, "posix_fallocate", full)
+    with pytest.raises(scratch.ScratchError, match=rf"1 MiB in {tmp_path}: No space left"):
+        scratch.empty((1 << 17,), np.float64, tmp_path)
+    assert list(tmp_path.iterdir()) == []

@@ -251,6 +251,7 @@ def fit_clip(
     rest_weight: float = REST_WEIGHT,
     solver=None,
     source: str = "trajectories",
+    scratch=None,
 ) -> IKResult:
     """Fit `skeleton`'s rotations (and root position) to `trajectories` (see the module's
     docstring).
@@ -265,8 +266,18 @@ def fit_clip(
     - `rest_weight`: the pull towards the closed-form start; `solver`: default
       `LevenbergMarquardt()`.
     - `source`: the name used in error messages (the file).
+    - `scratch`: the folder of a long take's scratch files (default: the system's temporary
+      folder, which may be memory: give a folder on disk for takes of hours).
     """
-    fit = Fit(skeleton, trajectories, mapping=mapping, scale=scale, fps=fps, source=source)
+    fit = Fit(
+        skeleton,
+        trajectories,
+        mapping=mapping,
+        scale=scale,
+        fps=fps,
+        source=source,
+        scratch=scratch,
+    )
     parts = list(fit.windows(window=window, steps=steps, rest_weight=rest_weight, solver=solver))
     motion = Motion(
         Pose(np.concatenate([p.root for p in parts]), np.concatenate([p.rotations for p in parts])),
@@ -500,6 +511,7 @@ class IK:
 
         sk = self.skeleton
         if isinstance(trajectories, Clip):
+            Path(out_dir).mkdir(parents=True, exist_ok=True)  # the scratch files' folder
             trajectories = read_trajectories(trajectories.path, scratch=out_dir)
         several = len(trajectories) > 1
         outputs, frames, motions = [], 0, []

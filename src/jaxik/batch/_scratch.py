@@ -20,7 +20,17 @@ import tempfile
 
 import numpy as np
 
-__all__ = ["LIMIT", "CHUNK", "empty", "spans", "nanmedian", "percentile", "write_npy_header"]
+__all__ = [
+    "LIMIT",
+    "CHUNK",
+    "ScratchError",
+    "empty",
+    "temporary",
+    "spans",
+    "nanmedian",
+    "percentile",
+    "write_npy_header",
+]
 
 LIMIT = 32 << 20  # bytes: a larger array lives in a scratch file
 CHUNK = 4096  # frames a pass over a clip takes at a time
@@ -28,22 +38,44 @@ CAP = 1 << 20  # values: up to this many, statistics copy them and call numpy
 _BITS = 16  # bits of the float's key a radix pass histograms
 
 
+class ScratchError(OSError):
+    """A scratch file that could not be made (no such folder, no room): the message names
+    the folder and the size, and the readers prefix the input file."""
+
+
+def temporary(folder: str | os.PathLike | None, nbytes: int = 0):
+    """An unlinked temporary file in `folder` (default: the system's temporary folder) with
+    `nbytes` reserved on the disk, so that a full disk is this error now, not a bus error
+    when a memory map of the file is written."""
+    where = os.fspath(folder) if folder is not None else tempfile.gettempdir()
+    f = None
+    try:
+        f = tempfile.TemporaryFile(dir=folder, prefix=".jaxik-scratch-")
+        if nbytes:
+            if hasattr(os, "posix_fallocate"):
+                os.posix_fallocate(f.fileno(), 0, nbytes)
+            else:  # no way to reserve: the file is sized, its blocks found as it is written
+                f.truncate(nbytes)
+        return f
+    except OSError as e:
+        if f is not None:
+            f.close()
+        raise ScratchError(
+            f"cannot make a scratch file of {nbytes / 2**20:.0f} MiB in {where}: {e.strerror or e}"
+        ) from None
+
+
 def empty(shape, dtype, folder: str | os.PathLike | None = None) -> np.ndarray:
     """An uninitialised array: in memory up to `LIMIT` bytes, else mapped onto an unlinked
-    scratch file in `folder` (default: the system's temporary folder), freed with the array."""
+    scratch file in `folder` (`temporary`), freed with the array.
+
+    **Raises:** `ScratchError` when the file cannot be made or its room reserved."""
     dtype = np.dtype(dtype)
     nbytes = math.prod(shape) * dtype.itemsize
     if nbytes <= LIMIT or nbytes == 0:
         return np.empty(shape, dtype)
-    try:
-        with tempfile.TemporaryFile(dir=folder, prefix=".jaxik-scratch-") as f:
-            f.truncate(nbytes)  # sparse: the disk fills as the array does
-            return np.memmap(f, dtype, "r+", shape=tuple(shape))  # the map keeps the file
-    except OSError as e:
-        where = folder or tempfile.gettempdir()
-        raise OSError(
-            e.errno, f"cannot make a scratch file of {nbytes / 2**20:.0f} MiB: {e.strerror}", where
-        ) from None
+    with temporary(folder, nbytes) as f:
+        return np.memmap(f, dtype, "r+", shape=tuple(shape))  # the map keeps the file
 
 
 def spans(n: int, chunk: int | None = None):
@@ -112,8 +144,8 @@ def nanmedian(x: np.ndarray) -> float:
     if n <= CAP:
         v = _gathered(x, False)
         return float(np.median(v)) if len(v) else math.nan
-    lo, hi = _select(x, [(n - 1) // 2, n // 2], False)
-    return lo if n % 2 else float((np.float64(lo) + np.float64(hi)) / 2.0)
+    middle = _select(x, sorted({(n - 1) // 2, n // 2}), False)
+    return float(np.mean(np.asarray(middle, np.float64)))  # as np.median combines them
 
 
 def percentile(x: np.ndarray, q: float) -> float:

@@ -10,7 +10,6 @@ import io
 import math
 import os
 import re
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -32,9 +31,9 @@ class Trajectories:
     """Named joint positions over a clip.
 
     - `names`: one name per joint.
-    - `positions`: `(frames, joints, 3)` float64 (float32 where a file's float32 array is
-      mapped in place); NaN where a joint is missing at a frame (an occluded keypoint): such
-      a frame's fit leaves that joint out.
+    - `positions`: `(frames, joints, 3)` float64 (float32 where a long take's float32 array
+      is kept in a scratch file); NaN where a joint is missing at a frame (an occluded
+      keypoint): such a frame's fit leaves that joint out.
     - `fps`: frames per second, `None` when the file does not say.
     """
 
@@ -70,11 +69,13 @@ def _fps(value, path) -> float | None:
 def _npz(path: Path, scratch) -> Trajectories:
     big = path.stat().st_size > _scratch.LIMIT
     try:
-        if big:  # mapped in place, or streamed into a scratch file: never read whole
+        if big:  # streamed into scratch files: never read whole
             arrays = _npz_members(path, scratch)
         else:  # one read: the file may change under a resumed run
             data = np.load(io.BytesIO(path.read_bytes()), allow_pickle=False)
             arrays = {k: data[k] for k in data.files}
+    except _scratch.ScratchError:
+        raise
     except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
         msg = str(e)
         if "allow_pickle" in msg or "Object arrays" in msg:
@@ -95,7 +96,7 @@ def _npz(path: Path, scratch) -> Trajectories:
             )
         _numbers(pos, path)
         if not (isinstance(pos, np.memmap) and pos.dtype in (np.float32, np.float64)):
-            pos = _float64(pos, scratch)
+            pos = _float64(pos, scratch)  # a scratch file's float32 is fitted as it is
     else:
         joints = {k: v for k, v in arrays.items() if v.ndim == 2 and v.shape[1] == 3}
         if not joints:
@@ -134,15 +135,19 @@ def _float64(a: np.ndarray, scratch) -> np.ndarray:
 
 
 def _npz_members(path: Path, scratch) -> dict[str, np.ndarray]:
-    """A large `.npz`'s arrays without reading them whole: a member stored uncompressed (as
-    `np.savez` and `batch fk` write) mapped where it lies in the file, a compressed one
-    decompressed into a scratch file (or read, when small)."""
+    """A large `.npz`'s arrays without reading them whole: each member streamed through the
+    zip reader (which checks its size and CRC) into a scratch array, or read when small.
+    Members that are not `.npy` arrays (and folders) are left out, as `np.load` leaves them
+    unread; arrays of Python objects are refused unread."""
     out = {}
-    with zipfile.ZipFile(path) as zf, open(path, "rb") as raw:
+    with zipfile.ZipFile(path) as zf:
         for info in zf.infolist():
-            key = info.filename.removesuffix(".npy")
+            if info.is_dir():
+                continue
             with zf.open(info) as member:
-                version = np.lib.format.read_magic(member)
+                if member.read(6) != b"\x93NUMPY":
+                    continue
+                version = tuple(member.read(2))
                 read = (
                     np.lib.format.read_array_header_1_0
                     if version == (1, 0)
@@ -153,29 +158,17 @@ def _npz_members(path: Path, scratch) -> dict[str, np.ndarray]:
                     raise ValueError("Object arrays cannot be loaded when allow_pickle=False")
                 shape = tuple(shape)
                 nbytes = math.prod(shape) * dtype.itemsize
-                if info.compress_type == zipfile.ZIP_STORED and nbytes:
-                    raw.seek(info.header_offset + 26)
-                    name_len, extra_len = np.frombuffer(raw.read(4), "<u2")
-                    start = info.header_offset + 30 + int(name_len) + int(extra_len)
-                    out[key] = np.memmap(
-                        path,
-                        dtype,
-                        "r",
-                        offset=start + member.tell(),
-                        shape=shape,
-                        order="F" if fortran else "C",
-                    )
-                    continue
-                stored = shape[::-1] if fortran else shape
-                a = _scratch.empty(stored, dtype, scratch)
+                a = _scratch.empty(shape[::-1] if fortran else shape, dtype, scratch)
                 flat = a.reshape(-1).view(np.uint8)
                 done = 0
                 while done < nbytes:
                     got = member.readinto(memoryview(flat[done : done + (16 << 20)]))
                     if not got:
-                        raise EOFError(f"member {info.filename!r} ends early")
+                        raise EOFError(f"member {info.filename!r} ends within its array")
                     done += got
-                out[key] = a.T if fortran else a
+                if member.read(1):
+                    raise ValueError(f"member {info.filename!r} holds more than its array")
+                out[info.filename.removesuffix(".npy")] = a.T if fortran else a
     return out
 
 
@@ -278,7 +271,7 @@ class _Spool:
         self.rows += len(a)
         self.nbytes += a.nbytes
         if self.file is None and self.nbytes > _scratch.LIMIT:
-            self.file = tempfile.TemporaryFile(dir=self.folder, prefix=".jaxik-scratch-")
+            self.file = _scratch.temporary(self.folder)
             for b in blocks:
                 self.file.write(b.data)
             blocks.clear()
@@ -320,14 +313,21 @@ def read_trajectories(
     - `.bvh`, `.ikf`, `.gltf`, `.glb`: every bone's world positions over each animation
       (another rig's joints).
 
-    A long take's positions are not held in memory: a large `.npz` member stored
-    uncompressed is mapped where it lies, and the other sources are written into scratch
-    files in `scratch` (default: the system's temporary folder) once they pass
-    `jaxik.batch._scratch.LIMIT` bytes; the arrays are then memory maps.
+    A long take's positions are not held in memory: once they pass
+    `jaxik.batch._scratch.LIMIT` bytes they are written, as they are read, into scratch files
+    in `scratch` (default: the system's temporary folder), and the arrays are memory maps of
+    them (a `.npz` member streamed through the zip reader, which checks its CRC).
 
     **Raises:** `ValueError` naming the file (and the line, for CSV) and what is wrong.
     """
     path = Path(path)
+    try:
+        return _read(path, scratch)
+    except _scratch.ScratchError as e:
+        raise _scratch.ScratchError(f"{path}: {e}") from None
+
+
+def _read(path: Path, scratch) -> dict[str | None, Trajectories]:
     suffix = path.suffix.lower()
     if suffix == ".npz":
         return {None: _npz(path, scratch)}
