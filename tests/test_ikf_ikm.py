@@ -572,3 +572,20 @@ def test_an_ikf_file_cut_short_while_it_is_read_is_named(tmp_path):
     p.write_bytes(p.read_bytes()[:-10])
     with pytest.raises(FormatError, match=r"t\.ikf.*ends within keys 2\.\.2"):
         list(chunks.arrays())
+
+
+def test_a_float32_file_of_a_long_take_keeps_every_frame_unresampled(tmp_path):
+    """float32 times of keys at `k / fps` are up to half a unit in the last place off
+    (6e-5 s at 15 minutes): they are still the frames, all of them, bit for bit (a tolerance
+    of 1e-6 of a frame resampled such a file and dropped its last frame)."""
+    sk, _ = _small()
+    sk32 = Skeleton(sk.names, sk.parents, np.asarray(sk.offsets, np.float32))
+    n, fps = 108_000, 120.00048000192001  # an hour at CMU's rate
+    rng = np.random.default_rng(0)
+    rot = rng.normal(size=(n, 3, 4)).astype(np.float32)
+    rot /= np.linalg.norm(rot, axis=-1, keepdims=True)
+    mo = Motion(Pose(rng.normal(size=(n, 3)).astype(np.float32), rot), fps)
+    back = load_ikf(save_ikf(tmp_path / "long.ikf", sk32, mo)).motion
+    assert back.num_frames == n
+    np.testing.assert_array_equal(np.asarray(back.pose.rotations), rot)
+    assert iter_ikf(tmp_path / "long.ikf").num_frames == n

@@ -157,7 +157,8 @@ def load_ikf(path: str | os.PathLike) -> Character:
     meshes (they live in `.ikm` files), the key frames as one `Motion` named by the file's
     animation name (`"motion"` when empty; none when the file has no keys), `up_axis`, `unit`
     (`None` when stored as 0) and `name` (the file stem when empty). Keys that are not at
-    `k / fps` are resampled to the header's rate (displacements linearly, rotations by slerp).
+    `k / fps` (as the file's precision stores it) are resampled to the header's rate
+    (displacements linearly, rotations by slerp).
     A left-handed file is mirrored across its XY plane into our right-handed frame.
 
     **Raises:** `FormatError` naming the field and byte offset for bad magic, an unknown
@@ -375,7 +376,7 @@ def _check_keys(head: _Head) -> None:
     r, block, nb, size, at, fps = head.r, head.block, head.nb, head.size, head.at, head.fps
     chunk = _CHECK_KEYS
     first: dict[str, tuple] = {}
-    t0, last, worst = None, None, 0.0
+    t0, last, worst, latest = None, None, 0.0, 0.0
     for a in range(0, head.keys, chunk):
         rows = block[a : a + chunk]
         times = rows[:, 0].astype(np.float64)
@@ -398,6 +399,7 @@ def _check_keys(head: _Head) -> None:
         uniform = (a + np.arange(len(rows))) / fps
         with np.errstate(invalid="ignore"):
             worst = max(worst, float(np.abs(times - t0 - uniform).max()))
+            latest = max(latest, float(np.abs(times).max()))
         last = times[-1]
     for what in ("time", "displacement", "rotation"):
         if what in first:
@@ -417,7 +419,10 @@ def _check_keys(head: _Head) -> None:
         raise r.error(
             f"keys[{k}].time", "key times are not strictly increasing", at + k * head.key_size
         )
-    head.uniform = not (head.keys > 1 and worst > 1e-6 / fps + 1e-9)
+    # keys at k / fps as the file's precision stores them (a float32 time at 15 minutes is
+    # 6e-5 s off k / fps, which is not a key out of place)
+    ulp = float(np.spacing(np.asarray(latest, block.dtype))) if head.keys else 0.0
+    head.uniform = not (head.keys > 1 and worst > 1e-6 / fps + 1e-9 + 4 * ulp)
 
 
 def _key_arrays(head: _Head, rows: np.ndarray):
