@@ -1,13 +1,17 @@
-"""One long take through `batch ik`: peak resident memory and time with the per-frame arrays
-in scratch files (the default past 32 MiB) against the same fit held in memory, both timed
-in this run, each in a fresh process as a user starts it.
+"""Long takes through the batch jobs: peak resident memory and time, each against its
+baseline timed in this run, each run in a fresh process as a user starts it.
 
-    python -m benchmarks.bench_ik_long [--frames 108000] [--csv]
+    python -m benchmarks.bench_long_takes [--frames 108000] [--csv] [--ikf 108000] [--skip-ik]
 
-The take is CMU 01_01 on 22 joints (the LAFAN1 joint set), tiled to `--frames` frames, its
-FK'd joint positions with noise and 5 % of the joints missing, written as `batch fk` writes
-positions (float32, an uncompressed `.npz`); `--csv` adds the same take as a CSV. A short
-take of 1,000 frames gives each configuration's fixed cost (JAX, the compiled fit).
+- `batch ik`, with the per-frame arrays in scratch files (the default past 32 MiB) against
+  the same fit held in memory. The take is CMU 01_01 on 22 joints (the LAFAN1 joint set),
+  tiled to `--frames` frames, its FK'd joint positions with noise and 5 % of the joints
+  missing, written as `batch fk` writes positions (float32, an uncompressed `.npz`); `--csv`
+  adds the same take as a CSV.
+- `batch fk` and `batch cleanup` of an `.ikf` take (`--ikf` frames of CMU 01_01, float32),
+  streamed chunk by chunk against the same job's whole-clip path (`load_character`).
+
+A short take of 1,000 frames gives each configuration's fixed cost (JAX, the compiled code).
 """
 
 from __future__ import annotations
@@ -44,22 +48,31 @@ def sample():
 threading.Thread(target=sample, daemon=True).start()
 import jaxik.batch._scratch as scratch
 from jaxik import batch
-from jaxik.io import load_bvh, save_bvh
+from jaxik.io import load_bvh, load_character
 if {memory}:
     scratch.LIMIT = 1 << 62  # every array in memory: the baseline
-sk = load_bvh({rig!r})[0]
+job = {job}
 t0 = time.perf_counter()
-s = batch.run(batch.IK(sk), {inp!r}, {out!r})
+if {whole}:  # the job's whole-clip path: each file loaded whole, then its run_clip
+    from pathlib import Path
+    Path({out!r}).mkdir(parents=True)
+    frames, failed, metrics = 0, [], {{}}
+    for clip in batch.find_clips({inp!r}, job.suffixes if hasattr(job, "suffixes") else
+                                 (".bvh", ".ikf", ".gltf", ".glb")):
+        frames += job.run_clip(load_character(clip.path), clip, {out!r}).frames
+else:
+    s = batch.run(job, {inp!r}, {out!r})
+    frames, failed, metrics = s.frames, s.failed, s.metrics
 sec = time.perf_counter() - t0
 time.sleep(0.05)
 rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 anon, files = peak["RssAnon"] / 1024, peak["RssFile"] / 1024
-print(json.dumps([sec, s.frames, rss, anon, files, len(s.failed), s.metrics]))
+print(json.dumps([sec, frames, rss, anon, files, len(failed), metrics]))
 """
 
 
-def run(rig: Path, inp: Path, out: Path, memory: bool) -> dict:
-    code = _RUN.format(memory=memory, rig=str(rig), inp=str(inp), out=str(out))
+def run(job: str, inp: Path, out: Path, memory: bool = False, whole: bool = False) -> dict:
+    code = _RUN.format(job=job, memory=memory, whole=whole, inp=str(inp), out=str(out))
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     if done.returncode:
         raise SystemExit(done.stderr[-3000:])
@@ -80,6 +93,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=108_000, help="the long take (1 h at 30 fps)")
     ap.add_argument("--csv", action="store_true", help="also the take as a CSV")
+    ap.add_argument("--ikf", type=int, default=0, metavar="FRAMES", help="also an .ikf take")
+    ap.add_argument("--skip-ik", action="store_true", help="only the .ikf take")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args()
     if not (BVH / SOURCES[0]).exists():
@@ -87,7 +102,7 @@ def main() -> None:
     sk, m = rig22(*load_bvh(BVH / SOURCES[0]))
     pos = np.asarray(batch.fk_frames(sk, m.pose)[0], np.float64)
     size = float(np.ptp(sk.rest_world_positions(), axis=0).max())
-    tmp = Path(tempfile.mkdtemp(prefix="jaxik-ik-long-"))
+    tmp = Path(tempfile.mkdtemp(prefix="jaxik-long-takes-"))
     figures: dict = {
         "machine": platform.processor() or platform.machine(),
         "jax": jax.__version__,
@@ -96,6 +111,10 @@ def main() -> None:
     try:
         rig = tmp / "rig22.bvh"
         save_bvh(rig, sk, m[:1])
+        if args.ikf:
+            bench_ikf(tmp, args.ikf, figures)
+        if args.skip_ik:
+            return
         rng = np.random.default_rng(7)
         cases = [("short", "npz", 1000), ("long", "npz", args.frames)]
         cases += [("long", "csv", args.frames)] if args.csv else []
@@ -120,7 +139,7 @@ def main() -> None:
             for memory in (True, False):
                 key = f"{label} {fmt}, {'in memory' if memory else 'scratch files'}"
                 out = tmp / f"out-{label}-{fmt}-{memory}"
-                r = run(rig, folder, out, memory)
+                r = run(f"batch.IK(load_bvh({str(rig)!r})[0])", folder, out, memory)
                 figures[key] = r
                 print(
                     f"{key}: {r['frames']:,} frames in {r['seconds']:.1f} s "
@@ -141,8 +160,32 @@ def main() -> None:
                 print(f"{fmt}, {how}: anonymous peak grows {grow:.0f} MB, {per:.0f} bytes a frame")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    if args.json:
-        args.json.write_text(json.dumps(figures, indent=1))
+        if args.json:
+            args.json.write_text(json.dumps(figures, indent=1))
+
+
+def bench_ikf(tmp: Path, frames: int, figures: dict) -> None:
+    from jaxik.io.ikf import save_ikf
+
+    sk, m = load_bvh(BVH / SOURCES[0])
+    for label, n in (("short", 1000), ("long", frames)):
+        (tmp / f"ikf-{label}").mkdir()
+        idx = np.arange(n) % m.num_frames
+        save_ikf(tmp / f"ikf-{label}" / "take.ikf", sk, type(m)(m.pose[idx], m.fps))
+    for job in ("batch.FK()", "batch.Cleanup()"):
+        for whole in (True, False):
+            for label in ("short", "long"):
+                out = tmp / "out-ikf"
+                r = run(job, tmp / f"ikf-{label}", out, whole=whole)
+                shutil.rmtree(out)
+                key = f".ikf {label}, {job}, {'loaded whole' if whole else 'streamed'}"
+                figures[key] = r
+                print(
+                    f"{key}: {r['frames']:,} frames in {r['seconds']:.2f} s "
+                    f"({r['frames'] / r['seconds']:,.0f} frames/s), peak anonymous "
+                    f"{r['peak_anon_mb']:.0f} MB",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":
