@@ -230,16 +230,21 @@ def test_a_large_npz_is_read_as_np_load_reads_it_and_its_damage_named(tmp_path, 
     the file, as the small path refuses it."""
     import zipfile
 
-    monkeypatch.setattr(scratch, "LIMIT", 0)
     rng = np.random.default_rng(6)
     pos = rng.normal(size=(40, 2, 3))
     np.savez(tmp_path / "a.npz", positions=pos, names=np.asarray(["Hips", "Head"]))
-    with zipfile.ZipFile(tmp_path / "a.npz", "a") as zf:
-        zf.writestr("notes.json", '{"a": 1}')
-        zf.writestr("extra/", "")
-    (got,) = batch.read_trajectories(tmp_path / "a.npz", tmp_path).values()
-    assert isinstance(got.positions, np.memmap) and got.names == ("Hips", "Head")
-    np.testing.assert_array_equal(got.positions, pos)
+    np.savez(tmp_path / "j.npz", Hips=pos[:, 0], Head=pos[:, 1])
+    for name in ("a.npz", "j.npz"):
+        with zipfile.ZipFile(tmp_path / name, "a") as zf:
+            zf.writestr("notes.json", '{"a": 1}')
+            zf.writestr("extra/", "")
+    for limit in (1 << 40, 0):  # read whole, then streamed
+        monkeypatch.setattr(scratch, "LIMIT", limit)
+        for name in ("a.npz", "j.npz"):
+            (got,) = batch.read_trajectories(tmp_path / name, tmp_path).values()
+            assert isinstance(got.positions, np.memmap) == (limit == 0)
+            assert got.names == ("Hips", "Head")
+            np.testing.assert_array_equal(got.positions, pos)
     raw = (tmp_path / "a.npz").read_bytes()
     at = raw.index(pos.tobytes()[:64]) + 100
     flipped = bytearray(raw)

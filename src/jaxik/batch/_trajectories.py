@@ -98,7 +98,11 @@ def _npz(path: Path, scratch) -> Trajectories:
         if not (isinstance(pos, np.memmap) and pos.dtype in (np.float32, np.float64)):
             pos = _float64(pos, scratch)  # a scratch file's float32 is fitted as it is
     else:
-        joints = {k: v for k, v in arrays.items() if v.ndim == 2 and v.shape[1] == 3}
+        joints = {
+            k: v
+            for k, v in arrays.items()  # np.load hands other members (not arrays) as bytes
+            if isinstance(v, np.ndarray) and v.ndim == 2 and v.shape[1] == 3
+        }
         if not joints:
             raise _fail(
                 path,
