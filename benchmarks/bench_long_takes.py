@@ -1,15 +1,17 @@
 """Long takes through the batch jobs: peak resident memory and time, each against its
 baseline timed in this run, each run in a fresh process as a user starts it.
 
-    python -m benchmarks.bench_long_takes [--frames 108000] [--csv] [--ikf 108000] [--skip-ik]
+    python -m benchmarks.bench_long_takes [--frames 108000] [--csv] [--ikf N] [--gltf N]
+                                          [--skip-ik]
 
 - `batch ik`, with the per-frame arrays in scratch files (the default past 32 MiB) against
   the same fit held in memory. The take is CMU 01_01 on 22 joints (the LAFAN1 joint set),
   tiled to `--frames` frames, its FK'd joint positions with noise and 5 % of the joints
   missing, written as `batch fk` writes positions (float32, an uncompressed `.npz`); `--csv`
   adds the same take as a CSV.
-- `batch fk` and `batch cleanup` of an `.ikf` take (`--ikf` frames of CMU 01_01, float32),
-  streamed chunk by chunk against the same job's whole-clip path (`load_character`).
+- `batch fk` and `batch cleanup` of an `.ikf` take (`--ikf` frames of CMU 01_01, float32)
+  and of a `.glb` one (`--gltf` frames, as `save_gltf` writes it), streamed chunk by chunk
+  against the same job's whole-clip path (`load_character`).
 
 A short take of 1,000 frames gives each configuration's fixed cost (JAX, the compiled code).
 """
@@ -94,6 +96,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=108_000, help="the long take (1 h at 30 fps)")
     ap.add_argument("--csv", action="store_true", help="also the take as a CSV")
     ap.add_argument("--ikf", type=int, default=0, metavar="FRAMES", help="also an .ikf take")
+    ap.add_argument("--gltf", type=int, default=0, metavar="FRAMES", help="also a .glb take")
     ap.add_argument("--skip-ik", action="store_true", help="only the .ikf take")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args()
@@ -112,7 +115,9 @@ def main() -> None:
         rig = tmp / "rig22.bvh"
         save_bvh(rig, sk, m[:1])
         if args.ikf:
-            bench_ikf(tmp, args.ikf, figures)
+            bench_file(tmp, args.ikf, "ikf", figures)
+        if args.gltf:
+            bench_file(tmp, args.gltf, "glb", figures)
         if args.skip_ik:
             return
         rng = np.random.default_rng(7)
@@ -164,21 +169,23 @@ def main() -> None:
             args.json.write_text(json.dumps(figures, indent=1))
 
 
-def bench_ikf(tmp: Path, frames: int, figures: dict) -> None:
+def bench_file(tmp: Path, frames: int, suffix: str, figures: dict) -> None:
+    from jaxik.io import save_gltf
     from jaxik.io.ikf import save_ikf
 
     sk, m = load_bvh(BVH / SOURCES[0])
     for label, n in (("short", 1000), ("long", frames)):
-        (tmp / f"ikf-{label}").mkdir()
+        (tmp / f"{suffix}-{label}").mkdir()
         idx = np.arange(n) % m.num_frames
-        save_ikf(tmp / f"ikf-{label}" / "take.ikf", sk, type(m)(m.pose[idx], m.fps))
+        save = save_ikf if suffix == "ikf" else save_gltf
+        save(tmp / f"{suffix}-{label}" / f"take.{suffix}", sk, type(m)(m.pose[idx], m.fps))
     for job in ("batch.FK()", "batch.Cleanup()"):
         for whole in (True, False):
             for label in ("short", "long"):
-                out = tmp / "out-ikf"
-                r = run(job, tmp / f"ikf-{label}", out, whole=whole)
+                out = tmp / f"out-{suffix}"
+                r = run(job, tmp / f"{suffix}-{label}", out, whole=whole)
                 shutil.rmtree(out)
-                key = f".ikf {label}, {job}, {'loaded whole' if whole else 'streamed'}"
+                key = f".{suffix} {label}, {job}, {'loaded whole' if whole else 'streamed'}"
                 figures[key] = r
                 print(
                     f"{key}: {r['frames']:,} frames in {r['seconds']:.2f} s "

@@ -24,8 +24,10 @@ from scipy.spatial.transform import Rotation, Slerp
 from conftest import shared_file
 from jaxik.fk import fk
 from jaxik.io import FormatError
-from jaxik.io.gltf import load_gltf, save_gltf
+from jaxik.io.gltf import iter_gltf, load_gltf, save_gltf
 from jaxik.mesh import Character, capsules, rest_pose
+from jaxik.pose import Motion, Pose
+from jaxik.skeleton import Skeleton
 from jaxik.skinning import skin
 
 FILES = ["RiggedSimple.glb", "RiggedFigure.glb", "CesiumMan.glb", "Fox.glb", "SimpleSkin.gltf"]
@@ -576,6 +578,144 @@ def test_step_and_cubicspline_samplers(tmp_path):
             + (s**3 - s**2) * m1
         )
         np.testing.assert_allclose(np.asarray(m.pose.translations[f, mid]), h, atol=1e-6)
+
+
+def _chunks_equal_load(path, chunk, **kw) -> None:
+    """`iter_gltf`'s chunks, concatenated, are `load_gltf`'s motions bit for bit."""
+    whole = load_gltf(path, **kw)
+    got = iter_gltf(path, chunk, **kw)
+    assert list(got.animations) == list(whole.animations)
+    for name, anim in got.animations.items():
+        m = whole.animations[name]
+        assert anim.num_frames == m.num_frames and anim.fps == m.fps
+        parts = list(anim.arrays())
+        assert max(len(q) for _, q, _ in parts) == min(chunk, anim.num_frames)
+        for k, field in enumerate(("root_position", "rotations", "translations")):
+            want = getattr(m.pose, field)
+            if want is None:
+                assert parts[0][k] is None
+            else:
+                np.testing.assert_array_equal(
+                    np.concatenate([x[k] for x in parts]), np.asarray(want), err_msg=field
+                )
+
+
+@pytest.mark.parametrize("chunk", [1, 5, 4096])
+def test_a_long_animation_read_in_chunks_is_load_gltfs(tmp_path, chunk):
+    """60 keys of STEP rotations, CUBICSPLINE translations and LINEAR rotations sampled at a
+    rate the keys do not land on (7 fps over 0.37 s keys): every chunk reads only the keys its
+    frames fall between, and the chunks are `load_gltf`'s motion bit for bit; a NaN among the
+    values is named as `load_gltf` names it."""
+    rng = np.random.default_rng(8)
+    n = 60
+    times = (np.arange(n) * 0.37).astype(np.float32)
+    q = Rotation.random(n, random_state=1).as_quat().astype(np.float32)
+    q2 = Rotation.random(n, random_state=2).as_quat().astype(np.float32)
+    vals = rng.normal(size=(3 * n, 3)).astype(np.float32)
+    for bad in (False, True):
+        blob = Blob()
+        doc, *_ = _two_bone_doc(blob)
+        t_in = blob.add(times, 5126, "SCALAR")
+        out = vals.copy()
+        if bad:
+            out[100, 1] = np.nan
+        doc["animations"] = [
+            {
+                "name": "long",
+                "samplers": [
+                    {"input": t_in, "output": blob.add(q, 5126, "VEC4"), "interpolation": "STEP"},
+                    {"input": t_in, "output": blob.add(out), "interpolation": "CUBICSPLINE"},
+                    {"input": t_in, "output": blob.add(q2, 5126, "VEC4")},
+                ],
+                "channels": [
+                    {"sampler": 0, "target": {"node": 3, "path": "rotation"}},
+                    {"sampler": 1, "target": {"node": 2, "path": "translation"}},
+                    {"sampler": 2, "target": {"node": 2, "path": "rotation"}},
+                ],
+            }
+        ]
+        doc["accessors"], doc["bufferViews"] = blob.accs, blob.views
+        path = tmp_path / f"long{bad}.glb"
+        path.write_bytes(_pack(doc, bytes(blob.data)))
+        if not bad:
+            _chunks_equal_load(path, chunk, fps=7)
+            assert iter_gltf(path, chunk, fps=7).animations["long"].num_frames == 154
+            continue
+        with pytest.raises(FormatError, match="non-finite value .* in element 100") as whole:
+            load_gltf(path, fps=7)
+        with pytest.raises(FormatError) as chunked:
+            iter_gltf(path, chunk, fps=7)
+        assert str(chunked.value) == str(whole.value)
+
+
+def test_reading_a_long_animation_in_chunks_holds_the_chunk_and_the_key_times(tmp_path):
+    """numpy's peak while reading every chunk of an animation grows by the key times (a
+    float a key), not by the frames; loading it whole grows by every node's TRS and every
+    bone's pose a frame."""
+    import tracemalloc
+
+    peaks = {}
+    for n in (250, 250, 1000):  # the first round warms up
+        blob = Blob()
+        doc, *_ = _two_bone_doc(blob)
+        t_in = blob.add(np.arange(n, dtype=np.float32) / 30, 5126, "SCALAR")
+        q = Rotation.random(n, random_state=3).as_quat().astype(np.float32)
+        doc["animations"] = [
+            {
+                "samplers": [{"input": t_in, "output": blob.add(q, 5126, "VEC4")}],
+                "channels": [{"sampler": 0, "target": {"node": 2, "path": "rotation"}}],
+            }
+        ]
+        doc["accessors"], doc["bufferViews"] = blob.accs, blob.views
+        path = tmp_path / f"t{n}.glb"
+        path.write_bytes(_pack(doc, bytes(blob.data)))
+        for how in ("chunks", "whole"):
+            tracemalloc.start()
+            if how == "whole":
+                frames = load_gltf(path, fps=30).animations["animation0"].num_frames
+            else:
+                (anim,) = iter_gltf(path, 64, fps=30).animations.values()
+                frames = sum(len(q) for _, q, _ in anim.arrays())
+            peaks[how, n] = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+            assert frames == n
+    grow = {h: (peaks[h, 1000] - peaks[h, 250]) / 750 for h in ("chunks", "whole")}
+    assert grow["chunks"] < 24, grow  # bytes a frame: the key times, float64
+    assert grow["whole"] > 10 * grow["chunks"], grow
+
+
+def test_a_long_take_at_120_fps_keeps_its_rate_and_frames(tmp_path):
+    """Key times are float32: 15 minutes in, they are up to 3e-5 s off `k / fps`, more than
+    1e-3 of a frame at 120 fps. The writer's rate and the frame count still hold (a
+    tolerance of 1e-3 frame alone rejected the rate, took the median spacing, 120.03 fps,
+    and added 26 frames to a 15-minute take)."""
+    sk = Skeleton(["root", "a"], [-1, 0], [[0, 1.0, 0], [0, 0.5, 0]])
+    n, fps = 108_000, 120.00048000192001  # 15 minutes
+    rot = np.zeros((n, 2, 4))
+    angle = np.arange(n) * 1e-3
+    rot[:, 0, 0] = 1.0
+    rot[:, 1, 0], rot[:, 1, 1] = np.cos(angle), np.sin(angle)
+    path = save_gltf(tmp_path / "long.glb", sk, Motion(Pose(np.zeros((n, 3)), rot), fps))
+    (anim,) = iter_gltf(path).animations.values()
+    assert anim.fps == fps and anim.num_frames == n
+    m = load_gltf(path).motion
+    assert m.fps == fps and m.num_frames == n
+
+
+def test_a_gltf_file_cut_short_while_it_is_read_is_named(tmp_path):
+    """The buffers are read where the chunks ask (positioned reads): a file truncated after
+    it was opened raises a `FormatError` naming it, not a bus error."""
+    path = tmp_path / "fox.glb"
+    path.write_bytes(shared_file("gltf", "Fox.glb").read_bytes())
+    anim = iter_gltf(path, 8).animations["Run"]
+    path.write_bytes(path.read_bytes()[:2000])
+    with pytest.raises(FormatError, match=r"fox\.glb.*changed while it was read"):
+        list(anim.arrays())
+
+
+@pytest.mark.parametrize("name", ["Fox.glb", "CesiumMan.glb", "SimpleSkin.gltf"])
+def test_shared_files_read_in_chunks_are_load_gltfs(name):
+    _chunks_equal_load(shared_file("gltf", name), 7)
 
 
 @pytest.mark.parametrize("case", ["uniform_top", "leaf_nonuniform", "uniform_mid"])

@@ -45,11 +45,9 @@ import numpy as np
 from ..editing import Pin, contact_bones, detect_contacts, edit
 from ..editing._constraints import true_runs
 from ..ground import estimate_up
-from ..io.bvh import BVHChunks
-from ..io.ikf import IKFChunks
 from ..pose import Motion, Pose
 from ._engine import Outcome, compilations
-from ._fk import fk_frames, open_chunks
+from ._fk import chunked_animations, fk_frames, open_chunks
 from ._legs import hold_plants, merged_runs
 from ._library import Clip, output_name
 
@@ -571,26 +569,28 @@ class Cleanup:
         return dict(self.options)
 
     def load(self, clip: Clip):
-        """What `run_clip` takes: a BVH or `.ikf` file opened to be read in chunks
-        (`iter_bvh`, `iter_ikf`), a glTF file loaded whole (`jaxik.io.load_character`)."""
+        """What `run_clip` takes: a BVH, `.ikf` or glTF file opened to be read in chunks
+        (`iter_bvh`, `iter_ikf`, `iter_gltf`; `open_chunks`)."""
         return open_chunks(clip.path, self.chunk)
 
     def run_clip(self, character, clip: Clip, out_dir: Path) -> Outcome:
         from ..io import save_bvh
 
-        if isinstance(character, IKFChunks) and not character.num_frames:
-            raise ValueError(f"{clip.rel} has no motion, only a rest pose")
-        if isinstance(character, BVHChunks | IKFChunks):
-            bvh = isinstance(character, BVHChunks)
-            rel = clip.rel if bvh else output_name(clip.rel, None, ".bvh")
-            path = Path(out_dir) / rel
-            path.parent.mkdir(parents=True, exist_ok=True)
-            o = self.options
+        streams = chunked_animations(character, clip.rel)
+        if streams is not None:
             from ._stream import cleanup_stream  # it builds on this module
 
-            r = cleanup_stream(character, path, **o)
-            name = Path(clip.rel).stem if bvh else character.animation
-            return self._outcome([(rel, name, character.num_frames, r)], character)
+            several, done = len(streams) > 1, []
+            for name, stream in streams.items():
+                if several or not clip.rel.lower().endswith(".bvh"):
+                    rel = output_name(clip.rel, name if several else None, ".bvh")
+                else:
+                    rel = clip.rel
+                path = Path(out_dir) / rel
+                path.parent.mkdir(parents=True, exist_ok=True)
+                r = cleanup_stream(stream, path, **self.options)
+                done.append((rel, name, stream.num_frames, r))
+            return self._outcome(done, character)
         if not character.animations:
             raise ValueError(f"{clip.rel} has no motion, only a rest pose")
         several = len(character.animations) > 1

@@ -25,6 +25,7 @@ import numpy as np
 
 from .._atomic import atomic_file, atomic_write
 from ..io.bvh import BVHChunks, iter_bvh
+from ..io.gltf import GltfChunks, iter_gltf
 from ..io.ikf import IKFChunks, iter_ikf
 from ..pose import Pose
 from ._engine import Outcome
@@ -212,16 +213,38 @@ def fk_frames(skeleton, pose: Pose, chunk: int = CHUNK, *, rotations: bool = Fal
 
 
 def open_chunks(path: Path, chunk: int):
-    """A BVH or `.ikf` file opened to be read `chunk` frames at a time (`BVHChunks`,
-    `IKFChunks`), or another format's file loaded whole (`jaxik.io.load_character`)."""
+    """A BVH, `.ikf` or glTF file opened to be read `chunk` frames at a time (`BVHChunks`,
+    `IKFChunks`, `GltfChunks`), or another format's file loaded whole
+    (`jaxik.io.load_character`)."""
     suffix = Path(path).suffix.lower()
     if suffix == ".bvh":
         return iter_bvh(path, chunk)
     if suffix == ".ikf":
         return iter_ikf(path, chunk)
+    if suffix in (".gltf", ".glb"):
+        return iter_gltf(path, chunk)
     from ..io import load_character
 
     return load_character(path)
+
+
+def chunked_animations(source, where: str) -> dict | None:
+    """A chunked file's animations by name, each read chunk by chunk (`arrays()`), or None
+    for a `Character` loaded whole. The name of a BVH file's one motion is its stem; of an
+    `.ikf` file's, the file's animation name.
+
+    **Raises:** `ValueError` naming the file (`where`) when it has no motion."""
+    if isinstance(source, BVHChunks):
+        return {Path(source.path).stem: source}
+    if isinstance(source, IKFChunks):
+        found = {source.animation: source} if source.num_frames else {}
+    elif isinstance(source, GltfChunks):
+        found = source.animations
+    else:
+        return None
+    if not found:
+        raise ValueError(f"{where} has no motion, only a rest pose")
+    return found
 
 
 def _npz(**arrays) -> bytes:
@@ -258,20 +281,20 @@ class FK:
         self.chunk = int(chunk)
 
     def load(self, clip: Clip):
-        """What `run_clip` takes for `clip`: a BVH or `.ikf` file opened to be read `chunk`
-        frames at a time (`jaxik.io.bvh.iter_bvh`, `jaxik.io.ikf.iter_ikf`), so that a long
-        take's memory is bounded by the chunk; a glTF file loaded whole
-        (`jaxik.io.load_character`)."""
+        """What `run_clip` takes for `clip`: a BVH, `.ikf` or glTF file opened to be read
+        `chunk` frames at a time (`open_chunks`), so that a long take's memory is bounded by
+        the chunk."""
         return open_chunks(clip.path, self.chunk)
 
-    def _run_stream(self, clip_in, clip: Clip, out_dir: Path) -> Outcome:
-        """A BVH or `.ikf` file chunk by chunk: FK of each chunk written to the `.npz` as it
-        comes (rotations through a temporary file, a zip member being written at a time). A
-        BVH file's rows are converted inside the FK program; an `.ikf` file's quaternions go
-        in as they are."""
+    def _run_stream(self, clip_in, clip: Clip, out_dir: Path, animation=None) -> str:
+        """One animation of a file read chunk by chunk: FK of each chunk written to the
+        `.npz` as it comes (rotations through a temporary file, a zip member being written at
+        a time); returns the output's name (`animation` in it, for a file of several). A BVH
+        file's rows are converted inside the FK program; the others' quaternions go in as
+        they are."""
         sk, n = clip_in.skeleton, clip_in.num_frames
         run = ChunkedFK(sk, n, self.chunk, positions_only=not self.rotations)
-        rel = output_name(clip.rel, None, ".npz")
+        rel = output_name(clip.rel, animation, ".npz")
         path = Path(out_dir) / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         with contextlib.ExitStack() as stack:
@@ -315,15 +338,19 @@ class FK:
                 with zf.open("rotations.npy", "w", force_zip64=True) as member:
                     _npy_header(member, (n, sk.num_bones, 4), "<f4")
                     shutil.copyfileobj(spool, member, 1 << 20)
-        name = Path(clip_in.path).stem if bvh else clip_in.animation
-        motions = [{"animation": name, "frames": n, "fps": clip_in.fps}]
-        return Outcome([rel], n, info={"bones": sk.num_bones, "motions": motions})
+        return rel
 
     def run_clip(self, character, clip: Clip, out_dir: Path) -> Outcome:
-        if isinstance(character, IKFChunks) and not character.num_frames:
-            raise ValueError(f"{clip.rel} has no motion, only a rest pose")
-        if isinstance(character, BVHChunks | IKFChunks):
-            return self._run_stream(character, clip, out_dir)
+        streams = chunked_animations(character, clip.rel)
+        if streams is not None:
+            several = len(streams) > 1
+            outputs, info = [], []
+            for name, stream in streams.items():
+                outputs.append(self._run_stream(stream, clip, out_dir, name if several else None))
+                info.append({"animation": name, "frames": stream.num_frames, "fps": stream.fps})
+            frames = sum(m["frames"] for m in info)
+            bones = character.skeleton.num_bones
+            return Outcome(outputs, frames, info={"bones": bones, "motions": info})
         if not character.animations:
             raise ValueError(f"{clip.rel} has no motion, only a rest pose")
         several = len(character.animations) > 1

@@ -337,43 +337,37 @@ def _read(path: Path, scratch) -> dict[str | None, Trajectories]:
         return {None: _npz(path, scratch)}
     if suffix == ".csv":
         return {None: _csv(path, scratch)}
-    from ..io import load_character
-    from ._fk import fk_frames
+    return _chunked(path, scratch)
 
-    if suffix in (".bvh", ".ikf"):
-        return {None: _chunked(path, scratch)}
-    character = load_character(path)
-    if not character.animations:
-        raise _fail(path, "has no motion, only a rest pose")
-    sk = character.skeleton
-    several = len(character.animations) > 1
-    out: dict[str | None, Trajectories] = {}
-    for name, motion in character.animations.items():
-        pos, _ = fk_frames(sk, motion.pose)
-        out[name if several else None] = Trajectories(
-            sk.names, np.asarray(pos, np.float64), float(motion.fps)
-        )
+
+def _chunked(path: Path, scratch) -> dict[str | None, Trajectories]:
+    """Every animation's bones' world positions, read and computed a chunk at a time
+    (`open_chunks`: `iter_bvh`, `iter_ikf`, `iter_gltf`; the chunked FK): the positions of
+    `load_character` and `fk_frames`, without the clip's pose held whole."""
+    from ._fk import CHUNK, ChunkedFK, as_float32, chunked_animations, open_chunks
+
+    try:
+        streams = chunked_animations(open_chunks(path, CHUNK), str(path))
+    except ValueError as e:
+        if "has no motion" not in str(e):
+            raise
+        raise _fail(path, "has no motion, only a rest pose") from None
+    if streams is None:
+        raise _fail(path, "is not a file of joint trajectories nor of a rig's motion")
+    out = {}
+    for name, clip in streams.items():
+        sk, n = clip.skeleton, clip.num_frames
+        if n == 0:
+            raise _fail(path, "has no motion, only a rest pose")
+        run = ChunkedFK(sk, n, CHUNK)
+        pos = _scratch.empty((n, sk.num_bones, 3), np.float64, scratch)
+        a = 0
+        for root, rot, trans in clip.arrays():
+            p, _ = run(as_float32(rot), as_float32(root), as_float32(trans), False)
+            pos[a : a + len(p)] = p
+            a += len(p)
+        out[name if len(streams) > 1 else None] = Trajectories(sk.names, pos, float(clip.fps))
     return out
-
-
-def _chunked(path: Path, scratch) -> Trajectories:
-    """A BVH or `.ikf` file's bones' world positions, read and computed a chunk at a time
-    (`iter_bvh`, `iter_ikf`, the chunked FK): the positions of `load_character` and
-    `fk_frames`, without the clip's pose held whole."""
-    from ._fk import CHUNK, ChunkedFK, as_float32, open_chunks
-
-    clip = open_chunks(path, CHUNK)
-    sk, n = clip.skeleton, clip.num_frames
-    if n == 0:
-        raise _fail(path, "has no motion, only a rest pose")
-    run = ChunkedFK(sk, n, CHUNK)
-    pos = _scratch.empty((n, sk.num_bones, 3), np.float64, scratch)
-    a = 0
-    for root, rot, trans in clip.arrays():
-        p, _ = run(as_float32(rot), as_float32(root), as_float32(trans), False)
-        pos[a : a + len(p)] = p
-        a += len(p)
-    return Trajectories(sk.names, pos, float(clip.fps))
 
 
 def _key(name: str) -> str:

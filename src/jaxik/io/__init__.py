@@ -14,6 +14,8 @@ from .bvh import iter_bvh as iter_bvh
 from .bvh import load_bvh as load_bvh
 from .bvh import parse_bvh_string as parse_bvh_string
 from .bvh import save_bvh as save_bvh
+from .gltf import GltfChunks as GltfChunks
+from .gltf import iter_gltf as iter_gltf
 from .gltf import load_gltf as load_gltf
 from .gltf import save_gltf as save_gltf
 from .ikf import IKFChunks as IKFChunks

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import struct
 from pathlib import Path
 
@@ -20,19 +21,65 @@ COMPONENTS = {5120: "i1", 5121: "u1", 5122: "i2", 5123: "u2", 5125: "u4", 5126: 
 TYPES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 
 
+class FileBytes:
+    """A file's bytes `offset .. offset + length`, read where they are asked for (`b[a:b]`,
+    a positioned read): a buffer of a long animation is read a range of keys at a time. A
+    file cut short while it is read is a `FormatError` naming it (a memory map would end
+    the process with a bus error)."""
+
+    def __init__(self, path: Path, offset: int = 0, length: int | None = None):
+        self.path, self.offset = path, offset
+        self.length = os.stat(path).st_size - offset if length is None else length
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, part: slice) -> bytes:
+        a, b, _ = part.indices(self.length)
+        if b <= a:
+            return b""
+        with open(self.path, "rb") as f:
+            got = os.pread(f.fileno(), b - a, self.offset + a)
+        if len(got) != b - a:
+            raise FormatError(
+                f"the file ends within bytes {a}..{b}: it changed while it was read",
+                path=self.path,
+                field="buffer",
+                offset=self.offset + a,
+            )
+        return got
+
+    def __bytes__(self) -> bytes:
+        return self[0 : self.length]
+
+    def part(self, a: int, b: int) -> FileBytes:
+        return FileBytes(self.path, self.offset + a, b - a)
+
+
+def _part(raw, a: int, b: int):
+    """Bytes `a:b` of a buffer without a copy (a view, or a `FileBytes` range)."""
+    return raw.part(a, b) if isinstance(raw, FileBytes) else memoryview(raw)[a:b]
+
+
 class GltfFile:
     """A glTF file read from `path`: the parsed JSON, the buffers' bytes, and typed access
-    that raises `FormatError` naming the field."""
+    that raises `FormatError` naming the field.
 
-    def __init__(self, path: Path):
+    With `mapped`, the file and its buffer files are not read but opened (`FileBytes`):
+    `rows` then reads an accessor's rows where they lie, so a long animation is read a chunk
+    at a time.
+    """
+
+    def __init__(self, path: Path, mapped: bool = False):
         self.path = path
-        raw = path.read_bytes()
+        self.mapped = mapped
+        raw = FileBytes(path) if mapped else path.read_bytes()
         self.bin_offset: int | None = None
-        if raw[:4] == GLB_MAGIC or path.suffix.lower() == ".glb":
+        if bytes(raw[:4]) == GLB_MAGIC or path.suffix.lower() == ".glb":
             self.doc, self.bin = self._parse_glb(raw)
         else:
             try:
-                self.doc = json.loads(raw.decode("utf-8-sig"))
+                self.doc = json.loads(bytes(raw).decode("utf-8-sig"))
             except (UnicodeDecodeError, json.JSONDecodeError) as e:
                 raise self.error(f"not valid glTF JSON ({e})", "json") from None
             self.bin = None
@@ -52,7 +99,7 @@ class GltfFile:
             raise self.error(
                 f"file of {len(raw)} bytes is shorter than the 12-byte GLB header", "header", 0
             )
-        magic, version, length = struct.unpack_from("<4sII", raw, 0)
+        magic, version, length = struct.unpack("<4sII", raw[0:12])
         if magic != GLB_MAGIC:
             raise self.error(f"bad magic {magic!r}, expected {GLB_MAGIC!r}", "header.magic", 0)
         if version != 2:
@@ -67,19 +114,19 @@ class GltfFile:
         while pos < len(raw):
             if pos + 8 > len(raw):
                 raise self.error("truncated chunk header", f"chunks[{len(chunks)}]", pos)
-            clen, ctype = struct.unpack_from("<II", raw, pos)
+            clen, ctype = struct.unpack("<II", raw[pos : pos + 8])
             if pos + 8 + clen > len(raw):
                 raise self.error(
                     f"chunk of {clen} bytes does not fit the {len(raw) - pos - 8} bytes left",
                     f"chunks[{len(chunks)}].length",
                     pos,
                 )
-            chunks.append((ctype, pos + 8, raw[pos + 8 : pos + 8 + clen]))
+            chunks.append((ctype, pos + 8, _part(raw, pos + 8, pos + 8 + clen)))
             pos += 8 + clen
         if not chunks or chunks[0][0] != CHUNK_JSON:
             raise self.error("the first chunk is not JSON", "chunks[0].type", 16)
         try:
-            doc = json.loads(chunks[0][2].decode("utf-8"))
+            doc = json.loads(bytes(chunks[0][2]).decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise self.error(f"JSON chunk is not valid JSON ({e})", "chunks[0]", 20) from None
         binary = None
@@ -134,7 +181,7 @@ class GltfFile:
                     f"{field}.uri",
                 )
             try:
-                data = target.read_bytes()
+                data = FileBytes(target) if self.mapped else target.read_bytes()
             except OSError as e:
                 raise self.error(
                     f"cannot read buffer file {target} ({e.strerror})", f"{field}.uri"
@@ -154,6 +201,18 @@ class GltfFile:
         """Accessor `i` as `(count, components)` (float64 for floats and normalized ints)."""
         if i in self._cache:
             return self._cache[i]
+        out = self.rows(i, field, 0, self.count(i, field))
+        self._cache[i] = out
+        return out
+
+    def count(self, i: int, field: str) -> int:
+        """Accessor `i`'s element count, its header checked."""
+        return self._header(i, field)[3]
+
+    def components(self, i: int, field: str) -> int:
+        return self._header(i, field)[2]
+
+    def _header(self, i: int, field: str):
         n_acc = len(self.doc.get("accessors", []))
         if not isinstance(i, int) or not 0 <= i < n_acc:
             raise self.error(f"accessor index {i} out of range for {n_acc} accessors", field)
@@ -169,13 +228,21 @@ class GltfFile:
         if count < 1:
             raise self.error(f"count {count} must be at least 1", f"{af}.count")
         dt = np.dtype(COMPONENTS[ctype]).newbyteorder("<")
-        ncomp = TYPES[atype]
-        if "bufferView" in a:
-            out = self._view_data(a, af, dt, ncomp, count)
-        else:
-            out = np.zeros((count, ncomp), dt)
+        return a, af, TYPES[atype], count, dt
+
+    def rows(self, i: int, field: str, lo: int, hi: int) -> np.ndarray:
+        """Rows `lo:hi` of accessor `i`, converted and checked as `accessor` does (a sparse
+        accessor is read whole, then cut)."""
+        a, af, ncomp, count, dt = self._header(i, field)
         if "sparse" in a:
-            out = self._sparse(a, af, out, dt, ncomp, count)
+            out = self._view_data(a, af, dt, ncomp, count) if "bufferView" in a else None
+            if out is None:
+                out = np.zeros((count, ncomp), dt)
+            out = self._sparse(a, af, out, dt, ncomp, count)[lo:hi]
+        elif "bufferView" in a:
+            out = self._view_data(a, af, dt, ncomp, count, lo, hi)
+        else:
+            out = np.zeros((hi - lo, ncomp), dt)
         if a.get("normalized", False):
             out = self._denormalize(out)
         elif dt.kind == "f":
@@ -183,12 +250,11 @@ class GltfFile:
         else:
             out = out.astype(np.int64)
         if out.dtype.kind == "f" and not np.all(np.isfinite(out)):
-            bad = int(np.argwhere(~np.isfinite(out))[0][0])
+            bad = lo + int(np.argwhere(~np.isfinite(out))[0][0])
             raise self.error(f"non-finite value (NaN or inf) in element {bad}", af)
-        self._cache[i] = out
         return out
 
-    def _view_data(self, a, af, dt, ncomp, count):
+    def _view_data(self, a, af, dt, ncomp, count, lo: int = 0, hi: int | None = None):
         v = self.index(a, "bufferView", "bufferViews", af)
         view = self.doc["bufferViews"][v]
         vf = f"bufferViews[{v}]"
@@ -219,12 +285,17 @@ class GltfFile:
                 f"{af}.count",
                 self.file_offset(b, voff + aoff),
             )
-        start = voff + aoff
+        hi = count if hi is None else hi
+        start, m = voff + aoff + lo * stride, hi - lo
+        if m <= 0:
+            return np.zeros((0, ncomp), dt)
+        if isinstance(buf, FileBytes):  # only the rows asked for are read
+            buf, start = buf[start : start + stride * (m - 1) + elem], 0
         if stride == elem:
-            return np.frombuffer(buf, dt, count * ncomp, start).reshape(count, ncomp).copy()
-        rows = np.frombuffer(buf, np.uint8, stride * (count - 1) + elem, start)
-        idx = (np.arange(count)[:, None] * stride + np.arange(elem)[None, :]).reshape(-1)
-        return rows[idx].view(dt).reshape(count, ncomp).copy()
+            return np.frombuffer(buf, dt, m * ncomp, start).reshape(m, ncomp).copy()
+        rows = np.frombuffer(buf, np.uint8, stride * (m - 1) + elem, start)
+        idx = (np.arange(m)[:, None] * stride + np.arange(elem)[None, :]).reshape(-1)
+        return rows[idx].view(dt).reshape(m, ncomp).copy()
 
     def _sparse(self, a, af, out, dt, ncomp, count):
         sp = a["sparse"]

@@ -280,6 +280,14 @@ class Rig:
             return root, rot, off
         # the root's world transform: nodes above (animated or not) then the root's own
         rn = self.order[0]
+        if not self.above:  # the frame loop below with `top` the identity, every frame at once
+            top = np.eye(4)
+            lin = top[:3, :3] / np.linalg.norm(top[:3, 0])
+            q = np.broadcast_to(_npquat.from_matrix(lin), (frames, 4))
+            rot[:, 0] = _npquat.normalize(_npquat.multiply(q, r[:, rn]))
+            root[:] = top[:3, 3] + np.einsum("ij,fj->fi", top[:3, :3], t[:, rn])
+            off[:, 0] = root
+            return root, rot, off
         for f_ in range(frames):
             top = np.eye(4)
             for j in self.above:
@@ -330,9 +338,43 @@ def sample(times, values, interp, frame_times, is_rotation):
     return _npquat.normalize(out) if is_rotation else out
 
 
-def animation_channels(f: GltfFile, a: int):
+class KeyValues:
+    """A sampler's output accessor read a range of keys at a time from a mapped file
+    (`f.rows`), rotations reordered to wxyz: what `sample_range` reads of a long animation."""
+
+    CHECK = 1 << 16  # rows checked at a time when the channel is opened
+
+    def __init__(self, f: GltfFile, index: int, field: str, rotation: bool):
+        self.f, self.index, self.field, self.rotation = f, index, field, rotation
+        self.shape = (f.count(index, field), f.components(index, field))
+        for lo in range(0, self.shape[0], self.CHECK):  # every value checked, as when read
+            f.rows(index, field, lo, min(lo + self.CHECK, self.shape[0]))
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def rows(self, lo: int, hi: int) -> np.ndarray:
+        v = self.f.rows(self.index, self.field, lo, hi)
+        return np.concatenate([v[:, 3:], v[:, :3]], axis=1) if self.rotation else v
+
+
+def sample_range(times, values, interp, frame_times, is_rotation):
+    """`sample` at `frame_times`, reading of `values` (an array or `KeyValues`) only the keys
+    those frames fall between, with a key more on either side, so that every frame meets the
+    keys and clamps it meets among all the keys."""
+    if isinstance(values, np.ndarray) or not len(frame_times):
+        return sample(times, values, interp, frame_times, is_rotation)
+    n = len(times)
+    k = np.searchsorted(times, frame_times[[0, -1]], side="right") - 1
+    lo, hi = max(0, int(k[0]) - 1), min(n, int(k[1]) + 3)
+    per = 3 if interp == "CUBICSPLINE" else 1
+    return sample(times[lo:hi], values.rows(per * lo, per * hi), interp, frame_times, is_rotation)
+
+
+def animation_channels(f: GltfFile, a: int, lazy: bool = False):
     """Animation `a`'s node channels, validated: `(node, path, interpolation, key times, values)`
-    with rotations as wxyz; morph-weight channels and channels without a node are skipped."""
+    with rotations as wxyz; morph-weight channels and channels without a node are skipped.
+    With `lazy` (a mapped file), `values` are `KeyValues`, checked but not kept."""
     anim = f.doc["animations"][a]
     af = f"animations[{a}]"
     samplers = f.require(anim, "samplers", list, f"{af}.samplers")
@@ -360,7 +402,11 @@ def animation_channels(f: GltfFile, a: int):
         times = times[:, 0]
         if np.any(np.diff(times) <= 0) or times[0] < 0:
             raise f.error("key times must be non-negative and strictly increasing", f"{sf}.input")
-        values = f.accessor(f.require(smp, "output", int, f"{sf}.output"), f"{sf}.output")
+        output = f.require(smp, "output", int, f"{sf}.output")
+        if lazy:
+            values = KeyValues(f, output, f"{sf}.output", path == "rotation")
+        else:
+            values = f.accessor(output, f"{sf}.output")
         width = 4 if path == "rotation" else 3
         need = len(times) * (3 if interp == "CUBICSPLINE" else 1)
         if values.shape != (need, width):
@@ -369,7 +415,7 @@ def animation_channels(f: GltfFile, a: int):
                 f"{interp} keys of {path}",
                 f"{sf}.output",
             )
-        if path == "rotation":
+        if path == "rotation" and not lazy:
             values = np.concatenate([values[:, 3:], values[:, :3]], axis=1)
         out.append((node, path, interp, times, values))
     return out

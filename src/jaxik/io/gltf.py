@@ -47,24 +47,33 @@ from ._gltf_read import (
     Rig,
     animation_channels,
     rigid_mesh,
-    sample,
+    sample_range,
     skinned_mesh,
     unique_names,
 )
 from ._gltf_write import encode
 
-__all__ = ["load_gltf", "save_gltf", "FPS_CANDIDATES"]
+__all__ = ["load_gltf", "save_gltf", "iter_gltf", "GltfChunks", "FPS_CANDIDATES"]
 
 # Frame rates tried, in order, when load_gltf is given no fps (and the file's animation has no
 # `extras.fps`, which save_gltf writes): the first on which every key time lands (within 1e-3
-# frame) wins; otherwise the rate of the median key spacing.
+# frame and the float32 time's last place, `_slack`) wins; otherwise the rate of the median
+# key spacing.
 FPS_CANDIDATES = (24.0, 25.0, 30.0, 60.0, 50.0, 48.0, 120.0, 100.0)
 _ANIM_SCALE_TOL = 1e-4  # relative change of an animated scale that earns a warning
 
 
+def _slack(t, fps: float):
+    """How far from its frame a key time stored in float32 (as glTF stores them) may be, in
+    frames: 1e-3, plus a unit in the last place of the time (6e-5 s 15 minutes in, which at
+    120 fps is 0.007 frames)."""
+    ulp = np.spacing(np.abs(np.asarray(t, np.float64)).astype(np.float32)).astype(np.float64)
+    return 1e-3 + fps * ulp
+
+
 def _aligned(t: np.ndarray, fps: float) -> bool:
     x = t * fps
-    return bool(np.abs(x - np.round(x)).max() < 1e-3)
+    return bool((np.abs(x - np.round(x)) < _slack(t, fps)).all())
 
 
 def _infer_fps(all_times: list[np.ndarray], hint=None) -> float:
@@ -80,6 +89,140 @@ def _infer_fps(all_times: list[np.ndarray], hint=None) -> float:
     if len(t) > 1:
         return float(np.clip(1.0 / np.median(np.diff(t)), 1.0, 1000.0))
     return 30.0
+
+
+def _rig(f: GltfFile, scene):
+    """The node tree, the rig, the skeleton from the rest TRS, its rest offsets per bone and
+    rest world transforms."""
+    nodes = NodeTree(f)
+    if nodes.n == 0:
+        raise f.error("the file has no nodes", "nodes")
+    rig = Rig(f, nodes, scene)
+    t0, r0, s0 = nodes.t[None], nodes.r[None], nodes.s[None]
+    _, rest_rot, rest_off = rig.pose_arrays(t0, r0, s0)
+    dtype = np.float64  # the constructors store what jax allows (float32 without x64)
+    skeleton = Skeleton(
+        rig.names, rig.parents, rest_off[0].astype(dtype), rest_rot[0].astype(dtype)
+    )
+    return nodes, rig, skeleton, rest_off, rest_world_transforms(skeleton)
+
+
+class GltfChunks:
+    """A glTF file opened to be read a chunk of frames at a time (`iter_gltf`): `skeleton`,
+    `path`, and `animations`, by name, each with `skeleton`, `fps`, `num_frames`,
+    `animation`, `dtype` and `arrays()`, the chunks as `(root_position, rotations,
+    translations or None)` float64 arrays whose concatenation is `load_gltf`'s motion, bit
+    for bit. The file and its buffer files are memory maps: each chunk reads the keys its
+    frames fall between (meshes are not read)."""
+
+    def __init__(self, path, chunk: int = 4096, *, fps=None, scene=None):
+        if chunk < 1:
+            raise ValueError(f"chunk must be a positive number of frames, got {chunk}")
+        self.path, self.chunk = os.fspath(path), int(chunk)
+        path = Path(path)
+        f = GltfFile(path, mapped=True)
+        _, rig, self.skeleton, rest_off, rest_world = _rig(f, scene)
+        nodes = rig.nodes
+        found = _animations(f, nodes, rig, rest_off, rest_world, fps, path, lazy=True)
+        self.animations = {name: _AnimationChunks(self, anim) for name, anim in found.items()}
+
+
+class _AnimationChunks:
+    def __init__(self, source: GltfChunks, anim: GltfAnimation):
+        self.path, self.chunk, self.skeleton = source.path, source.chunk, source.skeleton
+        self.fps, self.num_frames, self.animation = anim.fps, anim.num_frames, anim.animation
+        self.dtype = np.dtype(np.float64)
+        self._anim = anim
+
+    def arrays(self):
+        for lo in range(0, self.num_frames, self.chunk):
+            yield self._anim.arrays(lo, lo + self.chunk)
+
+
+def iter_gltf(path: str | os.PathLike, chunk: int = 4096, *, fps=None, scene=None) -> GltfChunks:
+    """A glTF file opened to be read `chunk` frames at a time (`GltfChunks`): a long
+    animation's memory is the chunk and the key times, not the clip. **Raises:**
+    `FormatError` as `load_gltf`."""
+    return GltfChunks(path, chunk, fps=fps, scene=scene)
+
+
+def _animations(f, nodes, rig, rest_off, rest_world, fps, path, lazy=False) -> dict:
+    """The file's animations with node channels, as `GltfAnimation`s by name."""
+    anims = f.doc.get("animations", [])
+    channels = [animation_channels(f, a, lazy) for a in range(len(anims))]
+    if fps is not None and (not math.isfinite(float(fps)) or float(fps) <= 0):
+        raise ValueError(f"fps must be a positive number, got {fps}")
+    size = max(float(np.ptp(rest_world[:, :3, 3], axis=0).max()), 1e-9)
+    names = unique_names([a.get("name") or f"animation{i}" for i, a in enumerate(anims)])
+    out = {}
+    for a, chans in enumerate(channels):
+        if not chans:
+            continue
+        extras = anims[a].get("extras")
+        hint = extras.get("fps") if isinstance(extras, dict) else None
+        rate = float(fps) if fps is not None else _infer_fps([c[3] for c in chans], hint)
+        out[names[a]] = GltfAnimation(nodes, rig, chans, rate, names[a], rest_off, size, path)
+    return out
+
+
+class GltfAnimation:
+    """One animation sampled at frames `k / fps` (`arrays(lo, hi)`: frames `lo:hi` as
+    `(root_position, rotations, translations or None)` float64), a range of frames at a
+    time from channels read whole or, from a mapped file, a range of keys at a time. Opening
+    it scans every frame once for what the whole clip decides: whether bones below the root
+    have animated translations, and (a warning) how far an animated scale strays."""
+
+    SCAN = 4096  # frames the opening scan samples at a time
+
+    def __init__(self, nodes, rig, chans, rate, name, rest_off, size, path):
+        self.nodes, self.rig, self.chans, self.fps, self.animation = nodes, rig, chans, rate, name
+        t_end = max(c[3][-1] for c in chans)
+        self.num_frames = int(math.ceil(t_end * rate - float(_slack(t_end, rate)))) + 1
+        moved = False
+        strays = {}  # node -> largest relative stray of its animated scale
+        for node, what, interp, keys, values in chans:
+            if what == "rotation":
+                continue
+            for lo in range(0, self.num_frames, self.SCAN):
+                v = sample_range(keys, values, interp, self._times(lo, lo + self.SCAN), False)
+                if what == "translation":
+                    if node in rig.bone_of and rig.bone_of[node] != 0:
+                        b = rig.bone_of[node]
+                        dev = np.abs(rig.parent_scale(b) * v - rest_off[0, b]).max()
+                        moved |= bool(dev > 1e-5 * size)
+                else:
+                    rel = np.abs(v - nodes.s[node]).max() / max(
+                        float(np.abs(nodes.s[node]).max()), 1e-30
+                    )
+                    strays[node] = max(strays.get(node, 0.0), rel)
+        for node, rel in strays.items():
+            if rel > _ANIM_SCALE_TOL and (node in rig.bone_of or node in rig.above):
+                warnings.warn(
+                    f"{path.name}: animation {name!r} scales node {nodes.names[node]!r} by "
+                    f"up to {rel:.3g} relative to its rest scale; animated scale is not "
+                    "represented and was ignored",
+                    UserWarning,
+                    stacklevel=4,
+                )
+        self.moved_translation = moved
+
+    def _times(self, lo: int, hi: int) -> np.ndarray:
+        return np.arange(lo, min(hi, self.num_frames)) / self.fps
+
+    def arrays(self, lo: int, hi: int):
+        times = self._times(lo, hi)
+        count, nodes = len(times), self.nodes
+        t = np.repeat(nodes.t[None], count, 0)
+        r = np.repeat(nodes.r[None], count, 0)
+        for node, what, interp, keys, values in self.chans:
+            if what == "translation":
+                t[:, node] = sample_range(keys, values, interp, times, False)
+            elif what == "rotation":
+                r[:, node] = sample_range(keys, values, interp, times, True)
+        s = np.repeat(nodes.s[None], count, 0)
+        root, rot, off = self.rig.pose_arrays(t, r, s)
+        trans = off.astype(np.float64) if self.moved_translation else None
+        return root.astype(np.float64), rot.astype(np.float64), trans
 
 
 def load_gltf(
@@ -105,18 +248,8 @@ def load_gltf(
     """
     path = Path(path)
     f = GltfFile(path)
-    nodes = NodeTree(f)
-    if nodes.n == 0:
-        raise f.error("the file has no nodes", "nodes")
-    rig = Rig(f, nodes, scene)
+    nodes, rig, skeleton, rest_off, rest_world = _rig(f, scene)
     dtype = np.float64  # the constructors store what jax allows (float32 without x64)
-    # skeleton from the rest TRS
-    t0, r0, s0 = nodes.t[None], nodes.r[None], nodes.s[None]
-    _, rest_rot, rest_off = rig.pose_arrays(t0, r0, s0)
-    skeleton = Skeleton(
-        rig.names, rig.parents, rest_off[0].astype(dtype), rest_rot[0].astype(dtype)
-    )
-    rest_world = rest_world_transforms(skeleton)
     # meshes
     meshes = []
     for i in range(nodes.n):
@@ -129,52 +262,10 @@ def load_gltf(
             mesh = rigid_mesh(f, nodes, rig, i, rest_world, dtype)
         if mesh is not None:
             meshes.append(mesh)
-    # animations
-    anims = f.doc.get("animations", [])
-    channels = [animation_channels(f, a) for a in range(len(anims))]
-    if fps is not None and (not math.isfinite(float(fps)) or float(fps) <= 0):
-        raise ValueError(f"fps must be a positive number, got {fps}")
-    size = max(float(np.ptp(rest_world[:, :3, 3], axis=0).max()), 1e-9)
     animations: dict[str, Motion] = {}
-    names = unique_names([a.get("name") or f"animation{i}" for i, a in enumerate(anims)])
-    for a, chans in enumerate(channels):
-        if not chans:
-            continue
-        extras = anims[a].get("extras")
-        hint = extras.get("fps") if isinstance(extras, dict) else None
-        rate = float(fps) if fps is not None else _infer_fps([c[3] for c in chans], hint)
-        t_end = max(c[3][-1] for c in chans)
-        count = int(math.ceil(t_end * rate - 1e-3)) + 1
-        times = np.arange(count) / rate
-        t = np.repeat(nodes.t[None], count, 0)
-        r = np.repeat(nodes.r[None], count, 0)
-        moved_translation = False
-        for node, what, interp, keys, values in chans:
-            v = sample(keys, values, interp, times, what == "rotation")
-            if what == "translation":
-                t[:, node] = v
-                if node in rig.bone_of and rig.bone_of[node] != 0:
-                    b = rig.bone_of[node]
-                    dev = np.abs(rig.parent_scale(b) * v - rest_off[0, b]).max()
-                    moved_translation |= bool(dev > 1e-5 * size)
-            elif what == "rotation":
-                r[:, node] = v
-            else:
-                rel = np.abs(v - nodes.s[node]).max() / max(
-                    float(np.abs(nodes.s[node]).max()), 1e-30
-                )
-                if rel > _ANIM_SCALE_TOL and (node in rig.bone_of or node in rig.above):
-                    warnings.warn(
-                        f"{path.name}: animation {names[a]!r} scales node {nodes.names[node]!r} by "
-                        f"up to {rel:.3g} relative to its rest scale; animated scale is not "
-                        "represented and was ignored",
-                        UserWarning,
-                        stacklevel=2,
-                    )
-        s = np.repeat(nodes.s[None], count, 0)
-        root, rot, off = rig.pose_arrays(t, r, s)
-        trans = off.astype(dtype) if moved_translation else None
-        animations[names[a]] = Motion(Pose(root.astype(dtype), rot.astype(dtype), trans), rate)
+    for name, anim in _animations(f, nodes, rig, rest_off, rest_world, fps, path).items():
+        root, rot, trans = anim.arrays(0, anim.num_frames)
+        animations[name] = Motion(Pose(root, rot, trans), anim.fps)
     return Character(skeleton, meshes, animations, up_axis=1, unit=1.0, name=path.stem)
 
 

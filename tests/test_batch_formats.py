@@ -1,6 +1,6 @@
-"""`.ikf` files through `batch fk`, `batch cleanup` and as `batch ik`'s source: read chunk by
-chunk from a memory map of the file (`jaxik.io.ikf.iter_ikf`), with the results of the file
-loaded whole; bad files named."""
+"""`.ikf` and glTF files through `batch fk`, `batch cleanup` and as `batch ik`'s source: read
+chunk by chunk (`jaxik.io.ikf.iter_ikf`, `jaxik.io.gltf.iter_gltf`), with the results of the
+file loaded whole; bad files named."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from conftest import BVH_DIR
+from conftest import BVH_DIR, GLTF_DIR
 from jaxik import batch
 from jaxik.io import load_bvh, load_character
 from jaxik.io.ikf import iter_ikf, save_ikf
@@ -102,3 +102,61 @@ def test_reading_an_ikf_file_in_chunks_holds_a_chunk(library, tmp_path, monkeypa
         assert total == frames
     per_frame = (peaks[4000] - peaks[1000]) / 3000
     assert per_frame < 16, per_frame  # a key is 1 + 7 x 38 floats, 1 KB in float32
+
+
+@pytest.fixture(scope="module")
+def gltf_library(tmp_path_factory):
+    """The fox (three animations, so three outputs), CesiumMan (one walk; neither has legs
+    cleanup can name), and the CMU walk as glTF in two animations."""
+    from jaxik.io import save_gltf
+
+    root = tmp_path_factory.mktemp("gltf")
+    for name in ("Fox.glb", "CesiumMan.glb"):
+        if not (GLTF_DIR / name).exists():
+            pytest.skip(f"shared data file {GLTF_DIR / name} is absent")
+        (root / name).write_bytes((GLTF_DIR / name).read_bytes())
+    sk, m = load_bvh(CMU)
+    save_gltf(root / "walk.glb", sk, {"walk": m[100:400], "later": m[400:700]})
+    return root
+
+
+@pytest.mark.parametrize("job", ["fk", "cleanup"])
+def test_a_streamed_gltf_file_gives_what_it_gives_loaded_whole(gltf_library, tmp_path, job):
+    """Each animation streamed gives the outputs (names, values, bytes) and the figures of
+    the file loaded whole; a file the job cannot take fails with the same message."""
+    make = batch.FK if job == "fk" else batch.Cleanup
+    summary = batch.run(make(chunk=CHUNK), gltf_library, tmp_path / "stream")
+    index = json.loads((tmp_path / "stream" / "index.json").read_text())["clips"]
+    done = {c["clip"]: c for c in index}
+    whole = tmp_path / "whole"
+    whole.mkdir()
+    for name in ("Fox.glb", "CesiumMan.glb", "walk.glb"):
+        clip = batch.Clip(gltf_library / name, name, 0)
+        try:
+            want = make(chunk=CHUNK).run_clip(load_character(gltf_library / name), clip, whole)
+        except ValueError as e:
+            assert str(e) in dict(summary.failed)[name]
+            continue
+        assert done[name]["outputs"] == want.outputs and done[name]["frames"] == want.frames
+        assert len(want.outputs) == {"Fox.glb": 3, "CesiumMan.glb": 1, "walk.glb": 2}[name]
+        assert done[name]["motions"] == json.loads(json.dumps(want.info["motions"]))
+        for out in want.outputs:
+            if job == "fk":
+                with np.load(tmp_path / "stream" / out) as a, np.load(whole / out) as b:
+                    for key in b.files:
+                        np.testing.assert_array_equal(a[key], b[key], err_msg=f"{out} {key}")
+            else:
+                assert (tmp_path / "stream" / out).read_bytes() == (whole / out).read_bytes()
+    assert summary.done + len(summary.failed) == 3 and "walk.glb" not in dict(summary.failed)
+
+
+def test_a_gltf_source_of_batch_ik_is_its_fk_read_in_chunks(gltf_library, monkeypatch):
+    # internal: chunks of 16 frames, so each animation is read and FK'd in several
+    monkeypatch.setattr("jaxik.batch._fk.CHUNK", 16)
+    character = load_character(gltf_library / "Fox.glb")
+    got = batch.read_trajectories(gltf_library / "Fox.glb")
+    assert list(got) == list(character.animations)
+    for name, motion in character.animations.items():
+        want, _ = batch.fk_frames(character.skeleton, motion.pose)
+        assert got[name].fps == motion.fps
+        np.testing.assert_array_equal(got[name].positions, np.asarray(want, np.float64))
