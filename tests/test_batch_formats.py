@@ -139,7 +139,14 @@ def test_a_streamed_gltf_file_gives_what_it_gives_loaded_whole(gltf_library, tmp
             continue
         assert done[name]["outputs"] == want.outputs and done[name]["frames"] == want.frames
         assert len(want.outputs) == {"Fox.glb": 3, "CesiumMan.glb": 1, "walk.glb": 2}[name]
-        assert done[name]["motions"] == json.loads(json.dumps(want.info["motions"]))
+
+        # every figure but whether a program compiled here (the first run's did)
+        def figures(motions):
+            return [{k: v for k, v in m.items() if k != "windows_compiled"} for m in motions]
+
+        assert figures(done[name]["motions"]) == figures(
+            json.loads(json.dumps(want.info["motions"]))
+        )
         for out in want.outputs:
             if job == "fk":
                 with np.load(tmp_path / "stream" / out) as a, np.load(whole / out) as b:

@@ -713,6 +713,21 @@ def test_a_gltf_file_cut_short_while_it_is_read_is_named(tmp_path):
         list(anim.arrays())
 
 
+def test_a_buffer_that_cannot_be_read_is_named_by_the_chunked_reader_too(tmp_path):
+    """A buffer uri naming a folder: both readers raise the same `FormatError`, naming the
+    file and the field."""
+    doc = json.loads(shared_file("gltf", "SimpleSkin.gltf").read_text())
+    doc["buffers"][0]["uri"] = "adir"
+    (tmp_path / "adir").mkdir()
+    path = tmp_path / "dirbin.gltf"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(FormatError, match=r"dirbin\.gltf.*buffers\[0\]\.uri.*cannot read") as whole:
+        load_gltf(path)
+    with pytest.raises(FormatError) as chunked:
+        iter_gltf(path)
+    assert str(chunked.value) == str(whole.value)
+
+
 @pytest.mark.parametrize("name", ["Fox.glb", "CesiumMan.glb", "SimpleSkin.gltf"])
 def test_shared_files_read_in_chunks_are_load_gltfs(name):
     _chunks_equal_load(shared_file("gltf", name), 7)

@@ -589,3 +589,20 @@ def test_a_float32_file_of_a_long_take_keeps_every_frame_unresampled(tmp_path):
     assert back.num_frames == n
     np.testing.assert_array_equal(np.asarray(back.pose.rotations), rot)
     assert iter_ikf(tmp_path / "long.ikf").num_frames == n
+
+
+def test_an_ikf_file_replaced_after_it_is_opened_is_still_the_one_read(tmp_path):
+    """The chunked reader keeps the file it opened: another file renamed over it (as atomic
+    writers do) is not read unchecked in its place."""
+    import os
+
+    sk, mo = _small()
+    p = save_ikf(tmp_path / "t.ikf", sk, mo)
+    want = load_ikf(p).motion
+    chunks = iter_ikf(p, 1)
+    other = bytearray(p.read_bytes())
+    struct.pack_into("<d", other, len(other) - 8, 2.0)  # the last key's last rotation value
+    (tmp_path / "new.ikf").write_bytes(bytes(other))
+    os.replace(tmp_path / "new.ikf", p)
+    got = np.concatenate([q for _, q, _ in chunks.arrays()])
+    np.testing.assert_array_equal(got, np.asarray(want.pose.rotations))

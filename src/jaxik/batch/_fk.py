@@ -357,7 +357,16 @@ class FK:
         outputs, frames, info = [], 0, []
         sk = character.skeleton
         for name, motion in character.animations.items():
-            pos, rot = fk_frames(sk, motion.pose, self.chunk, rotations=self.rotations)
+            # the streamed path's program (positions only unless rotations are asked for),
+            # so a file loaded whole and streamed give the same values at any XLA setting
+            run = ChunkedFK(sk, motion.num_frames, self.chunk, positions_only=not self.rotations)
+            pose = motion.pose
+            pos, rot = run(
+                as_float32(pose.rotations),
+                as_float32(pose.root_position),
+                as_float32(pose.translations),
+                self.rotations,
+            )
             arrays = {
                 "positions": pos,
                 "bones": np.asarray(sk.names),

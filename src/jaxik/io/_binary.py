@@ -10,7 +10,7 @@ import struct
 
 import numpy as np
 
-__all__ = ["FormatError", "Reader", "Writer"]
+__all__ = ["FormatError", "Reader", "Writer", "OpenFile"]
 
 
 class FormatError(ValueError):
@@ -44,6 +44,33 @@ class FormatError(ValueError):
             where.append(f"line {line}")
         text = message if not where else f"{', '.join(where)}: {message}"
         super().__init__(text if self.path is None else f"{self.path}: {text}")
+
+
+class OpenFile:
+    """A file opened for positioned reads (`pread(n, offset)`) by the chunked readers, kept
+    open while any reader of it lives (the file read stays the one opened if another
+    replaces it, as atomic writers do) and closed with the last one."""
+
+    def __init__(self, path):
+        self.path = path
+        self._f = open(path, "rb")  # closed by __del__, or by close()
+
+    def fileno(self) -> int:
+        return self._f.fileno()
+
+    def size(self) -> int:
+        return os.fstat(self._f.fileno()).st_size
+
+    def pread(self, n: int, offset: int) -> bytes:
+        return os.pread(self._f.fileno(), n, offset)
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __del__(self):
+        f = getattr(self, "_f", None)
+        if f is not None:
+            f.close()
 
 
 class Reader:

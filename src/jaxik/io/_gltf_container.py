@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import struct
 from pathlib import Path
 
 import numpy as np
 
-from ._binary import FormatError
+from ._binary import FormatError, OpenFile
 
 GLB_MAGIC = b"glTF"
 CHUNK_JSON = 0x4E4F534A
@@ -23,13 +22,16 @@ TYPES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MA
 
 class FileBytes:
     """A file's bytes `offset .. offset + length`, read where they are asked for (`b[a:b]`,
-    a positioned read): a buffer of a long animation is read a range of keys at a time. A
-    file cut short while it is read is a `FormatError` naming it (a memory map would end
-    the process with a bus error)."""
+    a positioned read on the file opened once): a buffer of a long animation is read a
+    range of keys at a time. The file stays the one opened if it is replaced by another (as
+    atomic writers do); a file cut short while it is read is a `FormatError` naming it (a
+    memory map would end the process with a bus error). Raises `OSError` at once when the
+    file cannot be opened."""
 
-    def __init__(self, path: Path, offset: int = 0, length: int | None = None):
+    def __init__(self, path: Path, offset: int = 0, length: int | None = None, file=None):
         self.path, self.offset = path, offset
-        self.length = os.stat(path).st_size - offset if length is None else length
+        self.file = OpenFile(path) if file is None else file
+        self.length = self.file.size() - offset if length is None else length
 
     def __len__(self) -> int:
         return self.length
@@ -38,8 +40,7 @@ class FileBytes:
         a, b, _ = part.indices(self.length)
         if b <= a:
             return b""
-        with open(self.path, "rb") as f:
-            got = os.pread(f.fileno(), b - a, self.offset + a)
+        got = self.file.pread(b - a, self.offset + a)
         if len(got) != b - a:
             raise FormatError(
                 f"the file ends within bytes {a}..{b}: it changed while it was read",
@@ -53,7 +54,7 @@ class FileBytes:
         return self[0 : self.length]
 
     def part(self, a: int, b: int) -> FileBytes:
-        return FileBytes(self.path, self.offset + a, b - a)
+        return FileBytes(self.path, self.offset + a, b - a, self.file)
 
 
 def _part(raw, a: int, b: int):
@@ -234,11 +235,13 @@ class GltfFile:
         """Rows `lo:hi` of accessor `i`, converted and checked as `accessor` does (a sparse
         accessor is read whole, then cut)."""
         a, af, ncomp, count, dt = self._header(i, field)
+        if "sparse" in a and (lo, hi) != (0, count):  # read whole once, kept: rare in motion
+            return self.accessor(i, field)[lo:hi]
         if "sparse" in a:
             out = self._view_data(a, af, dt, ncomp, count) if "bufferView" in a else None
             if out is None:
                 out = np.zeros((count, ncomp), dt)
-            out = self._sparse(a, af, out, dt, ncomp, count)[lo:hi]
+            out = self._sparse(a, af, out, dt, ncomp, count)
         elif "bufferView" in a:
             out = self._view_data(a, af, dt, ncomp, count, lo, hi)
         else:

@@ -22,7 +22,7 @@ from .._atomic import atomic_write
 from ..mesh import Character
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
-from ._binary import FormatError, Reader, Writer
+from ._binary import FormatError, OpenFile, Reader, Writer
 
 __all__ = ["load_ikf", "save_ikf", "iter_ikf", "IKFChunks", "IKF_MAGIC", "IKF_VERSION"]
 
@@ -475,15 +475,23 @@ class IKFChunks:
             raise ValueError(f"chunk must be a positive number of frames, got {chunk}")
         self.path, self.chunk = os.fspath(path), int(chunk)
         p = Path(path)
-        with open(p, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            data = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
-        self._head = head = _parse(p, data)  # the map's pages of the header only
-        # the keys read with positioned reads, not through the map: a file cut short while
-        # it is read is then an error naming it, not a bus error ending the process
-        head.block = _KeyRows(p, head.at, head.keys, head.block.shape[1], head.block.dtype)
-        del data
-        _check_keys(head)
+        # open while the reader lives: the file read is the one opened, even if another
+        # replaces it (as atomic writers do)
+        self._file = f = OpenFile(p)
+        size = f.size()
+        data = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
+        try:
+            self._head = head = _parse(p, data)  # the map's pages of the header only
+            # the keys read with positioned reads, not through the map: a file cut short
+            # while it is read is then an error naming it, not a bus error ending the process
+            width, dtype = head.block.shape[1], head.block.dtype
+            head.block = _KeyRows(f, p, head.at, head.keys, width, dtype)
+            _check_keys(head)
+        except BaseException:
+            f.close()
+            raise
+        finally:
+            _release(getattr(self, "_head", None), data)
         self.skeleton = _skeleton(head)
         self.dtype = head.block.dtype.newbyteorder("=")  # the file's precision
         self.fps = head.fps
@@ -507,12 +515,24 @@ class IKFChunks:
                 yield _pose(self._head, *_key_arrays(self._head, self._head.block[a : a + step]))
 
 
+def _release(head, data) -> None:
+    """The header's memory map closed now rather than with the reader (left to the garbage
+    collector when an error's traceback still holds a view of it)."""
+    try:
+        if head is not None:
+            head.r.data.release()
+        if isinstance(data, mmap.mmap):
+            data.close()
+    except BufferError:
+        pass
+
+
 class _KeyRows:
     """An `.ikf` file's key block `(keys, 1 + 7 bones)`, read a slice of keys at a time
     (`rows[a:b]`, a positioned read of those bytes)."""
 
-    def __init__(self, path: Path, offset: int, keys: int, width: int, dtype):
-        self.path, self.offset, self.dtype = path, offset, np.dtype(dtype)
+    def __init__(self, file, path: Path, offset: int, keys: int, width: int, dtype):
+        self.file, self.path, self.offset, self.dtype = file, path, offset, np.dtype(dtype)
         self.shape = (keys, width)
 
     def __len__(self) -> int:
@@ -522,9 +542,9 @@ class _KeyRows:
         a, b, _ = rows.indices(self.shape[0])
         b = max(a, b)
         count = (b - a) * self.shape[1]
-        with open(self.path, "rb") as f:
-            f.seek(self.offset + a * self.shape[1] * self.dtype.itemsize)
-            out = np.fromfile(f, self.dtype, count)
+        at = self.offset + a * self.shape[1] * self.dtype.itemsize
+        raw = self.file.pread(count * self.dtype.itemsize, at)
+        out = np.frombuffer(raw, self.dtype, len(raw) // self.dtype.itemsize)
         if len(out) != count:
             raise FormatError(
                 f"the file ends within keys {a}..{b - 1}: it changed while it was read",
