@@ -112,7 +112,7 @@ class GltfChunks:
     `path`, and `animations`, by name, each with `skeleton`, `fps`, `num_frames`,
     `animation`, `dtype` and `arrays()`, the chunks as `(root_position, rotations,
     translations or None)` float64 arrays whose concatenation is `load_gltf`'s motion, bit
-    for bit. The file and its buffer files are memory maps: each chunk reads the keys its
+    for bit. The file and its buffer files are opened, not read: each chunk reads the keys its
     frames fall between (meshes are not read)."""
 
     def __init__(self, path, chunk: int = 4096, *, fps=None, scene=None):

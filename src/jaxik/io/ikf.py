@@ -460,7 +460,7 @@ def _skeleton(head: _Head) -> Skeleton:
 
 
 class IKFChunks:
-    """An `.ikf` file's key frames read `chunk` frames at a time from a memory map of the
+    """An `.ikf` file's key frames read `chunk` frames at a time with positioned reads on the
     file (`iter_ikf`): `skeleton`, `fps`, `num_frames`, `animation` (its name, as `load_ikf`
     names it), `dtype` (the file's precision), and `arrays()`, the chunks as
     `(root_position, rotations, translations or None)` numpy arrays in the file's precision
