@@ -728,6 +728,39 @@ def test_a_buffer_that_cannot_be_read_is_named_by_the_chunked_reader_too(tmp_pat
     assert str(chunked.value) == str(whole.value)
 
 
+@pytest.mark.parametrize("name", ["CesiumMan.glb", "RiggedFigure.glb"])
+def test_still_nodes_above_the_root_give_the_frame_loops_values(name):
+    """Nodes above the root (an armature) that do not move are composed once for every frame:
+    bit for bit what the frame-by-frame loop gives, which runs when one of them moves at one
+    frame (the other frames' inputs are the same)."""
+    # internal: the container the rig is read from
+    from jaxik.io._gltf_container import GltfFile
+
+    # internal: the rig's pose arrays, on both of their paths
+    from jaxik.io._gltf_read import NodeTree, Rig
+
+    f = GltfFile(shared_file("gltf", name))
+    nodes = NodeTree(f)
+    rig = Rig(f, nodes, None)
+    assert rig.above
+    rng = np.random.default_rng(9)
+    frames = 40
+    t = np.repeat(nodes.t[None], frames, 0) + rng.normal(size=(frames, nodes.n, 3)) * 0.1
+    q = Rotation.random(frames * nodes.n, random_state=4).as_quat()[:, [3, 0, 1, 2]]
+    q = q.reshape(frames, nodes.n, 4)
+    for j in rig.above:  # still above the root
+        t[:, j], q[:, j] = nodes.t[j], nodes.r[j]
+    s = np.repeat(nodes.s[None], frames, 0)
+    still = rig.pose_arrays(t, q, s)
+    moved_t = t.copy()
+    moved_t[7, rig.above[0]] += 1.0
+    looped = rig.pose_arrays(moved_t, q, s)
+    keep = np.arange(frames) != 7
+    for a, b in zip(still, looped, strict=True):
+        np.testing.assert_array_equal(a[keep], b[keep])
+    assert not np.array_equal(still[0][7], looped[0][7])
+
+
 @pytest.mark.parametrize("name", ["Fox.glb", "CesiumMan.glb", "SimpleSkin.gltf"])
 def test_shared_files_read_in_chunks_are_load_gltfs(name):
     _chunks_equal_load(shared_file("gltf", name), 7)

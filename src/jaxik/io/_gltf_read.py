@@ -280,12 +280,20 @@ class Rig:
             return root, rot, off
         # the root's world transform: nodes above (animated or not) then the root's own
         rn = self.order[0]
-        if not self.above:  # the frame loop below with `top` the identity, every frame at once
+        if all((t[:, j] == t[:1, j]).all() and (r[:, j] == r[:1, j]).all() for j in self.above):
+            # the nodes above do not move (none, or an armature): the frame loop below with
+            # the same `top` every frame, its rotation for every frame at once
             top = np.eye(4)
+            for j in self.above:
+                top = top @ trs_matrix(t[0, j], r[0, j], np.full(3, 1.0) * np.mean(self.nodes.s[j]))
             lin = top[:3, :3] / np.linalg.norm(top[:3, 0])
             q = np.broadcast_to(_npquat.from_matrix(lin), (frames, 4))
             rot[:, 0] = _npquat.normalize(_npquat.multiply(q, r[:, rn]))
-            root[:] = top[:3, 3] + np.einsum("ij,fj->fi", top[:3, :3], t[:, rn])
+            if self.above:
+                for f_ in range(frames):  # the loop's own matrix-vector products
+                    root[f_] = top[:3, 3] + top[:3, :3] @ t[f_, rn]
+            else:  # the identity's products are exact in any order
+                root[:] = top[:3, 3] + np.einsum("ij,fj->fi", top[:3, :3], t[:, rn])
             off[:, 0] = root
             return root, rot, off
         for f_ in range(frames):
