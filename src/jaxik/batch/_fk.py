@@ -199,11 +199,19 @@ def as_float32(a):
     return None if a is None else np.asarray(a, np.float32)
 
 
-def fk_frames(skeleton, pose: Pose, chunk: int = CHUNK, *, rotations: bool = False):
+def fk_frames(
+    skeleton,
+    pose: Pose,
+    chunk: int = CHUNK,
+    *,
+    rotations: bool = False,
+    positions_only: bool = False,
+):
     """World positions `(frames, bones, 3)` (and rotations `(frames, bones, 4)`) of a clip's
-    pose, computed in chunks of `chunk` frames (numpy float32 out)."""
+    pose, computed in chunks of `chunk` frames (numpy float32 out); `positions_only` runs
+    `ChunkedFK`'s positions-only program (`batch fk` without rotations streams with it)."""
     n = pose.rotations.shape[0]
-    run = ChunkedFK(skeleton, n, chunk)
+    run = ChunkedFK(skeleton, n, chunk, positions_only=positions_only)
     rot, root, trans = (
         as_float32(pose.rotations),
         as_float32(pose.root_position),
@@ -359,13 +367,12 @@ class FK:
         for name, motion in character.animations.items():
             # the streamed path's program (positions only unless rotations are asked for),
             # so a file loaded whole and streamed give the same values at any XLA setting
-            run = ChunkedFK(sk, motion.num_frames, self.chunk, positions_only=not self.rotations)
-            pose = motion.pose
-            pos, rot = run(
-                as_float32(pose.rotations),
-                as_float32(pose.root_position),
-                as_float32(pose.translations),
-                self.rotations,
+            pos, rot = fk_frames(
+                sk,
+                motion.pose,
+                self.chunk,
+                rotations=self.rotations,
+                positions_only=not self.rotations,
             )
             arrays = {
                 "positions": pos,

@@ -535,7 +535,8 @@ class IK:
             _save_residuals(Path(out_dir) / res_rel, r)
             outputs += [rel, res_rel]
             frames += traj.num_frames
-            worst = r.joint_max()
+            worst = r.joint_max()  # a pass over the residuals; `r.max()` is its largest
+            largest = float(worst.max(initial=0.0))
             off = r.frames_over(self.tol * r.size)
             motions.append(
                 {
@@ -548,8 +549,8 @@ class IK:
                     "size": round(r.size, 6),
                     "residual_rms": round(r.rms(), 6),
                     "residual_p95": round(r.p95(), 6),
-                    "residual_max": round(r.max(), 6),
-                    "residual_max_sizes": round(r.max() / r.size, 6),
+                    "residual_max": round(largest, 6),
+                    "residual_max_sizes": round(largest / r.size, 6),
                     "worst_joint": r.joints[int(worst.argmax())],
                     "frames_off": off,
                     "windows": r.windows,
@@ -559,7 +560,7 @@ class IK:
             metrics["joint frames"] += float(r.measured())
             metrics["frames off"] += off
             metrics["max residual (sizes)"] = max(
-                metrics.get("max residual (sizes)", 0.0), r.max() / r.size
+                metrics.get("max residual (sizes)", 0.0), largest / r.size
             )
         return Outcome(outputs, frames, metrics, info={"motions": motions})
 

@@ -139,13 +139,8 @@ class Reader:
 
     def array(self, dtype, shape: tuple[int, ...], field: str) -> np.ndarray:
         """A little-endian array of `shape`, copied out of the buffer."""
-        dt = np.dtype(dtype).newbyteorder("<")
-        count = int(np.prod(shape, dtype=np.int64))
-        nbytes = count * dt.itemsize
-        self.need(nbytes, field)
-        out = np.frombuffer(self.data, dtype=dt, count=count, offset=self.pos).reshape(shape)
-        self.pos += nbytes
-        return out.astype(dt.newbyteorder("="), copy=True)
+        out = self.view(dtype, shape, field)
+        return out.astype(out.dtype.newbyteorder("="), copy=True)
 
     def string(self, field: str, max_len: int = 65535) -> str:
         """A UTF-8 string stored as a u16 byte length and the bytes (no terminator)."""
