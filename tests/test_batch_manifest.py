@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import time
 
 import jax
 import jax.numpy as jnp
@@ -28,8 +30,11 @@ class Copy:
     name = "copy"
     suffixes = (".txt",)
 
-    def __init__(self, stop_at: str | None = None):
-        self.stop_at = stop_at
+    def __init__(self, stop_at=None, fail_at=None, share=False):
+        self.stop_at, self.fail_at = stop_at, fail_at
+        # `share`: this process's first clip waits until a spawned one has done a clip, so
+        # that the run is shared whatever the machine's speed
+        self.parent = os.getpid() if share else None
         self.seen: list[str] = []
 
     def load(self, clip):
@@ -38,7 +43,18 @@ class Copy:
     def run_clip(self, text, clip, out_dir):
         if clip.rel == self.stop_at:
             raise KeyboardInterrupt
+        if clip.rel == self.fail_at:
+            raise ValueError(f"{clip.rel}: no good")
         self.seen.append(clip.rel)
+        if self.parent is not None:
+            (out_dir / (clip.rel + ".pid")).write_text(str(os.getpid()))
+        if os.getpid() == self.parent and len(self.seen) == 1:
+            t0 = time.monotonic()
+            while not any(
+                p.read_text() not in ("", str(self.parent)) for p in out_dir.glob("*.pid")
+            ):
+                assert time.monotonic() - t0 < 120, "no spawned process did a clip"
+                time.sleep(0.05)
         (out_dir / (clip.rel + ".out")).write_text(text.upper())
         return batch.Outcome([clip.rel + ".out"], len(text))
 
@@ -96,6 +112,27 @@ def test_an_interrupted_run_resumes_where_it_stopped(tmp_path, library):
     m = batch.Manifest(out, "copy")
     done = [c.rel for c in batch.find_clips(library, (".txt",)) if m.is_done(c, out)]
     assert done == [f"c{k:02d}.txt" for k in range(11)]
+
+
+def test_three_processes_claim_every_clip_once_and_report_each_to_the_bar(
+    tmp_path, library, capsys
+):
+    out = tmp_path / "out"
+    summary = batch.run(Copy(fail_at="c03.txt", share=True), library, out, jobs=3, progress=True)
+    assert summary.processes == 3 and summary.done == 11
+    assert summary.failed == [("c03.txt", "c03.txt: no good")]
+    assert summary.frames == sum(len(p.read_text()) for p in library.glob("*.txt")) - len(
+        (library / "c03.txt").read_text()
+    )
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert sorted(manifest["clips"]) == [f"c{k:02d}.txt" for k in range(12)]
+    for k in range(12):
+        if k != 3:
+            text = (library / f"c{k:02d}.txt").read_text()
+            assert (out / f"c{k:02d}.txt.out").read_text() == text.upper()
+    assert len({p.read_text() for p in out.glob("*.pid")}) >= 2
+    # every clip's report reached the bar, the spawned processes' last ones too
+    assert "12/12" in capsys.readouterr().err.split("\r")[-1]
 
 
 def test_a_share_an_earlier_run_completed_is_not_complete_once_a_new_one_starts(tmp_path, library):

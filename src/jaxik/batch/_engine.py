@@ -237,29 +237,47 @@ def _one_clip(job, clip, out_dir, settings, previous, mine, summary, report) -> 
         report(clip.rel, outcome.frames, "done")
 
 
-def _claimer(work) -> Callable[[], Clip | None]:
+# A spawned process's end of the run: the clips in claiming order, the shared count of clips
+# claimed so far and the progress queue, set by `_attach` when the process starts (they can
+# only be handed over then, not with each task)
+_SHARED: dict = {}
+
+
+def _claimer(clips: Sequence[Clip], claimed) -> Callable[[], Clip | None]:
+    """The next clip no process has claimed yet (`claimed`: a shared count), `None` when none
+    is left."""
+
     def claim():
-        try:
-            return work.get_nowait()
-        except Empty:
-            return None
+        with claimed.get_lock():
+            k = claimed.value
+            claimed.value = k + 1
+        return clips[k] if k < len(clips) else None
 
     return claim
 
 
-def _worker(job, in_dir, out_dir, index, count, resume, queue, x64, work, previous):
-    """A spawned process: clips claimed from `work`, progress through `queue`; it computes in
+def _attach(clips, claimed, queue) -> None:
+    _SHARED.update(clips=clips, claimed=claimed, queue=queue)
+
+
+def _worker(job, in_dir, out_dir, index, count, resume, x64, previous):
+    """A spawned process: clips claimed from the shared count, progress through the queue,
+    closed by a `None` (after its last report, which the queue keeps in order); it computes in
     the precision the parent does (`jax_enable_x64`), so every share is done alike."""
-    if x64:
-        import jax
+    queue = _SHARED["queue"]
+    try:
+        if x64:
+            import jax
 
-        jax.config.update("jax_enable_x64", True)
+            jax.config.update("jax_enable_x64", True)
 
-    def report(rel, frames, status):
-        queue.put((rel, frames, status))
+        def report(rel, frames, status):
+            queue.put((rel, frames, status))
 
-    claim = _claimer(work)
-    return _one_process(job, in_dir, out_dir, index, count, resume, report, claim, previous)
+        claim = _claimer(_SHARED["clips"], _SHARED["claimed"])
+        return _one_process(job, in_dir, out_dir, index, count, resume, report, claim, previous)
+    finally:
+        queue.put(None)
 
 
 def distributed(
@@ -367,10 +385,14 @@ def run(
 
 
 def _spawned(job, in_dir, out_dir, jobs, resume, bar, clips) -> Summary:
-    """`jobs` processes: this one and `jobs - 1` spawned ones claim clips from one queue,
-    largest first (this one starts at once, the others after importing JAX, about 2 s); a
-    thread passes their progress to the bar. The manifests `--resume` compares against are
-    read here once, before any process writes its share."""
+    """`jobs` processes: this one and `jobs - 1` spawned ones claim clips largest first (this
+    one starts at once, the others after importing JAX, about 2 s); a thread passes their
+    progress to the bar. The manifests `--resume` compares against are read here once, before
+    any process writes its share.
+
+    The claims are a count in shared memory and the progress a pipe, handed to the processes
+    as they start: no server process, which would import jaxik (and JAX) to unpickle the
+    clips and hold up the start by as long."""
     import threading
 
     import jax
@@ -378,52 +400,50 @@ def _spawned(job, in_dir, out_dir, jobs, resume, bar, clips) -> Summary:
     x64 = bool(jax.config.jax_enable_x64)
     previous = _manifests(out_dir, job.name) if resume else []
     ctx = multiprocessing.get_context("spawn")
+    order = sorted(clips, key=lambda c: (-c.size, c.rel))
+    claimed, queue = ctx.Value("q", 0), ctx.Queue()
     lock = threading.Lock()
 
     def update(*args):
         with lock:
             bar.update(*args)
 
-    with ctx.Manager() as manager:
-        queue, work = manager.Queue(), manager.Queue()
-        for clip in sorted(clips, key=lambda c: (-c.size, c.rel)):
-            work.put(clip)
-        with ctx.Pool(jobs - 1) as pool:
-            pending = pool.starmap_async(
-                _worker,
-                [
-                    (job, in_dir, out_dir, k, jobs, resume, queue, x64, work, previous)
-                    for k in range(1, jobs)
-                ],
-            )
-            stop, abort = threading.Event(), threading.Event()
+    with ctx.Pool(jobs - 1, initializer=_attach, initargs=(order, claimed, queue)) as pool:
+        pending = pool.starmap_async(
+            _worker,
+            [(job, in_dir, out_dir, k, jobs, resume, x64, previous) for k in range(1, jobs)],
+        )
+        abort = threading.Event()
 
-            def drain():
-                while not abort.is_set() and not (
-                    stop.is_set() and pending.ready() and queue.empty()
-                ):
-                    try:
-                        update(*queue.get(timeout=0.2))
-                    except Empty:
-                        continue
-                    except (EOFError, OSError):  # the manager went away (interrupted)
-                        return
+        def drain():
+            ended = 0
+            while ended < jobs - 1 and not abort.is_set():
+                try:
+                    item = queue.get(timeout=0.2)
+                except Empty:
+                    continue
+                except (EOFError, OSError):  # the pipe went away (interrupted)
+                    return
+                if item is None:
+                    ended += 1
+                else:
+                    update(*item)
 
-            reader = threading.Thread(target=drain, daemon=True)
-            reader.start()
-            try:
-                claim = _claimer(work)
-                own = _one_process(job, in_dir, out_dir, 0, jobs, resume, update, claim, previous)
-                parts = [own, *pending.get()]
-            except BaseException:
-                # this share failed or was interrupted: stop the others now rather than
-                # wait for them to empty the queue (Ctrl-C leaves their tasks unfinished)
-                abort.set()
-                pool.terminate()
-                raise
-            finally:
-                stop.set()
-                reader.join()
+        reader = threading.Thread(target=drain, daemon=True)
+        reader.start()
+        try:
+            claim = _claimer(order, claimed)
+            own = _one_process(job, in_dir, out_dir, 0, jobs, resume, update, claim, previous)
+            parts = [own, *pending.get()]
+        except BaseException:
+            # this share failed or was interrupted: stop the others now rather than wait for
+            # them to claim every clip left (Ctrl-C leaves their tasks unfinished)
+            abort.set()
+            pool.terminate()
+            raise
+        finally:
+            reader.join()
+    queue.close()
     summary = Summary(job.name)
     for part in parts:
         summary.merge(part)
