@@ -2,7 +2,7 @@
 baseline timed in this run, each run in a fresh process as a user starts it.
 
     python -m benchmarks.bench_long_takes [--frames 108000] [--csv] [--ikf N] [--gltf N]
-                                          [--skip-ik]
+                                          [--own-times] [--skip-ik]
 
 - `batch ik`, with the per-frame arrays in scratch files (the default past 32 MiB) against
   the same fit held in memory. The take is CMU 01_01 on 22 joints (the LAFAN1 joint set),
@@ -11,7 +11,9 @@ baseline timed in this run, each run in a fresh process as a user starts it.
   adds the same take as a CSV.
 - `batch fk` and `batch cleanup` of an `.ikf` take (`--ikf` frames of CMU 01_01, float32)
   and of a `.glb` one (`--gltf` frames, as `save_gltf` writes it), streamed chunk by chunk
-  against the same job's whole-clip path (`load_character`).
+  against the same job's whole-clip path (`load_character`). `--own-times` gives each of
+  the `.glb`'s channels a time accessor of its own (the same times), as exporters that key
+  each bone apart write them, instead of the one all channels share.
 
 A short take of 1,000 frames gives each configuration's fixed cost (JAX, the compiled code).
 """
@@ -22,6 +24,7 @@ import argparse
 import json
 import platform
 import shutil
+import struct
 import subprocess
 import sys
 import tempfile
@@ -97,6 +100,7 @@ def main() -> None:
     ap.add_argument("--csv", action="store_true", help="also the take as a CSV")
     ap.add_argument("--ikf", type=int, default=0, metavar="FRAMES", help="also an .ikf take")
     ap.add_argument("--gltf", type=int, default=0, metavar="FRAMES", help="also a .glb take")
+    ap.add_argument("--own-times", action="store_true", help="a time accessor per glTF channel")
     ap.add_argument("--skip-ik", action="store_true", help="only the .ikf take")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args()
@@ -117,7 +121,7 @@ def main() -> None:
         if args.ikf:
             bench_file(tmp, args.ikf, "ikf", figures)
         if args.gltf:
-            bench_file(tmp, args.gltf, "glb", figures)
+            bench_file(tmp, args.gltf, "glb", figures, own_times=args.own_times)
         if args.skip_ik:
             return
         rng = np.random.default_rng(7)
@@ -169,7 +173,41 @@ def main() -> None:
             args.json.write_text(json.dumps(figures, indent=1))
 
 
-def bench_file(tmp: Path, frames: int, suffix: str, figures: dict) -> None:
+def give_own_times(path: Path) -> None:
+    """Rewrite a `.glb` so that every animation sampler has a time accessor of its own: a copy
+    of the times it shared, appended to the binary chunk."""
+    data = path.read_bytes()
+    (js_len,) = struct.unpack_from("<I", data, 12)
+    doc = json.loads(data[20 : 20 + js_len])
+    blob = bytearray(data[20 + js_len + 8 :])
+    used = set()
+    for anim in doc.get("animations", []):
+        for smp in anim["samplers"]:
+            if smp["input"] not in used:
+                used.add(smp["input"])
+                continue
+            acc = dict(doc["accessors"][smp["input"]])
+            view = doc["bufferViews"][acc["bufferView"]]
+            start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
+            blob += bytes(-len(blob) % 4)
+            doc["bufferViews"].append(
+                {"buffer": 0, "byteOffset": len(blob), "byteLength": 4 * acc["count"]}
+            )
+            blob += blob[start : start + 4 * acc["count"]]
+            acc.update(bufferView=len(doc["bufferViews"]) - 1, byteOffset=0)
+            doc["accessors"].append(acc)
+            smp["input"] = len(doc["accessors"]) - 1
+    blob += bytes(-len(blob) % 4)
+    doc["buffers"][0]["byteLength"] = len(blob)
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    head = struct.pack("<4sII", b"glTF", 2, 12 + 8 + len(js) + 8 + len(blob))
+    chunks = struct.pack("<II", len(js), 0x4E4F534A) + js
+    chunks += struct.pack("<II", len(blob), 0x004E4942) + bytes(blob)
+    path.write_bytes(head + chunks)
+
+
+def bench_file(tmp: Path, frames: int, suffix: str, figures: dict, own_times=False) -> None:
     from jaxik.io import save_gltf
     from jaxik.io.ikf import save_ikf
 
@@ -178,14 +216,18 @@ def bench_file(tmp: Path, frames: int, suffix: str, figures: dict) -> None:
         (tmp / f"{suffix}-{label}").mkdir()
         idx = np.arange(n) % m.num_frames
         save = save_ikf if suffix == "ikf" else save_gltf
-        save(tmp / f"{suffix}-{label}" / f"take.{suffix}", sk, type(m)(m.pose[idx], m.fps))
+        take = tmp / f"{suffix}-{label}" / f"take.{suffix}"
+        save(take, sk, type(m)(m.pose[idx], m.fps))
+        if own_times:
+            give_own_times(take)
     for job in ("batch.FK()", "batch.Cleanup()"):
         for whole in (True, False):
             for label in ("short", "long"):
                 out = tmp / f"out-{suffix}"
                 r = run(job, tmp / f"{suffix}-{label}", out, whole=whole)
                 shutil.rmtree(out)
-                key = f".{suffix} {label}, {job}, {'loaded whole' if whole else 'streamed'}"
+                how = "loaded whole" if whole else "streamed"
+                key = f".{suffix}{' (own times)' * own_times} {label}, {job}, {how}"
                 figures[key] = r
                 print(
                     f"{key}: {r['frames']:,} frames in {r['seconds']:.2f} s "

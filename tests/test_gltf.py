@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import re
 import shutil
 import struct
 import subprocess
@@ -648,40 +649,124 @@ def test_a_long_animation_read_in_chunks_is_load_gltfs(tmp_path, chunk):
         assert str(chunked.value) == str(whole.value)
 
 
-def test_reading_a_long_animation_in_chunks_holds_the_chunk_and_the_key_times(tmp_path):
-    """numpy's peak while reading every chunk of an animation grows by the key times (a
-    float a key), not by the frames; loading it whole grows by every node's TRS and every
-    bone's pose a frame."""
+def _own_times_doc(times_per_channel, quats) -> tuple[dict, bytes]:
+    """The two-bone rig with one rotation channel per (times, quaternions) pair, each channel
+    with its own time accessor, as exporters that key each bone apart write them."""
+    blob = Blob()
+    doc, *_ = _two_bone_doc(blob)
+    samplers, channels = [], []
+    for c, (t, q) in enumerate(zip(times_per_channel, quats, strict=True)):
+        t_in = blob.add(np.asarray(t, np.float32), 5126, "SCALAR")
+        samplers.append({"input": t_in, "output": blob.add(q, 5126, "VEC4")})
+        channels.append({"sampler": c, "target": {"node": 1 + c % 3, "path": "rotation"}})
+    doc["animations"] = [{"name": "own", "samplers": samplers, "channels": channels}]
+    doc["accessors"], doc["bufferViews"] = blob.accs, blob.views
+    return doc, bytes(blob.data)
+
+
+def _small_strides(monkeypatch, check: int, stride: int) -> None:
+    # internal: the keys read and checked at a time, made small so short files cross them
+    from jaxik.io import _gltf_keys
+
+    monkeypatch.setattr(_gltf_keys.KeyTimes, "CHECK", check)
+    monkeypatch.setattr(_gltf_keys.KeyTimes, "STRIDE", stride)
+    monkeypatch.setattr(_gltf_keys.KeyValues, "CHECK", check)
+
+
+def test_reading_a_long_animation_in_chunks_holds_the_chunk(tmp_path, monkeypatch):
+    """numpy's peak while reading every chunk of an animation whose three channels each have
+    their own key times does not grow with the keys: the times are read a range at a time
+    like the values (one time in a stride kept); loading it whole grows by every key and
+    every node's TRS and bone's pose a frame."""
     import tracemalloc
 
+    _small_strides(monkeypatch, 256, 64)
     peaks = {}
-    for n in (250, 250, 1000):  # the first round warms up
-        blob = Blob()
-        doc, *_ = _two_bone_doc(blob)
-        t_in = blob.add(np.arange(n, dtype=np.float32) / 30, 5126, "SCALAR")
-        q = Rotation.random(n, random_state=3).as_quat().astype(np.float32)
-        doc["animations"] = [
-            {
-                "samplers": [{"input": t_in, "output": blob.add(q, 5126, "VEC4")}],
-                "channels": [{"sampler": 0, "target": {"node": 2, "path": "rotation"}}],
-            }
-        ]
-        doc["accessors"], doc["bufferViews"] = blob.accs, blob.views
+    for n in (2000, 2000, 8000):  # the first round warms up
+        t = np.arange(n) / 30
+        q = [Rotation.random(n, random_state=k).as_quat().astype(np.float32) for k in range(3)]
+        doc, data = _own_times_doc([t, t, t], q)
         path = tmp_path / f"t{n}.glb"
-        path.write_bytes(_pack(doc, bytes(blob.data)))
+        path.write_bytes(_pack(doc, data))
         for how in ("chunks", "whole"):
             tracemalloc.start()
             if how == "whole":
-                frames = load_gltf(path, fps=30).animations["animation0"].num_frames
+                frames = load_gltf(path, fps=30).animations["own"].num_frames
             else:
-                (anim,) = iter_gltf(path, 64, fps=30).animations.values()
+                (anim,) = iter_gltf(path, 64).animations.values()
+                assert anim.fps == 30.0
                 frames = sum(len(q) for _, q, _ in anim.arrays())
             peaks[how, n] = tracemalloc.get_traced_memory()[1]
             tracemalloc.stop()
             assert frames == n
-    grow = {h: (peaks[h, 1000] - peaks[h, 250]) / 750 for h in ("chunks", "whole")}
-    assert grow["chunks"] < 24, grow  # bytes a frame: the key times, float64
-    assert grow["whole"] > 10 * grow["chunks"], grow
+    grow = {h: (peaks[h, 8000] - peaks[h, 2000]) / 6000 for h in ("chunks", "whole")}
+    assert grow["chunks"] < 2, grow  # bytes a frame: three float64 times a key would be 24
+    assert grow["whole"] > 50, grow
+
+
+def test_key_times_read_a_stride_at_a_time_are_searched_as_numpy_searches_them(
+    tmp_path, monkeypatch
+):
+    """`KeyTimes.searchsorted` over strides of keys equals `np.searchsorted` over every key
+    time, on either side, at every key, between keys and beyond both ends; and animations of
+    irregular keys (no common rate) read in chunks are `load_gltf`'s bit for bit."""
+    # internal: the channels read lazily, their KeyTimes searched
+    from jaxik.io import _gltf_keys
+
+    # internal: the mapped container those channels are read from
+    from jaxik.io._gltf_container import GltfFile
+
+    _small_strides(monkeypatch, 64, 16)
+    rng = np.random.default_rng(11)
+    times = [np.cumsum(rng.uniform(0.001, 0.05, size=n)).astype(np.float32) for n in (1, 17, 300)]
+    quats = [Rotation.random(len(t), random_state=5).as_quat().astype(np.float32) for t in times]
+    doc, data = _own_times_doc(times, quats)
+    path = tmp_path / "irregular.glb"
+    path.write_bytes(_pack(doc, data))
+    f = GltfFile(path, mapped=True)
+    chans = _gltf_keys.animation_channels(f, 0, lazy=True)
+    for (_, _, _, keys, _), t in zip(chans, times, strict=True):
+        t = t.astype(np.float64)
+        assert isinstance(keys, _gltf_keys.KeyTimes) and len(keys) == len(t)
+        probes = np.concatenate([t, (t[:-1] + t[1:]) / 2, [t[0] - 1, t[-1] + 1, -5.0, 0.0]])
+        for side in ("left", "right"):
+            np.testing.assert_array_equal(
+                keys.searchsorted(probes, side), np.searchsorted(t, probes, side)
+            )
+        np.testing.assert_array_equal(keys[3:40], t[3:40])
+        assert keys[-1] == t[-1] and keys[0] == t[0]
+    for chunk in (1, 7, 100):
+        _chunks_equal_load(path, chunk)
+        _chunks_equal_load(path, chunk, fps=24)
+
+
+@pytest.mark.parametrize("case", ["decrease", "repeat", "negative", "nan", "vec3"])
+def test_bad_key_times_are_named_alike_when_read_a_range_at_a_time(tmp_path, monkeypatch, case):
+    """Key times read a range at a time fail as read whole, with the same message, wherever
+    the bad key is (here past the first range checked, or at a range's first key)."""
+    _small_strides(monkeypatch, 32, 8)
+    t = np.arange(100, dtype=np.float32) / 30
+    if case == "decrease":
+        t[50] = t[48]  # inside the second range
+    elif case == "repeat":
+        t[64] = t[63]  # the first key of the third range repeats the last of the second
+    elif case == "negative":
+        t[0] = -1.0 / 30
+    elif case == "nan":
+        t[70] = np.nan
+    q = Rotation.random(100, random_state=6).as_quat().astype(np.float32)
+    doc, data = _own_times_doc([t], [q])
+    if case == "vec3":
+        doc["accessors"][doc["animations"][0]["samplers"][0]["input"]].update(type="VEC3", count=33)
+    path = tmp_path / f"{case}.glb"
+    path.write_bytes(_pack(doc, data))
+    with pytest.raises(FormatError) as whole:
+        load_gltf(path)
+    with pytest.raises(FormatError) as chunked:
+        iter_gltf(path, 10)
+    assert str(chunked.value) == str(whole.value)
+    want = {"nan": "non-finite value .* in element 70", "vec3": "must be SCALAR"}
+    assert re.search(want.get(case, "non-negative and strictly increasing"), str(whole.value))
 
 
 def test_a_long_take_at_120_fps_keeps_its_rate_and_frames(tmp_path):

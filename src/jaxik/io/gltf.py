@@ -42,15 +42,8 @@ from ..mesh import Character, Mesh, rest_world_transforms
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
 from ._gltf_container import GltfFile
-from ._gltf_read import (
-    NodeTree,
-    Rig,
-    animation_channels,
-    rigid_mesh,
-    sample_range,
-    skinned_mesh,
-    unique_names,
-)
+from ._gltf_keys import animation_channels, key_chunks, sample_range
+from ._gltf_read import NodeTree, Rig, rigid_mesh, skinned_mesh, unique_names
 from ._gltf_write import encode
 
 __all__ = ["load_gltf", "save_gltf", "iter_gltf", "GltfChunks", "FPS_CANDIDATES"]
@@ -76,16 +69,21 @@ def _aligned(t: np.ndarray, fps: float) -> bool:
     return bool((np.abs(x - np.round(x)) < _slack(t, fps)).all())
 
 
-def _infer_fps(all_times: list[np.ndarray], hint=None) -> float:
+def _infer_fps(all_times: list, hint=None) -> float:
     """The animation's frame rate: the writer's `extras.fps`, a common rate on which every
-    key lands, or else the rate of the median key spacing."""
-    t = np.unique(np.concatenate(all_times)) if all_times else np.zeros(1)
+    key lands, or else the rate of the median key spacing. The times (arrays or `KeyTimes`)
+    are read a range at a time, every rate tried on each range; only the median spacing, for
+    keys no rate fits, needs them all at once."""
+    rates = list(FPS_CANDIDATES)
     if isinstance(hint, int | float) and not isinstance(hint, bool) and 0 < hint < 1e5:
-        if _aligned(t, float(hint)):
-            return float(hint)
-    for fps in FPS_CANDIDATES:
-        if _aligned(t, fps):
-            return fps
+        rates.insert(0, float(hint))
+    distinct = list({id(times): times for times in all_times}.values())  # channels share them
+    for times in distinct:
+        for t in key_chunks(times):
+            rates = [fps for fps in rates if _aligned(t, fps)]
+    if rates:
+        return rates[0]
+    t = np.unique(np.concatenate([t for times in distinct for t in key_chunks(times)]))
     if len(t) > 1:
         return float(np.clip(1.0 / np.median(np.diff(t)), 1.0, 1000.0))
     return 30.0
@@ -141,7 +139,8 @@ class _AnimationChunks:
 
 def iter_gltf(path: str | os.PathLike, chunk: int = 4096, *, fps=None, scene=None) -> GltfChunks:
     """A glTF file opened to be read `chunk` frames at a time (`GltfChunks`): a long
-    animation's memory is the chunk and the key times, not the clip. **Raises:**
+    animation's memory is the chunk, not the clip: key times and values are read a range at
+    a time. **Raises:**
     `FormatError` as `load_gltf`."""
     return GltfChunks(path, chunk, fps=fps, scene=scene)
 
