@@ -7,6 +7,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import subprocess
+import sys
+import threading
 import time
 
 import jax
@@ -30,11 +33,13 @@ class Copy:
     name = "copy"
     suffixes = (".txt",)
 
-    def __init__(self, stop_at=None, fail_at=None, share=False):
+    def __init__(self, stop_at=None, fail_at=None, share=False, spawned_interrupt=False):
         self.stop_at, self.fail_at = stop_at, fail_at
         # `share`: this process's first clip waits until a spawned one has done a clip, so
-        # that the run is shared whatever the machine's speed
-        self.parent = os.getpid() if share else None
+        # that the run is shared whatever the machine's speed; `spawned_interrupt`: a spawned
+        # process is interrupted at its first clip, and this one takes 0.1 s a clip
+        self.parent = os.getpid() if share or spawned_interrupt else None
+        self.spawned_interrupt = spawned_interrupt
         self.seen: list[str] = []
 
     def load(self, clip):
@@ -48,6 +53,10 @@ class Copy:
         self.seen.append(clip.rel)
         if self.parent is not None:
             (out_dir / (clip.rel + ".pid")).write_text(str(os.getpid()))
+        if self.spawned_interrupt and os.getpid() != self.parent:
+            raise KeyboardInterrupt
+        if self.spawned_interrupt:
+            time.sleep(0.1)
         if os.getpid() == self.parent and len(self.seen) == 1:
             t0 = time.monotonic()
             while not any(
@@ -133,6 +142,49 @@ def test_three_processes_claim_every_clip_once_and_report_each_to_the_bar(
     assert len({p.read_text() for p in out.glob("*.pid")}) >= 2
     # every clip's report reached the bar, the spawned processes' last ones too
     assert "12/12" in capsys.readouterr().err.split("\r")[-1]
+
+
+def test_a_spawned_share_interrupted_stops_this_one_at_its_next_clip(tmp_path, library):
+    out, raised = tmp_path / "out", []
+
+    def run():  # in a thread, so that a run that waits for the dead share fails, not hangs
+        try:
+            batch.run(Copy(spawned_interrupt=True), library, out, jobs=2)
+        except BaseException as e:
+            raised.append(e)
+
+    worker = threading.Thread(target=run, daemon=True)
+    worker.start()
+    worker.join(120)
+    assert not worker.is_alive(), "the run waits for a share that stopped"
+    assert len(raised) == 1 and isinstance(raised[0], KeyboardInterrupt), raised
+    done = len(list(out.glob("*.out")))
+    assert 1 <= done < 11, done  # this process stopped before the clips left were all done
+
+
+def test_a_script_that_spawns_unguarded_fails_with_the_fix_not_a_hang(tmp_path, library):
+    """A script calling `batch.run(..., jobs=2)` without a `__main__` guard: the spawned
+    process cannot start (it would run the script again), so the run stops with a message
+    that says what to do, instead of waiting for it."""
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "from jaxik import batch\n"
+        "class Upper:\n"
+        "    name, suffixes = 'upper', ('.txt',)\n"
+        "    def load(self, clip):\n"
+        "        return clip.path.read_text()\n"
+        "    def run_clip(self, text, clip, out_dir):\n"
+        "        import time; time.sleep(0.2)\n"
+        "        (out_dir / (clip.rel + '.out')).write_text(text.upper())\n"
+        "        return batch.Outcome([clip.rel + '.out'], len(text))\n"
+        f"batch.run(Upper(), {str(library)!r}, {str(tmp_path / 'out')!r}, jobs=2)\n"
+    )
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    done = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert done.returncode != 0
+    assert 'must do so under `if __name__ == "__main__":`' in done.stderr.splitlines()[-1]
 
 
 def test_a_share_an_earlier_run_completed_is_not_complete_once_a_new_one_starts(tmp_path, library):

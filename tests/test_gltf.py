@@ -682,7 +682,7 @@ def test_reading_a_long_animation_in_chunks_holds_the_chunk(tmp_path, monkeypatc
 
     _small_strides(monkeypatch, 256, 64)
     peaks = {}
-    for n in (2000, 2000, 8000):  # the first round warms up
+    for n in (2000, 2000, 20000):  # the first round warms up
         t = np.arange(n) / 30
         q = [Rotation.random(n, random_state=k).as_quat().astype(np.float32) for k in range(3)]
         doc, data = _own_times_doc([t, t, t], q)
@@ -693,30 +693,33 @@ def test_reading_a_long_animation_in_chunks_holds_the_chunk(tmp_path, monkeypatc
             if how == "whole":
                 frames = load_gltf(path, fps=30).animations["own"].num_frames
             else:
-                (anim,) = iter_gltf(path, 64).animations.values()
+                (anim,) = iter_gltf(path, 256).animations.values()
                 assert anim.fps == 30.0
                 frames = sum(len(q) for _, q, _ in anim.arrays())
             peaks[how, n] = tracemalloc.get_traced_memory()[1]
             tracemalloc.stop()
             assert frames == n
-    grow = {h: (peaks[h, 8000] - peaks[h, 2000]) / 6000 for h in ("chunks", "whole")}
-    assert grow["chunks"] < 2, grow  # bytes a frame: three float64 times a key would be 24
+    grow = {h: (peaks[h, 20000] - peaks[h, 2000]) / 18000 for h in ("chunks", "whole")}
+    # bytes a frame: three float64 times a key would be 24, a time kept in 64 is 0.4
+    assert grow["chunks"] < 4, grow
     assert grow["whole"] > 50, grow
 
 
+@pytest.mark.parametrize("check, stride", [(64, 16), (6, 4), (4, 8), (5, 2)])
 def test_key_times_read_a_stride_at_a_time_are_searched_as_numpy_searches_them(
-    tmp_path, monkeypatch
+    tmp_path, monkeypatch, check, stride
 ):
     """`KeyTimes.searchsorted` over strides of keys equals `np.searchsorted` over every key
-    time, on either side, at every key, between keys and beyond both ends; and animations of
-    irregular keys (no common rate) read in chunks are `load_gltf`'s bit for bit."""
+    time, on either side, at every key, between keys and beyond both ends, whatever the keys
+    checked at a time and the stride; and animations of irregular keys (no common rate) read
+    in chunks are `load_gltf`'s bit for bit."""
     # internal: the channels read lazily, their KeyTimes searched
     from jaxik.io import _gltf_keys
 
     # internal: the mapped container those channels are read from
     from jaxik.io._gltf_container import GltfFile
 
-    _small_strides(monkeypatch, 64, 16)
+    _small_strides(monkeypatch, check, stride)
     rng = np.random.default_rng(11)
     times = [np.cumsum(rng.uniform(0.001, 0.05, size=n)).astype(np.float32) for n in (1, 17, 300)]
     quats = [Rotation.random(len(t), random_state=5).as_quat().astype(np.float32) for t in times]

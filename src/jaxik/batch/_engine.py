@@ -340,7 +340,8 @@ def run(
     - `resume`: skip clips the manifest records as done from the same content (with their
       outputs present); changed and failed clips are done again.
     - `jobs`: local processes (this one and `jobs - 1` spawned; each compiles for itself;
-      they claim the files from one queue, largest first).
+      they claim the files largest first). Spawned processes import the calling script, so
+      a script passing `jobs > 1` must guard the call with `if __name__ == "__main__":`.
     - `progress`: a progress bar on stderr (clips, frames/s, ETA).
     - `process`: `(index, count)` of this process in a multi-process job started elsewhere
       (e.g. one per host with `jax.distributed`, see `distributed`); it handles only its share
@@ -384,6 +385,13 @@ def run(
     return summary
 
 
+_BROKEN = (
+    "a spawned batch process stopped before finishing its share ({error}); a script that calls "
+    'jaxik.batch.run(..., jobs=N) must do so under `if __name__ == "__main__":` and be run '
+    "from a file, since the processes are spawned and import it"
+)
+
+
 def _spawned(job, in_dir, out_dir, jobs, resume, bar, clips) -> Summary:
     """`jobs` processes: this one and `jobs - 1` spawned ones claim clips largest first (this
     one starts at once, the others after importing JAX, about 2 s); a thread passes their
@@ -392,8 +400,13 @@ def _spawned(job, in_dir, out_dir, jobs, resume, bar, clips) -> Summary:
 
     The claims are a count in shared memory and the progress a pipe, handed to the processes
     as they start: no server process, which would import jaxik (and JAX) to unpickle the
-    clips and hold up the start by as long."""
+    clips and hold up the start by as long. A spawned share that fails (its error, or a
+    `RuntimeError` for a process that died: it could not start, or was killed) stops this
+    share at its next claim; when this share fails or is interrupted, the count is run out,
+    so the others stop after the clip they are on."""
     import threading
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
 
     import jax
 
@@ -402,48 +415,69 @@ def _spawned(job, in_dir, out_dir, jobs, resume, bar, clips) -> Summary:
     ctx = multiprocessing.get_context("spawn")
     order = sorted(clips, key=lambda c: (-c.size, c.rel))
     claimed, queue = ctx.Value("q", 0), ctx.Queue()
-    lock = threading.Lock()
+    lock, abort, failed = threading.Lock(), threading.Event(), []
 
     def update(*args):
         with lock:
             bar.update(*args)
 
-    with ctx.Pool(jobs - 1, initializer=_attach, initargs=(order, claimed, queue)) as pool:
-        pending = pool.starmap_async(
-            _worker,
-            [(job, in_dir, out_dir, k, jobs, resume, x64, previous) for k in range(1, jobs)],
-        )
-        abort = threading.Event()
+    def drain():
+        ended = 0
+        while ended < jobs - 1 and not abort.is_set():
+            try:
+                item = queue.get(timeout=0.2)
+            except Empty:
+                continue
+            except (EOFError, OSError):  # the pipe went away (interrupted)
+                return
+            if item is None:
+                ended += 1
+            else:
+                update(*item)
 
-        def drain():
-            ended = 0
-            while ended < jobs - 1 and not abort.is_set():
-                try:
-                    item = queue.get(timeout=0.2)
-                except Empty:
-                    continue
-                except (EOFError, OSError):  # the pipe went away (interrupted)
-                    return
-                if item is None:
-                    ended += 1
-                else:
-                    update(*item)
-
-        reader = threading.Thread(target=drain, daemon=True)
-        reader.start()
-        try:
-            claim = _claimer(order, claimed)
-            own = _one_process(job, in_dir, out_dir, 0, jobs, resume, update, claim, previous)
-            parts = [own, *pending.get()]
-        except BaseException:
-            # this share failed or was interrupted: stop the others now rather than wait for
-            # them to claim every clip left (Ctrl-C leaves their tasks unfinished)
+    def ended(future) -> None:
+        if not future.cancelled() and future.exception() is not None:
+            failed.append(future.exception())
             abort.set()
-            pool.terminate()
-            raise
-        finally:
+
+    next_clip = _claimer(order, claimed)
+
+    def claim():
+        if failed:  # another share failed: this one stops too, with its error
+            error = failed[0]
+            if isinstance(error, BrokenProcessPool):
+                raise RuntimeError(_BROKEN.format(error=error))
+            raise error
+        return next_clip()
+
+    pool = ProcessPoolExecutor(
+        jobs - 1, mp_context=ctx, initializer=_attach, initargs=(order, claimed, queue)
+    )
+    reader = threading.Thread(target=drain, daemon=True)
+    try:
+        shares = [
+            pool.submit(_worker, job, in_dir, out_dir, k, jobs, resume, x64, previous)
+            for k in range(1, jobs)
+        ]
+        for share in shares:
+            share.add_done_callback(ended)
+        reader.start()
+        own = _one_process(job, in_dir, out_dir, 0, jobs, resume, update, claim, previous)
+        try:
+            parts = [own, *(share.result() for share in shares)]
+        except BrokenProcessPool as e:
+            raise RuntimeError(_BROKEN.format(error=e)) from None
+    except BaseException:
+        abort.set()
+        with claimed.get_lock():  # nothing left to claim: the others stop after this clip
+            claimed.value = len(order)
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+        if reader.is_alive():
             reader.join()
-    queue.close()
+        queue.close()
+        queue.join_thread()
     summary = Summary(job.name)
     for part in parts:
         summary.merge(part)

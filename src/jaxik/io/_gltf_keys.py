@@ -91,7 +91,7 @@ class KeyTimes:
             if scalar and ordered:
                 head = t[0] < 0 if last is None else t[0] <= last
                 ordered = not (head or np.any(np.diff(t) <= 0))
-            marks.append(t[:: self.STRIDE])  # CHECK is a multiple of STRIDE
+            marks.append(t[-lo % self.STRIDE :: self.STRIDE])  # keys 0, STRIDE, 2 STRIDE...
             last = t[-1]
         if not scalar:
             raise f.error("input accessor must be SCALAR", field)
