@@ -163,7 +163,7 @@ def _one_process(
     previous: list[Manifest] | None = None,
 ) -> Summary:
     """Run `job` over this process's share of the library: the clips `claim` hands out (the
-    next clip, `None` when none is left; local processes share one queue, so a process that
+    next clip, `None` when none is left; local processes share one count, so a process that
     started late or got short clips takes more), else its fixed `partition`. `previous`: the
     manifests `--resume` compares against, read once before any process started writing."""
     start = time.perf_counter()
