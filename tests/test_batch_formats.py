@@ -106,8 +106,9 @@ def test_reading_an_ikf_file_in_chunks_holds_a_chunk(library, tmp_path, monkeypa
 
 @pytest.fixture(scope="module")
 def gltf_library(tmp_path_factory):
-    """The fox (three animations, so three outputs), CesiumMan (one walk; neither has legs
-    cleanup can name), and the CMU walk as glTF in two animations."""
+    """The fox (three animations, so three outputs), CesiumMan (one walk; their legs are
+    named as glTF samples name them, `b_LeftFoot01_017`, `leg_joint_L_3`), and the CMU walk
+    as glTF in two animations."""
     from jaxik.io import save_gltf
 
     root = tmp_path_factory.mktemp("gltf")
@@ -154,7 +155,10 @@ def test_a_streamed_gltf_file_gives_what_it_gives_loaded_whole(gltf_library, tmp
                         np.testing.assert_array_equal(a[key], b[key], err_msg=f"{out} {key}")
             else:
                 assert (tmp_path / "stream" / out).read_bytes() == (whole / out).read_bytes()
-    assert summary.done + len(summary.failed) == 3 and "walk.glb" not in dict(summary.failed)
+    assert summary.done == 3 and not summary.failed  # cleanup finds every file's legs
+    if job == "cleanup":  # the fox's run has planted hind feet, and they are held
+        run = next(m for m in done["Fox.glb"]["motions"] if m["animation"] == "Run")
+        assert run["contacts"] > 0 and run["skate_after"] < 0.01 * run["skate_before"]
 
 
 def test_a_gltf_source_of_batch_ik_is_its_fk_read_in_chunks(gltf_library, monkeypatch):

@@ -6,6 +6,8 @@ a rotation of the knee about its hinge), the law of cosines in numpy, the hinge 
 
 from __future__ import annotations
 
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -258,6 +260,84 @@ def test_guess_limbs_other_conventions():
     assert lm.spine == ("spine", "chest")
     with pytest.raises(ValueError, match="no limbs"):
         guess_limbs(Skeleton(["a", "b"], [-1, 0], np.ones((2, 3))))
+
+
+def _rig(names: list[str], parents: list[int]):
+    from jaxik.skeleton import Skeleton
+
+    return Skeleton(names, parents, np.ones((len(names), 3)))
+
+
+def test_guess_limbs_reads_the_words_around_a_prefix_and_numbers():
+    """3ds Max Biped names (`Bip01 L Calf`) and glTF samples' (`b_LeftFoot01_017`, the Fox's):
+    the side and the bone's kind are words of the name, around a prefix and numbers."""
+    biped = _rig(
+        ["Bip01 Pelvis", "Bip01 Spine", "Bip01 Spine1", "Bip01 L Clavicle", "Bip01 L UpperArm",
+         "Bip01 L Forearm", "Bip01 L Hand", "Bip01 R Clavicle", "Bip01 R UpperArm",
+         "Bip01 R Forearm", "Bip01 R Hand", "Bip01 L Thigh", "Bip01 L Calf", "Bip01 L Foot",
+         "Bip01 L Toe0", "Bip01 R Thigh", "Bip01 R Calf", "Bip01 R Foot", "Bip01 R Toe0"],
+        [-1, 0, 1, 2, 3, 4, 5, 2, 7, 8, 9, 0, 11, 12, 13, 0, 15, 16, 17],
+    )  # fmt: skip
+    lm = guess_limbs(biped)
+    assert lm.left_leg == ("Bip01 L Thigh", "Bip01 L Calf", "Bip01 L Foot")
+    assert lm.right_leg == ("Bip01 R Thigh", "Bip01 R Calf", "Bip01 R Foot")
+    assert lm.left_arm == ("Bip01 L UpperArm", "Bip01 L Forearm", "Bip01 L Hand")
+    assert lm.spine == ("Bip01 Spine", "Bip01 Spine1", "Bip01 L Clavicle")[:2]
+    fox = _rig(
+        ["_rootJoint", "b_Root_00", "b_Hip_01", "b_LeftLeg01_015", "b_LeftLeg02_016",
+         "b_LeftFoot01_017", "b_LeftFoot02_018", "b_RightLeg01_019", "b_RightLeg02_020",
+         "b_RightFoot01_021", "b_RightFoot02_022"],
+        [-1, 0, 1, 2, 3, 4, 5, 2, 7, 8, 9],
+    )  # fmt: skip
+    lm = guess_limbs(fox)
+    assert lm.left_leg == ("b_LeftLeg01_015", "b_LeftLeg02_016", "b_LeftFoot01_017")
+    assert lm.right_leg == ("b_RightLeg01_019", "b_RightLeg02_020", "b_RightFoot01_021")
+    assert lm.left_arm is None and lm.right_arm is None
+
+
+def test_guess_limbs_takes_a_chain_named_only_by_limb_and_side():
+    """CesiumMan's legs and arms are `leg_joint_L_1 -> _2 -> _3 -> _5`: no foot or knee in the
+    names, so the limb is the first three bones of that side's chain. A chain whose bones are
+    not parent and child is no limb."""
+    names = ["Skeleton_torso_joint_1", "Skeleton_torso_joint_2", "torso_joint_3",
+             "Skeleton_arm_joint_L__4_", "Skeleton_arm_joint_L__3_", "Skeleton_arm_joint_L__2_",
+             "leg_joint_L_1", "leg_joint_L_2", "leg_joint_L_3", "leg_joint_L_5",
+             "leg_joint_R_1", "leg_joint_R_2", "leg_joint_R_3", "leg_joint_R_5"]  # fmt: skip
+    parents = [-1, 0, 1, 2, 3, 4, 0, 6, 7, 8, 0, 10, 11, 12]
+    lm = guess_limbs(_rig(names, parents))
+    assert lm.left_leg == ("leg_joint_L_1", "leg_joint_L_2", "leg_joint_L_3")
+    assert lm.right_leg == ("leg_joint_R_1", "leg_joint_R_2", "leg_joint_R_3")
+    assert lm.left_arm == tuple(names[3:6]) and lm.right_arm is None
+    siblings = [-1, 0, 1, 2, 3, 4, 0, 0, 0, 8, 0, 10, 11, 12]  # the left leg's bones side by side
+    lm = guess_limbs(_rig(names, siblings))
+    assert lm.left_leg is None and lm.right_leg == (
+        "leg_joint_R_1",
+        "leg_joint_R_2",
+        "leg_joint_R_3",
+    )
+
+
+@pytest.mark.parametrize("name", ["CesiumMan.glb", "Fox.glb"])
+def test_the_gltf_samples_have_legs_whose_feet_are_their_lowest_bones(name):
+    """On the shared glTF characters the guessed legs go down from the hips: the end lower than
+    the knee, the knee lower than the hip, the toes (the feet's children) lowest of all."""
+    from conftest import shared_file
+    from jaxik.io import load_gltf
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sk = load_gltf(shared_file("gltf", name)).skeleton
+    lm = guess_limbs(sk)
+    _, pos = sk.rest_world()
+    pos = np.asarray(pos)
+    up = 1  # glTF is +Y up
+    for leg in (lm.left_leg, lm.right_leg):
+        hip, knee, foot = (sk.index(b) for b in leg)
+        assert pos[hip, up] > pos[knee, up] > pos[foot, up]
+        for toe in sk.children(foot):
+            assert pos[toe, up] <= pos[foot, up] + 1e-6
+    left, right = (pos[sk.index(leg[2])] for leg in (lm.left_leg, lm.right_leg))
+    assert np.linalg.norm(left - right) > 0.05 * np.ptp(pos[:, up])  # two legs, apart
 
 
 # ----------------------------------------------------------------------------------------------

@@ -110,10 +110,60 @@ def _side_forms(keys: Sequence[str], side: str) -> set[str]:
     return {t + k for t in tags for k in keys} | {k + t for t in tags for k in keys}
 
 
+# words that lead a bone's name without saying what it is: 3ds Max Biped's "Bip01 L Foot",
+# glTF samples' "b_LeftFoot01", Rigify's "DEF-", "ORG-", "MCH-" layers
+_PREFIX_WORDS = ("bip", "b", "def", "org", "mch", "bn", "jnt", "j")
+_SIDE_WORDS = {"left": ("left", "l"), "right": ("right", "r")}
+
+
+def _words(name: str) -> list[str]:
+    """A bone name's words, lower case, digits dropped: `"b_LeftFoot01_017"` -> `["b", "left",
+    "foot"]`, `"Bip01 L Calf"` -> `["bip", "l", "calf"]`, `"LFoot"` -> `["l", "foot"]`."""
+    words = re.findall(r"[A-Z]+(?![a-z])|[A-Z]?[a-z]+", name.split(":")[-1])
+    return [w.lower() for w in words]
+
+
+def _side_and_core(name: str) -> tuple[str | None, str]:
+    """The side a name's words give (`None`: neither or both) and the rest joined, without
+    leading prefix words: `"Bip01 L Foot"` -> `("left", "foot")`."""
+    words = _words(name)
+    sides = {s for s, tags in _SIDE_WORDS.items() if any(w in tags for w in words)}
+    rest = [w for w in words if not any(w in tags for tags in _SIDE_WORDS.values())]
+    while len(rest) > 1 and rest[0] in _PREFIX_WORDS:
+        rest = rest[1:]
+    return (sides.pop() if len(sides) == 1 else None), "".join(rest)
+
+
 def _find(skeleton: Skeleton, keys: Sequence[str], side: str) -> int | None:
+    """The first bone named as `keys` on `side`: the whole name (`LeftFoot`, `foot.L`,
+    `L_Ankle`, after a `prefix:`), else its words around a prefix and numbers (`Bip01 L
+    Foot`, `b_LeftFoot01_017`)."""
     forms = _side_forms(keys, side)
     hits = [i for i, n in enumerate(skeleton.names) if _norm(n) in forms]
+    if not hits:
+        hits = [
+            i
+            for i, n in enumerate(skeleton.names)
+            if _side_and_core(n) in {(side, k) for k in keys}
+        ]
     return hits[0] if hits else None
+
+
+def _named_chain(skeleton: Skeleton, kind: str, side: str) -> tuple[int, int, int] | None:
+    """A limb named only as a chain (`leg_joint_L_1` -> `leg_joint_L_2` -> `leg_joint_L_3`,
+    as CesiumMan's are): the first three bones whose words hold `kind` and `side`, each the
+    parent of the next."""
+    found = [
+        i
+        for i, n in enumerate(skeleton.names)
+        if kind in _words(n) and _side_and_core(n)[0] == side
+    ]
+    if len(found) < 3:
+        return None
+    upper, lower, end = found[:3]
+    if skeleton.parents[lower] != upper or skeleton.parents[end] != lower:
+        return None
+    return upper, lower, end
 
 
 def _guess_limb(skeleton: Skeleton, kind: str, side: str) -> tuple[int, int, int] | None:
@@ -123,8 +173,12 @@ def _guess_limb(skeleton: Skeleton, kind: str, side: str) -> tuple[int, int, int
     else:  # no hand bone (e.g. some Rigify exports): the forearm's only child is the wrist
         lower = _find(skeleton, _LOWERS[kind], side)
         if lower is None or len(skeleton.children(lower)) != 1:
-            return None
-        end = skeleton.children(lower)[0]
+            chain = _named_chain(skeleton, kind, side)
+            if chain is None:
+                return None
+            lower, end = chain[1], chain[2]
+        else:
+            end = skeleton.children(lower)[0]
     if lower < 0 or skeleton.parents[lower] < 0:
         return None
     upper = skeleton.parents[lower]
@@ -139,13 +193,16 @@ def _guess_limb(skeleton: Skeleton, kind: str, side: str) -> tuple[int, int, int
 
 def guess_limbs(skeleton: Skeleton) -> LimbMap:
     """Guess the `LimbMap` from bone names: CMU, Mixamo (`mixamorig:` prefixes), LAFAN1,
-    Biovision, Rigify-style `thigh.L` / `shin.L` / `foot.L`, SMPL-style `L_Knee`.
+    Biovision, Rigify-style `thigh.L` / `shin.L` / `foot.L`, SMPL-style `L_Knee`, 3ds Max
+    Biped's `Bip01 L Foot`, glTF samples' `b_LeftFoot01_017` and `leg_joint_L_3`.
 
-    Limbs are found from their end bones (`*Foot`/`*Ankle`, `*Hand`/`*Wrist`) with the
-    parent and grand-parent as the lower and upper bones; the pelvis is the root; the spine is
-    the path from the root to the bone the arms hang from. (Hinge axes for straight limbs are
-    derived from the rest pose by `WholeBody` unless the map gives them.) Raises `ValueError`
-    when no limb is found; check the result on an unusual rig.
+    Limbs are found from their end bones (`*Foot`/`*Ankle`, `*Hand`/`*Wrist`: the whole
+    name, else its words around a prefix and numbers) with the parent and grand-parent as the
+    lower and upper bones; where no bone names the end or the middle, the first three of a
+    side's chain of bones named `leg` (or `arm`) with that side. The pelvis is the root; the
+    spine is the path from the root to the bone the arms hang from. (Hinge axes for straight
+    limbs are derived from the rest pose by `WholeBody` unless the map gives them.) Raises
+    `ValueError` when no limb is found; check the result on an unusual rig.
     """
     found = {}
     for name in _LIMBS:
