@@ -156,9 +156,14 @@ def test_a_streamed_gltf_file_gives_what_it_gives_loaded_whole(gltf_library, tmp
             else:
                 assert (tmp_path / "stream" / out).read_bytes() == (whole / out).read_bytes()
     assert summary.done == 3 and not summary.failed  # cleanup finds every file's legs
-    if job == "cleanup":  # the fox's run has planted hind feet, and they are held
-        run = next(m for m in done["Fox.glb"]["motions"] if m["animation"] == "Run")
-        assert run["contacts"] > 0 and run["skate_after"] < 0.01 * run["skate_before"]
+    if job == "cleanup":
+        # the fox walks and runs in place (+Y up, its feet sliding back at over a height a
+        # second): no contacts; taking its forward axis for up found them where its feet
+        # were farthest back, and held them there in mid-air
+        fox = {m["animation"]: m for m in done["Fox.glb"]["motions"]}
+        assert fox["Walk"]["contacts"] == 0 and fox["Run"]["contacts"] == 0
+        for m in done["walk.glb"]["motions"]:
+            assert m["contacts"] > 0 and m["skate_after"] < 0.01 * m["skate_before"]
 
 
 def test_a_gltf_source_of_batch_ik_is_its_fk_read_in_chunks(gltf_library, monkeypatch):

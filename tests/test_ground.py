@@ -66,3 +66,34 @@ def test_bare_skeleton_falls_back_to_the_rest_pose_and_weak_evidence_to_y():
         s2, m2 = load_bvh(path)
         up = estimate_up(s2, m2)
         assert up.axis == 1 and up.source == "BVH default, weak evidence"
+
+
+@pytest.mark.parametrize("turn", [False, True])
+def test_a_quadrupeds_head_leads_its_feet_along_the_floor(turn):
+    """The Fox walks on four legs: its head is ahead of its hind feet, not above them, so the
+    floor decides (the lowest bone keeps one level along +Y, glTF's up). The whole motion
+    turned so that +Z is up gives +Z."""
+    import warnings
+
+    from scipy.spatial.transform import Rotation
+
+    from conftest import shared_file
+    from jaxik.io import load_gltf
+    from jaxik.pose import Motion, Pose
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fox = load_gltf(shared_file("gltf", "Fox.glb"))
+    turned = Rotation.from_euler("x", 90, degrees=True)  # +Y goes to +Z
+    for name, m in fox.animations.items():
+        pose = m.pose
+        if turn:
+            root = turned.apply(np.array(pose.root_position))
+            rot = np.array(pose.rotations)
+            r0 = Rotation.from_quat(rot[:, 0][:, [1, 2, 3, 0]])
+            rot[:, 0] = (turned * r0).as_quat()[:, [3, 0, 1, 2]]
+            m = Motion(Pose(root, rot, pose.translations), m.fps)
+        up = estimate_up(fox.skeleton, m)
+        assert up.axis == (2 if turn else 1) and up.source == "from the motion", (name, up)
+        pos = np_fk(fox.skeleton, m)
+        assert abs(up.height - standing(pos, up.axis)) <= 0.15 * standing(pos, up.axis)

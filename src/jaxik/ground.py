@@ -117,15 +117,14 @@ def _feet_and_head(skeleton: Skeleton) -> tuple[list[int], int] | None:
     return legs, int(candidates[np.argmax(reach[candidates])])
 
 
-def _from_limbs(pos: np.ndarray, feet: list[int], head: int) -> tuple[int, float] | None:
+def _from_limbs(pos: np.ndarray, feet: list[int], head: int) -> np.ndarray | None:
+    """The median direction from the feet to the head, as cosines with the three axes."""
     v = pos[:, head] - pos[:, feet].mean(axis=1)
     norm = np.linalg.norm(v, axis=-1)
     ok = norm > 1e-9 * max(float(norm.max()), 1e-300)
     if not ok.any():
         return None
-    cos = np.median(v[ok] / norm[ok, None], axis=0)
-    axis = int(np.argmax(cos))
-    return axis, float(cos[axis])
+    return np.median(v[ok] / norm[ok, None], axis=0)
 
 
 def _from_floor(pos: np.ndarray) -> int | None:
@@ -161,9 +160,11 @@ def estimate_up(
     **Returns:** an `Up`.
 
     The axis is the one along which the head stays above the feet (the median direction from
-    the feet to the head, over frames, within 60 degrees of it). A skeleton without named legs
-    is judged by its floor: the axis along which the lowest bone keeps one level. When neither
-    is clear, Y (BVH's convention).
+    the feet to the head, over frames, within 60 degrees of it), unless the floor is clear
+    along another: the axis along which the lowest bone keeps one level, where the others'
+    spread at least twice as much (a quadruped's head leads its feet along the ground). A
+    skeleton without named legs, or whose head is not above its feet, is judged by its floor
+    alone. When neither is clear, Y (BVH's convention).
     """
     if isinstance(up_axis, Up):
         return up_axis
@@ -178,10 +179,14 @@ def estimate_up(
         axis, source, alignment = given, "given", float("nan")
         if given is None:
             found = _feet_and_head(skeleton)
-            guess = _from_limbs(pos, *found) if found else None
-            if guess is not None and guess[1] >= _MIN_ALIGNMENT:
-                axis, source, alignment = guess[0], "from the motion", guess[1]
-            elif found is None and (floor_axis := _from_floor(pos)) is not None:
+            cos = _from_limbs(pos, *found) if found else None
+            floor_axis = _from_floor(pos)
+            if cos is not None and cos.max() >= _MIN_ALIGNMENT:
+                # the head above the feet, unless the floor clearly lies across another axis:
+                # a body that leads with its head along the ground (a quadruped, a crawl)
+                pick = int(np.argmax(cos)) if floor_axis is None else floor_axis
+                axis, source, alignment = pick, "from the motion", float(cos[pick])
+            elif floor_axis is not None:  # no head above the feet: the floor alone
                 axis, source = floor_axis, "from the motion"
             else:
                 axis, source = 1, "BVH default, weak evidence"
