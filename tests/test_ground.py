@@ -97,3 +97,18 @@ def test_a_quadrupeds_head_leads_its_feet_along_the_floor(turn):
         assert up.axis == (2 if turn else 1) and up.source == "from the motion", (name, up)
         pos = np_fk(fox.skeleton, m)
         assert abs(up.height - standing(pos, up.axis)) <= 0.15 * standing(pos, up.axis)
+
+
+def test_a_walks_short_cuts_stand_by_their_head_not_a_passing_floor():
+    """Cut into one-second pieces, the CMU walk is +Y up in every piece: over a second the
+    lowest bone can keep a level along the walking direction too (a foot planted), but the
+    head is not above the feet along it, so that floor does not outvote the head."""
+    from jaxik.pose import Motion
+
+    sk, m = load_bvh(BVH_DIR / "cmu_01_01.bvh")
+    pos = np_fk(sk, m)
+    n = int(m.fps)
+    for a in range(0, m.num_frames - n, n // 2):
+        cut = Motion(m.pose[np.arange(a, a + n)], m.fps)
+        up = estimate_up(sk, cut, positions=pos[a : a + n])
+        assert up.axis == 1 and up.alignment > 0.9, (a, up)

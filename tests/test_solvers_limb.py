@@ -295,6 +295,23 @@ def test_guess_limbs_reads_the_words_around_a_prefix_and_numbers():
     assert lm.left_arm is None and lm.right_arm is None
 
 
+def test_guess_limbs_refuses_a_limb_in_pieces_and_takes_the_next_whole_one():
+    """Rigify's deform bones cut a leg into pieces (`DEF-shin.L` -> `DEF-shin.L.001` ->
+    `DEF-foot.L`): no three joints describe it, so a rig of those alone has no legs, and a
+    full rig's whole `ORG-` leg is taken instead, whichever comes first. HumanIK's and an
+    underscored Mixamo prefix are read as prefixes."""
+    leg = ["thigh.L", "thigh.L.001", "shin.L", "shin.L.001", "foot.L"]
+    cut = _rig(["root", *(f"DEF-{b}" for b in leg)], [-1, 0, 1, 2, 3, 4])
+    with pytest.raises(ValueError, match="no limbs"):
+        guess_limbs(cut)
+    org = ["ORG-thigh.L", "ORG-shin.L", "ORG-foot.L"]
+    full = _rig([*cut.names, *org], [-1, 0, 1, 2, 3, 4, 0, 6, 7])
+    assert guess_limbs(full).left_leg == tuple(org)
+    for prefix in ("Character1_", "mixamorig_"):
+        names = [prefix + n for n in ("Hips", "LeftUpLeg", "LeftLeg", "LeftFoot")]
+        assert guess_limbs(_rig(names, [-1, 0, 1, 2])).left_leg == tuple(names[1:])
+
+
 def test_guess_limbs_takes_a_chain_named_only_by_limb_and_side():
     """CesiumMan's legs and arms are `leg_joint_L_1 -> _2 -> _3 -> _5`: no foot or knee in the
     names, so the limb is the first three bones of that side's chain. A chain whose bones are

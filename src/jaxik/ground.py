@@ -31,6 +31,10 @@ AXES = "XYZ"
 _MAX_FRAMES = 2000
 # The head-above-feet direction must lie within 60 degrees of an axis in the median frame.
 _MIN_ALIGNMENT = 0.5
+# where the floor decides against the head: the head still above the feet along the floor's
+# axis (within about 80 degrees), over at least a step of motion (half a second)
+_FLOOR_ALIGNMENT = 0.2
+_FLOOR_SECONDS = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,9 +166,10 @@ def estimate_up(
     The axis is the one along which the head stays above the feet (the median direction from
     the feet to the head, over frames, within 60 degrees of it), unless the floor is clear
     along another: the axis along which the lowest bone keeps one level, where the others'
-    spread at least twice as much (a quadruped's head leads its feet along the ground). A
-    skeleton without named legs, or whose head is not above its feet, is judged by its floor
-    alone. When neither is clear, Y (BVH's convention).
+    spread at least twice as much. The floor outvotes the head over a clip of half a second or
+    more where the head is above the feet along it too (within about 80 degrees: a
+    quadruped's head leads its feet along the ground). A skeleton without named legs is
+    judged by its floor alone. When neither is clear, Y (BVH's convention).
     """
     if isinstance(up_axis, Up):
         return up_axis
@@ -181,12 +186,19 @@ def estimate_up(
             found = _feet_and_head(skeleton)
             cos = _from_limbs(pos, *found) if found else None
             floor_axis = _from_floor(pos)
-            if cos is not None and cos.max() >= _MIN_ALIGNMENT:
-                # the head above the feet, unless the floor clearly lies across another axis:
-                # a body that leads with its head along the ground (a quadruped, a crawl)
-                pick = int(np.argmax(cos)) if floor_axis is None else floor_axis
+            # the floor outvotes the head where the head is still above the feet along it
+            # (a quadruped's head leads its feet along the ground, but is higher than them)
+            # and the clip is long enough for its floor to mean something (a step)
+            floored = (
+                cos is not None
+                and floor_axis is not None
+                and cos[floor_axis] >= _FLOOR_ALIGNMENT
+                and len(pos) >= _FLOOR_SECONDS * motion.fps
+            )
+            if cos is not None and (cos.max() >= _MIN_ALIGNMENT or floored):
+                pick = floor_axis if floored else int(np.argmax(cos))
                 axis, source, alignment = pick, "from the motion", float(cos[pick])
-            elif floor_axis is not None:  # no head above the feet: the floor alone
+            elif found is None and floor_axis is not None:
                 axis, source = floor_axis, "from the motion"
             else:
                 axis, source = 1, "BVH default, weak evidence"

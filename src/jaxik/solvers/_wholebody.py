@@ -111,8 +111,9 @@ def _side_forms(keys: Sequence[str], side: str) -> set[str]:
 
 
 # words that lead a bone's name without saying what it is: 3ds Max Biped's "Bip01 L Foot",
-# glTF samples' "b_LeftFoot01", Rigify's "DEF-", "ORG-", "MCH-" layers
-_PREFIX_WORDS = ("bip", "b", "def", "org", "mch", "bn", "jnt", "j")
+# glTF samples' "b_LeftFoot01", Rigify's "DEF-", "ORG-", "MCH-" layers, HumanIK's
+# "Character1_", Mixamo's prefix where an exporter wrote its colon as "_"
+_PREFIX_WORDS = ("bip", "b", "def", "org", "mch", "bn", "jnt", "j", "mixamorig", "character")
 _SIDE_WORDS = {"left": ("left", "l"), "right": ("right", "r")}
 
 
@@ -134,18 +135,20 @@ def _side_and_core(name: str) -> tuple[str | None, str]:
     return (sides.pop() if len(sides) == 1 else None), "".join(rest)
 
 
-def _find(skeleton: Skeleton, keys: Sequence[str], side: str) -> int | None:
-    """The first bone named as `keys` on `side`: the whole name (`LeftFoot`, `foot.L`,
-    `L_Ankle`, after a `prefix:`), else its words around a prefix and numbers (`Bip01 L
-    Foot`, `b_LeftFoot01_017`)."""
+def _find_all(skeleton: Skeleton, keys: Sequence[str], side: str) -> list[int]:
+    """The bones named as `keys` on `side`, in the skeleton's order: by the whole name
+    (`LeftFoot`, `foot.L`, `L_Ankle`, after a `prefix:`), else by its words around a prefix
+    and numbers (`Bip01 L Foot`, `b_LeftFoot01_017`)."""
     forms = _side_forms(keys, side)
     hits = [i for i, n in enumerate(skeleton.names) if _norm(n) in forms]
     if not hits:
-        hits = [
-            i
-            for i, n in enumerate(skeleton.names)
-            if _side_and_core(n) in {(side, k) for k in keys}
-        ]
+        want = {(side, k) for k in keys}
+        hits = [i for i, n in enumerate(skeleton.names) if _side_and_core(n) in want]
+    return hits
+
+
+def _find(skeleton: Skeleton, keys: Sequence[str], side: str) -> int | None:
+    hits = _find_all(skeleton, keys, side)
     return hits[0] if hits else None
 
 
@@ -167,21 +170,38 @@ def _named_chain(skeleton: Skeleton, kind: str, side: str) -> tuple[int, int, in
 
 
 def _guess_limb(skeleton: Skeleton, kind: str, side: str) -> tuple[int, int, int] | None:
-    end = _find(skeleton, _ENDS[kind], side)
-    if end is not None:
-        lower = skeleton.parents[end]
-    else:  # no hand bone (e.g. some Rigify exports): the forearm's only child is the wrist
-        lower = _find(skeleton, _LOWERS[kind], side)
-        if lower is None or len(skeleton.children(lower)) != 1:
-            chain = _named_chain(skeleton, kind, side)
-            if chain is None:
-                return None
-            lower, end = chain[1], chain[2]
-        else:
-            end = skeleton.children(lower)[0]
+    """The first limb of `kind` on `side` from the bones named as its end, else as its
+    middle, else from a chain named by limb and side (`_named_chain`)."""
+    for end in _find_all(skeleton, _ENDS[kind], side):
+        limb = _three_joints(skeleton, skeleton.parents[end], end)
+        if limb is not None:
+            return limb
+    # no hand bone (e.g. some Rigify exports): the forearm's only child is the wrist
+    for lower in _find_all(skeleton, _LOWERS[kind], side):
+        if len(skeleton.children(lower)) == 1:
+            limb = _three_joints(skeleton, lower, skeleton.children(lower)[0])
+            if limb is not None:
+                return limb
+    chain = _named_chain(skeleton, kind, side)
+    return None if chain is None else _three_joints(skeleton, chain[1], chain[2])
+
+
+def _pieces(a: str, b: str) -> bool:
+    """Whether `a` and `b` are Blender's names for the pieces of one bone (`shin.L`,
+    `shin.L.001`, as Rigify's deform bones are cut)."""
+    return any(re.fullmatch(re.escape(x) + r"\.\d{3}", y) for x, y in ((a, b), (b, a)))
+
+
+def _three_joints(skeleton: Skeleton, lower: int, end: int):
+    """`(upper, lower, end)` with `upper` the parent of `lower`, or None: no parent, a
+    segment of no length, or a limb in pieces (`shin.L` -> `shin.L.001` -> `foot.L`), which
+    no three joints describe."""
     if lower < 0 or skeleton.parents[lower] < 0:
         return None
     upper = skeleton.parents[lower]
+    names = skeleton.names
+    if _pieces(names[upper], names[lower]) or _pieces(names[lower], names[end]):
+        return None
     try:
         off = np.asarray(skeleton.offsets, dtype=np.float64)
     except Exception:  # traced offsets (inside jit): trust the names
