@@ -103,9 +103,10 @@ def test_a_walks_short_cuts_stand_by_their_head_not_a_passing_floor():
     """Cut into one-second pieces, the CMU walk is +Y up in every piece: over a second the
     lowest bone can keep a level along the walking direction too (a foot planted), but the
     head is not above the feet along it, so that floor does not outvote the head."""
+    from conftest import shared_file
     from jaxik.pose import Motion
 
-    sk, m = load_bvh(BVH_DIR / "cmu_01_01.bvh")
+    sk, m = load_bvh(shared_file("bvh", "cmu_01_01.bvh"))
     pos = np_fk(sk, m)
     n = int(m.fps)
     for a in range(0, m.num_frames - n, n // 2):
