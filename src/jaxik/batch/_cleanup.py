@@ -520,6 +520,18 @@ def contact_miss(skeleton, positions, contacts, pins) -> float:
 _COMPILED = [0]
 
 
+def _output(clip: Clip, animation: str | None, out_dir: Path) -> tuple[str, Path]:
+    """A cleaned animation's output, relative and under `out_dir` (its folder made): a BVH
+    clip's own name, else `output_name`'s (`animation`: of a file of several)."""
+    if animation is None and clip.rel.lower().endswith(".bvh"):
+        rel = clip.rel
+    else:
+        rel = output_name(clip.rel, animation, ".bvh")
+    path = Path(out_dir) / rel
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return rel, path
+
+
 class Cleanup:
     """The `batch cleanup` job: every clip with its feet held still on their contacts
     (`cleanup_clip`), written as BVH mirroring the library (`walks/a.bvh` -> `walks/a.bvh`;
@@ -582,12 +594,7 @@ class Cleanup:
 
             several, done = len(streams) > 1, []
             for name, stream in streams.items():
-                if several or not clip.rel.lower().endswith(".bvh"):
-                    rel = output_name(clip.rel, name if several else None, ".bvh")
-                else:
-                    rel = clip.rel
-                path = Path(out_dir) / rel
-                path.parent.mkdir(parents=True, exist_ok=True)
+                rel, path = _output(clip, name if several else None, out_dir)
                 r = cleanup_stream(stream, path, **self.options)
                 done.append((rel, name, stream.num_frames, r))
             return self._outcome(done, character)
@@ -598,12 +605,7 @@ class Cleanup:
         done = []
         for name, motion in character.animations.items():
             r = cleanup_clip(sk, motion, **self.options)
-            if several or not clip.rel.lower().endswith(".bvh"):
-                rel = output_name(clip.rel, name if several else None, ".bvh")
-            else:
-                rel = clip.rel
-            path = Path(out_dir) / rel
-            path.parent.mkdir(parents=True, exist_ok=True)
+            rel, path = _output(clip, name if several else None, out_dir)
             save_bvh(path, sk, r.motion)
             done.append((rel, name, motion.num_frames, r))
         return self._outcome(done, character)

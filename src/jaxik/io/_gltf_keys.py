@@ -84,10 +84,10 @@ class KeyTimes:
 
     def __init__(self, f: GltfFile, index: int, field: str):
         self.f, self.index, self.field = f, index, field
-        n, ordered, last, marks = f.count(index, field), True, None, []
+        self.n, ordered, last, marks = f.count(index, field), True, None, []
         scalar = f.components(index, field) == 1
-        for lo in range(0, n, self.CHECK):
-            t = f.rows(index, field, lo, min(lo + self.CHECK, n))[:, 0]  # non-finite: raised
+        for k, t in enumerate(self.chunks()):  # a non-finite time raises as it is read
+            lo = k * self.CHECK
             if scalar and ordered:
                 head = t[0] < 0 if last is None else t[0] <= last
                 ordered = not (head or np.any(np.diff(t) <= 0))
@@ -97,7 +97,7 @@ class KeyTimes:
             raise f.error("input accessor must be SCALAR", field)
         if not ordered:
             raise f.error(_TIMES_ERROR, field)
-        self.n, self.last, self.marks = n, float(last), np.concatenate(marks)
+        self.last, self.marks = float(last), np.concatenate(marks)
 
     def __len__(self) -> int:
         return self.n

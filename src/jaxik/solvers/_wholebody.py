@@ -147,11 +147,6 @@ def _find_all(skeleton: Skeleton, keys: Sequence[str], side: str) -> list[int]:
     return hits
 
 
-def _find(skeleton: Skeleton, keys: Sequence[str], side: str) -> int | None:
-    hits = _find_all(skeleton, keys, side)
-    return hits[0] if hits else None
-
-
 def _named_chain(skeleton: Skeleton, kind: str, side: str) -> tuple[int, int, int] | None:
     """A limb named only as a chain (`leg_joint_L_1` -> `leg_joint_L_2` -> `leg_joint_L_3`,
     as CesiumMan's are): the first three bones whose words hold `kind` and `side`, each the
