@@ -91,12 +91,22 @@ def _run_convert(args: argparse.Namespace) -> int:
         char, m = loaded.character, loaded.motion
         if args.mesh:
             char = char.with_body()
-        written = save_character(out, char, animation=args.animation)
+        kept = None
+        if loaded.bvh and m is not None and out.suffix.lower() == ".bvh":
+            from ..io import save_bvh
+
+            # BVH to BVH: every row as the input has it (the frames are the input's)
+            kept = save_bvh(out, char.skeleton, m, source=args.input)
+            written = [out]
+        else:
+            written = save_character(out, char, animation=args.animation)
     frames = f"{m.num_frames} frames at {m.fps:g} fps" if m is not None else "rest pose"
     extra = f", {len(char.meshes)} mesh{'es' * (len(char.meshes) != 1)}" if char.meshes else ""
     print(
         f"wrote {', '.join(map(str, written))} ({char.skeleton.num_bones} bones, {frames}{extra})"
     )
+    if kept is not None:
+        print(f"MOTION rows kept as in {args.input}: {kept} of {m.num_frames}")
     return 0
 
 

@@ -142,18 +142,25 @@ def _plain_rows(block: bytes, nchan: int) -> np.ndarray | None:
     return data
 
 
-def _split_rows(text: str, line: int) -> tuple[list[list[str]], list[int]]:
-    """The non-blank lines of a block as tokens, and their line numbers."""
+def _plain_lines(block: bytes) -> list[str]:
+    """The non-blank lines of a block in the plain form (ASCII), without their line ends: the
+    rows numpy's reader reads, one a line, blank lines skipped."""
+    return [ln.decode("ascii") for ln in block.split(b"\n") if ln.strip()]
+
+
+def _split_rows(text: str, line: int) -> tuple[list[list[str]], list[int], list[str]]:
+    """The non-blank lines of a block as tokens, their line numbers and their text."""
     lines = text.split("\n")
     if text.endswith("\n"):
         lines.pop()
-    rows, numbers = [], []
+    rows, numbers, texts = [], [], []
     for k, ln in enumerate(lines):
         toks = ln.split()
         if toks:
             rows.append(toks)
             numbers.append(line + k + 1)
-    return rows, numbers
+            texts.append(ln)
+    return rows, numbers, texts
 
 
 def _exact_rows(rows, numbers, first, columns, path) -> tuple[np.ndarray | None, tuple | None]:
@@ -195,13 +202,16 @@ def motion_rows(
     columns: list[str],
     path: str,
     line: int,
-) -> Iterator[np.ndarray]:
+    text: bool = False,
+) -> Iterator:
     """The MOTION rows, `(rows, channels)` float64 block by block, checked as `load_bvh` checks
     the whole block.
 
     **Arguments:** `blocks` of whole lines from the first line after `Frame Time:` on, which
     is line `line + 1`; `decode` a block's text; `frames` as declared at line `frames_line`;
-    `columns` the channels' names for messages; `path` for messages.
+    `columns` the channels' names for messages; `path` for messages; `text`: yield each block
+    as `(rows, lines)`, `lines` the rows' text as in the file (a `str` a row, its line end
+    dropped), for a writer that copies rows.
 
     **Raises:** `BVHError` where `load_bvh` reports one. Rows past `frames` are reported at
     once; other problems once the file has been read to its end, as a short file is graver;
@@ -215,8 +225,13 @@ def motion_rows(
             continue
         lines = block.count(b"\n") + (not block.endswith(b"\n"))
         data = _plain_rows(block, nchan)
+        texts = None
+        if text and data is not None:
+            texts = _plain_lines(block)
+            if len(texts) != len(data):  # never seen; the exact reader decides
+                data = None
         if data is None or rows + len(data) > frames:
-            toks, numbers = _split_rows(decode(block), line)
+            toks, numbers, texts = _split_rows(decode(block), line)
             if rows + len(toks) > frames:
                 raise BVHError(
                     f"more data rows than the {frames} frames declared at line {frames_line}",
@@ -231,7 +246,7 @@ def motion_rows(
             rows += len(data)
         line += lines
         if problem is None:
-            yield data
+            yield (data, texts) if text else data
     no_channels = nchan == 0 and rows == 0 and line - start >= frames  # one blank line a frame
     if rows < frames and not no_channels:
         raise BVHError(

@@ -1,5 +1,6 @@
 """Writing BVH: channel layouts, Euler angles from quaternions, the text of a file, whole
-(`format_text`) or chunk by chunk (`BVHWriter`), from the same header and row code."""
+(`format_text`) or chunk by chunk (`BVHWriter`), from the same header and row code, and the
+rows kept from a source file where a frame is the source's own (`_Source`)."""
 
 from __future__ import annotations
 
@@ -16,12 +17,14 @@ from .. import _npquat
 from .._atomic import atomic_file
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
+from ._bvh_motion import PoseLayout
 from ._bvh_spec import CANONICAL, CHANNEL_NAMES, BVHError, check_root_mode, rotation_axes
 
 _POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
 _DEFAULT_JOINT_CHANNELS = ("Zrotation", "Yrotation", "Xrotation")
 _DEFAULT_ROOT_CHANNELS = _POSITION_CHANNELS + _DEFAULT_JOINT_CHANNELS
 _NAME_OK = re.compile(r"[^\s{}]+( [^\s{}]+)*")
+_SOURCE_CHUNK = 1024  # frames of a source file read at a time
 
 
 def _fmt(x) -> str:
@@ -194,10 +197,11 @@ def _header(plan: _Plan, layout, frames: int, fps: float) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _rows(plan: _Plan, layout, rot, root, trans, start: int, root_max: float) -> str:
+def _rows(plan: _Plan, layout, rot, root, trans, start: int, root_max: float, keep=None) -> str:
     """The MOTION lines of frames `start, start + 1, ...` (arrays from `_pose_arrays`), each
     with its newline, checked against `layout`; frame numbers in errors count from `start`.
-    `root_max` is the largest |root_position| the position tolerance scales with."""
+    `root_max` is the largest |root_position| the position tolerance scales with. `keep`: a
+    line a frame, the text written for that frame instead of its numbers (None: the numbers)."""
     skeleton, offsets, where = plan.skeleton, plan.offsets, plan.where
     frames = rot.shape[0]
     scale = max(1.0, float(np.abs(offsets).max(initial=0.0)), root_max)
@@ -252,29 +256,143 @@ def _rows(plan: _Plan, layout, rot, root, trans, start: int, root_max: float) ->
     if cols and frames:
         data = np.round(np.stack(cols, axis=-1), plan.decimals) + 0.0  # -0.0 becomes 0.0
         row = " ".join([f"%.{plan.decimals}f"] * data.shape[1])
-        return "".join([row % tuple(r) + "\n" for r in data.tolist()])
+        if keep is None:
+            return "".join([row % tuple(r) + "\n" for r in data.tolist()])
+        return "".join(
+            [
+                (row % tuple(r) if k is None else k) + "\n"
+                for k, r in zip(keep, data.tolist(), strict=True)
+            ]
+        )
     return "\n" * frames
 
 
+class _Source:
+    """The MOTION rows of the BVH file a motion came from (`save_bvh`'s `source`: a path or a
+    `BVHChunks`), read a chunk at a time in step with the frames written, and which of them a
+    frame keeps: those whose pose, read as the written file will be read (its OFFSETs, the
+    writer's `root_offset`), is the frame's exactly, in the frame's dtype."""
+
+    def __init__(self, source, plan: _Plan, where: str):
+        from .bvh import BVHChunks, iter_bvh  # bvh.py imports this module, so at use
+
+        if isinstance(source, str | os.PathLike):
+            source = iter_bvh(source, _SOURCE_CHUNK)
+        elif not isinstance(source, BVHChunks):
+            raise TypeError(
+                f"source must be a BVH file's path or a BVHChunks, got {type(source).__name__}"
+            )
+        self.chunks, self.where = source, where
+        theirs, ours = source.skeleton, plan.skeleton
+        for what, a, b in (
+            ("bone names", theirs.names, ours.names),
+            ("parents", theirs.parents, ours.parents),
+            ("End Sites", theirs.end_sites, ours.end_sites),
+        ):
+            if tuple(a) != tuple(b):
+                self._differ(what, a, b)
+        self.channels = tuple(tuple(c) for c in theirs.channels)
+        if plan.layout is not None:
+            self.check(plan.layout)
+        self.offsets = np.asarray(ours.offsets)  # what a Pose without translations holds
+        header = [[float(_fmt(v)) for v in row] for row in self.offsets]  # what the file reads
+        self.layout = PoseLayout(self.channels, np.asarray(header), plan.root_offset)
+        self._rows = None
+        self._data: list[np.ndarray] = []
+        self._lines: list[str] = []
+        self.kept = 0
+
+    def _differ(self, what: str, theirs, ours) -> None:
+        theirs, ours = tuple(theirs), tuple(ours)
+        if len(theirs) != len(ours):
+            diff = f"{len(theirs)} bones there, {len(ours)} here"
+        else:
+            i = next(k for k, (a, b) in enumerate(zip(theirs, ours, strict=True)) if a != b)
+            diff = f"bone {i} ({self.chunks.skeleton.names[i]!r}) has {theirs[i]!r} there, "
+            diff += f"{ours[i]!r} here"
+        raise ValueError(
+            f"{self.where}: the source {self.chunks.path} is another rig ({what} differ: {diff}), "
+            "so its MOTION rows cannot be kept; save without source"
+        )
+
+    def check(self, layout) -> None:
+        """A ValueError unless the rows written have the source's columns."""
+        if tuple(tuple(c) for c in layout) != self.channels:
+            self._differ("channels", self.channels, (tuple(c) for c in layout))
+
+    def lines(self, layout, pose: Pose) -> list[str | None]:
+        """What to write for each frame of `pose`, the file's next frames: the source's line
+        where the frame is the pose that line reads as, else None. Reads the source no further
+        than these frames; `advance` moves past them once they are written."""
+        self.check(layout)
+        m = len(pose.rotations)
+        if self._rows is None:
+            self._rows = self.chunks.rows(text=True)
+        while sum(len(d) for d in self._data) < m:
+            got = next(self._rows, None)
+            if got is None:
+                break
+            self._data.append(got[0])
+            self._lines += got[1]
+        if not self._data:
+            return [None] * m
+        data = np.concatenate(self._data) if len(self._data) > 1 else self._data[0]
+        self._data = [data]
+        k = min(m, len(data))
+        root, rot, trans = self.layout.arrays(data[:k])
+        mr, mq = np.asarray(pose.root_position)[:k], np.asarray(pose.rotations)[:k]
+        same = np.all(root.astype(mr.dtype) == mr, axis=1)
+        same &= np.all(rot.astype(mq.dtype) == mq, axis=(1, 2))
+        if trans is not None or pose.translations is not None:
+            shape = (k, *self.offsets.shape)
+            mt = pose.translations
+            mt = np.broadcast_to(self.offsets, shape) if mt is None else np.asarray(mt)[:k]
+            st = np.broadcast_to(self.layout.offsets, shape) if trans is None else trans
+            same &= np.all(st[:, 1:].astype(mt.dtype) == mt[:, 1:], axis=(1, 2))  # root unused
+        out = [ln if ok else None for ln, ok in zip(self._lines[:k], same, strict=True)]
+        return out + [None] * (m - k)
+
+    def advance(self, m: int, kept: int) -> None:
+        """Past `m` frames written, `kept` of them the source's lines."""
+        if self._data:
+            self._data = [self._data[0][m:]]
+        del self._lines[:m]
+        self.kept += kept
+
+    def close(self) -> None:
+        if self._rows is not None:
+            self._rows.close()
+
+
 def format_text(
-    skeleton: Skeleton, motion: Motion, root_offset: str, decimals: int, where: str
-) -> str:
-    """The BVH text of `skeleton` and `motion`, checked; `where` names the target in errors."""
+    skeleton: Skeleton, motion: Motion, root_offset: str, decimals: int, where: str, source=None
+) -> tuple[str, int]:
+    """The BVH text of `skeleton` and `motion`, checked, and how many of its rows are the
+    source's (`save_bvh`'s `source`, or None); `where` names the target in errors."""
     _check_options(root_offset, decimals)
     rot, root, trans = _pose_arrays(skeleton, motion.pose, 0, where)
     plan = _plan(skeleton, root_offset, decimals, where)
     layout = plan.layout if plan.layout is not None else _layout(skeleton, trans, where)
     root_max = float(np.abs(root).max(initial=0))
-    body = _rows(plan, layout, rot, root, trans, 0, root_max)
-    return _header(plan, layout, rot.shape[0], motion.fps) + body
+    keep = None
+    if source is not None:
+        src = _Source(source, plan, where)
+        try:
+            keep = src.lines(layout, motion.pose)
+        finally:
+            src.close()
+    body = _rows(plan, layout, rot, root, trans, 0, root_max, keep)
+    kept = 0 if keep is None else sum(k is not None for k in keep)
+    return _header(plan, layout, rot.shape[0], motion.fps) + body, kept
 
 
 class BVHWriter:
     """A BVH file written chunk by chunk, so a long take is never held whole, as text or as
     arrays: the file is the one `save_bvh` writes for the concatenated chunks.
 
-    **Arguments:** `path`, `skeleton`, `root_offset` and `decimals` as in `save_bvh`; `frames`,
-    the clip's frame count, which the header declares before the first row; `fps`.
+    **Arguments:** `path`, `skeleton`, `root_offset`, `decimals` and `source` as in
+    `save_bvh`; `frames`, the clip's frame count, which the header declares before the first
+    row; `fps`.
 
     **Use:** `with BVHWriter(path, skeleton, frames, fps) as w:`, then `w.write(pose)` for
     consecutive chunks: `Pose`s of `(m, bones, 4)` rotations, `(m, 3)` root positions and
@@ -291,11 +409,18 @@ class BVHWriter:
     reported is the first in the first chunk holding any, which may not be the one `save_bvh`
     would report first.
 
+    `source` (a BVH file's path, or the `BVHChunks` of one) keeps, as `save_bvh`'s does,
+    the source's own MOTION row for every frame whose pose is the source's: it is read a chunk
+    at a time in step with the frames written (never whole), and `kept` counts those frames.
+
     **Raises:** `ValueError` for a bad `frames`, `fps`, `root_offset` or `decimals`, and
-    `BVHError` for a skeleton BVH cannot hold, when it is created; `BVHError` from `write` for
-    a chunk that cannot be written or that goes past `frames`, and at the end of the block
-    when fewer frames were written; `OSError` naming `path` when the file cannot be written.
-    In every case no file is created and an existing one is left untouched.
+    `BVHError` for a skeleton BVH cannot hold, when it is created; `ValueError` for a source of
+    another rig (its bones, parents, End Sites or, for a skeleton without `channels`, the first
+    chunk's channels differ), when it is created or at that chunk; `BVHError` from `write` for
+    a chunk that cannot be written or that goes past `frames`, or a source that cannot be
+    read, and at the end of the block when fewer frames were written; `OSError` naming `path`
+    when the file cannot be written (or the source's when it cannot be read). In every case no
+    file is created and an existing one is left untouched.
 
     **Example:** `with BVHWriter("take.bvh", sk, n, 120.0) as w: for pose in chunks: w.write(pose)`
     """
@@ -308,6 +433,8 @@ class BVHWriter:
         fps: float,
         root_offset: str = "replace",
         decimals: int = 6,
+        *,
+        source=None,
     ):
         if isinstance(frames, bool) or not isinstance(frames, numbers.Integral) or frames < 0:
             raise ValueError(f"frames must be a non-negative integer, got {frames!r}")
@@ -324,6 +451,7 @@ class BVHWriter:
         self._where = os.fspath(path)
         self._plan = _plan(skeleton, root_offset, decimals, self._where)
         self._layout = self._plan.layout
+        self._source = None if source is None else _Source(source, self._plan, self._where)
         self._written = 0  # rows in the file, its header written once this is > 0
         self._root_max = 0.0
         self._open: contextlib.AbstractContextManager[BinaryIO] | None = None
@@ -334,6 +462,11 @@ class BVHWriter:
     def written(self) -> int:
         """The frames written so far."""
         return self._written
+
+    @property
+    def kept(self) -> int:
+        """The frames written so far as the source's own rows (0 without a source)."""
+        return 0 if self._source is None else self._source.kept
 
     def __enter__(self) -> BVHWriter:
         if self._state != "ready":
@@ -372,12 +505,15 @@ class BVHWriter:
         if layout is None:
             layout = _layout(plan.skeleton, trans, self._where)
         root_max = max(self._root_max, float(np.abs(root).max()))
-        text = _rows(plan, layout, rot, root, trans, self._written, root_max)
+        keep = None if self._source is None else self._source.lines(layout, pose)
+        text = _rows(plan, layout, rot, root, trans, self._written, root_max, keep)
         if not self._written:
             text = _header(plan, layout, self.frames, self.fps) + text
         self._state = "broken"  # until the chunk is all written
         self._put(self._file, text)
         self._state = "open"
+        if keep is not None:
+            self._source.advance(m, sum(k is not None for k in keep))
         self._layout, self._root_max, self._written = layout, root_max, self._written + m
 
     def _put(self, file: BinaryIO, text: str) -> None:
@@ -389,6 +525,8 @@ class BVHWriter:
     def __exit__(self, exc_type, exc, tb):
         opened, file, failed = self._open, self._file, self._state == "broken"
         self._state, self._open, self._file = "closed", None, None
+        if self._source is not None:
+            self._source.close()
         if exc_type is None:
             try:
                 if failed:

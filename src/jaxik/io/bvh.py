@@ -368,7 +368,7 @@ def _read_head(text: Text, blocks: Iterator[bytes], name: str, root_offset: str)
     return _Head(skeleton, layout, frames, dt, frames_line, columns, lex.row, rest)
 
 
-def _rows(head: _Head, text: Text, blocks: Iterator[bytes], name: str) -> Iterator[np.ndarray]:
+def _rows(head: _Head, text: Text, blocks: Iterator[bytes], name: str, lines: bool = False):
     return motion_rows(
         itertools.chain(head.rest, blocks),
         text.decode,
@@ -377,6 +377,7 @@ def _rows(head: _Head, text: Text, blocks: Iterator[bytes], name: str) -> Iterat
         head.columns,
         name,
         head.line,
+        lines,
     )
 
 
@@ -463,31 +464,40 @@ class BVHChunks:
         for data in self.rows():
             yield self._head.layout.arrays(data)
 
-    def rows(self) -> Iterator[np.ndarray]:
+    def rows(self, text: bool = False) -> Iterator:
         """The chunks as the file's rows `(frames, channels)` float64, before any conversion:
-        for a consumer that converts them itself (`batch fk` does it inside its XLA program)."""
+        for a consumer that converts them itself (`batch fk` does it inside its XLA program).
+        With `text=True` each chunk is `(rows, lines)`: `lines` the rows as the file writes
+        them, a `str` a frame without its line end (what `save_bvh(..., source=)` copies)."""
         head, n = self._head, self.chunk
-        text = self._text.resumed(self._text.start)
-        with contextlib.closing(text.blocks()) as blocks:
-            rows = _rows(head, text, blocks, self.path)
+        source = self._text.resumed(self._text.start)
+        with contextlib.closing(source.blocks()) as blocks:
+            rows = _rows(head, source, blocks, self.path, text)
             if not head.columns:
                 for _ in rows:  # nothing to read but the checks, to the end of the file
                     pass
                 for a in range(0, head.frames, n):
-                    yield np.zeros((min(n, head.frames - a), 0))
+                    m = min(n, head.frames - a)
+                    yield (np.zeros((m, 0)), [""] * m) if text else np.zeros((m, 0))
                 return
             pending: list[np.ndarray] = []
+            lines: list[str] = []
             have = 0
             for block in rows:
+                if text:
+                    block, new = block
+                    lines += new
                 if len(block):
                     pending.append(block)
                     have += len(block)
                 while have >= n:
                     data = pending[0] if len(pending) == 1 else np.concatenate(pending)
-                    yield data[:n]
+                    yield (data[:n], lines[:n]) if text else data[:n]
                     pending, have = ([data[n:]] if have > n else []), have - n
+                    del lines[:n]
             if have:
-                yield pending[0] if len(pending) == 1 else np.concatenate(pending)
+                data = pending[0] if len(pending) == 1 else np.concatenate(pending)
+                yield (data, lines) if text else data
 
 
 def iter_bvh(
@@ -516,7 +526,7 @@ def format_bvh_string(
     skeleton: Skeleton, motion: Motion, root_offset: str = "replace", decimals: int = 6
 ) -> str:
     """The text of a BVH file for a skeleton and motion; see `save_bvh`."""
-    return format_text(skeleton, motion, root_offset, decimals, "<string>")
+    return format_text(skeleton, motion, root_offset, decimals, "<string>")[0]
 
 
 def save_bvh(
@@ -526,8 +536,10 @@ def save_bvh(
     *,
     root_offset: str = "replace",
     decimals: int = 6,
-) -> None:
-    """Write a skeleton and motion as a BVH file, atomically.
+    source: str | os.PathLike | BVHChunks | None = None,
+) -> int:
+    """Write a skeleton and motion as a BVH file, atomically; with `source`, each frame still
+    as the source file has it is written as that file's own row.
 
     Each bone keeps the channel layout in `skeleton.channels` (as read by `load_bvh`); a
     skeleton built in code gets `Xposition Yposition Zposition Zrotation Yrotation Xrotation`
@@ -541,15 +553,32 @@ def save_bvh(
       degrees in each joint's order (middle angle in [-90, 90], the others in (-180, 180]).
     - `root_offset`: as in `load_bvh`; with `"add"` the root channels hold `root_position`
       minus the root OFFSET, so the file loads back with `root_offset="add"`.
-    - `decimals`: digits after the decimal point in the MOTION block.
+    - `decimals`: digits after the decimal point in the rows written from the motion: with
+      the default 6, each angle (degrees) and position (file units) within 5e-7 of the
+      motion's.
+    - `source`: the BVH file the motion was read from (its path, or its `BVHChunks`), for a
+      file that differs from it only where the motion does. Frame `k` is written as the
+      source's row `k`, byte for byte but for the line end (LF, as on every line written),
+      where the pose that row reads as is frame `k`'s exactly: root position, rotations and
+      translations (but the root's, which no file holds) equal as numbers in the motion's
+      dtype, the row read as the written file will be, with this `root_offset` and the
+      skeleton's OFFSETs. So a kept row reads back as its frame does, whatever its digits; the
+      other frames are written from the motion, as without a source, and the rows past the
+      source's end too. Its frames past the motion's are not read.
+
+    **Returns:** the number of frames written as the source's rows (0 without a source).
 
     **Raises:** `BVHError` if the motion cannot be written (NaN or inf, a rotation or
-    translation a joint has no channel for, a name BVH cannot hold); `OSError` naming `path`
-    if the file cannot be written. In both cases an existing file is left untouched.
+    translation a joint has no channel for, a name BVH cannot hold) or the source cannot be
+    read; `ValueError` if the source is another rig (its bone names, parents, End Sites or
+    channels are not those written), whose rows could not be kept; `OSError` naming `path` if
+    the file cannot be written (or the source if it cannot be read). In every case an
+    existing file is left untouched.
 
     To write a long take chunk by chunk without holding it whole, use `BVHWriter` (the same
     bytes, with `frames` given up front).
     """
     where = os.fspath(path)
-    text = format_text(skeleton, motion, root_offset, decimals, where)
+    text, kept = format_text(skeleton, motion, root_offset, decimals, where, source)
     atomic_write(path, text.encode("utf-8"), "BVH file")
+    return kept

@@ -130,6 +130,21 @@ def read_upload(
     raise StudioError(f"unknown upload purpose {purpose!r}")
 
 
+def _save_bvh(path: Path, sk: Skeleton, motion: Motion, source: str) -> None:
+    """`save_bvh`, keeping the rows of the BVH file the document was opened from (`source`)
+    where a frame is still as that file has it. `source` is a label, the path of a file
+    opened by path but an upload's bare name, which may name another file or none: one that
+    cannot lend its rows (another rig, changed since) is not used."""
+    p = Path(source)
+    if p.suffix.lower() == ".bvh" and p.is_file():
+        try:
+            save_bvh(path, sk, motion, source=p)
+            return
+        except (OSError, ValueError):
+            pass  # a fault of the motion or of `path` is raised again below
+    save_bvh(path, sk, motion)
+
+
 def export(doc: Document, kind: str, folder: str | Path, name: str | None = None) -> list[Path]:
     """Write the current motion (or the layers) into `folder` as `kind`: "bvh", "glb",
     "ikf" (with an .ikm when the character has meshes) or "layers" (one .json per enabled
@@ -147,7 +162,7 @@ def export(doc: Document, kind: str, folder: str | Path, name: str | None = None
     try:
         if kind == "bvh":
             path = _inside(folder, stem + ".bvh")
-            save_bvh(path, sk, motion)
+            _save_bvh(path, sk, motion, doc.source)
             return [path]
         if kind == "glb":
             path = _inside(folder, stem + ".glb")
