@@ -29,8 +29,11 @@ time:
 - **The solve.** The rest of the body is the input's, so each leg's frame is independent: one
   vmapped closed form over every (frame, leg) row of the frames with a nonzero weight, in
   fixed chunks, so it compiles once per process whatever the rig. The knee's hinge is the
-  frame's own bend plane, or for a straight knee the clip's mean bend plane (in the thigh's
-  frame, where a knee's hinge is fixed).
+  frame's own bend plane drawn towards the clip's mean bend plane (in the thigh's frame,
+  where a knee's hinge is fixed) as far as the clip's planes agree with it (`hinge_axis`,
+  `trust` of `LegStats.agreement`: a knee whose every frame bends in one plane bends about
+  it), the rest pose's for a leg that never bends; the knee bends the way that hinge says, so
+  a knee straight at heel strike, with the root lowered, bends the way the leg bends.
 
 Frames with every weight zero are the input bit for bit, and only the legs' bones and the
 root's height change. Where lowering the root cannot bring a target in reach (a horizontal
@@ -48,6 +51,7 @@ from .. import _npquat as nq
 
 __all__ = [
     "hold_plants",
+    "leg_figures",
     "Holds",
     "leg_stats",
     "LegStats",
@@ -80,15 +84,17 @@ def plant_weights(frames: int, plant: tuple[int, int], ease: int, start: int = 0
 @functools.cache
 def _program():
     import jax
+    import jax.numpy as jnp
 
     from .. import _xla, quat
-    from ..solvers._limb import hinge_axis, two_bone
+    from ..solvers._limb import FALLBACK_BLEND, hinge_axis, trust, two_bone
 
-    def row(parent_rot, upper_pos, q_upper, q_lower, a, b, target, fallback, goal):
-        hinge = hinge_axis(a, quat.rotate(q_lower, b), fallback)
+    def row(parent_rot, upper_pos, q_upper, q_lower, a, b, target, fallback, agreement, goal):
+        blend, guard = trust(agreement)
+        hinge = hinge_axis(a, quat.rotate(q_lower, b), fallback, jnp.maximum(blend, FALLBACK_BLEND))
         zero = target[0] * 0
         new_upper, new_lower, ok = two_bone(
-            parent_rot, upper_pos, q_upper, q_lower, a, b, target, zero, hinge
+            parent_rot, upper_pos, q_upper, q_lower, a, b, target, zero, hinge, guard
         )
         lower_world = quat.multiply(quat.multiply(parent_rot, new_upper), new_lower)
         foot = quat.multiply(quat.conjugate(lower_world), goal)
@@ -104,6 +110,31 @@ def leg_chains(skeleton) -> list[tuple[int, int, int]]:
 
     limbs = guess_limbs(skeleton)
     return [limb_chain(skeleton, leg) for leg in (limbs.left_leg, limbs.right_leg) if leg]
+
+
+def leg_figures(skeleton, before_world, after_world):
+    """The legs' `limb_figures` over a whole clip, from the world `(rotations, positions)` of
+    the input and the cleaned motion: knees bent through straight where the input's are not
+    (`flips`), and the joints' speed against twice the input's plus what the plants ask
+    (`excess`)."""
+    from ..editing._limbs import limb_figures
+
+    frames = np.arange(len(before_world[0]))
+    return limb_figures(skeleton, before_world, after_world, frames, leg_chains(skeleton))
+
+
+def rest_hinges(skeleton) -> list[np.ndarray]:
+    """Each leg's hinge (thigh frame) from the rest pose, as `leg_chains` orders the legs: the
+    fallback of a clip whose knees never bend (zero where the rest pose says nothing)."""
+    from ..solvers import guess_limbs
+
+    limbs = guess_limbs(skeleton)
+    out = []
+    for name in ("left_leg", "right_leg"):
+        if getattr(limbs, name):
+            h = limbs.hinge(name)
+            out.append(np.zeros(3) if h is None else np.asarray(h, np.float64))
+    return out
 
 
 class BoneColumns:
@@ -183,6 +214,17 @@ class LegStats:
     def hinge(self) -> np.ndarray:
         cross = self.cross[0] if len(self.cross) == 1 else np.concatenate(self.cross)
         return _mean_hinge(cross, self.a_max * self.b_max)
+
+    @property
+    def agreement(self) -> float:
+        """`|sum a x b| / sum |a x b|`: 1 for a knee that bends in one plane of the thigh's
+        frame, near 0 for one whose planes go every way (from the same per-frame values,
+        summed in the same order, whatever the blocks they came in)."""
+        cross = self.cross[0] if len(self.cross) == 1 else np.concatenate(self.cross)
+        spread = float(np.linalg.norm(cross, axis=-1).sum())
+        if not spread > 0:
+            return 0.0
+        return min(1.0, float(np.linalg.norm(cross.sum(axis=0))) / spread)
 
 
 def _links(offsets, translations, n: int):
@@ -439,12 +481,15 @@ def hold_plants(
     changed = support
     new_root = np.array(root, np.float64) - drop[:, None] * u
     f = np.flatnonzero(changed)
-    args = [[] for _ in range(9)]
-    for (upper, lower, foot, target, goal, _), st in zip(plan, stats, strict=True):
+    args = [[] for _ in range(10)]
+    rest = rest_hinges(skeleton)
+    for (upper, lower, foot, target, goal, _), st, rest_h in zip(plan, stats, rest, strict=True):
         par = parents[upper]
         parent_rot = world_rot[f, par] if par >= 0 else np.tile(nq.IDENTITY, (len(f), 1))
         a, b = link(lower), link(foot)
-        fallback = np.broadcast_to(st.hinge(), (len(f), 3))
+        mean = st.hinge()  # the clip's own; the rest pose's for a leg that never bends
+        fallback = np.broadcast_to(mean if np.any(mean) else rest_h, (len(f), 3))
+        agreement = np.full(len(f), st.agreement if np.any(mean) else 0.0)
         hip = positions[f, upper] - drop[f, None] * u
         parts = (
             parent_rot,
@@ -455,6 +500,7 @@ def hold_plants(
             b[f],
             target[f],
             fallback,
+            agreement,
             goal[f],
         )
         for k, x in enumerate(parts):

@@ -25,12 +25,12 @@ from .. import _npquat, quat
 from ..fk import fk_pose
 from ..pose import Pose
 from ..skeleton import Skeleton
-from ._limb import limb_chain, place_limbs
+from ._limb import FALLBACK_BLEND, SIDE_GUARD, limb_chain, place_limbs, trust
 from ._param import AbstractParam, FullBody
 from ._problem import OrientationTarget, PositionTarget, Problem
 from ._solvers import AbstractIKSolver, LevenbergMarquardt
 
-__all__ = ["LimbMap", "guess_limbs", "WholeBody"]
+__all__ = ["LimbMap", "guess_limbs", "WholeBody", "clip_hinges", "mean_hinge", "measured_hinge"]
 
 _LIMBS = ("left_leg", "right_leg", "left_arm", "right_arm")
 
@@ -310,6 +310,48 @@ def _up_axis(skeleton: Skeleton) -> int:
 # ----------------------------------------------------------------------------------------------
 
 
+def measured_hinge(rotations, positions, limb: tuple[int, int, int]) -> np.ndarray:
+    """A limb's hinge in its upper bone's frame measured on a motion, with how well the motion
+    agrees with it: `sum c / sum |c|` over frames, `c` the bend plane's normal `a x b` (upper
+    and lower links, world) turned into the upper bone's frame (where a knee's or an elbow's
+    hinge is fixed). The sum weights the clearly bent frames, so it points the way the limb
+    bends; its length (at most 1) is the agreement: 1 when every frame bends in one plane,
+    near 0 when the planes go every way. Zero for a limb never bent.
+
+    **Arguments:** world `rotations (frames, bones, 4)` and `positions (frames, bones, 3)`
+    (numpy), `limb` the bone indices `(upper, lower, end)`.
+    """
+    u, m, e = limb
+    rot = np.asarray(rotations, np.float64)
+    pos = np.asarray(positions, np.float64)
+    a, b = pos[:, m] - pos[:, u], pos[:, e] - pos[:, m]
+    c = _npquat.rotate(_npquat.conjugate(rot[:, u]), np.cross(a, b))
+    total = float(np.linalg.norm(c, axis=-1).sum())
+    scale = np.max(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), initial=0.0)
+    s = c.sum(axis=0)
+    return s / total if np.linalg.norm(s) > 1e-9 * max(scale, 1e-30) else np.zeros(3)
+
+
+def mean_hinge(rotations, positions, limb: tuple[int, int, int]) -> np.ndarray:
+    """`measured_hinge` made unit (zero for a limb never bent): the way the limb bends."""
+    h = measured_hinge(rotations, positions, limb)
+    n = np.linalg.norm(h)
+    return h / n if n > 0 else h
+
+
+def clip_hinges(skeleton: Skeleton, rotations, positions, limbs: LimbMap | None = None):
+    """Every limb's `measured_hinge` on a motion's world transforms, as `WholeBody(hinges=...)`
+    takes them: `(4, 3)` in the order left leg, right leg, left arm, right arm (zero rows for
+    the limbs `limbs` lacks; default `guess_limbs`), each row's length its agreement."""
+    limbs = guess_limbs(skeleton) if limbs is None else limbs
+    out = np.zeros((len(_LIMBS), 3))
+    for k, name in enumerate(_LIMBS):
+        chain = getattr(limbs, name)
+        if chain is not None:
+            out[k] = measured_hinge(rotations, positions, limb_chain(skeleton, chain))
+    return out
+
+
 class WholeBodyParam(AbstractParam):
     """`WholeBody`'s parameters: root translation (if free), pelvis and chest rotations (if
     not locked) and one swivel angle per placed limb; residuals are the full body's
@@ -323,8 +365,11 @@ class WholeBodyParam(AbstractParam):
     spine: tuple[int, ...] = eqx.field(static=True)
     limbs: tuple = eqx.field(static=True)  # (name, (u, m, e), pos target k, ori target k|None)
     hinges: tuple  # arrays: axes in the upper bones' frames
+    blends: tuple  # arrays: how strongly each limb's hinge is drawn towards its fallback
+    guards: tuple  # arrays: how far past straight a limb still comes back (`two_bone`)
+    keeps: tuple  # arrays: whether a limb past straight stays so when asked for no change
 
-    def __init__(self, problem: Problem, pose0: Pose, limbmap: LimbMap):
+    def __init__(self, problem: Problem, pose0: Pose, limbmap: LimbMap, measured=None):
         self.full = FullBody(problem, pose0)
         self.problem = problem
         self.pose0 = self.full.pose0
@@ -334,7 +379,7 @@ class WholeBodyParam(AbstractParam):
         self.pelvis = -1 if pelvis in locked else pelvis
         spine = tuple(sk.index(b) for b in limbmap.spine)
         self.spine = tuple(b for b in spine if b not in locked and b != pelvis)
-        limbs, hinges = [], []
+        limbs, hinges, blends, guards, keeps = [], [], [], [], []
         chains = {name: limb_chain(sk, chain) for name, chain in limbmap.limbs().items()}
         missing = {k: v for k, v in chains.items() if limbmap.hinge(k) is None}
         defaults = _default_hinges(sk, missing) if missing else {}
@@ -356,9 +401,29 @@ class WholeBodyParam(AbstractParam):
             limbs.append((name, (u, m, e), pos[0], ori[0] if ori else None))
             given = limbmap.hinge(name)
             dt = self.pose0.rotations.dtype
-            hinges.append((defaults[name] if given is None else jnp.asarray(given)).astype(dt))
+            rest = (defaults[name] if given is None else jnp.asarray(given)).astype(dt)
+            blend, guard = jnp.asarray(FALLBACK_BLEND, dt), jnp.asarray(SIDE_GUARD, dt)
+            keep = jnp.ones((), dt)
+            if measured is not None:  # the clip's own, trusted as far as the clip agrees
+                row = jnp.asarray(measured, dt)[_LIMBS.index(name)]
+                agreement = jnp.sqrt(jnp.sum(row * row))
+                has = agreement > 0
+                rest = jnp.where(has, row / jnp.where(has, agreement, 1.0), rest)
+                b, g = trust(jnp.minimum(agreement, 1.0))
+                blend = jnp.where(has, jnp.maximum(b, blend), blend)
+                guard = jnp.where(has, g, guard)
+                # a clip that never bends this limb against its hinge says that an edit's
+                # level which left it past straight left it wrong: back at once
+                keep = jnp.where(has, 1.0 - jnp.minimum(agreement, 1.0) ** 64, keep)
+            hinges.append(rest)
+            blends.append(blend)
+            guards.append(guard)
+            keeps.append(keep)
         self.limbs = tuple(limbs)
         self.hinges = tuple(hinges)
+        self.blends = tuple(blends)
+        self.guards = tuple(guards)
+        self.keeps = tuple(keeps)
         n = 3 if problem.free_root else 0
         n += 3 if self.pelvis >= 0 else 0
         n += 3 if self.spine else 0
@@ -406,6 +471,9 @@ class WholeBodyParam(AbstractParam):
             jnp.stack(self.hinges),
             world,
             tuple(None if ko is None else tg[ko].rotation for _, _, _, ko in self.limbs),
+            jnp.stack(self.blends),
+            jnp.stack(self.guards),
+            jnp.stack(self.keeps),
         )
         # A limb whose end target is switched off (weight 0, e.g. at the frames of a clip
         # where it has no constraint) keeps its rotations: its target position means nothing.
@@ -446,6 +514,17 @@ class WholeBody(AbstractIKSolver):
       `JacobianTranspose()` or `PseudoInverse()` as in the paper, or `GaussNewton()`. Its
       tolerances apply.
 
+    - `hinges`: optional `(4, 3)` array, each limb's hinge measured on the clip being solved
+      (`clip_hinges`; left leg, right leg, left arm, right arm; a zero row: none; a row's
+      length is how well the clip's frames agree with it). A limb near straight bends the
+      way its hinge says (`hinge_axis`); by default that is the rest pose's guess (knees
+      backwards, elbows forwards: wrong on a rest folded along one axis, or a take whose
+      elbows bend the other way), trusted only within about a degree of straight. The clip's
+      own is trusted as far as the clip agrees with it (`trust`): a limb that bends in one
+      plane bends about it, and frames that an edit's coarse level carried past straight
+      (by tens of degrees, at times) bend back the way the input bends. Data, not static:
+      clips of one rig share one compiled solve.
+
     A limb is solved in closed form when its end bone has a `PositionTarget` and its bones
     are not locked; an `OrientationTarget` on the end bone is then met exactly too. Limbs
     without a target keep their local rotations.
@@ -453,6 +532,7 @@ class WholeBody(AbstractIKSolver):
 
     limbs: LimbMap | None = None
     solver: AbstractIKSolver = LevenbergMarquardt()
+    hinges: Array | None = None
 
     def __check_init__(self):
         if not isinstance(self.solver, AbstractIKSolver):
@@ -460,7 +540,7 @@ class WholeBody(AbstractIKSolver):
 
     def parameterise(self, problem, pose0):
         limbs = self.limbs if self.limbs is not None else guess_limbs(problem.skeleton)
-        return WholeBodyParam(problem, pose0, limbs)
+        return WholeBodyParam(problem, pose0, limbs, self.hinges)
 
     # the inner solver runs on WholeBody's parameters, with its own state and stopping rule
     def init(self, param, x):
