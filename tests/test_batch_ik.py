@@ -212,6 +212,35 @@ def test_missing_joints_are_left_out_frame_by_frame(walk, same_rig_fit):
     assert np.linalg.norm(got[20:40, foot] - pos[20:40, foot], axis=-1).max() < 0.02 * r.size
 
 
+@pytest.mark.parametrize("gap", [(30, 31), (30, 36)])
+def test_a_missing_hand_follows_its_documented_gap_fill(walk, gap):
+    """A hand missing at one frame, or a run of them: the fitted hand is where docs/batch.md
+    says the fill puts it, its offset from the forearm interpolated in time (`np.interp`,
+    computed here), and so as near its true place as that interpolation is."""
+    sk, m, pos = walk
+    a, b = gap
+    hand, fore = sk.index("RightHand"), sk.index("RightForeArm")
+    gappy = pos.copy()
+    gappy[a:b, hand] = np.nan
+    r = batch.fit_clip(sk, batch.Trajectories(sk.names, gappy, m.fps), window=WINDOW)
+    got = np_fk(sk, r.motion)
+    frames = np.arange(len(pos))
+    known = np.ones(len(pos), bool)
+    known[a:b] = False
+    rel = pos[:, hand] - pos[:, fore]
+    fill = pos[:, fore] + np.stack(
+        [np.interp(frames, frames[known], rel[known, c]) for c in range(3)], axis=-1
+    )
+    err_fill = np.linalg.norm(got[a:b, hand] - fill[a:b], axis=-1).max()
+    assert err_fill < 1e-3 * r.size
+    interp_err = np.linalg.norm(fill[a:b] - pos[a:b, hand], axis=-1).max()
+    truth_err = np.linalg.norm(got[a:b, hand] - pos[a:b, hand], axis=-1).max()
+    assert truth_err <= interp_err + 1e-3 * r.size
+    # the joints measured at those frames are met as without the gap
+    others = [k for k in range(sk.num_bones) if k != hand and not sk.end_sites[k]]
+    assert np.abs(got[a:b, others] - pos[a:b, others]).max() < 1e-4 * r.size
+
+
 def test_another_rigs_joints_fit_within_their_length_difference(walk):
     """The cgspeed CMU walk's joints on CMU's own 01_01 skeleton: different proportions (up to
     20 %), so the fit is a compromise; it must be a good one, and better than the start."""

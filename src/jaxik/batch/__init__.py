@@ -18,6 +18,7 @@ from ._engine import Outcome as Outcome
 from ._engine import Summary as Summary
 from ._engine import compilations as compilations
 from ._engine import distributed as distributed
+from ._engine import plan as plan
 from ._engine import run as run
 from ._fk import FK as FK
 from ._fk import fk_frames as fk_frames
@@ -39,6 +40,7 @@ from ._trajectories import read_trajectories as read_trajectories
 
 __all__ = [
     "run",
+    "plan",
     "FK",
     "fk_frames",
     "Cleanup",

@@ -30,12 +30,14 @@ from ._library import (
     SUFFIXES,
     Clip,
     Manifest,
+    check_folders,
     find_clips,
     partition,
+    select,
     settings_digest,
 )
 
-__all__ = ["Outcome", "Summary", "run", "compilations", "distributed"]
+__all__ = ["Outcome", "Summary", "run", "plan", "compilations", "distributed"]
 
 
 @dataclasses.dataclass
@@ -47,13 +49,17 @@ class Outcome:
     frames: int
     metrics: dict[str, float] = dataclasses.field(default_factory=dict)
     info: dict = dataclasses.field(default_factory=dict)  # kept in the manifest and index
+    # what falls short of the job's quality thresholds (an edit that did not converge, frames
+    # off their targets): the outputs are written, but the run exits non-zero
+    problems: list[str] = dataclasses.field(default_factory=list)
 
 
 @dataclasses.dataclass
 class Summary:
     """The end of a run: clips done, failed (path and message) and skipped, frames, seconds,
     compilations, and the jobs' figures (summed over clips; those named `max ...` take the
-    largest)."""
+    largest). `flagged`: clips done whose results fall short of the job's thresholds (path
+    and what), written but counted against the run, as failures are (`ok`)."""
 
     job: str
     done: int = 0
@@ -65,10 +71,17 @@ class Summary:
     programs: int = 0
     processes: int = 1
     metrics: dict[str, float] = dataclasses.field(default_factory=dict)
+    flagged: list[tuple[str, str]] = dataclasses.field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        """No clip failed or fell short: what a run's exit status says."""
+        return not self.failed and not self.flagged
 
     def merge(self, other: Summary) -> None:
         self.done += other.done
         self.failed += other.failed
+        self.flagged += other.flagged
         self.skipped += other.skipped
         self.frames += other.frames
         self.compilations += other.compilations
@@ -94,6 +107,10 @@ class Summary:
         ]
         for k, v in sorted(self.metrics.items()):
             lines.append(f"  {k}: {v:.6g}")
+        if self.flagged:
+            lines.append(f"  {len(self.flagged)} done but short of the thresholds:")
+        for rel, message in self.flagged:
+            lines.append(f"  short: {rel}: {message}")
         for rel, message in self.failed:
             lines.append(f"  failed: {rel}: {message}")
         return "\n".join(lines)
@@ -147,8 +164,34 @@ def _load(job, clip: Clip):
     return load_character(clip.path)
 
 
-def _clips(job, in_dir: Path, out_dir: Path) -> list[Clip]:
-    return find_clips(in_dir, getattr(job, "suffixes", SUFFIXES), exclude=out_dir)
+def _clips(job, in_dir: Path, out_dir: Path, selection=((), ())) -> list[Clip]:
+    found = find_clips(in_dir, getattr(job, "suffixes", SUFFIXES), exclude=out_dir)
+    return select(found, *selection)[0]
+
+
+def plan(
+    job,
+    in_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    resume: bool = False,
+    include: Sequence[str] = (),
+    exclude: Sequence[str] = (),
+) -> list[tuple[str, str]]:
+    """What `run` with these arguments would do, without doing it: `(clip, what)` per clip
+    found under `in_dir`, `what` being `"run"` or `"skip: REASON"` (left out by a pattern, or
+    done before from the same content and settings with `resume`). Raises as `run` does."""
+    in_dir, out_dir = Path(in_dir), Path(out_dir)
+    check_folders(in_dir, out_dir)
+    found = find_clips(in_dir, getattr(job, "suffixes", SUFFIXES), exclude=out_dir)
+    kept, dropped = select(found, include, exclude)
+    out = [(rel, f"skip: {why}") for rel, why in dropped]
+    previous = _manifests(out_dir, job.name) if resume and out_dir.exists() else []
+    settings = settings_digest(job)
+    for clip in kept:
+        done = any(m.is_done(clip, out_dir, settings) for m in previous)
+        out.append((clip.rel, "skip: done before, same content and settings" if done else "run"))
+    return sorted(out)
 
 
 def _one_process(
@@ -161,6 +204,7 @@ def _one_process(
     report: Callable[[str, int, str], None] | None,
     claim: Callable[[], Clip | None] | None = None,
     previous: list[Manifest] | None = None,
+    selection=((), ()),
 ) -> Summary:
     """Run `job` over this process's share of the library: the clips `claim` hands out (the
     next clip, `None` when none is left; local processes share one count, so a process that
@@ -170,7 +214,7 @@ def _one_process(
     before = compilations()
     programs = job.programs() if hasattr(job, "programs") else 0
     if claim is None:
-        clips = partition(_clips(job, in_dir, out_dir), index, count)
+        clips = partition(_clips(job, in_dir, out_dir, selection), index, count)
     else:
         clips = iter(claim, None)
     name = MANIFEST if count == 1 else f"manifest-{index}-of-{count}.json"
@@ -206,6 +250,8 @@ def _one_clip(job, clip, out_dir, settings, previous, mine, summary, report) -> 
     if done is not None:
         mine.keep(clip.rel, done.entries[clip.rel])
         summary.skipped += 1
+        for problem in done.entries[clip.rel].get("problems", ()):
+            summary.flagged.append((clip.rel, problem))  # still short: still counted
         if report:
             report(clip.rel, 0, "skipped")
         return
@@ -223,7 +269,10 @@ def _one_clip(job, clip, out_dir, settings, previous, mine, summary, report) -> 
         if report:
             report(clip.rel, 0, "failed")
         return
-    summary.merge(Summary(job.name, done=1, frames=outcome.frames, metrics=outcome.metrics))
+    flagged = [(clip.rel, p) for p in outcome.problems]
+    summary.merge(
+        Summary(job.name, done=1, frames=outcome.frames, metrics=outcome.metrics, flagged=flagged)
+    )
     mine.record(
         clip,
         status="done",
@@ -231,6 +280,7 @@ def _one_clip(job, clip, out_dir, settings, previous, mine, summary, report) -> 
         outputs=outcome.outputs,
         frames=outcome.frames,
         seconds=round(time.perf_counter() - t0, 4),
+        **({"problems": list(outcome.problems)} if outcome.problems else {}),
         **outcome.info,
     )
     if report:
@@ -332,6 +382,8 @@ def run(
     progress: bool = False,
     process: tuple[int, int] | None = None,
     wait: float = 3600.0,
+    include: Sequence[str] = (),
+    exclude: Sequence[str] = (),
 ) -> Summary:
     """Run `job` over every clip under `in_dir`, writing under `out_dir`.
 
@@ -349,6 +401,13 @@ def run(
       every share (the output folder must be shared), merges them into `manifest.json` and
       writes `index.json`. `None`: this run is the whole job.
     - `wait`: how long process 0 waits for the other shares, in seconds.
+    - `include`, `exclude`: shell patterns on each clip's path in the library (`walks/*`,
+      `*_tpose.bvh`): only clips matching an `include` (all, when none is given) and no
+      `exclude` run. `plan` says what a run would do, and why, without doing it.
+
+    **Raises:** `ValueError` before any work when `out_dir` is `in_dir` or contains it (the
+    outputs would be written over the inputs). Output folders of earlier runs inside the
+    library (they hold a manifest) are never read as clips.
 
     **Returns:** a `Summary`; `out_dir/index.json` lists every clip done with its outputs
     (written by the whole job, not by one share of it).
@@ -356,14 +415,18 @@ def run(
     in_dir, out_dir = Path(in_dir), Path(out_dir)
     if jobs < 1:
         raise ValueError(f"jobs must be at least 1, got {jobs}")
-    clips = _clips(job, in_dir, out_dir)
+    check_folders(in_dir, out_dir)
+    selection = (tuple(include), tuple(exclude))
+    clips = _clips(job, in_dir, out_dir, selection)
     out_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     if process is not None:
         index, count = process
         bar = _Bar(len(partition(clips, index, count)), job.name, progress)
         try:
-            summary = _one_process(job, in_dir, out_dir, index, count, resume, bar.update)
+            summary = _one_process(
+                job, in_dir, out_dir, index, count, resume, bar.update, selection=selection
+            )
         finally:
             bar.close()
         summary.processes = 1
@@ -374,7 +437,9 @@ def run(
     bar = _Bar(len(clips), job.name, progress)
     try:
         if jobs == 1:
-            summary = _one_process(job, in_dir, out_dir, 0, 1, resume, bar.update)
+            summary = _one_process(
+                job, in_dir, out_dir, 0, 1, resume, bar.update, selection=selection
+            )
         else:
             summary = _spawned(job, in_dir, out_dir, jobs, resume, bar, clips)
     finally:

@@ -26,6 +26,7 @@ __all__ = [
 
 SUFFIXES = (".bvh", ".ikf", ".gltf", ".glb")
 MANIFEST = "manifest.json"
+INDEX = "index.json"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,12 +53,53 @@ def _digest(path: Path) -> str:
     return h.hexdigest()
 
 
+def is_output_folder(folder: Path) -> bool:
+    """Whether `folder` is one a batch run wrote: it holds a jaxik manifest or index (a JSON
+    object naming its `job`, with its `clips`)."""
+    try:
+        if (folder / "manifest.journal").is_file() or any(folder.glob("manifest-*-of-*.json")):
+            return True  # a run stopped before its manifest, or a share of one
+    except OSError:
+        return False
+    for name in (MANIFEST, INDEX):
+        path = folder / name
+        if not path.is_file():
+            continue
+        try:
+            with open(path, "rb") as f:
+                data = json.loads(f.read(1 << 20) or b"{}")
+        except (OSError, ValueError):
+            continue
+        if isinstance(data, dict) and isinstance(data.get("job"), str) and "clips" in data:
+            return True
+    return False
+
+
+def check_folders(in_dir: Path, out_dir: Path) -> None:
+    """A `ValueError` before any work when the outputs would be written over the inputs: the
+    output folder is the library, or the library lies inside it (outputs mirror the inputs'
+    names, so a clip would be cleaned in place and cleaned again by every rerun)."""
+    i, o = Path(in_dir).resolve(), Path(out_dir).resolve()
+    if i == o:
+        raise ValueError(
+            f"the output folder {out_dir} is the library itself: its outputs would be written "
+            "over the input files; give another folder (one inside the library is skipped "
+            "when reading it)"
+        )
+    if o in i.parents:
+        raise ValueError(
+            f"the output folder {out_dir} contains the library {in_dir}: outputs would be "
+            "written among the inputs; give a folder outside it, or one inside the library"
+        )
+
+
 def find_clips(
     root: str | os.PathLike, suffixes: Sequence[str] = SUFFIXES, exclude: Path | None = None
 ) -> list[Clip]:
     """Every file under `root` (recursively, sorted, hidden files and folders skipped) whose
     suffix is one of `suffixes`; `exclude` is a folder to leave out (the output folder when it
-    lies inside the library)."""
+    lies inside the library), and so is every folder an earlier batch run wrote
+    (`is_output_folder`): a run's outputs are never read as its library's clips."""
     root = Path(root)
     if not root.is_dir():
         raise NotADirectoryError(f"{root} is not a folder")
@@ -67,7 +109,11 @@ def find_clips(
     for dirpath, dirnames, filenames in os.walk(root):
         here = Path(dirpath)
         dirnames[:] = sorted(
-            d for d in dirnames if not d.startswith(".") and (here / d).resolve() != ex
+            d
+            for d in dirnames
+            if not d.startswith(".")
+            and (here / d).resolve() != ex
+            and not is_output_folder(here / d)
         )
         for name in sorted(filenames):
             p = here / name
@@ -75,6 +121,26 @@ def find_clips(
                 continue
             clips.append(Clip(p, p.relative_to(root).as_posix(), p.stat().st_size))
     return sorted(clips, key=lambda c: c.rel)
+
+
+def select(
+    clips: Sequence[Clip], include: Sequence[str] = (), exclude: Sequence[str] = ()
+) -> tuple[list[Clip], list[tuple[str, str]]]:
+    """The clips whose path in the library matches one of `include` (all, when empty) and none
+    of `exclude` (shell patterns, `fnmatch`, on the `/`-separated relative path: `walks/*`,
+    `*_tpose.bvh`), and the others with the reason each is left out."""
+    import fnmatch
+
+    kept, dropped = [], []
+    for c in clips:
+        hit = next((p for p in exclude if fnmatch.fnmatchcase(c.rel, p)), None)
+        if hit is not None:
+            dropped.append((c.rel, f"excluded by {hit!r}"))
+        elif include and not any(fnmatch.fnmatchcase(c.rel, p) for p in include):
+            dropped.append((c.rel, "matches no --include pattern"))
+        else:
+            kept.append(c)
+    return kept, dropped
 
 
 def partition(clips: Sequence[Clip], index: int, count: int) -> list[Clip]:

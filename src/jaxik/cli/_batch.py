@@ -35,6 +35,26 @@ def _common_options(p: argparse.ArgumentParser) -> None:
         "--jobs", type=int, default=1, help="local processes sharing the files (default 1)"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--include",
+        action="append",
+        default=[],
+        metavar="PATTERN",
+        help="only clips whose path in the library matches (shell pattern, e.g. 'walks/*'; "
+        "repeatable)",
+    )
+    p.add_argument(
+        "--exclude",
+        action="append",
+        default=[],
+        metavar="PATTERN",
+        help="leave out clips whose path in the library matches (repeatable)",
+    )
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="print what would run and what would be skipped, and why; write nothing",
+    )
     g = p.add_argument_group(
         "several hosts (jax.distributed; the output folder must be shared between them)"
     )
@@ -192,6 +212,17 @@ def _run_batch(args: argparse.Namespace) -> int:
         job = _ik_job(args)
     else:  # pragma: no cover - argparse only offers the jobs above
         raise CLIError(f"unknown job {args.job!r}")
+    select = {"include": args.include, "exclude": args.exclude}
+    if args.dry_run:
+        try:
+            planned = batch.plan(job, src, out, resume=args.resume, **select)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+        for rel, what in planned:
+            print(f"{rel}: {what}")
+        runs = sum(what == "run" for _, what in planned)
+        print(f"dry run: {runs} of {len(planned)} clips would run; nothing written")
+        return 0
     progress = not args.no_progress and sys.stderr.isatty()
     process = None
     named = (args.coordinator, args.num_processes, args.process_id)
@@ -200,10 +231,17 @@ def _run_batch(args: argparse.Namespace) -> int:
             raise CLIError("--jobs and --distributed do not combine: start one process per share")
         process = batch.distributed(*named)
     summary = batch.run(
-        job, src, out, resume=args.resume, jobs=args.jobs, progress=progress, process=process
+        job,
+        src,
+        out,
+        resume=args.resume,
+        jobs=args.jobs,
+        progress=progress,
+        process=process,
+        **select,
     )
     print(summary.text())
-    return 1 if summary.failed else 0
+    return 0 if summary.ok else 1
 
 
 def _ik_job(args: argparse.Namespace):

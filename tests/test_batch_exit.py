@@ -1,0 +1,63 @@
+"""A batch run's exit status tells a pipeline what happened: a clip that falls short of the
+job's thresholds (a cleanup that did not converge, fitted frames off their targets) is
+written but named in the summary, kept in the index with what fell short, and the run exits
+non-zero, on a first run and on a `--resume` that skips it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import jaxik
+from jaxik.batch import Cleanup, run
+from jaxik.examples import default_character
+from realclips import np_fk
+
+
+@pytest.fixture()
+def library(tmp_path):
+    lib = tmp_path / "lib"
+    lib.mkdir()
+    c = default_character(90, 30.0)
+    jaxik.save_bvh(lib / "walk.bvh", c.skeleton, c.motion)
+    return lib
+
+
+def test_a_cleanup_short_of_its_tolerance_is_flagged_and_the_run_fails(library, tmp_path, capsys):
+    out = tmp_path / "out"
+    fine = run(Cleanup(), library, tmp_path / "fine")
+    assert fine.ok and fine.done == 1
+    s = run(Cleanup(tol=1e-12), library, out)
+    assert s.done == 1 and not s.failed and not s.ok
+    ((rel, what),) = s.flagged
+    assert rel == "walk.bvh" and "not converged" in what
+    assert "short: walk.bvh: not converged" in s.text()
+    index = json.loads((out / "index.json").read_text())
+    assert "not converged" in index["clips"][0]["problems"][0]
+    assert (out / "walk.bvh").exists()  # written all the same
+    # the command line exits non-zero, on the first run and on a resume that skips the clip
+    args = ["batch", "cleanup", str(library), str(out), "--tol", "1e-12", "--no-progress"]
+    assert jaxik.cli.main([*args, "--resume"]) == 1
+    printed = capsys.readouterr().out
+    assert "1 skipped" in printed and "short: walk.bvh" in printed
+    assert jaxik.cli.main(["batch", "cleanup", str(library), str(tmp_path / "ok")]) == 0
+
+
+def test_batch_ik_with_frames_off_their_targets_exits_non_zero(tmp_path, capsys):
+    c = default_character(40, 30.0)
+    sk = c.skeleton
+    pos = np_fk(sk, c.motion)
+    # the right hand's trajectory pulled 30 % of a height away over half the clip: no pose of
+    # the rig can follow it
+    pos[20:, sk.index("RightHand")] += [0.0, 0.0, 0.5]
+    lib = tmp_path / "traj"
+    lib.mkdir()
+    np.savez(lib / "take.npz", **{n: pos[:, i] for i, n in enumerate(sk.names)})
+    rig = tmp_path / "rig.bvh"
+    jaxik.save_bvh(rig, sk, c.motion[0:2])
+    code = jaxik.cli.main(["batch", "ik", str(lib), str(tmp_path / "out"), "--skeleton", str(rig)])
+    printed = capsys.readouterr().out
+    assert code == 1
+    assert "short: take.npz: " in printed and "frames off their targets" in printed
