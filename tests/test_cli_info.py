@@ -75,7 +75,11 @@ def test_info_gltf(capsys, fox):
     assert re.search(r"^meshes:\s+1 \(1728 vertices\)$", out, re.M)
     height = re.search(r"^height:\s+(\S+) \(standing extent along Y over the clip", out, re.M)
     pos = np.asarray(jax.jit(fk)(char.skeleton, char.animation("Survey").pose).positions)
-    reference = np.percentile(np.ptp(pos[..., 1], axis=1), 95)
+    # the body's extent: the two static nodes above the hip (at the origin) are no part of it
+    names = char.skeleton.names
+    assert re.search(r"^root:\s+b_Hip_01 \(_rootJoint, b_Root_00 above it are static\)$", out, re.M)
+    body = [i for i, n in enumerate(names) if n not in ("_rootJoint", "b_Root_00")]
+    reference = np.percentile(np.ptp(pos[:, body, 1], axis=1), 95)
     assert float(height.group(1)) == pytest.approx(reference, rel=1e-5)
     # the bone tree lists every joint, children indented under their parents
     assert re.search(r"^_rootJoint$", out, re.M) and re.search(r"^  b_Root_00$", out, re.M)

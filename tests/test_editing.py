@@ -125,7 +125,9 @@ def test_an_edit_at_other_frames_with_the_hands_swapped_compiles_nothing(walk_ed
         Reach("RightHand", 106, tuple(before[106, sk.index("RightHand")] + [0.05, 0.3, 0.2])),
     ]
     before_compiles = compilations()
-    second = edit(sk, m, [*moved, *pins, Lock("Neck"), Lock("Head")])
+    # keep_ends=False: the window stays cut by the clip's end (by default its ease would be
+    # shrunk to keep the last frame, with a warning)
+    second = edit(sk, m, [*moved, *pins, Lock("Neck"), Lock("Head")], keep_ends=False)
     compiles = compilations() - before_compiles
     assert second.report.constrained_frames != first.report.constrained_frames
     assert second.report.converged
@@ -136,12 +138,14 @@ def test_flat_skeleton_edits():
     """A skeleton with no vertical extent (height 0) scales by its largest extent instead."""
     sk = Skeleton(["root", "a", "b"], [-1, 0, 1], np.array([[0.0, 0, 0], [1, 0, 0], [1, 0, 0]]))
     m = Motion(Pose.rest(sk, (20,)), 30.0)
-    result = edit(sk, m, [Reach("b", 10, (1.5, 0.0, 1.0))])
+    # the default 15-frame ease would reach both ends of the 20 frames: shrunk, with a warning
+    with pytest.warns(UserWarning, match=r"Reach b@10: its ease of 15 frames .* shrunk to 9"):
+        result = edit(sk, m, [Reach("b", 10, (1.5, 0.0, 1.0))])
     assert result.report.converged and 0 < result.report.tol <= 1e-2
     end = _positions(sk, result.motion)[10, 2]
     assert np.linalg.norm(end - [1.5, 0.0, 1.0]) <= result.report.tol
     with pytest.raises(ValueError, match="rest_weight must be a non-negative number"):
-        edit(sk, m, [Reach("b", 10, (1.5, 0.0, 1.0))], rest_weight=-1.0)
+        edit(sk, m, [Reach("b", 10, (1.5, 0.0, 1.0), ease=5.0)], rest_weight=-1.0)
 
 
 @pytest.mark.parametrize("base_cells", [None, 16])

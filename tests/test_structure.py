@@ -34,7 +34,7 @@ LAYERS = [
             "jaxik.bspline",
         ],
     ),
-    ("kinematics", ["jaxik.pose", "jaxik.fk"]),
+    ("kinematics", ["jaxik.pose", "jaxik.fk", "jaxik.rootframe"]),
     ("bodies", ["jaxik._skin_blocks", "jaxik.mesh", "jaxik.skinning"]),
     ("ik", ["jaxik.solvers"]),
     ("ground", ["jaxik.ground"]),

@@ -66,6 +66,8 @@ from .mesh import Mesh as Mesh
 from .mesh import capsules as capsules
 from .pose import Motion as Motion
 from .pose import Pose as Pose
+from .rootframe import RootFrame as RootFrame
+from .rootframe import moving_root as moving_root
 from .skeleton import Skeleton as Skeleton
 from .skinning import skin as skin
 from .solvers import OrientationTarget as OrientationTarget

@@ -20,7 +20,14 @@ from .mesh import Character
 from .pose import Motion, Pose
 from .skeleton import Skeleton
 
-__all__ = ["default_character", "default_skeleton", "walk_cycle", "humanoid", "chain"]
+__all__ = [
+    "default_character",
+    "default_skeleton",
+    "walk_cycle",
+    "humanoid",
+    "chain",
+    "with_static_root",
+]
 
 _THIGH, _SHIN, _ANKLE_HEIGHT = 0.45, 0.43, 0.08
 
@@ -263,3 +270,48 @@ def chain(n: int = 6, length: float = 1.0, seed: int = 0) -> Skeleton:
     names = [f"b{i}" for i in range(n)] + [f"b{n - 1}_End"]
     ends = [False] * n + [True]
     return Skeleton(names, list(range(-1, n)), np.asarray(offsets), end_sites=ends)
+
+
+def with_static_root(
+    skeleton: Skeleton,
+    motion: Motion,
+    names: tuple[str, ...] = ("joint_Root",),
+    rotation=None,
+    position=None,
+) -> tuple[Skeleton, Motion]:
+    """The same clip on a production-style rig: static bones `names` above its root, as
+    exporters put an `Armature` or a `joint_Root` above the pelvis.
+
+    The first static bone holds world `rotation` (wxyz) and `position` at every frame, the
+    others are identities at its origin, and the old root's translation and rotation are
+    expressed in their frame, so every world position is unchanged: what a clip's results
+    must not depend on (`jaxik.moving_root`). Numpy only; the old root gets animated
+    translations (a BVH file then writes six channels on both).
+
+    **Returns:** `(skeleton, motion)` with `len(names)` more bones at the top.
+    """
+    k, n = len(names), skeleton.num_bones
+    rot = nq.IDENTITY if rotation is None else nq.normalize(np.asarray(rotation, np.float64))
+    pos = np.zeros(3) if position is None else np.asarray(position, np.float64)
+    off = np.zeros((k + n, 3))
+    off[k:] = np.asarray(skeleton.offsets, np.float64)
+    parents = [-1, *range(k - 1), k - 1, *[p + k for p in skeleton.parents[1:]]]
+    rest = np.tile(nq.IDENTITY, (k + n, 1))
+    rest[k:] = np.asarray(skeleton.rest_rotations, np.float64)
+    wrapped = Skeleton(
+        [*names, *skeleton.names], parents, off, rest, [False] * k + list(skeleton.end_sites)
+    )
+    f = motion.num_frames
+    q = np.asarray(motion.pose.rotations, np.float64)
+    out_q = np.tile(nq.IDENTITY, (f, k + n, 1))
+    out_q[:, 0] = rot
+    out_q[:, k:] = q
+    inv = nq.conjugate(rot)
+    out_q[:, k] = nq.multiply(inv, q[:, 0])
+    tr = np.broadcast_to(off, (f, k + n, 3)).copy()
+    if motion.pose.translations is not None:
+        tr[:, k + 1 :] = np.asarray(motion.pose.translations, np.float64)[:, 1:]
+    tr[:, k] = nq.rotate(inv, np.asarray(motion.pose.root_position, np.float64) - pos)
+    dtype = motion.pose.rotations.dtype
+    pose = Pose(np.broadcast_to(pos, (f, 3)).astype(dtype), out_q.astype(dtype), tr.astype(dtype))
+    return wrapped, Motion(pose, motion.fps)

@@ -22,6 +22,7 @@ import dataclasses
 import numpy as np
 
 from .pose import Motion
+from .rootframe import moving_root
 from .skeleton import Skeleton
 
 __all__ = ["Up", "estimate_up", "parse_axis"]
@@ -35,6 +36,9 @@ _MIN_ALIGNMENT = 0.5
 # axis (within about 80 degrees), over at least a step of motion (half a second)
 _FLOOR_ALIGNMENT = 0.2
 _FLOOR_SECONDS = 0.5
+# The legs (hip to foot) point down within about 37 degrees of an axis in the median frame:
+# a biped's and a quadruped's alike, whether it walks in place or travels.
+_LEG_ALIGNMENT = 0.8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,15 +98,18 @@ def _positions(skeleton: Skeleton, motion: Motion, given: np.ndarray | None) -> 
     return np.asarray(jax.jit(fk)(skeleton, pose).positions, dtype=np.float64)
 
 
-def _feet_and_head(skeleton: Skeleton) -> tuple[list[int], int] | None:
-    """Foot bones (leg ends) and the head (the bone farthest from the root outside the limbs)."""
+def _feet_and_head(skeleton: Skeleton) -> tuple[list[int], int, list[int]] | None:
+    """Foot bones (leg ends), the head (the bone farthest from the root outside the limbs) and
+    the legs' top joints (hips), foot for foot."""
     from .solvers import guess_limbs
 
     try:
         limbs = guess_limbs(skeleton)
     except ValueError:
         return None
-    legs = [skeleton.index(leg[-1]) for leg in (limbs.left_leg, limbs.right_leg) if leg]
+    chains = [leg for leg in (limbs.left_leg, limbs.right_leg) if leg]
+    legs = [skeleton.index(leg[-1]) for leg in chains]
+    hips = [skeleton.index(leg[0]) for leg in chains]
     if not legs:
         return None
     outside = np.ones(skeleton.num_bones, bool)
@@ -118,12 +125,14 @@ def _feet_and_head(skeleton: Skeleton) -> tuple[list[int], int] | None:
     candidates = np.flatnonzero(outside)
     if not len(candidates):
         return None
-    return legs, int(candidates[np.argmax(reach[candidates])])
+    return legs, int(candidates[np.argmax(reach[candidates])]), hips
 
 
-def _from_limbs(pos: np.ndarray, feet: list[int], head: int) -> np.ndarray | None:
-    """The median direction from the feet to the head, as cosines with the three axes."""
-    v = pos[:, head] - pos[:, feet].mean(axis=1)
+def _from_limbs(pos: np.ndarray, feet: list[int], top: int | list[int]) -> np.ndarray | None:
+    """The median direction from the feet to the head (or to the hips, a list), as cosines
+    with the three axes."""
+    above = pos[:, top].mean(axis=1) if isinstance(top, list) else pos[:, top]
+    v = above - pos[:, feet].mean(axis=1)
     norm = np.linalg.norm(v, axis=-1)
     ok = norm > 1e-9 * max(float(norm.max()), 1e-300)
     if not ok.any():
@@ -168,8 +177,12 @@ def estimate_up(
     along another: the axis along which the lowest bone keeps one level, where the others'
     spread at least twice as much. The floor outvotes the head over a clip of half a second or
     more where the head is above the feet along it too (within about 80 degrees: a
-    quadruped's head leads its feet along the ground). A skeleton without named legs is
-    judged by its floor alone. When neither is clear, Y (BVH's convention).
+    quadruped's head leads its feet along the ground). Legs that point down (from the hips to
+    the feet, within about 37 degrees of an axis in the median frame) decide before either,
+    where the head is above the feet along them too: a quadruped walking in place has a floor
+    as level along its length as along its legs. A skeleton without named legs is judged by
+    its floor alone. When neither is clear, Y (BVH's convention). Static bones above the
+    moving root (`jaxik.moving_root`) are no part of the body and count for nothing.
     """
     if isinstance(up_axis, Up):
         return up_axis
@@ -182,9 +195,21 @@ def estimate_up(
     else:
         pos = _positions(skeleton, motion, positions)
         axis, source, alignment = given, "given", float("nan")
+        # static bones above the moving root (an armature at the origin) are no part of the
+        # body: they would be its floor, or stretch its height to the origin
+        body = moving_root(skeleton, motion).bones
+        found = _feet_and_head(skeleton)
+        if len(body) < skeleton.num_bones:
+            where = np.full(skeleton.num_bones, -1)
+            where[list(body)] = np.arange(len(body))
+            pos = pos[:, list(body)]
+            if found is not None:
+                feet, head = [int(where[f]) for f in found[0]], int(where[found[1]])
+                hips = [int(where[h]) for h in found[2]]
+                found = None if min(*feet, *hips, head) < 0 else (feet, head, hips)
         if given is None:
-            found = _feet_and_head(skeleton)
-            cos = _from_limbs(pos, *found) if found else None
+            cos = _from_limbs(pos, found[0], found[1]) if found else None
+            legs = _from_limbs(pos, found[0], found[2]) if found else None
             floor_axis = _from_floor(pos)
             # the floor outvotes the head where the head is still above the feet along it
             # (a quadruped's head leads its feet along the ground, but is higher than them)
@@ -195,7 +220,19 @@ def estimate_up(
                 and cos[floor_axis] >= _FLOOR_ALIGNMENT
                 and len(pos) >= _FLOOR_SECONDS * motion.fps
             )
-            if cos is not None and (cos.max() >= _MIN_ALIGNMENT or floored):
+            # legs that point down decide where the head is above the feet along them too:
+            # a quadruped's head leads its feet, and one walking in place has no clearer floor
+            # along its legs than along its length
+            stood = (
+                cos is not None
+                and legs is not None
+                and legs.max() >= _LEG_ALIGNMENT
+                and cos[int(np.argmax(legs))] >= _FLOOR_ALIGNMENT
+            )
+            if stood:
+                pick = int(np.argmax(legs))
+                axis, source, alignment = pick, "from the motion", float(cos[pick])
+            elif cos is not None and (cos.max() >= _MIN_ALIGNMENT or floored):
                 pick = floor_axis if floored else int(np.argmax(cos))
                 axis, source, alignment = pick, "from the motion", float(cos[pick])
             elif found is None and floor_axis is not None:

@@ -12,7 +12,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from . import _npquat
 
-__all__ = ["Skeleton", "tree_levels", "as_array"]
+__all__ = ["Skeleton", "tree_levels", "as_array", "close_names"]
 
 
 def as_array(x) -> Array:
@@ -23,6 +23,33 @@ def as_array(x) -> Array:
     if isinstance(x, np.ndarray | np.generic):
         return jax.device_put(np.asarray(x, jax.dtypes.canonicalize_dtype(x.dtype)))
     return jnp.asarray(x)
+
+
+_SIDES = {"l": "left", "r": "right", "lft": "left", "rt": "right", "rgt": "right"}
+
+
+def _words(name: str) -> frozenset[str]:
+    """A bone name's words, lower case, sides spelled out: `RightHand`, `Hand_R`,
+    `hand.r` and `mixamorig:RightHand` all give {right, hand} (with the prefix's word)."""
+    import re
+
+    spaced = re.sub(r"([a-z0-9])([A-Z])", r"\1 \2", name)
+    words = [w.lower() for w in re.split(r"[^A-Za-z0-9]+", spaced) if w]
+    return frozenset(_SIDES.get(w, w) for w in words)
+
+
+def close_names(name: str, names: Sequence[str], n: int = 3) -> list[str]:
+    """Up to `n` of `names` close to `name`: the same words in another order or convention
+    (`Hand_R` for `RightHand`), then close spellings, case aside."""
+    import difflib
+
+    words = _words(name)
+    same = [x for x in names if words and _words(x) == words]
+    same += [x for x in names if words and words < _words(x)]
+    lower = {x.lower(): x for x in names}
+    spelled = difflib.get_close_matches(name.lower(), list(lower), n=n, cutoff=0.6)
+    out = list(dict.fromkeys([*same, *(lower[x] for x in spelled)]))
+    return out[:n]
 
 
 def tree_levels(parents: Sequence[int]) -> tuple[tuple[int, ...], ...]:
@@ -163,9 +190,7 @@ class Skeleton(eqx.Module):
         try:
             return self.names.index(bone)
         except ValueError:
-            import difflib
-
-            close = difflib.get_close_matches(str(bone), self.names, n=3)
+            close = close_names(str(bone), self.names)
             hint = f"; did you mean {', '.join(close)}?" if close else ""
             raise ValueError(f"no bone named {bone!r} in this skeleton{hint}") from None
 

@@ -34,6 +34,7 @@ from .fk import fk  # noqa: E402
 from .ground import estimate_up  # noqa: E402
 from .mesh import Character, Mesh, capsules  # noqa: E402
 from .pose import Motion, Pose  # noqa: E402
+from .rootframe import moving_root  # noqa: E402
 from .skeleton import Skeleton  # noqa: E402
 from .skinning import skin  # noqa: E402
 
@@ -197,16 +198,22 @@ def _resolve_mesh(skeleton: Skeleton, mesh) -> tuple[Mesh, ...]:
 class _Scene:
     """Joint positions (and skinned meshes) of chosen frames, in display coordinates."""
 
-    def __init__(self, skeleton: Skeleton, pose: Pose, frames: list[int], meshes, up: int, method):
+    def __init__(
+        self, skeleton: Skeleton, pose: Pose, frames: list[int], meshes, up: int, method, body
+    ):
         n = pose.batch_shape[0]
         idx = np.asarray([min(f, n - 1) for f in frames])
         sub = pose[idx]
-        self.joints = _to_display(np.asarray(fk(skeleton, sub).positions), up)  # (k, bones, 3)
+        joints = _to_display(np.asarray(fk(skeleton, sub).positions), up)  # (k, bones, 3)
         self.meshes = []
         for m in meshes:
             verts = np.asarray(skin(skeleton, m, sub, method=method))
             self.meshes.append((_to_display(verts, up), np.asarray(m.faces)))
-        self.parents = skeleton.parents
+        # only the body below the moving root: a static bone at the origin is no limb, and
+        # framing it would shrink a character that walks away from it
+        where = {b: k for k, b in enumerate(body)}
+        self.joints = joints[:, list(body)]
+        self.parents = tuple(where.get(skeleton.parents[b], -1) for b in body)
 
     def points(self) -> np.ndarray:
         pts = [self.joints.reshape(-1, 3)]
@@ -398,7 +405,9 @@ def _prepare(skeleton, motions, frames, mesh, up_axis, method, max_count, marker
     idx = select_frames(frames, longest, max_count)
     up, floor = _ground(skeleton, motions, up_axis)
     meshes = _resolve_mesh(skeleton, mesh)
-    scenes = [_Scene(skeleton, p, idx, meshes, up, method) for p in poses]
+    clip = next((m for m in motions if isinstance(m, Motion)), None)
+    body = moving_root(skeleton, clip).bones
+    scenes = [_Scene(skeleton, p, idx, meshes, up, method, body) for p in poses]
     if floor is None:
         floor = float(np.percentile(np.concatenate([s.joints[..., 2].min(-1) for s in scenes]), 5))
     for s in scenes:
@@ -416,7 +425,7 @@ def _azimuth(scenes) -> float:
     """Front-left view; for a clip that travels, the front view closest to side-on."""
     travel = max((s.joints[-1, 0, :2] - s.joints[0, 0, :2] for s in scenes), key=np.linalg.norm)
     size = max(float(np.ptp(s.joints[0], axis=0).max()) for s in scenes)
-    if np.linalg.norm(travel) < 0.5 * size:
+    if np.linalg.norm(travel) <= 0.5 * size:
         return -60.0
     d = travel / np.linalg.norm(travel)
     cands = np.deg2rad([-30.0, -60.0, -120.0, -150.0])

@@ -35,21 +35,23 @@ skate is the sum over its contacts, measured on the input (`before`) and on the 
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
 import math
 from pathlib import Path
 
 import numpy as np
 
+from .. import _npquat
 from ..editing import Pin, contact_bones, detect_contacts, edit
-from ..editing._constraints import true_runs
+from ..editing._limbs import LimbFigures
 from ..ground import estimate_up
 from ..pose import Motion, Pose
+from ..rootframe import moving_root
 from ._engine import Outcome, compilations
 from ._fk import chunked_animations, fk_frames, open_chunks
-from ._legs import hold_plants, merged_runs
+from ._legs import hold_plants, leg_figures
 from ._library import Clip, output_name
+from ._plants import contact_miss, foot_skate, plant_pins, sunk
 
 __all__ = [
     "Cleanup",
@@ -59,7 +61,9 @@ __all__ = [
     "plant_pins",
     "contact_miss",
     "apply_legs",
+    "leg_mover",
     "held",
+    "sunk",
     "untouched",
 ]
 
@@ -71,87 +75,7 @@ EASE = 0.15  # seconds: a skate correction is a fraction of a foot; it needs no 
 TOL = 5e-4
 METHODS = ("legs", "edit")
 CHUNK = 4096  # frames per read of a streamed clip (and per FK call)
-# contact runs less than an ease apart join into one plant only where the foot is within this
-# many standing heights of where it was (detect_contacts' own height tolerance): a foot that
-# lifts for a frame or two is still planted, one that jumps (a cut between takes, a glitch)
-# is planted anew
-JOIN_NEAR = 0.02
 UP_FRAMES = 2000  # frames the up axis and height are estimated from (ground.estimate_up's cap)
-
-
-def foot_skate(skeleton, positions: np.ndarray, contacts, up_axis: int) -> np.ndarray:
-    """Per contact (a `Pin` naming a bone and its frames), the bone's horizontal path length
-    over those frames in `positions (frames, bones, 3)`, in the positions' units."""
-    out = np.zeros(len(contacts))
-    steps = {}  # per bone: its horizontal step from each frame to the next, computed once
-    for k, c in enumerate(contacts):
-        bone = skeleton.index(c.bone)
-        if bone not in steps:
-            p = np.delete(np.asarray(positions[:, bone], np.float64), up_axis, 1)
-            steps[bone] = np.linalg.norm(np.diff(p, axis=0), axis=-1)
-        a, b = c.frames
-        out[k] = steps[bone][a : b - 1].sum()
-    return out
-
-
-def plant_pins(skeleton, positions: np.ndarray, contacts, up, ease: float) -> list[Pin]:
-    """`Pin`s that hold each planted foot at one point (see the module's docstring).
-
-    A plant is a run of frames where a foot or one of its toes is in contact (runs less than
-    `ease` frames apart joined: a foot that lifts for a frame or two is still planted, and
-    two points held that close together could not both be met; not where the foot has moved
-    more than `JOIN_NEAR` standing heights between them, as at a cut between takes). Each of
-    the foot and its toes that touches the ground in the plant is pinned over the whole
-    plant: the foot at the mean of its positions there with the up component at its ground
-    level (its 2nd-percentile height in the clip, the level `detect_contacts` measures from),
-    a toe at the foot's point plus the mean foot-to-toe offset (scaled to the mean bone
-    length), so the two can hold at once. (Pinned over their own frames instead, one bone
-    would ease back to its original path while the other is still held, and the two targets
-    would pull the foot apart.) A toe without a planted foot (on tiptoe) is held at its own
-    mean position, likewise lowered to its ground level; a foot whose toe stays up is held
-    alone.
-    """
-    n = positions.shape[0]
-    gap = max(1, int(round(ease)))
-    # (bone index, start) per contact, looked up once: a bone name's index is not free
-    starts = [(skeleton.index(c.bone), c.frames[0]) for c in contacts]
-    names = {bone for bone, _ in starts}
-    begins = {bone: sorted(f for k, f in starts if k == bone) for bone in names}
-    ground: dict[int, float] = {}
-    pins = []
-    for foot in sorted(b for b in names if skeleton.parents[b] not in names):
-        toes = [b for b in sorted(names) if skeleton.parents[b] == foot]
-        group = [foot, *toes]
-        mask = np.zeros(n, bool)
-        for (bone, _), c in zip(starts, contacts, strict=True):
-            if bone in group:
-                mask[c.frames[0] : c.frames[1]] = True
-        path = np.asarray(positions[:, foot], np.float64)
-        for a, b in merged_runs(true_runs(mask), gap, path, JOIN_NEAR * up.height):
-            # the bones of the group with a contact starting in the plant
-            touching = [
-                bone
-                for bone in group
-                if bisect.bisect_left(begins[bone], b) > bisect.bisect_left(begins[bone], a)
-            ]
-            held = {}
-            for bone in touching:
-                point = positions[a:b, bone].astype(np.float64).mean(axis=0)
-                if bone not in ground:  # the bone's ground level, once per bone
-                    ground[bone] = np.percentile(positions[:, bone, up.axis], 2)
-                point[up.axis] = ground[bone]
-                held[bone] = point
-            if foot in held:
-                for toe in touching[1:]:
-                    d = (positions[a:b, toe] - positions[a:b, foot]).astype(np.float64)
-                    mean = d.mean(axis=0)
-                    norm = np.linalg.norm(mean)
-                    if norm > 0:
-                        mean *= np.linalg.norm(d, axis=-1).mean() / norm
-                    held[toe] = held[foot] + mean
-            for bone in touching:
-                pins.append(Pin(skeleton.names[bone], (a, b), tuple(held[bone]), ease=ease))
-    return pins
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,8 +88,12 @@ class CleanupResult:
     pin within its tolerance, for `"edit"`); `windows` (edits run) and `compiled` (those of
     them that compiled anything: a new rig or layout; 0 once the rig's programs exist);
     `unreachable` ((frame, leg) rows of `"legs"` whose target stayed out of the leg's reach:
-    the leg is straight and aimed at it) and `miss` (the largest distance of a contact bone
-    from its point over its contact frames, in standing heights; `"legs"` only)."""
+    the leg is straight and aimed at it), `miss` (the largest distance of a contact bone
+    from its point over its contact frames, in standing heights; `"legs"` only) and
+    `penetration` (how far the lowest point of any contact bone went below its lowest point in
+    the input, in standing heights: 0 when no bone sinks into the floor it stands on);
+    `legs` (the legs' `limb_figures` over the clip: knees flipped through straight, joint
+    speeds against the input's; `"legs"` on a whole clip, else None)."""
 
     motion: Motion | None
     contacts: list
@@ -179,6 +107,8 @@ class CleanupResult:
     compiled: int
     unreachable: int = 0
     miss: float = 0.0
+    penetration: float = 0.0
+    legs: LimbFigures | None = None
 
     @property
     def skate_before(self) -> float:
@@ -263,6 +193,26 @@ def cleanup_clip(
     n = motion.num_frames
     if n < 2:
         raise ValueError("cleanup needs a motion of at least 2 frames")
+    if method == "edit":
+        # the window edits move "the root": on a rig with static bones above the moving root
+        # they run on the rig below it (the leg solve lowers the moving root itself)
+        frame = moving_root(skeleton, motion)
+        if not frame.is_identity:
+            reduced = frame.reduce(motion)
+            out = cleanup_clip(
+                frame.skeleton,
+                reduced,
+                window=window,
+                overlap=overlap,
+                ease=ease,
+                tol=tol,
+                ik_steps=ik_steps,
+                up_axis=up_axis,
+                method=method,
+            )
+            if out.motion is None:
+                return out
+            return dataclasses.replace(out, motion=frame.restore(out.motion, motion, reduced))
     rot = np.asarray(motion.pose.rotations)
     root = np.asarray(motion.pose.root_position)
     trans = None if motion.pose.translations is None else np.asarray(motion.pose.translations)
@@ -286,9 +236,13 @@ def cleanup_clip(
         cleaned, compiled, unreachable = _hold_with_legs(
             skeleton, motion, pose, positions, world_rot, contacts, pins, up, e
         )
-        after_pos, _ = fk_frames(skeleton, cleaned.pose)
-        return held(
+        after_pos, after_rot = fk_frames(skeleton, cleaned.pose, rotations=True)
+        r = held(
             skeleton, cleaned, after_pos, contacts, pins, before, up, tol, compiled, unreachable
+        )
+        figures = leg_figures(skeleton, (world_rot, positions), (after_rot, after_pos))
+        return dataclasses.replace(
+            sunk(r, skeleton, positions, after_pos, contacts, up), legs=figures
         )
     else:
         edits = WindowEdits(
@@ -304,7 +258,8 @@ def cleanup_clip(
             covered = b
         cleaned = Motion(Pose(out_root, out_rot, trans), motion.fps)
         after_pos, _ = fk_frames(skeleton, cleaned.pose)
-        return edited(skeleton, cleaned, after_pos, contacts, pins, before, up, edits)
+        r = edited(skeleton, cleaned, after_pos, contacts, pins, before, up, edits)
+        return sunk(r, skeleton, positions, after_pos, contacts, up)
 
 
 class WindowEdits:
@@ -377,6 +332,7 @@ class WindowEdits:
             Motion(sub, self.fps),
             local + dummies,
             ease=float(e),
+            keep_ends=False,  # a window's ends are the clip's only at its first and last
             up_axis=self.up,
             base_cells=self.base,
             tol=self.tol * self.up.height,
@@ -420,6 +376,19 @@ def crossfade(prev_root, prev_rot, new_root, new_rot):
     w = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, shared + 1) / (shared + 1))
     r, q = _blend(prev_root, prev_rot, new_root[:shared], new_rot[:shared], w)
     return np.concatenate([r, new_root[shared:]]), np.concatenate([q, new_rot[shared:]])
+
+
+def _problem(r: CleanupResult, name: str | None, options: dict) -> str:
+    """What in one animation's result falls short (empty when nothing does)."""
+    what = []
+    if not r.converged:
+        what.append(
+            f"not converged (a contact bone misses its point by {r.miss:.3g} heights; "
+            f"tolerance {options['tol']:.3g})"
+            if options["method"] == "legs"
+            else f"not converged (a window's edit missed its pins' tolerance {options['tol']:.3g})"
+        )
+    return ((f"{name}: " if name else "") + "; ".join(what)) if what else ""
 
 
 def check_options(method: str, window: int, overlap: int) -> None:
@@ -476,47 +445,45 @@ def _hold_with_legs(skeleton, motion, pose, positions, world_rot, contacts, pins
     unreachable = int(unreachable.sum())
     compiled = int(compilations() > before_compiles)
     out_rot, out_root = rot.copy(), root.copy()
-    apply_legs(out_rot, out_root, new_root, legs, changed, 0)
-    return Motion(Pose(out_root, out_rot, inp.translations), motion.fps), compiled, unreachable
+    out_trans = None if inp.translations is None else np.array(inp.translations)
+    mover = leg_mover(skeleton, motion)
+    apply_legs(out_rot, out_root, new_root, legs, changed, 0, out_trans, mover)
+    return Motion(Pose(out_root, out_rot, out_trans), motion.fps), compiled, unreachable
 
 
-def apply_legs(rot, root, new_root, legs, changed, start: int) -> None:
+def apply_legs(rot, root, new_root, legs, changed, start: int, trans=None, mover=None) -> None:
     """Write the leg solve's frames `start .. start + len(rot)` into `rot` and `root` (a
-    clip's, or one chunk of it), where `changed`."""
+    clip's, or one chunk of it), where `changed`.
+
+    With `mover` (`leg_mover`'s moving root below static bones) the root's lowering goes into
+    that bone's translation in `trans`, turned into its static parent's frame, and `root` (a
+    static bone's) is left as it is."""
     sl = slice(start, start + len(rot))
     rows = np.flatnonzero(changed[sl])
     if not len(rows):
         return
     for bone, q in legs.items():
         rot[rows, bone] = q[sl][rows].astype(rot.dtype)
-    root[rows] = new_root[sl][rows].astype(root.dtype)
+    if mover is None:
+        root[rows] = new_root[sl][rows].astype(root.dtype)
+        return
+    bone, inv = mover
+    if trans is None:
+        return  # the moving root has no translation to lower: the legs only
+    drop = new_root[sl][rows] - np.asarray(root[rows], np.float64)
+    local = np.asarray(trans[rows, bone], np.float64) + _npquat.rotate(inv, drop)
+    trans[rows, bone] = local.astype(trans.dtype)
 
 
-def contact_miss(skeleton, positions, contacts, pins) -> float:
-    """The largest distance of a contact bone from its plant's point over its own contact
-    frames (where the leg solve holds it), in the positions' units."""
-    held: dict[str, list] = {}  # per bone, its pins in frame order (they do not overlap)
-    for p in pins:
-        held.setdefault(p.bone, []).append(p)
-    starts = {}
-    for bone, ps in held.items():
-        ps.sort(key=lambda p: p.frames[0])
-        starts[bone] = [p.frames[0] for p in ps]
-    miss = 0.0
-    for c in contacts:
-        if c.bone not in held:
-            continue
-        a, b = c.frames
-        k = bisect.bisect_right(starts[c.bone], a) - 1
-        p = held[c.bone][k] if k >= 0 else None
-        if p is not None and p.frames[0] <= a and b <= p.frames[1]:
-            bone = skeleton.index(c.bone)
-            d = positions[a:b, bone] - np.asarray(p.position, np.float32)
-            miss = max(miss, float(np.sqrt((d * d).sum(axis=-1)).max()))
-    return miss
+def leg_mover(skeleton, motion: Motion):
+    """`(bone, inverse rotation of its static parent)` of the clip's moving root when static
+    bones lie above it (the leg solve lowers that bone, never a static one), else None."""
+    frame = moving_root(skeleton, motion)
+    if frame.is_identity:
+        return None
+    return frame.bone, _npquat.conjugate(frame.static_rotation(motion))
 
 
-# window edits in this process that compiled (a rig's first, or a new layout)
 _COMPILED = [0]
 
 
@@ -636,6 +603,7 @@ class Cleanup:
                     "windows_compiled": r.compiled,
                     "method": self.options["method"],
                     "legs_unreachable": r.unreachable,
+                    "penetration_heights": round(r.penetration, 6),
                     "worst_miss_heights": round(r.miss, 6),
                 }
             )
@@ -646,4 +614,12 @@ class Cleanup:
                 not r.converged
             )
         bones = character.skeleton.num_bones
-        return Outcome(outputs, frames, metrics, info={"bones": bones, "motions": motions})
+        several = len(done) > 1
+        problems = [_problem(r, name if several else None, self.options) for _, name, _, r in done]
+        return Outcome(
+            outputs,
+            frames,
+            metrics,
+            info={"bones": bones, "motions": motions},
+            problems=[p for p in problems if p],
+        )

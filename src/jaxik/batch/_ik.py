@@ -38,6 +38,7 @@ import numpy as np
 from .. import _npquat
 from .._atomic import atomic_file
 from ..pose import Motion, Pose
+from ..rootframe import RootFrame, moving_root
 from ._engine import Outcome, compilations
 from ._fk import fk_frames
 from ._library import SUFFIXES, Clip, output_name
@@ -279,10 +280,12 @@ def fit_clip(
         scratch=scratch,
     )
     parts = list(fit.windows(window=window, steps=steps, rest_weight=rest_weight, solver=solver))
-    motion = Motion(
-        Pose(np.concatenate([p.root for p in parts]), np.concatenate([p.rotations for p in parts])),
-        fit.fps,
-    )
+    root = np.concatenate([p.root for p in parts])
+    rot = np.concatenate([p.rotations for p in parts])
+    if fit.frame.is_identity:
+        motion = Motion(Pose(root, rot), fit.fps)
+    else:
+        motion = Motion(fit.full_pose(root, rot), fit.fps)
     return fit.result(motion, np.concatenate([p.residuals for p in parts]))
 
 
@@ -328,6 +331,18 @@ class Fit:
         prepared = prepare(
             skeleton, trajectories.positions, [j for j, _ in pairs], bones, scale, source, scratch
         )
+        self.full = skeleton
+        self.frame = fit_root(skeleton, bones, prepared)
+        if not self.frame.is_identity:
+            # the fit moves the moving root; the static bones above it keep their rest pose,
+            # and a joint matched to one of them (an origin bone's fixed trajectory) is dropped
+            keep = [k for k, b in enumerate(bones) if b in self.frame.bones]
+            dropped = [trajectories.names[pairs[k][0]] for k in range(len(pairs)) if k not in keep]
+            ignored = list(ignored) + dropped
+            pairs = [(pairs[k][0], self.frame.bones.index(pairs[k][1])) for k in keep]
+            bones = [b for _, b in pairs]
+            prepared = prepared.subset(keep)
+            skeleton = self.frame.skeleton
         # A joint never seen stays a target, off at every frame: clips of a library that lack
         # a joint here and there share one program. It is reported with the unmatched ones.
         seen = prepared.seen
@@ -399,6 +414,21 @@ class Fit:
             )
             res = np.where(self.valid[a:b], res, np.nan)
             yield FitWindow(a, root, rot, res[:, shown], compiled)
+
+    def full_pose(self, root: np.ndarray, rotations: np.ndarray) -> Pose:
+        """A fitted window's pose on the rig given (the static bones above the moving root at
+        their rest pose), with the offsets as translations where it has position channels."""
+        if self.frame.is_identity:
+            return _with_offsets(self.full, Pose(root, rotations))
+        sk, m = self.full, len(root)
+        off = np.asarray(sk.offsets, np.float64)
+        base = Pose(
+            np.broadcast_to(off[0], (m, 3)),
+            np.broadcast_to(np.asarray(sk.rest_rotations, np.float64), (m, sk.num_bones, 4)),
+            np.broadcast_to(off, (m, *off.shape)),
+        )
+        fitted = Motion(Pose(root, rotations), self.fps)
+        return self.frame.restore(fitted, Motion(base, self.fps)).pose
 
     def result(self, motion: Motion | None, residuals: np.ndarray) -> IKResult:
         """The `IKResult` of the fitted `motion` (None where it was written, not kept) and its
@@ -514,7 +544,7 @@ class IK:
             Path(out_dir).mkdir(parents=True, exist_ok=True)  # the scratch files' folder
             trajectories = read_trajectories(trajectories.path, scratch=out_dir)
         several = len(trajectories) > 1
-        outputs, frames, motions = [], 0, []
+        outputs, frames, motions, problems = [], 0, [], []
         metrics = {"joint frames": 0.0, "frames off": 0.0}
         opts = {k: self.options[k] for k in ("mapping", "scale", "fps")}
         solve = {k: self.options[k] for k in ("window", "steps", "rest_weight")}
@@ -527,7 +557,7 @@ class IK:
             residuals = empty((fit.num_frames, int(fit.seen.sum())), np.float64, out_dir)
             with BVHWriter(Path(out_dir) / rel, sk, fit.num_frames, fit.fps) as writer:
                 for w in fit.windows(**solve):
-                    writer.write(_with_offsets(sk, Pose(w.root, w.rotations)))
+                    writer.write(fit.full_pose(w.root, w.rotations))
                     residuals[w.start : w.start + len(w.residuals)] = w.residuals
             r = fit.result(None, residuals)
             del fit  # the targets, before the figures
@@ -559,16 +589,50 @@ class IK:
             )
             metrics["joint frames"] += float(r.measured())
             metrics["frames off"] += off
+            if off:
+                problems.append(
+                    (f"{name}: " if several else "")
+                    + f"{off} of {traj.num_frames} frames off their targets by more than "
+                    f"{self.tol:g} of the skeleton's size (largest {largest / r.size:.3g} sizes, "
+                    f"at {r.joints[int(worst.argmax())]})"
+                )
             metrics["max residual (sizes)"] = max(
                 metrics.get("max residual (sizes)", 0.0), largest / r.size
             )
-        return Outcome(outputs, frames, metrics, info={"motions": motions})
+        return Outcome(outputs, frames, metrics, info={"motions": motions}, problems=problems)
+
+
+def fit_root(skeleton, bones: list[int], prepared) -> RootFrame:
+    """The bone a fit moves: from the top of the tree down, a bone whose target (if it has
+    one) stays put passes the role to the one child below which every other matched bone
+    lies, when that child can translate (position channels, or a rig built in code). So an
+    `Armature` or a `joint_Root` at the origin above `Hips` stays at rest, and the pelvis
+    carries the motion, as in the rig's own files."""
+    matched = dict(zip(bones, range(len(bones)), strict=True))
+    tol = 1e-6 * size_of(skeleton)
+    chans = skeleton.channels
+    b = 0
+    while True:
+        k = matched.get(b)
+        if k is not None and prepared.moves(k, tol):
+            break
+        below = {m for m in matched if m != b and m in set(skeleton.subtree(b))}
+        holder = [c for c in skeleton.children(b) if below <= set(skeleton.subtree(c))]
+        if not below or not holder:
+            break
+        c = holder[0]
+        if chans is not None and not any(x.endswith("position") for x in chans[c]):
+            break
+        b = c
+    return moving_root(skeleton, None, b)
 
 
 def _with_offsets(skeleton, pose: Pose) -> Pose:
     """The pose with the skeleton's offsets as translations when the skeleton has position
     channels below the root (a BVH then writes them; the fit keeps every bone's length)."""
     chans = skeleton.channels
+    if pose.translations is not None:
+        return pose
     if chans is None or not any(c.endswith("position") for cs in chans[1:] for c in cs):
         return pose
     off = np.asarray(skeleton.offsets, np.float64)

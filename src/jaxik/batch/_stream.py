@@ -3,6 +3,8 @@ solve or window edits, window by window, with memory bounded by the chunk."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from ..editing import contact_bones, detect_contacts
@@ -17,11 +19,14 @@ from ._cleanup import (
     WindowEdits,
     apply_legs,
     check_options,
+    cleanup_clip,
     crossfade,
     edited,
     foot_skate,
     held,
+    leg_mover,
     plant_pins,
+    sunk,
     untouched,
 )
 from ._engine import compilations
@@ -44,7 +49,8 @@ def cleanup_stream(
     ik_steps: int = 5,
 ):
     """`cleanup_clip` of a BVH file opened with `iter_bvh`, written to `path` as it is
-    computed: the same file, byte for byte, as `save_bvh` of `cleanup_clip`'s motion, with
+    computed: the same file, byte for byte, as `save_bvh` of `cleanup_clip`'s motion with the
+    file as its `source` (a frame left as it was keeps the file's own row), with
     memory bounded by the chunk (`clip_in.chunk` frames, and with `method="edit"` the window)
     but for a few numbers a frame (the contact bones' positions, before and after, and each
     leg's bend).
@@ -116,7 +122,13 @@ def cleanup_stream(
             if spread_pose[2] is None:
                 spread_pose[2] = np.empty((len(spread), nb, 3), dt)
             spread_pose[2][k] = t[spread[k] - a]
-    up = estimate_up(sk, Motion(Pose(*spread_pose), fps), up_axis, positions=spread_pos)
+    spread_motion = Motion(Pose(*spread_pose), fps)
+    up = estimate_up(sk, spread_motion, up_axis, positions=spread_pos)
+    mover = leg_mover(sk, spread_motion)
+    if mover is not None and not legs_method:
+        # the window edits of a rig with static bones above its moving root run on the rig
+        # below it, which the whole-clip path builds: that path, on the clip read whole
+        return _whole(clip_in, chunks, path, ease, tol, up_axis, method, window, overlap, ik_steps)
     positions = BoneColumns(n, nb, paths)
     contacts = detect_contacts(sk, _Length(n, fps), bones, up_axis=up, positions=positions)
     e = max(3, int(round(ease * fps)))
@@ -132,8 +144,10 @@ def cleanup_stream(
 
     if pins and not legs_method:
         edits = WindowEdits(sk, positions, pins, n, fps, window, overlap, e, up, tol, ik_steps)
-        _edit_stream(edits, again(), path, sk, run, after_cols)
-        return edited(sk, None, BoneColumns(n, nb, after_cols), contacts, pins, before, up, edits)
+        _edit_stream(edits, again(), path, sk, run, after_cols, _bvh_source(clip_in))
+        after_pos = BoneColumns(n, nb, after_cols)
+        r = edited(sk, None, after_pos, contacts, pins, before, up, edits)
+        return sunk(r, sk, positions, after_pos, contacts, up)
     margin = 2 * e
     holds = Holds(sk, pins, contacts, n, e) if legs_method else None
     unreachable = 0
@@ -143,7 +157,7 @@ def cleanup_stream(
     def window(w0: int, w1: int, key: str):
         return _span(kept, w0, w1, key)
 
-    def solve(c: dict, r_out, q_out) -> None:
+    def solve(c: dict, r_out, q_out, t_out) -> None:
         nonlocal unreachable
         a, b = c["a"], c["b"]
         w0, w1 = max(0, a - margin), min(n, b + margin)
@@ -168,9 +182,9 @@ def cleanup_stream(
         centre = slice(a - w0, b - w0)
         unreachable += int(missed[centre].sum())
         legs_here = {bone: q[centre] for bone, q in new_legs.items()}
-        apply_legs(q_out, r_out, new_root[centre], legs_here, changed[centre], 0)
+        apply_legs(q_out, r_out, new_root[centre], legs_here, changed[centre], 0, t_out, mover)
 
-    with BVHWriter(path, sk, n, fps) as writer:
+    with BVHWriter(path, sk, n, fps, source=_bvh_source(clip_in)) as writer:
 
         def flush(upto: int) -> None:
             # write every kept chunk whose window (margin frames past it) has been read
@@ -179,11 +193,12 @@ def cleanup_stream(
                 if not todo or (todo[0]["b"] + margin > upto and upto < n):
                     return
                 c = todo[0]
-                r, q = c["r"], c["q"]
+                r, q, t = c["r"], c["q"], c["t"]
                 if pins:  # on copies: the next chunk's window reads this one's input
                     r, q = r.copy(), q.copy()
-                    solve(c, r, q)
-                _write(writer, run, after_cols, c["a"], r, q, c["t"])
+                    t = t if t is None or mover is None else t.copy()
+                    solve(c, r, q, t)
+                _write(writer, run, after_cols, c["a"], r, q, t)
                 c["done"] = True
                 # the chunks no window still to come reaches
                 kept[:] = [k for k in kept if k["b"] > c["b"] - margin]
@@ -200,21 +215,22 @@ def cleanup_stream(
         return untouched(None, contacts, before, up)
     compiled = int(compilations() > before_compiles)
     after_pos = BoneColumns(n, nb, after_cols)
-    return held(sk, None, after_pos, contacts, pins, before, up, tol, compiled, unreachable)
+    r = held(sk, None, after_pos, contacts, pins, before, up, tol, compiled, unreachable)
+    return sunk(r, sk, positions, after_pos, contacts, up)
 
 
-def _edit_stream(edits, chunks, path, sk, run, after_cols) -> None:
+def _edit_stream(edits, chunks, path, sk, run, after_cols, source=None) -> None:
     """`method="edit"` of a streamed clip: each window edited once the chunks `(a, root,
     rotations, translations, ...)` reach its end, cross-faded with the output held back from
     the window before, and the frames before the next window's start written (with their FK
-    kept for the skate after)."""
+    kept for the skate after), keeping the rows of `BVHWriter`'s `source`."""
     from ..io.bvh import BVHWriter
 
     n = edits.n
     kept: list[dict] = []  # the input not yet written
     out: list = [0, None, None]  # output frames from out[0] on: held back for the next window
 
-    with BVHWriter(path, sk, n, edits.fps) as writer:
+    with BVHWriter(path, sk, n, edits.fps, source=source) as writer:
 
         def write(upto: int) -> None:
             base = out[0]
@@ -245,6 +261,42 @@ def _edit_stream(edits, chunks, path, sk, run, after_cols) -> None:
                     out[1] = np.concatenate([out[1][: s - base], seg[0]])
                     out[2] = np.concatenate([out[2][: s - base], seg[1]])
                 write(windows[0][0] if windows else n)
+
+
+def _whole(clip_in, chunks, path, ease, tol, up_axis, method, window, overlap, ik_steps):
+    """`cleanup_clip` of the clip read whole, written to `path` as its output."""
+    from ..io.bvh import BVHWriter
+
+    parts = list(chunks())
+    r = np.concatenate([p[1] for p in parts])
+    q = np.concatenate([p[2] for p in parts])
+    t = None if parts[0][3] is None else np.concatenate([p[3] for p in parts])
+    motion = Motion(Pose(r, q, t), clip_in.fps)
+    out = cleanup_clip(
+        clip_in.skeleton,
+        motion,
+        window=window,
+        overlap=overlap,
+        ease=ease,
+        tol=tol,
+        ik_steps=ik_steps,
+        up_axis=up_axis,
+        method=method,
+    )
+    source = _bvh_source(clip_in)
+    with BVHWriter(
+        path, clip_in.skeleton, clip_in.num_frames, clip_in.fps, source=source
+    ) as writer:
+        writer.write(out.motion.pose)
+    return dataclasses.replace(out, motion=None)
+
+
+def _bvh_source(clip_in):
+    """The `BVHChunks` a clip is streamed from, whose rows its output keeps where a frame is
+    left as it was (`BVHWriter`'s `source`); None for the other formats."""
+    from ..io.bvh import BVHChunks
+
+    return clip_in if isinstance(clip_in, BVHChunks) else None
 
 
 def _span(kept: list[dict], a: int, b: int, key: str):

@@ -36,6 +36,22 @@ class Targets:
     scale: float
     mismatch: float
 
+    def moves(self, k: int, tol: float) -> bool:
+        """Whether column `k`'s target moves by more than `tol` over the frames it is seen."""
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        for s, e in spans(len(self.targets)):
+            ok = self.valid[s:e, k]
+            if ok.any():
+                x = self.targets[s:e, k][ok]
+                lo, hi = np.minimum(lo, x.min(0)), np.maximum(hi, x.max(0))
+        return bool(np.isfinite(lo).all() and (hi - lo).max() > tol)
+
+    def subset(self, keep: list[int]) -> Targets:
+        """The targets of columns `keep` only."""
+        return Targets(
+            self.targets[:, keep], self.valid[:, keep], self.seen[keep], self.scale, self.mismatch
+        )
+
 
 def _segments(skeleton, bones: list[int]) -> list[tuple[int, int]]:
     """Pairs (matched bone, its nearest matched ancestor)."""

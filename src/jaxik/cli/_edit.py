@@ -112,6 +112,12 @@ def _add_edit(p: argparse.ArgumentParser) -> None:
         metavar="LENGTH",
         help="farthest the root may move, file units (default 10%% of the standing height)",
     )
+    p.add_argument(
+        "--root",
+        metavar="BONE",
+        help="the moving root the root terms act on (default: the first bone from the top "
+        "whose channels move; static bones above it never change)",
+    )
     _add_up(p)
     p.add_argument("--tol", type=float, default=None, help="constraint tolerance (file units)")
     p.add_argument(
@@ -217,6 +223,7 @@ def _run_edit(args: argparse.Namespace) -> int:
             skeleton,
             motion,
             constraints,
+            root=args.root,
             tol=args.tol,
             up_axis=up,
             max_root_shift=args.max_root_shift,
@@ -241,7 +248,8 @@ def _run_edit(args: argparse.Namespace) -> int:
         log(f"jaxik: edit failed: {names} not within {rep.tol:.3g}; nothing written")
         log("(--keep-failed writes the best effort anyway)")
         return 1
-    save_bvh(args.output, skeleton, result.motion)
+    # a BVH input lends its own rows to the frames the edit leaves as they were
+    kept = save_bvh(args.output, skeleton, result.motion, source=args.input if loaded.bvh else None)
     if args.layer:
         from ..io import save_layer
 
@@ -272,6 +280,8 @@ def _run_edit(args: argparse.Namespace) -> int:
         f"wrote {args.output}: {len(rep.levels)} levels, max error {final:.3g}, "
         f"converged: {rep.converged}"
     )
+    if loaded.bvh:
+        print(f"MOTION rows kept as in {args.input}: {kept} of {motion.num_frames}")
     return 0 if rep.converged else 1
 
 

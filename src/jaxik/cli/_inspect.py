@@ -74,6 +74,10 @@ def _run_info(args: argparse.Namespace) -> int:
             f"fps:             {motion.fps:.6g} (frame time {1.0 / motion.fps:.6g} s, "
             f"duration {motion.duration:.6g} s)",
         ]
+    if clip:
+        from ..rootframe import moving_root
+
+        out.append(f"root:            {moving_root(skeleton, motion).describe()}")
     out += [
         f"up:              {up.describe()}",
         f"height:          {up.height:.6g} ({over} along {up.name}"

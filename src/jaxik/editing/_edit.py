@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import quat
+from .. import _npquat, quat
 from .._bspline_basis import refine_points
 from .._bspline_fits import default_rcond, evaluate_padded, fit_qi_grouped, weight_groups
 from ..bspline import (
@@ -24,7 +24,10 @@ from ..bspline import (
 )
 from ..fk import fk
 from ..pose import Motion, Pose
+from ..rootframe import RootFrame, constraint_bones, moving_root
 from ..skeleton import Skeleton
+from ..solvers import WholeBody
+from ..solvers._wholebody import clip_hinges
 from ._constraints import Lock, Pin, Reach, ease_frames, true_runs
 from ._layers import DisplacementLayer, displace
 from ._plan import (
@@ -52,7 +55,9 @@ def edit(
     motion: Motion,
     constraints: Sequence[Reach | Pin | Lock],
     *,
+    root: str | int | None = None,
     ease: float | None = None,
+    keep_ends: bool = True,
     up_axis: int | str | Up | None = None,
     max_root_shift: float | None = None,
     root_weight: float = 1.0,
@@ -70,9 +75,16 @@ def edit(
     **Arguments:**
     - `skeleton`, `motion`: the base motion.
     - `constraints`: `Reach`, `Pin` and `Lock` objects.
+    - `root`: the moving root (a bone name or index); by default the first bone from the top
+      whose channels move over the clip (`jaxik.moving_root`). Every root term (the IK's root
+      translation and root-stay pull, `max_root_shift`, the report's root figures, the up
+      axis and floor) acts on it; the static bones above it are never changed.
     - `ease`: default blend in/out, in frames, for constraints without their own; default
       0.5 s at the clip's fps (at least 3 frames). Outside every target's frames plus ease the
       edit is exactly zero on every channel.
+    - `keep_ends`: shrink an ease that would reach the clip's first or last frame, with a
+      warning naming the constraint, so the clip's ends (where takes are cut and joined)
+      stay as they are; `False` keeps every ease (a window of a longer clip).
     - `up_axis`: `"X"`/`"Y"`/`"Z"` (or 0/1/2) to override the up axis; by default it and the
       standing height come from the motion (`jaxik.ground.estimate_up`).
     - `max_root_shift`: about the farthest the root may move for the edit (the IK samples
@@ -102,6 +114,86 @@ def edit(
     **Returns:** `Edit(motion, layer, report)`; `report.converged` is true only when every
     constraint holds, and `report.failed` names those that do not.
     """
+    frame = moving_root(skeleton, motion, root)
+    if frame.is_identity:
+        out = _edit_rooted(skeleton, motion, constraints, **kwargs_of(locals()))
+        return Edit(out.motion, out.layer, _named_root(out.report, frame))
+    reduced = frame.reduce(motion)
+    out = _edit_rooted(
+        frame.skeleton, reduced, constraint_bones(frame, constraints), **kwargs_of(locals())
+    )
+    full = frame.restore(out.motion, motion, reduced)
+    return Edit(full, _lift_layer(frame, out.layer, motion), _named_root(out.report, frame))
+
+
+def kwargs_of(scope: dict) -> dict:
+    """The keyword arguments of `edit` that pass on unchanged to the rooted edit."""
+    return {k: scope[k] for k in _PASSED}
+
+
+_PASSED = (
+    "ease",
+    "keep_ends",
+    "up_axis",
+    "max_root_shift",
+    "root_weight",
+    "check_reach",
+    "base_cells",
+    "max_levels",
+    "tol",
+    "solver",
+    "ik_steps",
+    "rest_weight",
+    "progress",
+)
+
+
+def _lift_layer(frame: RootFrame, layer: DisplacementLayer, motion: Motion) -> DisplacementLayer:
+    """The reduced rig's layer as the full rig's: the root channels move the moving root's
+    translation in its (static) parent's frame, each bone's rotation channels go to its bone."""
+    inv = _npquat.conjugate(frame.static_rotation(motion))
+    levels = []
+    cols = (3 + 3 * np.asarray(frame.bones)[:, None] + np.arange(3)).ravel()
+    for lv in layer.levels:
+        cp = np.asarray(lv.control_points, np.float64)
+        full = np.zeros((cp.shape[0], 3 + 3 * frame.full.num_bones))
+        full[:, :3] = _npquat.rotate(inv, cp[:, :3])
+        full[:, cols] = cp[:, 3:]
+        levels.append(BSpline(jnp.asarray(full, lv.control_points.dtype), lv.t0, lv.t1))
+    return DisplacementLayer(
+        tuple(levels),
+        frame.full.names,
+        layer.num_frames,
+        layer.fps,
+        layer.scale,
+        frame.name,
+    )
+
+
+def _named_root(report: EditReport, frame: RootFrame) -> EditReport:
+    return dataclasses.replace(report, root=frame.describe())
+
+
+def _edit_rooted(
+    skeleton: Skeleton,
+    motion: Motion,
+    constraints: Sequence[Reach | Pin | Lock],
+    *,
+    ease,
+    keep_ends,
+    up_axis,
+    max_root_shift,
+    root_weight,
+    check_reach,
+    base_cells,
+    max_levels,
+    tol,
+    solver,
+    ik_steps,
+    rest_weight,
+    progress,
+) -> Edit:
+    """`edit` on a rig whose bone 0 is the moving root."""
     from ..ground import estimate_up
 
     t_start = time.perf_counter()
@@ -122,11 +214,19 @@ def edit(
     if not max_root_shift >= 0:
         raise ValueError(f"max_root_shift must be a non-negative length, got {max_root_shift}")
 
-    if solver is None:
+    chosen = solver is None
+    if chosen:
         solver = default_solver(skeleton, constraints)
     world = jax.jit(fk)(skeleton, motion.pose)
     world_pos = np.asarray(world.positions, np.float64)
     world_rot = np.asarray(world.rotations, np.float64)
+    if chosen and isinstance(solver, WholeBody) and solver.hinges is None:
+        # the limbs bend about the clip's own hinges (as data: every clip of a rig shares the
+        # compiled solve), so a level that carries an elbow past straight bends it back the
+        # way the input bends, not the way the rest pose guesses
+        hinges = clip_hinges(skeleton, world_rot, world_pos, solver.limbs)
+        dt = motion.pose.rotations.dtype
+        solver = WholeBody(solver.limbs, solver.solver, jnp.asarray(hinges, dt))
     plan = plan_edit(
         skeleton,
         motion,
@@ -136,6 +236,7 @@ def edit(
         default_ease,
         root_weight,
         limb_end_bones(skeleton, solver),
+        keep_ends,
     )
     unreachable = reachability(skeleton, plan, world_pos, max_root_shift, tol)
     if unreachable and check_reach:
@@ -259,7 +360,8 @@ def edit(
 def _final_report(
     skeleton, before: Motion, after: Motion, plan: Plan, unreachable, world_pos, tol, up, cap
 ) -> EditReport:
-    after_pos = np.asarray(jax.jit(fk)(skeleton, after.pose).positions, np.float64)
+    worlds = [jax.jit(fk)(skeleton, m.pose) for m in (before, after)]
+    after_pos = np.asarray(worlds[1].positions, np.float64)
     flagged = {c.name: c for c in unreachable}
     out = []
     for c, b, (a, stop), e in plan.items:
@@ -286,6 +388,12 @@ def _final_report(
         np.asarray(before.pose.rotations) == np.asarray(after.pose.rotations), axis=(1, 2)
     ) & np.all(r0 == r1, axis=1)
     inside = np.flatnonzero(plan.support)
+    # the limbs' figures in each window, the worst of each; a middle joint moved by less than
+    # 1 % of the height has no phases (its path is noise)
+    from ._limbs import limb_figures
+
+    windows = true_runs(plan.support)
+    figs = [limb_figures(skeleton, *worlds, w, floor=1e-2 * up.height) for w in windows]
     return EditReport(
         levels=(),
         initial_max_error=0.0,
@@ -303,6 +411,13 @@ def _final_report(
         up=up.describe(),
         height=up.height,
         max_root_shift=cap,
+        limb_speed=max((f.speed for f in figs), default=0.0),
+        limb_speed_original=max((f.speed_input for f in figs), default=0.0),
+        limb_demand=max((f.demand for f in figs), default=0.0),
+        limb_excess=max((f.excess for f in figs), default=0.0),
+        limb_phases=max((f.phases for f in figs), default=0),
+        limb_end_phases=max((f.end_phases for f in figs), default=0),
+        limb_flips=sum(f.flips for f in figs),
     )
 
 

@@ -50,6 +50,10 @@ class DisplacementLayer(eqx.Module):
     displacement per bone) over frame indices `[0, num_frames - 1]`. Root levels add up;
     rotation levels compose, `q exp(v_0) exp(v_1) ...` (Lee & Shin), which is why a layer keeps
     its levels rather than one summed curve.
+
+    `root_bone` names the bone whose translation the three root channels move, in its
+    parent's frame, when that is not bone 0: the moving root below static bones
+    (`jaxik.moving_root`), whose parent's frame is fixed over the clip.
     """
 
     levels: tuple[BSpline, ...]
@@ -57,6 +61,7 @@ class DisplacementLayer(eqx.Module):
     num_frames: int = eqx.field(static=True)
     fps: float = eqx.field(static=True)
     scale: float = eqx.field(static=True, default=1.0)
+    root_bone: str | None = eqx.field(static=True, default=None)
 
     def _check(self, skeleton_names: Sequence[str] | None, motion: Motion) -> None:
         if motion.pose.num_bones != len(self.bone_names):
@@ -81,10 +86,30 @@ class DisplacementLayer(eqx.Module):
         layer's end hold its last value). Works on another take of the same skeleton."""
         self._check(None if skeleton is None else skeleton.names, motion)
         pose = motion.pose
-        for root, rot in self.displacement(np.arange(motion.num_frames)):
-            pose = displace(
-                pose, root.astype(pose.root_position.dtype), rot.astype(pose.rotations.dtype)
+        bone = self.bone_names.index(self.root_bone) if self.root_bone else 0
+        if bone and pose.translations is None:
+            if skeleton is None:
+                raise ValueError(
+                    f"the layer moves {self.root_bone!r}, which has no animated translation in "
+                    "this motion: pass the skeleton (its offsets are the translation)"
+                )
+            off = jnp.asarray(skeleton.offsets, pose.rotations.dtype)
+            pose = Pose(
+                pose.root_position,
+                pose.rotations,
+                jnp.broadcast_to(off, (*pose.rotations.shape[:-1], 3)),
             )
+        for root, rot in self.displacement(np.arange(motion.num_frames)):
+            root = root.astype(pose.root_position.dtype)
+            rot = rot.astype(pose.rotations.dtype)
+            if bone:
+                pose = Pose(
+                    pose.root_position,
+                    quat.multiply(pose.rotations, quat.exp(rot)),
+                    pose.translations.at[:, bone].add(root),
+                )
+            else:
+                pose = displace(pose, root, rot)
         return Motion(pose, motion.fps)
 
     def scaled(self, factor: float) -> DisplacementLayer:
@@ -101,6 +126,7 @@ class DisplacementLayer(eqx.Module):
             "num_frames": self.num_frames,
             "fps": self.fps,
             "scale": self.scale,
+            **({"root_bone": self.root_bone} if self.root_bone else {}),
             "levels": [
                 {
                     "t0": float(lv.t0),
@@ -138,11 +164,20 @@ class DisplacementLayer(eqx.Module):
                 int(d["num_frames"]),
                 float(d["fps"]),
                 float(d.get("scale", 1.0)),
+                _root_bone(d.get("root_bone"), names),
             )
         except (KeyError, TypeError) as e:
             raise ValueError(f"{source}: malformed displacement layer ({e!r})") from None
         except ValueError as e:
             raise ValueError(f"{source}: {e}") from None
+
+
+def _root_bone(name, names: tuple[str, ...]) -> str | None:
+    if name is None:
+        return None
+    if not isinstance(name, str) or name not in names:
+        raise ValueError(f"root_bone {name!r} is not one of the layer's bones")
+    return name
 
 
 def apply_layers(

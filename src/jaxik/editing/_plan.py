@@ -4,6 +4,7 @@ where the edit may be non-zero, reachability, and the IK solver to use."""
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import TYPE_CHECKING
 
 import equinox as eqx
@@ -83,6 +84,26 @@ ROOT_COARSER = 4
 _MIN_EASE = 3.0
 
 
+def _fit_ease(c, a: int, b: int, n: int, e: float) -> float:
+    """The ease of a target held over `[a, b)`, shrunk (with a warning that names it) where
+    it would reach the clip's first or last frame: an edit changes no frame beyond a target's
+    ease, and a clip's ends (where takes are cut and joined) should stay as they are."""
+    room = min(a, n - b)  # frames strictly between the hold and the clip's ends
+    if e <= room:
+        return e
+    fitted = max(float(room), _MIN_EASE)
+    both = a < e and n - b < e
+    ends = "first and last frames" if both else ("first frame" if a < e else "last frame")
+    verb = "stay" if both else "stays"
+    kept = f"{verb} as in the input" if fitted <= room else f"still change{'s' * (not both)}"
+    warnings.warn(
+        f"{c.name}: its ease of {e:g} frames reaches the clip's {ends} (of {n}); shrunk to "
+        f"{fitted:g} frames, so the {ends} {kept}",
+        stacklevel=5,
+    )
+    return fitted
+
+
 def plan_edit(
     skeleton: Skeleton,
     motion: Motion,
@@ -92,6 +113,7 @@ def plan_edit(
     default_ease: float,
     root_weight: float,
     limb_ends: frozenset[int] = frozenset(),
+    keep_ends: bool = True,
 ) -> Plan:
     n = motion.num_frames
     items, locked = [], []
@@ -102,7 +124,9 @@ def plan_edit(
                 at = f"frame {a}" if b == a + 1 else f"frames {a}:{b}"
                 raise ValueError(f"{c.name}: {at} outside the motion's frames 0..{n - 1}")
             e = default_ease if c.ease is None else c.ease
-            items.append((c, skeleton.index(c.bone), (a, b), max(e, _MIN_EASE)))
+            e = max(e, _MIN_EASE)
+            e = _fit_ease(c, a, b, n, e) if keep_ends else e
+            items.append((c, skeleton.index(c.bone), (a, b), e))
         elif isinstance(c, Pin):
             a, b = c.frames
             if a < 0 or b > n:
@@ -110,6 +134,7 @@ def plan_edit(
             e = None
             if c.position is not None:
                 e = max(default_ease if c.ease is None else c.ease, _MIN_EASE)
+                e = _fit_ease(c, a, b, n, e) if keep_ends else e
             items.append((c, skeleton.index(c.bone), (a, b), e))
         elif isinstance(c, Lock):
             locked.append(skeleton.index(c.bone))

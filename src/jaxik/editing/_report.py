@@ -59,7 +59,15 @@ class EditReport:
     the edit may differ from zero), `root_shift` (largest root displacement), `root_accel` and
     `root_accel_original` (largest per-frame root acceleration inside the windows, edited and
     input), `up` (how the up axis was decided) and `height` (standing height used for the
-    defaults), `max_root_shift`.
+    defaults), `max_root_shift`, `root` (the moving root the root figures measure, with the
+    static bones above it); the limbs' figures in the windows (`jaxik.editing._limbs`, radians
+    per frame): `limb_speed` and `limb_speed_original` (largest joint angular speed of a
+    two-bone limb, edited and input), `limb_demand` (the largest rate the targets ask of a
+    limb, as seen from its upper joint), `limb_excess` (the largest `speed / (2 input +
+    demand)` of a limb in a window: at most 1 when the swivel is kept), `limb_phases` and
+    `limb_end_phases` (the most out-and-back phases of a middle joint's displacement in one
+    window, and of its end's along the same direction), `limb_flips` (frames where a middle
+    joint is bent through straight and the input's is not).
     """
 
     levels: tuple[LevelReport, ...]
@@ -78,6 +86,14 @@ class EditReport:
     up: str = ""
     height: float = float("nan")
     max_root_shift: float = float("nan")
+    root: str = ""
+    limb_speed: float = 0.0
+    limb_speed_original: float = 0.0
+    limb_demand: float = 0.0
+    limb_excess: float = 0.0
+    limb_phases: int = 0
+    limb_end_phases: int = 0
+    limb_flips: int = 0
 
     @property
     def failed(self) -> tuple[ConstraintReport, ...]:
@@ -116,9 +132,15 @@ class EditReport:
             f"height {self.height:.4g}",
             f"frames the edit leaves exactly unchanged: {self.unchanged_frames} of "
             f"{self.num_frames} (edit windows {spans})",
-            f"root: largest shift {self.root_shift:.3g} (cap {self.max_root_shift:.3g}); "
+            f"root{f' {self.root}' if self.root else ''}: largest shift "
+            f"{self.root_shift:.3g} (cap {self.max_root_shift:.3g}); "
             f"largest per-frame acceleration in the windows {self.root_accel:.3g} "
             f"(input {self.root_accel_original:.3g})",
+            f"limbs: largest joint speed in the windows {self.limb_speed:.3g} rad/frame (input "
+            f"{self.limb_speed_original:.3g}, asked by the targets {self.limb_demand:.3g}; "
+            f"{self.limb_excess:.2f} of twice the input's plus that); middle joints' paths "
+            f"{self.limb_phases} out-and-back phase(s) (their ends' {self.limb_end_phases}); "
+            f"{self.limb_flips} frame(s) bent through straight where the input is not",
         ]
         if self.failed:
             lines.append(

@@ -10,6 +10,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ..pose import Motion, Pose
+from ..quat import safe_norm
 from ._param import AbstractParam, norm
 from ._problem import OrientationTarget, PositionTarget, Problem
 from ._results import RESULTS
@@ -30,6 +31,8 @@ class Solution(eqx.Module):
     - `result`: a `RESULTS` item; `RESULTS[sol.result]` is its message.
     - `history`: with `history=True`, `(max_steps + 1,)` residual norms after each step
       (entry 0 is the initial pose), NaN after the last step; otherwise `None`.
+    - `root_travel`: how far the root moved from `pose0`, in skeleton units: a target met by
+      carrying the whole body there shows here (`Problem(root_weight=...)` holds it back).
     """
 
     pose: Pose
@@ -38,6 +41,7 @@ class Solution(eqx.Module):
     steps: Int[Array, "*frames"]
     result: RESULTS
     history: Float[Array, "*frames steps"] | None = None
+    root_travel: Float[Array, "*frames"] | None = None
 
 
 class _Carry(eqx.Module):
@@ -212,7 +216,8 @@ def solve(
     full = jnp.concatenate([r, jnp.sqrt(param.rest_weight) * x]) if param.has_rest else r
     kinds = np.asarray([isinstance(t, PositionTarget) for t in problem.targets])
     errors = jnp.where(kinds, err * problem.scale, err)
-    sol = Solution(pose, norm(full), errors, steps, result, hist)
+    travel = safe_norm(pose.root_position - pose0.root_position.astype(pose.root_position.dtype))
+    sol = Solution(pose, norm(full), errors, steps, result, hist, travel)
     if throw:
         sol = result.error_if(sol, result != RESULTS.successful)
     return sol

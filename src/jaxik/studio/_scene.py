@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+from ..rootframe import moving_root
 from ._document import Document
 from ._model import Display
 
@@ -38,9 +39,19 @@ def nearest_joint(positions: np.ndarray, origin, direction, radius: float) -> in
     return k if dist[k] <= radius else None
 
 
-def _segments(doc: Document, positions: np.ndarray) -> np.ndarray:
+def _children(doc: Document) -> np.ndarray:
+    """The bones drawn as a segment from their parent: every bone below the moving root (a
+    static bone at the origin above the pelvis is no limb, and its line would cross the
+    scene)."""
+    frame = moving_root(doc.skeleton, doc.motion)
     parents = np.asarray(doc.skeleton.parents)
-    child = np.nonzero(parents >= 0)[0]
+    body = np.zeros(len(parents), bool)
+    body[list(frame.bones[1:])] = True
+    return np.nonzero(body & (parents >= 0))[0]
+
+
+def _segments(doc: Document, positions: np.ndarray, child: np.ndarray) -> np.ndarray:
+    parents = np.asarray(doc.skeleton.parents)
     return np.stack([positions[parents[child]], positions[child]], axis=1).astype(np.float32)
 
 
@@ -69,7 +80,10 @@ class Scene:
         self.height = h
         scene.set_up_direction(UP[up.axis])
         world = doc.display()
-        root = np.asarray(doc.motion.pose.root_position, np.float64)
+        self.child = _children(doc)
+        # the floor lies under the moving root's path, wherever the file's origin is
+        frame = moving_root(doc.skeleton, doc.motion)
+        root = np.asarray(frame.reduce(doc.motion).pose.root_position, np.float64)
         center = np.median(root, axis=0)
         center[up.axis] = up.floor
         span = float(np.ptp(root, axis=0).max()) + 3 * h
@@ -99,7 +113,10 @@ class Scene:
             self.meshes.append(node)
         self.nodes += self.meshes
         self.bones = scene.add_line_segments(
-            "/character/bones", _segments(doc, world.positions), BONE, thickness=0.012 * h
+            "/character/bones",
+            _segments(doc, world.positions, self.child),
+            BONE,
+            thickness=0.012 * h,
         )
         ball = trimesh.creation.icosphere(subdivisions=1, radius=0.03 * h)
         n = doc.skeleton.num_bones
@@ -115,7 +132,11 @@ class Scene:
         )
         self.joints.on_click(self._clicked)
         self.ghost = scene.add_line_segments(
-            "/ghost", _segments(doc, world.positions), GHOST, thickness=0.008 * h, visible=False
+            "/ghost",
+            _segments(doc, world.positions, self.child),
+            GHOST,
+            thickness=0.008 * h,
+            visible=False,
         )
         mark = trimesh.creation.icosphere(subdivisions=1, radius=0.035 * h)
         self.targets = scene.add_batched_meshes_simple(
@@ -193,11 +214,9 @@ class Scene:
         if doc.selection is not None:
             colors[sk.index(doc.selection)] = SELECTED
             scales[sk.index(doc.selection)] = 1.8  # out of the body, so it shows
-        seg = _segments(doc, display.positions)
+        seg = _segments(doc, display.positions, self.child)
         seg_colors = np.tile(np.asarray(BONE, np.uint8), (len(seg), 2, 1))
-        parents = np.asarray(sk.parents)
-        child = np.nonzero(parents >= 0)[0]
-        locked = np.isin(child, [sk.index(b) for b in doc.locks])
+        locked = np.isin(self.child, [sk.index(b) for b in doc.locks])
         seg_colors[locked] = LOCKED
         here = [t for t in doc.targets if t.frame == display.frame]
         with self.server.atomic():
@@ -216,7 +235,7 @@ class Scene:
             self.ghost.visible = self.show_ghost
             if self.show_ghost:
                 ghost = doc.display(display.frame, ghost=True)
-                self.ghost.points = _segments(doc, ghost.positions)
+                self.ghost.points = _segments(doc, ghost.positions, self.child)
             if doc.selection is None:
                 self.gizmo.visible = False
             elif move_gizmo and not self.dragging:
