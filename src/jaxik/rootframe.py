@@ -302,17 +302,6 @@ class RootFrame:
                 tr[np.ix_(f, sub[1:])] = e_tr[:, 1:].astype(dtype)
         return Motion(Pose(root, rot, tr), base.fps)
 
-    def lift(self, values: np.ndarray) -> np.ndarray:
-        """Per-bone values `(..., reduced bones, ...)` on the axis after the leading ones
-        spread to the full rig: `out[..., bones[k], ...] = values[..., k, ...]`; other bones
-        get zeros. `values` has the bone axis at -2 (`(..., bones, 3)`)."""
-        if self.is_identity:
-            return values
-        values = np.asarray(values)
-        out = np.zeros((*values.shape[:-2], self.full.num_bones, values.shape[-1]), values.dtype)
-        out[..., list(self.bones), :] = values
-        return out
-
     def static_rotation(self, motion: Motion | None = None) -> np.ndarray:
         """The world rotation `(4,)` of the moving root's parent (its first frame's)."""
         if self.is_identity:
