@@ -197,17 +197,18 @@ def estimate_up(
         axis, source, alignment = given, "given", float("nan")
         # static bones above the moving root (an armature at the origin) are no part of the
         # body: they would be its floor, or stretch its height to the origin
-        body = moving_root(skeleton, motion).bones
-        found = _feet_and_head(skeleton)
-        if len(body) < skeleton.num_bones:
-            where = np.full(skeleton.num_bones, -1)
-            where[list(body)] = np.arange(len(body))
-            pos = pos[:, list(body)]
-            if found is not None:
-                feet, head = [int(where[f]) for f in found[0]], int(where[found[1]])
-                hips = [int(where[h]) for h in found[2]]
-                found = None if min(*feet, *hips, head) < 0 else (feet, head, hips)
+        body = list(moving_root(skeleton, motion).bones)
+        trimmed = len(body) < skeleton.num_bones
+        if trimmed:
+            pos = pos[:, body]
         if given is None:
+            found = _feet_and_head(skeleton)
+            if found is not None and trimmed:  # their columns among the body's
+                where = np.full(skeleton.num_bones, -1)
+                where[body] = np.arange(len(body))
+                feet, head, hips = [where[f] for f in found[0]], where[found[1]], where[found[2]]
+                ok = min(*feet, *hips, head) >= 0
+                found = ([int(f) for f in feet], int(head), [int(h) for h in hips]) if ok else None
             cos = _from_limbs(pos, found[0], found[1]) if found else None
             legs = _from_limbs(pos, found[0], found[2]) if found else None
             floor_axis = _from_floor(pos)

@@ -202,23 +202,7 @@ class RootFrame:
             ) from None
 
     def _frame(self, motion: Motion) -> tuple[np.ndarray, np.ndarray]:
-        """World rotation `(frames, 4)` and position `(frames, 3)` of the moving root's
-        parent at every frame (composed along the static chain, in float64)."""
-        pose = motion.pose
-        rot = np.asarray(pose.rotations, np.float64)
-        n = rot.shape[0]
-        tr = None if pose.translations is None else np.asarray(pose.translations, np.float64)
-        off = np.asarray(self.full.offsets, np.float64)
-        r = np.broadcast_to(_npquat.IDENTITY, (n, 4))
-        p = np.zeros((n, 3))
-        for k, b in enumerate(self.static):
-            if k == 0:
-                link = np.asarray(pose.root_position, np.float64)
-            else:
-                link = off[b] if tr is None else tr[:, b]
-            p = p + _npquat.rotate(r, link)
-            r = _npquat.multiply(r, rot[:, b])
-        return r, p
+        return chain_frame(self.full, self.static, motion)
 
     def _moving_translation(self, motion: Motion) -> np.ndarray:
         tr = motion.pose.translations
@@ -311,15 +295,33 @@ class RootFrame:
         return self._frame(motion[0:1])[0][0]
 
 
+def chain_frame(skeleton: Skeleton, static: Sequence[int], motion: Motion):
+    """World rotation `(frames, 4)` and position `(frames, 3)` at the end of the chain `static`
+    (bone 0 down to the moving root's parent) at every frame, composed in float64."""
+    pose = motion.pose
+    rot = np.asarray(pose.rotations, np.float64)
+    n = rot.shape[0]
+    tr = None if pose.translations is None else np.asarray(pose.translations, np.float64)
+    off = np.asarray(skeleton.offsets, np.float64)
+    r = np.broadcast_to(_npquat.IDENTITY, (n, 4))
+    p = np.zeros((n, 3))
+    for k, b in enumerate(static):
+        if k == 0:
+            link = np.asarray(pose.root_position, np.float64)
+        else:
+            link = off[b] if tr is None else tr[:, b]
+        p = p + _npquat.rotate(r, link)
+        r = _npquat.multiply(r, rot[:, b])
+    return r, p
+
+
 def _rest_frame(skeleton: Skeleton, bone: int, motion: Motion | None):
     """World rotation and position of `bone`'s parent at the clip's first frame (the rest pose
     without a clip), float64."""
-    parent = skeleton.parents[bone]
     if motion is None or motion.num_frames == 0:
         rot, pos = skeleton.rest_world(root_offset=True)
-        return rot[parent], pos[parent]
-    frame = RootFrame(skeleton, bone, tuple(reversed(skeleton.ancestors(bone))), (), skeleton)
-    r, p = frame._frame(motion[0:1])
+        return rot[skeleton.parents[bone]], pos[skeleton.parents[bone]]
+    r, p = chain_frame(skeleton, tuple(reversed(skeleton.ancestors(bone))), motion[0:1])
     return r[0], p[0]
 
 

@@ -210,8 +210,6 @@ def cleanup_clip(
                 up_axis=up_axis,
                 method=method,
             )
-            if out.motion is None:
-                return out
             return dataclasses.replace(out, motion=frame.restore(out.motion, motion, reduced))
     rot = np.asarray(motion.pose.rotations)
     root = np.asarray(motion.pose.root_position)

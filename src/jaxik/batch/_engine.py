@@ -164,9 +164,15 @@ def _load(job, clip: Clip):
     return load_character(clip.path)
 
 
-def _clips(job, in_dir: Path, out_dir: Path, selection=((), ())) -> list[Clip]:
+def _selected(job, in_dir: Path, out_dir: Path, selection=((), ())):
+    """The library's clips for `job` that the patterns `selection` keep, and those they drop
+    with why."""
     found = find_clips(in_dir, getattr(job, "suffixes", SUFFIXES), exclude=out_dir)
-    return select(found, *selection)[0]
+    return select(found, *selection)
+
+
+def _clips(job, in_dir: Path, out_dir: Path, selection=((), ())) -> list[Clip]:
+    return _selected(job, in_dir, out_dir, selection)[0]
 
 
 def plan(
@@ -183,8 +189,7 @@ def plan(
     done before from the same content and settings with `resume`). Raises as `run` does."""
     in_dir, out_dir = Path(in_dir), Path(out_dir)
     check_folders(in_dir, out_dir)
-    found = find_clips(in_dir, getattr(job, "suffixes", SUFFIXES), exclude=out_dir)
-    kept, dropped = select(found, include, exclude)
+    kept, dropped = _selected(job, in_dir, out_dir, (tuple(include), tuple(exclude)))
     out = [(rel, f"skip: {why}") for rel, why in dropped]
     previous = _manifests(out_dir, job.name) if resume and out_dir.exists() else []
     settings = settings_digest(job)

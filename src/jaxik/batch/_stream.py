@@ -128,7 +128,9 @@ def cleanup_stream(
     if mover is not None and not legs_method:
         # the window edits of a rig with static bones above its moving root run on the rig
         # below it, which the whole-clip path builds: that path, on the clip read whole
-        return _whole(clip_in, chunks, path, ease, tol, up_axis, method, window, overlap, ik_steps)
+        options = dict(ease=ease, tol=tol, up_axis=up_axis, method=method)
+        options.update(window=window, overlap=overlap, ik_steps=ik_steps)
+        return _whole(clip_in, chunks, path, options)
     positions = BoneColumns(n, nb, paths)
     contacts = detect_contacts(sk, _Length(n, fps), bones, up_axis=up, positions=positions)
     e = max(3, int(round(ease * fps)))
@@ -263,8 +265,9 @@ def _edit_stream(edits, chunks, path, sk, run, after_cols, source=None) -> None:
                 write(windows[0][0] if windows else n)
 
 
-def _whole(clip_in, chunks, path, ease, tol, up_axis, method, window, overlap, ik_steps):
-    """`cleanup_clip` of the clip read whole, written to `path` as its output."""
+def _whole(clip_in, chunks, path, options: dict):
+    """`cleanup_clip` of the clip read whole (with `options`), written to `path` as its
+    output."""
     from ..io.bvh import BVHWriter
 
     parts = list(chunks())
@@ -272,17 +275,7 @@ def _whole(clip_in, chunks, path, ease, tol, up_axis, method, window, overlap, i
     q = np.concatenate([p[2] for p in parts])
     t = None if parts[0][3] is None else np.concatenate([p[3] for p in parts])
     motion = Motion(Pose(r, q, t), clip_in.fps)
-    out = cleanup_clip(
-        clip_in.skeleton,
-        motion,
-        window=window,
-        overlap=overlap,
-        ease=ease,
-        tol=tol,
-        ik_steps=ik_steps,
-        up_axis=up_axis,
-        method=method,
-    )
+    out = cleanup_clip(clip_in.skeleton, motion, **options)
     source = _bvh_source(clip_in)
     with BVHWriter(
         path, clip_in.skeleton, clip_in.num_frames, clip_in.fps, source=source

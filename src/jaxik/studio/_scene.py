@@ -39,11 +39,10 @@ def nearest_joint(positions: np.ndarray, origin, direction, radius: float) -> in
     return k if dist[k] <= radius else None
 
 
-def _children(doc: Document) -> np.ndarray:
-    """The bones drawn as a segment from their parent: every bone below the moving root (a
-    static bone at the origin above the pelvis is no limb, and its line would cross the
-    scene)."""
-    frame = moving_root(doc.skeleton, doc.motion)
+def _children(doc: Document, frame) -> np.ndarray:
+    """The bones drawn as a segment from their parent: every bone below the moving root
+    (`frame`; a static bone at the origin above the pelvis is no limb, and its line would
+    cross the scene)."""
     parents = np.asarray(doc.skeleton.parents)
     body = np.zeros(len(parents), bool)
     body[list(frame.bones[1:])] = True
@@ -80,9 +79,9 @@ class Scene:
         self.height = h
         scene.set_up_direction(UP[up.axis])
         world = doc.display()
-        self.child = _children(doc)
         # the floor lies under the moving root's path, wherever the file's origin is
         frame = moving_root(doc.skeleton, doc.motion)
+        self.child = _children(doc, frame)
         root = np.asarray(frame.reduce(doc.motion).pose.root_position, np.float64)
         center = np.median(root, axis=0)
         center[up.axis] = up.floor
