@@ -17,8 +17,13 @@ from conftest import BVH_DIR
 from jaxik import batch, detect_contacts, fk
 from jaxik.cli import main
 from jaxik.editing import contact_bones
+
+# internal: the limb figures over a whole clip, the reference of the streamed ones
+from jaxik.editing._limbs import limb_figures
 from jaxik.ground import estimate_up
 from jaxik.io import load_bvh, save_bvh
+from jaxik.solvers import guess_limbs
+from realclips import np_transforms
 
 CMU = BVH_DIR / "cmu_01_01.bvh"
 CRLF = BVH_DIR / "cmu_cgspeed_walk_crlf.bvh"
@@ -159,10 +164,20 @@ def test_the_batch_writes_what_the_single_clip_function_gives(
     library, first_run, single, method, tmp_path
 ):
     out, _, _ = first_run
+    index = {c["clip"]: c for c in json.loads((out / "index.json").read_text())["clips"]}
     for rel, (sk, _, r) in single.items():
         save_bvh(tmp_path / "one.bvh", sk, r.motion)
         assert (tmp_path / "one.bvh").read_bytes() == (out / rel).read_bytes(), rel
         assert r.converged, rel
+        # the streamed batch's leg figures are the whole clip's; a clip past them is flagged
+        line = index[rel]["motions"][0]
+        assert line["knee_flips"] == r.legs.flips, rel
+        assert line["leg_speed_excess"] == round(r.legs.excess, 4), rel
+        assert line["leg_speed_deg"] == round(float(np.degrees(r.legs.speed)), 4), rel
+        natural = r.legs.flips == 0 and r.legs.excess <= 1.0
+        assert natural == (not index[rel].get("problems")), (rel, index[rel].get("problems"))
+        if method == "legs":  # the leg solve keeps the knees natural on these walks
+            assert natural, (rel, r.legs)
         if method == "legs":  # each contact bone on its point (float32 FK), where it is held
             assert r.miss < 1e-5, (rel, r.miss)
 
@@ -495,6 +510,25 @@ def test_a_stream_in_chunks_smaller_than_its_windows_margin_writes_the_same(
     np.testing.assert_array_equal(r.after, want.after)
     assert (r.miss, r.unreachable, r.pins) == (want.miss, want.unreachable, want.pins)
     assert (r.windows, r.converged) == (want.windows, want.converged)
+    # the legs' figures, measured block by block as the stream goes, are the whole clip's,
+    # and `limb_figures`' over the clip from an independent FK of the input and the output
+    assert r.legs is not None and want.legs is not None
+    assert r.legs.limbs == want.legs.limbs and len(r.legs.limbs) == 2
+    limbs = guess_limbs(sk)
+    _, out = load_bvh(got)
+    ref = limb_figures(
+        sk,
+        np_transforms(sk, m.pose),
+        np_transforms(sk, out.pose),
+        np.arange(m.num_frames),
+        [limbs.left_leg, limbs.right_leg],
+    )
+    for f, g in zip(r.legs.limbs, ref.limbs, strict=True):
+        assert f.flips == g.flips and f.limb == g.limb
+        # the file's 6 decimals and float32 FK against float64 numpy FK
+        np.testing.assert_allclose(
+            [f.speed, f.speed_input, f.demand], [g.speed, g.speed_input, g.demand], atol=2e-3
+        )
     if method == "edit":
         assert r.windows == 2  # an edit per window: the cross-fade is exercised
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import jaxik
+from conftest import shared_file
 from jaxik.batch import Cleanup, run
 from jaxik.examples import default_character
 from realclips import np_fk
@@ -43,6 +44,37 @@ def test_a_cleanup_short_of_its_tolerance_is_flagged_and_the_run_fails(library, 
     printed = capsys.readouterr().out
     assert "1 skipped" in printed and "short: walk.bvh" in printed
     assert jaxik.cli.main(["batch", "cleanup", str(library), str(tmp_path / "ok")]) == 0
+
+
+def test_a_cleanup_whose_legs_turn_past_their_bound_is_flagged(library, tmp_path):
+    """The leg figures' limit is an option: at a small fraction of the bound the same clip's
+    knees are over it, named with their speed, and the run fails."""
+    fine = run(Cleanup(), library, tmp_path / "fine")
+    index = json.loads((tmp_path / "fine" / "index.json").read_text())
+    line = index["clips"][0]["motions"][0]
+    assert fine.ok and line["knee_flips"] == 0 and 0 < line["leg_speed_excess"] <= 1.0
+    s = run(Cleanup(limb_excess=line["leg_speed_excess"] / 2), library, tmp_path / "strict")
+    assert not s.ok and s.done == 1
+    ((rel, what),) = s.flagged
+    assert rel == "walk.bvh" and "deg/frame" in what and "times its bound" in what
+    with pytest.raises(ValueError, match="limb_excess"):
+        Cleanup(limb_excess=0.0)
+
+
+def test_a_cleanup_that_snaps_a_knee_through_straight_is_flagged(tmp_path):
+    """A real rig whose knees are no hinge (Rigify's): where its input knee passes through
+    straight while the cleanup has it bent, the knee turns faster than the input ever does;
+    the run names the clip and the knee."""
+    path = shared_file("bvh", "bvhtools_test3_rigify_meters.bvh")
+    lib = tmp_path / "lib"
+    lib.mkdir()
+    (lib / "rigify.bvh").write_bytes(path.read_bytes())
+    s = run(Cleanup(), lib, tmp_path / "out")
+    ((rel, what),) = s.flagged
+    assert rel == "rigify.bvh" and "shin." in what and "times its bound" in what
+    line = json.loads((tmp_path / "out" / "index.json").read_text())["clips"][0]["motions"][0]
+    assert line["leg_speed_excess"] > 1.0
+    assert line["leg_speed_deg"] > 1.1 * line["leg_speed_input_deg"]
 
 
 def test_batch_ik_with_frames_off_their_targets_exits_non_zero(tmp_path, capsys):

@@ -73,6 +73,9 @@ EASE = 0.15  # seconds: a skate correction is a fraction of a foot; it needs no 
 # a pinned bone within this fraction of the standing height of its point: edit's default
 # (1e-3) leaves a wobble of that size, which adds up over a long contact
 TOL = 5e-4
+# a leg joint may turn up to its bound (twice the input's fastest plus what the plants ask):
+# the natural-edit figure itself, so a clip past it is one a reviewer should look at
+LIMB_EXCESS = 1.0
 METHODS = ("legs", "edit")
 CHUNK = 4096  # frames per read of a streamed clip (and per FK call)
 UP_FRAMES = 2000  # frames the up axis and height are estimated from (ground.estimate_up's cap)
@@ -93,7 +96,7 @@ class CleanupResult:
     `penetration` (how far the lowest point of any contact bone went below its lowest point in
     the input, in standing heights: 0 when no bone sinks into the floor it stands on);
     `legs` (the legs' `limb_figures` over the clip: knees flipped through straight, joint
-    speeds against the input's; `"legs"` on a whole clip, else None)."""
+    speeds against the input's; None for a clip with nothing held, which is the input)."""
 
     motion: Motion | None
     contacts: list
@@ -218,7 +221,7 @@ def cleanup_clip(
     def pose(idx) -> Pose:  # indexed on the host: a device gather would compile per length
         return Pose(root[idx], rot[idx], None if trans is None else trans[idx])
 
-    positions, world_rot = fk_frames(skeleton, pose(slice(None)), rotations=method == "legs")
+    positions, world_rot = fk_frames(skeleton, pose(slice(None)), rotations=True)
     spread = np.linspace(0, n - 1, UP_FRAMES).round().astype(int)
     up = estimate_up(
         skeleton, Motion(pose(spread), motion.fps), up_axis, positions=positions[spread]
@@ -255,9 +258,12 @@ def cleanup_clip(
             )
             covered = b
         cleaned = Motion(Pose(out_root, out_rot, trans), motion.fps)
-        after_pos, _ = fk_frames(skeleton, cleaned.pose)
+        after_pos, after_rot = fk_frames(skeleton, cleaned.pose, rotations=True)
         r = edited(skeleton, cleaned, after_pos, contacts, pins, before, up, edits)
-        return sunk(r, skeleton, positions, after_pos, contacts, up)
+        figures = leg_figures(skeleton, (world_rot, positions), (after_rot, after_pos))
+        return dataclasses.replace(
+            sunk(r, skeleton, positions, after_pos, contacts, up), legs=figures
+        )
 
 
 class WindowEdits:
@@ -376,8 +382,11 @@ def crossfade(prev_root, prev_rot, new_root, new_rot):
     return np.concatenate([r, new_root[shared:]]), np.concatenate([q, new_rot[shared:]])
 
 
-def _problem(r: CleanupResult, name: str | None, options: dict) -> str:
-    """What in one animation's result falls short (empty when nothing does)."""
+def _problem(r: CleanupResult, name: str | None, options: dict, limb_excess: float) -> str:
+    """What in one animation's result falls short (empty when nothing does): not converged,
+    a knee bent through straight where the input's is not, or a leg joint turning faster
+    than `limb_excess` times its bound (twice the input's fastest plus what the plants ask).
+    """
     what = []
     if not r.converged:
         what.append(
@@ -386,7 +395,38 @@ def _problem(r: CleanupResult, name: str | None, options: dict) -> str:
             if options["method"] == "legs"
             else f"not converged (a window's edit missed its pins' tolerance {options['tol']:.3g})"
         )
+    legs = r.legs
+    if legs is not None and legs.flips:
+        worst = max(legs.limbs, key=lambda f: f.flips)
+        what.append(
+            f"a knee bent through straight where the input's is not ({legs.flips} frame(s); "
+            f"{worst.limb[1]} {worst.flips})"
+        )
+    if legs is not None and legs.excess > limb_excess:
+        worst = max(legs.limbs, key=lambda f: f.speed / max(f.speed_bound, 1e-12))
+        what.append(
+            f"{worst.limb[1]} turns at {np.degrees(worst.speed):.1f} deg/frame, "
+            f"{legs.excess:.2f} times its bound of {np.degrees(worst.speed_bound):.1f} "
+            f"(twice the input's {np.degrees(worst.speed_input):.1f} plus what the plants "
+            f"ask; the limit is {limb_excess:g} times)"
+        )
     return ((f"{name}: " if name else "") + "; ".join(what)) if what else ""
+
+
+def _leg_entries(legs: LimbFigures | None) -> dict:
+    """The index's figures of the legs (`CleanupResult.legs`): knee frames bent through
+    straight where the input's are not, the fastest leg joint and the input's (degrees per
+    frame) and the largest ratio of a joint's speed to its bound (at most 1 when natural)."""
+    if legs is None:
+        return dict.fromkeys(
+            ("knee_flips", "leg_speed_deg", "leg_speed_input_deg", "leg_speed_excess")
+        )
+    return {
+        "knee_flips": legs.flips,
+        "leg_speed_deg": round(float(np.degrees(legs.speed)), 4),
+        "leg_speed_input_deg": round(float(np.degrees(legs.speed_input)), 4),
+        "leg_speed_excess": round(legs.excess, 4),
+    }
 
 
 def check_options(method: str, window: int, overlap: int) -> None:
@@ -506,7 +546,11 @@ class Cleanup:
 
     **Arguments:** as `cleanup_clip`, and `chunk`: a BVH file is read `chunk` frames at a
     time and its output written as it is computed (`cleanup_stream`), so a long take's memory
-    is its legs' and feet's columns, not the whole clip; other formats load the clip whole.
+    is its legs' and feet's columns, not the whole clip; other formats load the clip whole;
+    `limb_excess`: a clip whose leg joints turn faster than this many times their bound
+    (`LimbFigures.excess`), or whose knees bend through straight where the input's do not,
+    is flagged (named in the summary; the run exits non-zero), its output written all the
+    same.
     """
 
     name = "cleanup"
@@ -528,6 +572,7 @@ class Cleanup:
         ik_steps: int = 5,
         method: str = "legs",
         chunk: int = CHUNK,
+        limb_excess: float = LIMB_EXCESS,
     ):
         if chunk < 1:
             raise ValueError(f"chunk must be a positive number of frames, got {chunk}")
@@ -541,9 +586,12 @@ class Cleanup:
         if not tol > 0:
             raise ValueError(f"tol must be a positive fraction of the height, got {tol}")
         self.options.update(tol=float(tol), ik_steps=int(ik_steps), method=method)
+        if not (limb_excess > 0 and math.isfinite(limb_excess)):
+            raise ValueError(f"limb_excess must be a positive number, got {limb_excess}")
+        self.limb_excess = float(limb_excess)
 
     def settings(self) -> dict:
-        return dict(self.options)
+        return dict(self.options, limb_excess=self.limb_excess)
 
     def load(self, clip: Clip):
         """What `run_clip` takes: a BVH, `.ikf` or glTF file opened to be read in chunks
@@ -603,6 +651,7 @@ class Cleanup:
                     "legs_unreachable": r.unreachable,
                     "penetration_heights": round(r.penetration, 6),
                     "worst_miss_heights": round(r.miss, 6),
+                    **_leg_entries(r.legs),
                 }
             )
             metrics["contacts"] += len(r.contacts)
@@ -613,7 +662,10 @@ class Cleanup:
             )
         bones = character.skeleton.num_bones
         several = len(done) > 1
-        problems = [_problem(r, name if several else None, self.options) for _, name, _, r in done]
+        problems = [
+            _problem(r, name if several else None, self.options, self.limb_excess)
+            for _, name, _, r in done
+        ]
         return Outcome(
             outputs,
             frames,

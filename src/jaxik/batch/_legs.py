@@ -52,6 +52,7 @@ from .. import _npquat as nq
 __all__ = [
     "hold_plants",
     "leg_figures",
+    "leg_stream",
     "Holds",
     "leg_stats",
     "LegStats",
@@ -112,15 +113,24 @@ def leg_chains(skeleton) -> list[tuple[int, int, int]]:
     return [limb_chain(skeleton, leg) for leg in (limbs.left_leg, limbs.right_leg) if leg]
 
 
-def leg_figures(skeleton, before_world, after_world):
-    """The legs' `limb_figures` over a whole clip, from the world `(rotations, positions)` of
-    the input and the cleaned motion: knees bent through straight where the input's are not
-    (`flips`), and the joints' speed against twice the input's plus what the plants ask
-    (`excess`)."""
-    from ..editing._limbs import limb_figures
+def leg_stream(skeleton):
+    """A `LimbStream` of the legs `leg_chains` finds: their figures over a clip streamed
+    block by block."""
+    from ..editing._limbs import LimbStream
 
-    frames = np.arange(len(before_world[0]))
-    return limb_figures(skeleton, before_world, after_world, frames, leg_chains(skeleton))
+    return LimbStream(skeleton, leg_chains(skeleton))
+
+
+def leg_figures(skeleton, before_world, after_world):
+    """The legs' figures over a whole clip (`LimbStream`'s, so a streamed clip's are the
+    same), from the world `(rotations, positions)` of the input and the cleaned motion:
+    knees bent through straight where the input's are not (`flips`), and the joints' speed
+    against twice the input's plus what the plants ask (`excess`)."""
+    stream = leg_stream(skeleton)
+    before = stream.pick(*before_world)
+    stream.add_input(before)
+    stream.add(before, stream.pick(*after_world))
+    return stream.figures()
 
 
 def rest_hinges(skeleton) -> list[np.ndarray]:

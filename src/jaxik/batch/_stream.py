@@ -31,7 +31,7 @@ from ._cleanup import (
 )
 from ._engine import compilations
 from ._fk import ChunkedFK, as_float32
-from ._legs import BoneColumns, Holds, hold_plants, leg_chains, leg_stats
+from ._legs import BoneColumns, Holds, hold_plants, leg_chains, leg_stats, leg_stream
 
 __all__ = ["cleanup_stream"]
 
@@ -90,6 +90,7 @@ def cleanup_stream(
     stats = None
     run = ChunkedFK(sk, n, clip_in.chunk)
     legs_method = method == "legs"
+    figures = leg_stream(sk)  # the legs' figures, the input's hinge on the first pass
 
     def chunks():
         a = 0
@@ -108,7 +109,8 @@ def cleanup_stream(
     first: list = []
     for a, r, q, t in chunks():
         b = a + len(q)
-        p, w = run(as_float32(q), as_float32(r), as_float32(t), one and legs_method)
+        p, w = run(as_float32(q), as_float32(r), as_float32(t), True)
+        figures.add_input(figures.pick(w, p))
         if one:
             first.append((a, r, q, t, p, w))
         for bone in contact:
@@ -142,14 +144,16 @@ def cleanup_stream(
         yield from first
         if not one:
             for a, r, q, t in chunks():
-                yield (a, r, q, t, *run(as_float32(q), as_float32(r), as_float32(t), legs_method))
+                yield (a, r, q, t, *run(as_float32(q), as_float32(r), as_float32(t), True))
 
     if pins and not legs_method:
         edits = WindowEdits(sk, positions, pins, n, fps, window, overlap, e, up, tol, ik_steps)
-        _edit_stream(edits, again(), path, sk, run, after_cols, _bvh_source(clip_in))
+        keep = (after_cols, figures)
+        _edit_stream(edits, again(), path, sk, run, keep, _bvh_source(clip_in))
         after_pos = BoneColumns(n, nb, after_cols)
         r = edited(sk, None, after_pos, contacts, pins, before, up, edits)
-        return sunk(r, sk, positions, after_pos, contacts, up)
+        r = sunk(r, sk, positions, after_pos, contacts, up)
+        return dataclasses.replace(r, legs=figures.figures())
     margin = 2 * e
     holds = Holds(sk, pins, contacts, n, e) if legs_method else None
     unreachable = 0
@@ -200,13 +204,14 @@ def cleanup_stream(
                     r, q = r.copy(), q.copy()
                     t = t if t is None or mover is None else t.copy()
                     solve(c, r, q, t)
-                _write(writer, run, after_cols, c["a"], r, q, t)
+                _write(writer, run, (after_cols, figures), c["a"], r, q, t, c["fig"])
                 c["done"] = True
                 # the chunks no window still to come reaches
                 kept[:] = [k for k in kept if k["b"] > c["b"] - margin]
 
         for a, r, q, t, p, w in again():
             c = {"a": a, "b": a + len(q), "r": r, "q": q, "t": t, "done": False}
+            c["fig"] = figures.pick(w, p)  # the input's columns the legs' figures read
             if pins:  # what the leg solve reads (nothing is solved without pins)
                 c.update({f"p{bone}": p[:, bone].copy() for bone in near})
                 c.update({f"w{bone}": w[:, bone].copy() for bone in turned})
@@ -218,10 +223,11 @@ def cleanup_stream(
     compiled = int(compilations() > before_compiles)
     after_pos = BoneColumns(n, nb, after_cols)
     r = held(sk, None, after_pos, contacts, pins, before, up, tol, compiled, unreachable)
-    return sunk(r, sk, positions, after_pos, contacts, up)
+    r = sunk(r, sk, positions, after_pos, contacts, up)
+    return dataclasses.replace(r, legs=figures.figures())
 
 
-def _edit_stream(edits, chunks, path, sk, run, after_cols, source=None) -> None:
+def _edit_stream(edits, chunks, path, sk, run, keep, source=None) -> None:
     """`method="edit"` of a streamed clip: each window edited once the chunks `(a, root,
     rotations, translations, ...)` reach its end, cross-faded with the output held back from
     the window before, and the frames before the next window's start written (with their FK
@@ -240,13 +246,16 @@ def _edit_stream(edits, chunks, path, sk, run, after_cols, source=None) -> None:
                 return
             r, q = out[1][: upto - base], out[2][: upto - base]
             t = None if kept[0]["t"] is None else _span(kept, base, upto, "t")
-            _write(writer, run, after_cols, base, r, q, t)
+            before = (_span(kept, base, upto, "fr"), _span(kept, base, upto, "fp"))
+            _write(writer, run, keep, base, r, q, t, before)
             out[:] = [upto, out[1][upto - base :], out[2][upto - base :]]
             kept[:] = [c for c in kept if c["b"] > upto]
 
         windows = edits.windows()
-        for a, r, q, t, *_ in chunks:
-            kept.append({"a": a, "b": a + len(q), "r": r, "q": q, "t": t})
+        _, figures = keep
+        for a, r, q, t, p, w in chunks:
+            fr, fp = figures.pick(w, p)
+            kept.append({"a": a, "b": a + len(q), "r": r, "q": q, "t": t, "fr": fr, "fp": fp})
             while windows and windows[0][1] <= a + len(q):
                 s, stop = windows.pop(0)
                 pose = Pose(
@@ -302,13 +311,17 @@ def _span(kept: list[dict], a: int, b: int, key: str):
     return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
-def _write(writer, run, after_cols: dict, a: int, r, q, t) -> None:
-    """Frames `a..` (root `r`, rotations `q`, translations `t`) written, and the contact
-    bones' positions after them kept for the skate after."""
+def _write(writer, run, keep, a: int, r, q, t, before) -> None:
+    """Frames `a..` (root `r`, rotations `q`, translations `t`) written, and what `keep`
+    holds of them, `(columns, figures)`: the contact bones' positions after them (for the
+    skate after) and the legs' `LimbStream`, given these frames of the input (`before`, its
+    `pick`ed columns) and of the output."""
     writer.write(Pose(r, q, t))
-    p, _ = run(as_float32(q), as_float32(r), as_float32(t), False)
+    p, w = run(as_float32(q), as_float32(r), as_float32(t), True)
+    after_cols, figures = keep
     for bone, col in after_cols.items():
         col[a : a + len(q)] = p[:, bone]
+    figures.add(before, figures.pick(w, p))
 
 
 class _Length:

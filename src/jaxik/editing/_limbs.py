@@ -25,7 +25,13 @@ For each limb `(upper, lower, end)` (shoulder, elbow, wrist; hip, knee, ankle):
   limb bends): `flips` counts the frames where the edited limb is bent backwards past
   `FLIP_ANGLE` and the input is not (its middle joint went through straight and the input's
   did not), or forwards past it where the input is clearly bent backwards (on the bend's
-  sine: a limb folded right up is neither).
+  sine: a limb folded right up is neither). How far backwards an input bend is still
+  straight (noise about its hinge) depends on how much of a hinge the limb is: `FLIP_ANGLE`
+  times `agreement^8` (the measured hinge's agreement, weighted as the limb solve's `trust`
+  weights it), so a knee whose every frame bends in one plane has the whole band, and a limb
+  whose input bends both ways (a rig's knee that is no hinge) keeps the side its input is on,
+  however slightly; where such an input goes through straight itself and the edit's limb
+  is bent, the edit's goes through with it, which its speed shows.
 """
 
 from __future__ import annotations
@@ -36,9 +42,17 @@ from collections.abc import Sequence
 import numpy as np
 
 from .. import _npquat as nq
-from ..solvers._wholebody import mean_hinge
+from ..solvers._wholebody import measured_hinge
 
-__all__ = ["LimbFigure", "LimbFigures", "limb_figures", "bend_angles", "path_phases", "FLIP_ANGLE"]
+__all__ = [
+    "LimbFigure",
+    "LimbFigures",
+    "LimbStream",
+    "limb_figures",
+    "bend_angles",
+    "path_phases",
+    "FLIP_ANGLE",
+]
 
 FLIP_ANGLE = np.radians(5.0)  # a bend the other way smaller than this is noise around straight
 SPEED_FLOOR = 1e-4  # radians per frame: slower than this is still
@@ -168,7 +182,9 @@ def _one(skeleton, before, after, frames: np.ndarray, limb, floor: float) -> Lim
     parents = skeleton.parents
     rb, pb = before
     ra, pa = after
-    hinge = mean_hinge(rb, pb, limb)
+    measured = measured_hinge(rb, pb, limb)
+    size = np.linalg.norm(measured)
+    hinge = measured / size if size > 0 else measured
     rb, pb, ra, pa = rb[frames], pb[frames], ra[frames], pa[frames]
 
     def fastest(rot):
@@ -186,7 +202,8 @@ def _one(skeleton, before, after, frames: np.ndarray, limb, floor: float) -> Lim
     demand = 0.0
     if len(frames) > 1:
         demand = float(np.max(_speed(turn) + np.abs(np.diff(bend_change))))
-    flipped = _flipped(bend_angles(rb, pb, limb, hinge), bend_angles(ra, pa, limb, hinge))
+    band = FLIP_ANGLE * min(1.0, size) ** 8
+    flipped = _flipped(bend_angles(rb, pb, limb, hinge), bend_angles(ra, pa, limb, hinge), band)
     d = pa[:, m] - pb[:, m]
     big = float(np.linalg.norm(d, axis=-1).max(initial=0.0))
     names = tuple(skeleton.names[j] for j in limb)
@@ -202,15 +219,16 @@ def _one(skeleton, before, after, frames: np.ndarray, limb, floor: float) -> Lim
     )
 
 
-def _flipped(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+def _flipped(before: np.ndarray, after: np.ndarray, band: float = FLIP_ANGLE) -> np.ndarray:
     """Frames where `after` bends the other way from `before` (signed bends about the hinge):
-    backwards past `FLIP_ANGLE` where the input is not, or forwards past it where the input is
-    clearly backwards (past four times it). Measured on the bend's sine, so that a limb folded
-    right up, whose plane is as undefined as a straight one's, is not taken as backwards; a
-    knee locked a little past straight in the input that bends forwards is not counted
-    either: that is the way it bends."""
+    backwards past `FLIP_ANGLE` where the input is not (bent backwards by no more than `band`,
+    what counts as straight for this limb), or forwards past it where the input is clearly
+    backwards (past four times it). Measured on the bend's sine, so that a limb folded right
+    up, whose plane is as undefined as a straight one's, is not taken as backwards; a knee
+    locked a little past straight in the input that bends forwards is not counted either:
+    that is the way it bends."""
     sb, sa, lim = np.sin(before), np.sin(after), np.sin(FLIP_ANGLE)
-    return ((sa < -lim) & (sb >= -lim)) | ((sb < -np.sin(4.0 * FLIP_ANGLE)) & (sa > lim))
+    return ((sa < -lim) & (sb >= -np.sin(band))) | ((sb < -np.sin(4.0 * FLIP_ANGLE)) & (sa > lim))
 
 
 def _pair(world) -> tuple[np.ndarray, np.ndarray]:
@@ -257,3 +275,128 @@ def limb_figures(
     chains = [limb_chain(skeleton, limb) for limb in limbs]
     before, after = _pair(before_world), _pair(after_world)
     return LimbFigures(tuple(_one(skeleton, before, after, frames, c, floor) for c in chains))
+
+
+class LimbStream:
+    """`limb_figures` of limbs over a whole clip, a block of frames at a time, keeping a few
+    numbers per limb (not the clip's frames): what a streamed clip measures its limbs with.
+
+    `pick(rotations, positions)` takes from a block of world transforms of the whole rig the
+    columns the figures read. Give every block of the input to `add_input` first (the hinge
+    is measured on the whole input), then every block of input and edited motion, in frame
+    order, to `add`. `figures()` gives each limb's speed, input speed, demand and flips as
+    `limb_figures` over the clip does (to rounding: the hinge's sums are taken per block);
+    its out-and-back phases are not measured (0): over a clip of many edits they count the
+    edits, not whether each is one bump. `displacement` is the middle joint's largest.
+    """
+
+    def __init__(self, skeleton, limbs: Sequence[Sequence[str | int]]):
+        from ..solvers._limb import limb_chain
+
+        parents = skeleton.parents
+        self.limbs = [limb_chain(skeleton, limb) for limb in limbs]
+        self.names = [tuple(skeleton.names[j] for j in c) for c in self.limbs]
+        rot = {b for u, m, _ in self.limbs for b in (u, m)}
+        rot |= {parents[u] for u, *_ in self.limbs if parents[u] >= 0}
+        self._rot = sorted(rot)
+        self._pos = sorted({b for c in self.limbs for b in c})
+        r, p = {b: k for k, b in enumerate(self._rot)}, {b: k for k, b in enumerate(self._pos)}
+        # per limb: columns of the upper's parent (-1: the world), upper, lower; upper, lower, end
+        self._at = [(r.get(parents[u], -1), r[u], r[m], p[u], p[m], p[e]) for u, m, e in self.limbs]
+        k = len(self.limbs)
+        self._sum, self._total, self._scale = np.zeros((k, 3)), np.zeros(k), np.zeros(k)
+        self._speed, self._speed_input = np.zeros(k), np.zeros(k)
+        self._demand, self._flips, self._big = np.zeros(k), np.zeros(k, np.int64), np.zeros(k)
+        self._last: list | None = None  # per limb, the previous frame's values
+        self._hinges: list | None = None
+
+    def pick(self, rotations, positions) -> tuple[np.ndarray, np.ndarray]:
+        """The columns of world `rotations (frames, bones, 4)` and `positions (frames, bones,
+        3)` the figures read, float64."""
+        return (
+            np.asarray(np.asarray(rotations)[:, self._rot], np.float64),
+            np.asarray(np.asarray(positions)[:, self._pos], np.float64),
+        )
+
+    def add_input(self, picked) -> None:
+        """A block of the input (`pick`ed) for the hinge: `measured_hinge`'s sums."""
+        rot, pos = picked
+        for k, (_, u, _, pu, pm, pe) in enumerate(self._at):
+            a, b = pos[:, pm] - pos[:, pu], pos[:, pe] - pos[:, pm]
+            c = nq.rotate(nq.conjugate(rot[:, u]), np.cross(a, b))
+            self._sum[k] += c.sum(axis=0)
+            self._total[k] += float(np.linalg.norm(c, axis=-1).sum())
+            size = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
+            self._scale[k] = max(self._scale[k], float(size.max(initial=0.0)))
+
+    def _hinge(self, k: int) -> tuple[np.ndarray, float]:
+        s, total = self._sum[k], self._total[k]
+        if not np.linalg.norm(s) > 1e-9 * max(self._scale[k], 1e-30):
+            return np.zeros(3), 0.0
+        measured = s / total
+        size = float(np.linalg.norm(measured))
+        return measured / size, size
+
+    def add(self, before, after) -> None:
+        """The next block of frames of the input and the edited motion (`pick`ed)."""
+        if self._hinges is None:
+            self._hinges = [self._hinge(k) for k in range(len(self.limbs))]
+        last = self._last or [None] * len(self.limbs)
+        rb, pb = before
+        ra, pa = after
+        for k, (par, u, m, pu, pm, pe) in enumerate(self._at):
+            hinge, size = self._hinges[k]
+            ident = np.tile(nq.IDENTITY, (len(rb), 1))
+
+            def local(rot, par=par, u=u, m=m, ident=ident):
+                parent = ident if par < 0 else rot[:, par]
+                up = nq.multiply(nq.conjugate(parent), rot[:, u])
+                return up, nq.multiply(nq.conjugate(rot[:, u]), rot[:, m]), parent
+
+            def bend(rot, pos, u=u, pu=pu, pm=pm, pe=pe, hinge=hinge):
+                both = (pu, pm, pe)
+                return bend_angles(rot[:, [u] * 3], pos[:, both], (0, 1, 2), hinge)
+
+            ub, mb, parent_b = local(rb)
+            ua, ma, parent_a = local(ra)
+
+            def aim(parent, pos, pu=pu, pe=pe):
+                return nq.rotate(nq.conjugate(parent), _unit(pos[:, pe] - pos[:, pu]))
+
+            turn = nq.arc(aim(parent_b, pb), aim(parent_a, pa))
+            bend_b, bend_a = bend(rb, pb), bend(ra, pa)
+            change = np.abs(bend_a) - np.abs(bend_b)
+            here = (ub, mb, ua, ma, turn, change)
+            if last[k] is not None:  # the step from the block before into this one
+                here = tuple(
+                    np.concatenate([x[-1:], y]) for x, y in zip(last[k], here, strict=True)
+                )
+            ub, mb, ua, ma, turn, change = here
+            if len(turn) > 1:
+                self._speed[k] = max(self._speed[k], _speed(ua).max(), _speed(ma).max())
+                self._speed_input[k] = max(self._speed_input[k], _speed(ub).max(), _speed(mb).max())
+                step = _speed(turn) + np.abs(np.diff(change))
+                self._demand[k] = max(self._demand[k], float(step.max()))
+            band = FLIP_ANGLE * min(1.0, size) ** 8
+            self._flips[k] += int(_flipped(bend_b, bend_a, band).sum())
+            d = np.linalg.norm(pa[:, pm] - pb[:, pm], axis=-1)
+            self._big[k] = max(self._big[k], float(d.max(initial=0.0)))
+            last[k] = tuple(x[-1:] for x in here)
+        self._last = last
+
+    def figures(self) -> LimbFigures:
+        return LimbFigures(
+            tuple(
+                LimbFigure(
+                    self.names[k],  # type: ignore[arg-type]
+                    float(self._speed[k]),
+                    float(self._speed_input[k]),
+                    float(self._demand[k]),
+                    0,
+                    int(self._flips[k]),
+                    float(self._big[k]),
+                    0,
+                )
+                for k in range(len(self.limbs))
+            )
+        )
