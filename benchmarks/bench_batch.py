@@ -1,14 +1,16 @@
 """`jaxik batch fk` end to end (read, FK, write) on a synthetic library cut from the shared BVH
 files, against the same work done clip by clip with the single-file API, in the same run.
 
-Run: `python -m benchmarks.bench_batch [--clips 200] [--min-frames 600] [--max-frames 6000]`.
+Run: `python -m benchmarks.bench_batch [--clips 200] [--min-frames 600] [--max-frames 6000]`
+(the issue's library of short clips: `--min-frames 100 --max-frames 300`).
 The library (clips of random length, tiled from the CMU, Rigify and zombie takes, three rigs)
 is written once to a temporary folder (`--joints22`: from the CMU take reduced to LAFAN1's 22
 joints, the issue's "22-joint clips", about 680 bytes a frame). Prints frames/s and MB/s for
 the clip-by-clip baseline (each new clip length compiles again) and `batch fk` with 1 and
-with 2 processes: without a compilation cache, as the command line's first run has it (an
-empty cache, which the run's processes share) and with the programs cached; and the
-compilations.
+with 2 processes, and a plain numpy script (`benchmarks/numpy_fk.py`: parse, FK and `.npz`
+per file, what a user writes instead): without a compilation cache, as the command line's
+first run has it (an empty cache, which the run's processes share) and with the programs
+cached; and the compilations.
 
 `--cleanup N` (N clips of `--cleanup-min`..`--cleanup-max` frames, a library of its own) also
 times `batch cleanup` end to end (read, contacts, the holds, write BVH): the default leg solve
@@ -42,6 +44,8 @@ import numpy as np
 from jaxik import batch
 from jaxik.io import load_bvh, save_bvh
 from jaxik.pose import Motion
+
+from . import numpy_fk
 
 ROOT = Path(__file__).resolve().parents[1]
 BVH = ROOT.parent / "shared" / "data" / "bvh"
@@ -338,7 +342,13 @@ def bench_fk(tmp: Path, args, figures: dict) -> None:
         f"clip by clip: {base_s:.1f} s, {frames / base_s:,.0f} frames/s, "
         f"{base_compiles} XLA compilations"
     )
-    figures.update(clips=args.clips, frames=frames, bytes=size, baseline_s=base_s)
+    numpy_s, numpy_frames = numpy_fk.main(lib, tmp / "numpy")
+    assert numpy_frames == frames
+    print(
+        f"numpy script (parse + FK + .npz per file): {numpy_s:.2f} s, "
+        f"{frames / numpy_s:,.0f} frames/s"
+    )
+    figures.update(clips=args.clips, frames=frames, bytes=size, baseline_s=base_s, numpy_s=numpy_s)
     cache = tmp / "jax-cache"
     for label, cached in (("no cache", None), ("first run", "empty"), ("programs cached", "full")):
         for jobs in (1, 2):
@@ -352,7 +362,8 @@ def bench_fk(tmp: Path, args, figures: dict) -> None:
             print(
                 f"batch fk, {label}, {jobs} process{'es' if jobs > 1 else ''}: {secs:.1f} s, "
                 f"{n / secs:,.0f} frames/s, {size / secs / 1e6:.0f} MB/s "
-                f"({base_s / secs:.2f}x clip by clip), {programs} FK programs, {compiles} XLA "
+                f"({base_s / secs:.2f}x clip by clip, {numpy_s / secs:.2f}x the numpy script), "
+                f"{programs} FK programs, {compiles} XLA "
                 "compilations"
             )
             figures[f"{label} jobs{jobs}_s"] = secs

@@ -72,7 +72,9 @@ def test_positions_equal_fk_of_each_clip(library, first_run):
         with np.load(out / (rel + ".npz")) as z:
             got = z["positions"]
             assert list(z["bones"]) == list(sk.names)
-            assert float(z["fps"]) == pytest.approx(m.fps)
+            # the rate the file's rounded frame time stands for, and as read
+            assert float(z["fps_as_read"]) == pytest.approx(m.fps)
+            assert float(z["fps"]) == round(m.fps) == pytest.approx(m.fps, rel=1e-4)
         assert got.shape == (n, sk.num_bones, 3) and got.dtype == np.float32
         scale = np.ptp(want, axis=(0, 1)).max()
         np.testing.assert_allclose(got, want, rtol=0, atol=2e-6 * scale, err_msg=rel)
@@ -197,10 +199,13 @@ def test_two_hosts_through_jax_distributed_write_what_one_process_does(
         for k in range(2)
     ]  # fmt: skip
     results = [p.communicate(timeout=300) for p in procs]
-    # exit 1: each share names its failed clip only if the bad file is in it
-    codes = sorted(p.returncode for p in procs)
-    assert codes == [0, 1], results
-    assert sum("failed: broken.bvh" in o for o, _ in results) == 1
+    # process 0 prints the whole job's summary and exits 1 for the bad file wherever it was
+    # done; process 1 its own share's
+    assert procs[0].returncode == 1, results
+    whole = results[0][0]
+    assert f"{len(lengths)} done, 1 failed" in whole and "failed: broken.bvh" in whole, whole
+    assert "2 processes" in whole
+    assert procs[1].returncode == (1 if "failed: broken.bvh" in results[1][0] else 0), results
     manifest = json.loads((hosts / "manifest.json").read_text())
     assert sorted(manifest["clips"]) == sorted([*lengths, "broken.bvh"])
     assert not list(hosts.glob("manifest-*.json"))

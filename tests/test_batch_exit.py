@@ -59,6 +59,11 @@ def test_a_cleanup_whose_legs_turn_past_their_bound_is_flagged(library, tmp_path
     assert rel == "walk.bvh" and "deg/frame" in what and "times its bound" in what
     with pytest.raises(ValueError, match="limb_excess"):
         Cleanup(limb_excess=0.0)
+    # the command line's option, strict and loose
+    args = ["batch", "cleanup", str(library), "--no-progress"]
+    strict = str(line["leg_speed_excess"] / 2)
+    assert jaxik.cli.main([*args, str(tmp_path / "cli"), "--limb-excess", strict]) == 1
+    assert jaxik.cli.main([*args, str(tmp_path / "cli2"), "--limb-excess", "1"]) == 0
 
 
 def test_a_cleanup_that_snaps_a_knee_through_straight_is_flagged(tmp_path):

@@ -45,6 +45,9 @@ class Copy:
     def load(self, clip):
         return clip.path.read_text()
 
+    def settings(self):
+        return {}  # the attributes above steer the test, not the outputs
+
     def run_clip(self, text, clip, out_dir):
         if clip.rel == self.stop_at:
             raise KeyboardInterrupt
@@ -104,9 +107,13 @@ def test_recording_a_clip_appends_one_journal_line_and_rewrites_nothing(tmp_path
 
 def test_an_interrupted_run_resumes_where_it_stopped(tmp_path, library):
     out = tmp_path / "out"
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(KeyboardInterrupt) as stopped:
         batch.run(Copy(stop_at="c05.txt"), library, out)
-    assert json.loads((out / "manifest.json").read_text())["clips"] == {}  # only the journal
+    # the stop saves what was done, not complete, and says so in its summary
+    saved = json.loads((out / "manifest.json").read_text())
+    assert sorted(saved["clips"]) == [f"c{k:02d}.txt" for k in range(5)] and not saved["complete"]
+    assert not (out / "manifest.journal").exists()
+    assert stopped.value.summary.done == 5 and stopped.value.exit_status == 130
     job = Copy()
     summary = batch.run(job, library, out, resume=True)
     assert summary.skipped == 5 and summary.done == 7

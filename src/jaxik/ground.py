@@ -98,9 +98,29 @@ def _positions(skeleton: Skeleton, motion: Motion, given: np.ndarray | None) -> 
     return np.asarray(jax.jit(fk)(skeleton, pose).positions, dtype=np.float64)
 
 
+# `_feet_and_head` per rig (its names, parents and rest pose): a library's clips of one rig
+# each load their own `Skeleton`, and guessing the limbs costs more than the rest of the
+# estimate on a short clip
+_RIGS: dict = {}
+
+
 def _feet_and_head(skeleton: Skeleton) -> tuple[list[int], int, list[int]] | None:
     """Foot bones (leg ends), the head (the bone farthest from the root outside the limbs) and
     the legs' top joints (hips), foot for foot."""
+    key = (
+        tuple(skeleton.names),
+        tuple(skeleton.parents),
+        np.asarray(skeleton.offsets, np.float64).tobytes(),
+        np.asarray(skeleton.rest_rotations, np.float64).tobytes(),
+    )
+    if key not in _RIGS:
+        if len(_RIGS) >= 64:
+            _RIGS.pop(next(iter(_RIGS)))
+        _RIGS[key] = _find_feet_and_head(skeleton)
+    return _RIGS[key]
+
+
+def _find_feet_and_head(skeleton: Skeleton) -> tuple[list[int], int, list[int]] | None:
     from .solvers import guess_limbs
 
     try:

@@ -48,7 +48,7 @@ from ..ground import estimate_up
 from ..pose import Motion, Pose
 from ..rootframe import moving_root
 from ._engine import Outcome, compilations
-from ._fk import chunked_animations, fk_frames, open_chunks
+from ._fk import UP_FRAMES, chunked_animations, fk_frames, open_chunks
 from ._legs import hold_plants, leg_figures
 from ._library import Clip, output_name
 from ._plants import contact_miss, foot_skate, plant_pins, sunk
@@ -78,7 +78,6 @@ TOL = 5e-4
 LIMB_EXCESS = 1.0
 METHODS = ("legs", "edit")
 CHUNK = 4096  # frames per read of a streamed clip (and per FK call)
-UP_FRAMES = 2000  # frames the up axis and height are estimated from (ground.estimate_up's cap)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,6 +16,7 @@ import contextlib
 import functools
 import io
 import itertools
+import math
 import shutil
 import tempfile
 import zipfile
@@ -27,13 +28,14 @@ from .._atomic import atomic_file, atomic_write
 from ..io.bvh import BVHChunks, iter_bvh
 from ..io.gltf import GltfChunks, iter_gltf
 from ..io.ikf import IKFChunks, iter_ikf
-from ..pose import Pose
+from ..pose import Motion, Pose
 from ._engine import Outcome
 from ._library import Clip, output_name
 
 __all__ = ["FK", "fk_frames"]
 
 CHUNK = 4096
+UP_FRAMES = 2000  # frames the up axis and height are estimated from (ground.estimate_up's cap)
 SHORT = 512  # clips up to this many frames run in one chunk of this size
 # FK calls of up to this many frames run as one chunk, longer ones scanned in chunks of it.
 # Measured (best of three, 2-core CPU): as one chunk, 4,096 frames run at 1.4-1.7 M frames/s
@@ -255,6 +257,86 @@ def chunked_animations(source, where: str) -> dict | None:
     return found
 
 
+def exact_fps(fps: float) -> float:
+    """The frame rate a file's rate stands for: `fps` is `1 / frame time` of a frame time
+    written with a few decimals (BVH's `Frame Time: 0.0333333`); where a whole number of
+    frames a second, or an NTSC rate (`k * 1000 / 1001`), is within the rounding of those
+    decimals (half a unit of the last one), that rate; else `fps` as it is. The decimals are
+    the fewest that give the frame time back, which is what the file wrote less any trailing
+    zeros (a coarser rounding, so the test only widens)."""
+    if not (math.isfinite(fps) and fps > 0):
+        return fps
+    dt = 1.0 / fps
+    # the decimals of the frame time as written (1 / fps may differ from it in the last bit)
+    places = next((k for k in range(1, 13) if abs(round(dt, k) - dt) <= 1e-12 * dt), None)
+    if places is None:
+        return fps
+    half = 0.5 * 10.0**-places
+    lo, hi = 1.0 / (dt + half), 1.0 / max(dt - half, 1e-300)
+    near = round(fps)
+    for rate in (float(near), round(fps * 1.001) * 1000.0 / 1001.0):
+        if rate > 0 and lo <= rate <= hi:
+            return rate
+    return fps
+
+
+def describe(skeleton, spread: Motion, positions, fps: float, clip: Clip, units: str) -> dict:
+    """What an output `.npz` says about where it came from: `source` (the input's path in the
+    library) and `source_sha256` (of the bytes read), `units` (of its positions: the source
+    format's, `"m"` for glTF, `"as in the source"` for formats that do not say), `up_axis`
+    (0-2) and `height` (standing, those units) from `ground.estimate_up` on the `spread`
+    frames and their `positions`, `end_sites` (per bone: a BVH End Site, no channels of its
+    own), `fps` (`exact_fps`) and `fps_as_read`."""
+    from ..ground import estimate_up
+
+    if spread.num_frames == 0:  # no frame to decide from: the rest pose's evidence
+        spread, positions = None, None
+    up = estimate_up(skeleton, spread, positions=positions)
+    return {
+        "source": np.asarray(clip.rel),
+        "source_sha256": np.asarray(clip.digest),
+        "units": np.asarray(units),
+        "up_axis": np.int32(up.axis),
+        "height": np.float64(up.height),
+        "end_sites": np.asarray(skeleton.end_sites, bool),
+        "fps": np.float64(exact_fps(fps)),
+        "fps_as_read": np.float64(fps),
+    }
+
+
+def _host(pose: Pose) -> tuple:
+    t = pose.translations
+    return (
+        np.asarray(pose.root_position),
+        np.asarray(pose.rotations),
+        t if t is None else np.asarray(t),
+    )
+
+
+def _rows_of(arrays, k) -> Pose:
+    """The `Pose` of frames `k` of `(root, rotations, translations or None)` arrays."""
+    root, rot, trans = arrays
+    return Pose(root[k], rot[k], None if trans is None else trans[k])
+
+
+def _joined(poses: list, fps: float) -> Motion:
+    """The `Motion` of the spread frames' poses gathered chunk by chunk (`Pose`s or arrays)."""
+    parts = [p if isinstance(p, Pose) else Pose(*p) for p in poses]
+    if not parts:
+        return Motion(Pose(np.zeros((0, 3)), np.zeros((0, 0, 4))), fps)
+    root = np.concatenate([np.asarray(p.root_position) for p in parts])
+    rot = np.concatenate([np.asarray(p.rotations) for p in parts])
+    trans = None
+    if parts[0].translations is not None:
+        trans = np.concatenate([np.asarray(p.translations) for p in parts])
+    return Motion(Pose(root, rot, trans), fps)
+
+
+def units_of(path) -> str:
+    """The unit a file format fixes for its positions (glTF: metres), or that it fixes none."""
+    return "m" if Path(path).suffix.lower() in (".gltf", ".glb") else "as in the source"
+
+
 def _npz(**arrays) -> bytes:
     buf = io.BytesIO()
     np.savez(buf, **arrays)
@@ -302,6 +384,7 @@ class FK:
         they are."""
         sk, n = clip_in.skeleton, clip_in.num_frames
         run = ChunkedFK(sk, n, self.chunk, positions_only=not self.rotations)
+        units = units_of(clip.path)
         rel = output_name(clip.rel, animation, ".npz")
         path = Path(out_dir) / rel
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -311,14 +394,23 @@ class FK:
             if spool is not None:
                 stack.enter_context(spool)
             zf = stack.enter_context(zipfile.ZipFile(f, "w", zipfile.ZIP_STORED))
+            # the up axis and height from evenly spread frames, gathered as the chunks pass
+            spread = np.linspace(0, n - 1, min(n, UP_FRAMES)).round().astype(int)
+            spread_pos = np.empty((len(spread), sk.num_bones, 3), np.float32)
+            poses: list = []
             with zf.open("positions.npy", "w", force_zip64=True) as member:
                 _npy_header(member, (n, sk.num_bones, 3), "<f4")
-                done, pending = 0, None
+                done, read, pending = 0, 0, None
                 bvh = isinstance(clip_in, BVHChunks)
                 # one chunk in flight: the next one is read while XLA computes this one
                 source = clip_in.rows() if bvh else clip_in.arrays()
                 for data in itertools.chain(source, [None]):
                     started = None
+                    if data is not None:
+                        m = len(data) if bvh else len(data[1])
+                        k = spread[(spread >= read) & (spread < read + m)] - read
+                        poses.append(clip_in.layout.arrays(data[k]) if bvh else _rows_of(data, k))
+                        read += m
                     if data is not None and bvh:
                         started = run.submit_rows(data, clip_in.layout, self.rotations)
                     elif data is not None:
@@ -329,6 +421,8 @@ class FK:
                         member.write(np.ascontiguousarray(pos, "<f4").data)
                         if spool is not None:
                             spool.write(np.ascontiguousarray(r, "<f4").data)
+                        k = np.flatnonzero((spread >= done) & (spread < done + len(pos)))
+                        spread_pos[k] = pos[spread[k] - done]
                         done += len(pos)
                     pending = started
             if done != n:  # the reader checks the row count; this guards the header's shape
@@ -336,7 +430,7 @@ class FK:
             small = {
                 "bones": np.asarray(sk.names),
                 "parents": np.asarray(sk.parents, np.int32),
-                "fps": np.float64(clip_in.fps),
+                **describe(sk, _joined(poses, clip_in.fps), spread_pos, clip_in.fps, clip, units),
             }
             for key, value in small.items():
                 with zf.open(f"{key}.npy", "w", force_zip64=True) as member:
@@ -374,11 +468,20 @@ class FK:
                 rotations=self.rotations,
                 positions_only=not self.rotations,
             )
+            spread = np.linspace(0, motion.num_frames - 1, min(motion.num_frames, UP_FRAMES))
+            spread = spread.round().astype(int)
             arrays = {
                 "positions": pos,
                 "bones": np.asarray(sk.names),
                 "parents": np.asarray(sk.parents, np.int32),
-                "fps": np.float64(motion.fps),
+                **describe(
+                    sk,
+                    Motion(_rows_of(_host(motion.pose), spread), motion.fps),
+                    pos[spread],
+                    motion.fps,
+                    clip,
+                    units_of(clip.path),
+                ),
             }
             if rot is not None:
                 arrays["rotations"] = rot

@@ -40,7 +40,7 @@ from .._atomic import atomic_file
 from ..pose import Motion, Pose
 from ..rootframe import RootFrame, moving_root
 from ._engine import Outcome, compilations
-from ._fk import fk_frames
+from ._fk import exact_fps, fk_frames
 from ._library import SUFFIXES, Clip, output_name
 from ._scratch import empty, percentile, spans, write_npy_header
 from ._targets import fill_gaps, prepare, size_of
@@ -186,7 +186,8 @@ class IKResult:
       joints matching no bone, or never seen.
     - `scale`: what the trajectories were multiplied by; `size`: the skeleton's rest extent.
     - `mismatch`: the largest relative difference between a matched segment's length in the
-      rest pose and in the scaled trajectories (median over frames).
+      rest pose and in the scaled trajectories (median over frames); 1 where the rig's
+      segment has no length (a zero-offset End Site) and the trajectories' has one.
     - `windows`: the windows solved; `compiled`: how many of them compiled.
     """
 
@@ -448,15 +449,15 @@ class Fit:
         )
 
 
-def _save_residuals(path: Path, r: IKResult) -> None:
-    """`residuals (frames, joints)` float32, `joints`, `bones`: an `.npz` written atomically,
-    the residuals a chunk at a time."""
+def _save_residuals(path: Path, r: IKResult, about: dict) -> None:
+    """`residuals (frames, joints)` float32, `joints`, `bones` and the arrays of `about`: an
+    `.npz` written atomically, the residuals a chunk at a time."""
     with atomic_file(path, "residuals") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as zf:
         with zf.open("residuals.npy", "w", force_zip64=True) as member:
             write_npy_header(member, r.residuals.shape, "<f4")
             for a, b in spans(len(r.residuals)):
                 member.write(np.ascontiguousarray(r.residuals[a:b], "<f4").data)
-        for key, value in (("joints", r.joints), ("bones", r.bones)):
+        for key, value in (("joints", r.joints), ("bones", r.bones), *about.items()):
             with zf.open(f"{key}.npy", "w") as member:
                 np.lib.format.write_array(member, np.asarray(value))
 
@@ -560,9 +561,20 @@ class IK:
                     writer.write(fit.full_pose(w.root, w.rotations))
                     residuals[w.start : w.start + len(w.residuals)] = w.residuals
             r = fit.result(None, residuals)
+            fps = fit.fps
             del fit  # the targets, before the figures
             _COMPILED[0] += r.compiled
-            _save_residuals(Path(out_dir) / res_rel, r)
+            about = {
+                "source": clip.rel,
+                # none for trajectories handed over in memory, with no file behind them
+                "source_sha256": clip.digest if Path(clip.path).exists() else "",
+                "units": "the skeleton's",
+                "scale": np.float64(r.scale),
+                "end_sites": np.asarray(sk.end_sites, bool),
+                "fps": np.float64(exact_fps(fps)),
+                "fps_as_read": np.float64(fps),
+            }
+            _save_residuals(Path(out_dir) / res_rel, r, about)
             outputs += [rel, res_rel]
             frames += traj.num_frames
             worst = r.joint_max()  # a pass over the residuals; `r.max()` is its largest

@@ -21,6 +21,9 @@ __all__ = [
     "Manifest",
     "output_name",
     "settings_digest",
+    "settings_of",
+    "settings_change",
+    "identity",
     "SUFFIXES",
 ]
 
@@ -39,26 +42,58 @@ class Clip:
     size: int
 
     @functools.cached_property
-    def digest(self) -> str:
-        """The file's SHA-256, read when first asked for: by the process that does the clip,
-        so that listing a library reads no file and the hashing is shared out with the work."""
+    def fingerprint(self) -> tuple[str, tuple]:
+        """The file's SHA-256 and its identity then (`identity`), read when first asked for:
+        by the process that does the clip, just before its job reads the file, so that
+        listing a library reads no file and the hashing is shared out with the work."""
         return _digest(self.path)
 
+    @property
+    def digest(self) -> str:
+        """The file's SHA-256 (`fingerprint`)."""
+        return self.fingerprint[0]
 
-def _digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    def changed(self) -> bool:
+        """Whether the file is no longer the one `fingerprint` hashed (replaced, rewritten or
+        removed since): what its job read may then not be what the hash says."""
+        try:
+            return identity(os.stat(self.path)) != self.fingerprint[1]
+        except OSError:
+            return True
+
+
+def identity(st: os.stat_result) -> tuple:
+    """What tells one version of a file from another without reading it: device, inode, size
+    and the modification and change times (a file replaced by a rename, or rewritten in place,
+    differs in one of them)."""
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+
+
+def _digest(path: Path) -> tuple[str, tuple]:
+    """The SHA-256 of the bytes read from `path`, with the identity of the file they were read
+    from; hashed again when the file changed while it was read."""
+    for _ in range(3):
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            before = identity(os.fstat(f.fileno()))
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+            after = identity(os.fstat(f.fileno()))
+        if before == after:
+            break
+    return h.hexdigest(), after
 
 
 def is_output_folder(folder: Path) -> bool:
     """Whether `folder` is one a batch run wrote: it holds a jaxik manifest or index (a JSON
     object naming its `job`, with its `clips`)."""
     try:
-        if (folder / "manifest.journal").is_file() or any(folder.glob("manifest-*-of-*.json")):
-            return True  # a run stopped before its manifest, or a share of one
+        if (
+            (folder / "manifest.journal").is_file()
+            or any(folder.glob("manifest-*-of-*.json"))
+            or any(folder.glob("jaxik-batch*.lock"))
+        ):
+            return True  # a run stopped before its manifest, a share of one, a run under way
     except OSError:
         return False
     for name in (MANIFEST, INDEX):
@@ -158,14 +193,39 @@ def partition(clips: Sequence[Clip], index: int, count: int) -> list[Clip]:
     return sorted(mine, key=lambda c: c.rel)
 
 
-def settings_digest(job) -> str | None:
-    """A hash of what a job's outputs depend on besides its input (`job.settings()`: options,
-    the skeleton it fits), so `--resume` redoes clips done with other settings; `None` for a
-    job without settings."""
-    if not hasattr(job, "settings"):
-        return None
-    text = json.dumps(job.settings(), sort_keys=True, default=str)
+def settings_of(job) -> dict:
+    """What a job's outputs depend on besides its input: the job's name, jaxik's version, and
+    `job.settings()` (options, the skeleton it fits) or, for a job without that method, its
+    public attributes of plain values (`FK`'s `rotations` and `chunk`)."""
+    from .._version import __version__
+
+    if hasattr(job, "settings"):
+        own = dict(job.settings())
+    else:
+        plain = (bool, int, float, str, type(None))
+        own = {
+            k: v
+            for k, v in sorted(vars(job).items())
+            if not k.startswith("_") and isinstance(v, plain)
+        }
+    return {"job": job.name, "jaxik": __version__, **own}
+
+
+def settings_digest(job) -> str:
+    """A hash of `settings_of(job)`, recorded with every clip, so `--resume` redoes clips done
+    with other settings (or another version of jaxik)."""
+    text = json.dumps(settings_of(job), sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def settings_change(old: dict | None, new: dict) -> str:
+    """The settings that differ between `old` and `new`, as `name: old -> new` (or "other
+    settings" when the old ones are not known)."""
+    if not old:
+        return "other settings"
+    keys = sorted(set(old) | set(new), key=str)
+    diff = [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in keys if old.get(k) != new.get(k)]
+    return ", ".join(diff) or "other settings"
 
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
@@ -195,7 +255,11 @@ class Manifest:
         self.journal = self.path.with_suffix(".journal")
         self.job = job
         self.entries: dict[str, dict] = {}
+        # each settings digest the entries name, with the settings themselves (`settings_of`)
+        self.settings: dict[str, dict] = {}
         self.complete = False  # a process's share says so when it has finished
+        self.summary: dict | None = None  # a finished share's summary (`Summary` fields)
+        self.held: str | None = None  # the clip a share started and has not recorded
         self._log = None
         if self.path.exists():
             try:
@@ -204,7 +268,9 @@ class Manifest:
                 data = {}  # unreadable: start over (the outputs are rewritten atomically)
             if data.get("job") == job:
                 self.entries = dict(data.get("clips", {}))
+                self.settings = dict(data.get("settings", {}))
                 self.complete = bool(data.get("complete", False))
+                self.summary = data.get("summary")
         self._replay()
 
     def _replay(self) -> None:
@@ -217,21 +283,56 @@ class Manifest:
                 rec = json.loads(line)
             except ValueError:
                 continue  # the line a crash cut short
-            if isinstance(rec, dict) and rec.get("job") == self.job and "clip" in rec:
+            if not isinstance(rec, dict) or rec.get("job") != self.job:
+                continue
+            if "clip" in rec:
                 self.entries[rec["clip"]] = rec.get("entry", {})
                 self.complete = False  # the journal postdates the last whole save
+                if rec["clip"] == self.held:
+                    self.held = None
+            elif isinstance(rec.get("start"), str):
+                self.held = rec["start"]
+            elif isinstance(rec.get("settings"), dict):
+                self.settings.update(rec["settings"])
 
     def is_done(self, clip: Clip, out_dir: Path, settings: str | None = None) -> bool:
         """True when `clip` was done from the same content with the same job settings (their
-        digest, `settings_digest`) and its outputs are all there."""
+        digest, `settings_digest`; `None`: whatever they were) and its outputs are all there."""
         e = self.entries.get(clip.rel)
         return bool(
             e
             and e.get("status") == "done"
             and e.get("digest") == clip.digest
-            and e.get("settings") == settings
+            and (settings is None or e.get("settings") == settings)
             and all((Path(out_dir) / o).exists() for o in e.get("outputs", ()))
         )
+
+    def redo_reason(self, clip: Clip, out_dir: Path, settings: str, values: dict) -> str:
+        """Why `--resume` does `clip` again (`is_done` is false), in words: not done before,
+        failed, its content or settings changed (naming them), an output missing."""
+        e = self.entries.get(clip.rel)
+        if not e:
+            return "not done before"
+        if e.get("status") != "done":
+            return "failed before"
+        if e.get("digest") != clip.digest:
+            return "content changed"
+        if e.get("settings") != settings:
+            old = self.settings.get(e.get("settings"))
+            return f"settings changed ({settings_change(old, values)})"
+        missing = [o for o in e.get("outputs", ()) if not (Path(out_dir) / o).exists()]
+        return f"output {missing[0]} missing" if missing else "done"
+
+    def note_settings(self, digest: str, values: dict) -> None:
+        """Keep the settings a digest stands for, journalled with the first clip using it."""
+        if self.settings.get(digest) != values:
+            self.settings[digest] = values
+            self._write({"job": self.job, "settings": {digest: values}})
+
+    def begin(self, rel: str) -> None:
+        """Journal that this share starts `rel`: if it dies, the run can say which clip it
+        held (`held`)."""
+        self._write({"job": self.job, "start": rel})
 
     def record(self, clip: Clip, **entry) -> None:
         """Add `clip`'s entry, appended to the journal at once."""
@@ -240,24 +341,30 @@ class Manifest:
     def keep(self, rel: str, entry: dict) -> None:
         """Add an entry as it stands (one an earlier run recorded), journalled like `record`."""
         self.entries[rel] = entry
+        self._write({"job": self.job, "clip": rel, "entry": entry})
+
+    def _write(self, record: dict) -> None:
         if self._log is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._log = open(self.journal, "ab")  # noqa: SIM115 - closed by save()
-        line = json.dumps({"job": self.job, "clip": rel, "entry": entry}) + "\n"
-        self._log.write(line.encode())
+        self._log.write((json.dumps(record) + "\n").encode())
         self._log.flush()
 
     def merge(self, others: Iterable[Manifest]) -> None:
         for m in others:
             self.entries.update(m.entries)
+            self.settings.update(m.settings)
 
     def save(self) -> None:
         """Write the whole manifest atomically, then drop the journal it now holds."""
         data = {
             "job": self.job,
             "complete": self.complete,
+            "settings": self.settings,
             "clips": dict(sorted(self.entries.items())),
         }
+        if self.summary is not None:
+            data["summary"] = self.summary
         self.path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write(self.path, json.dumps(data, indent=1).encode(), "manifest")
         if self._log is not None:

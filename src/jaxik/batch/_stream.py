@@ -14,7 +14,6 @@ from ._cleanup import (
     EASE,
     OVERLAP,
     TOL,
-    UP_FRAMES,
     WINDOW,
     WindowEdits,
     apply_legs,
@@ -30,7 +29,7 @@ from ._cleanup import (
     untouched,
 )
 from ._engine import compilations
-from ._fk import ChunkedFK, as_float32
+from ._fk import UP_FRAMES, ChunkedFK, as_float32
 from ._legs import BoneColumns, Holds, hold_plants, leg_chains, leg_stats, leg_stream
 
 __all__ = ["cleanup_stream"]

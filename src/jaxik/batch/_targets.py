@@ -117,6 +117,12 @@ def prepare(skeleton, positions, columns, bones, scale, source, scratch=None) ->
     mismatch = (
         float(np.max(np.abs(factor * traj_len[use] / rest_len[use] - 1.0))) if use.any() else 0.0
     )
+    # a segment the rig has of no length (an End Site on its parent) that the trajectories
+    # give one: as far apart as lengths can be, `|rig - trajectory| / max(rig, trajectory)`
+    with np.errstate(invalid="ignore"):
+        none = (rest_len <= 1e-6 * size) & (factor * traj_len > 1e-6 * size)
+    if none.any():
+        mismatch = max(mismatch, 1.0)
     for s, e in spans(n):
         t[s:e] *= factor
     fill_gaps(skeleton, bones, t, valid, seen)

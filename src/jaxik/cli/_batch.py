@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -55,6 +56,16 @@ def _common_options(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="print what would run and what would be skipped, and why; write nothing",
     )
+    p.add_argument(
+        "--report",
+        metavar="FILE.json",
+        help="write a JSON report: the run, and every clip with its status, figures, messages",
+    )
+    p.add_argument(
+        "--junit",
+        metavar="FILE.xml",
+        help="write the run as JUnit XML (one test case per clip) for CI systems",
+    )
     g = p.add_argument_group(
         "several hosts (jax.distributed; the output folder must be shared between them)"
     )
@@ -67,6 +78,14 @@ def _common_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
     g.add_argument("--num-processes", type=int, help="processes in the job")
     g.add_argument("--process-id", type=int, help="this process's id, 0 .. N-1")
+    g.add_argument(
+        "--peer-timeout",
+        type=float,
+        default=120.0,
+        metavar="SECONDS",
+        help="process 0 takes a process whose share has not changed for this long for dead, "
+        "and writes the index of what is done (default 120)",
+    )
 
 
 def _add_batch(p: argparse.ArgumentParser) -> None:
@@ -115,6 +134,15 @@ def _add_batch(p: argparse.ArgumentParser) -> None:
         default=5e-4,
         metavar="HEIGHTS",
         help="how close a held bone must come to its point, in standing heights (default 0.0005)",
+    )
+    cl.add_argument(
+        "--limb-excess",
+        type=float,
+        default=1.0,
+        metavar="RATIO",
+        help="flag a clip whose hip or knee turns faster than this many times its bound, twice "
+        "the input's fastest plus what the plants ask (default 1); a knee bent through straight "
+        "where the input's is not is always flagged",
     )
     cl.add_argument(
         "--window",
@@ -185,6 +213,7 @@ def _add_batch(p: argparse.ArgumentParser) -> None:
 
 def _run_batch(args: argparse.Namespace) -> int:
     from .. import batch
+    from ..batch import printable, timestamp
 
     src, out = Path(args.input), Path(args.output)
     if not src.is_dir():
@@ -205,6 +234,7 @@ def _run_batch(args: argparse.Namespace) -> int:
                 ik_steps=args.ik_steps,
                 method=args.method,
                 chunk=args.chunk,
+                limb_excess=args.limb_excess,
             )
         except ValueError as e:
             raise CLIError(str(e)) from None
@@ -213,16 +243,24 @@ def _run_batch(args: argparse.Namespace) -> int:
     else:  # pragma: no cover - argparse only offers the jobs above
         raise CLIError(f"unknown job {args.job!r}")
     select = {"include": args.include, "exclude": args.exclude}
+    # a file name that is not UTF-8 is printed escaped, never the end of the run
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(AttributeError, ValueError):
+            stream.reconfigure(errors="backslashreplace")
     if args.dry_run:
         try:
             planned = batch.plan(job, src, out, resume=args.resume, **select)
         except ValueError as e:
             raise CLIError(str(e)) from None
         for rel, what in planned:
-            print(f"{rel}: {what}")
-        runs = sum(what == "run" for _, what in planned)
+            print(printable(f"{rel}: {what}"))
+        runs = sum(what.startswith("run") for _, what in planned)
         print(f"dry run: {runs} of {len(planned)} clips would run; nothing written")
         return 0
+    if not args.peer_timeout > 0:
+        raise CLIError(
+            f"--peer-timeout must be a positive number of seconds, got {args.peer_timeout}"
+        )
     progress = not args.no_progress and sys.stderr.isatty()
     process = None
     named = (args.coordinator, args.num_processes, args.process_id)
@@ -230,18 +268,37 @@ def _run_batch(args: argparse.Namespace) -> int:
         if args.jobs != 1:
             raise CLIError("--jobs and --distributed do not combine: start one process per share")
         process = batch.distributed(*named)
-    summary = batch.run(
-        job,
-        src,
-        out,
-        resume=args.resume,
-        jobs=args.jobs,
-        progress=progress,
-        process=process,
-        **select,
-    )
-    print(summary.text())
-    return 0 if summary.ok else 1
+    stamped = not sys.stdout.isatty()  # a log file, where each line says when
+
+    def say(text: str, stream=None) -> None:
+        for line in printable(text).splitlines():
+            print(f"{timestamp()} {line}" if stamped else line, file=stream or sys.stdout)
+        (stream or sys.stdout).flush()
+
+    try:
+        summary = batch.run(
+            job,
+            src,
+            out,
+            resume=args.resume,
+            jobs=args.jobs,
+            progress=progress,
+            process=process,
+            log=lambda text: say(f"jaxik batch: {text}", sys.stderr),
+            peer_timeout=args.peer_timeout,
+            **select,
+        )
+        status = 0 if summary.ok else 1
+    except batch.Stopped as e:
+        if e.summary is None:  # stopped before the first clip: nothing to sum up
+            say(f"jaxik batch: {e} before any clip was done", sys.stderr)
+            return e.exit_status
+        summary, status = e.summary, e.exit_status
+    say(summary.text())
+    for path, write in ((args.report, batch.write_report), (args.junit, batch.write_junit)):
+        if path:
+            write(summary, path)
+    return status
 
 
 def _ik_job(args: argparse.Namespace):

@@ -1,0 +1,340 @@
+"""One process's share of a batch run: its clips done one by one (or skipped, done before),
+each failure caught and named, each clip hashed as its job reads it, recorded in the share's
+manifest as it finishes; and what a run reports (`Outcome` per clip, `Summary` per run).
+
+A job is an object with a `name`, `run_clip(data, clip, out_dir) -> Outcome` and
+optionally `programs()` (how many of its own programs this process has compiled),
+`suffixes` (the files it reads; default `.bvh .ikf .gltf .glb`), `load(clip)` (what
+`run_clip` receives; default the clip's `jaxik.io.load_character`) and `settings()` (what
+its outputs depend on besides the input: a resumed run redoes clips done with others).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import signal
+import time
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+
+from ._control import Stopped, printable
+from ._library import MANIFEST, Clip, Manifest, settings_digest, settings_of
+
+__all__ = ["Outcome", "Summary", "compilations", "run_share", "share_name"]
+
+
+@dataclasses.dataclass
+class Outcome:
+    """What a job did with one clip: files written (relative to the output folder), frames
+    processed, and figures for the summary (summed over clips, e.g. skate before/after)."""
+
+    outputs: list[str]
+    frames: int
+    metrics: dict[str, float] = dataclasses.field(default_factory=dict)
+    info: dict = dataclasses.field(default_factory=dict)  # kept in the manifest and index
+    # what falls short of the job's quality thresholds (an edit that did not converge, frames
+    # off their targets): the outputs are written, but the run exits non-zero
+    problems: list[str] = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass
+class Summary:
+    """The end of a run: clips done, failed (path and message) and skipped, frames, seconds,
+    compilations, and the jobs' figures (summed over clips; those named `max ...` take the
+    largest). `flagged`: clips done whose results fall short of the job's thresholds (path
+    and what), written but counted against the run, as failures are (`ok`).
+
+    `clips` has one record per clip of the run (`clip`, `status`: done, short, failed,
+    skipped, abandoned or not run; `frames`, `seconds`, `figures`, `messages`, `outputs`):
+    what `--report` and `--junit` list. `notes`: what the run did besides the clips (a stale
+    lock taken over, leftovers removed, a process that died and of what). `stopped`: the
+    signal that stopped the run, `None` when it ran to the end."""
+
+    job: str
+    done: int = 0
+    failed: list[tuple[str, str]] = dataclasses.field(default_factory=list)
+    skipped: int = 0
+    frames: int = 0
+    seconds: float = 0.0
+    compilations: int = 0
+    programs: int = 0
+    processes: int = 1
+    metrics: dict[str, float] = dataclasses.field(default_factory=dict)
+    flagged: list[tuple[str, str]] = dataclasses.field(default_factory=list)
+    clips: list[dict] = dataclasses.field(default_factory=list)
+    notes: list[str] = dataclasses.field(default_factory=list)
+    stopped: int | None = None
+
+    @property
+    def ok(self) -> bool:
+        """No clip failed, fell short or was left undone and the run was not stopped: what its
+        exit status says."""
+        undone = any(c["status"] in ("abandoned", "not run") for c in self.clips)
+        return not self.failed and not self.flagged and self.stopped is None and not undone
+
+    def merge(self, other: Summary) -> None:
+        self.done += other.done
+        self.failed += other.failed
+        self.flagged += other.flagged
+        self.skipped += other.skipped
+        self.frames += other.frames
+        self.compilations += other.compilations
+        self.programs += other.programs
+        self.clips += other.clips
+        self.notes += [n for n in other.notes if n not in self.notes]
+        for k, v in other.metrics.items():
+            if k in self.metrics and k.startswith("max "):
+                self.metrics[k] = max(self.metrics[k], v)
+            else:
+                self.metrics[k] = self.metrics.get(k, 0.0) + v
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+    def text(self) -> str:
+        """The summary as lines of text; file names that are not UTF-8 are escaped
+        (`printable`), so printing it never fails."""
+        head = f"jaxik batch {self.job}"
+        if self.stopped is not None:
+            head += f" (stopped by {signal.Signals(self.stopped).name})"
+        lines = [
+            f"{head}: {self.done} done, {len(self.failed)} failed, "
+            f"{self.skipped} skipped (already done); {self.frames:,} frames in "
+            f"{self.seconds:.1f} s ({self.frames_per_second:,.0f} frames/s, "
+            f"{self.processes} process{'es' if self.processes > 1 else ''}); "
+            f"{self.programs} job program{'s' if self.programs != 1 else ''} compiled "
+            f"({self.compilations} XLA compilations in all, with file reading's small ones)"
+        ]
+        for k, v in sorted(self.metrics.items()):
+            lines.append(f"  {k}: {v:.6g}")
+        if self.flagged:
+            lines.append(f"  {len(self.flagged)} done but short of the thresholds:")
+        for rel, message in self.flagged:
+            lines.append(f"  short: {rel}: {message}")
+        for rel, message in self.failed:
+            lines.append(f"  failed: {rel}: {message}")
+        left = [c["clip"] for c in self.clips if c["status"] in ("abandoned", "not run")]
+        if left:
+            lines.append(f"  {len(left)} not done (run again with --resume to do them)")
+        for note in self.notes:
+            lines.append(f"  note: {note}")
+        return "\n".join(printable(line) for line in lines)
+
+
+# -- compilation count ---------------------------------------------------------------------
+
+_COMPILES = [0]
+_LISTENING = [False]
+
+
+def _listen() -> None:
+    if _LISTENING[0]:
+        return
+    import jax
+
+    def on_event(event: str, duration: float, **kwargs) -> None:
+        # JAX times a program it loads from the persistent cache as a backend compile too,
+        # after its cache-retrieval event: each retrieval takes one compile back
+        if event == "/jax/core/compile/backend_compile_duration":
+            _COMPILES[0] += 1
+        elif event == "/jax/compilation_cache/cache_retrieval_time_sec":
+            _COMPILES[0] -= 1
+
+    jax.monitoring.register_event_duration_secs_listener(on_event)
+    _LISTENING[0] = True
+
+
+def compilations() -> int:
+    """XLA backend compilations in this process since the engine first ran (persistent-cache
+    hits do not count)."""
+    _listen()
+    return _COMPILES[0]
+
+
+# -- one share -------------------------------------------------------------------------------
+
+
+def share_name(index: int, count: int) -> str:
+    """The manifest of process `index` of `count` (`manifest.json` for a run of one)."""
+    return MANIFEST if count == 1 else f"manifest-{index}-of-{count}.json"
+
+
+def _load(job, clip: Clip):
+    if hasattr(job, "load"):
+        return job.load(clip)
+    from ..io import load_character
+
+    return load_character(clip.path)
+
+
+def run_share(
+    job,
+    out_dir: Path,
+    index: int,
+    count: int,
+    resume: bool,
+    report: Callable[[str, int, str], None] | None,
+    clips: Iterable[Clip],
+    previous: Sequence[Manifest],
+    *,
+    fresh: bool = False,
+    started: Callable[[str], None] | None = None,
+    writable: Callable[[], bool] | None = None,
+    journal_starts: bool = False,
+) -> Summary:
+    """Run `job` over `clips` (a list, or an iterator over the clips claimed from a count
+    the local processes share) as process `index` of `count`, recording them in its manifest
+    (`share_name`). `previous`: the manifests `--resume` compares against, read once before
+    any process started writing; `fresh`: this share records only what it does now (a share
+    of claimed clips, or a run without `resume`). `started(rel)` is told each clip as it
+    starts, `report(rel, frames, status)` as it ends. `writable()` false: the run this
+    share belongs to is gone (a worker whose parent was killed), and a stop writes nothing.
+    `journal_starts`: each clip's start is journalled too, so that a share that dies says
+    what it held (a process of a multi-host job, watched only through its files); a finished
+    share keeps its summary in its manifest for the process that merges them.
+
+    **Raises:** `Stopped` (SIGTERM, SIGINT; a `KeyboardInterrupt` becomes one) with the
+    summary of what was done before it, after saving the share's manifest (not complete)."""
+    start = time.perf_counter()
+    before = compilations()
+    programs = job.programs() if hasattr(job, "programs") else 0
+    mine = Manifest(out_dir, job.name, share_name(index, count))
+    if fresh or not resume:
+        mine.entries = {}
+    # written at once, so a share an earlier run completed no longer says it is complete
+    mine.complete = False
+    settings, values = settings_digest(job), settings_of(job)
+    mine.note_settings(settings, values)
+    mine.save()
+    summary = Summary(job.name)
+
+    def finish() -> Summary:
+        summary.compilations = compilations() - before
+        if hasattr(job, "programs"):
+            summary.programs = job.programs() - programs
+        summary.seconds = time.perf_counter() - start
+        return summary
+
+    if journal_starts:
+        told = started
+
+        def started(rel: str) -> None:
+            mine.begin(rel)
+            if told:
+                told(rel)
+
+    current = None  # the clip in progress, abandoned if the run stops
+    try:
+        for clip in clips:
+            current = clip.rel
+            given = (settings, previous, index)
+            _one_clip(job, clip, out_dir, given, mine, summary, report, started)
+            current = None
+        mine.complete = True
+        if count > 1:
+            mine.summary = dataclasses.asdict(finish())
+        mine.save()
+    except KeyboardInterrupt as e:
+        if writable is None or writable():
+            mine.save()  # what is done, not complete: a consistent manifest for --resume
+        stop = e if isinstance(e, Stopped) else Stopped(signal.SIGINT)
+        if current is not None:
+            message = f"abandoned: {stop} while it ran"
+            _record(summary, current, "abandoned", messages=[message], process=index)
+        stop.summary = finish()
+        stop.summary.stopped = stop.signal
+        raise stop from None
+    finally:
+        mine.close()
+    return finish()
+
+
+def _record(summary: Summary, clip: str, status: str, **fields) -> None:
+    summary.clips.append({"clip": clip, "status": status, **fields})
+
+
+def _one_clip(job, clip, out_dir, given, mine, summary, report, started) -> None:
+    """Do one clip (or skip it, done before), recording it in `mine` and `summary`. The clip's
+    hash is of the file its job is about to read; a file that changed by the time the job
+    ends (replaced, rewritten) is done again from what it is then, so the manifest never
+    pairs an output with the hash of other content."""
+    settings, previous, index = given
+    done = next((m for m in previous if m.is_done(clip, out_dir, settings)), None)
+    if done is not None:
+        entry = done.entries[clip.rel]
+        mine.keep(clip.rel, entry)
+        summary.skipped += 1
+        problems = list(entry.get("problems", ()))
+        for problem in problems:
+            summary.flagged.append((clip.rel, problem))  # still short: still counted
+        _record(
+            summary,
+            clip.rel,
+            "skipped",
+            frames=entry.get("frames", 0),
+            figures=entry.get("metrics", {}),
+            process=index,
+            messages=["done before, same content and settings", *problems],
+            outputs=entry.get("outputs", []),
+        )
+        if report:
+            report(clip.rel, 0, "skipped")
+        return
+    if started:
+        started(clip.rel)
+    for attempt in range(3):
+        t0 = time.perf_counter()
+        try:
+            clip.fingerprint  # noqa: B018 - the hash of what the job is about to read
+            outcome = job.run_clip(_load(job, clip), clip, out_dir)
+            if clip.changed():
+                if attempt == 2:
+                    raise ValueError(
+                        f"{clip.path}: the file changed each time it was read; left undone"
+                    )
+                clip = Clip(clip.path, clip.rel, clip.path.stat().st_size)  # hashed anew
+                continue
+        except KeyboardInterrupt:
+            raise
+        except Exception as e:  # one bad clip never stops the run
+            message = str(e) or type(e).__name__
+            if clip.rel not in message and str(clip.path) not in message:
+                message = f"{type(e).__name__}: {message}"
+            summary.failed.append((clip.rel, message))
+            mine.record(clip, status="failed", message=message)
+            _record(summary, clip.rel, "failed", frames=0, messages=[message], process=index)
+            if report:
+                report(clip.rel, 0, "failed")
+            return
+        break
+    seconds = round(time.perf_counter() - t0, 4)
+    figures = {k: float(v) for k, v in outcome.metrics.items()}
+    flagged = [(clip.rel, p) for p in outcome.problems]
+    summary.merge(
+        Summary(job.name, done=1, frames=outcome.frames, metrics=outcome.metrics, flagged=flagged)
+    )
+    _record(
+        summary,
+        clip.rel,
+        "short" if outcome.problems else "done",
+        frames=outcome.frames,
+        seconds=seconds,
+        figures=figures,
+        messages=list(outcome.problems),
+        outputs=list(outcome.outputs),
+        process=index,
+    )
+    mine.record(
+        clip,
+        status="done",
+        settings=settings,
+        outputs=outcome.outputs,
+        frames=outcome.frames,
+        seconds=seconds,
+        **({"problems": list(outcome.problems)} if outcome.problems else {}),
+        **({"metrics": figures} if figures else {}),
+        **outcome.info,
+    )
+    if report:
+        report(clip.rel, outcome.frames, "done")
