@@ -22,6 +22,7 @@ LAYERS = [
         "base",
         [
             "jaxik._atomic",
+            "jaxik._cache",
             "jaxik._xla",
             "jaxik._version",
             "jaxik._moved",

@@ -15,6 +15,7 @@ public name of that module is here too (`fk_pose`, `compose_pose`, `fk_serial`,
 
 from importlib import import_module
 
+from . import _cache
 from . import bspline as bspline
 from . import editing as editing
 from . import examples as examples
@@ -76,6 +77,10 @@ from .solvers import Problem as Problem
 from .solvers import solve as solve
 from .solvers import solve_clip as solve_clip
 from .solvers import solve_limb as solve_limb
+
+# compiled programs are kept on disk from the first one on (`jaxik._cache`: a mere import
+# writes nothing; JAXIK_COMPILATION_CACHE=off leaves JAX as it is)
+_cache.install()
 
 # Loaded on first use: `viz` imports matplotlib, `batch`, `demo`, `cli` and `studio` the
 # applications.

@@ -1,7 +1,9 @@
-"""How jaxik's batch programs are compiled: on XLA:CPU with the classic emitters.
+"""How jaxik's batch and edit programs are compiled: on XLA:CPU with the classic emitters.
 
 A batch process pays every program it needs at start-up, and on a library the compilations
-are a large part of the run (three FK programs are about 3 s of a 15 s `batch fk`).
+are a large part of the run (three FK programs are about 3 s of a 15 s `batch fk`); the first
+`jaxik.edit` of a rig waits on its whole-body IK program, whose compile and run both take
+less with the classic emitters (benchmarks/RESULTS.md, "Start-up").
 XLA:CPU's fusion emitters (the default in recent jaxlibs) compile each fusion through a
 longer MLIR pipeline; the classic emitters give the same IEEE arithmetic, fused differently.
 Measured (jax 0.10.2, 2-core CPU, FK of 4,096 frames of the shared rigs): compile 1.17-1.29 s
@@ -18,7 +20,7 @@ from __future__ import annotations
 import functools
 import os
 
-__all__ = ["jit", "cpu_options", "CPU_OPTIONS"]
+__all__ = ["jit", "filter_jit", "cpu_options", "CPU_OPTIONS"]
 
 CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
@@ -60,5 +62,46 @@ def jit(fn, options: dict | None = None, **kwargs):
                 raise
             chosen[0] = plain
             return plain(*args, **kw)
+
+    return call
+
+
+class _Static:
+    """The non-array part of a call's arguments, hashable (a static argument of `jax.jit`)."""
+
+    def __init__(self, tree):
+        import jax
+
+        self.tree = tree
+        leaves, treedef = jax.tree_util.tree_flatten(tree)
+        self.key = (treedef, tuple(leaves))
+
+    def __hash__(self) -> int:
+        return hash(self.key)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _Static) and self.key == other.key
+
+
+def filter_jit(fn, options: dict | None = None):
+    """`equinox.filter_jit(fn)` compiled with `options` as `jit` does: every array in the
+    arguments is traced, everything else (ints, floats, modules' static fields) is static.
+    The result must be a pytree of arrays."""
+    import equinox as eqx
+
+    def inner(dynamic, static):
+        args, kwargs = eqx.combine(dynamic, static.tree)
+        return fn(*args, **kwargs)
+
+    inner.__name__ = inner.__qualname__ = fn.__name__  # the name JAX's logs give the program
+
+    compiled = []  # made at the first call: choosing the options starts JAX's backend
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        if not compiled:
+            compiled.append(jit(inner, options, static_argnums=1))
+        dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
+        return compiled[0](dynamic, _Static(static))
 
     return call

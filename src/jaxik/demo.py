@@ -142,6 +142,7 @@ def run_demo(
 
     from . import viz
     from ._atomic import atomic_write
+    from ._cache import CompileNotice
     from .editing import Reach, contact_bones, detect_contacts, edit
     from .examples import default_character
     from .fk import fk
@@ -189,14 +190,14 @@ def run_demo(
     constraints = [Reach(hand, frame, tuple(target), ease=ease), *pins]
 
     bar = _Progress(8, "  editing")
+
+    def level_done(r) -> None:
+        notice.done()  # the first level has compiled: the bar takes the line
+        bar.update(f"level {r.level}: max error {r.max_error:.2e}")
+
     with _step("edit (IK + B-spline levels)", log) as s:
-        result = edit(
-            skeleton,
-            motion,
-            constraints,
-            up_axis=up,
-            progress=lambda r: bar.update(f"level {r.level}: max error {r.max_error:.2e}"),
-        )
+        with CompileNotice("the edit for this rig", bar.stream) as notice:
+            result = edit(skeleton, motion, constraints, up_axis=up, progress=level_done)
         bar.close()
     timings["edit"] = s.seconds
     edited = result.motion

@@ -205,6 +205,7 @@ def _window(report, fps: float, n: int) -> tuple[int, int]:
 
 
 def _run_edit(args: argparse.Namespace) -> int:
+    from .._cache import CompileNotice
     from ..editing import UnreachableError, edit
     from ..ground import estimate_up
     from ..io import save_bvh
@@ -219,15 +220,16 @@ def _run_edit(args: argparse.Namespace) -> int:
     up = estimate_up(skeleton, motion, args.up)
     constraints = _constraints(args, skeleton, motion, up, log)
     try:
-        result = edit(
-            skeleton,
-            motion,
-            constraints,
-            root=args.root,
-            tol=args.tol,
-            up_axis=up,
-            max_root_shift=args.max_root_shift,
-        )
+        with CompileNotice("the edit for this rig"):
+            result = edit(
+                skeleton,
+                motion,
+                constraints,
+                root=args.root,
+                tol=args.tol,
+                up_axis=up,
+                max_root_shift=args.max_root_shift,
+            )
     except UnreachableError as e:
         for c in e.constraints:
             log(

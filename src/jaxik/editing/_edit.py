@@ -5,13 +5,11 @@ holds) and its final report; the method is described in `jaxik.editing`."""
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,6 +17,7 @@ import numpy as np
 from .. import _npquat, quat
 from .._bspline_basis import refine_points
 from .._bspline_fits import default_rcond, evaluate_padded, fit_qi_grouped, weight_groups
+from .._xla import filter_jit
 from ..bspline import (
     BSpline,
 )
@@ -26,7 +25,7 @@ from ..fk import fk
 from ..pose import Motion, Pose
 from ..rootframe import RootFrame, constraint_bones, moving_root
 from ..skeleton import Skeleton
-from ..solvers import WholeBody
+from ..solvers import LimbMap, WholeBody
 from ..solvers._wholebody import clip_hinges
 from ._constraints import Lock, Pin, Reach, ease_frames, true_runs
 from ._layers import DisplacementLayer, displace
@@ -200,7 +199,18 @@ def _edit_rooted(
     n = motion.num_frames
     if n < 2:
         raise ValueError("edit needs a motion of at least 2 frames")
-    up = estimate_up(skeleton, motion, up_axis)
+    # Every program sees the clip padded to a bucket of frames (the last frame repeated), so
+    # takes of other lengths run the programs compiled for the first; per-frame results are
+    # those of the clip itself, and the padding is cut off on the host.
+    padded = _padded(motion.pose, solve_bucket(n))
+    # The programs see bones by index only, so rigs that differ only in their bone names (a
+    # prefix, another naming scheme) share them; the IK too unless the caller's solver names
+    # bones.
+    anonymous = _anonymous(skeleton)
+    world = _fk(anonymous, padded)
+    world_pos = np.asarray(world.positions, np.float64)[:n]
+    world_rot = np.asarray(world.rotations, np.float64)[:n]
+    up = estimate_up(skeleton, motion, up_axis, positions=world_pos)
     height = up.height
     tol = 1e-3 * height if tol is None else float(tol)
     if not tol >= 0:
@@ -217,16 +227,15 @@ def _edit_rooted(
     chosen = solver is None
     if chosen:
         solver = default_solver(skeleton, constraints)
-    world = jax.jit(fk)(skeleton, motion.pose)
-    world_pos = np.asarray(world.positions, np.float64)
-    world_rot = np.asarray(world.rotations, np.float64)
     if chosen and isinstance(solver, WholeBody) and solver.hinges is None:
         # the limbs bend about the clip's own hinges (as data: every clip of a rig shares the
         # compiled solve), so a level that carries an elbow past straight bends it back the
         # way the input bends, not the way the rest pose guesses
         hinges = clip_hinges(skeleton, world_rot, world_pos, solver.limbs)
         dt = motion.pose.rotations.dtype
-        solver = WholeBody(solver.limbs, solver.solver, jnp.asarray(hinges, dt))
+        limbs = _indexed(skeleton, solver.limbs)
+        solver = WholeBody(limbs, solver.solver, jnp.asarray(hinges, dt))
+    ik_skeleton = anonymous if chosen else skeleton
     plan = plan_edit(
         skeleton,
         motion,
@@ -242,6 +251,12 @@ def _edit_rooted(
     if unreachable and check_reach:
         raise UnreachableError(unreachable)
     cons, locked = plan.cons, plan.locked
+    # A lock moves nothing in the IK unless its bone is above a target (or carries an
+    # orientation target): no solver would move it anyway. Those locks are left out of the
+    # IK's problem, whose locks are part of its compiled structure, so locking a head or a
+    # neck compiles nothing new; the fit still keeps every locked bone's channels at zero.
+    above = {b for t in (*cons.pos_bones, *cons.rot_bones, 0) for b in skeleton.ancestors(t)}
+    ik_locked = tuple(b for b in locked if b in above | set(cons.rot_bones))
 
     if base_cells is None:
         base_cells = max(1, math.ceil((n - 1) / max(plan.min_ease / 3.0, 1.0)))
@@ -261,18 +276,23 @@ def _edit_rooted(
     dtype = motion.pose.rotations.dtype
     pull = jnp.asarray(rest_weight, dtype)  # data: no recompile
     cap = jnp.asarray(max_root_shift, dtype)
-    input_root = jnp.asarray(motion.pose.root_position[frames], dtype) if len(frames) else None
+    root_rows = np.asarray(motion.pose.root_position)
+    input_root = jnp.asarray(root_rows[frames], dtype) if len(frames) else None
     hold = jnp.asarray(plan.hold, dtype)
     times = jnp.asarray(frames, dtype)
     t_end = float(n - 1)
-    all_frames = jnp.arange(n, dtype=dtype)
+    last = jnp.asarray(t_end, dtype)  # data: clips of other lengths share the programs
+    all_frames = jnp.asarray(np.arange(len(padded.root_position)), dtype)
+    # the fit's buffer is padded too: one size for every clip length of a frame bucket (the
+    # finest lattice is under twice the frames), rows past a level's cells are zero
+    size = solve_bucket(max(finest, 2 * (len(padded.root_position) - 1)))
 
-    current = motion
+    current = padded  # every frame of the clip, padded
     levels: list[BSpline] = []
     reports: list[LevelReport] = []
     initial = 0.0
     if len(frames):
-        err = np.asarray(_errors(skeleton, current.pose[frames], cons) * hold)
+        err = np.asarray(_errors(anonymous, current[frames], cons) * hold)
         initial = float(err.max())
         channel_weights = _channel_weights(skeleton, cons, locked) * plan.valid[:, None]
         columns, group = weight_groups(channel_weights, channel_weights.shape[1])
@@ -286,22 +306,22 @@ def _edit_rooted(
     while not converged and level < max_levels:
         t0 = time.perf_counter()
         cells = min(base_cells * 2**level, finest)
-        sub = current.pose[frames]
-        solved = _solve_frames(skeleton, cons, sub, locked, solver, ik_steps, pull, ik_scale)
+        sub = current[frames]
+        solved = _solve_frames(ik_skeleton, cons, sub, ik_locked, solver, ik_steps, pull, ik_scale)
         jax.block_until_ready(solved.rotations)
         t_ik = time.perf_counter() - t0
         m = np.int32(cells)
-        mask = jnp.asarray(cell_mask(plan.support, cells, finest, dtype), dtype)
+        mask = jnp.asarray(cell_mask(plan.support, cells, size, dtype), dtype)
         fit_args = (sub, solved, input_root, cap, times, weights, group)
-        cp = _fit_level(*fit_args, m, finest, t_end) * mask[:, None]
+        cp = _fit_level(*fit_args, m, last, size) * mask[:, None]
         root_cells = max(base_cells, cells // ROOT_COARSER)
         if root_cells < cells:
             # The root is fitted on a lattice 4 times coarser (never coarser than the coarsest)
             # and refined exactly to this one: the root displacement stays a sum of smooth
             # bumps (a root curve as fine as the joints' is what makes the whole body pop),
             # while later levels can still correct it. The same compiled fit (cells are data).
-            coarse = _fit_level(*fit_args, np.int32(root_cells), finest, t_end)
-            keep = cell_mask(plan.support, root_cells, finest, dtype)[: root_cells + 3, None]
+            coarse = _fit_level(*fit_args, np.int32(root_cells), last, size)
+            keep = cell_mask(plan.support, root_cells, size, dtype)[: root_cells + 3, None]
             root = np.asarray(coarse)[: root_cells + 3, :3] * keep
             for _ in range(round(math.log2(cells // root_cells))):
                 root = refine_points(root, np)
@@ -312,16 +332,17 @@ def _edit_rooted(
         # halve it until the worst error does not grow (or drop it), so levels never hurt.
         prev = reports[-1].max_error if reports else initial
         for scale in (1.0, 0.5, 0.25, 0.0):
-            trial = _apply_curve(sub, cp * scale, m, times, t_end)
-            err = np.asarray(_errors(skeleton, trial, cons) * hold)
+            trial = _apply_curve(sub, cp * scale, m, times, last)
+            err = np.asarray(_errors(anonymous, trial, cons) * hold)
             if err.max() <= prev or scale == 0.0:
                 break
         if scale > 0.0:
             cp = cp * scale
-            levels.append(BSpline(np.asarray(cp)[: cells + 3], 0.0, t_end))  # host slice
-            current = Motion(_apply_curve(current.pose, cp, m, all_frames, t_end), current.fps)
+            # sliced on the host and put on the device as it is (no program per level size)
+            levels.append(BSpline(jax.device_put(np.asarray(cp)[: cells + 3]), 0.0, t_end))
+            current = _apply_curve(current, cp, m, all_frames, last)
         else:
-            err = np.asarray(_errors(skeleton, sub, cons) * hold)
+            err = np.asarray(_errors(anonymous, sub, cons) * hold)
         rep = LevelReport(
             level,
             cells,
@@ -344,8 +365,21 @@ def _edit_rooted(
             )
         )
     layer = DisplacementLayer(tuple(levels), skeleton.names, n, motion.fps)
+    after = _fk(anonymous, current) if current is not padded else world
+    edited = Motion(_cut(current, n), motion.fps) if current is not padded else motion
+    before_world = (np.asarray(world.rotations)[:n], np.asarray(world.positions)[:n])
+    after_world = (np.asarray(after.rotations)[:n], np.asarray(after.positions)[:n])
     report = _final_report(
-        skeleton, motion, current, plan, unreachable, world_pos, tol, up, max_root_shift
+        skeleton,
+        motion,
+        edited,
+        (before_world, after_world),
+        plan,
+        unreachable,
+        world_pos,
+        tol,
+        up,
+        max_root_shift,
     )
     report = dataclasses.replace(
         report,
@@ -354,14 +388,62 @@ def _edit_rooted(
         constrained_frames=int(plan.valid.sum()),
         seconds=time.perf_counter() - t_start,
     )
-    return Edit(current, layer, report)
+    return Edit(edited, layer, report)
+
+
+def _anonymous(skeleton: Skeleton) -> Skeleton:
+    """The skeleton with its bones named by index and no channel names."""
+    names = tuple(str(i) for i in range(skeleton.num_bones))
+    return Skeleton(
+        names, skeleton.parents, skeleton.offsets, skeleton.rest_rotations, skeleton.end_sites
+    )
+
+
+def _indexed(skeleton: Skeleton, limbs: LimbMap) -> LimbMap:
+    """`limbs` with bone indices for names."""
+    chains = {k: tuple(skeleton.index(b) for b in v) for k, v in limbs.limbs().items()}
+    spine = tuple(skeleton.index(b) for b in limbs.spine)
+    hinges = {k: v for k, v in limbs.hinges}
+    return LimbMap(skeleton.index(limbs.pelvis), spine, hinges=hinges, **chains)
+
+
+def _padded(pose: Pose, rows: int) -> Pose:
+    """`pose` with its last frame repeated up to `rows` frames (on the host: no program)."""
+
+    def pad(x):
+        x = np.asarray(x)
+        # device_put: jnp.asarray of a numpy array compiles a copy per shape
+        return jax.device_put(np.concatenate([x, np.repeat(x[-1:], rows - len(x), axis=0)]))
+
+    t = pose.translations
+    return Pose(pad(pose.root_position), pad(pose.rotations), None if t is None else pad(t))
+
+
+def _cut(pose: Pose, n: int) -> Pose:
+    """The first `n` frames of a padded pose (on the host: no program per clip length)."""
+
+    def cut(x):
+        return jax.device_put(np.asarray(x)[:n])
+
+    t = pose.translations
+    return Pose(cut(pose.root_position), cut(pose.rotations), None if t is None else cut(t))
 
 
 def _final_report(
-    skeleton, before: Motion, after: Motion, plan: Plan, unreachable, world_pos, tol, up, cap
+    skeleton,
+    before: Motion,
+    after: Motion,
+    worlds,
+    plan: Plan,
+    unreachable,
+    world_pos,
+    tol,
+    up,
+    cap,
 ) -> EditReport:
-    worlds = [jax.jit(fk)(skeleton, m.pose) for m in (before, after)]
-    after_pos = np.asarray(worlds[1].positions, np.float64)
+    """The report of the edit `before` -> `after`; `worlds` are both motions' world
+    `(rotations, positions)`."""
+    after_pos = np.asarray(worlds[1][1], np.float64)
     flagged = {c.name: c for c in unreachable}
     out = []
     for c, b, (a, stop), e in plan.items:
@@ -442,15 +524,15 @@ def _channel_weights(skeleton: Skeleton, cons: Constraints, locked) -> np.ndarra
     return np.concatenate([root, np.repeat(active, 3, axis=1).astype(float)], axis=1)
 
 
-@functools.partial(jax.jit, static_argnames=("size", "t_end"))
-def _fit_level(sub, solved, input_root, cap, times, weights, group, cells, size, t_end):
+@filter_jit
+def _fit_level(sub, solved, input_root, cap, times, weights, group, cells, t_end, size):
     """One level's control points from the IK displacement samples, `(size + 3, channels)`.
 
     The root's total displacement from `input_root` is first limited to `cap`. Every channel
     is fitted from its own samples (`weights[:, group[c]]`); channels sharing a weight
     pattern share the local solves. `cells` is traced and the buffer padded to the finest
     lattice (`size`), so all levels of an edit run one compiled function; rows past
-    `cells + 2` are zero.
+    `cells + 2` are zero. `t_end` (the clip's last frame) is data too.
     """
     total = solved.root_position - input_root
     norm = jnp.sqrt(jnp.sum(total * total, axis=-1, keepdims=True))
@@ -462,7 +544,7 @@ def _fit_level(sub, solved, input_root, cap, times, weights, group, cells, size,
     return fit_qi_grouped(times, values, weights, group, 0.0, t_end, rcond, cells, size)
 
 
-@functools.partial(jax.jit, static_argnames=("t_end",))
+@filter_jit
 def _apply_curve(pose, control_points, cells, frames, t_end):
     """`pose (+) curve(frames)` for poses with a leading frame axis matching `frames`."""
     flat = evaluate_padded(control_points, cells, 0.0, t_end, frames)
@@ -470,7 +552,7 @@ def _apply_curve(pose, control_points, cells, frames, t_end):
     return displace(pose, flat[:, :3], rot)
 
 
-@eqx.filter_jit
+@filter_jit
 def _solve_frames(
     skeleton, cons: Constraints, sub: Pose, locked, solver, steps, rest_weight, scale
 ):
@@ -500,4 +582,7 @@ def _solve_frames(
     return ik.solve_clip(problem, Motion(sub, 1.0), solver, max_steps=steps).pose
 
 
-_errors = jax.jit(constraint_errors)
+# XLA:CPU's classic emitters (`jaxik._xla`): the whole-body IK compiles in less time and runs
+# faster with them (benchmarks/RESULTS.md, "Start-up")
+_errors = filter_jit(constraint_errors)
+_fk = filter_jit(fk)

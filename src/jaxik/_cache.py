@@ -1,0 +1,330 @@
+"""Compiled programs: JAX's persistent compilation cache on by default, and a notice while XLA
+compiles.
+
+Every first action in jaxik waits on XLA (the first `jaxik.edit` of a rig compiles for tens of
+seconds on a small CPU), and JAX keeps nothing between processes unless told where. So jaxik
+turns JAX's persistent cache on for its users, in `$XDG_CACHE_HOME/jaxik/jax` (default
+`~/.cache/jaxik/jax`), at the first program compiled after `import jaxik` (a mere import
+writes nothing), in the library, notebooks, the command line and the studio alike:
+
+- `JAXIK_COMPILATION_CACHE=off` (or `0`, `no`, `false`) leaves JAX as it is;
+- a folder the user chose (`JAX_COMPILATION_CACHE_DIR`, `jax_compilation_cache_dir`) is kept,
+  and so is `jax_enable_compilation_cache=False`;
+- JAX keeps only programs that took a second to compile by default; jaxik lowers that to
+  `MIN_COMPILE_SECONDS` (unless the user set it), since a tool pays all of its small
+  programs at start-up too.
+
+The folder is private to the user (JAX runs what it finds there). `jaxik cache info` and
+`jaxik cache clear` report and empty it.
+
+`CompileNotice` says "compiling ... (first time; cached for next time)" with the elapsed time
+while XLA works, from JAX's own monitoring events: on a terminal one ticking line, elsewhere a
+line when it starts and one when it ends. Programs loaded from the cache take a moment and
+say nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+__all__ = [
+    "CacheStatus",
+    "CompileNotice",
+    "MIN_COMPILE_SECONDS",
+    "clear",
+    "default_folder",
+    "enable",
+    "install",
+    "min_compile_seconds",
+    "status",
+]
+
+# Programs that compile faster than this are not written (tiny eager ops would be thousands
+# of files that load no faster than they compile).
+MIN_COMPILE_SECONDS = 0.1
+_OFF = ("off", "0", "no", "false")
+_ENTRY = "-cache"  # JAX's LRU cache names an entry `<key>-cache` (and its `<key>-atime`)
+
+
+@dataclasses.dataclass(frozen=True)
+class CacheStatus:
+    """Where compiled programs are kept and why: `folder` (None: nowhere), `on`, `reason`."""
+
+    folder: Path | None
+    on: bool
+    reason: str
+
+    def entries(self) -> list[Path]:
+        """The cached programs in the folder."""
+        if self.folder is None or not self.folder.is_dir():
+            return []
+        return sorted(self.folder.glob(f"*{_ENTRY}"))
+
+    def size(self) -> int:
+        """Bytes the folder's entries take (programs and their access times)."""
+        if self.folder is None or not self.folder.is_dir():
+            return 0
+        return sum(p.stat().st_size for p in self.folder.glob("*-*") if p.is_file())
+
+
+def default_folder() -> Path:
+    """jaxik's own folder: `$XDG_CACHE_HOME/jaxik/jax`, default `~/.cache/jaxik/jax`."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "jaxik" / "jax"
+
+
+def _switched_off() -> bool:
+    return os.environ.get("JAXIK_COMPILATION_CACHE", "").strip().lower() in _OFF
+
+
+def status() -> CacheStatus:
+    """Whether compiled programs are kept, where, and why; reads the settings, changes none."""
+    import jax
+
+    chosen = jax.config.jax_compilation_cache_dir
+    if not jax.config.jax_enable_compilation_cache:
+        return CacheStatus(None, False, "off: jax_enable_compilation_cache is False")
+    if chosen and not _ENABLED[0]:
+        by = "JAX_COMPILATION_CACHE_DIR" if os.environ.get("JAX_COMPILATION_CACHE_DIR") else None
+        return CacheStatus(Path(chosen), True, f"on: {by or 'jax_compilation_cache_dir'} chose it")
+    if _switched_off():
+        return CacheStatus(None, False, "off: JAXIK_COMPILATION_CACHE=off")
+    if _ENABLED[0]:
+        return CacheStatus(Path(chosen), True, "on: jaxik's default folder")
+    folder = default_folder()
+    if _writable(folder):
+        return CacheStatus(folder, True, "on: jaxik's default folder")
+    return CacheStatus(None, False, f"off: {folder} cannot be created or written")
+
+
+def min_compile_seconds() -> float:
+    """How long a program must take to compile to be kept, once the first compile after
+    `import jaxik` has lowered JAX's default (`MIN_COMPILE_SECONDS`, unless the user chose)."""
+    import jax
+
+    value = jax.config.jax_persistent_cache_min_compile_time_secs
+    own = "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" in os.environ
+    if _switched_off() or own or value != 1.0:
+        return value
+    return MIN_COMPILE_SECONDS
+
+
+def _writable(folder: Path) -> bool:
+    probe = folder
+    while not probe.exists():
+        probe = probe.parent
+    return os.access(probe, os.W_OK | os.X_OK)
+
+
+_ENABLED = [False]  # jaxik set the folder in this process
+_LOCK = threading.Lock()
+
+
+def enable() -> CacheStatus:
+    """Turn the persistent cache on as the module docstring says (once; idempotent) and return
+    its status. A home that cannot be written leaves it off: compiling every time beats
+    failing."""
+    import jax
+
+    with _LOCK:
+        if _ENABLED[0] or _switched_off() or not jax.config.jax_enable_compilation_cache:
+            return status()
+        chosen = jax.config.jax_compilation_cache_dir
+        if not chosen:
+            folder = default_folder()
+            try:
+                folder.mkdir(parents=True, exist_ok=True, mode=0o700)
+            except OSError:
+                return status()
+            jax.config.update("jax_compilation_cache_dir", str(folder))
+            _ENABLED[0] = True
+            chosen = str(folder)
+            # processes this one spawns (`batch --jobs N`) read it from the environment
+            os.environ["JAX_COMPILATION_CACHE_DIR"] = chosen
+        if min_compile_seconds() != jax.config.jax_persistent_cache_min_compile_time_secs:
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECONDS)
+            os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(MIN_COMPILE_SECONDS)
+    return status()
+
+
+def clear() -> tuple[int, int]:
+    """Remove the cached programs (JAX's entry files only, never anything else in the folder);
+    returns (entries, bytes) removed."""
+    st = status()
+    if st.folder is None or not st.folder.is_dir():
+        return 0, 0
+    count = size = 0
+    for p in st.folder.glob("*-*"):
+        if p.is_file() and (p.name.endswith(_ENTRY) or p.name.endswith("-atime")):
+            count += p.name.endswith(_ENTRY)
+            size += p.stat().st_size
+            p.unlink(missing_ok=True)
+    return count, size
+
+
+# -- compile events --------------------------------------------------------------------------
+
+_TRACE = "/jax/core/compile/jaxpr_trace_duration"
+_LOWER = "/jax/core/compile/jaxpr_to_mlir_module_duration"
+_BACKEND = "/jax/core/compile/backend_compile_duration"
+_RETRIEVED = "/jax/compilation_cache/cache_retrieval_time_sec"
+_PHASES = (_TRACE, _LOWER, _BACKEND)
+
+
+class _Events:
+    """How busy XLA is compiling: compiles in progress (threads may compile at once), the busy
+    seconds so far and the programs compiled (cache loads taken back). Tracing and lowering
+    are not counted: a program loaded from the cache is traced and lowered too, and a warm
+    start must stay silent."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.open = 0
+        self.opened = 0.0
+        self.busy = 0.0
+        self.compiled = 0
+        self.installed = False
+        self.decided = False  # whether the first compile has enabled the cache
+
+    def seconds(self) -> float:
+        with self.lock:
+            extra = time.perf_counter() - self.opened if self.open else 0.0
+            return self.busy + extra
+
+    def on_start(self, event: str, value, **kwargs) -> None:
+        if event not in _PHASES:
+            return
+        if not self.decided:
+            self.decided = True
+            enable()  # before this program's cache lookup
+        if event != _BACKEND:
+            return
+        with self.lock:
+            if self.open == 0:
+                self.opened = time.perf_counter()
+            self.open += 1
+
+    def on_end(self, event: str, duration: float, **kwargs) -> None:
+        with self.lock:
+            if event == _RETRIEVED:
+                self.compiled -= 1
+            elif event == _BACKEND and self.open > 0:
+                self.compiled += 1
+                self.open -= 1
+                if self.open == 0:
+                    self.busy += time.perf_counter() - self.opened
+
+
+_EVENTS = _Events()
+
+
+def install() -> None:
+    """Listen to JAX's compile events (once per process): the cache is enabled just before the
+    first program compiles, and `CompileNotice` and `compilations` read the events."""
+    import jax
+
+    with _EVENTS.lock:
+        if _EVENTS.installed:
+            return
+        _EVENTS.installed = True
+    jax.monitoring.register_scalar_listener(_EVENTS.on_start)
+    jax.monitoring.register_event_duration_secs_listener(_EVENTS.on_end)
+
+
+def compilations() -> int:
+    """Programs XLA compiled in this process since `install` (cache loads do not count)."""
+    install()
+    return _EVENTS.compiled
+
+
+class CompileNotice:
+    """Say that XLA is compiling while it does, inside a `with` block.
+
+    Silent unless compiling takes `after` seconds in all; then on a terminal one line that
+    ticks the elapsed time, elsewhere a line when it starts and one when it ends; with `say`
+    (a status panel) the whole line at every tick and the final one. `done()` ends it early
+    (before a progress bar takes the line).
+
+    **Arguments:** `what`: the thing compiled ("the edit for this rig"); `stream`: default
+    stderr; `say`: a callable given each line instead; `after`: seconds of compiling before
+    it speaks; `tick`: seconds between updates.
+    """
+
+    def __init__(self, what: str, stream=None, *, say=None, after: float = 1.0, tick=0.25):
+        self.what, self.after, self.tick, self.say = what, after, tick, say
+        self.stream = stream if stream is not None else sys.stderr
+        isatty = getattr(self.stream, "isatty", None)
+        self.tty = say is None and bool(isatty and isatty())
+        self.shown = self.finished = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+
+    def text(self) -> str:
+        why = "first time; cached for next time" if status().on else "the cache is off"
+        return f"compiling {self.what} ({why})"
+
+    def __enter__(self) -> CompileNotice:
+        install()
+        self._busy0 = _EVENTS.seconds()
+        self._compiled0 = _EVENTS.compiled
+        self._t0 = time.perf_counter()
+        self._thread = threading.Thread(target=self._watch, name="jaxik-compile", daemon=True)
+        self._thread.start()
+        return self
+
+    def busy(self) -> float:
+        """Seconds spent compiling since the block began."""
+        return _EVENTS.seconds() - self._busy0
+
+    def _watch(self) -> None:
+        while not self._stop.wait(self.tick):
+            with self._lock:
+                if self.finished:
+                    return
+                if not self.shown and self.busy() < self.after:
+                    continue
+                line = f"{self.text()}: {time.perf_counter() - self._t0:.0f} s"
+                if self.say is not None:
+                    self.say(line)
+                elif self.tty:
+                    self._write(f"\r{line}\x1b[K")
+                elif not self.shown:
+                    self._write(f"{self.text()} ...\n")
+                self.shown = True
+
+    def _write(self, text: str) -> None:
+        try:
+            self.stream.write(text)
+            self.stream.flush()
+        except (OSError, ValueError):  # a closed stream: the notice is not worth an error
+            pass
+
+    def done(self) -> None:
+        """End the notice: the line that says how long it took, if it spoke."""
+        with self._lock:
+            if self.finished:
+                return
+            self.finished = True
+            self._stop.set()
+            if not self.shown:
+                return
+            n = _EVENTS.compiled - self._compiled0
+            programs = f", {n} programs" if n > 1 else ""
+            line = f"compiled {self.what} in {self.busy():.1f} s{programs}"
+            if self.say is not None:
+                self.say(line)
+            else:
+                self._write(
+                    ("\r" if self.tty else "") + line + ("\x1b[K" if self.tty else "") + "\n"
+                )
+
+    def __exit__(self, *exc) -> None:
+        self.done()
+        if self._thread is not None:
+            self._thread.join()

@@ -1,0 +1,224 @@
+"""Compilations, counted (not timed): what a later edit of the same rig compiles, JAX's
+persistent cache on by default (in a fresh process with its own home), `jaxik cache` and
+the notice while XLA compiles."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxik
+
+# internal: the cache's threshold and the notice the command line and the studio show
+from jaxik._cache import MIN_COMPILE_SECONDS, CompileNotice
+from jaxik.batch import compilations
+from jaxik.editing import Lock, Reach, detect_contacts, edit
+from jaxik.examples import default_character
+from realclips import np_fk
+
+FEET = ["LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase"]
+
+
+def _reach(sk, m, bone, frame, lift=(0.0, 0.3, 0.25)):
+    world = np_fk(sk, m)  # numpy: an eager FK would compile for every clip length
+    return Reach(bone, frame, tuple(world[frame, sk.index(bone)] + np.asarray(lift)))
+
+
+def _counted(fn):
+    before = compilations()
+    out = fn()
+    return out, compilations() - before
+
+
+@pytest.fixture(scope="module")
+def first():
+    """A reach of the right hand with the feet planted, on 120 frames of the built-in walk."""
+    c = default_character(120, 30.0)
+    sk, m = c.skeleton, c.motion
+    pins = detect_contacts(sk, m, FEET)
+    result = edit(sk, m, [_reach(sk, m, "RightHand", 60), *pins])
+    assert result.report.converged
+    return sk, m, pins, result
+
+
+def test_a_take_of_another_length_compiles_nothing(first):
+    """Another take of the rig, 7 frames shorter: the clip is padded to the same bucket of
+    frames, so the FK, IK, fit and apply programs of the first edit serve it."""
+    sk, m, *_ = first
+    shorter = default_character(113, 30.0).motion
+    assert shorter.num_frames != m.num_frames
+    pins = detect_contacts(sk, shorter, FEET)
+    result, n = _counted(lambda: edit(sk, shorter, [_reach(sk, shorter, "RightHand", 56), *pins]))
+    assert result.report.converged
+    assert result.motion.num_frames == shorter.num_frames
+    assert n == 0, f"{n} compilations for a take of another length"
+
+
+def test_a_second_target_compiles_nothing(first):
+    """A reach of the left hand beside the right's: every limb end is already a target (off
+    where nothing constrains it), and the solved frames stay in their bucket."""
+    sk, m, pins, _ = first
+    cons = [_reach(sk, m, "RightHand", 60), _reach(sk, m, "LeftHand", 62), *pins]
+    result, n = _counted(lambda: edit(sk, m, cons))
+    assert result.report.converged and len(result.report.constraints) == len(pins) + 2
+    assert n == 0, f"{n} compilations for a second target"
+
+
+def test_a_rig_with_other_bone_names_compiles_nothing(first):
+    """The same rig exported with a prefix on every bone name (as Mixamo's are): the
+    programs see bones by index, so the first edit's serve it, with the same result."""
+    sk, m, pins, same = first
+    renamed = jaxik.Skeleton(
+        [f"mixamorig:{n}" for n in sk.names],
+        sk.parents,
+        sk.offsets,
+        sk.rest_rotations,
+        sk.end_sites,
+    )
+    moved = [jaxik.Pin(f"mixamorig:{p.bone}", p.frames) for p in pins]
+    reach = _reach(sk, m, "RightHand", 60)
+    cons = [Reach(f"mixamorig:{reach.bone}", reach.frames, reach.position), *moved]
+    result, n = _counted(lambda: edit(renamed, m, cons))
+    assert n == 0, f"{n} compilations for a renamed rig"
+    np.testing.assert_array_equal(result.motion.pose.rotations, same.motion.pose.rotations)
+
+
+def test_a_lock_of_a_bone_no_target_hangs_from_compiles_nothing(first):
+    """Locking the head and neck (no target below them): no solver would move them, so the
+    locks stay out of the IK's structure, and the edit is the first one to the bit."""
+    sk, m, pins, plain = first
+    cons = [_reach(sk, m, "RightHand", 60), *pins, Lock("Head"), Lock("Neck")]
+    result, n = _counted(lambda: edit(sk, m, cons))
+    assert n == 0, f"{n} compilations for a lock of the head"
+    np.testing.assert_array_equal(result.motion.pose.rotations, plain.motion.pose.rotations)
+
+
+# -- the persistent cache, in fresh processes ----------------------------------------------------
+
+_PROGRAM = textwrap.dedent(
+    """
+    import json, sys
+    import jax
+    import jaxik
+    from jaxik import _cache
+    from jaxik.batch import compilations
+    before = compilations()
+    walk = jaxik.default_character(40, 30.0)
+    jax.jit(jaxik.fk)(walk.skeleton, walk.motion.pose).positions.block_until_ready()
+    st = _cache.status()
+    print(json.dumps({
+        "folder": None if st.folder is None else str(st.folder),
+        "on": st.on,
+        "reason": st.reason,
+        "dir": jax.config.jax_compilation_cache_dir,
+        "minimum": jax.config.jax_persistent_cache_min_compile_time_secs,
+        "compiled": compilations() - before,
+    }))
+    """
+)
+
+
+def _fresh(tmp_path, code: str = _PROGRAM, **env):
+    """Run `code` in a fresh process whose home cache is under `tmp_path`, with none of the
+    test run's cache settings; returns its last line of output, parsed."""
+    clean = {
+        k: v
+        for k, v in os.environ.items()
+        if k
+        not in (
+            "JAXIK_COMPILATION_CACHE",
+            "JAX_COMPILATION_CACHE_DIR",
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
+        )
+    }
+    clean.update(XDG_CACHE_HOME=str(tmp_path / "home"), JAX_PLATFORMS="cpu", **env)
+    run = subprocess.run(
+        [sys.executable, "-c", code], env=clean, capture_output=True, text=True, timeout=300
+    )
+    assert run.returncode == 0, run.stderr
+    return run.stdout.strip().splitlines()
+
+
+def test_the_cache_is_on_by_default_and_a_second_process_compiles_nothing(tmp_path):
+    folder = tmp_path / "home" / "jaxik" / "jax"
+    quiet = _fresh(tmp_path, "import jaxik; print(1)")
+    assert quiet == ["1"] and not folder.exists()  # an import writes nothing
+    cold = json.loads(_fresh(tmp_path)[-1])
+    assert cold["on"] and cold["dir"] == str(folder) and cold["folder"] == str(folder)
+    assert cold["minimum"] == MIN_COMPILE_SECONDS and cold["compiled"] > 0
+    assert list(folder.glob("*-cache")), "nothing was written to the cache"
+    warm = json.loads(_fresh(tmp_path)[-1])
+    assert warm["compiled"] < cold["compiled"], (cold, warm)
+    # `jaxik cache info` and `clear` on that folder
+    cli = "import jaxik.cli as c; c.main(['cache', 'info']); c.main(['cache', 'clear'])"
+    lines = _fresh(tmp_path, cli)
+    assert lines[0] == f"folder:  {folder}" and "jaxik's default folder" in lines[1]
+    count = len(list(folder.glob("*-cache")))
+    assert count == 0 and lines[-1].startswith("removed ") and " 0 compiled" not in lines[-1]
+
+
+def test_the_users_folder_and_off_are_respected(tmp_path):
+    mine = tmp_path / "mine"
+    chosen = json.loads(_fresh(tmp_path, JAX_COMPILATION_CACHE_DIR=str(mine))[-1])
+    assert chosen["dir"] == str(mine) and "JAX_COMPILATION_CACHE_DIR" in chosen["reason"]
+    assert chosen["minimum"] == MIN_COMPILE_SECONDS  # short programs are kept
+    assert not (tmp_path / "home").exists()
+    off = json.loads(_fresh(tmp_path, JAXIK_COMPILATION_CACHE="off")[-1])
+    assert off["dir"] is None and not off["on"] and off["minimum"] == 1.0
+    assert not (tmp_path / "home").exists()
+
+
+# -- the notice ----------------------------------------------------------------------------------
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def _compile_something(k: int):
+    # a program of its own (the constant is part of it), compiled now
+    return jax.jit(lambda x: jnp.sin(x) * k + jnp.cos(x * k))(jnp.arange(5.0)).block_until_ready()
+
+
+def test_the_notice_speaks_only_while_xla_compiles():
+    log = io.StringIO()
+    with CompileNotice("the test program", log, after=0.0, tick=0.01) as notice:
+        _compile_something(3)
+        while not notice.shown:  # the watcher speaks at its next tick
+            _compile_something(4 + len(log.getvalue()))
+    lines = log.getvalue().splitlines()
+    assert lines[0].startswith("compiling the test program (") and lines[0].endswith("...")
+    assert lines[-1].startswith("compiled the test program in ") and len(lines) == 2
+    tty = _Terminal()
+    with CompileNotice("the test program", tty, after=0.0, tick=0.01) as notice:
+        while not notice.shown:
+            _compile_something(100 + len(tty.getvalue()))
+    assert "\r" in tty.getvalue() and tty.getvalue().endswith("\n")
+    said = []
+    with CompileNotice("nothing", after=0.0, tick=0.01, say=said.append):
+        pass  # nothing compiles: nothing said
+    assert said == []
+
+
+def test_filter_jit_compiles_with_options_and_falls_back_without_unknown_ones():
+    # internal: the edit's programs compile through it (the classic emitters on XLA:CPU)
+    from jaxik._xla import filter_jit
+
+    def f(skeleton, scale, pose):
+        return jaxik.fk(skeleton, pose).positions * scale
+
+    walk = default_character(12, 30.0)
+    want = jax.jit(f, static_argnums=1)(walk.skeleton, 2.0, walk.motion.pose)
+    for options in ({"xla_cpu_use_fusion_emitters": False}, {"xla_no_such_option_here": True}):
+        got = filter_jit(f, options)(walk.skeleton, 2.0, walk.motion.pose)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
