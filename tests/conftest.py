@@ -43,14 +43,23 @@ def _classic_emitters(flags: str) -> str:
     return f" {flag}" if known == "1" else ""
 
 
-_flags = os.environ.get("XLA_FLAGS", "")
-if "xla_backend_optimization_level" not in _flags:
-    _flags += " --xla_backend_optimization_level=0"
-_flags += _classic_emitters(_flags)
-os.environ["XLA_FLAGS"] = _flags.strip()
+# JAXIK_TEST_FLOAT32=1 runs the tests marked `float32` (and only those) as users run jaxik:
+# float32, XLA's own flags at its default optimisation level. `make test` runs them so, in a
+# process of their own after the suite (x64 is process-wide, and the flags are read once).
+FLOAT32 = os.environ.get("JAXIK_TEST_FLOAT32", "") == "1"
 
-# Tests call `jaxik.cli.main` in-process: they must not read or fill the user's compilation
-# cache (compile-count tests would see cache hits, and a stale cache could hide a change).
+if not FLOAT32:
+    _flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in _flags:
+        _flags += " --xla_backend_optimization_level=0"
+    _flags += _classic_emitters(_flags)
+    os.environ["XLA_FLAGS"] = _flags.strip()
+
+# jaxik turns the persistent compilation cache on at its first program (the library and
+# `jaxik.cli.main`, which tests call in-process, alike): the tests must not read or fill the
+# user's (compile-count tests would see cache hits, and a stale cache could hide a change).
+# Subprocesses inherit this; tests of the default start theirs without it, in a home of
+# their own.
 os.environ["JAXIK_COMPILATION_CACHE"] = "off"
 
 # One compilation cache for this run, shared by the xdist workers and the subprocesses the
@@ -72,7 +81,7 @@ import jax  # noqa: E402  (after XLA_FLAGS)
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_enable_x64", not FLOAT32)
 if "JAX_COMPILATION_CACHE_DIR" in os.environ:
     jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
@@ -171,6 +180,11 @@ def pytest_collection_modifyitems(items):
         return _HEAVY_FIRST.index(name) if name in _HEAVY_FIRST else len(_HEAVY_FIRST)
 
     items.sort(key=rank)  # stable: the order within a file is kept
+    # each configuration runs its own tests: the float32 set needs its own process
+    for item in items:
+        if FLOAT32 != (item.get_closest_marker("float32") is not None):
+            why = "runs in the float64 suite" if FLOAT32 else "runs with JAXIK_TEST_FLOAT32=1"
+            item.add_marker(pytest.mark.skip(reason=why))
 
 
 @pytest.fixture

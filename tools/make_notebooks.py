@@ -174,30 +174,34 @@ observed = observed + rng.normal(size=observed.shape) * 0.002   # 2 mm marker no
 print(observed.shape, "marker samples")'''
         ),
         new_markdown_cell(
-            "Adam on the mean squared marker error (a few lines, so the notebook needs no extra "
-            "package). Every bone with a non-zero offset has markers at both its ends, so its "
-            "length is observable; the root has no length."
+            "Adam (optax) on the mean squared marker error, its learning rate warmed up over "
+            "the first 50 steps and then decayed along a cosine. Every bone with a non-zero "
+            "offset has markers at both its ends, so its length is observable; the root has no "
+            "length."
         ),
         new_code_cell(
-            '''def loss(params):
+            '''import optax
+
+def loss(params):
     cp, log_scale = params
     return jnp.mean(jnp.sum((positions(cp, log_scale) - observed) ** 2, -1))
 
+steps = 1000
+schedule = optax.warmup_cosine_decay_schedule(0.0, 0.02, 50, steps, end_value=2e-4)
+optimiser = optax.adam(schedule)
+
 @jax.jit
-def adam_step(params, m, v, k, lr=0.01, b1=0.9, b2=0.999):
-    value, g = jax.value_and_grad(loss)(params)
-    m = jax.tree.map(lambda m, g: b1 * m + (1 - b1) * g, m, g)
-    v = jax.tree.map(lambda v, g: b2 * v + (1 - b2) * g * g, v, g)
-    upd = jax.tree.map(lambda m, v: lr * (m / (1 - b1 ** k)) / (jnp.sqrt(v / (1 - b2 ** k)) + 1e-12), m, v)
-    return jax.tree.map(lambda p, u: p - u, params, upd), m, v, value
+def step(params, state):
+    value, grads = jax.value_and_grad(loss)(params)
+    updates, state = optimiser.update(grads, state, params)
+    return optax.apply_updates(params, updates), state, value
 
 params = (jnp.zeros_like(jnp.asarray(true_cp)), jnp.zeros(nb))
-m = jax.tree.map(jnp.zeros_like, params)
-v = jax.tree.map(jnp.zeros_like, params)
+state = optimiser.init(params)
 history = []
 t = time.perf_counter()
-for k in range(1, 1001):
-    params, m, v, value = adam_step(params, m, v, k)
+for k in range(steps):
+    params, state, value = step(params, state)
     history.append(float(value))
 print(f"{len(history)} steps in {time.perf_counter() - t:.1f} s, loss {history[0]:.3g} -> {history[-1]:.3g}")
 assert history[-1] < 1e-2 * history[0]'''
@@ -207,7 +211,7 @@ assert history[-1] < 1e-2 * history[0]'''
 rec = np.exp(np.asarray(params[1]))
 fig, ax = plt.subplots(1, 2, figsize=(12, 3.8))
 ax[0].semilogy(history)
-ax[0].set_xlabel("Adam step")
+ax[0].set_xlabel("optax Adam step")
 ax[0].set_ylabel("mean squared marker error (m^2)")
 ax[0].set_title("loss")
 x = np.arange(len(seen))
@@ -226,6 +230,159 @@ assert err.max() < 0.02'''
     return new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}})
 
 
+def keypoint_fitting():
+    cells = [
+        new_markdown_cell(
+            "# Bone lengths and motion from noisy 3-D keypoints\n\n"
+            "A performer with other proportions than the rig is seen as noisy 3-D keypoints "
+            "(one per joint, 1 cm noise, as a multi-camera pose estimator gives them). We fit "
+            "the rig's bone lengths and its motion to them: IK gives the start (every frame "
+            "solved with `solve_clip`, the template's lengths), then Adam (optax) runs on the "
+            "keypoint error with gradients through `jaxik.fk` with respect to every bone length, "
+            "the root path and every rotation. `jaxik batch ik` (its Python entry, "
+            "`jaxik.batch.fit_clip`) fits the motion alone on the rig as it is: the comparison "
+            "shows what fitting the lengths buys."
+        ),
+        new_code_cell(
+            '''import time
+import jax
+import jax.numpy as jnp
+import numpy as np
+import matplotlib.pyplot as plt
+import optax
+from jaxik import Pose, Skeleton, fk, quat
+from jaxik.batch import Trajectories, fit_clip
+from jaxik.examples import default_character
+from jaxik.solvers import LevenbergMarquardt, PositionTarget, Problem, solve_clip
+
+jax.config.update("jax_enable_x64", True)
+walker = default_character(60, 30.0)
+template, motion = walker.skeleton, walker.motion
+n, nb = motion.num_frames, template.num_bones
+rng = np.random.default_rng(1)
+
+# the hidden performer: every bone up to +-12 % off the template
+true_scale = np.clip(np.exp(rng.normal(size=nb) * 0.06), 0.88, 1.12)
+true_scale[0] = 1.0
+performer = Skeleton(template.names, template.parents, template.offsets * true_scale[:, None])
+truth = fk(performer, motion.pose).positions
+keypoints = np.asarray(truth) + rng.normal(size=truth.shape) * 0.01  # 1 cm noise
+print(keypoints.shape, "keypoints (frames, joints, xyz), in metres")'''
+        ),
+        new_markdown_cell(
+            "## The start: IK on the template\n\n"
+            "Every frame from the rest pose, a `PositionTarget` per keypoint, one `solve_clip` "
+            "call. With the template's lengths the keypoints cannot all be met: the residual "
+            "is the length mismatch plus the noise."
+        ),
+        new_code_cell(
+            '''rest = Pose(jnp.zeros((n, 3)), jnp.broadcast_to(template.rest_rotations, (n, nb, 4)))
+problem = Problem(template, [PositionTarget(b, keypoints[:, b]) for b in range(nb)])
+t = time.perf_counter()
+start = solve_clip(problem, rest, LevenbergMarquardt(), max_steps=50)
+print(f"IK start: {time.perf_counter() - t:.1f} s (with compilation)")
+
+def rms(positions, reference=keypoints):
+    return float(np.sqrt(np.mean(np.sum((np.asarray(positions) - np.asarray(reference)) ** 2, -1))))
+
+print(f"IK start: keypoint RMS error {100 * rms(fk(template, start.pose).positions):.2f} cm")'''
+        ),
+        new_markdown_cell(
+            "## Lengths and motion together, by gradients through FK\n\n"
+            "The unknowns: a log-scale per bone, the root path and a rotation vector per bone and "
+            "frame (a displacement of the IK start). Adam with a warm-up and a cosine decay."
+        ),
+        new_code_cell(
+            '''base = start.pose
+
+def fitted(params):
+    log_scale, root, v = params
+    skeleton = Skeleton(template.names, template.parents, template.offsets * jnp.exp(log_scale)[:, None])
+    pose = Pose(base.root_position + root, quat.multiply(base.rotations, quat.exp(v)))
+    return skeleton, pose
+
+def loss(params):
+    skeleton, pose = fitted(params)
+    return jnp.mean(jnp.sum((fk(skeleton, pose).positions - keypoints) ** 2, -1))
+
+steps = 600
+optimiser = optax.adam(optax.warmup_cosine_decay_schedule(0.0, 0.01, 30, steps, end_value=1e-4))
+
+@jax.jit
+def step(params, state):
+    value, grads = jax.value_and_grad(loss)(params)
+    updates, state = optimiser.update(grads, state, params)
+    return optax.apply_updates(params, updates), state, value
+
+params = (jnp.zeros(nb), jnp.zeros((n, 3)), jnp.zeros((n, nb, 3)))
+state = optimiser.init(params)
+history = []
+t = time.perf_counter()
+for k in range(steps):
+    params, state, value = step(params, state)
+    history.append(float(value))
+print(f"{steps} Adam steps in {time.perf_counter() - t:.1f} s")
+skeleton, pose = fitted(params)
+print(f"joint fit: keypoint RMS error {100 * rms(fk(skeleton, pose).positions):.2f} cm")
+seen = [b for b in range(1, nb) if np.linalg.norm(np.asarray(template.offsets[b])) > 0]
+scale = np.exp(np.asarray(params[0]))
+lengths = np.linalg.norm(np.asarray(template.offsets), axis=-1)
+err = 1000 * np.abs(scale - true_scale)[seen] * lengths[seen]  # mm
+start_err = 1000 * np.abs(1.0 - true_scale)[seen] * lengths[seen]
+print(f"bone-length error: template median {np.median(start_err):.1f} mm, max {start_err.max():.1f} mm")
+print(f"bone-length error: fitted   median {np.median(err):.1f} mm, max {err.max():.1f} mm")
+assert err.max() < 0.25 * start_err.max()'''
+        ),
+        new_markdown_cell(
+            "## Against `jaxik batch ik`\n\n"
+            "`fit_clip` is what `jaxik batch ik` runs on each file: a closed-form start and "
+            "`solve_clip` in windows, on the rig's own lengths. On the template it leaves the "
+            "length mismatch in the residual; on the fitted skeleton it comes down to the "
+            "noise, as the joint fit does."
+        ),
+        new_code_cell(
+            '''names = template.names
+on_template = fit_clip(template, Trajectories(names, keypoints, 30.0))
+on_fitted = fit_clip(skeleton, Trajectories(names, keypoints, 30.0))
+rows = [
+    ("batch ik, template lengths", fk(template, on_template.motion.pose).positions),
+    ("batch ik, fitted lengths", fk(skeleton, on_fitted.motion.pose).positions),
+    ("joint fit (FK gradients)", fk(skeleton, pose).positions),
+]
+print(f"{'':28s} RMS to keypoints  to the true joints (the noise: {100 * rms(truth):.2f} cm)")
+for name, p in rows:
+    print(f"{name:28s} {100 * rms(p):8.2f} cm {100 * rms(p, truth):12.2f} cm")
+to_truth = [rms(p, truth) for _, p in rows]
+assert to_truth[1] < 0.9 * to_truth[0] and to_truth[2] < 0.9 * to_truth[0]'''
+        ),
+        new_code_cell(
+            '''fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
+ax[0].semilogy(history)
+ax[0].set_xlabel("optax Adam step")
+ax[0].set_ylabel("mean squared keypoint error (m$^2$)")
+ax[0].set_title("joint fit")
+x = np.arange(len(seen))
+ax[1].bar(x - 0.2, true_scale[seen], 0.4, label="performer")
+ax[1].bar(x + 0.2, scale[seen], 0.4, label="fitted")
+ax[1].axhline(1.0, color="k", lw=0.6)
+ax[1].set_xticks(x, [names[b] for b in seen], rotation=80, fontsize=6)
+ax[1].set_ylim(0.8, 1.2)
+ax[1].set_ylabel("bone length / template")
+ax[1].legend(fontsize=8)
+per_frame = lambda p: 100 * np.sqrt(np.mean(np.sum((np.asarray(p) - np.asarray(truth)) ** 2, -1), -1))
+ax[2].plot(per_frame(fk(template, on_template.motion.pose).positions), label="batch ik, template")
+ax[2].plot(per_frame(fk(skeleton, on_fitted.motion.pose).positions), label="batch ik, fitted")
+ax[2].plot(per_frame(fk(skeleton, pose).positions), "--", label="joint fit")
+ax[2].set_xlabel("frame")
+ax[2].set_ylabel("RMS to the true joints (cm)")
+ax[2].legend(fontsize=8)
+fig.tight_layout()'''
+        ),
+    ]
+    return new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"}})
+
+
 if __name__ == "__main__":
     nbformat.write(motion_editing(), "notebooks/motion_editing.ipynb")
     nbformat.write(differentiable_fitting(), "notebooks/differentiable_motion_fitting.ipynb")
+    nbformat.write(keypoint_fitting(), "notebooks/bone_lengths_from_keypoints.ipynb")

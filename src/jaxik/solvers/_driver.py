@@ -6,12 +6,13 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
+import lineax as lx
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ..pose import Motion, Pose
 from ..quat import safe_norm
-from ._param import AbstractParam, norm
+from ._param import AbstractParam, FullBody, norm
 from ._problem import OrientationTarget, PositionTarget, Problem
 from ._results import RESULTS
 from ._solvers import AbstractIKSolver, AbstractIKState, LevenbergMarquardt
@@ -122,52 +123,88 @@ def _run(param: AbstractParam, solver: AbstractIKSolver, max_steps: int, history
 
 
 # ----------------------------------------------------------------------------------------------
-# Implicit differentiation: the solution x* solves grad_x f(x*, theta) = 0, so
-# dx*/dtheta = -H^+ d(grad_x f)/dtheta with H the (exact) Hessian of the objective at x*.
-# The pseudo-inverse gives the minimum-norm change when the problem is under-determined.
+# Implicit differentiation. The solution x* solves F(x*, theta) = grad_x f(x*, theta) = 0, so
+# its tangent is dx* = -H^-1 dF (H = dF/dx, the exact Hessian of the objective at x*, and dF
+# the derivative of F along the inputs' tangent). This is a forward-mode rule (a custom JVP):
+# JAX transposes it for reverse mode, so jvp, jacfwd, jacrev, hessian and vmap all see the
+# same derivative, and the loop itself is never differentiated.
+#
+# Without a rest term an under-determined problem (fewer residual rows than parameters, the
+# usual case) has a whole manifold of solutions: H is singular along the null space of the
+# residual Jacobian J, or nearly so (the second-order terms of a residual of 1e-8 leave
+# eigenvalues of that size there, which a plain pseudo-inverse of H would invert). The tangent
+# is taken in J's row space, the change of parameters that changes residuals, which is the
+# minimum-norm change when the targets are met: with P the projector onto that row space,
+# (P H P + s (I - P)) dx = -P dF (s only keeps the system well scaled; the right-hand side has
+# no part outside P). A positive rest weight makes every direction count (P = I).
 
 
-@eqx.filter_custom_vjp
-def _solve_x(vjp_arg, solver, max_steps, history):
-    problem, pose0 = vjp_arg
+@eqx.filter_custom_jvp
+def _solve_x(inputs, max_steps, history):
+    problem, pose0, solver = inputs
     return _run(solver.parameterise(problem, pose0), solver, max_steps, history)
 
 
-def _objective_grad(vjp_arg, solver, x):
-    """`J^T r + lam x`, the exact gradient of the objective, from the solver's own
-    linearisation (the closed-form Jacobian where there is one: cheaper to differentiate
-    again than reverse-mode through FK)."""
-    problem, pose0 = vjp_arg
+def _objective_grad(inputs, x):
+    """`grad_x f = J^T r + lam x`, the exact gradient of the objective at `x`.
+
+    From the solver's closed-form Jacobian where it has one (cheaper to differentiate again
+    than reverse mode through FK), else by reverse mode (one pass, where a Jacobian by
+    `jacfwd` would take one per parameter, and its derivatives as many again)."""
+    problem, pose0, solver = inputs
     param = solver.parameterise(problem, pose0)
-    r, J, _ = param.linearise(x)
-    return param.gradient(r, J, x)
+    if isinstance(param, FullBody) and param.jacobian_mode() == "geometric":
+        r, J, _ = param.linearise(x)
+        return param.gradient(r, J, x)
+    return jax.grad(param.objective)(x)
 
 
-@_solve_x.def_fwd
-def _solve_x_fwd(perturbed, vjp_arg, solver, max_steps, history):
-    del perturbed
-    out = _solve_x(vjp_arg, solver, max_steps, history)
-    return out, out[0]
+def _jacobian(inputs, x):
+    """The residual Jacobian at `x` and the rest weight."""
+    problem, pose0, solver = inputs
+    param = solver.parameterise(problem, pose0)
+    return param.linearise(x)[1], param.rest_weight
 
 
-@_solve_x.def_bwd
-def _solve_x_bwd(x_star, grad_obj, perturbed, vjp_arg, solver, max_steps, history):
-    g = grad_obj[0]
-    if g is None:
-        return jtu.tree_map(lambda _: None, perturbed)
-    ct = _implicit_cotangent(x_star, g, vjp_arg, solver)
-    return jtu.tree_map(lambda p, c: c if p else None, perturbed, ct)
+def _is_none(x) -> bool:
+    return x is None
 
 
-@eqx.filter_jit
-def _implicit_cotangent(x_star, g, vjp_arg, solver):
-    """`-(d grad_x f / d theta)^T H^+ g`: the cotangent of `theta = vjp_arg` (jitted, so an
-    eager `jax.grad` of a solve does not run the Hessian op by op)."""
-    hess = jax.jacfwd(lambda x: _objective_grad(vjp_arg, solver, x))(x_star)
-    w = jnp.linalg.pinv(hess, hermitian=True) @ g
-    _, vjp = eqx.filter_vjp(lambda va: _objective_grad(va, solver, x_star), vjp_arg)
-    (ct,) = vjp(-w)
-    return ct
+@_solve_x.def_jvp
+def _solve_x_jvp(primals, tangents):
+    inputs, max_steps, history = primals
+    t_inputs = tangents[0]
+    # the primal through the rule itself, so that a derivative of this tangent (hessian,
+    # jacfwd of jacrev) is implicit too
+    out = _solve_x(inputs, max_steps, history)
+    x_star = out[0]
+    t_out = jtu.tree_map(lambda _: None, out)
+    no_tangent = jtu.tree_map(_is_none, t_inputs, is_leaf=_is_none)
+    nondiff, diff = eqx.partition(inputs, no_tangent, is_leaf=_is_none)
+    if not jtu.tree_leaves(diff):
+        return out, t_out
+
+    def along(d):
+        return _objective_grad(eqx.combine(d, nondiff), x_star)
+
+    _, d_grad = jax.jvp(along, (diff,), (t_inputs,))
+    t_x = _implicit_tangent(inputs, x_star, d_grad)
+    return out, (t_x, *t_out[1:])
+
+
+def _implicit_tangent(inputs, x_star, d_grad):
+    """`dx = -(P H P + s (I - P))^-1 P d_grad` (see above), solved by lineax."""
+    hess = jax.jacfwd(lambda x: _objective_grad(inputs, x))(x_star)
+    J, lam = _jacobian(inputs, x_star)
+    hess = 0.5 * (hess + hess.T)
+    n = x_star.shape[0]
+    eye = jnp.eye(n, dtype=x_star.dtype)
+    row_space = jnp.linalg.pinv(J) @ J
+    proj = jnp.where(lam > 0, eye, row_space)
+    scale = jnp.maximum(jnp.trace(hess) / n, jnp.finfo(x_star.dtype).tiny)
+    system = proj @ hess @ proj + scale * (eye - proj)
+    operator = lx.MatrixLinearOperator(0.5 * (system + system.T), lx.symmetric_tag)
+    return -lx.linear_solve(operator, proj @ d_grad, lx.SVD()).value
 
 
 # ----------------------------------------------------------------------------------------------
@@ -204,13 +241,14 @@ def solve(
     - `throw`: raise (a runtime error carrying the `RESULTS` message) unless successful.
     - `history`: record the residual norm after every step in `Solution.history`.
 
-    **Returns:** a `Solution`. Jittable, vmappable, and differentiable (reverse mode) with
-    respect to the targets, weights, skeleton offsets and `pose0` through the implicit
-    function theorem at the solution.
+    **Returns:** a `Solution`. Jittable, vmappable, and differentiable in forward and reverse
+    mode (`jvp`, `jacfwd`, `jacrev`, `grad`, `hessian`) with respect to the targets, weights,
+    `rest_weight`, skeleton offsets and `pose0`, through the implicit function theorem at
+    the solution (docs/ik.md, "Differentiating a solution").
     """
     _check(problem, pose0, solver, max_steps)
     max_steps = int(max_steps)
-    x, steps, result, hist = _solve_x((problem, pose0), solver, max_steps, bool(history))
+    x, steps, result, hist = _solve_x((problem, pose0, solver), max_steps, bool(history))
     param = solver.parameterise(problem, pose0)
     pose, r, err = param.evaluate_with_pose(x)
     full = jnp.concatenate([r, jnp.sqrt(param.rest_weight) * x]) if param.has_rest else r

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
@@ -104,10 +105,9 @@ def _limit_axis(skeleton: Skeleton, bone: int, axis) -> tuple[float, float, floa
         a = np.asarray(axis, dtype=np.float64)
     else:
         kids = skeleton.children(bone)
-        try:
-            off = np.asarray(skeleton.offsets, dtype=np.float64)
-        except Exception as e:  # traced offsets
-            raise ValueError("give JointLimit(axis=...) when the skeleton is traced") from e
+        if isinstance(skeleton.offsets, jax.core.Tracer):  # no value to read: ask for it
+            raise ValueError("give JointLimit(axis=...) when the skeleton is traced")
+        off = np.asarray(skeleton.offsets, dtype=np.float64)
         a = off[kids[0]] if kids else np.array([0.0, 1.0, 0.0])
         if np.linalg.norm(a) < 1e-12:
             a = np.array([0.0, 1.0, 0.0])
@@ -136,7 +136,9 @@ class Problem(eqx.Module):
     - `targets`: any number of `PositionTarget` / `OrientationTarget`, on any bones.
     - `locked`: bones (names or indices) whose local rotations never change.
     - `free_root`: whether the root translation is a parameter.
-    - `rest_weight`: weight of the pull towards `pose0` (the minimal-displacement term).
+    - `rest_weight`: weight of the pull towards `pose0` (the minimal-displacement term);
+      `None` (the default) leaves the term out. Any number or array, traced or not, keeps it,
+      and a weight of 0 then solves exactly as no term does.
     - `limits`: optional `{bone: JointLimit}` soft joint limits.
     - `jacobian`: `"auto"` (closed-form geometric Jacobian, autodiff for joint limits),
       `"geometric"`, `"autodiff"` (reverse or forward mode chosen by shape), `"fwd"`, `"rev"`.
@@ -160,7 +162,7 @@ class Problem(eqx.Module):
         targets: Sequence[Target] | Target,
         locked: Sequence[str | int] = (),
         free_root: bool = True,
-        rest_weight: float | ArrayLike = 0.0,
+        rest_weight: float | ArrayLike | None = None,
         limits: Mapping[str | int, JointLimit] | None = None,
         jacobian: str = "auto",
         scale: float | None = None,
@@ -184,10 +186,13 @@ class Problem(eqx.Module):
         self.target_bones = tuple(skeleton.index(t.bone) for t in targets)
         self.locked = tuple(sorted({skeleton.index(b) for b in locked}))
         self.free_root = bool(free_root)
-        self.has_rest = not (isinstance(rest_weight, int | float) and rest_weight == 0)
+        # whether the rest rows exist depends on whether a weight was given, never on its
+        # value: a weight of 0 traced or not solves alike (the rules that a rest term relaxes
+        # test `rest_weight > 0` as data)
+        self.has_rest = rest_weight is not None
         if isinstance(rest_weight, int | float) and rest_weight < 0:
             raise ValueError(f"rest_weight must be non-negative, got {rest_weight}")
-        self.rest_weight = _float_array(rest_weight)
+        self.rest_weight = _float_array(0.0 if rest_weight is None else rest_weight)
         if self.rest_weight.ndim:
             raise ValueError(
                 f"rest_weight must be a scalar, got shape {self.rest_weight.shape} "
@@ -202,12 +207,11 @@ class Problem(eqx.Module):
         self.limits = tuple(lims[b] for b in sorted(lims))
         self.jacobian = jacobian
         if scale is None:
-            try:
-                scale = skeleton.height()
-            except Exception as e:  # traced offsets: numpy cannot read them
+            if isinstance(skeleton.offsets, jax.core.Tracer):  # no value to read: ask for it
                 raise ValueError(
                     "cannot compute the skeleton height from traced offsets; pass scale="
-                ) from e
+                )
+            scale = skeleton.height()
             if not np.isfinite(scale) or scale <= 0:
                 scale = 1.0
         scale = float(scale)

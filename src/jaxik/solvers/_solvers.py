@@ -113,9 +113,10 @@ class AbstractStoppingSolver(AbstractIKSolver):
         reached = jnp.all((state.err <= atol) | ~active)
         done = (reached | state.stalled) & ~state.fresh
         if param.has_rest:
-            # the rest term keeps targets off by design: "close" is good enough
+            # the rest term keeps targets off by design: "close" is good enough (a weight of
+            # 0 keeps nothing off, and is tested as data so that traced or not agree)
             close = jnp.all((state.err <= max(self.reach_tol, atol)) | ~active)
-            reached = reached | close
+            reached = reached | (close & (param.rest_weight > 0))
         result = RESULTS.where(reached, RESULTS.successful, RESULTS.unreachable)
         return done, result
 
@@ -312,7 +313,7 @@ class _AbstractLinearised(AbstractStoppingSolver, Generic[_Rule]):
             return jnp.asarray(False)
         active = param.weights() > 0
         tol = max(self.reach_tol, effective_atol(self.atol, err.dtype))
-        close = jnp.all((err <= tol) | ~active)
+        close = jnp.all((err <= tol) | ~active) & (param.rest_weight > 0)
         return close & _small_change(cost_old, cost_new, self.rest_rtol)
 
 
