@@ -199,10 +199,35 @@ def cleanup_clip_by_clip(folder: Path, out: Path) -> dict:
     }
 
 
+def cleanup_loop(folder: Path, out: Path) -> float:
+    """The seconds of a loop over `batch.cleanup_clip` (read, clean, `save_bvh` per file) in a
+    fresh process, as a script does it with the same programs on disk as `batch cleanup`."""
+    code = (
+        "import sys, time; from pathlib import Path; from jaxik import batch; "
+        "from jaxik.io import load_bvh, save_bvh; "
+        f"src, out = Path({str(folder)!r}), Path({str(out)!r}); t0 = time.perf_counter()\n"
+        "for path in sorted(src.rglob('*.bvh')):\n"
+        "    sk, m = load_bvh(path); r = batch.cleanup_clip(sk, m)\n"
+        "    target = out / path.relative_to(src); target.parent.mkdir(parents=True, "
+        "exist_ok=True); save_bvh(target, sk, r.motion)\n"
+        "print(time.perf_counter() - t0)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(done.stdout.splitlines()[-1])
+
+
 def bench_cleanup(tmp: Path, clips: int, lo: int, hi: int, figures: dict) -> None:
     lib = tmp / "cleanup-library"
     frames = make_library(lib, clips, lo, hi, seed=1)
     print(f"cleanup library: {clips} clips, {frames:,} frames")
+    # the loop twice, the first leaving its programs on disk, as `batch cleanup` finds them
+    loop_s = [cleanup_loop(lib, tmp / f"looped-{k}") for k in range(2)][-1]
+    secs = fresh_run("batch.Cleanup()", lib, tmp / "cleaned-beside-loop")[0]
+    print(
+        f"cleanup_clip loop: {loop_s:.2f} s; batch cleanup (legs, 1 process) just after it: "
+        f"{secs:.2f} s ({loop_s / secs:.2f}x the loop)"
+    )
+    figures["cleanup_loop"] = {"loop_s": loop_s, "batch_s": secs}
     runs = {}
     for label, job, jobs in (
         ("legs, 1 process", "batch.Cleanup()", 1),
@@ -355,18 +380,23 @@ def bench_fk(tmp: Path, args, figures: dict) -> None:
             if cached == "empty" and cache.exists():
                 shutil.rmtree(cache)
             where = None if cached is None else cache
+            # the numpy script again just before: on a shared machine the load changes
+            # within minutes, and each row's ratio is to the script timed beside it
+            shutil.rmtree(tmp / "numpy", ignore_errors=True)
+            beside_s, _ = numpy_fk.main(lib, tmp / "numpy")
             secs, n, programs, compiles, failed, _ = fresh_run(
                 "batch.FK()", lib, tmp / f"out-{label}-{jobs}", jobs, where
             )
             assert n == frames and failed == 0, (n, frames, failed)
             print(
-                f"batch fk, {label}, {jobs} process{'es' if jobs > 1 else ''}: {secs:.1f} s, "
+                f"batch fk, {label}, {jobs} process{'es' if jobs > 1 else ''}: {secs:.2f} s, "
                 f"{n / secs:,.0f} frames/s, {size / secs / 1e6:.0f} MB/s "
-                f"({base_s / secs:.2f}x clip by clip, {numpy_s / secs:.2f}x the numpy script), "
-                f"{programs} FK programs, {compiles} XLA "
-                "compilations"
+                f"({base_s / secs:.2f}x clip by clip, {beside_s / secs:.2f}x the numpy script "
+                f"timed just before it, {beside_s:.2f} s), {programs} FK programs, "
+                f"{compiles} XLA compilations"
             )
             figures[f"{label} jobs{jobs}_s"] = secs
+            figures[f"{label} jobs{jobs}_numpy_s"] = beside_s
         if cached == "empty":  # fill the cache for the next rows, as a first run leaves it
             fresh_run("batch.FK()", lib, tmp / "out-fill", 1, cache)
 

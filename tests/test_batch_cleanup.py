@@ -421,10 +421,6 @@ def test_streamed_window_edits_hold_back_a_window_not_the_clip(tmp_path):
     sk, m = load_bvh(CMU)
     job = batch.Cleanup(chunk=256, method="edit", window=WINDOW)
     peaks = {}
-    # a first run, unmeasured: what a process allocates once (caches, the rig's programs)
-    # is no part of a clip's memory, whichever clip happens to pay for it
-    warm = _tiled_clip(tmp_path / "warm", sk, m, 600)
-    job.run_clip(job.load(warm), warm, tmp_path / "out-warm")
     for frames in (600, 1800):
         clip = _tiled_clip(tmp_path / f"lib{frames}", sk, m, frames)
         tracemalloc.start()

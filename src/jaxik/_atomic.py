@@ -1,17 +1,63 @@
 """Atomic file writes: every file jaxik saves (formats, layers, pictures, reports) goes
 through `atomic_write` (bytes in hand) or `atomic_file` (an output written as it is computed),
-so a failed save never leaves half a file or loses the old one."""
+so a failed save never leaves half a file or loses the old one.
+
+Inside `unsynced()` the files are replaced without their own fsync and listed instead, for a
+caller that makes a batch of them durable at once (`sync`, off its critical path) before it
+records them: an fsync per file is a large part of a short clip's cost in `batch fk`
+(benchmarks/RESULTS.md)."""
 
 from __future__ import annotations
 
 import contextlib
 import os
 import tempfile
-from collections.abc import Iterator
+import threading
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["atomic_write", "atomic_file"]
+__all__ = ["atomic_write", "atomic_file", "unsynced", "sync"]
+
+_LOCAL = threading.local()  # `.written`: the list `unsynced` collects into, on its thread
+
+
+@contextlib.contextmanager
+def unsynced() -> Iterator[list[Path]]:
+    """Within the block, `atomic_file` on this thread skips its fsync and appends each path it
+    replaced to the list yielded: the files are whole once replaced (a crashed process leaves
+    the old file or the new one), but only `sync(paths)` puts them on disk against a crash of
+    the machine."""
+    outer = getattr(_LOCAL, "written", None)
+    _LOCAL.written = written = []
+    try:
+        yield written
+    finally:
+        _LOCAL.written = outer
+        if outer is not None:
+            outer.extend(written)
+
+
+def sync(paths: Iterable[str | os.PathLike]) -> None:
+    """Put files `unsynced` wrote, and the folders holding their names, on disk (fsync each
+    once).
+
+    **Raises:** `OSError` naming the file that could not be synced."""
+    folders: dict[str, None] = {}
+    for path in paths:
+        path = os.fspath(path)
+        folders[os.path.dirname(path) or "."] = None
+        _fsync(path)
+    for folder in folders:
+        _fsync(folder)
+
+
+def _fsync(name: str) -> None:
+    fd = os.open(name, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 @contextlib.contextmanager
@@ -45,7 +91,8 @@ def atomic_file(path: str | os.PathLike, what: str = "file") -> Iterator[BinaryI
             yield f
             try:
                 f.flush()
-                os.fsync(f.fileno())
+                if getattr(_LOCAL, "written", None) is None:
+                    os.fsync(f.fileno())
             except OSError as e:
                 raise failed(e) from e
         try:
@@ -54,6 +101,9 @@ def atomic_file(path: str | os.PathLike, what: str = "file") -> Iterator[BinaryI
         except OSError as e:
             raise failed(e) from e
         tmp = None
+        written = getattr(_LOCAL, "written", None)
+        if written is not None:
+            written.append(path)
     finally:
         if tmp is not None:
             with contextlib.suppress(OSError):

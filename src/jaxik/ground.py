@@ -23,7 +23,7 @@ import numpy as np
 
 from .pose import Motion
 from .rootframe import moving_root
-from .skeleton import Skeleton
+from .skeleton import Skeleton, rig_key
 
 __all__ = ["Up", "estimate_up", "parse_axis"]
 
@@ -107,12 +107,7 @@ _RIGS: dict = {}
 def _feet_and_head(skeleton: Skeleton) -> tuple[list[int], int, list[int]] | None:
     """Foot bones (leg ends), the head (the bone farthest from the root outside the limbs) and
     the legs' top joints (hips), foot for foot."""
-    key = (
-        tuple(skeleton.names),
-        tuple(skeleton.parents),
-        np.asarray(skeleton.offsets, np.float64).tobytes(),
-        np.asarray(skeleton.rest_rotations, np.float64).tobytes(),
-    )
+    key = rig_key(skeleton)
     if key not in _RIGS:
         if len(_RIGS) >= 64:
             _RIGS.pop(next(iter(_RIGS)))

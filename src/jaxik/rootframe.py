@@ -22,7 +22,7 @@ import numpy as np
 
 from . import _npquat
 from .pose import Motion, Pose
-from .skeleton import Skeleton
+from .skeleton import Skeleton, rig_key
 
 __all__ = ["RootFrame", "moving_root", "varying_bones"]
 
@@ -33,9 +33,18 @@ ANGLE_TOL = 1e-6
 LENGTH_TOL = 1e-7
 
 
+# the rest pose's extent per rig (`rig_key`): every clip of a library asks for it
+_SIZES: dict = {}
+
+
 def _rig_size(skeleton: Skeleton) -> float:
-    ext = np.ptp(skeleton.rest_world_positions(), axis=0).max()
-    return float(ext) if np.isfinite(ext) and ext > 0 else 1.0
+    key = rig_key(skeleton)
+    if key not in _SIZES:
+        if len(_SIZES) >= 64:
+            _SIZES.pop(next(iter(_SIZES)))
+        ext = np.ptp(skeleton.rest_world_positions(), axis=0).max()
+        _SIZES[key] = float(ext) if np.isfinite(ext) and ext > 0 else 1.0
+    return _SIZES[key]
 
 
 def varying_bones(skeleton: Skeleton, motion: Motion) -> np.ndarray:

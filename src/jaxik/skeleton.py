@@ -12,7 +12,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from . import _npquat
 
-__all__ = ["Skeleton", "tree_levels", "as_array", "close_names"]
+__all__ = ["Skeleton", "tree_levels", "as_array", "close_names", "rig_key"]
 
 
 def as_array(x) -> Array:
@@ -50,6 +50,18 @@ def close_names(name: str, names: Sequence[str], n: int = 3) -> list[str]:
     spelled = difflib.get_close_matches(name.lower(), list(lower), n=n, cutoff=0.6)
     out = list(dict.fromkeys([*same, *(lower[x] for x in spelled)]))
     return out[:n]
+
+
+def rig_key(skeleton: Skeleton) -> tuple:
+    """What identifies a rig for host-side caches of what follows from its rest pose alone
+    (its limbs, its size): names, parents, offsets and rest rotations. A library's clips of
+    one rig each load a `Skeleton` of their own, equal under this key."""
+    return (
+        tuple(skeleton.names),
+        tuple(skeleton.parents),
+        np.asarray(skeleton.offsets, np.float64).tobytes(),
+        np.asarray(skeleton.rest_rotations, np.float64).tobytes(),
+    )
 
 
 def tree_levels(parents: Sequence[int]) -> tuple[tuple[int, ...], ...]:

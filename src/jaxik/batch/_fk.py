@@ -104,6 +104,9 @@ def _rows_program(rotations: bool):
     return _xla.jit(run, static_argnames="key")
 
 
+# id -> (skeleton, its float32 copy): `ChunkedFK`'s, kept with the skeleton so the id stays its
+_DEVICE_RIGS: dict = {}
+
 # (tree structure, chunk shapes) of every FK call so far: each compiles once, so its size is
 # the number of FK programs this process compiled
 _SIGNATURES: set = set()
@@ -138,7 +141,15 @@ class ChunkedFK:
         import jax.numpy as jnp
 
         self.size = min(chunk, SHORT) if frames <= SHORT else chunk
-        self.skeleton = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), skeleton)
+        # the clips of a rig share its `Skeleton` (the BVH reader keeps one per header), and
+        # so its float32 copy on the device
+        held = _DEVICE_RIGS.get(id(skeleton))
+        if held is None or held[0] is not skeleton:
+            if len(_DEVICE_RIGS) >= 64:
+                _DEVICE_RIGS.pop(next(iter(_DEVICE_RIGS), None), None)
+            held = (skeleton, jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), skeleton))
+            _DEVICE_RIGS[id(skeleton)] = held
+        self.skeleton = held[1]
         self.sharding = _sharding(self.size)
         self.full = not positions_only
         self.key = None
@@ -319,17 +330,36 @@ def _rows_of(arrays, k) -> Pose:
     return Pose(root[k], rot[k], None if trans is None else trans[k])
 
 
+def _host_pose(root, rot, trans) -> Pose:
+    """`Pose(root, rot, trans)` of numpy arrays, holding them as numpy arrays of the dtype
+    `Pose` gives them (`jaxik.skeleton.as_array`'s) rather than moving them to the device:
+    `describe` reads them back in numpy, once a clip."""
+    import jax
+
+    leaves = [a for a in (root, rot, trans) if a is not None]
+    leaves = [np.asarray(a, jax.dtypes.canonicalize_dtype(a.dtype)) for a in leaves]
+    return jax.tree.unflatten(_pose_structure(trans is not None), leaves)
+
+
+@functools.cache
+def _pose_structure(translations: bool):
+    import jax
+
+    trans = np.zeros((1, 1, 3)) if translations else None
+    return jax.tree.structure(Pose(np.zeros((1, 3)), np.zeros((1, 1, 4)), trans))
+
+
 def _joined(poses: list, fps: float) -> Motion:
     """The `Motion` of the spread frames' poses gathered chunk by chunk (`Pose`s or arrays)."""
-    parts = [p if isinstance(p, Pose) else Pose(*p) for p in poses]
+    parts = [_host(p) if isinstance(p, Pose) else p for p in poses]
     if not parts:
         return Motion(Pose(np.zeros((0, 3)), np.zeros((0, 0, 4))), fps)
-    root = np.concatenate([np.asarray(p.root_position) for p in parts])
-    rot = np.concatenate([np.asarray(p.rotations) for p in parts])
+    root = np.concatenate([p[0] for p in parts])
+    rot = np.concatenate([p[1] for p in parts])
     trans = None
-    if parts[0].translations is not None:
-        trans = np.concatenate([np.asarray(p.translations) for p in parts])
-    return Motion(Pose(root, rot, trans), fps)
+    if parts[0][2] is not None:
+        trans = np.concatenate([p[2] for p in parts])
+    return Motion(_host_pose(root, rot, trans), fps)
 
 
 def units_of(path) -> str:

@@ -12,11 +12,15 @@ its outputs depend on besides the input: a resumed run redoes clips done with ot
 from __future__ import annotations
 
 import dataclasses
+import functools
+import queue
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
+from .._atomic import sync, unsynced
 from ._control import Stopped, printable
 from ._library import MANIFEST, Clip, Manifest, settings_digest, settings_of
 
@@ -155,6 +159,65 @@ def compilations() -> int:
 # -- one share -------------------------------------------------------------------------------
 
 
+class _Recorder:
+    """The share's manifest lines, written in order on a thread of their own: a clip's outputs
+    (written by `atomic_file` without an fsync each, `unsynced`) and their folders are synced
+    to disk first, so that a crash of the machine never leaves a clip recorded whose output
+    is not on disk, and the clips that follow are computed meanwhile rather than waiting on
+    each file's fsync. A line is written within milliseconds of its clip's end."""
+
+    def __init__(self):
+        self._queue: queue.Queue = queue.Queue()
+        self._error: BaseException | None = None
+        self._drop = False
+        self.held = None  # the clip's line to put, from its summary's record to its put
+        self._thread = threading.Thread(target=self._work, name="jaxik-batch-record", daemon=True)
+        self._thread.start()
+
+    def put(self, paths: Sequence[Path], record: Callable[[], None], failed=None) -> None:
+        """Run `record()` once `paths` are on disk; `failed(message)` instead if they cannot
+        be synced."""
+        self._queue.put((list(paths), record, failed))
+        self.held = None  # after the put: a stop between the two journals the line twice
+
+    def settle(self, summary: Summary, current: str) -> bool:
+        """After a stop during clip `current`: True when the summary already has its record
+        (the stop came as it ended), its line then put if it was not yet."""
+        if not summary.clips or summary.clips[-1]["clip"] != current:
+            return False
+        if self.held is not None:
+            self.put(*self.held)
+        return True
+
+    def _work(self) -> None:
+        while (item := self._queue.get()) is not None:
+            paths, record, failed = item
+            if self._drop or self._error is not None:
+                continue
+            try:
+                try:
+                    sync(paths)
+                except OSError as e:
+                    if failed is None:
+                        raise
+                    failed(f"{e.filename}: cannot be synced to disk: {e.strerror}")
+                    continue
+                record()
+            except BaseException as e:  # re-raised by close(), on the share's thread
+                self._error = e
+
+    def close(self, drop: bool = False) -> None:
+        """Wait for every line put so far (`drop`: write no more of them).
+
+        **Raises:** what writing a line raised."""
+        self._drop = self._drop or drop
+        self._queue.put(None)
+        self._thread.join()
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+
 def share_name(index: int, count: int) -> str:
     """The manifest of process `index` of `count` (`manifest.json` for a run of one)."""
     return MANIFEST if count == 1 else f"manifest-{index}-of-{count}.json"
@@ -216,11 +279,12 @@ def run_share(
         summary.seconds = time.perf_counter() - start
         return summary
 
+    recorder = _Recorder()
     if journal_starts:
         told = started
 
         def started(rel: str) -> None:
-            mine.begin(rel)
+            recorder.put((), lambda: mine.begin(rel))
             if told:
                 told(rel)
 
@@ -229,14 +293,19 @@ def run_share(
         for clip in clips:
             current = clip.rel
             given = (settings, previous, index)
-            _one_clip(job, clip, out_dir, given, mine, summary, report, started)
+            _one_clip(job, clip, out_dir, given, (mine, recorder), summary, report, started)
             current = None
+        recorder.close()
         mine.complete = True
         if count > 1:
             mine.summary = dataclasses.asdict(finish())
         mine.save()
     except KeyboardInterrupt as e:
-        if writable is None or writable():
+        keep = writable is None or writable()
+        if current is not None and recorder.settle(summary, current):
+            current = None  # done (or failed) as the stop came, not abandoned
+        recorder.close(drop=not keep)
+        if keep:
             mine.save()  # what is done, not complete: a consistent manifest for --resume
         stop = e if isinstance(e, Stopped) else Stopped(signal.SIGINT)
         if current is not None:
@@ -246,6 +315,8 @@ def run_share(
         stop.summary.stopped = stop.signal
         raise stop from None
     finally:
+        # after an error, the clips still waiting for their sync go unrecorded (done again)
+        recorder.close(drop=True)
         mine.close()
     return finish()
 
@@ -260,10 +331,11 @@ def _one_clip(job, clip, out_dir, given, mine, summary, report, started) -> None
     ends (replaced, rewritten) is done again from what it is then, so the manifest never
     pairs an output with the hash of other content."""
     settings, previous, index = given
+    mine, recorder = mine
     done = next((m for m in previous if m.is_done(clip, out_dir, settings)), None)
     if done is not None:
         entry = done.entries[clip.rel]
-        mine.keep(clip.rel, entry)
+        recorder.put((), lambda: mine.keep(clip.rel, entry))
         summary.skipped += 1
         problems = list(entry.get("problems", ()))
         for problem in problems:
@@ -283,11 +355,16 @@ def _one_clip(job, clip, out_dir, given, mine, summary, report, started) -> None
         return
     if started:
         started(clip.rel)
+    written: list[Path] = []  # what the job replaced, synced before the clip is recorded
     for attempt in range(3):
         t0 = time.perf_counter()
         try:
             clip.fingerprint  # noqa: B018 - the hash of what the job is about to read
-            outcome = job.run_clip(_load(job, clip), clip, out_dir)
+            with unsynced() as files:
+                try:
+                    outcome = job.run_clip(_load(job, clip), clip, out_dir)
+                finally:
+                    written += files
             if clip.changed():
                 if attempt == 2:
                     raise ValueError(
@@ -302,7 +379,8 @@ def _one_clip(job, clip, out_dir, given, mine, summary, report, started) -> None
             if clip.rel not in message and str(clip.path) not in message:
                 message = f"{type(e).__name__}: {message}"
             summary.failed.append((clip.rel, message))
-            mine.record(clip, status="failed", message=message)
+            failed = functools.partial(mine.record, clip, status="failed", message=message)
+            recorder.put((), failed)
             _record(summary, clip.rel, "failed", frames=0, messages=[message], process=index)
             if report:
                 report(clip.rel, 0, "failed")
@@ -311,6 +389,23 @@ def _one_clip(job, clip, out_dir, given, mine, summary, report, started) -> None
     seconds = round(time.perf_counter() - t0, 4)
     figures = {k: float(v) for k, v in outcome.metrics.items()}
     flagged = [(clip.rel, p) for p in outcome.problems]
+    entry = {
+        "status": "done",
+        "settings": settings,
+        "outputs": outcome.outputs,
+        "frames": outcome.frames,
+        "seconds": seconds,
+        **({"problems": list(outcome.problems)} if outcome.problems else {}),
+        **({"metrics": figures} if figures else {}),
+        **outcome.info,
+    }
+
+    def unsaved(message: str) -> None:  # on the recorder's thread
+        summary.failed.append((clip.rel, message))
+        mine.record(clip, status="failed", message=message)
+
+    # a stop between the summary's record and the put still journals the clip (`settle`)
+    recorder.held = (written, lambda: mine.record(clip, **entry), unsaved)
     summary.merge(
         Summary(job.name, done=1, frames=outcome.frames, metrics=outcome.metrics, flagged=flagged)
     )
@@ -325,16 +420,6 @@ def _one_clip(job, clip, out_dir, given, mine, summary, report, started) -> None
         outputs=list(outcome.outputs),
         process=index,
     )
-    mine.record(
-        clip,
-        status="done",
-        settings=settings,
-        outputs=outcome.outputs,
-        frames=outcome.frames,
-        seconds=seconds,
-        **({"problems": list(outcome.problems)} if outcome.problems else {}),
-        **({"metrics": figures} if figures else {}),
-        **outcome.info,
-    )
+    recorder.put(*recorder.held)
     if report:
         report(clip.rel, outcome.frames, "done")

@@ -14,7 +14,7 @@ from __future__ import annotations
 import codecs
 import io
 import itertools
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import BinaryIO
 
 import numpy as np
@@ -199,7 +199,7 @@ def motion_rows(
     decode: Callable[[bytes], str],
     frames: int,
     frames_line: int,
-    columns: list[str],
+    columns: Sequence[str],
     path: str,
     line: int,
     text: bool = False,
@@ -289,16 +289,19 @@ class PoseLayout:
                 bones.append(i)
                 cols.append(rot_cols)
         self.groups = [(a, np.asarray(b), np.asarray(c)) for a, (b, c) in groups.items()]
+        self._key: tuple | None = None  # `key()`, made once: the files of a rig share a layout
 
     def key(self) -> tuple:
         """The layout as nested tuples of ints and strings (hashable: a static argument of a
         jitted program that converts rows itself): `(bones, add, root, moved, groups)` with
         `groups` as `(axes, bones, columns per bone)`."""
-        groups = tuple(
-            (axes, tuple(int(b) for b in bones), tuple(tuple(int(c) for c in r) for r in cols))
-            for axes, bones, cols in self.groups
-        )
-        return (len(self.offsets), self.add, tuple(self.root), tuple(self.moved), groups)
+        if self._key is None:
+            groups = tuple(
+                (axes, tuple(int(b) for b in bones), tuple(tuple(int(c) for c in r) for r in cols))
+                for axes, bones, cols in self.groups
+            )
+            self._key = (len(self.offsets), self.add, tuple(self.root), tuple(self.moved), groups)
+        return self._key
 
     def arrays(self, data: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """`(root_position (n, 3), rotations (n, bones, 4), translations (n, bones, 3) or

@@ -51,6 +51,9 @@ __all__ = [
 _TOKEN = re.compile(r"[{}]|[^\s{}]+")
 _BINARY = re.compile(r"[\x00-\x08\x0e-\x1f\x7f]")
 _FRAMES = re.compile(r"^\s*frames\s*:\s*(.*?)\s*$", re.IGNORECASE)
+_MOTION_LINE = re.compile(r"^[^\S\n]*MOTION[^\S\n]*$", re.IGNORECASE | re.MULTILINE)
+# `_rig` of each hierarchy read, by its text (`_read_head`)
+_HEADS: dict = {}
 _FRAME_TIME = re.compile(r"^\s*frame\s+time\s*:\s*(.*?)\s*$", re.IGNORECASE)
 
 
@@ -308,9 +311,26 @@ class _Head:
     frames: int
     dt: float
     frames_line: int
-    columns: list[str]
+    columns: tuple[str, ...]
     line: int  # lines before the first row (the one after 'Frame Time:')
     rest: list[bytes]  # the blocks already read, from that row on
+
+
+def _rig(nodes: list[_Node], names: list[str], root_offset: str):
+    """`(skeleton, layout, columns)` of a parsed hierarchy: what a header gives its rows."""
+    offsets = np.asarray([node.offset for node in nodes], dtype=np.float64)
+    offsets.setflags(write=False)  # shared by every file of the rig
+    channels = [node.channels for node in nodes]
+    skeleton = Skeleton(
+        names,
+        [node.parent for node in nodes],
+        offsets,
+        end_sites=[node.end_site for node in nodes],
+        channels=channels,
+    )
+    columns = tuple(f"{names[i]} {c}" for i, node in enumerate(nodes) for c in node.channels)
+    layout = PoseLayout(channels, offsets, root_offset)
+    return skeleton, layout, columns
 
 
 def _read_head(text: Text, blocks: Iterator[bytes], name: str, root_offset: str) -> _Head:
@@ -341,9 +361,26 @@ def _read_head(text: Text, blocks: Iterator[bytes], name: str, root_offset: str)
         line = prefix.count("\n", 0, binary.start()) + 1
         byte = ord(binary.group())
         raise BVHError(f"binary data (byte 0x{byte:02x}), this is not a text BVH file", name, line)
-    # a file of only white space is reported by the hierarchy's first token ("empty file")
-    nodes = _parse_hierarchy(lex)
-    names = _name_bones(nodes, lex)
+    # the hierarchy's text, where the MOTION keyword has a line of its own (every writer's
+    # way): the key of the rig parsed from it, so that a library's clips of one rig parse
+    # and build it once
+    motion = _MOTION_LINE.search(prefix)
+    key = None if motion is None else (prefix[: motion.end()], root_offset)
+    rig = _HEADS.get(key) if key is not None else None
+    if rig is None:
+        # a file of only white space is reported by the hierarchy's first token ("empty file")
+        nodes = _parse_hierarchy(lex)
+        names = _name_bones(nodes, lex)
+        rig = _rig(nodes, names, root_offset)
+        # a parse that ended on that line read those lines and no other: any file that
+        # starts with them has this rig
+        if key is not None and lex.row == key[0].count("\n") + 1:
+            if len(_HEADS) >= 64:
+                _HEADS.pop(next(iter(_HEADS), None), None)
+            _HEADS[key] = rig
+    else:
+        lex.row = key[0].count("\n") + 1
+    skeleton, layout, columns = rig
     frames, dt, frames_line = _parse_motion_header(lex)
 
     rest: list[bytes] = []
@@ -354,17 +391,6 @@ def _read_head(text: Text, blocks: Iterator[bytes], name: str, root_offset: str)
                 pos = block.index(b"\n", pos) + 1
             rest = [block[pos:]] + [b for _, b in read[k + 1 :]]
             break
-    offsets = np.asarray([node.offset for node in nodes], dtype=np.float64)
-    channels = [node.channels for node in nodes]
-    skeleton = Skeleton(
-        names,
-        [node.parent for node in nodes],
-        offsets,
-        end_sites=[node.end_site for node in nodes],
-        channels=channels,
-    )
-    columns = [f"{names[i]} {c}" for i, node in enumerate(nodes) for c in node.channels]
-    layout = PoseLayout(channels, offsets, root_offset)
     return _Head(skeleton, layout, frames, dt, frames_line, columns, lex.row, rest)
 
 
