@@ -104,6 +104,182 @@ def drag(drags: int) -> dict:
     }
 
 
+# In the page: every websocket message's arrival time, and a wait for the first message after
+# a moment followed by the next animation frame (the pose drawn).
+HOOK = """
+window.__arrivals = [];
+const Native = window.WebSocket;
+window.WebSocket = function (...args) {
+  const ws = new Native(...args);
+  ws.addEventListener("message", () => window.__arrivals.push(performance.now()));
+  return ws;
+};
+window.WebSocket.prototype = Native.prototype;
+window.__drawnAfter = (t) => new Promise((done) => {
+  const poll = () => {
+    const a = window.__arrivals.find((x) => x > t);
+    if (a === undefined && performance.now() - t > 5000) { done(-1); return; }
+    if (a === undefined) { setTimeout(poll, 1); return; }
+    requestAnimationFrame(() => requestAnimationFrame(() => done(performance.now() - t)));
+  };
+  poll();
+});
+"""
+
+
+def _screen(cam, point, box) -> tuple[float, float]:
+    """Where a world point shows on the canvas `box` (x, y, width, height) for a viser
+    camera (its position, look-at, up direction and vertical field of view)."""
+    eye, at = np.asarray(cam.position, np.float64), np.asarray(cam.look_at, np.float64)
+    fwd = (at - eye) / np.linalg.norm(at - eye)
+    right = np.cross(fwd, np.asarray(cam.up_direction, np.float64))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    d = np.asarray(point, np.float64) - eye
+    z = d @ fwd
+    f = 1.0 / np.tan(cam.fov / 2)
+    aspect = box["width"] / box["height"]
+    x, y = f * (d @ right) / z / aspect, f * (d @ up) / z
+    return box["x"] + (x + 1) / 2 * box["width"], box["y"] + (1 - y) / 2 * box["height"]
+
+
+def browser(size: tuple[int, int], locks: tuple[str, ...], steps: int, mesh: bool) -> dict:
+    """Pointer move -> pose drawn in headless Chromium (software WebGL), dragging the gizmo's
+    up arrow on the CMU skeleton, and the server's share of each update (received -> sent)."""
+    import shutil
+
+    from playwright.sync_api import sync_playwright
+
+    from jaxik.studio import serve
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    view = serve(CMU, port=_free_port(), out=tempfile.mkdtemp(), warm_up=False, block=False)
+    doc = view.doc
+    doc.set_frame(300)
+    for bone in locks:
+        doc.set_lock(bone)
+    view.scene.show_mesh = mesh
+    doc.select("RightHand")
+    hand = doc.display().positions[doc.skeleton.index("RightHand")].astype(np.float64)
+    for k in range(3):  # compile the live solve of this structure before the browser comes
+        view.drag(tuple(hand + 0.01 * k), end=k == 2)
+    while doc.targets:
+        doc.undo()
+    out: dict = {"size": f"{size[0]}x{size[1]}", "locks": list(locks), "mesh": mesh}
+    with sync_playwright() as p:
+        b = p.chromium.launch(
+            executable_path=chromium,
+            args=["--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--no-sandbox"],
+        )
+        page = b.new_page(viewport={"width": size[0], "height": size[1]})
+        page.add_init_script(HOOK)
+        page.goto(f"http://127.0.0.1:{view.server.get_port()}")
+        page.wait_for_selector("canvas", timeout=60000)
+        time.sleep(3.0)
+        client = next(iter(view.server.get_clients().values()))
+        view.scene.frame_bone(doc.skeleton.index("RightHand"))
+        time.sleep(2.0)
+        box = page.locator("canvas").first.bounding_box()
+        h = view.scene.height
+        up = np.zeros(3)
+        up[doc.up.axis] = 1.0
+        grip = hand + up * 0.25 * h * 0.8  # on the gizmo's up arrow
+        x, y = _screen(client.camera, grip, box)
+        top = _screen(client.camera, grip + up * 0.2 * h, box)
+        page.mouse.move(x, y)
+        page.mouse.down()
+        view.drag_seconds.clear()
+        ends, lat = [], []
+        for k in range(steps):
+            s = (k + 1) / steps
+            tx, ty = x + s * (top[0] - x), y + s * (top[1] - y)
+            t = page.evaluate("performance.now()")
+            page.mouse.move(tx, ty)
+            ms = page.evaluate(f"window.__drawnAfter({t})")
+            if ms >= 0:  # -1: nothing came back within 5 s (the pointer missed the gizmo)
+                lat.append(ms / 1e3)
+            ends.append((tx, ty))
+        page.mouse.up()
+        time.sleep(1.0)
+        b.close()
+    server = list(view.drag_seconds)
+    out["updates_solved"] = len(server)
+    out["pointer_to_drawn"] = _pct(lat) if lat else None
+    out["moves_answered"] = f"{len(lat)} of {steps}"
+    out["server_share"] = _pct(server) if server else None
+    out["targets"] = len(doc.targets)
+    view.server.stop()
+    return out
+
+
+WALK = ROOT.parent / "shared" / "data" / "bvh" / "cmu_cgspeed_walk_crlf.bvh"
+
+
+def screenshots(folder: Path) -> list[Path]:
+    """docs/studio.md's series on the CMU walk: a drag of the right hand with the left foot
+    locked, the same frame after Apply (the original as a ghost), and a key with the
+    timeline's markers."""
+    import shutil
+
+    from playwright.sync_api import sync_playwright
+
+    from jaxik.studio import serve
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    view = serve(WALK, port=_free_port(), out=tempfile.mkdtemp(), warm_up=False, block=False)
+    doc = view.doc
+    sk = doc.skeleton
+    # a frame where the left foot is planted, half a second (the ease) from the clip's ends
+    pin = next(
+        p
+        for p in doc.contacts()
+        if p.bone == "LeftFoot" and p.frames[0] > doc.fps / 2 and p.frames[1] - p.frames[0] >= 20
+    )
+    frame = (pin.frames[0] + pin.frames[1]) // 2
+    paths = []
+    with sync_playwright() as p:
+        b = p.chromium.launch(
+            executable_path=chromium,
+            args=["--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--no-sandbox"],
+        )
+        page = b.new_page(viewport={"width": 1400, "height": 900})
+        page.goto(f"http://127.0.0.1:{view.server.get_port()}")
+        page.wait_for_selector("canvas", timeout=60000)
+        time.sleep(3.0)
+
+        def shot(name: str) -> None:
+            for button in page.locator("[class*=Notification] button").all():
+                button.click()
+            time.sleep(2.5)
+            path = folder / name
+            page.screenshot(path=str(path))
+            paths.append(path)
+
+        doc.set_frame(frame)
+        doc.set_lock("LeftFoot")
+        doc.select("RightHand")
+        hand = doc.display().positions[sk.index("RightHand")].astype(np.float64)
+        up = np.eye(3)[doc.up.axis] * doc.up.height
+        doc.set_target(tuple(hand + 0.2 * up), drag=True)
+        doc.end_drag()
+        shot("studio-1-drag.png")
+        doc.apply()
+        view.ghost.value = True  # the original beside the result
+        shot("studio-2-applied.png")
+        view.ghost.value = False
+        doc.set_frame(frame + 60)
+        doc.select("Spine")
+        q = np.asarray(doc.pose_at().rotations[sk.index("Spine")], np.float64)
+        turn = np.array([np.cos(np.deg2rad(10)), np.sin(np.deg2rad(10)), 0.0, 0.0])
+        w1, v1, w2, v2 = q[0], q[1:], turn[0], turn[1:]
+        doc.rotate(np.r_[w1 * w2 - v1 @ v2, w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+        doc.key()
+        shot("studio-3-markers.png")
+        b.close()
+    view.server.stop()
+    return paths
+
+
 def apply(frames: int) -> dict:
     ch = read_character(CMU)
     motion = ch.motion[:frames]
@@ -129,7 +305,9 @@ def apply(frames: int) -> dict:
         doc.apply()
         runs.append(time.perf_counter() - t)
         doc.undo()
-        cons = doc.constraints()
+        # the baseline: the edit of the same reach with the contacts, as `jaxik.edit` alone
+        target = doc.targets[0]
+        cons = [target.reach(doc.num_frames, doc.fps), *doc.contacts()]
         t = time.perf_counter()
         result = jaxik.edit(sk, doc.motion, cons, up_axis=doc.up)
         jax.block_until_ready(result.motion.pose.rotations)
@@ -199,9 +377,18 @@ def main() -> None:
     ap.add_argument("--drags", type=int, default=200)
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--skip-start", action="store_true")
+    ap.add_argument("--skip-browser", action="store_true")
+    ap.add_argument("--skip-drag", action="store_true")
+    ap.add_argument("--screenshots", type=Path, help="write docs/studio.md's pictures here")
+    ap.add_argument("--skip-apply", action="store_true")
+    ap.add_argument("--steps", type=int, default=40, help="pointer moves per browser drag")
     args = ap.parse_args()
     if not CMU.exists():
         raise SystemExit(f"needs {CMU} (the shared data folder)")
+    if args.screenshots is not None:
+        for path in screenshots(args.screenshots):
+            print(path)
+        return
     out = {
         "machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.python_version()}",
         "jax": jax.__version__,
@@ -216,8 +403,18 @@ def main() -> None:
         cache = Path(tempfile.mkdtemp())
         out["start_cold"] = start(cache, True)
         out["start_warm"] = start(cache, False)
-    out["drag"] = drag(args.drags)
-    out["apply"] = apply(args.frames)
+    if not args.skip_drag:
+        out["drag"] = drag(args.drags)
+        print(json.dumps(out["drag"], indent=1), flush=True)
+    if not args.skip_browser:
+        out["browser"] = [
+            browser((1400, 900), ("LeftFoot", "Head"), args.steps, True),
+            browser((900, 600), ("LeftFoot", "Head"), args.steps, False),
+            browser((1400, 900), (), args.steps, True),
+        ]
+        print(json.dumps(out["browser"], indent=1), flush=True)
+    if not args.skip_apply:
+        out["apply"] = apply(args.frames)
     print(json.dumps(out, indent=1))
     (ROOT / "benchmarks" / "out").mkdir(exist_ok=True)
     (ROOT / "benchmarks" / "out" / "studio.json").write_text(json.dumps(out, indent=1))

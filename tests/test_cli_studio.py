@@ -112,3 +112,32 @@ def test_gizmo_drags_go_through_the_view_to_the_document(tmp_path):
         assert list(doc.pending) == ["LeftForeArm"] and not doc.targets[1:]
     finally:
         view.server.stop()
+
+
+def test_the_floor_follows_the_walker_and_the_status_is_never_stale(tmp_path):
+    """The grid stays under the moving root at every frame (the camera of each tab moves
+    with it when following is on, the default for a clip that travels); an apply that fails
+    leaves no "applying" line behind."""
+    import numpy as np
+
+    import jaxik
+    from jaxik.studio import StudioError, serve
+
+    view = serve(port=_free_port(), out=tmp_path, warm_up=False, block=False, log=lambda s: None)
+    try:
+        doc = view.doc
+        up = doc.up.axis
+        root = np.asarray(jaxik.fk(doc.skeleton, doc.motion.pose).positions)[:, 0]
+        assert view.scene.follow == (
+            np.ptp(np.delete(root, up, axis=1), axis=0).max() > 0.5 * doc.up.height
+        )
+        for f in (0, 40, 80):
+            doc.set_frame(f)
+            grid = np.asarray(view.scene.grid.position)
+            assert grid[up] == pytest.approx(doc.up.floor, abs=1e-6)
+            np.testing.assert_allclose(np.delete(grid, up), np.delete(root[f], up), atol=1e-5)
+        with pytest.raises(StudioError, match="no IK targets"):
+            view.apply_clip()
+        assert "applying" not in doc.message
+    finally:
+        view.server.stop()

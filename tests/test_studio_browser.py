@@ -31,6 +31,7 @@ if CHROMIUM is None:
     pytest.skip("no Chromium installed (apt-get install chromium)", allow_module_level=True)
 
 pytestmark = pytest.mark.slow
+UPLOAD_MB = 1  # the studio's upload limit here: a test file goes over it
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 
@@ -50,7 +51,7 @@ class Studio:
         self.log = open(tmp / "studio.log", "w")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(
             [str(exe), "studio", "--port", str(self.port), "--out", str(self.out)]
-            + ["--state", str(self.state_path)],
+            + ["--state", str(self.state_path), "--max-upload-mb", str(UPLOAD_MB)],
             stdout=self.log,
             stderr=subprocess.STDOUT,
             env=env,
@@ -182,7 +183,7 @@ def test_select_lock_frame_target_apply(studio, page):
     # a second tab shows the same document, and its action reaches the first tab
     other = page.context.browser.new_page()
     other.goto(studio.url)
-    other.get_by_role("button", name="Unlock RightHand", exact=True).click(timeout=60000)
+    other.get_by_role("button", name="Unlock RightHand", exact=True).click(timeout=180000)
     studio.wait(lambda s: s["locks"] == [], "the unlock from the second tab")
     page.get_by_role("button", name="Lock RightHand", exact=True).wait_for(timeout=30000)
     other.close()
@@ -206,12 +207,20 @@ def test_select_lock_frame_target_apply(studio, page):
     )
     assert state["targets"][0]["frame"] == 40
     shot = _changed(shot, page, "target")
+    preview = studio.wait(
+        lambda s: s["shown"]["solved"] and s["shown"]["frame"] == 40, "the preview"
+    )["shown"]["positions"]
 
     # apply to the clip: a layer is made from the target, and the curves appear
     page.get_by_role("button", name="Apply to the clip").click()
     state = studio.wait(lambda s: s["layers"] and "IK edit" in s["message"], "the apply", 240)
     assert state["targets"] == [] and state["layers"][0]["kind"] == "edit"
     assert "every constraint holds" in state["message"], state["message"]
+    # the frame is what the drag showed, every bone within 1e-3 of the height
+    shown = studio.wait(lambda s: not s["shown"]["solved"], "the applied frame")
+    gap = np.linalg.norm(np.subtract(shown["shown"]["positions"], preview), axis=-1)
+    assert gap.max() <= 1e-3 * shown["height"], gap.max()
+    assert "applying" not in shown["message"]  # the status line is not stale
     page.get_by_text("Edit curves", exact=True).click()
     page.wait_for_selector("img", timeout=30000)
     page.get_by_text("Ghost of the original", exact=True).click()
@@ -231,6 +240,28 @@ def test_select_lock_frame_target_apply(studio, page):
     state = studio.wait(lambda s: not s["layers"], "the undo")
     assert len(state["targets"]) == 1
 
+    # the target's marker on the timeline: chosen, deleted (one step), undone
+    for folder in ("Timeline",):
+        page.get_by_text(folder, exact=True).first.click()
+    page.get_by_label("Marker", exact=True).first.click()
+    page.get_by_role("option", name="target RightHand@40").first.click()
+    page.get_by_role("button", name="Delete the marker").click()
+    studio.wait(lambda s: s["targets"] == [], "the marker deleted")
+    page.get_by_role("button", name=re.compile("^Undo delete target")).click()
+    studio.wait(lambda s: len(s["targets"]) == 1, "the marker back")
+
+    # a refused frame number goes back to the document's in its box
+    page.get_by_label("Marker", exact=True).first.click()
+    page.get_by_role("option", name="target RightHand@40").first.click()
+    _type(page, "Move the marker to frame", [999])
+    page.get_by_role("button", name="Move the marker").click()
+    studio.wait(lambda s: "outside the clip" in s["error"], "the refusal")
+    box = _row_inputs(page, "Move the marker to frame").first
+    t0 = time.monotonic()
+    while box.input_value() != "40" and time.monotonic() - t0 < 10:
+        time.sleep(0.2)
+    assert box.input_value() == "40"
+
 
 def test_errors_show_in_the_page_by_name_and_change_nothing(studio, page, tmp_path):
     """An unreachable target and a broken upload: the page names the problem (the target's
@@ -248,10 +279,23 @@ def test_errors_show_in_the_page_by_name_and_change_nothing(studio, page, tmp_pa
         lambda s: any(np.allclose(t["position"], far, atol=0.01) for t in s["targets"]),
         "the far target",
     )
+    # shown, not forced: the gap drawn with its distance, the body where it stands
+    shown = studio.wait(lambda s: s["shown"]["gaps"], "the gap")["shown"]
+    assert shown["gaps"][0][0] == "RightHand" and 90 < shown["gaps"][0][1] < 100.5
     page.get_by_role("button", name="Apply to the clip").click()
-    page.get_by_text(re.compile("unreachable: Reach RightHand")).first.wait_for(timeout=60000)
-    after = studio.wait(lambda s: s["error"].startswith("unreachable"), "the error")
-    assert after["layers"] == state["layers"] and after["targets"] == state["targets"]
+    after = studio.wait(lambda s: "out of reach by" in s["message"], "the apply", 240)
+    assert len(after["layers"]) == len(state["layers"]) + 1
+    page.get_by_role("button", name=re.compile("^Undo apply")).click()
+    studio.wait(lambda s: s["layers"] == state["layers"], "the undo")
+
+    # an upload over the limit is refused from its declared size
+    big = tmp_path / "big.bvh"
+    big.write_bytes(b"HIERARCHY\n" + b" " * (UPLOAD_MB * 2**20 + 1000))
+    row = page.get_by_text("Open a character (.bvh .glb .gltf .ikf)", exact=True)
+    with page.expect_file_chooser() as chooser:
+        row.click()
+    chooser.value.set_files(str(big))
+    studio.wait(lambda s: "uploads are limited to 1 MB" in s["error"], "the size refusal")
 
     bad = tmp_path / "broken.bvh"
     bad.write_text("HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 zero\n")

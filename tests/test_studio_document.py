@@ -261,8 +261,9 @@ def test_a_drag_is_one_step_until_it_ends(walker, layered):
     doc.set_target((0.0, 1.1, 0.5), "RightHand", drag=True)
     doc.set_target((0.0, 1.2, 0.5), "RightHand", drag=True)
     assert doc.state()["undo"] == 4
-    doc.set_frame(5)  # a new frame ends the drag too
+    doc.set_frame(5)  # another tab moving the frame does not end it (its frame is kept)
     doc.set_frame(0)
+    doc.end_drag()
     doc.set_target((0.0, 1.3, 0.5), "RightHand", drag=True)
     assert doc.state()["undo"] == 5
     doc.undo()
@@ -303,7 +304,7 @@ def live(walker):
     planted (frame 18 of the walk), 14 cm from where the hand is."""
     doc = Document(walker)
     for bone in LOCKS:
-        doc.set_lock(bone)
+        doc.set_lock(bone, kind="rotation")
     frame = 18
     doc.set_frame(frame)
     world = positions(doc.skeleton, doc.motion.frame(frame))
@@ -368,7 +369,7 @@ def test_live_ik_without_contacts_moves_the_feet(live):
 
 def test_a_frame_without_targets_shows_the_motion_exactly(live):
     doc, frame, _ = live
-    other = frame + 5
+    other = frame + 20  # past the target's ease of 0.5 s
     pose, expected = doc.pose_at(other), doc.motion.frame(other)
     np.testing.assert_array_equal(np.asarray(pose.rotations), np.asarray(expected.rotations))
     np.testing.assert_array_equal(
@@ -392,7 +393,7 @@ def applied(walker):
     applied."""
     doc = Document(walker)
     for bone in LOCKS:
-        doc.set_lock(bone)
+        doc.set_lock(bone, kind="rotation")
     doc.set_frame(30)
     world = positions(doc.skeleton, doc.motion.frame(30))
     target = world[doc.skeleton.index("LeftHand")] + np.array([0.0, 0.08, 0.1])
@@ -471,16 +472,19 @@ def test_live_ik_over_applied_layers(applied):
     assert doc.state()["undo"] == n and doc.layers == (layer,)
 
 
-def test_an_unreachable_target_names_the_bone_and_changes_nothing(walker):
+def test_an_unreachable_target_is_applied_as_far_as_it_goes(walker):
     doc = Document(walker)
     doc.set_frame(30)
     doc.set_target((5.0, 1.0, 0.0), "RightHand")  # 5 m to the side
-    state, kept = doc.state(), undoable(doc)
-    with pytest.raises(StudioError, match="RightHand"):
-        doc.apply()
-    assert doc.state() == state
-    assert same_undoable(undoable(doc), kept)
-    assert_motion_close(doc.motion, doc.base, atol=0.0)
+    shown = doc.display()
+    assert [g[0] for g in shown.gaps] == ["RightHand"] and shown.gaps[0][3] > 3.0
+    doc.apply()
+    assert "RightHand@30 out of reach by" in doc.message, doc.message
+    after = positions(doc.skeleton, doc.motion.frame(30))
+    np.testing.assert_allclose(after, shown.positions, atol=1e-3 * doc.up.height)
+    root = doc.skeleton.index("Hips")
+    start = positions(doc.skeleton, doc.base.frame(30))
+    assert np.linalg.norm(after[root] - start[root]) <= 0.1 * doc.up.height * 1.01
     with pytest.raises(StudioError, match="no IK targets"):
         Document(walker).apply()
 
@@ -794,7 +798,7 @@ def test_cmu_live_ik_with_a_lock(cmu_cut):
     sk = doc.skeleton
     # the chest locked, the arm free: the whole-body solver (limbs in closed form) runs
     locks = ("Spine1",)
-    doc.set_lock(locks[0])
+    doc.set_lock(locks[0], kind="rotation")
     pins = doc.contacts()
     assert pins, "the walk has foot contacts"
     frame = (pins[0].frames[0] + pins[0].frames[1]) // 2  # a frame with a planted foot

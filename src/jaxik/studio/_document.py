@@ -24,24 +24,28 @@ import numpy as np
 
 from .. import quat
 from .. import solvers as ik
-from ..editing import (
-    DisplacementLayer,
-    Keyframes,
-    Lock,
-    Pin,
-    UnreachableError,
-    detect_contacts,
-    edit,
-)
+from ..editing import DisplacementLayer, Edit, Pin, detect_contacts
 from ..ground import Up, estimate_up
 from ..mesh import Character, Mesh, capsules
 from ..pose import Motion, Pose
-from ._live import draw, keys_from_motion, pins_clear_of, rotation_order, solve_live
+from ..rootframe import moving_root
+from ._keys import (
+    Marker,
+    apply_message,
+    gaps_of,
+    key_pending,
+    markers,
+    moved_state,
+    taken_keys,
+)
+from ._live import draw, rotation_order
 from ._model import Applied, Display, History, Layer, State, StudioError, Target, serialised
+from ._solve import FrameSolve, apply_targets, in_effect, solve_at
 
 __all__ = ["Document"]
 
 HISTORY = 100  # undo steps kept: a session of small drags and keys goes back a long way
+LOCK_KINDS = {"world": "locks", "rotation": "rot_locks"}
 
 
 # One lock around each whole action (it reads the state, then commits a new one), so two
@@ -49,31 +53,44 @@ HISTORY = 100  # undo steps kept: a session of small drags and keys goes back a 
 @serialised(
     "select set_frame end_drag set_lock toggle_lock set_keep_contacts set_target set_timing "
     "remove_target solve_frame pose_at euler rotate key take_keys toggle_layer "
-    "set_layer_weight delete_layer add_layer apply state",
+    "set_layer_weight delete_layer add_layer apply state move_marker delete_marker "
+    "set_animation",
     lock="_lock",
 )
 class Document:
     """One studio session over a character. See the module docstring for what is undoable.
 
-    **Arguments:** `character` (its first animation is the base motion; a character without
-    one is edited from its rest pose); `source`, the file it came from (for messages and
-    default export names); `history`, undo steps kept.
+    **Arguments:** `character` (its animation `animation`, by default the first, is the base
+    motion; a character without one is edited from its rest pose); `source`, the file it came
+    from (for messages and default export names); `history`, undo steps kept.
     """
 
-    def __init__(self, character: Character, source: str = "built-in", history: int = HISTORY):
+    def __init__(
+        self,
+        character: Character,
+        source: str = "built-in",
+        history: int = HISTORY,
+        animation: str | None = None,
+    ):
         if history < 1:
             raise ValueError(f"history must be at least 1, got {history}")
         self._lock = threading.RLock()
         self._listeners: list[Callable[[str], None]] = []
         self._history = int(history)
-        self._reset(character, source)
+        self._reset(character, source, animation)
 
     # -- set-up ---------------------------------------------------------------------------
 
-    def _reset(self, character: Character, source: str) -> None:
+    def _reset(self, character: Character, source: str, animation: str | None = None) -> None:
         sk = character.skeleton
+        names = list(character.animations)
+        if animation is not None and animation not in names:
+            raise StudioError(
+                f"{source} has no animation {animation!r} (it has {', '.join(names) or 'none'})"
+            )
+        self.animation = animation if animation is not None else (names[0] if names else None)
         if character.animations:
-            base = character.motion
+            base = character.animations[self.animation]
         else:
             base = Motion(Pose.rest(sk, (1,)), 30.0)
         if base.num_frames == 0:
@@ -94,6 +111,7 @@ class Document:
         self.meshes: tuple[Mesh, ...] = tuple(character.meshes) or (capsules(sk),)
         self.bare = not character.meshes  # the meshes are capsules made here
         self.up: Up = estimate_up(sk, self.base)
+        self.root_frame = moving_root(sk, self.base)
         try:
             limbs = ik.guess_limbs(sk)
             self.limb_ends = tuple(sk.names[sk.index(ch[-1])] for ch in limbs.limbs().values())
@@ -104,11 +122,25 @@ class Document:
         self._motions: dict = {}
         self._contacts: dict = {}
         self._preview: dict = {}
+        self.memo: dict = {}  # what the live solve derives from the state (`_solve.py`)
         self.selection: str | None = None
         self.frame = 0
         self.pending: dict[str, tuple[float, float, float, float]] = {}
         self.applied: Applied | None = None
         self.message = ""
+
+    @property
+    def animations(self) -> tuple[str, ...]:
+        """The character's animations by name (the base motion is `animation`)."""
+        return tuple(self.character.animations)
+
+    def set_animation(self, name: str) -> None:
+        """Edit another animation of the character; like opening a file, this clears the
+        history (the layers and targets belong to the motion they were made on)."""
+        if name == self.animation:
+            return
+        self._reset(self.character, self.source, name)
+        self._changed("file")
 
     def open(self, path: str | Path, source: str | None = None) -> None:
         """Replace the session by the character in `path` (.bvh, .glb/.gltf, .ikf [+ .ikm]),
@@ -145,7 +177,9 @@ class Document:
     def last_apply(self) -> Applied | None:
         """The last apply, while its layer is in the document (None after it is undone)."""
         a = self.applied
-        return a if a is not None and any(lay is a.layer for lay in self.layers) else None
+        if a is None:  # hidden, shown or weighted, it is the same layer: its curves stay
+            return None
+        return a if any(lay.layer is a.layer.layer for lay in self.layers) else None
 
     # -- history ------------------------------------------------------------------------------
 
@@ -189,7 +223,13 @@ class Document:
 
     @property
     def locks(self) -> frozenset[str]:
+        """The world locks: bones held where they are in the world."""
         return self._state.locks
+
+    @property
+    def rot_locks(self) -> frozenset[str]:
+        """The rotation-only locks: bones whose local rotation is never changed."""
+        return self._state.rot_locks
 
     @property
     def keep_contacts(self) -> bool:
@@ -202,6 +242,10 @@ class Document:
     @property
     def fps(self) -> float:
         return self.base.fps
+
+    def bone_name(self, bone: str | int) -> str:
+        """The name of `bone` (a name or an index); StudioError for no such bone."""
+        return self._bone(bone)
 
     def _bone(self, bone: str | int) -> str:
         try:
@@ -259,29 +303,37 @@ class Document:
     def set_frame(self, frame: int) -> None:
         """Go to `frame`; FK rotations not keyed are dropped, as in an animation package."""
         f = self._frame_index(frame)
-        if f != self.frame:
+        if f != self.frame:  # a drag's steps stay one step: they name their frame
             self.frame = f
             self.pending.clear()
-            self.history.merge = None
         self._changed("frame")
 
     # -- locks --------------------------------------------------------------------------------
 
-    def set_lock(self, bone: str | int, locked: bool = True) -> None:
-        """Lock a bone (its local rotation is never changed by IK or apply) or unlock it."""
+    def set_lock(self, bone: str | int, locked: bool = True, kind: str = "world") -> None:
+        """Lock a bone or unlock it. `kind` "world": the bone keeps its world position and
+        orientation (through drags and apply, over the edit's window and ease); "rotation":
+        only its local rotation is never changed (it moves with its parents)."""
+        if kind not in LOCK_KINDS:
+            raise StudioError(f"lock kind must be 'world' or 'rotation', got {kind!r}")
         name = self._bone(bone)
-        locks = set(self.locks)
+        field = LOCK_KINDS[kind]
+        locks = set(getattr(self._state, field))
         locks.add(name) if locked else locks.discard(name)
-        if frozenset(locks) == self.locks:
+        if frozenset(locks) == getattr(self._state, field):
             return
-        word = "lock" if locked else "unlock"
-        self._commit(dataclasses.replace(self._state, locks=frozenset(locks)), f"{word} {name}")
+        other = {"locks": "rot_locks", "rot_locks": "locks"}[field]
+        rest = getattr(self._state, other) - ({name} if locked else set())
+        word = ("lock" if kind == "world" else "lock the rotation of") if locked else "unlock"
+        state = dataclasses.replace(self._state, **{field: frozenset(locks), other: rest})
+        self._commit(state, f"{word} {name}")
 
-    def toggle_lock(self, bone: str | int | None = None) -> bool:
+    def toggle_lock(self, bone: str | int | None = None, kind: str = "world") -> bool:
         """Toggle the lock of `bone` (default: the selection); returns whether it is locked."""
         name = self._bone(self._need_selection(bone))
-        self.set_lock(name, name not in self.locks)
-        return name in self.locks
+        on = name in (self.locks if kind == "world" else self.rot_locks)
+        self.set_lock(name, not on, kind)
+        return not on
 
     def _need_selection(self, bone):
         if bone is None:
@@ -308,8 +360,10 @@ class Document:
         window: int | None = None,
         ease: float | None = None,
         drag: bool = False,
+        frame: int | None = None,
     ) -> Target:
-        """Put `bone` (default: the selection) at world `position` at the current frame.
+        """Put `bone` (default: the selection) at world `position` at `frame` (default: the
+        current one; a drag passes the frame where it began).
 
         The frame's pose is re-solved live (whole-body IK, feet on their contacts, locked
         bones untouched). `window` (frames either side) and `ease` (seconds) say how the
@@ -321,19 +375,20 @@ class Document:
         p = tuple(float(x) for x in np.asarray(position, np.float64).reshape(-1))
         if len(p) != 3 or not all(math.isfinite(x) for x in p):
             raise StudioError(f"target for {name} must be 3 finite numbers, got {position!r}")
-        if name in self.locks:
+        if name in self.locks | self.rot_locks:
             raise StudioError(f"{name} is locked: unlock it to move it")
-        old = self._target(name, self.frame)
+        f = self.frame if frame is None else self._frame_index(frame)
+        old = self._target(name, f)
         window = (old.window if old else 0) if window is None else int(window)
         ease = (old.ease if old else None) if ease is None else float(ease)
         if window < 0 or (ease is not None and not (math.isfinite(ease) and ease >= 0)):
             raise StudioError(f"window must be >= 0 frames and ease >= 0 s, got {window}, {ease}")
-        t = Target(name, self.frame, p, window, ease)
-        rest = tuple(x for x in self.targets if (x.bone, x.frame) != (name, self.frame))
+        t = Target(name, f, p, window, ease)
+        rest = tuple(x for x in self.targets if (x.bone, x.frame) != (name, f))
         self._commit(
             dataclasses.replace(self._state, targets=(*rest, t)),
-            f"move {name} at frame {self.frame}",
-            merge=("drag", name, self.frame) if drag else None,
+            f"move {name} at frame {f}",
+            merge=("drag", name, f) if drag else None,
         )
         return t
 
@@ -366,41 +421,21 @@ class Document:
         targets = tuple(t for t in self.targets if t != old)
         self._commit(dataclasses.replace(self._state, targets=targets), f"remove {name} target")
 
-    def _active_pins(self, frame: int, reached: set[str]) -> set[str]:
-        """Limb ends held on a contact at `frame` (a toe's contact holds its foot)."""
-        if not self.keep_contacts:
-            return set()
-        sk = self.skeleton
-        held = set()
-        for pin in self.contacts():
-            a, b = pin.frames
-            if a <= frame < b:
-                name = sk.names[sk.index(pin.bone)]
-                if name not in self.limb_ends and sk.parents[sk.index(name)] >= 0:
-                    name = sk.names[sk.parents[sk.index(name)]]
-                if name in self.limb_ends and name not in reached:
-                    held.add(name)
-        return held
-
-    def solve_frame(self, frame: int | None = None) -> tuple[Pose, float] | None:
-        """The live IK pose of `frame`'s targets and its largest target error (None: no
-        targets at that frame). One structure per set of locks and target bones, so a drag
-        compiles once."""
+    def solve_frame(self, frame: int | None = None, *, pending: bool = True) -> FrameSolve | None:
+        """The live solve of `frame` (default: current): the problem Apply solves there
+        (`_solve.py`), or None where no target is in effect. `pending=False` leaves out the
+        FK rotations not yet keyed (Apply's view of the frame)."""
         f = self.frame if frame is None else self._frame_index(frame)
-        targets = [t for t in self.targets if t.frame == f]
-        if not targets:
+        if not in_effect(self, f):
             return None
-        key = (self._state, f, tuple(sorted(self.pending.items())) if f == self.frame else ())
-        if key in self._preview:
-            return self._preview[key]
-        pose0 = self._frame_pose(f)
-        at = {t.bone: t.position for t in targets}
-        held = self._active_pins(f, set(at))
-        pose, residual = solve_live(self.skeleton, pose0, at, held, self.limb_ends, self.locks)
-        if len(self._preview) > 256:
-            self._preview.clear()
-        self._preview[key] = (pose, residual)
-        return pose, residual
+        extra = pending and f == self.frame and self.pending
+        key = (self._state, f, tuple(sorted(self.pending.items())) if extra else ())
+        if key not in self._preview:
+            if len(self._preview) > 256:
+                self._preview.clear()
+            pose0 = self._frame_pose(f) if extra else self.motion.frame(f)
+            self._preview[key] = solve_at(self, f, pose0)
+        return self._preview[key]
 
     def _frame_pose(self, f: int) -> Pose:
         pose = self.motion.frame(f)
@@ -416,18 +451,20 @@ class Document:
         targets, the current motion's frame otherwise, with FK rotations not yet keyed."""
         f = self.frame if frame is None else self._frame_index(frame)
         solved = self.solve_frame(f)
-        return solved[0] if solved is not None else self._frame_pose(f)
+        return solved.pose if solved is not None else self._frame_pose(f)
 
     def display(self, frame: int | None = None, *, ghost: bool = False) -> Display:
         """World joints, rotations and skinned meshes at `frame` (`ghost`: of the base motion)."""
         f = self.frame if frame is None else self._frame_index(frame)
         with self._lock:
+            s = None if ghost else self.solve_frame(f)
             if ghost:
                 pose, solved, residual = self.base.frame(f), False, 0.0
             else:
-                s = self.solve_frame(f)
                 pose, solved, residual = (
-                    (s[0], True, s[1]) if s is not None else (self._frame_pose(f), False, 0.0)
+                    (s.pose, True, s.residual)
+                    if s is not None
+                    else (self._frame_pose(f), False, 0.0)
                 )
             meshes = () if ghost else self.meshes
             pos, rot, verts = draw(self.skeleton, meshes, pose)
@@ -438,6 +475,7 @@ class Document:
             tuple(np.asarray(v) for v in verts),
             solved,
             residual,
+            gaps=() if s is None else gaps_of(self, f, s),
         )
 
     # -- FK mode ------------------------------------------------------------------------------
@@ -474,37 +512,39 @@ class Document:
 
     def key(self) -> Layer:
         """Key the FK rotations set at the current frame into the top key layer (a new one
-        when the top layer is not a key layer), refitted over the motion below it."""
+        when the top layer is not a key layer), refitted over the motion below it: each key
+        a bump that eases in and out around its frame (`_keys.key_layer`)."""
         if not self.pending:
             raise StudioError("nothing to key: rotate a joint first")
-        layers = list(self.layers)
-        t = self.frame / self.fps
-        if layers and layers[-1].kind == "keys":
-            index, top = len(layers) - 1, layers[-1]
-            keys = Keyframes(
-                {b: list(v) for b, v in top.keys.rotation_keys.items()}, list(top.keys.root_keys)
-            )
-            name = top.name
-        else:
-            index, top = len(layers), None
-            keys, name = Keyframes(), self._new_name("keys")
-        below = self.motion_below(index)
-        for bone, q in self.pending.items():
-            keys.set_rotation(bone, t, q)
-        layer = keys.to_layer(self.skeleton, below)
-        new = Layer(name, layer, "keys", keys=keys)
-        if top is not None:
-            new = dataclasses.replace(new, enabled=top.enabled, weight=top.weight)
-            layers[index] = new
-        else:
-            layers.append(new)
+        layers, new = key_pending(self)
         bones = ", ".join(sorted(self.pending))
         self.pending.clear()
         self._commit(
-            dataclasses.replace(self._state, layers=tuple(layers)),
-            f"key {bones} at frame {self.frame}",
+            dataclasses.replace(self._state, layers=layers), f"key {bones} at frame {self.frame}"
         )
         return new
+
+    # -- the timeline's markers ----------------------------------------------------------------
+
+    @property
+    def state_value(self) -> State:
+        """The undoable state itself."""
+        return self._state
+
+    def markers(self) -> tuple[Marker, ...]:
+        """The targets and keys on the timeline, in frame order."""
+        return markers(self)
+
+    def move_marker(self, marker: Marker, frame: int) -> None:
+        """Move a target or a frame of keys to `frame` (one undo step)."""
+        state, label = moved_state(self, marker, self._frame_index(frame))
+        self._commit(state, label)
+
+    def delete_marker(self, marker: Marker) -> None:
+        """Delete a target or a frame of keys (one undo step; a key layer left without keys
+        goes with it)."""
+        state, label = moved_state(self, marker, None)
+        self._commit(state, label)
 
     def take_keys(
         self,
@@ -524,46 +564,11 @@ class Document:
         frames; `at`: the frame the first key lands on (default: `start`); `bones`: keyed
         bones (default: every bone with channels); `root`: key the root translation too.
         """
-        from ._files import motion_of
+        layers, new = taken_keys(self, source, frames, every, at, bones, root)
+        self._commit(dataclasses.replace(self._state, layers=layers), new[1])
+        return new[0]
 
-        src, label = (
-            (self.base, "the loaded motion")
-            if source is None
-            else motion_of(source, self.skeleton, self.source)
-        )
-        if src.pose.num_bones != self.skeleton.num_bones:
-            raise StudioError(f"{label} has {src.pose.num_bones} bones, not {self.num_bones}")
-        a, b = (0, src.num_frames) if frames is None else (int(frames[0]), int(frames[1]))
-        if not (0 <= a < b <= src.num_frames):
-            raise StudioError(f"frames {a}:{b} are outside {label} (0:{src.num_frames})")
-        if int(every) < 1:
-            raise StudioError(f"every must be at least 1 frame, got {every}")
-        at = a if at is None else self._frame_index(at)
-        wanted = None if bones is None else {self._bone(x) for x in bones}
-        sk = self.skeleton
-        keys = keys_from_motion(
-            sk,
-            src,
-            (a, b),
-            int(every),
-            at,
-            self.fps,
-            self.num_frames,
-            wanted,
-            set(self.locks),
-            root,
-        )
-        if not keys.rotation_keys and not keys.root_keys:
-            raise StudioError("no keys taken: every chosen bone is locked or has no channels")
-        layers = self.layers
-        layer = keys.to_layer(sk, self.motion_below(len(layers)))
-        new = Layer(self._new_name("keys"), layer, "keys", keys=keys)
-        self._commit(
-            dataclasses.replace(self._state, layers=(*layers, new)), f"take keys from {label}"
-        )
-        return new
-
-    def _new_name(self, stem: str) -> str:
+    def new_name(self, stem: str) -> str:
         names = {lay.name for lay in self.layers}
         k = 1
         while f"{stem} {k}" in names:
@@ -620,7 +625,7 @@ class Document:
         """Add a displacement layer (e.g. one loaded with `jaxik.load_layer`) on top."""
         if tuple(layer.bone_names) != tuple(self.skeleton.names):
             raise StudioError(f"the layer's bones differ from {self.source}'s skeleton")
-        new = Layer(name or self._new_name("layer"), layer, "file")
+        new = Layer(name or self.new_name("layer"), layer, "file")
         self._commit(
             dataclasses.replace(self._state, layers=(*self.layers, new)), f"add {new.name}"
         )
@@ -628,49 +633,31 @@ class Document:
 
     # -- apply ----------------------------------------------------------------------------------
 
-    def constraints(self) -> list:
-        """What apply hands to `jaxik.edit`: a Reach per target, the contacts (minus those of
-        a reached limb near its reach) and the locks."""
-        n, fps = self.num_frames, self.fps
-        reaches = [t.reach(n, fps) for t in self.targets]
-        cons: list = list(reaches)
-        if self.keep_contacts:
-            default = max(3.0, 0.5 * fps)  # the edit's default ease, in frames
-            cons += pins_clear_of(self.skeleton, self.contacts(), reaches, default)
-        cons += [Lock(b) for b in sorted(self.locks)]
-        return cons
-
     def apply(self, progress: Callable | None = None) -> Layer:
-        """Apply every target to the clip with `jaxik.edit` (a multilevel B-spline
-        displacement) as a new layer. The targets become that layer; an unreachable target
-        raises StudioError naming it and changes nothing; a constraint that does not hold is
-        named in `message` and the report."""
+        """Apply every target to the clip as a new layer: each target frame becomes the pose
+        its live solve shows, the locks and contacts hold in the world, and `jaxik.edit` (a
+        multilevel B-spline displacement) carries the targets over their windows and eases
+        (`_solve.apply_targets`). A target out of reach is applied as far as it goes, and
+        named with its gap in `message`, as is a constraint that does not hold."""
         if not self.targets:
             raise StudioError("no IK targets to apply: move a bone first")
         before = self.motion
         try:
-            result = edit(
-                self.skeleton, before, self.constraints(), up_axis=self.up, progress=progress
-            )
-        except UnreachableError as e:
-            raise StudioError(str(e)) from None
+            layer, result, previews, notes = apply_targets(self, progress)
         except ValueError as e:
             raise StudioError(f"apply failed: {e}") from None
-        name = self._new_name("IK edit")
-        new = Layer(name, result.layer, "edit", report=result.report)
+        name = self.new_name("IK edit")
+        new = Layer(name, layer, "edit", report=result.report)
+        first = self.targets[0]
         # the joints the edit panel draws curves of: the first target's two parents
-        bones = tuple(reversed(self.skeleton.ancestors(self.targets[0].bone)[:2])) or (0,)
+        bones = tuple(reversed(self.skeleton.ancestors(first.bone)[:2])) or (0,)
         self._commit(
             dataclasses.replace(self._state, layers=(*self.layers, new), targets=()),
             f"apply {len(self.targets)} target(s)",
         )
-        self.applied = Applied(result, before, self.frame, bones, new)
-        failed = result.report.failed
-        self.message = (
-            "failed: " + "; ".join(f"{c.name} (error {c.max_error:.3g})" for c in failed)
-            if failed
-            else f"{name}: every constraint holds"
-        )
+        after = Edit(new.layer.apply(before, self.skeleton), new.layer, result.report)
+        self.applied = Applied(after, before, first.frame, bones, new)
+        self.message = apply_message(self, name, result.report, previews, notes)
         self._changed("message")
         return new
 
@@ -685,6 +672,7 @@ class Document:
             "frame": self.frame,
             "selection": self.selection,
             "locks": sorted(self.locks),
+            "rot_locks": sorted(self.rot_locks),
             "keep_contacts": self.keep_contacts,
             "targets": [dataclasses.asdict(t) for t in self.targets],
             "layers": [

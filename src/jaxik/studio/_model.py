@@ -88,8 +88,9 @@ class State:
 
     layers: tuple[Layer, ...] = ()
     targets: tuple[Target, ...] = ()
-    locks: frozenset[str] = frozenset()
+    locks: frozenset[str] = frozenset()  # held in the world
     keep_contacts: bool = True
+    rot_locks: frozenset[str] = frozenset()  # only their local rotation kept
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,12 +102,13 @@ class Display:
     rotations: np.ndarray  # (bones, 4) world, wxyz
     vertices: tuple[np.ndarray, ...]  # per mesh (V, 3)
     solved: bool  # the pose is a live IK solve of the frame's targets
-    residual: float  # largest target error of that solve (0 when not solved)
+    residual: float  # largest error of that solve's held bones and reached targets
+    gaps: tuple = ()  # (bone, target, reached, distance) of each target out of reach
 
 
 @dataclasses.dataclass(frozen=True)
 class Applied:
-    """The last "apply": the edit, the motion before it, the frame it was made at, the
+    """The last "apply": the edit, the motion before it, its first target's frame, the
     joints its curves show, and the layer it made (undo removes that layer, and with it the
     curves)."""
 

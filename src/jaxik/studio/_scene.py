@@ -13,7 +13,7 @@ from ..rootframe import moving_root
 from ._document import Document
 from ._model import Display
 
-__all__ = ["Scene", "nearest_joint"]
+__all__ = ["Scene", "nearest_joint", "timeline_strip"]
 
 UP = {0: "+x", 1: "+y", 2: "+z"}
 PLANE = {0: "yz", 1: "xz", 2: "xy"}  # the grid's plane for each up axis
@@ -21,6 +21,9 @@ BONE = (235, 235, 235)
 JOINT = (250, 250, 250)
 SELECTED = (255, 200, 40)
 LOCKED = (230, 40, 40)
+ROT_LOCKED = (170, 60, 220)  # a rotation-only lock: it moves with its parents
+GAP = (255, 30, 30)  # a target out of reach, and the line from where the bone got to
+KEY = (60, 140, 255)
 TARGET = (255, 120, 20)
 GHOST = (120, 160, 255)
 SKIN = (170, 185, 205)
@@ -37,6 +40,26 @@ def nearest_joint(positions: np.ndarray, origin, direction, radius: float) -> in
     dist[t <= 0] = np.inf
     k = int(np.argmin(dist))
     return k if dist[k] <= radius else None
+
+
+def timeline_strip(markers, frame: int, num_frames: int, width: int = 480) -> np.ndarray:
+    """The timeline as a picture `(24, width, 3)`: targets orange, keys blue, the current
+    frame white."""
+    img = np.full((24, width, 3), 60, np.uint8)
+    img[10:14] = 110
+
+    def x(f):
+        return int(round(f / max(num_frames - 1, 1) * (width - 1)))
+
+    for m in markers:
+        c = x(m.frame)
+        if m.kind == "target":
+            img[2:12, max(c - 2, 0) : c + 3] = TARGET
+        else:
+            img[12:22, max(c - 2, 0) : c + 3] = KEY
+    c = x(frame)
+    img[:, max(c - 1, 0) : c + 1] = 255
+    return img
 
 
 def _children(doc: Document, frame) -> np.ndarray:
@@ -64,6 +87,9 @@ class Scene:
         self.meshes: list = []
         self.gizmo = None
         self.dragging = False
+        self.drag_frame: int | None = None  # the frame a drag began at
+        self.follow = True
+        self._look = np.zeros(3)  # what the camera follows, from the moving root
         self.show_mesh = True
         self.show_ghost = False
         self.ik = True
@@ -85,20 +111,23 @@ class Scene:
         root = np.asarray(frame.reduce(doc.motion).pose.root_position, np.float64)
         center = np.median(root, axis=0)
         center[up.axis] = up.floor
-        span = float(np.ptp(root, axis=0).max()) + 3 * h
-        self.nodes.append(
-            scene.add_grid(
-                "/ground",
-                width=span,
-                height=span,
-                plane=PLANE[up.axis],
-                cell_size=h / 10,
-                section_size=h / 2,
-                position=tuple(center),
-                infinite_grid=False,
-                fade_distance=2.0 * span,  # in scene units: a centimetre rig fades at 100
-            )
+        travel = np.ptp(np.delete(root, up.axis, axis=1), axis=0).max()
+        self.follow = bool(travel > 0.5 * h)  # a clip that travels: the camera follows it
+        self.root_bone = frame.bone
+        self._look = np.zeros(3)
+        span = 6 * h  # the grid moves with the character, so it need not cover the path
+        self.grid = scene.add_grid(
+            "/ground",
+            width=span,
+            height=span,
+            plane=PLANE[up.axis],
+            cell_size=h / 10,
+            section_size=h / 2,
+            position=tuple(center),
+            infinite_grid=False,
+            fade_distance=2.0 * span,  # in scene units: a centimetre rig fades at 100
         )
+        self.nodes.append(self.grid)
         for k, (mesh, verts) in enumerate(zip(doc.meshes, world.vertices, strict=True)):
             node = scene.add_mesh_simple(
                 f"/character/mesh{k}",
@@ -147,6 +176,20 @@ class Scene:
             batched_colors=TARGET,
             lod="off",
         )
+        self.gap_lines = scene.add_line_segments(
+            "/gaps", np.zeros((1, 2, 3), np.float32), GAP, thickness=0.01 * h, visible=False
+        )
+        self.gap_marks = scene.add_batched_meshes_simple(
+            "/gap_targets",
+            np.asarray(mark.vertices, np.float32),
+            np.asarray(mark.faces, np.uint32),
+            batched_wxyzs=np.zeros((0, 4), np.float32),
+            batched_positions=np.zeros((0, 3), np.float32),
+            batched_colors=GAP,
+            lod="off",
+        )
+        self.gap_label = scene.add_label("/gap_label", "", visible=False)
+        self.nodes += [self.gap_lines, self.gap_marks, self.gap_label]
         self.gizmo = scene.add_transform_controls(
             "/gizmo", scale=0.25 * h, depth_test=False, visible=False
         )
@@ -166,17 +209,56 @@ class Scene:
         cams = [self.server.initial_camera] + [c.camera for c in self.server.get_clients().values()]
         for cam in cams:
             cam.near, cam.far = 0.01 * h, 200.0 * h
+            cam.position = tuple(eye)  # carries the look-at point: set it after
             cam.look_at = tuple(look)
-            cam.position = tuple(eye)
+
+    def frame_bone(self, bone: int) -> None:
+        """Aim every open tab's camera at `bone`, close enough to see the limb around it
+        (following the character then keeps the bone's place in the view)."""
+        if not hasattr(self, "last"):
+            return
+        at = self.last.positions[bone]
+        self._look = np.asarray(at, np.float64) - self.last.positions[self.root_bone]
+        for client in self.server.get_clients().values():
+            cam = client.camera
+            away = np.asarray(cam.position) - np.asarray(cam.look_at)
+            away = away / max(np.linalg.norm(away), 1e-12) * 0.8 * self.height
+            cam.position = tuple(float(x) for x in at + away)  # carries the look-at point
+            cam.look_at = tuple(float(x) for x in at)
+
+    def _follow(self, display: Display) -> None:
+        """Keep the floor under the feet, and with `follow` every tab's camera on the
+        character: it looks at the moving root (or the bone framed last), from where the user
+        put it relative to that point."""
+        up = self.doc.up.axis
+        root = np.asarray(display.positions[self.root_bone], np.float64)
+        ground = root.copy()
+        ground[up] = self.doc.up.floor
+        self.grid.position = tuple(float(x) for x in ground)
+        if not self.follow:
+            return
+        look = root + self._look
+        for client in self.server.get_clients().values():
+            cam = client.camera
+            old = np.asarray(cam.look_at, np.float64)
+            if np.allclose(old, look):
+                continue
+            # moving the position carries the look-at point with it (viser's camera)
+            cam.position = tuple(float(x) for x in np.asarray(cam.position) + look - old)
 
     def _gizmo_event(self, event, on_gizmo) -> None:
-        """The gizmo's drag phases: while it is held, `draw` leaves it where the pointer is."""
+        """The gizmo's drag phases: while it is held, `draw` leaves it where the pointer is,
+        and the drag keeps the frame it began at."""
         phase = getattr(event, "phase", "update")
+        if phase == "start" or not self.dragging:
+            self.drag_frame = self.doc.frame
         if phase == "start":
             self.dragging = True
         elif phase == "end":
             self.dragging = False
         on_gizmo(event, phase == "end")
+        if phase == "end":
+            self.drag_frame = None
 
     def _clicked(self, event) -> None:
         self.click(event.ray_origin, event.ray_direction)
@@ -207,9 +289,10 @@ class Scene:
         sk = doc.skeleton
         colors = np.tile(JOINT, (sk.num_bones, 1)).astype(np.uint8)
         scales = np.ones(sk.num_bones, np.float32)
-        for name in doc.locks:
-            colors[sk.index(name)] = LOCKED
-            scales[sk.index(name)] = 1.5
+        for names, color in ((doc.locks, LOCKED), (doc.rot_locks, ROT_LOCKED)):
+            for name in names:
+                colors[sk.index(name)] = color
+                scales[sk.index(name)] = 1.5
         if doc.selection is not None:
             colors[sk.index(doc.selection)] = SELECTED
             scales[sk.index(doc.selection)] = 1.8  # out of the body, so it shows
@@ -217,8 +300,26 @@ class Scene:
         seg_colors = np.tile(np.asarray(BONE, np.uint8), (len(seg), 2, 1))
         locked = np.isin(self.child, [sk.index(b) for b in doc.locks])
         seg_colors[locked] = LOCKED
-        here = [t for t in doc.targets if t.frame == display.frame]
+        seg_colors[np.isin(self.child, [sk.index(b) for b in doc.rot_locks])] = ROT_LOCKED
+        gaps = display.gaps
+        short = {g[0] for g in gaps}
+        here = [t for t in doc.targets if t.frame == display.frame and t.bone not in short]
         with self.server.atomic():
+            self._follow(display)
+            self.gap_lines.visible = self.gap_label.visible = bool(gaps)
+            self.gap_marks.batched_positions = np.asarray([g[1] for g in gaps], np.float32).reshape(
+                -1, 3
+            )
+            self.gap_marks.batched_wxyzs = np.tile([1.0, 0, 0, 0], (len(gaps), 1)).astype(
+                np.float32
+            )
+            if gaps:
+                self.gap_lines.points = np.asarray(
+                    [[g[2], g[1]] for g in gaps], np.float32
+                ).reshape(-1, 2, 3)
+                self.gap_label.text = "; ".join(f"{g[0]} out of reach: {g[3]:.4g}" for g in gaps)
+                # beside the bone, where the camera looks (the target may be far out)
+                self.gap_label.position = tuple(float(x) for x in gaps[0][2])
             for node, verts in zip(self.meshes, display.vertices, strict=True):
                 node.vertices = verts.astype(np.float32)
                 node.visible = self.show_mesh
@@ -246,4 +347,4 @@ class Scene:
                     if self.ik
                     else tuple(float(x) for x in display.rotations[b])
                 )
-                self.gizmo.visible = doc.selection not in doc.locks
+                self.gizmo.visible = doc.selection not in doc.locks | doc.rot_locks

@@ -9,6 +9,7 @@ builds a queue behind the pointer.
 
 from __future__ import annotations
 
+import collections
 import json
 import threading
 import time
@@ -19,11 +20,12 @@ import numpy as np
 
 from .. import quat
 from .._atomic import atomic_write
+from .._cache import CompileNotice
 from ._document import Document
 from ._files import UPLOAD_LIMIT, export, read_upload
-from ._live import draw, solve_live
+from ._live import draw
 from ._model import StudioError
-from ._scene import Scene
+from ._scene import Scene, timeline_strip
 
 __all__ = ["StudioView"]
 
@@ -65,8 +67,12 @@ class StudioView:
         self._layer_handles: list = []
         self._curves_of = None
         self._player = None
+        self._strip_key = None
+        self._markers: dict = {}
+        self.drag_seconds: collections.deque = collections.deque(maxlen=10000)
         self.scene = Scene(server, self._pick)
         self._build_gui()
+        self._limit_uploads()
         self.scene.build(doc, self._gizmo)
         self.scene.set_mode(True)
         doc.subscribe(self._changed)
@@ -87,6 +93,21 @@ class StudioView:
             self.play = gui.add_button("Play")
             self.ghost = gui.add_checkbox("Ghost of the original", False)
             self.mesh = gui.add_checkbox("Mesh", True)
+            self.follow = gui.add_checkbox("Follow the character", True)
+            self.frame_bone = gui.add_button("Frame the selected bone")
+            self.strip = gui.add_image(np.zeros((8, 8, 3), np.uint8), label="Markers")
+            self.marker = gui.add_dropdown("Marker", (NONE,), initial_value=NONE)
+            self.marker_to = gui.add_number("Move the marker to frame", 0, min=0, step=1)
+            self.marker_go = gui.add_button("Go to the marker")
+            self.marker_move = gui.add_button("Move the marker")
+            self.marker_delete = gui.add_button("Delete the marker")
+            self.animation = gui.add_dropdown("Animation", (NONE,), initial_value=NONE)
+        self.follow.on_update(self._guarded(lambda e: self._follow(e.target.value)))
+        self.frame_bone.on_click(self._guarded(lambda e: self._frame_selected()))
+        self.marker_go.on_click(self._guarded(lambda e: self._marker_action("go")))
+        self.marker_move.on_click(self._guarded(lambda e: self._marker_action("move")))
+        self.marker_delete.on_click(self._guarded(lambda e: self._marker_action("delete")))
+        self.animation.on_update(self._guarded(self._animation_chosen))
         self.frame.on_update(self._guarded(self._frame_moved))
         self.play.on_click(self._guarded(lambda e: self._toggle_play()))
         self.ghost.on_update(self._guarded(lambda e: self._show(ghost=self.ghost.value)))
@@ -95,10 +116,12 @@ class StudioView:
             self.bone = gui.add_dropdown("Bone", (NONE,), initial_value=NONE)
             self.mode = gui.add_dropdown("Mode", MODES, initial_value=MODES[0])
             self.lock = gui.add_button("Lock", disabled=True)
+            self.rot_lock = gui.add_button("Lock rotation only", disabled=True)
             self.locks = gui.add_markdown("")
         self.bone.on_update(self._guarded(self._bone_chosen))
         self.mode.on_update(self._guarded(lambda e: self._mode_changed()))
         self.lock.on_click(self._guarded(lambda e: self.doc.toggle_lock()))
+        self.rot_lock.on_click(self._guarded(lambda e: self.doc.toggle_lock(kind="rotation")))
         with gui.add_folder("IK"):
             self.target = gui.add_vector3("Target", (0.0, 0.0, 0.0), step=0.01, disabled=True)
             self.window = gui.add_number("Window (frames each side)", 0, min=0, step=1)
@@ -114,7 +137,7 @@ class StudioView:
             self._guarded(lambda e: _from_user(e) and self.doc.set_keep_contacts(e.target.value))
         )
         self.remove.on_click(self._guarded(lambda e: self.doc.remove_target()))
-        self.apply.on_click(self._guarded(lambda e: self._apply()))
+        self.apply.on_click(self._guarded(lambda e: self.apply_clip()))
         with gui.add_folder("Edit curves", expand_by_default=False):
             self.curves = gui.add_image(np.zeros((8, 8, 3), np.uint8), visible=False)
             self.report = gui.add_markdown("Apply an IK edit to see its curves.")
@@ -166,11 +189,58 @@ class StudioView:
                 fn(event)
             except (StudioError, ValueError) as e:
                 self._fail(str(e), getattr(event, "client", None))
+                self._restore()
             except Exception as e:  # a bug: keep the studio alive and say what happened
                 traceback.print_exc()
                 self._fail(f"internal error: {type(e).__name__}: {e}", None)
 
         return run
+
+    def _restore(self) -> None:
+        """A refused value goes back to the document's in its box (frame, target, timing)."""
+        try:
+            self._panels()
+            marker = self._markers.get(self.marker.value)
+            self.marker_to.value = marker.frame if marker is not None else self.doc.frame
+        except Exception:  # a drawing bug must not hide the refusal
+            traceback.print_exc()
+
+    def _limit_uploads(self) -> None:
+        """Refuse an upload over the limit from its declared size, before any of it is kept:
+        viser then drops its parts as they come."""
+        gui = self.server.gui
+        states = getattr(gui, "_current_file_upload_states", None)
+        iface = getattr(gui, "_websock_interface", None)
+        if states is None or iface is None:
+            return
+        import importlib
+
+        # viser has no public hook on an upload's first message (its declared size)
+        messages = importlib.import_module("viser._messages")
+
+        def start(client_id, message) -> None:
+            if message.size_bytes <= self.upload_limit:
+                return
+            states.pop(message.transfer_uuid, None)
+            # the browser's button waits for the transfer to end: say it has (its parts are
+            # then dropped as they come, the transfer being unknown)
+            iface.queue_message(
+                messages.FileTransferPartAck(
+                    source_component_uuid=message.source_component_uuid,
+                    transfer_uuid=message.transfer_uuid,
+                    transferred_bytes=message.size_bytes,
+                    total_bytes=message.size_bytes,
+                )
+            )
+            mb = message.size_bytes / 2**20
+            text = (
+                f"{message.filename} is {mb:.1f} MB; uploads are limited to "
+                f"{self.upload_limit / 2**20:.0f} MB (open large files by path: jaxik studio FILE)"
+            )
+            client = self.server.get_clients().get(client_id)
+            self._fail(text, client)
+
+        iface.register_handler(messages.FileTransferStartUpload, start)
 
     def _fail(self, text: str, client) -> None:
         self.error = " ".join(text.split())
@@ -248,7 +318,10 @@ class StudioView:
                     if job is None:
                         self._drag_busy = False
                         return
+                t0 = time.perf_counter()
                 self._guarded(lambda e, job=job: self._drag_to(*job))(None)
+                # the server's share of a drag: update received -> pose sent
+                self.drag_seconds.append(time.perf_counter() - t0)
         finally:
             with self._drag_lock:
                 self._drag_busy = False
@@ -256,7 +329,9 @@ class StudioView:
     def _drag_to(self, position, wxyz, end: bool) -> None:
         doc = self.doc
         if self.mode.value == MODES[0]:
-            doc.set_target(position, drag=True, **self._timing_values())
+            # the frame where the drag began, whatever another tab did to the frame since
+            frame = self.scene.drag_frame if self.scene.drag_frame is not None else doc.frame
+            doc.set_target(position, drag=True, frame=frame, **self._timing_values())
         else:
             sk = doc.skeleton
             b = sk.index(doc.selection)
@@ -266,6 +341,32 @@ class StudioView:
             doc.rotate(np.asarray(local))
         if end:
             doc.end_drag()
+
+    def _follow(self, on: bool) -> None:
+        self.scene.follow = bool(on)
+        self._redraw()
+
+    def _frame_selected(self) -> None:
+        doc = self.doc
+        if doc.selection is None:
+            raise StudioError("select a bone first")
+        self.scene.frame_bone(doc.skeleton.index(doc.selection))
+
+    def _marker_action(self, action: str) -> None:
+        doc = self.doc
+        marker = self._markers.get(self.marker.value)
+        if marker is None:
+            raise StudioError("choose a marker first")
+        if action == "go":
+            doc.set_frame(marker.frame)
+        elif action == "move":
+            doc.move_marker(marker, int(self.marker_to.value))
+        else:
+            doc.delete_marker(marker)
+
+    def _animation_chosen(self, event) -> None:
+        if _from_user(event) and self.animation.value in self.doc.animations:
+            self.doc.set_animation(self.animation.value)
 
     def _toggle_play(self) -> None:
         with self._drag_lock:  # two quick clicks start one player
@@ -316,13 +417,23 @@ class StudioView:
         paths = export(self.doc, kind, self.out_dir, self.export_name.value)
         self._say("wrote " + ", ".join(p.name for p in paths))
 
-    def _apply(self) -> None:
+    def apply_clip(self) -> None:
+        """What the Apply button does: the document's apply, with the status line saying so
+        while it runs and never left saying it after."""
         self.apply.disabled = True
-        self._say("applying the edit to the clip (the first apply compiles the edit)")
+        self._say("applying the edit to the clip")
+        done = False
         try:
-            self.doc.apply()
+            with CompileNotice("the edit for this rig", say=self._say):
+                self.doc.apply()
+                said = self.doc.message
+            # the apply's own line last: what it made, not how long it compiled
+            self._say(said)
+            done = True
         finally:
             self.apply.disabled = not self.doc.targets
+            if not done:  # the error says what happened; "applying" is over
+                self.doc.message = ""
         self.ghost.value = True  # the result with the original as a ghost
 
     def _curves(self) -> None:
@@ -370,18 +481,33 @@ class StudioView:
             self.frame.max = max(1, doc.num_frames - 1)
             self.take_to.value = doc.num_frames
             self._layers_shown = None
+            names = doc.animations or (NONE,)
+            self.animation.options = names
+            self.animation.value = doc.animation or NONE
+            self.animation.visible = len(doc.animations) > 1
+            self.follow.value = self.scene.follow
         self._panels()  # ends with the status, which rewrites the state file
         self._redraw()
 
     def _write_state(self) -> None:
         if self.state_file is not None:
             state = {**self.doc.state(), "note": self.note, "error": self.error}
+            state["height"] = self.doc.up.height
+            shown = getattr(self.scene, "last", None)
+            if shown is not None:  # what the scene last drew: tests compare it with Apply's
+                state["shown"] = {
+                    "frame": shown.frame,
+                    "solved": shown.solved,
+                    "positions": np.asarray(shown.positions, np.float64).tolist(),
+                    "gaps": [[g[0], g[3]] for g in shown.gaps],
+                }
             atomic_write(self.state_file, json.dumps(state, indent=1).encode())
 
     def _redraw(self) -> None:
         doc = self.doc
         with doc.locked():
             self.scene.draw(doc, doc.display())
+        self._write_state()
 
     def _panels(self) -> None:
         doc = self.doc
@@ -395,10 +521,21 @@ class StudioView:
         self.lock.label = (
             "Lock" if sel is None else (f"Unlock {sel}" if sel in doc.locks else f"Lock {sel}")
         )
-        self.locks.content = "Locked: " + (", ".join(sorted(doc.locks)) or "none")
+        self.rot_lock.disabled = sel is None
+        self.rot_lock.label = (
+            "Lock rotation only"
+            if sel is None or sel not in doc.rot_locks
+            else f"Unlock the rotation of {sel}"
+        )
+        self.locks.content = (
+            "Locked in the world: "
+            + (", ".join(sorted(doc.locks)) or "none")
+            + "; rotation only: "
+            + (", ".join(sorted(doc.rot_locks)) or "none")
+        )
         self.contacts.value = doc.keep_contacts
         here = next((t for t in doc.targets if (t.bone, t.frame) == (sel, doc.frame)), None)
-        self.target.disabled = sel is None or sel in doc.locks
+        self.target.disabled = sel is None or sel in doc.locks | doc.rot_locks
         if sel is not None:
             pos = here.position if here else doc.display().positions[doc.skeleton.index(sel)]
             self.target.value = tuple(round(float(x), 4) for x in pos)
@@ -420,6 +557,7 @@ class StudioView:
             or "none"
         )
         self._layer_panel()
+        self._marker_panel()
         applied = doc.last_apply
         if applied is None and self._curves_of is not None:  # its layer was undone
             self.curves.visible = False
@@ -428,6 +566,22 @@ class StudioView:
         elif applied is not None and applied is not self._curves_of:
             self._curves()
         self.show_status()
+
+    def _marker_panel(self) -> None:
+        """The markers' list and the timeline strip (redrawn only when they or the frame
+        change)."""
+        doc = self.doc
+        marks = doc.markers()
+        self._markers = {m.label: m for m in marks}
+        options = tuple(self._markers) or (NONE,)
+        if tuple(self.marker.options) != options:
+            keep = self.marker.value if self.marker.value in options else options[0]
+            self.marker.options = options
+            self.marker.value = keep
+        key = (marks, doc.frame, doc.num_frames)
+        if key != self._strip_key:
+            self.strip.image = timeline_strip(marks, doc.frame, doc.num_frames)
+            self._strip_key = key
 
     def _layer_panel(self) -> None:
         """The layer rows: rebuilt when layers come or go, otherwise updated in place (so a
@@ -494,18 +648,18 @@ class StudioView:
                 draw(doc.skeleton, doc.meshes, pose)
                 hand = [e for e in doc.limb_ends if "hand" in e.lower() or "wrist" in e.lower()]
                 if hand:
-                    world = np.asarray(draw(doc.skeleton, (), pose)[0])
-                    at = {hand[-1]: tuple(world[doc.skeleton.index(hand[-1])])}
-                    solve_live(doc.skeleton, pose, at, set(), doc.limb_ends, doc.locks)
-                    # an apply of a reach of the hand on a copy of the document: the
-                    # first real apply of that hand then reuses most of its programs
-                    for end in hand[-1:] if apply and doc.num_frames > 1 else []:
+                    # a drag of the hand on a copy of the document (the live solve), then
+                    # an apply of it: the first real ones reuse their programs
+                    end = hand[-1]
+                    trial = Document(doc.character, doc.source, animation=doc.animation)
+                    trial.set_frame(doc.num_frames // 2)
+                    p = trial.display().positions[doc.skeleton.index(end)]
+                    trial.set_target(p + 0.01 * doc.up.height, end)
+                    trial.display()
+                    if apply and doc.num_frames > 1:
                         self._note(f"live IK ready; compiling apply ({end}) in the background...")
-                        trial = Document(doc.character, doc.source)
-                        trial.set_frame(doc.num_frames // 2)
-                        p = trial.display().positions[doc.skeleton.index(end)]
-                        trial.set_target(p + 0.01 * doc.up.height, end)
-                        trial.apply()
+                        with CompileNotice(f"apply ({end}) in the background", say=self._note):
+                            trial.apply()
                 self._note(f"ready (compiled in {time.perf_counter() - t:.1f} s)")
             except Exception as e:  # the studio still works: programs compile on first use
                 self._note(f"background compilation stopped: {e}")
