@@ -161,6 +161,13 @@ def random_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
 # --dist loadfile` (make test) the two workers finish together instead of one waiting on a
 # heavy file handed out last. Only the order changes; every test still runs.
 _HEAVY_FIRST = (
+    "test_studio_browser.py",
+    "test_implicit_modes.py",
+    "test_swivel.py",
+    "test_studio_document.py",
+    "test_batch_cleanup.py",
+    "test_studio_wysiwyg.py",
+    "test_batch_faults.py",
     "test_editing_real.py",
     "test_editing_real_more.py",
     "test_notebooks.py",

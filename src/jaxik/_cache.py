@@ -290,13 +290,17 @@ class CompileNotice:
                 if not self.shown and self.busy() < self.after:
                     continue
                 line = f"{self.text()}: {time.perf_counter() - self._t0:.0f} s"
-                if self.say is not None:
-                    self.say(line)
-                elif self.tty:
-                    self._write(f"\r{line}\x1b[K")
-                elif not self.shown:
-                    self._write(f"{self.text()} ...\n")
+                first = not self.shown
                 self.shown = True
+                if self.say is None:
+                    if self.tty:
+                        self._write(f"\r{line}\x1b[K")
+                    elif first:
+                        self._write(f"{self.text()} ...\n")
+                    continue
+            # `say` runs outside the lock: it may wait on the caller's own lock (the studio's
+            # document, held by the action that compiles), which `done` would then wait on
+            self.say(line)
 
     def _write(self, text: str) -> None:
         try:
@@ -317,12 +321,14 @@ class CompileNotice:
             n = _EVENTS.compiled - self._compiled0
             programs = f", {n} programs" if n > 1 else ""
             line = f"compiled {self.what} in {self.busy():.1f} s{programs}"
-            if self.say is not None:
-                self.say(line)
-            else:
+            if self.say is None:
                 self._write(
                     ("\r" if self.tty else "") + line + ("\x1b[K" if self.tty else "") + "\n"
                 )
+                return
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join()  # the watcher's last line first, then this one
+        self.say(line)
 
     def __exit__(self, *exc) -> None:
         self.done()
