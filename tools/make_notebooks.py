@@ -200,7 +200,7 @@ params = (jnp.zeros_like(jnp.asarray(true_cp)), jnp.zeros(nb))
 state = optimiser.init(params)
 history = []
 t = time.perf_counter()
-for k in range(steps):
+for _ in range(steps):
     params, state, value = step(params, state)
     history.append(float(value))
 print(f"{len(history)} steps in {time.perf_counter() - t:.1f} s, loss {history[0]:.3g} -> {history[-1]:.3g}")
@@ -318,7 +318,7 @@ params = (jnp.zeros(nb), jnp.zeros((n, 3)), jnp.zeros((n, nb, 3)))
 state = optimiser.init(params)
 history = []
 t = time.perf_counter()
-for k in range(steps):
+for _ in range(steps):
     params, state, value = step(params, state)
     history.append(float(value))
 print(f"{steps} Adam steps in {time.perf_counter() - t:.1f} s")
@@ -369,7 +369,9 @@ ax[1].set_xticks(x, [names[b] for b in seen], rotation=80, fontsize=6)
 ax[1].set_ylim(0.8, 1.2)
 ax[1].set_ylabel("bone length / template")
 ax[1].legend(fontsize=8)
-per_frame = lambda p: 100 * np.sqrt(np.mean(np.sum((np.asarray(p) - np.asarray(truth)) ** 2, -1), -1))
+def per_frame(p):  # RMS distance to the true joints per frame, cm
+    return 100 * np.sqrt(np.mean(np.sum((np.asarray(p) - np.asarray(truth)) ** 2, -1), -1))
+
 ax[2].plot(per_frame(fk(template, on_template.motion.pose).positions), label="batch ik, template")
 ax[2].plot(per_frame(fk(skeleton, on_fitted.motion.pose).positions), label="batch ik, fitted")
 ax[2].plot(per_frame(fk(skeleton, pose).positions), "--", label="joint fit")
