@@ -19,6 +19,11 @@ by clip with one `jaxik edit`-style call per clip (`edit` on the whole clip with
 every new clip length and contact layout compiles again), with the skate before and after.
 `--skip-fk` leaves out the FK part.
 
+`--phases LIBRARY` says only where a fresh `batch fk` run on LIBRARY spends its time (reading
+and hashing, the rows' parse, each rig's first FK call, the later calls, the up axis and
+height, the rest), with an empty compilation cache and then with the programs cached, each
+beside the numpy script.
+
 `--ik N` (N trajectory files of `--ik-min`..`--ik-max` frames: the CMU take's joint positions
 with 0.5 % of its size of noise and 5 % of the joints missing at random, as a pose estimator
 gives) times `batch ik` onto the CMU rig end to end (read .npz, fit, write BVH and residuals)
@@ -318,6 +323,82 @@ def bench_ik(tmp: Path, clips: int, lo: int, hi: int, figures: dict) -> None:
     }
 
 
+def phases(lib: Path, out: Path) -> dict:
+    """Where one `batch fk` run's seconds go, by timers around its phases (run it in a fresh
+    process, as `--phases` does): the first FK call of each rig (tracing, lowering, loading or
+    compiling its program), the later FK calls (submit; wait and copy back), reading, hashing
+    and the header, the rows' parse, `describe` (the up axis and height), and the rest (zip
+    members, the spread frames' poses, the engine and the manifest)."""
+    # internal: timers around the job's own steps, to say where a run's time goes
+    from jaxik.batch import _fk
+    from jaxik.io.bvh import BVHChunks
+
+    acc: dict[str, float] = {}
+
+    def timed(name, fn):
+        def wrapped(*args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                acc[name] = acc.get(name, 0.0) + time.perf_counter() - t
+
+        return wrapped
+
+    _fk.open_chunks = timed("read, hash, header", _fk.open_chunks)
+    _fk.describe = timed("describe (up axis, height)", _fk.describe)
+    _fk.ChunkedFK.fetch = timed("FK fetch (wait, copy back)", _fk.ChunkedFK.fetch)
+    submit, rows = _fk.ChunkedFK.submit_rows, BVHChunks.rows
+
+    def submit_rows(self, data, layout, rotations):
+        known = batch.FK.programs()
+        t = time.perf_counter()
+        started = submit(self, data, layout, rotations)
+        first = batch.FK.programs() > known
+        name = "FK first call of a rig (trace, lower, load)" if first else "FK submit"
+        acc[name] = acc.get(name, 0.0) + time.perf_counter() - t
+        return started
+
+    def timed_rows(self, text=False):
+        chunks = rows(self, text)
+        while True:
+            t = time.perf_counter()
+            chunk = next(chunks, None)
+            acc["parse rows"] = acc.get("parse rows", 0.0) + time.perf_counter() - t
+            if chunk is None:
+                return
+            yield chunk
+
+    _fk.ChunkedFK.submit_rows, BVHChunks.rows = submit_rows, timed_rows
+    s = batch.run(batch.FK(), lib, out)
+    acc["rest (zip members, spread poses, engine, manifest)"] = s.seconds - sum(acc.values())
+    return {"run_s": s.seconds, "compilations": s.compilations, **acc}
+
+
+def bench_phases(lib: Path) -> None:
+    """`phases` in fresh processes: with an empty compilation cache (the programs compiled)
+    and then with it filled (loaded), each beside the numpy script run just after."""
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "jax-cache"))
+        env.update(JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.1")
+        for label in ("empty cache", "programs cached"):
+            code = (
+                "import json, sys, time; from pathlib import Path; t0 = time.perf_counter(); "
+                "import jaxik; t1 = time.perf_counter(); "
+                "from benchmarks.bench_batch import phases; "
+                f"r = phases(Path({str(lib)!r}), Path({tmp!r}) / {label!r}); "
+                "print(json.dumps({'import jax and jaxik': t1 - t0, **r}))"
+            )
+            done = subprocess.run(
+                [sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                cwd=ROOT, env=env,
+            )  # fmt: skip
+            numpy_s, _ = numpy_fk.main(lib, Path(tmp) / f"numpy {label}")
+            print(f"{label} (load {os.getloadavg()[0]:.1f}; numpy script after it {numpy_s:.2f} s)")
+            for k, v in json.loads(done.stdout.splitlines()[-1]).items():
+                print(f"  {k}: {v:.2f}" + ("" if k == "compilations" else " s"))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--clips", type=int, default=200)
@@ -332,9 +413,19 @@ def main() -> None:
     ap.add_argument("--ik-max", type=int, default=3000)
     ap.add_argument("--skip-fk", action="store_true", help="only the cleanup and ik parts")
     ap.add_argument(
+        "--phases",
+        type=Path,
+        metavar="LIBRARY",
+        help="only where a fresh `batch fk` run on LIBRARY spends its time, beside the numpy "
+        "script, and exit",
+    )
+    ap.add_argument(
         "--joints22", action="store_true", help="the fk library from CMU on 22 joints (LAFAN1's)"
     )
     args = ap.parse_args()
+    if args.phases:
+        bench_phases(args.phases)
+        return
     figures: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

@@ -104,6 +104,26 @@ def test_resume_skips_done_clips_and_redoes_a_changed_one(library, first_run, tm
     lengths["walks/a.bvh"] = 80
 
 
+def test_a_clip_that_compiles_says_so_and_one_that_compiles_nothing_is_silent(
+    library, tmp_path, capsys, monkeypatch
+):
+    root, _ = library
+    # internal: the notice's threshold and tick, small so that a test-sized compile speaks
+    from jaxik.batch import _share
+
+    monkeypatch.setattr(_share, "NOTICE_AFTER", 1e-6)
+    monkeypatch.setattr(_share, "NOTICE_TICK", 0.01)
+    job = batch.FK(chunk=CHUNK - 56)  # a call size no other test compiles
+    capsys.readouterr()
+    batch.run(job, root, tmp_path / "cold", include=["walks/a.bvh"])
+    err = capsys.readouterr().err
+    assert "jaxik batch: compiling the fk programs for walks/a.bvh (" in err, err
+    assert "jaxik batch: compiled the fk programs for walks/a.bvh in " in err, err
+    assert err.count("compiling") == 1, err  # the start once, not a line a tick
+    batch.run(job, root, tmp_path / "warm", include=["walks/a.bvh"])  # nothing to compile
+    assert "compil" not in capsys.readouterr().err
+
+
 def test_two_processes_write_what_one_does(library, first_run, tmp_path):
     root, lengths = library
     out, _ = first_run

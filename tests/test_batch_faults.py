@@ -218,16 +218,23 @@ WORKER_SCRIPT = textwrap.dedent(
     from jaxik import batch
 
     class Slow(batch.FK):
-        # each clip a little slower, this process's more, so that the spawned process, which
-        # starts seconds after this one, still finds clips to do; the marker says who does
+        # each clip a little slower, and this process's first waits for the spawned one's
+        # first (its start takes seconds, more on a loaded machine), so that the spawned one
+        # has clips to do; a marker's name (made at once, unlike its content) says who does
         # which
         def __init__(self, **kw):
             super().__init__(**kw)
             self._parent = os.getpid()
 
         def run_clip(self, data, clip, out_dir):
-            Path(sys.argv[3], f"{os.getpid()}-{clip.rel.replace('/', '_')}").write_text(clip.rel)
-            time.sleep(0.2 if os.getpid() == self._parent else 0.1)
+            marks, me = Path(sys.argv[3]), os.getpid()
+            (marks / f"{me}-{clip.rel.replace('/', '_')}").touch()
+            t0 = time.monotonic()
+            while me == self._parent and time.monotonic() - t0 < 120:
+                if any(not m.name.startswith(f"{me}-") for m in marks.iterdir()):
+                    break
+                time.sleep(0.05)
+            time.sleep(0.1)
             return super().run_clip(data, clip, out_dir)
 
     if __name__ == "__main__":
@@ -260,7 +267,7 @@ def test_a_dead_worker_is_named_with_its_clip_and_the_others_finish(
     os.kill(worker, getattr(signal, sig))
     stdout, stderr = proc.communicate(timeout=180)
     _wait_gone([worker])
-    held = sorted(p.read_text() for p in marks.iterdir() if p.name.startswith(f"{worker}-"))
+    held = [p.name.split("-", 1)[1] for p in marks.iterdir() if p.name.startswith(f"{worker}-")]
     cause = "killed by signal 9 (SIGKILL" if sig == "SIGKILL" else "stopped by SIGTERM"
     failed = [line for line in stdout.splitlines() if line.startswith("  failed: ")]
     # the clip the worker held is the one failure, named with what ended the process; the
@@ -268,13 +275,53 @@ def test_a_dead_worker_is_named_with_its_clip_and_the_others_finish(
     assert proc.returncode == 1, (stdout, stderr)
     assert len(failed) == 1 and f"abandoned: process 1 {cause}" in failed[0], stdout
     lost = failed[0].split(": ")[1]
-    assert lost in held, (lost, held)
+    assert lost.replace("/", "_") in held, (lost, held)
     entries = _check_consistent(out)
     assert sum(e["status"] == "done" for e in entries.values()) == CLIPS - 1
     assert entries[lost]["status"] == "failed"
     assert f"process 1 (pid {worker}) {cause}" in stderr
     s = _resume_and_compare(library, out, reference)
     assert s.done == 1 and s.skipped == CLIPS - 1
+
+
+SLOW_START_SCRIPT = textwrap.dedent(
+    """
+    import os, sys, time
+    from pathlib import Path
+
+    if __name__ == "__mp_main__":  # a spawned worker importing this script: a long import,
+        Path(sys.argv[3]).write_text(str(os.getpid()))  # as JAX's is on a loaded machine
+        time.sleep(120)
+
+    from jaxik import batch
+
+    if __name__ == "__main__":
+        batch.run(batch.FK(chunk=int(sys.argv[4])), sys.argv[1], sys.argv[2], jobs=2)
+    """
+)
+
+
+def test_a_worker_still_importing_when_its_parent_dies_is_gone_within_a_second(library, tmp_path):
+    """The parent is killed while its spawned worker is still importing the calling script
+    (where JAX is imported): the worker goes at once, not after its imports, and writes
+    nothing."""
+    script, mark, out = tmp_path / "slow_start.py", tmp_path / "worker.pid", tmp_path / "out"
+    script.write_text(SLOW_START_SCRIPT)
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(library), str(out), str(mark), str(CHUNK)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    _wait_for(lambda: mark.exists() and mark.read_text(), proc)
+    worker = int(mark.read_text())
+    assert worker in _children(proc.pid)
+    proc.kill()
+    proc.communicate(timeout=60)
+    # 1 s is the aim (the parent-death signal is at once, the poll 0.2 s); 5 s leaves room
+    # for a loaded machine, against the two minutes the worker would sleep through
+    assert _wait_gone([worker], timeout=5.0) < 5.0
+    assert not [p for p in out.rglob("*") if p.name.startswith("manifest-1-")]
 
 
 def test_a_dead_peer_of_a_multi_host_job_leaves_an_index_of_what_is_done(

@@ -109,3 +109,27 @@ def test_batch_ik_counts_a_zero_length_end_site_and_describes_its_outputs(tmp_pa
         assert str(z["source_sha256"]) == digest
         np.testing.assert_array_equal(z["end_sites"], np.asarray(sk.end_sites))
         assert float(z["fps"]) == 30.0 and float(z["scale"]) == 1.0
+
+
+def test_batch_fk_hashes_and_parses_the_same_bytes_of_a_file_rewritten_after_its_read(
+    fk_library, tmp_path
+):
+    """`FK.load` reads a BVH file once: the clip's hash is of those bytes and the rows come
+    from them, even when the file is rewritten between the read and the parse."""
+    from jaxik.batch import Clip
+
+    lib, _, clips = fk_library
+    sk, m = clips["cmu_01_01.bvh"]
+    path = tmp_path / "take.bvh"
+    path.write_bytes((lib / "cmu_01_01.bvh").read_bytes())
+    first = path.read_bytes()
+    clip = Clip(path, "take.bvh", path.stat().st_size)
+    opened = FK(chunk=50).load(clip)
+    jaxik.save_bvh(path, sk, m[7:40])  # another take under the same name
+    assert clip.digest == hashlib.sha256(first).hexdigest()
+    assert clip.changed()  # so the engine does it again from what the file became
+    rows = np.concatenate(list(opened.rows()))
+    want = np.array([line.split() for line in first.decode().split("Frame Time")[1].splitlines()[1:]
+                     if line.strip()], float)  # fmt: skip
+    assert rows.shape == (120, want.shape[1])
+    np.testing.assert_array_equal(rows, want)

@@ -37,6 +37,7 @@ __all__ = [
     "CompileNotice",
     "MIN_COMPILE_SECONDS",
     "clear",
+    "compile_seconds",
     "default_folder",
     "enable",
     "install",
@@ -240,6 +241,13 @@ def compilations() -> int:
     """Programs XLA compiled in this process since `install` (cache loads do not count)."""
     install()
     return _EVENTS.compiled
+
+
+def compile_seconds() -> float:
+    """Seconds XLA has spent compiling in this process since `install` (a compile under way
+    counted to now), as `CompileNotice` counts them."""
+    install()
+    return _EVENTS.seconds()
 
 
 class CompileNotice:

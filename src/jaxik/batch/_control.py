@@ -44,6 +44,9 @@ SIGNALS = (signal.SIGTERM, signal.SIGINT)
 ORPHAN_GRACE = 2.0
 ORPHAN_POLL = 0.2  # seconds between checks of the parent's pid
 ORPHAN_STATUS = 3  # the exit status of a process that stopped because its parent was gone
+# set once `guard_parent` watches the parent: the start-up guard a spawned worker runs before
+# its imports (`_processes`) then leaves the orderly stop to it
+GUARDED = threading.Event()
 
 
 class Stopped(KeyboardInterrupt):
@@ -137,6 +140,7 @@ def guard_parent(parent: int) -> None:
     if os.getppid() != parent:  # the parent died before the signal was armed
         os._exit(ORPHAN_STATUS)
     threading.Thread(target=watch, name="jaxik-parent-watch", daemon=True).start()
+    GUARDED.set()
 
 
 def orphaned(parent: int) -> bool:

@@ -37,6 +37,9 @@ __all__ = ["FK", "fk_frames"]
 CHUNK = 4096
 UP_FRAMES = 2000  # frames the up axis and height are estimated from (ground.estimate_up's cap)
 SHORT = 512  # clips up to this many frames run in one chunk of this size
+# a BVH file up to this size is read whole, once, and hashed and parsed from those bytes;
+# a larger one is streamed (memory bounded by the chunk)
+WHOLE_BYTES = 8 << 20
 # FK calls of up to this many frames run as one chunk, longer ones scanned in chunks of it.
 # Measured (best of three, 2-core CPU): as one chunk, 4,096 frames run at 1.4-1.7 M frames/s
 # on CMU's 38 bones and 1.0-1.2 M on a 22-joint rig, against 1.1 M and 0.75 M in `fk`'s
@@ -233,11 +236,20 @@ def fk_frames(
     return run(rot, root, trans, rotations)
 
 
-def open_chunks(path: Path, chunk: int):
+def open_chunks(source: Path | Clip, chunk: int):
     """A BVH, `.ikf` or glTF file opened to be read `chunk` frames at a time (`BVHChunks`,
     `IKFChunks`, `GltfChunks`), or another format's file loaded whole
-    (`jaxik.io.load_character`)."""
+    (`jaxik.io.load_character`).
+
+    `source` a library's `Clip`: its `fingerprint` is of what is read. A BVH file of up to
+    `WHOLE_BYTES` is read once, hashed and parsed from those bytes; any other is hashed just
+    before it is opened (`Clip.changed` then tells whether it was replaced meanwhile)."""
+    path = source.path if isinstance(source, Clip) else source
     suffix = Path(path).suffix.lower()
+    if isinstance(source, Clip):
+        if suffix == ".bvh" and source.size <= WHOLE_BYTES:
+            return iter_bvh(path, chunk, data=source.read())
+        source.fingerprint  # noqa: B018 - the hash of what is about to be read
     if suffix == ".bvh":
         return iter_bvh(path, chunk)
     if suffix == ".ikf":
@@ -388,6 +400,7 @@ class FK:
     """
 
     name = "fk"
+    hashes_what_it_reads = True  # `load` sets each clip's fingerprint (`open_chunks`)
 
     @staticmethod
     def programs() -> int:
@@ -404,7 +417,7 @@ class FK:
         """What `run_clip` takes for `clip`: a BVH, `.ikf` or glTF file opened to be read
         `chunk` frames at a time (`open_chunks`), so that a long take's memory is bounded by
         the chunk."""
-        return open_chunks(clip.path, self.chunk)
+        return open_chunks(clip, self.chunk)
 
     def _run_stream(self, clip_in, clip: Clip, out_dir: Path, animation=None) -> str:
         """One animation of a file read chunk by chunk: FK of each chunk written to the

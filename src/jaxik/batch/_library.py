@@ -53,6 +53,13 @@ class Clip:
         """The file's SHA-256 (`fingerprint`)."""
         return self.fingerprint[0]
 
+    def read(self) -> bytes:
+        """The file's bytes, read once: `fingerprint` is then their hash and the identity of
+        the file they came from, so that the hash is of exactly what a job parses from them."""
+        data, after = _read(self.path)
+        self.__dict__["fingerprint"] = (hashlib.sha256(data).hexdigest(), after)
+        return data
+
     def changed(self) -> bool:
         """Whether the file is no longer the one `fingerprint` hashed (replaced, rewritten or
         removed since): what its job read may then not be what the hash says."""
@@ -82,6 +89,19 @@ def _digest(path: Path) -> tuple[str, tuple]:
         if before == after:
             break
     return h.hexdigest(), after
+
+
+def _read(path: Path) -> tuple[bytes, tuple]:
+    """The bytes of `path` and the identity of the file they were read from; read again when
+    the file changed while it was read."""
+    for _ in range(3):
+        with open(path, "rb") as f:
+            before = identity(os.fstat(f.fileno()))
+            data = f.read()
+            after = identity(os.fstat(f.fileno()))
+        if before == after:
+            break
+    return data, after
 
 
 def is_output_folder(folder: Path) -> bool:

@@ -2,7 +2,10 @@
 one count in shared memory, each recording its share in its own manifest.
 
 Each spawned process has a pipe to this one (hello, the clip it starts, each clip's report,
-its summary at the end) and dies with its run (`_control.guard_parent`). This process watches
+its summary at the end) and dies with its run: from its first line of Python, before it
+imports the calling script and jaxik (JAX takes seconds, more on a loaded machine), through
+`_BOOT`, which exits at once if the parent goes, then through `_control.guard_parent`, which
+abandons a clip in flight in order. This process watches
 the pipes and the processes from a thread: a process that died is reported as what it was
 (killed by signal N, out of memory) with the clip it held, and the others go on; one that
 could not start (a script without a `__main__` guard) or whose share failed stops this one at
@@ -17,15 +20,19 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import io
 import multiprocessing
 import multiprocessing.connection
 import os
 import signal
 import threading
 from collections.abc import Callable, Sequence
+from multiprocessing import popen_spawn_posix, spawn, util
+from multiprocessing.context import reduction, set_spawning_popen
 from pathlib import Path
 
 from ._control import (
+    ORPHAN_POLL,
     ORPHAN_STATUS,
     Signals,
     Stopped,
@@ -46,6 +53,84 @@ BROKEN = (
     "from a file, since the processes are spawned and import it"
 )
 STOP_WAIT = 30.0  # seconds a stopped run waits for its processes before killing them
+
+# What a spawned process runs before multiprocessing's own start (which imports the calling
+# script, then this module to unpickle its work, and with them JAX): the parent-death signal
+# set to SIGKILL (Linux; `CDLL(None)` is the process's own libc, found without a search), and
+# a thread that polls the parent's pid and exits, until `guard_parent` takes over. Nothing is
+# written before then, so nothing is left half done. Only the standard library, and names
+# that leave no trace in the process's `__main__`.
+_BOOT = """\
+def _jaxik_boot(parent, status, poll):
+    import os, sys, threading, time
+    try:
+        import ctypes
+        ctypes.CDLL(None).prctl(1, 9, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:
+        os._exit(status)
+    def watch():
+        while True:
+            guarded = getattr(sys.modules.get("jaxik.batch._control"), "GUARDED", None)
+            if guarded is not None and guarded.is_set():
+                return
+            if os.getppid() != parent:
+                os._exit(status)
+            time.sleep(poll)
+    threading.Thread(target=watch, name="jaxik-boot-watch", daemon=True).start()
+_jaxik_boot({parent}, {status}, {poll})
+del _jaxik_boot
+"""
+
+
+class _GuardedPopen(popen_spawn_posix.Popen):
+    """multiprocessing's POSIX spawn, the process running `_BOOT` first."""
+
+    def _launch(self, process_obj):
+        # CPython's `popen_spawn_posix.Popen._launch`, with `_BOOT` before `spawn_main`
+        from multiprocessing import resource_tracker
+
+        tracker_fd = resource_tracker.getfd()
+        self._fds.append(tracker_fd)
+        prep_data = spawn.get_preparation_data(process_obj._name)
+        fp = io.BytesIO()
+        set_spawning_popen(self)
+        try:
+            reduction.dump(prep_data, fp)
+            reduction.dump(process_obj, fp)
+        finally:
+            set_spawning_popen(None)
+        parent_r = child_w = child_r = parent_w = None
+        try:
+            parent_r, child_w = os.pipe()
+            child_r, parent_w = os.pipe()
+            cmd = spawn.get_command_line(tracker_fd=tracker_fd, pipe_handle=child_r)
+            if len(cmd) >= 3 and cmd[-3] == "-c":
+                boot = _BOOT.format(parent=os.getpid(), status=ORPHAN_STATUS, poll=ORPHAN_POLL)
+                cmd[-2] = boot + cmd[-2]
+            self._fds.extend([child_r, child_w])
+            self.pid = util.spawnv_passfds(spawn.get_executable(), cmd, self._fds)
+            self.sentinel = parent_r
+            with open(parent_w, "wb", closefd=False) as f:
+                f.write(fp.getbuffer())
+        finally:
+            close = [fd for fd in (parent_r, parent_w) if fd is not None]
+            self.finalizer = util.Finalize(self, util.close_fds, close)
+            for fd in (child_r, child_w):
+                if fd is not None:
+                    os.close(fd)
+
+
+class _GuardedProcess(multiprocessing.get_context("spawn").Process):
+    """A spawned process guarded from its first line (`_BOOT`; POSIX only: elsewhere from
+    `guard_parent` on)."""
+
+    @staticmethod
+    def _Popen(process_obj):
+        if os.name != "posix":
+            return multiprocessing.get_context("spawn").Process._Popen(process_obj)
+        return _GuardedPopen(process_obj)
 
 
 def _claimer(clips: Sequence[Clip], claimed) -> Callable[[], Clip | None]:
@@ -170,7 +255,7 @@ def spawned(
         for k in range(1, jobs):
             r, w = ctx.Pipe(duplex=False)
             args = (job, out_dir, k, jobs, resume, x64, previous, order, claimed, w, os.getpid())
-            p = ctx.Process(target=worker, args=args, name=f"jaxik-batch-{k}", daemon=True)
+            p = _GuardedProcess(target=worker, args=args, name=f"jaxik-batch-{k}", daemon=True)
             p.start()
             w.close()  # the process's end only: its pipe reads as closed once it is gone
             shares.append(Share(k, p, r))

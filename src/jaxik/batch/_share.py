@@ -5,8 +5,10 @@ manifest as it finishes; and what a run reports (`Outcome` per clip, `Summary` p
 A job is an object with a `name`, `run_clip(data, clip, out_dir) -> Outcome` and
 optionally `programs()` (how many of its own programs this process has compiled),
 `suffixes` (the files it reads; default `.bvh .ikf .gltf .glb`), `load(clip)` (what
-`run_clip` receives; default the clip's `jaxik.io.load_character`) and `settings()` (what
-its outputs depend on besides the input: a resumed run redoes clips done with others).
+`run_clip` receives; default the clip's `jaxik.io.load_character`), `settings()` (what
+its outputs depend on besides the input: a resumed run redoes clips done with others) and
+`hashes_what_it_reads` (true: its `load` sets the clip's `fingerprint` from what it reads,
+`Clip.read`; otherwise the engine hashes the file just before `load`).
 """
 
 from __future__ import annotations
@@ -15,13 +17,15 @@ import dataclasses
 import functools
 import queue
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 from .._atomic import sync, unsynced
-from ._control import Stopped, printable
+from .._cache import CompileNotice
+from ._control import Stopped, printable, timestamp
 from ._library import MANIFEST, Clip, Manifest, settings_digest, settings_of
 
 __all__ = ["Outcome", "Summary", "compilations", "run_share", "share_name"]
@@ -218,6 +222,75 @@ class _Recorder:
             raise error
 
 
+# a clip whose programs take this long to compile says so (its rig's first, as a rule: the
+# others reuse them), checked this often; a clip that compiles nothing stays silent
+NOTICE_AFTER = 1.0
+NOTICE_TICK = 1.0
+
+
+def _say(line: str) -> None:
+    print(f"{timestamp()} jaxik batch: {printable(line)}", file=sys.stderr, flush=True)
+
+
+class _CompileWatch:
+    """What `jaxik._cache.CompileNotice` says, for each clip of a share: a timestamped line on
+    stderr once XLA has compiled for `NOTICE_AFTER` seconds during the clip ("compiling the fk
+    programs for walks/a.bvh (first time; cached for next time) ..."), and one with the time
+    when the clip is done; a program loaded from the persistent cache says nothing.
+
+    One thread watches every clip of the share, waking once every `NOTICE_TICK` seconds: a
+    notice's own thread per clip, or a wake-up per clip, costs more than a short clip's FK
+    on a loaded machine (each hands the interpreter's lock over)."""
+
+    def __init__(self):
+        from .._cache import install
+
+        install()
+        self._lock = threading.Lock()
+        self._current: list | None = None  # [what, compile seconds, programs, said]
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def begin(self, job, clip: Clip) -> None:
+        with self._lock:
+            self._current = [f"the {job.name} programs for {clip.rel}", *_compiling(), False]
+        if self._thread is None:
+            self._thread = threading.Thread(
+                target=self._watch, name="jaxik-batch-compiling", daemon=True
+            )
+            self._thread.start()
+
+    def end(self) -> None:
+        with self._lock:
+            now, self._current = self._current, None
+            if now is not None and now[3]:
+                busy, compiled = _compiling()
+                n = compiled - now[2]
+                programs = f", {n} programs" if n > 1 else ""
+                _say(f"compiled {now[0]} in {busy - now[1]:.1f} s{programs}")
+
+    def _watch(self) -> None:
+        while not self._stop.wait(NOTICE_TICK):
+            with self._lock:
+                now = self._current
+                if now is None or now[3] or _compiling()[0] - now[1] < NOTICE_AFTER:
+                    continue
+                now[3] = True
+                _say(f"{CompileNotice(now[0]).text()} ...")
+
+    def close(self) -> None:
+        self._stop.set()
+
+
+def _compiling() -> tuple[float, int]:
+    """Seconds XLA has compiled in this process (the compile under way counted to now) and
+    the programs it compiled, as `CompileNotice` counts them."""
+    from .._cache import compilations as programs_compiled
+    from .._cache import compile_seconds
+
+    return compile_seconds(), programs_compiled()
+
+
 def share_name(index: int, count: int) -> str:
     """The manifest of process `index` of `count` (`manifest.json` for a run of one)."""
     return MANIFEST if count == 1 else f"manifest-{index}-of-{count}.json"
@@ -280,6 +353,7 @@ def run_share(
         return summary
 
     recorder = _Recorder()
+    notices = _CompileWatch()
     if journal_starts:
         told = started
 
@@ -293,7 +367,9 @@ def run_share(
         for clip in clips:
             current = clip.rel
             given = (settings, previous, index)
-            _one_clip(job, clip, out_dir, given, (mine, recorder), summary, report, started)
+            _one_clip(
+                job, clip, out_dir, given, (mine, recorder, notices), summary, report, started
+            )
             current = None
         recorder.close()
         mine.complete = True
@@ -317,6 +393,7 @@ def run_share(
     finally:
         # after an error, the clips still waiting for their sync go unrecorded (done again)
         recorder.close(drop=True)
+        notices.close()
         mine.close()
     return finish()
 
@@ -331,7 +408,7 @@ def _one_clip(job, clip, out_dir, given, mine, summary, report, started) -> None
     ends (replaced, rewritten) is done again from what it is then, so the manifest never
     pairs an output with the hash of other content."""
     settings, previous, index = given
-    mine, recorder = mine
+    mine, recorder, notices = mine
     done = next((m for m in previous if m.is_done(clip, out_dir, settings)), None)
     if done is not None:
         entry = done.entries[clip.rel]
@@ -359,12 +436,17 @@ def _one_clip(job, clip, out_dir, given, mine, summary, report, started) -> None
     for attempt in range(3):
         t0 = time.perf_counter()
         try:
-            clip.fingerprint  # noqa: B018 - the hash of what the job is about to read
-            with unsynced() as files:
-                try:
-                    outcome = job.run_clip(_load(job, clip), clip, out_dir)
-                finally:
-                    written += files
+            if not getattr(job, "hashes_what_it_reads", False):
+                clip.fingerprint  # noqa: B018 - the hash of what the job is about to read
+            notices.begin(job, clip)
+            try:
+                with unsynced() as files:
+                    try:
+                        outcome = job.run_clip(_load(job, clip), clip, out_dir)
+                    finally:
+                        written += files
+            finally:
+                notices.end()
             if clip.changed():
                 if attempt == 2:
                     raise ValueError(

@@ -67,6 +67,11 @@ class Text:
         return cls(lambda: open(path, "rb"), bom=True)
 
     @classmethod
+    def of_bytes(cls, data: bytes) -> Text:
+        """The text of a file's bytes already read, decoded as the file's would be."""
+        return cls(lambda: io.BytesIO(data), bom=True)
+
+    @classmethod
     def of_string(cls, text: str) -> Text:
         data = text.encode("utf-8", "surrogatepass")  # any str, lone surrogates too
         return cls(lambda: io.BytesIO(data), encoding="utf-8", errors="surrogatepass")

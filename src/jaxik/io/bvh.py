@@ -451,7 +451,8 @@ def load_bvh(path: str | os.PathLike, root_offset: str = "replace") -> tuple[Ske
 
 class BVHChunks:
     """A BVH file opened by `iter_bvh`: its skeleton and frame rate, read when it is opened,
-    and its motion, read again from the file `chunk` frames at a time each time it is iterated.
+    and its motion, read again from the file (or from its bytes, `data`, when given) `chunk`
+    frames at a time each time it is iterated.
 
     **Attributes:** `path`, `skeleton`, `fps`, `num_frames` (as declared by `Frames:`),
     `chunk`.
@@ -462,12 +463,19 @@ class BVHChunks:
     first (too few rows), so the chunks before it may have been handed out already.
     """
 
-    def __init__(self, path: str | os.PathLike, chunk: int = 4096, root_offset: str = "replace"):
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        chunk: int = 4096,
+        root_offset: str = "replace",
+        *,
+        data: bytes | None = None,
+    ):
         if chunk < 1:
             raise ValueError(f"chunk must be a positive number of frames, got {chunk}")
         check_root_mode(root_offset)
         self.path, self.chunk = os.fspath(path), int(chunk)
-        text = Text.of_file(path)
+        text = Text.of_file(path) if data is None else Text.of_bytes(data)
         with contextlib.closing(text.blocks()) as blocks:
             self._head = _read_head(text, blocks, self.path, root_offset)
         self._text = text.resumed(text.position)
@@ -527,13 +535,19 @@ class BVHChunks:
 
 
 def iter_bvh(
-    path: str | os.PathLike, chunk: int = 4096, *, root_offset: str = "replace"
+    path: str | os.PathLike,
+    chunk: int = 4096,
+    *,
+    root_offset: str = "replace",
+    data: bytes | None = None,
 ) -> BVHChunks:
     """Open a BVH file to read its motion in chunks, so a long take is never in memory at
     once: memory is bounded by `chunk` frames, not by the file.
 
     **Arguments:** `path`; `chunk` frames per `Pose` handed out; `root_offset` as in
-    `load_bvh`.
+    `load_bvh`; `data`: the file's bytes, when the caller has read them already (to hash
+    exactly what is parsed): they are parsed instead of the file, which `path` still names in
+    messages.
 
     **Returns:** a `BVHChunks` with `skeleton`, `fps` and `num_frames` read now (a bad
     hierarchy or MOTION header raises `BVHError` here, as `load_bvh` would); iterate it for
@@ -541,7 +555,7 @@ def iter_bvh(
 
     **Example:** `for pose in iter_bvh("take.bvh", 4096): ...`
     """
-    return BVHChunks(path, chunk, root_offset)
+    return BVHChunks(path, chunk, root_offset, data=data)
 
 
 # ----------------------------------------------------------------------------------------------
