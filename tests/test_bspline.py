@@ -508,8 +508,12 @@ def test_multilevel_ba_matches_its_definition_and_stops_at_tolerance(dense):
     res = np.asarray(ml.residuals)
     assert np.all(np.diff(res) < 0)
     assert res[-1] == pytest.approx(np.abs(residual).max(), rel=1e-9)
-    # concrete inputs: the levels after the first within tol are dropped
-    early = fit_multilevel(dense, z, 2, levels=4, method="ba", tol=float(res[1]) * 1.01)
+    # the levels after the first within tol are zero, traced or not; trimmed() drops them
+    stopped = fit_multilevel(dense, z, 2, levels=4, method="ba", tol=float(res[1]) * 1.01)
+    assert stopped.num_levels == 4
+    assert all(np.all(np.asarray(lv.control_points) == 0) for lv in stopped.levels[2:])
+    np.testing.assert_allclose(np.asarray(stopped.residuals), res[[0, 1, 1, 1]])
+    early = stopped.trimmed()
     assert early.num_levels == 2
     np.testing.assert_allclose(np.asarray(early.residuals), res[:2])
     np.testing.assert_allclose(

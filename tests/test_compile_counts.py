@@ -23,6 +23,7 @@ from jaxik._cache import MIN_COMPILE_SECONDS, CompileNotice
 from jaxik.batch import compilations
 from jaxik.editing import Lock, Reach, detect_contacts, edit
 from jaxik.examples import default_character
+from jaxik.solvers import LevenbergMarquardt
 from realclips import np_fk
 
 FEET = ["LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase"]
@@ -100,6 +101,60 @@ def test_a_lock_of_a_bone_no_target_hangs_from_compiles_nothing(first):
     result, n = _counted(lambda: edit(sk, m, cons))
     assert n == 0, f"{n} compilations for a lock of the head"
     np.testing.assert_array_equal(result.motion.pose.rotations, plain.motion.pose.rotations)
+
+
+@pytest.fixture(scope="module")
+def with_lm(first):
+    """The first edit's reach solved by Levenberg-Marquardt (which takes locks as data)."""
+    sk, m, pins, _ = first
+    cons = [_reach(sk, m, "RightHand", 60), *pins]
+    result = edit(sk, m, cons, solver=LevenbergMarquardt())
+    assert result.report.converged
+    return sk, m, cons, result
+
+
+def test_a_lock_the_ik_must_respect_compiles_nothing(with_lm):
+    """A lock on the spine, above the reaching hand, which the IK must leave alone: the
+    Jacobian solvers take locks as a mask (data), so the first edit's IK serves it; the
+    locked bone keeps the input's rotations to the bit and the reach still holds, by the
+    other joints."""
+    sk, m, cons, plain = with_lm
+    spine = sk.index("Spine1")
+    assert spine in sk.ancestors(sk.index("RightHand"))
+    result, n = _counted(lambda: edit(sk, m, [*cons, Lock("Spine1")], solver=LevenbergMarquardt()))
+    assert n == 0, f"{n} compilations for a lock the IK must respect"
+    assert result.report.converged
+    np.testing.assert_array_equal(
+        result.motion.pose.rotations[:, spine], m.pose.rotations[:, spine]
+    )
+    # the spine did move in the edit without the lock: the lock is what kept it
+    assert (
+        np.abs(np.asarray(plain.motion.pose.rotations[:, spine] - m.pose.rotations[:, spine])).max()
+        > 1e-6
+    )
+
+
+def test_a_rig_of_another_size_compiles_nothing(with_lm):
+    """The same rig and take 8 % larger: the IK's length scale is data, so nothing compiles,
+    and the edit is about the first one scaled (the IK's scale is rounded to 3 digits, and the
+    tolerances follow the height, so the joints differ by a little)."""
+    sk, m, cons, plain = with_lm
+    k = 1.08
+    big = jaxik.Skeleton(
+        sk.names, sk.parents, np.asarray(sk.offsets) * k, sk.rest_rotations, sk.end_sites
+    )
+    pose = jaxik.Pose(np.asarray(m.pose.root_position) * k, m.pose.rotations)
+    bigger = jaxik.Motion(pose, m.fps)
+    scaled = [
+        Reach(c.bone, c.frames, tuple(np.asarray(c.position) * k)) if isinstance(c, Reach) else c
+        for c in cons
+    ]
+    result, n = _counted(lambda: edit(big, bigger, scaled, solver=LevenbergMarquardt()))
+    assert n == 0, f"{n} compilations for a rig of another size"
+    assert result.report.converged
+    np.testing.assert_allclose(
+        result.motion.pose.rotations, plain.motion.pose.rotations, rtol=0, atol=5e-3
+    )
 
 
 # -- the persistent cache, in fresh processes ----------------------------------------------------

@@ -301,3 +301,69 @@ def test_a_reach_with_a_rotation_holds_it_and_blends_into_it():
             np.clip(abs(got[i] @ q), -1, 1)
         )
         assert abs(part - full) < 1e-5
+
+
+@pytest.fixture(scope="module")
+def chain_edit():
+    """A 4-bone chain's 24-frame clip and a scalar of its edit by a Reach of the end bone,
+    as a function of the target's position and rotation (7 numbers)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxik import quat
+
+    sk = Skeleton(
+        ["root", "a", "b", "c"],
+        [-1, 0, 1, 2],
+        np.array([[0.0, 0, 0], [0, 1, 0], [0, 1, 0], [0.5, 0.5, 0]]),
+    )
+    t = np.linspace(0.0, 1.0, 24)
+    rv = 0.3 * np.stack([np.sin(2 * t + i)[:, None] * [1.0, 0.5, 0.2] for i in range(4)], 1)
+    m = Motion(Pose(np.c_[t, 0 * t, 0 * t], np.asarray(quat.exp(rv))), 30.0)
+    end = np_fk(sk, m)[12, 3]
+    x0 = np.r_[end + [0.2, 0.1, 0.15], np.cos(0.3), 0.0, np.sin(0.3), 0.0]
+    weights = (np.arange(24 * 4 * 4).reshape(24, 4, 4) % 7) / 7.0
+    # a solve run to convergence (no early stop on a rest term) and a rest pull that
+    # converges fast: the implicit derivative is the derivative of what the solver returns
+    solver = LM(rest_rtol=0.0, ftol=1e-14)
+
+    def scalar(x):
+        reach = Reach("c", 12, x[:3], rotation=x[3:], ease=6.0)
+        out = edit(sk, m, [reach], solver=solver, ik_steps=60, max_levels=2, rest_weight=0.1)
+        pose = out.motion.pose
+        return jnp.sum(pose.rotations * weights) + jnp.sum(pose.root_position**2)
+
+    return jax, jnp, scalar, x0
+
+
+def test_edit_differentiates_in_both_modes_against_central_differences(chain_edit):
+    """Forward and reverse mode of a scalar of an edit with respect to a Reach's position and
+    rotation agree with central differences of the edit itself (float64) and with each other,
+    and the edit traced gives the value it gives run on numbers."""
+    jax, jnp, scalar, x0 = chain_edit
+    h = 1e-3  # the solves stop at ~1e-10: smaller steps see that noise, larger its curvature
+    fd = np.array(
+        [
+            (scalar(jnp.asarray(x0 + h * e)) - scalar(jnp.asarray(x0 - h * e))) / (2 * h)
+            for e in np.eye(7)
+        ]
+    )
+    assert np.abs(fd[:3]).min() > 1e-2  # the position matters...
+    assert np.abs(fd[3:]).max() > 1e-2  # ...and so does the rotation
+    # forward mode: the linearised edit (`jax.jvp`'s programs, compiled once); reverse mode:
+    # its transpose, which is what `jax.grad` runs (the two share one linearisation, so the
+    # test compiles one set of programs for each mode rather than one per entry point)
+    value, forward = jax.linearize(scalar, jnp.asarray(x0))
+    # the same value to the solves' convergence (the traced programs round differently, and
+    # the solves stop at steps of ~1e-10)
+    assert float(value) == pytest.approx(float(scalar(jnp.asarray(x0))), rel=1e-8)
+    (grad,) = jax.linear_transpose(forward, jnp.asarray(x0))(jnp.ones_like(value))
+    scale = np.abs(fd).max()
+    np.testing.assert_allclose(grad, fd, rtol=0, atol=1e-5 * scale)
+    v = np.linspace(-1.0, 1.0, 7)
+    np.testing.assert_allclose(forward(jnp.asarray(v)), fd @ v, rtol=1e-5)
+    # the Jacobian by columns (forward) equals the one by rows (reverse)
+    columns = np.array([forward(jnp.asarray(e)) for e in np.eye(7)])
+    np.testing.assert_allclose(columns, grad, rtol=1e-8, atol=0)
+    with pytest.raises(ValueError, match="outside jax.jit"):
+        jax.jit(scalar)(jnp.asarray(x0))

@@ -19,10 +19,10 @@ from jaxik import quat
 from jaxik.examples import chain
 from jaxik.solvers import (
     LevenbergMarquardt,
+    LimbMap,
     PositionTarget,
     Problem,
     WholeBody,
-    guess_limbs,
     solve,
     solve_clip,
 )
@@ -194,26 +194,44 @@ def test_solve_clip_and_vmap_in_both_modes(case):
 
 
 @pytest.fixture(scope="module")
-def whole_body(cmu_humanoid):
-    sk = cmu_humanoid
+def whole_body():
+    """The whole-body solver on the smallest body it serves: pelvis, a chest, a head, one leg
+    and one arm (two closed-form limbs, the chest turn, the root), from a random bent pose."""
+    names = ["hips", "chest", "thigh", "shin", "foot", "arm", "forearm", "hand", "head"]
+    parents = [-1, 0, 0, 2, 3, 1, 5, 6, 1]
+    offsets = np.array(
+        [
+            [0.0, 0.0, 0.0],
+            [0.0, 0.25, 0.0],
+            [0.1, -0.05, 0.0],
+            [0.0, -0.45, 0.02],
+            [0.0, -0.42, -0.02],
+            [-0.2, 0.3, 0.0],
+            [-0.28, 0.0, -0.02],
+            [-0.25, 0.0, 0.02],
+            [0.0, 0.35, 0.0],
+        ]
+    )
+    sk = jaxik.Skeleton(names, parents, offsets)
+    limbs = LimbMap("hips", ("chest",), left_leg=names[2:5], right_arm=names[5:8])
     rng = np.random.default_rng(2)
     v = jnp.asarray(rng.normal(size=(sk.num_bones, 3)) * 0.15)
     pose0 = jaxik.Pose(jnp.zeros(3), quat.multiply(sk.rest_rotations, quat.exp(v)))
     at = jaxik.fk(sk, pose0).positions
-    bones = ("LeftFoot", "RightFoot", "LeftHand", "RightHand", "Head")
+    bones = ("foot", "hand", "head")
     goal = jnp.stack([at[sk.index(b)] for b in bones]) + jnp.asarray(
-        rng.normal(size=(5, 3)) * 0.005 * sk.height()
+        rng.normal(size=(3, 3)) * 0.01 * sk.height()
     )
-    solver = WholeBody(guess_limbs(sk), EXACT)
+    solver = WholeBody(limbs, EXACT)
 
     def f(goal):
         problem = Problem(
             sk, [PositionTarget(b, goal[k]) for k, b in enumerate(bones)], rest_weight=0.01
         )
         pose = solve(problem, pose0, solver, max_steps=300).pose
-        return jaxik.fk(sk, pose).positions[::3].ravel() / sk.height()
+        return jaxik.fk(sk, pose).positions.ravel() / sk.height()
 
-    return jax.jit(f), goal
+    return f, goal
 
 
 @pytest.mark.slow
@@ -221,18 +239,21 @@ def test_whole_body_in_both_modes(whole_body):
     f, goal = whole_body
     rng = np.random.default_rng(9)
     t = _unit(rng, *goal.shape)
-    u = _unit(rng, *f(goal).shape)
+    u = _unit(rng, *jax.eval_shape(f, goal).shape)
 
     @jax.jit
     def both(a, t, u):  # one program: the two modes share the solve and the Hessian
-        _, lin = jax.linearize(f, a)
+        y, lin = jax.linearize(f, a)
         (ct,) = jax.linear_transpose(lin, a)(u)
-        return lin(t), ct
+        return y, lin(t), ct
 
-    jvp, ct = both(goal, t, u)
-    # the compromise with the rest term converges to about 1e-10 in x, not 1e-14: a larger
-    # step keeps that noise below the tolerance
-    _close(jvp, _central(f, (goal,), (t,), eps=1e-3), 1e-5)
+    _, jvp, ct = both(goal, t, u)
+    # the differences take the primal from the same program (no second compilation); the
+    # solve converges to ~1e-13 here, so a small step keeps their own error (~eps^2 times
+    # the third derivative, 5e-5 relative at eps=1e-3) far below the tolerance
+    eps = 1e-5
+    central = (both(goal + eps * t, t, u)[0] - both(goal - eps * t, t, u)[0]) / (2 * eps)
+    _close(jvp, central, 1e-5)
     lhs, rhs = float(jnp.vdot(u, jvp)), float(jnp.vdot(ct, t))
     assert abs(lhs) > 1e-4 and abs(lhs - rhs) <= 1e-8 * (1.0 + abs(lhs))
 
@@ -254,5 +275,6 @@ def test_a_rest_weight_of_zero_solves_alike_traced_or_not(case):
     for sol in (traced, none):
         assert int(sol.steps) == int(eager.steps) and sol.result == eager.result
         # the same steps, to rounding: the programs differ (a constant weight, a traced one,
-        # none), and XLA folds them differently
-        np.testing.assert_allclose(sol.pose.rotations, eager.pose.rotations, rtol=0, atol=1e-13)
+        # none; the scale a constant inside the jit, data outside it), XLA folds them
+        # differently, and the stalled compromise with an unreachable target amplifies it
+        np.testing.assert_allclose(sol.pose.rotations, eager.pose.rotations, rtol=0, atol=1e-10)

@@ -394,6 +394,18 @@ def test_locked_bones_and_history(chain_batch):
     assert np.all(np.isfinite(h[: k + 1])) and np.all(np.isnan(h[k + 1 :]))
     assert np.all(np.diff(h[: k + 1]) <= 1e-15)  # LM only accepts decreasing steps
     np.testing.assert_allclose(h[k], float(sol.residual), rtol=1e-6, atol=1e-14)
+    # the same locks as data (`lock_mask`): one compiled solve for any locks, the same steps
+    # and pose to rounding, the locked bones bit-identical
+    mask = np.zeros(sk.num_bones)
+    mask[[1, 4]] = 1.0
+    data = Problem(sk, _frame(targets, 2), lock_mask=mask)
+    as_data = solve(data, pose0, LevenbergMarquardt(), max_steps=50)
+    assert int(as_data.steps) == k and as_data.result == RESULTS.successful
+    for b in (1, 4):
+        assert np.array_equal(np.asarray(as_data.pose.rotations[b]), np.asarray(pose0.rotations[b]))
+    np.testing.assert_allclose(as_data.pose.rotations, sol.pose.rotations, rtol=0, atol=1e-10)
+    with pytest.raises(ValueError, match="lock_mask needs one value per bone"):
+        Problem(sk, _frame(targets, 2), lock_mask=[1.0])
 
 
 def test_orientation_targets_reach_1e6_rad():
@@ -582,3 +594,48 @@ def test_implicit_gradient_matches_finite_differences(chain_batch):
         - loss(here[6] - eps * jnp.eye(3)[0], here[3], w, pose0)
     ) / (2 * eps)
     np.testing.assert_allclose(g0[0], fd0, rtol=1e-3, atol=1e-6)
+
+
+def test_a_static_root_rig_translates_its_moving_root():
+    """`Problem(root="Hips")` on a shared clip wrapped in a static, turned and moved
+    `joint_Root`: the solve moves the pelvis's own translation, the static bone's channels
+    stay as they were to the bit, and every world position is the unwrapped rig's solve (to
+    1e-6 of the height); without `root=` the static bone is what moves."""
+    import jaxik
+    from conftest import shared_file
+    from jaxik.examples import with_static_root
+    from jaxik.io import load_bvh
+
+    sk, motion = load_bvh(shared_file("bvh", "cmu_01_01.bvh"))
+    first = motion[0:2]
+    turn = np.array([np.cos(0.35), 0.3 * np.sin(0.35), np.sin(0.35), 0.2 * np.sin(0.35)])
+    wsk, wm = with_static_root(sk, first, rotation=turn, position=(40.0, 3.0, -25.0))
+    world = np.asarray(jaxik.fk(sk, first.pose[0]).positions)
+    bones = ("LeftHand", "RightFoot", "Head")
+    goals = [
+        world[sk.index(b)] + d for b, d in zip(bones, np.eye(3) * 0.05 * sk.height(), strict=True)
+    ]
+
+    def run(skeleton, pose, **kw):
+        targets = [PositionTarget(b, g) for b, g in zip(bones, goals, strict=True)]
+        problem = Problem(skeleton, targets, rest_weight=1e-3, scale=sk.height(), **kw)
+        return solve(problem, pose, LevenbergMarquardt(), max_steps=60)
+
+    plain = run(sk, first.pose[0])
+    moved = run(wsk, wm.pose[0], root="Hips")
+    p0, p1 = wm.pose[0], moved.pose
+    for a, b in ((p0.rotations[0], p1.rotations[0]), (p0.root_position, p1.root_position)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(p0.translations[0]), np.asarray(p1.translations[0]))
+    assert np.abs(np.asarray(p1.translations[1] - p0.translations[1])).max() > 0.1  # the pelvis
+    np.testing.assert_allclose(
+        np.asarray(jaxik.fk(wsk, p1).positions)[1:],
+        np.asarray(jaxik.fk(sk, plain.pose).positions),
+        rtol=0,
+        atol=1e-6 * sk.height(),
+    )
+    np.testing.assert_allclose(float(moved.root_travel), float(plain.root_travel), rtol=1e-6)
+    bare = run(wsk, wm.pose[0]).pose  # bone 0 carries the translation
+    assert np.abs(np.asarray(bare.root_position - p0.root_position)).max() > 0.1
+    with pytest.raises(ValueError, match="no bone named 'Hps'"):
+        Problem(wsk, [PositionTarget("Head", goals[2])], root="Hps")

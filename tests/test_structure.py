@@ -26,6 +26,7 @@ LAYERS = [
             "jaxik._xla",
             "jaxik._version",
             "jaxik._moved",
+            "jaxik._concrete",
             "jaxik._npquat",
             "jaxik.quat",
             "jaxik.skeleton",

@@ -40,10 +40,11 @@ def test_an_ease_past_the_clip_is_shrunk_with_a_warning(short_walk):
     assert not np.array_equal(q0[12], q1[12])
     ((a, b),) = r.report.windows
     assert 1 <= a and b <= 23
-    # an ease that fits says nothing
+    # an ease that fits says nothing (the one it was shrunk to: the same edit, compiled once)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        edit(sk, m, [Reach("RightHand", 12, target, ease=5.0)])
+        again = edit(sk, m, [Reach("RightHand", 12, target, ease=11.0)])
+    np.testing.assert_array_equal(again.motion.pose.rotations, r.motion.pose.rotations)
 
 
 def test_a_reach_at_the_first_frames_warns_that_the_first_frame_changes(short_walk):

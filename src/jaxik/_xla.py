@@ -55,6 +55,8 @@ def jit(fn, options: dict | None = None, **kwargs):
 
     @functools.wraps(fn)
     def call(*args, **kw):
+        if _traced(args, kw):  # inside a transformation: options are for top-level jits only
+            return plain(*args, **kw)
         try:
             return chosen[0](*args, **kw)
         except Exception as e:  # JaxRuntimeError, raised before anything ran
@@ -64,6 +66,12 @@ def jit(fn, options: dict | None = None, **kwargs):
             return plain(*args, **kw)
 
     return call
+
+
+def _traced(*trees) -> bool:
+    import jax
+
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
 
 
 class _Static:

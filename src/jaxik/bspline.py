@@ -206,6 +206,20 @@ class MultilevelBSpline(eqx.Module):
         self.levels = levels
         self.residuals = None if residuals is None else jnp.asarray(residuals)
 
+    def trimmed(self) -> MultilevelBSpline:
+        """The levels up to the last one that is not all zero (at least one), with their
+        residuals: what remains of a `fit_multilevel(..., tol=...)` that stopped early. On
+        concrete values only: how many levels remain is a decision made from them."""
+        if not is_concrete(*(lv.control_points for lv in self.levels)):
+            raise ValueError(
+                "MultilevelBSpline.trimmed() needs concrete control points: under jit, keep "
+                "every level (the zero ones add nothing)"
+            )
+        nonzero = [bool(np.any(np.asarray(lv.control_points) != 0)) for lv in self.levels]
+        keep = max((i + 1 for i, nz in enumerate(nonzero) if nz), default=1)
+        residuals = None if self.residuals is None else self.residuals[:keep]
+        return MultilevelBSpline(self.levels[:keep], residuals)
+
     @property
     def num_levels(self) -> int:
         """Number of levels."""
@@ -450,10 +464,11 @@ def fit_multilevel(
     """Fit a multilevel cubic B-spline: each level fits the residual of the levels before.
 
     Level `l` has `base_cells * 2**l` cells. Fitting stops after `levels` levels, or after the
-    first level whose largest residual is `<= tol`. With `tol` and concrete inputs the levels
-    after that one are dropped; under `jax.jit` all levels are kept (fixed shapes) and the ones
-    after it are zero. With `tol` and no `levels`, at most as many levels are built as it takes
-    for the finest lattice to reach one cell per sample.
+    first level whose largest residual is `<= tol`: the levels after that one are zero, and
+    their residuals repeat its own. All `levels` levels are returned, traced or not, so the
+    result has one structure whether or not it runs under `jax.jit`; `trimmed()` drops the
+    zero levels on the host. With `tol` and no `levels`, at most as many levels are built as it
+    takes for the finest lattice to reach one cell per sample.
 
     **Arguments:**
 
@@ -505,11 +520,6 @@ def fit_multilevel(
         method,
         with_residuals,
     )
-    if tol is not None and is_concrete(residuals, tol_array):
-        met = np.flatnonzero(np.asarray(residuals) <= float(tol))
-        if met.size:
-            keep = int(met[0]) + 1
-            phis, residuals = phis[:keep], residuals[:keep]
     return MultilevelBSpline(tuple(BSpline(phi, t0, t1) for phi in phis), residuals)
 
 

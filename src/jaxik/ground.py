@@ -21,6 +21,7 @@ import dataclasses
 
 import numpy as np
 
+from ._concrete import require_concrete
 from .pose import Motion
 from .rootframe import moving_root
 from .skeleton import Skeleton, rig_key
@@ -201,6 +202,14 @@ def estimate_up(
     """
     if isinstance(up_axis, Up):
         return up_axis
+    require_concrete(
+        "estimate_up",
+        "the up axis, height and floor",
+        "decide it outside and pass the Up (as up_axis=) to the functions that take one",
+        skeleton,
+        motion,
+        positions,
+    )
     given = None if up_axis is None else parse_axis(up_axis)
     if motion is None or motion.num_frames == 0:
         pos = skeleton.rest_world_positions()[None]

@@ -20,6 +20,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from . import _npquat
+from ._concrete import require_concrete
 from ._skin_blocks import SkinBlocks, plan_blocks
 from .pose import Motion, Pose
 from .skeleton import Skeleton
@@ -68,6 +69,23 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out
 
 
+def _traced(*xs) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def _vertex_normals_traced(vertices: Array, faces: Array) -> Array:
+    """`vertex_normals` in JAX, for vertices known only under a trace."""
+    v = vertices
+    fn = jnp.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    n = jnp.zeros_like(v)
+    for k in range(3):
+        n = n.at[faces[:, k]].add(fn)
+    norm2 = jnp.sum(n * n, axis=-1, keepdims=True)
+    # a safe norm: isolated vertices (zero sum) get +Z, and no NaN reaches a gradient
+    unit = n * jax.lax.rsqrt(jnp.where(norm2 > 0, norm2, 1.0))
+    return jnp.where(norm2 > 0, unit, jnp.asarray([0.0, 0.0, 1.0], v.dtype))
+
+
 def normalize_weights(weights: np.ndarray, name: str = "mesh", *, tol: float = 1e-3) -> np.ndarray:
     """Weights scaled to sum to one per vertex, with a warning, when some sums are off by more
     than `tol`; otherwise the weights unchanged (so files round-trip bit for bit).
@@ -108,8 +126,9 @@ class Mesh(eqx.Module):
     - `inverse_bind`: `(len(bones), 4, 4)` world -> bone matrices at the bind pose.
     - `normals`: `(V, 3)` unit bind-pose normals; computed from the faces when `None`.
     - `name`: a label for messages and files.
-    - `blocks`: the blocked LBS layout (`plan_blocks`); `"auto"` plans one when the influences
-      and weights are concrete (not traced) and blocks pay, `None` keeps dense LBS.
+    - `blocks`: the blocked LBS layout (`plan_blocks`); `"auto"` plans one where blocks pay,
+      `None` keeps dense LBS. The plan reads the influences and weights, so a mesh built from
+      traced ones (inside `jit`) must be given its `blocks`.
     """
 
     vertices: Float[Array, "vertices 3"]
@@ -161,7 +180,10 @@ class Mesh(eqx.Module):
                 f"got {inverse_bind.shape}"
             )
         if normals is None:
-            normals = vertex_normals(np.asarray(vertices), np.asarray(faces))
+            if _traced(vertices, faces):
+                normals = _vertex_normals_traced(vertices, faces)
+            else:
+                normals = vertex_normals(np.asarray(vertices), np.asarray(faces))
         normals = jnp.asarray(normals, dtype=vertices.dtype)
         if normals.shape != vertices.shape:
             raise ValueError(f"mesh {name!r}: normals {normals.shape} vs vertices {vertices.shape}")
@@ -174,11 +196,18 @@ class Mesh(eqx.Module):
         if isinstance(blocks, str):
             if blocks != "auto":
                 raise ValueError(f"mesh {name!r}: blocks must be a SkinBlocks, 'auto' or None")
-            concrete = not any(isinstance(x, jax.core.Tracer) for x in (influences, weights))
+            if _traced(influences, weights):
+                # the layout is a plan made from the values: without them, a dense layout here
+                # and a blocked one eagerly would be two different meshes
+                raise ValueError(
+                    f"mesh {name!r}: the skinning layout is planned from the influences and "
+                    "weights, which are traced here (inside jit, grad or vmap); pass "
+                    "blocks=jaxik.skinning.plan_blocks(influences, weights, len(bones)) "
+                    "made outside, or blocks=None for dense LBS"
+                )
             # out-of-range indices are left for `check` (and the loaders) to report
-            fits = concrete and (
-                influences.size == 0
-                or (int(influences.min()) >= 0 and int(influences.max()) < len(bones))
+            fits = influences.size == 0 or (
+                int(influences.min()) >= 0 and int(influences.max()) < len(bones)
             )
             blocks = plan_blocks(influences, weights, len(bones)) if fits else None
         elif blocks is not None and not isinstance(blocks, SkinBlocks):
@@ -385,6 +414,9 @@ def capsules(
     clipped to [0.006, 0.04] x skeleton height); `sections` around, `rings` per cap.
     **Returns:** a `Mesh` linked to every bone, with one influence per vertex.
     """
+    require_concrete(
+        "capsules", "the bone offsets", "build the mesh outside and pass it in", skeleton
+    )
     if sections < 3 or rings < 1:
         raise ValueError(f"need sections >= 3 and rings >= 1, got {sections} and {rings}")
     world = rest_world_transforms(skeleton)

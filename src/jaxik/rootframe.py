@@ -21,6 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from . import _npquat
+from ._concrete import require_concrete
 from .pose import Motion, Pose
 from .skeleton import Skeleton, rig_key
 
@@ -94,6 +95,14 @@ def moving_root(skeleton: Skeleton, motion: Motion | None = None, root: str | in
         raise ValueError(
             f"the motion has {motion.pose.num_bones} bones, the skeleton {skeleton.num_bones}"
         )
+    if motion is not None:
+        require_concrete(
+            "moving_root",
+            "which bones move",
+            "find the RootFrame outside and pass it in, or give root= and motion=None",
+            skeleton,
+            motion,
+        )
     moves = (
         varying_bones(skeleton, motion)
         if motion is not None
@@ -159,6 +168,13 @@ class RootFrame:
         static = tuple(reversed(skeleton.ancestors(bone)))
         if not static:
             return cls(skeleton, 0, (), tuple(range(skeleton.num_bones)), skeleton)
+        require_concrete(
+            "RootFrame.make",
+            "the static bones' frame",
+            "make the RootFrame outside and pass it in",
+            skeleton,
+            motion,
+        )
         bones = skeleton.subtree(bone)
         where = {b: k for k, b in enumerate(bones)}
         parents = [-1] + [where[skeleton.parents[b]] for b in bones[1:]]
@@ -225,6 +241,9 @@ class RootFrame:
         root's, the other bones as they are."""
         if self.is_identity:
             return motion
+        require_concrete(
+            "RootFrame.reduce", "the static bones' frame", "reduce the clip outside", motion
+        )
         pose = motion.pose
         r, p = self._frame(motion)
         rot = np.asarray(pose.rotations, np.float64)
@@ -259,6 +278,13 @@ class RootFrame:
         """
         if self.is_identity:
             return edited
+        require_concrete(
+            "RootFrame.restore",
+            "which frames the edit changed",
+            "restore the clip outside",
+            edited,
+            base,
+        )
         if edited.num_frames != base.num_frames:
             raise ValueError(
                 f"the edited clip has {edited.num_frames} frames, the base {base.num_frames}"

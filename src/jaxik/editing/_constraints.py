@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 import jax
 import numpy as np
 
+from .._concrete import require_concrete
 from ..fk import fk
 from ..pose import Motion
 from ..skeleton import Skeleton
@@ -59,6 +60,11 @@ class Reach:
       `start` and back after `stop - 1`; `None` takes the edit's default (0.5 s at the clip's
       fps); less than 3 frames counts as 3. Outside the frames plus ease the edit leaves the
       motion exactly as it was.
+
+    Positions and rotations are stored as tuples of floats, except a value being
+    differentiated (a JAX tracer inside `jax.grad`, `jvp`, `jacfwd` or `jacrev`), which stays
+    an array: `edit` then differentiates with respect to it (the bone, frames and ease make
+    the plan and stay static).
     """
 
     bone: str | int
@@ -75,10 +81,15 @@ class Reach:
         object.__setattr__(self, "ease", ease_frames(self.ease, what))
         if self.rotation is not None:
             r = _vec(self.rotation, 4, f"{what}.rotation")
-            n = math.sqrt(sum(x * x for x in r))
-            if n < 1e-8:
+            value = host_value(r) if isinstance(r, jax.core.Tracer) else np.asarray(r)
+            if value is not None and math.sqrt(float(np.sum(value * value))) < 1e-8:
                 raise ValueError(f"{what}.rotation is a zero quaternion")
-            object.__setattr__(self, "rotation", tuple(x / n for x in r))
+            if isinstance(r, jax.core.Tracer):
+                r = r / jax.numpy.sqrt(jax.numpy.sum(r * r))
+            else:
+                n = math.sqrt(sum(x * x for x in r))
+                r = tuple(x / n for x in r)
+            object.__setattr__(self, "rotation", r)
 
     @property
     def frames(self) -> tuple[int, int]:
@@ -134,13 +145,33 @@ class Lock:
         return f"Lock {self.bone}"
 
 
-def _vec(x, n: int, what: str) -> tuple[float, ...]:
+def _vec(x, n: int, what: str):
+    """`n` finite numbers as a tuple of floats; a JAX tracer (a value being differentiated)
+    stays the array it is, flattened, so `jax.grad` of an edit reaches it."""
+    if isinstance(x, jax.core.Tracer):
+        if x.size != n:
+            raise ValueError(f"{what} needs {n} numbers, got an array of shape {x.shape}")
+        value = host_value(x)
+        if value is not None and not np.all(np.isfinite(value)):
+            raise ValueError(f"{what} has a non-finite value: {value.ravel().tolist()}")
+        return jax.numpy.ravel(x)
     a = np.asarray(x, dtype=np.float64).ravel()
     if a.shape != (n,):
         raise ValueError(f"{what} needs {n} numbers, got {np.asarray(x).tolist()}")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{what} has a non-finite value: {a.tolist()}")
     return tuple(float(v) for v in a)
+
+
+def host_value(x) -> np.ndarray | None:
+    """The value of `x` on the host, float64: under `jax.grad`/`jvp`/`jacfwd`/`jacrev` run
+    eagerly that of the primal (the edit's levels and safeguard are decisions on values);
+    `None` under `jax.jit`, where there is no value yet."""
+    if isinstance(x, jax.core.Tracer):
+        x = jax.lax.stop_gradient(x)
+        if isinstance(x, jax.core.Tracer):
+            return None
+    return np.asarray(x, np.float64)
 
 
 def contact_bones(skeleton: Skeleton) -> list[str]:
@@ -177,6 +208,7 @@ def detect_contacts(
     min_frames: int = 3,
     up_axis: int | str | Up | None = None,
     positions: np.ndarray | None = None,
+    lift_tol: float | None = None,
 ) -> list[Pin]:
     """Find ground-contact ranges of `bones` (low and slow) and return them as `Pin`s.
 
@@ -190,15 +222,32 @@ def detect_contacts(
     with an `Up` as `up_axis` nothing compiles, as a batch over clips of many lengths wants),
     or an object indexed like them holding at least `bones`' columns.
 
+    `lift_tol`: a contact ends where its bone starts to rise off the ground, at the frame from
+    which it stays more than `lift_tol` above its lowest in the contact (a heel turning about
+    its toe, a toe pushing off, are low and slow a few frames more but no longer planted).
+    `None` (the default): a contact runs on while the bone is low and slow, which suits pins
+    that keep a bone on its own path (`edit`'s); `batch cleanup`, which holds each contact
+    at one point and so would flatten the rise, passes `0.005 H`.
+
     **Returns:** one `Pin` (position `None`: the bone stays on its original path) per contact range.
     """
     from ..ground import estimate_up
 
+    require_concrete(
+        "detect_contacts",
+        "the contact ranges (as many as the clip has)",
+        "find the contacts outside and pass the Pins in",
+        motion,
+        positions,
+    )
     bones = contact_bones(skeleton) if bones is None else bones
     up = estimate_up(skeleton, motion, up_axis)
     h = up.height
     height_tol = 0.02 * h if height_tol is None else float(height_tol)
     speed_tol = 0.3 * h if speed_tol is None else float(speed_tol)
+    if lift_tol is not None and not float(lift_tol) >= 0.0:
+        raise ValueError(f"lift_tol must be a height of 0 or more, got {lift_tol}")
+    lift_tol = None if lift_tol is None else float(lift_tol)
     idx = [skeleton.index(b) for b in bones]
     n = motion.num_frames
     if n == 0:
@@ -220,10 +269,24 @@ def detect_contacts(
             vel[0], vel[-1] = d[0], d[-1]
         low = np.percentile(height, 2)
         contact = (height <= low + height_tol) & (vel <= speed_tol)
+        if lift_tol is not None:
+            contact = _until_rise(contact, np.asarray(height, np.float64), lift_tol)
         for start, stop in true_runs(contact):
             if stop - start >= min_frames:
                 pins.append(Pin(skeleton.names[b], (start, stop)))
     return pins
+
+
+def _until_rise(contact: np.ndarray, height: np.ndarray, rise: float) -> np.ndarray:
+    """`contact` with each run ending where the bone starts to rise off the ground: at the
+    first frame from which, to the run's end, it stays more than `rise` above its lowest in
+    the run. Low and slow as it still is there, a heel is turning about its toe, a toe is
+    pushing off: held there, the rise would be flattened."""
+    out = contact.copy()
+    for a, e in true_runs(contact):
+        above = height[a:e] > height[a:e].min() + rise
+        out[e - int(np.argmin(above[::-1])) : e] = False  # the trailing frames all above
+    return out
 
 
 def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:

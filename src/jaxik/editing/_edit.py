@@ -27,7 +27,7 @@ from ..rootframe import RootFrame, constraint_bones, moving_root
 from ..skeleton import Skeleton
 from ..solvers import LimbMap, WholeBody
 from ..solvers._wholebody import clip_hinges
-from ._constraints import Lock, Pin, Reach, ease_frames, true_runs
+from ._constraints import Lock, Pin, Reach, ease_frames, host_value, true_runs
 from ._layers import DisplacementLayer, displace
 from ._plan import (
     ROOT_COARSER,
@@ -112,8 +112,29 @@ def edit(
 
     **Returns:** `Edit(motion, layer, report)`; `report.converged` is true only when every
     constraint holds, and `report.failed` names those that do not.
+
+    **Derivatives:** `jax.grad`, `jvp`, `jacfwd` and `jacrev` of a function of the edited
+    motion (or layer) with respect to the positions and rotations of `Reach` and `Pin`
+    targets work, run eagerly (not under `jax.jit`: the levels, the safeguard's steps and the
+    stop are decided on the values). They are the derivatives of the edit so decided, each
+    IK solve by the implicit function theorem, so they match differences of the edit where
+    its solves converge (`rest_rtol=0` in the solver). On a rig whose moving root is below
+    static bones the edit does not differentiate.
     """
+    for c in constraints:
+        if _traced(c) and any(
+            host_value(x) is None for x in (c.position, c.rotation) if x is not None
+        ):
+            raise ValueError(
+                f"{c.name}: edit decides its levels from the values of its targets, so it "
+                "runs outside jax.jit (jax.grad, jvp, jacfwd and jacrev of it work)"
+            )
     frame = moving_root(skeleton, motion, root)
+    if not frame.is_identity and any(_traced(c) for c in constraints):
+        raise ValueError(
+            f"edit differentiates only on a rig whose moving root is bone 0; here it is "
+            f"{frame.name!r}, below static bones"
+        )
     if frame.is_identity:
         out = _edit_rooted(skeleton, motion, constraints, **kwargs_of(locals()))
         return Edit(out.motion, out.layer, _named_root(out.report, frame))
@@ -251,12 +272,24 @@ def _edit_rooted(
     if unreachable and check_reach:
         raise UnreachableError(unreachable)
     cons, locked = plan.cons, plan.locked
-    # A lock moves nothing in the IK unless its bone is above a target (or carries an
-    # orientation target): no solver would move it anyway. Those locks are left out of the
-    # IK's problem, whose locks are part of its compiled structure, so locking a head or a
-    # neck compiles nothing new; the fit still keeps every locked bone's channels at zero.
-    above = {b for t in (*cons.pos_bones, *cons.rot_bones, 0) for b in skeleton.ancestors(t)}
-    ik_locked = tuple(b for b in locked if b in above | set(cons.rot_bones))
+    # a target being differentiated: the levels are decided on the primal's values and every
+    # array the result is made of stays traced (device ops, not host ones)
+    traced = any(isinstance(x, jax.core.Tracer) for x in (cons.positions, cons.rotations))
+    host = host_value if traced else np.asarray
+    # The Jacobian solvers take the locks as data (a mask), so a lock added or removed
+    # compiles nothing. `WholeBody` takes them as structure: there a lock that moves nothing
+    # in the IK (its bone is not above a target and carries no orientation target) is left
+    # out, so locking a head or a neck compiles nothing new either. The fit keeps every
+    # locked bone's channels at zero.
+    if isinstance(solver, WholeBody):
+        above = {b for t in (*cons.pos_bones, *cons.rot_bones, 0) for b in skeleton.ancestors(t)}
+        ik_locked = tuple(b for b in locked if b in above | set(cons.rot_bones))
+        lock_mask = None
+    else:
+        ik_locked = ()
+        mask = np.zeros(skeleton.num_bones)
+        mask[list(locked)] = 1.0
+        lock_mask = jax.device_put(mask.astype(motion.pose.rotations.dtype))  # no program
 
     if base_cells is None:
         base_cells = max(1, math.ceil((n - 1) / max(plan.min_ease / 3.0, 1.0)))
@@ -272,7 +305,7 @@ def _edit_rooted(
         raise ValueError(f"max_levels must be at least 1, got {max_levels}")
 
     frames = plan.frames
-    ik_scale = ik_length_scale(skeleton)
+    ik_scale = jnp.asarray(ik_length_scale(skeleton), motion.pose.rotations.dtype)  # data
     dtype = motion.pose.rotations.dtype
     pull = jnp.asarray(rest_weight, dtype)  # data: no recompile
     cap = jnp.asarray(max_root_shift, dtype)
@@ -292,7 +325,7 @@ def _edit_rooted(
     reports: list[LevelReport] = []
     initial = 0.0
     if len(frames):
-        err = np.asarray(_errors(anonymous, current[frames], cons) * hold)
+        err = host(_errors(anonymous, current[frames], cons) * hold)
         initial = float(err.max())
         channel_weights = _channel_weights(skeleton, cons, locked) * plan.valid[:, None]
         columns, group = weight_groups(channel_weights, channel_weights.shape[1])
@@ -307,7 +340,9 @@ def _edit_rooted(
         t0 = time.perf_counter()
         cells = min(base_cells * 2**level, finest)
         sub = current[frames]
-        solved = _solve_frames(ik_skeleton, cons, sub, ik_locked, solver, ik_steps, pull, ik_scale)
+        solved = _solve_frames(
+            ik_skeleton, cons, sub, ik_locked, solver, ik_steps, pull, ik_scale, lock_mask
+        )
         jax.block_until_ready(solved.rotations)
         t_ik = time.perf_counter() - t0
         m = np.int32(cells)
@@ -322,27 +357,32 @@ def _edit_rooted(
             # while later levels can still correct it. The same compiled fit (cells are data).
             coarse = _fit_level(*fit_args, np.int32(root_cells), last, size)
             keep = cell_mask(plan.support, root_cells, size, dtype)[: root_cells + 3, None]
-            root = np.asarray(coarse)[: root_cells + 3, :3] * keep
+            xp = jnp if traced else np
+            root = (coarse if traced else np.asarray(coarse))[: root_cells + 3, :3] * keep
             for _ in range(round(math.log2(cells // root_cells))):
-                root = refine_points(root, np)
-            cp = np.array(cp)  # host: shapes change per level, so no eager device op compiles
-            cp[: cells + 3, :3] = root
-            cp = jnp.asarray(cp)
+                root = refine_points(root, xp)
+            if traced:
+                cp = cp.at[: cells + 3, :3].set(root)
+            else:
+                cp = np.array(cp)  # host: shapes change per level, so no eager op compiles
+                cp[: cells + 3, :3] = root
+                cp = jnp.asarray(cp)
         # Safeguard: a level may overshoot where constraints of different frames compete;
         # halve it until the worst error does not grow (or drop it), so levels never hurt.
         prev = reports[-1].max_error if reports else initial
         for scale in (1.0, 0.5, 0.25, 0.0):
             trial = _apply_curve(sub, cp * scale, m, times, last)
-            err = np.asarray(_errors(anonymous, trial, cons) * hold)
+            err = host(_errors(anonymous, trial, cons) * hold)
             if err.max() <= prev or scale == 0.0:
                 break
         if scale > 0.0:
             cp = cp * scale
             # sliced on the host and put on the device as it is (no program per level size)
-            levels.append(BSpline(jax.device_put(np.asarray(cp)[: cells + 3]), 0.0, t_end))
+            kept = cp[: cells + 3] if traced else jax.device_put(np.asarray(cp)[: cells + 3])
+            levels.append(BSpline(kept, 0.0, t_end))
             current = _apply_curve(current, cp, m, all_frames, last)
         else:
-            err = np.asarray(_errors(anonymous, sub, cons) * hold)
+            err = host(_errors(anonymous, sub, cons) * hold)
         rep = LevelReport(
             level,
             cells,
@@ -366,13 +406,13 @@ def _edit_rooted(
         )
     layer = DisplacementLayer(tuple(levels), skeleton.names, n, motion.fps)
     after = _fk(anonymous, current) if current is not padded else world
-    edited = Motion(_cut(current, n), motion.fps) if current is not padded else motion
+    edited = Motion(_cut(current, n, traced), motion.fps) if current is not padded else motion
     before_world = (np.asarray(world.rotations)[:n], np.asarray(world.positions)[:n])
-    after_world = (np.asarray(after.rotations)[:n], np.asarray(after.positions)[:n])
+    after_world = (host(after.rotations)[:n], host(after.positions)[:n])
     report = _final_report(
         skeleton,
         motion,
-        edited,
+        Motion(jax.tree.map(host, edited.pose), motion.fps) if traced else edited,
         (before_world, after_world),
         plan,
         unreachable,
@@ -389,6 +429,11 @@ def _edit_rooted(
         seconds=time.perf_counter() - t_start,
     )
     return Edit(edited, layer, report)
+
+
+def _traced(c) -> bool:
+    """Whether a constraint holds a value being differentiated."""
+    return any(isinstance(getattr(c, k, None), jax.core.Tracer) for k in ("position", "rotation"))
 
 
 def _anonymous(skeleton: Skeleton) -> Skeleton:
@@ -419,11 +464,12 @@ def _padded(pose: Pose, rows: int) -> Pose:
     return Pose(pad(pose.root_position), pad(pose.rotations), None if t is None else pad(t))
 
 
-def _cut(pose: Pose, n: int) -> Pose:
-    """The first `n` frames of a padded pose (on the host: no program per clip length)."""
+def _cut(pose: Pose, n: int, traced: bool = False) -> Pose:
+    """The first `n` frames of a padded pose (on the host: no program per clip length; a
+    traced pose is sliced as it is)."""
 
     def cut(x):
-        return jax.device_put(np.asarray(x)[:n])
+        return x[:n] if traced else jax.device_put(np.asarray(x)[:n])
 
     t = pose.translations
     return Pose(cut(pose.root_position), cut(pose.rotations), None if t is None else cut(t))
@@ -450,7 +496,7 @@ def _final_report(
         if e is None:
             target = world_pos[a:stop, b]
         else:
-            target = np.asarray(c.position)
+            target = host_value(c.position)
         err = float(np.linalg.norm(after_pos[a:stop, b] - target, axis=-1).max())
         d = flagged.get(c.name)
         out.append(
@@ -535,7 +581,9 @@ def _fit_level(sub, solved, input_root, cap, times, weights, group, cells, t_end
     `cells + 2` are zero. `t_end` (the clip's last frame) is data too.
     """
     total = solved.root_position - input_root
-    norm = jnp.sqrt(jnp.sum(total * total, axis=-1, keepdims=True))
+    n2 = jnp.sum(total * total, axis=-1, keepdims=True)
+    # a root that did not move (0) has the derivative of an unlimited one, not a NaN
+    norm = jnp.where(n2 > 0, jnp.sqrt(jnp.where(n2 > 0, n2, 1.0)), 0.0)
     limited = total * jnp.minimum(1.0, cap / jnp.maximum(norm, jnp.finfo(norm.dtype).tiny))
     d_root = input_root + limited - sub.root_position
     d_rot = quat.difference(sub.rotations, solved.rotations)
@@ -554,7 +602,7 @@ def _apply_curve(pose, control_points, cells, frames, t_end):
 
 @filter_jit
 def _solve_frames(
-    skeleton, cons: Constraints, sub: Pose, locked, solver, steps, rest_weight, scale
+    skeleton, cons: Constraints, sub: Pose, locked, solver, steps, rest_weight, scale, lock_mask
 ):
     """IK at every solved frame at once, each from its current pose.
 
@@ -578,7 +626,14 @@ def _solve_frames(
         ]
         + [ik.PositionTarget(0, fk(skeleton, sub).positions[:, 0], weight=cons.root_weights)]
     )
-    problem = ik.Problem(skeleton, targets, locked=locked, rest_weight=rest_weight, scale=scale)
+    problem = ik.Problem(
+        skeleton,
+        targets,
+        locked=locked,
+        rest_weight=rest_weight,
+        scale=scale,
+        lock_mask=lock_mask,
+    )
     return ik.solve_clip(problem, Motion(sub, 1.0), solver, max_steps=steps).pose
 
 

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .. import quat
+from .._concrete import require_concrete
 from ..bspline import (
     BSpline,
     fit_quasi_interpolant,
@@ -61,6 +62,9 @@ class Keyframes:
     @classmethod
     def from_motion(cls, skeleton: Skeleton, motion: Motion, every: int = 10) -> Keyframes:
         """Keys every `every` frames (and at the last frame) of an existing motion."""
+        require_concrete(
+            "Keyframes.from_motion", "the keys", "make the keys outside and pass them in", motion
+        )
         idx = sorted(set(range(0, motion.num_frames, max(1, every))) | {motion.num_frames - 1})
         rot = np.asarray(motion.pose.rotations, np.float64)
         root = np.asarray(motion.pose.root_position, np.float64)

@@ -8,6 +8,7 @@ import warnings
 from typing import TYPE_CHECKING
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
@@ -16,7 +17,7 @@ from .. import quat
 from ..fk import fk
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
-from ._constraints import Lock, Pin, Reach
+from ._constraints import Lock, Pin, Reach, host_value
 from ._report import ConstraintReport
 
 if TYPE_CHECKING:
@@ -182,6 +183,12 @@ def plan_edit(
     # and where two targets of one bone blend into each other the stronger one holds the frame
     # (so a reach held at a frame is never replaced by another's ease).
     strength = np.zeros((F, P))
+    # which target sets each sample, and with what ease weight: a value being differentiated
+    # enters the arrays through them (`_traced_values`)
+    base_rot = rotations.copy()
+    owner, coef = np.full((F, P), -1), np.zeros((F, P))
+    rot_owner, rot_coef = np.full((F, R), -1), np.zeros((F, R))
+    values: list = []  # (position, rotation) of each target, as given
     order = sorted(items, key=lambda it: it[3] is not None)
     for c, b, (a, e_stop), e in order:
         k = pos_bones.index(b)
@@ -197,19 +204,24 @@ def plan_edit(
         s = _ease_weight(frames, a, e_stop, e)
         on = s > strength[:, k]
         strength[on, k] = s[on]
-        target = np.asarray(c.position)
+        rotation = getattr(c, "rotation", None)
+        values.append((c.position, rotation))
+        target = _value(c.position, c)
         positions[on, k] = (1 - s[on, None]) * world_pos[frames[on], b] + s[on, None] * target
+        owner[on, k], coef[on, k] = len(values) - 1, s[on]
         pw[on, k] = 1.0
         hold[on, k] = s[on] >= 1.0
         if b in rot_bones:
             r = rot_bones.index(b)
-            rotation = getattr(c, "rotation", None)
             if rotation is None:
                 rw[on, r] = 0.0  # this target leaves the bone's orientation free
+                rot_owner[on, r] = -1
             else:
-                q = np.asarray(quat.slerp(world_rot[frames[on], b], np.asarray(rotation), s[on]))
+                value = _value(rotation, c)
+                q = np.asarray(quat.slerp(world_rot[frames[on], b], value, s[on]))
                 rotations[on, r] = q
                 rw[on, r] = 1.0
+                rot_owner[on, r], rot_coef[on, r] = len(values) - 1, s[on]
     root_w = np.full(F, float(root_weight))
     if 0 in pos_bones:  # a target on the root itself: the root-stay pull must not fight it
         root_w[pw[:, pos_bones.index(0)] > 0] = 0.0
@@ -226,14 +238,23 @@ def plan_edit(
             np.concatenate([x, np.zeros((pad, x.shape[1]), x.dtype)])
             for x in (pw, rw, hold, strength)
         )
+        owner, coef, rot_owner, rot_coef, base_rot = (
+            np.concatenate([x, np.repeat(x[-1:], pad, 0)])
+            for x in (owner, coef, rot_owner, rot_coef, base_rot)
+        )
         root_w = np.r_[root_w, np.zeros(pad)]
     dtype = motion.pose.rotations.dtype
+    positions, rotations = jnp.asarray(positions, dtype), jnp.asarray(rotations, dtype)
+    if any(isinstance(v, jax.core.Tracer) for pair in values for v in pair):
+        positions, rotations = _traced_values(
+            values, positions, rotations, (owner, coef), (rot_owner, rot_coef), base_rot
+        )
     cons = Constraints(
         pos_bones,
-        jnp.asarray(positions, dtype),
+        positions,
         jnp.asarray(pw, dtype),
         rot_bones,
-        jnp.asarray(rotations, dtype),
+        rotations,
         jnp.asarray(rw, dtype),
         jnp.asarray(root_w, dtype),
     )
@@ -248,6 +269,41 @@ def plan_edit(
         items=items_reported,
         min_ease=min(eases, default=default_ease),
     )
+
+
+def _value(x, c) -> np.ndarray:
+    """A target's value on the host (that of the primal when it is being differentiated)."""
+    value = host_value(x)
+    if value is None:
+        raise ValueError(
+            f"{c.name}: edit decides its levels from the values of its targets, so it runs "
+            "outside jax.jit (jax.grad, jvp, jacfwd and jacrev of it work)"
+        )
+    return value
+
+
+def _traced_values(values, positions, rotations, pos_cells, rot_cells, base_rot):
+    """The target arrays with the targets being differentiated in them: each sample a target
+    sets is `(1 - s) p + s target` (a slerp for a rotation), as on the host, and the same
+    value; its derivative reaches the target."""
+    dtype = positions.dtype
+    for (owner, coef), k, xs in ((pos_cells, 0, positions), (rot_cells, 1, rotations)):
+        cells = np.nonzero(owner >= 0)
+        used = sorted({int(i) for i in owner[cells]})
+        if not any(isinstance(values[i][k], jax.core.Tracer) for i in used):
+            continue
+        stack = jnp.stack([jnp.asarray(values[i][k], dtype) for i in used])
+        given = stack[np.searchsorted(used, owner[cells])]
+        s = jnp.asarray(coef[cells], dtype)
+        if k == 0:
+            # the host value plus the change of the target: exactly the host's arrays
+            host = jnp.stack([jnp.asarray(host_value(values[i][k]), dtype) for i in used])
+            delta = s[:, None] * (given - host[np.searchsorted(used, owner[cells])])
+            positions = xs.at[cells].add(delta)
+        else:
+            start = jnp.asarray(base_rot[cells], dtype)
+            rotations = xs.at[cells].set(quat.slerp(start, given, s))
+    return positions, rotations
 
 
 def _check_overlaps(skeleton: Skeleton, items) -> None:
@@ -274,7 +330,7 @@ def reachability(skeleton, plan: Plan, world_pos, max_root_shift, tol) -> list[C
         f = np.arange(a, stop)
         links = np.linalg.norm(world_pos[f][:, path] - world_pos[f][:, parents], axis=-1)
         limit = links.sum(axis=1) + max_root_shift
-        dist = np.linalg.norm(np.asarray(c.position) - world_pos[f, 0], axis=-1)
+        dist = np.linalg.norm(host_value(c.position) - world_pos[f, 0], axis=-1)
         worst = int(np.argmax(dist - limit))
         if dist[worst] > limit[worst] + tol:
             out.append(
@@ -317,7 +373,8 @@ def ik_length_scale(skeleton: Skeleton) -> float:
 
     About the standing height of a human, and a property of the skeleton alone (its rest
     offsets' lengths, whatever their directions), so every clip of a skeleton, of any length
-    or pose, runs one compiled IK (the scale is a static part of the problem).
+    or pose, measures its errors alike (the scale is data: rigs of other sizes share the
+    compiled IK).
     """
     off = np.linalg.norm(np.asarray(skeleton.offsets, np.float64), axis=-1)
     reach = np.zeros(skeleton.num_bones)

@@ -210,6 +210,16 @@ def _implicit_tangent(inputs, x_star, d_grad):
 # ----------------------------------------------------------------------------------------------
 
 
+def _prepared(solver, problem):
+    """The solver with what it decides from the rig's values decided here, on the host, so
+    the answer is the same whether or not the caller traces (`WholeBody.for_problem`)."""
+    from ._wholebody import WholeBody
+
+    if isinstance(solver, WholeBody) and isinstance(problem, Problem):
+        return solver.for_problem(problem)
+    return solver
+
+
 def _check(problem, pose0, solver, max_steps):
     if not isinstance(problem, Problem):
         raise ValueError(f"problem must be a jaxik.solvers.Problem, got {type(problem).__name__}")
@@ -219,9 +229,22 @@ def _check(problem, pose0, solver, max_steps):
         raise ValueError(f"solver must be an IK solver, got {solver!r}")
     if int(max_steps) != max_steps or max_steps < 0:
         raise ValueError(f"max_steps must be a non-negative integer, got {max_steps!r}")
+    # the closed-form solvers place their limbs whatever a mask says
+    from ._limb import AnalyticLimb
+    from ._wholebody import WholeBody
+
+    if problem.lock_mask is not None and isinstance(solver, AnalyticLimb | WholeBody):
+        raise ValueError(
+            f"{type(solver).__name__} does not take Problem(lock_mask=...): give its locks "
+            "as Problem(locked=...)"
+        )
+    if problem.root != 0 and isinstance(solver, AnalyticLimb | WholeBody):
+        raise ValueError(
+            f"{type(solver).__name__} translates bone 0 only, not "
+            f"Problem(root={problem.skeleton.names[problem.root]!r}): use a Jacobian solver"
+        )
 
 
-@eqx.filter_jit
 def solve(
     problem: Problem,
     pose0: Pose,
@@ -246,6 +269,18 @@ def solve(
     `rest_weight`, skeleton offsets and `pose0`, through the implicit function theorem at
     the solution (docs/ik.md, "Differentiating a solution").
     """
+    return _solve(
+        problem,
+        pose0,
+        _prepared(solver, problem),
+        max_steps=max_steps,
+        throw=throw,
+        history=history,
+    )
+
+
+@eqx.filter_jit
+def _solve(problem, pose0, solver, *, max_steps, throw, history) -> Solution:
     _check(problem, pose0, solver, max_steps)
     max_steps = int(max_steps)
     x, steps, result, hist = _solve_x((problem, pose0, solver), max_steps, bool(history))
@@ -254,7 +289,16 @@ def solve(
     full = jnp.concatenate([r, jnp.sqrt(param.rest_weight) * x]) if param.has_rest else r
     kinds = np.asarray([isinstance(t, PositionTarget) for t in problem.targets])
     errors = jnp.where(kinds, err * problem.scale, err)
-    travel = safe_norm(pose.root_position - pose0.root_position.astype(pose.root_position.dtype))
+    if problem.root == 0:
+        travel = safe_norm(
+            pose.root_position - pose0.root_position.astype(pose.root_position.dtype)
+        )
+    else:  # the moving root's local translation moved as far as it did in the world
+        k = problem.root
+        before = (
+            problem.skeleton.offsets[k] if pose0.translations is None else pose0.translations[k]
+        )
+        travel = safe_norm(pose.translations[k] - before.astype(pose.translations.dtype))
     sol = Solution(pose, norm(full), errors, steps, result, hist, travel)
     if throw:
         sol = result.error_if(sol, result != RESULTS.successful)
@@ -285,7 +329,6 @@ def _with_targets(problem: Problem, arrays) -> Problem:
     return eqx.tree_at(lambda p: p.targets, problem, tuple(targets))
 
 
-@eqx.filter_jit
 def solve_clip(
     problem: Problem,
     motion: Motion | Pose,
@@ -304,6 +347,18 @@ def solve_clip(
 
     **Returns:** a `Solution` whose fields have a leading frame axis.
     """
+    return _solve_clip(
+        problem,
+        motion,
+        _prepared(solver, problem),
+        max_steps=max_steps,
+        throw=throw,
+        history=history,
+    )
+
+
+@eqx.filter_jit
+def _solve_clip(problem, motion, solver, *, max_steps, throw, history) -> Solution:
     pose = motion.pose if isinstance(motion, Motion) else motion
     if len(pose.batch_shape) != 1:
         raise ValueError(f"solve_clip needs poses with one frame axis, got {pose.batch_shape}")

@@ -227,6 +227,8 @@ class FullBody(AbstractParam):
             movers.update(anc)
             if isinstance(t, OrientationTarget):
                 movers.add(bone)
+        # the static bones above the moving root are a frame of reference, never parameters
+        locked |= set(sk.ancestors(problem.root))
         free = tuple(sorted(b for b in movers if b not in locked and not sk.end_sites[b]))
         self.reduced = tuple(sorted(closure))
         slot = {b: k for k, b in enumerate(self.reduced)}
@@ -269,18 +271,51 @@ class FullBody(AbstractParam):
             return x[:3], x[3:].reshape(-1, 3)
         return jnp.zeros((3,), x.dtype), x.reshape(-1, 3)
 
+    def _keep(self) -> Array | None:
+        """`(free,)`: 0 for the free bones that `Problem.lock_mask` locks (as data), else 1;
+        `None` without a mask."""
+        mask = self.problem.lock_mask
+        if mask is None or not self.free:
+            return None
+        locked = mask[np.asarray(self.free, dtype=np.int32)] != 0
+        return jnp.where(locked, 0.0, 1.0).astype(self.dtype)
+
     def _free_rotations(self, v: Array, base: Pose | None = None) -> Array:
         base = self.pose0 if base is None else base
         q0 = base.rotations[np.asarray(self.free, dtype=np.int32)]
+        keep = self._keep()
+        if keep is not None:  # exp(0) is the identity exactly: a locked bone is bit-identical
+            v = v * keep[:, None]
         return quat.multiply(q0, quat.exp(v))
+
+    def _moving_root_shift(self, t: Array, base: Pose) -> Array:
+        """The moving root's local translation change for a world shift `scale * t`: its
+        parent's world rotation (static bones only above it) turned back."""
+        shift = self.problem.scale * t
+        q = None
+        for a in reversed(self.problem.skeleton.ancestors(self.problem.root)):
+            qa = base.rotations[a]
+            q = qa if q is None else quat.multiply(q, qa)
+        return quat.rotate(quat.conjugate(q), shift)
+
+    def _local_offsets(self, base: Pose) -> Array:
+        if base.translations is not None:
+            return base.translations
+        off = self.problem.skeleton.offsets.astype(self.dtype)
+        return jnp.broadcast_to(off, base.rotations.shape[:-1] + (3,))
 
     def to_pose(self, x: Array) -> Pose:
         t, v = self._split(x)
-        root = self.pose0.root_position + self.problem.scale * t
         rot = self.pose0.rotations
         if self.free:
             rot = rot.at[np.asarray(self.free, dtype=np.int32)].set(self._free_rotations(v))
-        return Pose(root, rot, self.pose0.translations)
+        if self.problem.root == 0:
+            root = self.pose0.root_position + self.problem.scale * t
+            return Pose(root, rot, self.pose0.translations)
+        tr = self._local_offsets(self.pose0)
+        if self.problem.free_root:
+            tr = tr.at[self.problem.root].add(self._moving_root_shift(t, self.pose0))
+        return Pose(self.pose0.root_position, rot, tr)
 
     def _reduced_fk(self, x: Array, base: Pose | None = None):
         """World rotations/positions of the reduced tree, and the free bones' new rotations
@@ -297,7 +332,13 @@ class FullBody(AbstractParam):
             off = self.problem.skeleton.offsets[red].astype(self.dtype)
         else:
             off = base.translations[red]
-        root = base.root_position + self.problem.scale * t
+        if self.problem.root == 0:
+            root = base.root_position + self.problem.scale * t
+        else:
+            root = base.root_position
+            if self.problem.root in self.reduced and self.problem.free_root:
+                k = self.reduced.index(self.problem.root)
+                off = off.at[k].add(self._moving_root_shift(t, base))
         rot_w, pos_w = compose_pose(self.reduced_parents, rot, root, off)
         return rot_w, pos_w, qf
 
@@ -350,6 +391,11 @@ class FullBody(AbstractParam):
             jnp.asarray(wt, self.dtype),
         )
 
+    def _below_root(self, targets) -> list[bool]:
+        sk, root = self.problem.skeleton, self.problem.root
+        bones = [self.problem.target_bones[k] for k in targets]
+        return [b == root or root in sk.ancestors(b) for b in bones]
+
     def evaluate(self, x: Array) -> tuple[Array, Array]:
         r, err, _ = self._residual(x)
         return r, err
@@ -395,13 +441,22 @@ class FullBody(AbstractParam):
         if nf:
             fs = np.asarray(self.free_slots, dtype=np.int32)
             rf = quat.to_matrix(rot_w[fs])  # (F, 3, 3) world rotation of each free bone
-            m_world = 2.0 * rf @ _so3_right_jacobian(2.0 * v)  # d(world angular)/d v_j
+            keep = self._keep()
+            if keep is None:
+                m_world = 2.0 * rf @ _so3_right_jacobian(2.0 * v)  # d(world angular)/d v_j
+            else:  # a bone locked as data turns by exp(0 v): its columns are zero
+                m_world = 2.0 * rf @ _so3_right_jacobian(2.0 * v * keep[:, None])
+                m_world = m_world * keep[:, None, None]
         if self.pos_targets:
             w = parts["pos"][1]
             pe = pos_w[self._slots(self.pos_targets)]  # (P, 3)
             rows = []
             if self.problem.free_root:
-                rows.append(jnp.broadcast_to(jnp.eye(3, dtype=dt), (len(pe), 3, 3)))
+                eye = jnp.broadcast_to(jnp.eye(3, dtype=dt), (len(pe), 3, 3))
+                if self.problem.root:  # only the targets below the moving root follow it
+                    below = np.asarray(self._below_root(self.pos_targets), dtype=np.float64)
+                    eye = eye * jnp.asarray(below, dt)[:, None, None]
+                rows.append(eye)
             if nf:
                 d = pe[:, None, :] - pos_w[fs][None, :, :]  # (P, F, 3)
                 blk = -_hat(d) @ m_world[None]  # (P, F, 3, 3)

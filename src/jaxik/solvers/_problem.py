@@ -142,7 +142,18 @@ class Problem(eqx.Module):
     - `limits`: optional `{bone: JointLimit}` soft joint limits.
     - `jacobian`: `"auto"` (closed-form geometric Jacobian, autodiff for joint limits),
       `"geometric"`, `"autodiff"` (reverse or forward mode chosen by shape), `"fwd"`, `"rev"`.
-    - `scale`: length that position errors are divided by; default `skeleton.height()`.
+    - `scale`: length that position errors are divided by; default `skeleton.height()`. It is
+      data (a scalar array), so problems of other scales share one compiled solve.
+    - `root`: the bone whose translation the root translation moves (name or index); default
+      bone 0. On a rig whose moving root sits below static bones (`jaxik.moving_root`), give
+      it: the translation goes to that bone's local translation and the bones above it are
+      not parameters, so their channels never change. Solvers on the full-body parameters
+      honour it; `WholeBody` and `AnalyticLimb` take bone 0 only.
+    - `lock_mask`: optional `(bones,)` array, non-zero for the bones whose local rotations
+      never change: locks as data, so a solve compiled for one set of locks serves every
+      other (`locked` removes its bones from the parameters, a new structure). The bones
+      stay parameters whose rotation displacement is multiplied by 0; solvers on the
+      full-body parameters (every Jacobian solver) honour it, `WholeBody` refuses it.
     """
 
     skeleton: Skeleton
@@ -152,7 +163,9 @@ class Problem(eqx.Module):
     free_root: bool = eqx.field(static=True)
     limits: tuple[tuple[int, JointLimit, tuple[float, float, float]], ...] = eqx.field(static=True)
     jacobian: str = eqx.field(static=True)
-    scale: float = eqx.field(static=True)
+    scale: Float[Array, ""]
+    lock_mask: Float[Array, " bones"] | None
+    root: int = eqx.field(static=True)
     target_bones: tuple[int, ...] = eqx.field(static=True)
     has_rest: bool = eqx.field(static=True)
 
@@ -165,7 +178,9 @@ class Problem(eqx.Module):
         rest_weight: float | ArrayLike | None = None,
         limits: Mapping[str | int, JointLimit] | None = None,
         jacobian: str = "auto",
-        scale: float | None = None,
+        scale: float | ArrayLike | None = None,
+        lock_mask: ArrayLike | None = None,
+        root: str | int | None = None,
     ):
         if isinstance(targets, PositionTarget | OrientationTarget):
             targets = (targets,)
@@ -214,10 +229,29 @@ class Problem(eqx.Module):
             scale = skeleton.height()
             if not np.isfinite(scale) or scale <= 0:
                 scale = 1.0
-        scale = float(scale)
-        if not np.isfinite(scale) or scale <= 0:
-            raise ValueError(f"scale must be a positive number, got {scale}")
-        self.scale = scale
+        if isinstance(scale, jax.core.Tracer):
+            if scale.shape != ():
+                raise ValueError(f"scale must be a scalar, got shape {scale.shape}")
+            self.scale = scale
+        else:
+            if np.ndim(scale) != 0:
+                raise ValueError(f"scale must be a scalar, got shape {np.shape(scale)}")
+            value = float(scale)
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"scale must be a positive number, got {value}")
+            # a Python float stays weakly typed: float32 problems stay float32 under x64
+            self.scale = (
+                jnp.asarray(value) if isinstance(scale, int | float) else jnp.asarray(scale)
+            )
+        if lock_mask is not None:
+            lock_mask = _float_array(lock_mask)
+            if lock_mask.shape != (skeleton.num_bones,):
+                raise ValueError(
+                    f"lock_mask needs one value per bone ({skeleton.num_bones}), "
+                    f"got shape {lock_mask.shape}"
+                )
+        self.lock_mask = lock_mask
+        self.root = 0 if root is None else skeleton.index(root)
 
     @property
     def num_targets(self) -> int:

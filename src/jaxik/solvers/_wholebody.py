@@ -22,6 +22,7 @@ import numpy as np
 from jaxtyping import Array
 
 from .. import _npquat, quat
+from .._concrete import traced
 from ..fk import fk_pose
 from ..pose import Pose
 from ..skeleton import Skeleton
@@ -261,9 +262,11 @@ def _hinges_from_rest(skeleton, limbs, rot, pos, xp):
     """Knees bend so the foot moves backwards, elbows so the hand moves forwards; forward is
     lateral x up, flipped to the toes' side when the feet have toes. `xp` is np or jnp."""
     dt = pos.dtype
-    up = np.zeros(3)
-    up[_up_axis(skeleton)] = 1.0
-    up = xp.asarray(up, dt)
+    # `Skeleton.up_axis` from these positions: the same rule traced or not
+    ext = xp.max(pos, axis=0) - xp.min(pos, axis=0)
+    up = xp.where(
+        ext[2] > 1.2 * ext[1], xp.asarray([0.0, 0.0, 1.0], dt), xp.asarray([0.0, 1.0, 0.0], dt)
+    )
     lateral = xp.asarray([1.0, 0.0, 0.0], dt)
     for left, right in (("left_leg", "right_leg"), ("left_arm", "right_arm")):
         if left in limbs and right in limbs:
@@ -298,13 +301,6 @@ def _default_hinges(skeleton: Skeleton, limbs: dict[str, tuple[int, int, int]]) 
     world = fk_pose(skeleton, Pose(jnp.zeros(3, dt), skeleton.rest_rotations))
     rot, pos = world.rotations, world.positions
     return _hinges_from_rest(skeleton, limbs, rot, pos, jnp)
-
-
-def _up_axis(skeleton: Skeleton) -> int:
-    try:
-        return skeleton.up_axis()
-    except Exception:  # traced offsets: BVH's usual Y-up
-        return 1
 
 
 # ----------------------------------------------------------------------------------------------
@@ -537,6 +533,18 @@ class WholeBody(AbstractIKSolver):
     def __check_init__(self):
         if not isinstance(self.solver, AbstractIKSolver):
             raise ValueError(f"WholeBody solver must be an IK solver, got {self.solver!r}")
+
+    def for_problem(self, problem) -> WholeBody:
+        """This solver with its `LimbMap` guessed from `problem`'s skeleton on the host, where
+        the bone offsets have values: `solve` and `solve_clip` call it before tracing, so the
+        guess (zero-length segments dropped, the rest pose's up axis) is the same whether or
+        not the call is traced. A skeleton traced by the caller (offsets being fitted) leaves
+        the guess to the traced graph, which trusts the names and takes Y as up."""
+        if self.limbs is not None or traced(problem.skeleton):
+            return self
+        return eqx.tree_at(
+            lambda s: s.limbs, self, guess_limbs(problem.skeleton), is_leaf=lambda x: x is None
+        )
 
     def parameterise(self, problem, pose0):
         limbs = self.limbs if self.limbs is not None else guess_limbs(problem.skeleton)
