@@ -2,18 +2,36 @@
 toe held at its own ground level against the rule it replaces (the foot's point plus the
 foot-to-toe offset averaged over the plant, heel rise included), in the same run.
 
-Run: `python -m benchmarks.bench_contacts`. Per clip and rule: the toe contacts, how many of
+Run: `python -m benchmarks.bench_contacts [toes|rise|knees]` (default `toes`).
+
+`toes`: per clip and rule: the toe contacts, how many of
 them sit more than 0.3 % of the standing height (0.5 cm on a 1.7 m figure) below the toe's own
 ground level (its 2nd-percentile height in the input) at their lowest, the deepest, the
 penetration figure of `CleanupResult` (the lowest point of any contact bone below its lowest
 in the input), the largest heel (foot bone) rise over a toe contact before and after, and the
 skate after. Heights are standing heights.
+
+`rise`: `batch cleanup` with its contacts ending where their bone starts to rise off the
+ground (`detect_contacts(lift_tol=)`: a heel turning about its toe, a toe pushing off)
+against contacts that run on while the bone is low and slow (the rule it replaces), in the
+same run: the heel's largest rise over a toe contact (over the toe contacts of the rule
+replaced, so both are measured on the same frames), the skate after over each rule's own
+contacts and over the replaced rule's
+(which take in the frames the new rule leaves free, where the input's foot rolls), and the
+largest acceleration the cleanup adds to a contact bone within an ease of a contact's end
+(a jump there), in standing heights per frame squared.
+
+`knees`: the legs' figures (`CleanupResult.legs`) with the knee's hinge turned no faster than
+half a turn over the ease (`_legs._steady`) against the hinge of each frame's own (the rule
+it replaces): knee flips, the worst joint's speed against its bound, and how many (frame,
+leg) rows the steady hinge changes.
 """
 
 from __future__ import annotations
 
 import platform
 import subprocess
+import sys
 from pathlib import Path
 
 import jax
@@ -21,8 +39,8 @@ import numpy as np
 
 import jaxik
 
-# internal: the rule being replaced is re-created here as the baseline
-from jaxik.batch import _plants, cleanup_clip
+# internal: the rules being replaced are re-created here as the baselines
+from jaxik.batch import _cleanup, _legs, _plants, cleanup_clip
 
 ROOT = Path(__file__).resolve().parents[1]
 BVH = ROOT.parent / "shared" / "data" / "bvh"
@@ -72,6 +90,86 @@ def _figures(sk, motion, r) -> dict:
     }
 
 
+def _rise_row(sk, motion, r, before, ref) -> str:
+    up, h = r.up_axis, r.height
+    after = np.asarray(jax.jit(jaxik.fk)(sk, r.motion.pose).positions, np.float64)
+    names = {sk.index(c.bone) for c in ref}
+    rise_in = rise_out = 0.0
+    for c in ref:
+        b, (a, stop) = sk.index(c.bone), c.frames
+        if sk.parents[b] in names:
+            foot = sk.parents[b]
+            rise_in = max(rise_in, np.ptp(before[a:stop, foot, up]) / h)
+            rise_out = max(rise_out, np.ptp(after[a:stop, foot, up]) / h)
+    bones = sorted(names)
+    added = np.linalg.norm(np.diff(after[:, bones] - before[:, bones], 2, axis=0), axis=-1)
+    ease = max(3, int(round(0.15 * motion.fps)))
+    near = np.zeros(motion.num_frames, bool)
+    for c in [*r.contacts, *ref]:
+        near[max(0, c.frames[1] - ease) : c.frames[1] + ease] = True
+    jump = float(added[near[1:-1]].max(initial=0.0)) / h
+    wider = _plants.foot_skate(sk, after, ref, up).sum() / h
+    return (
+        f"heel rise {rise_in:.3f} -> {rise_out:.3f} h, skate after {r.skate_after / h:.4f} h "
+        f"(over the replaced rule's contacts {wider:.4f}; input {r.skate_before / h:.4f}), "
+        f"jump at contact ends {jump:.4f} h/frame^2"
+    )
+
+
+def rise() -> None:
+    keep = _cleanup.LIFT
+    for path in sorted(BVH.glob("*.bvh")):
+        sk, motion = jaxik.load_bvh(path)
+        if motion.num_frames < 3:
+            continue
+        before = np.asarray(jax.jit(jaxik.fk)(sk, motion.pose).positions, np.float64)
+        rows = {}
+        try:
+            for name, value in (("low and slow", np.inf), ("until it rises", keep)):
+                _cleanup.LIFT = value
+                rows[name] = cleanup_clip(sk, motion)
+        except ValueError as e:
+            print(f"{path.name}: skipped ({e})")
+            continue
+        finally:
+            _cleanup.LIFT = keep
+        ref = rows["low and slow"].contacts
+        for name, r in rows.items():
+            print(f"{path.name} [{name}]: {_rise_row(sk, motion, r, before, ref)}")
+
+
+def knees() -> None:
+    steady = _legs._steady
+    changed = [0]
+
+    def counted(hinge, a, frames, span):
+        out = steady(hinge, a, frames, span)
+        changed[0] += int((np.sum(out * hinge, axis=-1) < np.cos(1e-6)).sum())
+        return out
+
+    for path in sorted(BVH.glob("*.bvh")):
+        sk, motion = jaxik.load_bvh(path)
+        for name, rule in (("own hinge", lambda h, *_: h), ("steady hinge", counted)):
+            _legs._steady, changed[0] = rule, 0
+            try:
+                r = cleanup_clip(sk, motion)
+            except ValueError as e:
+                print(f"{path.name}: skipped ({e})")
+                break
+            finally:
+                _legs._steady = steady
+            if r.legs is None:
+                print(f"{path.name}: nothing held")
+                break
+            worst = max(r.legs.limbs, key=lambda f: f.speed / max(f.speed_bound, 1e-4))
+            print(
+                f"{path.name} [{name}]: knee flips {r.legs.flips}, excess {r.legs.excess:.2f} "
+                f"({worst.limb[1]} {np.degrees(worst.speed):.1f} deg/frame, bound "
+                f"{np.degrees(worst.speed_bound):.1f}), rows changed {changed[0]}, skate after "
+                f"{r.skate_after / r.height:.4f} h, unreachable {r.unreachable}"
+            )
+
+
 def main() -> None:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
@@ -79,6 +177,9 @@ def main() -> None:
     print(f"machine: {platform.processor() or platform.machine()}, jax {jax.__version__}, {commit}")
     if not BVH.exists():
         raise SystemExit(f"{BVH} is absent: this benchmark needs the shared clips")
+    what = sys.argv[1] if len(sys.argv) > 1 else "toes"
+    if what in ("rise", "knees"):
+        return rise() if what == "rise" else knees()
     own = _plants._toe_point
     for path in sorted(BVH.glob("*.bvh")):
         sk, motion = jaxik.load_bvh(path)

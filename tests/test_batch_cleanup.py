@@ -88,8 +88,10 @@ def test_every_good_clip_is_done_and_the_bad_one_is_named(library, first_run):
 
 
 def test_skate_during_contacts_drops_below_one_percent_of_the_height(library, first_run):
-    """Contacts found on the input by `jaxik.detect_contacts`; travel measured here on FK of
-    the input and of the written file; the manifest's figures agree with it."""
+    """Contacts found on the input by `jaxik.detect_contacts`, ending where the bone starts
+    to rise (0.005 heights above its lowest in the contact, as `batch cleanup` ends them);
+    travel measured here on FK of the input and of the written file; the manifest's figures
+    agree with it."""
     root, lengths = library
     out, summary, _ = first_run
     index = {c["clip"]: c for c in json.loads((out / "index.json").read_text())["clips"]}
@@ -97,7 +99,7 @@ def test_skate_during_contacts_drops_below_one_percent_of_the_height(library, fi
         sk, m = load_bvh(root / rel)
         _, cleaned = load_bvh(out / rel)
         up = estimate_up(sk, m)
-        contacts = detect_contacts(sk, m)
+        contacts = detect_contacts(sk, m, lift_tol=0.005 * up.height)
         assert len(contacts) >= 6, rel  # a walk: several steps of both feet
         p0, p1 = _positions(sk, m), _positions(sk, cleaned)
         before, after = [], []
@@ -184,13 +186,19 @@ def test_the_batch_writes_what_the_single_clip_function_gives(
 
 def test_contacts_from_given_positions_equal_those_from_the_motion(library):
     """`detect_contacts(..., positions=)` (what the job calls, with the chunked FK's
-    positions) finds the same contacts as from the motion alone."""
+    positions) finds the same contacts as from the motion alone; ended where the bone starts
+    to rise (`lift_tol`), each is the start of one of them."""
     root, lengths = library
     for rel in lengths:
         sk, m = load_bvh(root / rel)
         up = estimate_up(sk, m)
         mine = detect_contacts(sk, m, up_axis=up, positions=_positions(sk, m))
         assert mine == detect_contacts(sk, m, up_axis=up), rel
+        lift = 0.005 * up.height
+        lifted = detect_contacts(sk, m, up_axis=up, positions=_positions(sk, m), lift_tol=lift)
+        assert lifted == detect_contacts(sk, m, up_axis=up, lift_tol=lift), rel
+        whole = {(c.bone, c.frames[0]): c.frames[1] for c in mine}
+        assert all(whole[c.bone, c.frames[0]] >= c.frames[1] for c in lifted), rel
     with pytest.raises(ValueError, match="positions have 3 frames"):
         detect_contacts(sk, m, up_axis=up, positions=_positions(sk, m)[:3])
 
@@ -235,9 +243,15 @@ def test_resume_and_command_line(library, first_run, method, tmp_path, capsys):
     assert "window" in capsys.readouterr().err
     assert main(["batch", "cleanup", str(root), str(cli), "--chunk", "0"]) == 2
     assert "chunk must be a positive number of frames" in capsys.readouterr().err
-    if method == "legs":  # the other method's settings: resume redoes every clip
-        other = batch.run(batch.Cleanup(**OPTIONS, method="edit"), root, out, resume=True)
-        assert other.skipped == 0 and other.done == len(lengths)
+    if method == "legs":  # the other method's settings: resume redoes the clip
+        small = tmp_path / "small"
+        small.mkdir()
+        sk, m = load_bvh(root / "crlf.bvh")
+        save_bvh(small / "crlf.bvh", sk, m[:120])  # one window of the edit: a cheap redo
+        assert batch.run(batch.Cleanup(**OPTIONS), small, tmp_path / "small_out").done == 1
+        job = batch.Cleanup(**OPTIONS, method="edit")
+        other = batch.run(job, small, tmp_path / "small_out", resume=True)
+        assert other.skipped == 0 and other.done == 1
 
 
 # -- the leg solve ----------------------------------------------------------------------------
@@ -328,6 +342,32 @@ def test_plant_weights_and_root_drop_follow_their_definitions():
         near[max(0, k - ease + 1) : k + ease] = True
     assert np.all(drop[~near] == 0) and np.all(drop[need > 0] > 0)
     assert np.all(root_drop(np.zeros(50), ease) == 0)
+
+
+def test_the_knees_hinge_turns_no_faster_than_half_a_turn_over_the_ease():
+    """A hinge (unit, about a thigh along x) that reverses from one frame to the next turns
+    round over `span` frames, at most `pi / span` a frame, staying across the thigh, and is
+    the frame's own again after `span` frames; one turning slower is kept bit for bit, and a
+    gap in the frames starts afresh."""
+    # internal: the hinge's continuity in the leg solve, checked against its definition
+    from jaxik.batch._legs import _steady
+
+    span, n = 4, 20
+    frames = np.arange(n)
+    a = np.tile([1.0, 0.0, 0.0], (n, 1))
+    own = np.tile([0.0, 0.0, 1.0], (n, 1))
+    own[8:] *= -1.0  # the input knee through straight between frames 7 and 8
+    got = _steady(own, a, frames, span)
+    step = np.arccos(np.clip(np.sum(got[1:] * got[:-1], axis=-1), -1.0, 1.0))
+    assert step.max() <= np.pi / span + 1e-12 and step.max() > 0.99 * np.pi / span
+    np.testing.assert_allclose(np.linalg.norm(got, axis=-1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(got[:, 0], 0.0, atol=1e-12)  # across the thigh
+    assert np.array_equal(got[:8], own[:8]) and np.array_equal(got[8 + span :], own[8 + span :])
+    np.testing.assert_allclose(got[8 + span - 1], own[8 + span - 1], atol=1e-12)
+    slow = np.stack([np.zeros(n), np.sin(0.1 * frames), np.cos(0.1 * frames)], axis=-1)
+    assert np.array_equal(_steady(slow, a, frames, span), slow)
+    gap = np.r_[np.arange(8), np.arange(30, 42)]  # frames 8-29 not solved: no memory across
+    assert np.array_equal(_steady(own, a, gap, span), own)
 
 
 def test_two_processes_write_what_one_does(library, tmp_path):

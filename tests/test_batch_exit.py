@@ -66,20 +66,19 @@ def test_a_cleanup_whose_legs_turn_past_their_bound_is_flagged(library, tmp_path
     assert jaxik.cli.main([*args, str(tmp_path / "cli2"), "--limb-excess", "1"]) == 0
 
 
-def test_a_cleanup_that_snaps_a_knee_through_straight_is_flagged(tmp_path):
+def test_a_knee_whose_input_passes_through_straight_swings_round_not_snaps(tmp_path):
     """A real rig whose knees are no hinge (Rigify's): where its input knee passes through
-    straight while the cleanup has it bent, the knee turns faster than the input ever does;
-    the run names the clip and the knee."""
+    straight while the cleanup has it bent, the knee's hinge turns over the ease instead of
+    reversing in one frame (which turns it faster than its bound): the clip is not flagged,
+    its knees within their bound and bent through straight nowhere."""
     path = shared_file("bvh", "bvhtools_test3_rigify_meters.bvh")
     lib = tmp_path / "lib"
     lib.mkdir()
     (lib / "rigify.bvh").write_bytes(path.read_bytes())
     s = run(Cleanup(), lib, tmp_path / "out")
-    ((rel, what),) = s.flagged
-    assert rel == "rigify.bvh" and "shin." in what and "times its bound" in what
+    assert s.ok and not s.flagged, s.flagged
     line = json.loads((tmp_path / "out" / "index.json").read_text())["clips"][0]["motions"][0]
-    assert line["leg_speed_excess"] > 1.0
-    assert line["leg_speed_deg"] > 1.1 * line["leg_speed_input_deg"]
+    assert line["knee_flips"] == 0 and 0 < line["leg_speed_excess"] < 1.0
 
 
 def test_batch_ik_with_frames_off_their_targets_exits_non_zero(tmp_path, capsys):

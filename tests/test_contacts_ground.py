@@ -63,3 +63,38 @@ def test_the_index_reports_the_penetration(tmp_path):
     (clip,) = index["clips"] if "clips" in index else index.values()
     motions = clip["info"]["motions"] if "info" in clip else clip["motions"]
     assert motions[0]["penetration_heights"] <= 1e-3
+
+
+def test_a_contact_ends_before_its_bone_rises_off_the_ground(cleaned):
+    """A heel turning about its toe, a toe pushing off, are low and slow for a few frames
+    more, but no longer planted: every contact's last frame is within a quarter of the
+    height tolerance (0.005 heights) of the bone's lowest in the contact, on the input's
+    FK computed here."""
+    name, sk, m, r, before, after = cleaned
+    up, h = r.up_axis, r.height
+    for c in r.contacts:
+        z = before[c.frames[0] : c.frames[1], sk.index(c.bone), up]
+        assert z[-1] - z.min() <= 0.005 * h + 1e-9 * h, (name, c)
+
+
+def test_the_heel_rises_as_the_input_does_while_its_toe_is_down():
+    """Over each run of frames where the input's toe is low (within 0.02 heights of its
+    ground level), the output's foot bone rises at least two thirds as far as the input's
+    at the largest such rise (a heel held through the start of its rise keeps less):
+    measured on FK computed here, the runs found here."""
+    sk, m = jaxik.load_bvh(shared_file("bvh", "cmu_cgspeed_walk_crlf.bvh"))
+    r = cleanup_clip(sk, m)
+    before, after = np_fk(sk, m), np_fk(sk, r.motion)
+    up, h = r.up_axis, r.height
+    rise_in = rise_out = 0.0
+    for toe in ("LeftToeBase", "RightToeBase"):
+        t = sk.index(toe)
+        z = before[:, t, up]
+        low = np.concatenate([[False], z <= np.percentile(z, 2) + 0.02 * h, [False]])
+        edges = np.flatnonzero(np.diff(low.astype(int)))
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            foot = sk.parents[t]
+            rise_in = max(rise_in, np.ptp(before[a:b, foot, up]))
+            rise_out = max(rise_out, np.ptp(after[a:b, foot, up]))
+    assert rise_in > 0.05 * h
+    assert rise_out >= 2 / 3 * rise_in, (rise_in / h, rise_out / h)

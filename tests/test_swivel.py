@@ -259,6 +259,16 @@ def _clip(name: str):
     return load_bvh(shared_file("bvh", name))
 
 
+def _middle(sk, m):
+    """The 2.4 s about the clip's middle frame, and that frame: the reach's window (its
+    half-second ease either side) with a margin, the same motion there; an edit does part of
+    its work on every frame of its clip (the whole dance is four times as many)."""
+    half = round(1.2 * m.fps)
+    mid = m.num_frames // 2
+    start = max(0, mid - half)
+    return sk, m[start : mid + half], mid - start
+
+
 def _held(motion: Motion, frame: int) -> Motion:
     """`motion` held still at `frame`, as many frames long (so edits of both share programs)."""
     n = motion.num_frames
@@ -326,8 +336,7 @@ def _reaches(sk, m, solver, frame):
 def reaches(request):
     """Every reach on the moving clip and on its middle frame held still (one solver, one
     clip length: one set of compiled programs per clip)."""
-    sk, m = _clip(request.param)
-    frame = m.num_frames // 2
+    sk, m, frame = _middle(*_clip(request.param))
     solver = _solver(sk, m)
     still = _held(m, frame)
     return sk, _reaches(sk, m, solver, frame), _reaches(sk, still, _solver(sk, still), frame)
@@ -369,8 +378,7 @@ def test_the_default_edit_bends_no_elbow_through_straight_on_the_dance():
     """The default solver bends the limbs about the clip's own hinges: the rest pose's guess
     is wrong on Rokoko's folded rest, and a coarse level that carries the elbow past straight
     bends back the way the input bends."""
-    sk, m = _clip("rokoko_jesse_dance.bvh")
-    frame = m.num_frames // 2
+    sk, m, frame = _middle(*_clip("rokoko_jesse_dance.bvh"))  # the programs of `reaches`
     hand = guess_limbs(sk).right_arm[-1]
     target = _targets(sk, m, frame)[("across", 0.2)]
     r = edit(sk, m, [Reach(hand, frame, tuple(target)), *detect_contacts(sk, m)])

@@ -54,6 +54,7 @@ from ._library import Clip, output_name
 from ._plants import contact_miss, foot_skate, plant_pins, sunk
 
 __all__ = [
+    "LIFT",
     "Cleanup",
     "CleanupResult",
     "cleanup_clip",
@@ -76,6 +77,11 @@ TOL = 5e-4
 # a leg joint may turn up to its bound (twice the input's fastest plus what the plants ask):
 # the natural-edit figure itself, so a clip past it is one a reviewer should look at
 LIMB_EXCESS = 1.0
+# a contact ends where its bone starts to rise off the ground (a heel turning about its toe,
+# a toe pushing off), at the frame from which it stays this many standing heights above its
+# lowest in the contact (a quarter of detect_contacts' height tolerance: 8 mm on 1.7 m); held
+# at its point through the start of its rise, the heel's rise would be flattened
+LIFT = 0.005
 METHODS = ("legs", "edit")
 CHUNK = 4096  # frames per read of a streamed clip (and per FK call)
 
@@ -226,7 +232,9 @@ def cleanup_clip(
         skeleton, Motion(pose(spread), motion.fps), up_axis, positions=positions[spread]
     )
     bones = contact_bones(skeleton)
-    contacts = detect_contacts(skeleton, motion, bones, up_axis=up, positions=positions)
+    contacts = detect_contacts(
+        skeleton, motion, bones, up_axis=up, positions=positions, lift_tol=LIFT * up.height
+    )
     e = max(3, int(round(ease * motion.fps)))
     pins = plant_pins(skeleton, positions, contacts, up, float(e))
     before = foot_skate(skeleton, positions, contacts, up.axis)

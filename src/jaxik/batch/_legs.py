@@ -33,7 +33,11 @@ time:
   where a knee's hinge is fixed) as far as the clip's planes agree with it (`hinge_axis`,
   `trust` of `LegStats.agreement`: a knee whose every frame bends in one plane bends about
   it), the rest pose's for a leg that never bends; the knee bends the way that hinge says, so
-  a knee straight at heel strike, with the root lowered, bends the way the leg bends.
+  a knee straight at heel strike, with the root lowered, bends the way the leg bends. That
+  hinge turns no faster than half a turn over the ease (`_steady`): where the input's knee
+  passes through straight while the solve keeps it bent (a rig whose knee is no hinge, its
+  bend plane's normal reversing from one frame to the next), the solved knee swings round
+  over the ease instead of snapping through in one frame.
 
 Frames with every weight zero are the input bit for bit, and only the legs' bones and the
 root's height change. Where lowering the root cannot bring a target in reach (a horizontal
@@ -346,6 +350,56 @@ def root_drop(need: np.ndarray, ease: int) -> np.ndarray:
     return _box(_box(_box(need, 2 * w, np.max), w, np.mean), w, np.mean)
 
 
+def _solve_hinges(a, b_rot, fallback, agreement) -> np.ndarray:
+    """The hinge each row's solve bends about (`hinge_axis` with the blend `trust` gives),
+    in numpy: the bend plane's normal, drawn to `fallback` near straight."""
+    from ..solvers._limb import FALLBACK_BLEND, STRAIGHT
+
+    g = np.asarray(agreement, np.float64) ** 8
+    blend = np.maximum(np.sin(np.radians(10.0)) * g / (1.0 - g + 1e-3), FALLBACK_BLEND)
+    c = np.cross(a, b_rot)
+    au = _unit(a)
+    f = fallback - np.sum(fallback * au, axis=-1, keepdims=True) * au
+    nf = np.linalg.norm(f, axis=-1, keepdims=True)
+    fu = f / np.where(nf > 1e-6, nf, 1.0)
+    ab = np.linalg.norm(a, axis=-1) * np.linalg.norm(b_rot, axis=-1)
+    sine = np.linalg.norm(c, axis=-1) / np.where(ab > 0, ab, 1.0)
+    fade = np.square(np.maximum(0.0, 1.0 - np.square(sine / (2.0 * blend))))
+    w = np.where(nf[:, 0] > 1e-6, blend * ab * fade, 0.0)
+    ramp = np.clip(sine / STRAIGHT - 1.0, 0.0, 1.0)
+    return _unit(c * ramp[:, None] + (w[:, None] * fu))
+
+
+def _steady(hinge: np.ndarray, a: np.ndarray, frames: np.ndarray, span: int) -> np.ndarray:
+    """`hinge (rows, 3)` (unit, rows in frame order) turned no faster than half a turn over
+    `span` frames: each row's hinge is the last of `span` steps from the hinge `span` frames
+    before it (or its run's first, across a gap in `frames`), each step turning towards that
+    frame's own hinge by at most `pi / span` (about their common normal; about the thigh `a`
+    for opposite ones). A knee whose input passes through straight while the solve keeps it
+    bent (its plane's normal reversing from one frame to the next) then swings round over
+    `span` frames instead of snapping through in one; a hinge that turns slower is kept
+    exactly. Each row depends on the `span` frames before it only, so a window of a clip
+    gives the whole clip's rows."""
+    n = len(hinge)
+    if n < 2 or span < 1:
+        return hinge
+    starts = np.flatnonzero(np.r_[True, np.diff(frames) != 1])
+    first = starts[np.searchsorted(starts, np.arange(n), side="right") - 1]
+    step = np.pi / span
+    state = hinge[np.maximum(first, np.arange(n) - span)]
+    for j in range(span - 1, -1, -1):
+        want = hinge[np.maximum(first, np.arange(n) - j)]
+        cos = np.clip(np.sum(state * want, axis=-1), -1.0, 1.0)
+        angle = np.arccos(cos)
+        axis = np.cross(state, want)
+        size = np.linalg.norm(axis, axis=-1, keepdims=True)
+        axis = np.where(size > 1e-9, axis / np.where(size > 1e-9, size, 1.0), _unit(a))
+        t = np.minimum(angle, step)[:, None]
+        turned = state * np.cos(t) + np.cross(axis, state) * np.sin(t)
+        state = np.where((angle > step)[:, None], _unit(turned), want)
+    return state
+
+
 def _drop_needed(hip, target, reach, up) -> np.ndarray:
     """Per frame, the least lowering `d >= 0` of the hip along `up` that brings `target`
     within `reach` (lowering as far as helps when no lowering is enough)."""
@@ -500,6 +554,16 @@ def hold_plants(
         mean = st.hinge()  # the clip's own; the rest pose's for a leg that never bends
         fallback = np.broadcast_to(mean if np.any(mean) else rest_h, (len(f), 3))
         agreement = np.full(len(f), st.agreement if np.any(mean) else 0.0)
+        # the hinge turned no faster than half a turn over the ease: rows whose own hinge
+        # turns faster bend about the steady one (an agreement of 1 makes the fallback the
+        # hinge), the others are solved as they were
+        b_rot = nq.rotate(np.asarray(rotations[f, lower], np.float64), b[f])
+        own = _solve_hinges(a[f], b_rot, fallback, agreement)
+        steady = _steady(own, a[f], f, ease)
+        moved = np.sum(steady * own, axis=-1) < np.cos(1e-6)
+        if moved.any():
+            fallback = np.where(moved[:, None], steady, fallback)
+            agreement = np.where(moved, 1.0, agreement)
         hip = positions[f, upper] - drop[f, None] * u
         parts = (
             parent_rot,

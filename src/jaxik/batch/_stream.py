@@ -12,6 +12,7 @@ from ..ground import estimate_up
 from ..pose import Motion, Pose
 from ._cleanup import (
     EASE,
+    LIFT,
     OVERLAP,
     TOL,
     WINDOW,
@@ -133,7 +134,10 @@ def cleanup_stream(
         options.update(window=window, overlap=overlap, ik_steps=ik_steps)
         return _whole(clip_in, chunks, path, options)
     positions = BoneColumns(n, nb, paths)
-    contacts = detect_contacts(sk, _Length(n, fps), bones, up_axis=up, positions=positions)
+    lift = LIFT * up.height
+    contacts = detect_contacts(
+        sk, _Length(n, fps), bones, up_axis=up, positions=positions, lift_tol=lift
+    )
     e = max(3, int(round(ease * fps)))
     pins = plant_pins(sk, positions, contacts, up, float(e))
     before = foot_skate(sk, positions, contacts, up.axis)

@@ -126,11 +126,6 @@ def _angle(q: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), w)
 
 
-def _local(rot: np.ndarray, parents, bone: int) -> np.ndarray:
-    p = parents[bone]
-    return rot[:, bone] if p < 0 else nq.multiply(nq.conjugate(rot[:, p]), rot[:, bone])
-
-
 def _parent_rot(rot: np.ndarray, parents, bone: int) -> np.ndarray:
     p = parents[bone]
     return np.tile(nq.IDENTITY, (len(rot), 1)) if p < 0 else rot[:, p]
@@ -140,9 +135,12 @@ def bend_angles(rot, pos, limb: tuple[int, int, int], hinge: np.ndarray) -> np.n
     """Per frame, the bend of the middle joint (radians, 0 straight) signed about `hinge`
     (upper-bone frame): positive where the limb bends the way the hinge says."""
     u, m, e = limb
-    a, b = pos[:, m] - pos[:, u], pos[:, e] - pos[:, m]
+    return _bend(rot[:, u], pos[:, m] - pos[:, u], pos[:, e] - pos[:, m], hinge)
+
+
+def _bend(rot_u: np.ndarray, a: np.ndarray, b: np.ndarray, hinge: np.ndarray) -> np.ndarray:
     c = np.cross(a, b)
-    h = nq.rotate(rot[:, u], np.broadcast_to(hinge, c.shape))
+    h = nq.rotate(rot_u, np.broadcast_to(hinge, c.shape))
     side = np.where(np.sum(c * h, axis=-1) < 0, -1.0, 1.0)
     return side * np.arctan2(np.linalg.norm(c, axis=-1), np.sum(a * b, axis=-1))
 
@@ -177,6 +175,36 @@ def _speed(q: np.ndarray) -> np.ndarray:
     return _angle(nq.multiply(nq.conjugate(q[:-1]), q[1:]))
 
 
+def _series(parent, rot_u, rot_m, pos_u, pos_m, pos_e, hinge):
+    """Per frame of one limb of one motion, what its figures read: the upper and middle
+    bones' local rotations, the end as seen from the upper joint (in the upper bone's
+    parent's frame, `parent` its world rotation) and the bend signed about `hinge`."""
+    up = nq.multiply(nq.conjugate(parent), rot_u)
+    mid = nq.multiply(nq.conjugate(rot_u), rot_m)
+    aim = nq.rotate(nq.conjugate(parent), _unit(pos_e - pos_u))
+    return up, mid, aim, _bend(rot_u, pos_m - pos_u, pos_e - pos_m, hinge)
+
+
+def _pairs(before, after):
+    """`(up, mid)` of the input and the edit, the turn taking the input's end direction onto
+    the edit's, and the change in how far the limb bends (the distance to the end decides
+    that, not which way), per frame, from two `_series`."""
+    (ub, mb, aim_b, bend_b), (ua, ma, aim_a, bend_a) = before, after
+    return ub, mb, ua, ma, nq.arc(aim_b, aim_a), np.abs(bend_a) - np.abs(bend_b)
+
+
+def _rates(ub, mb, ua, ma, turn, change) -> tuple[float, float, float]:
+    """The limb's fastest turn of the edit and of the input, and what its target demands,
+    over consecutive frames of `_pairs` (0 with fewer than two)."""
+    if len(turn) < 2:
+        return 0.0, 0.0, 0.0
+    return (
+        max(float(_speed(ua).max()), float(_speed(ma).max())),
+        max(float(_speed(ub).max()), float(_speed(mb).max())),
+        float(np.max(_speed(turn) + np.abs(np.diff(change)))),
+    )
+
+
 def _one(skeleton, before, after, frames: np.ndarray, limb, floor: float) -> LimbFigure:
     u, m, e = limb
     parents = skeleton.parents
@@ -187,30 +215,20 @@ def _one(skeleton, before, after, frames: np.ndarray, limb, floor: float) -> Lim
     hinge = measured / size if size > 0 else measured
     rb, pb, ra, pa = rb[frames], pb[frames], ra[frames], pa[frames]
 
-    def fastest(rot):
-        return max(float(_speed(_local(rot, parents, j)).max(initial=0.0)) for j in (u, m))
+    def series(rot, pos):
+        parent = _parent_rot(rot, parents, u)
+        return _series(parent, rot[:, u], rot[:, m], pos[:, u], pos[:, m], pos[:, e], hinge)
 
-    # the end as seen from the upper joint, in the upper bone's parent frame
-    def aim(rot, pos):
-        return nq.rotate(nq.conjugate(_parent_rot(rot, parents, u)), _unit(pos[:, e] - pos[:, u]))
-
-    turn = nq.arc(aim(rb, pb), aim(ra, pa))
-    # the distance to the end decides how far the limb bends, not which way
-    bend_change = np.abs(bend_angles(ra, pa, limb, hinge)) - np.abs(
-        bend_angles(rb, pb, limb, hinge)
-    )
-    demand = 0.0
-    if len(frames) > 1:
-        demand = float(np.max(_speed(turn) + np.abs(np.diff(bend_change))))
-    band = FLIP_ANGLE * min(1.0, size) ** 8
-    flipped = _flipped(bend_angles(rb, pb, limb, hinge), bend_angles(ra, pa, limb, hinge), band)
+    sb, sa = series(rb, pb), series(ra, pa)
+    speed, speed_input, demand = _rates(*_pairs(sb, sa))
+    flipped = _flipped(sb[3], sa[3], FLIP_ANGLE * min(1.0, size) ** 8)
     d = pa[:, m] - pb[:, m]
     big = float(np.linalg.norm(d, axis=-1).max(initial=0.0))
     names = tuple(skeleton.names[j] for j in limb)
     return LimbFigure(
         names,  # type: ignore[arg-type]
-        fastest(ra),
-        fastest(rb),
+        speed,
+        speed_input,
         demand,
         path_phases(d, floor),
         int(flipped.sum()),
@@ -344,39 +362,26 @@ class LimbStream:
         last = self._last or [None] * len(self.limbs)
         rb, pb = before
         ra, pa = after
+        ident = np.tile(nq.IDENTITY, (len(rb), 1))
         for k, (par, u, m, pu, pm, pe) in enumerate(self._at):
             hinge, size = self._hinges[k]
-            ident = np.tile(nq.IDENTITY, (len(rb), 1))
-
-            def local(rot, par=par, u=u, m=m, ident=ident):
-                parent = ident if par < 0 else rot[:, par]
-                up = nq.multiply(nq.conjugate(parent), rot[:, u])
-                return up, nq.multiply(nq.conjugate(rot[:, u]), rot[:, m]), parent
-
-            def bend(rot, pos, u=u, pu=pu, pm=pm, pe=pe, hinge=hinge):
-                both = (pu, pm, pe)
-                return bend_angles(rot[:, [u] * 3], pos[:, both], (0, 1, 2), hinge)
-
-            ub, mb, parent_b = local(rb)
-            ua, ma, parent_a = local(ra)
-
-            def aim(parent, pos, pu=pu, pe=pe):
-                return nq.rotate(nq.conjugate(parent), _unit(pos[:, pe] - pos[:, pu]))
-
-            turn = nq.arc(aim(parent_b, pb), aim(parent_a, pa))
-            bend_b, bend_a = bend(rb, pb), bend(ra, pa)
-            change = np.abs(bend_a) - np.abs(bend_b)
-            here = (ub, mb, ua, ma, turn, change)
+            sb, sa = (
+                _series(
+                    ident if par < 0 else rot[:, par],
+                    *(rot[:, u], rot[:, m], pos[:, pu], pos[:, pm], pos[:, pe], hinge),
+                )
+                for rot, pos in ((rb, pb), (ra, pa))
+            )
+            bend_b, bend_a = sb[3], sa[3]
+            here = _pairs(sb, sa)
             if last[k] is not None:  # the step from the block before into this one
                 here = tuple(
                     np.concatenate([x[-1:], y]) for x, y in zip(last[k], here, strict=True)
                 )
-            ub, mb, ua, ma, turn, change = here
-            if len(turn) > 1:
-                self._speed[k] = max(self._speed[k], _speed(ua).max(), _speed(ma).max())
-                self._speed_input[k] = max(self._speed_input[k], _speed(ub).max(), _speed(mb).max())
-                step = _speed(turn) + np.abs(np.diff(change))
-                self._demand[k] = max(self._demand[k], float(step.max()))
+            speed, speed_input, demand = _rates(*here)
+            self._speed[k] = max(self._speed[k], speed)
+            self._speed_input[k] = max(self._speed_input[k], speed_input)
+            self._demand[k] = max(self._demand[k], demand)
             band = FLIP_ANGLE * min(1.0, size) ** 8
             self._flips[k] += int(_flipped(bend_b, bend_a, band).sum())
             d = np.linalg.norm(pa[:, pm] - pb[:, pm], axis=-1)
