@@ -104,25 +104,51 @@ def drag(drags: int) -> dict:
     }
 
 
-# In the page: every websocket message's arrival time, and a wait for the first message after
-# a moment followed by the next animation frame (the pose drawn).
+# In the page. viser's client opens its websocket in a web worker, so a hook on the page's
+# `WebSocket` sees nothing: the worker's messages to the page are timed instead (a pose
+# reaches the page), and the pose drawn is read from the canvas's pixels. The WebGL context
+# keeps its drawing buffer (`preserveDrawingBuffer`), so a probe reads a block of pixels at
+# every animation frame and times the first frame, after a message came, whose block differs
+# from the one marked before the pointer moved.
 HOOK = """
 window.__arrivals = [];
-const Native = window.WebSocket;
-window.WebSocket = function (...args) {
-  const ws = new Native(...args);
-  ws.addEventListener("message", () => window.__arrivals.push(performance.now()));
-  return ws;
+const NativeWorker = window.Worker;
+window.Worker = function (...args) {
+  const w = new NativeWorker(...args);
+  w.addEventListener("message", () => window.__arrivals.push(performance.now()));
+  return w;
 };
-window.WebSocket.prototype = Native.prototype;
-window.__drawnAfter = (t) => new Promise((done) => {
-  const poll = () => {
-    const a = window.__arrivals.find((x) => x > t);
-    if (a === undefined && performance.now() - t > 5000) { done(-1); return; }
-    if (a === undefined) { setTimeout(poll, 1); return; }
-    requestAnimationFrame(() => requestAnimationFrame(() => done(performance.now() - t)));
+window.Worker.prototype = NativeWorker.prototype;
+const getContext = HTMLCanvasElement.prototype.getContext;
+HTMLCanvasElement.prototype.getContext = function (type, attrs) {
+  const gl = type === "webgl2" || type === "webgl";
+  const ctx = getContext.call(this, type, gl ? { ...attrs, preserveDrawingBuffer: true } : attrs);
+  if (gl && ctx) window.__gl = ctx;
+  return ctx;
+};
+window.__read = (box) => {
+  const gl = window.__gl, c = gl.canvas, r = c.getBoundingClientRect();
+  const s = gl.drawingBufferWidth / r.width;
+  const x = Math.round((box[0] - r.left) * s), w = Math.round(box[2] * s);
+  const h = Math.round(box[3] * s);
+  const y = gl.drawingBufferHeight - Math.round((box[1] - r.top) * s) - h;
+  const px = new Uint8Array(w * h * 4);
+  gl.readPixels(x, y, w, h, gl.RGBA, gl.UNSIGNED_BYTE, px);
+  return px;
+};
+window.__mark = (box) => { window.__ref = window.__read(box); return performance.now(); };
+window.__changedAfter = (t, box) => new Promise((done) => {
+  const step = () => {
+    const now = performance.now(), px = window.__read(box), ref = window.__ref;
+    let d = 0;
+    for (let i = 0; i < px.length; i++) if (i % 4 !== 3) d += Math.abs(px[i] - ref[i]);
+    const arrived = window.__arrivals.find((a) => a > t);
+    // a change before any message came is the page's own (a hover), not a pose drawn
+    if (d > 3 * 40 && arrived !== undefined) { done([now - t, arrived - t]); return; }
+    if (now - t > 5000) { done([-1, arrived === undefined ? -1 : arrived - t]); return; }
+    requestAnimationFrame(step);
   };
-  poll();
+  requestAnimationFrame(step);
 });
 """
 
@@ -143,9 +169,13 @@ def _screen(cam, point, box) -> tuple[float, float]:
     return box["x"] + (x + 1) / 2 * box["width"], box["y"] + (1 - y) / 2 * box["height"]
 
 
-def browser(size: tuple[int, int], locks: tuple[str, ...], steps: int, mesh: bool) -> dict:
+def browser(
+    size: tuple[int, int], locks: tuple[str, ...], steps: int, mesh: bool, shots: Path | None = None
+) -> dict:
     """Pointer move -> pose drawn in headless Chromium (software WebGL), dragging the gizmo's
-    up arrow on the CMU skeleton, and the server's share of each update (received -> sent)."""
+    sideways arrow on the CMU skeleton: to the first frame whose pixels on the upper arm
+    changed, to the first message from the socket's worker, and the server's share of each
+    update (received -> sent). `shots`: a screenshot after the drag."""
     import shutil
 
     from playwright.sync_api import sync_playwright
@@ -183,29 +213,47 @@ def browser(size: tuple[int, int], locks: tuple[str, ...], steps: int, mesh: boo
         h = view.scene.height
         up = np.zeros(3)
         up[doc.up.axis] = 1.0
-        grip = hand + up * 0.25 * h * 0.8  # on the gizmo's up arrow
+        # the gizmo's sideways arrow: the hand moves out, the upper arm with it, and the
+        # probe's block on the upper arm is clear of the arrow (at the hand's height)
+        sk = doc.skeleton
+        at = np.asarray(_screen(client.camera, hand, box))
+
+        def shown(a):  # how far a tenth of the height along world axis `a` moves on screen
+            return np.linalg.norm(_screen(client.camera, hand + np.eye(3)[a] * 0.1 * h, box) - at)
+
+        side = max((a for a in range(3) if a != doc.up.axis), key=shown)
+        axis = np.eye(3)[side]
+        grip = hand + axis * 0.25 * h * 0.8  # on the gizmo's arrow
         x, y = _screen(client.camera, grip, box)
-        top = _screen(client.camera, grip + up * 0.2 * h, box)
+        far = _screen(client.camera, grip + axis * 0.15 * h, box)
+        pos = doc.display().positions
+        arm = 0.5 * (pos[sk.index("RightArm")] + pos[sk.index("RightForeArm")])
+        ax, ay = _screen(client.camera, arm, box)
+        probe = [float(ax) - 20, float(ay) - 20, 40.0, 40.0]  # page pixels: the upper arm
         page.mouse.move(x, y)
         page.mouse.down()
         view.drag_seconds.clear()
-        ends, lat = [], []
+        drawn, arrived = [], []
         for k in range(steps):
             s = (k + 1) / steps
-            tx, ty = x + s * (top[0] - x), y + s * (top[1] - y)
-            t = page.evaluate("performance.now()")
+            tx, ty = x + s * (far[0] - x), y + s * (far[1] - y)
+            t = page.evaluate("(b) => window.__mark(b)", probe)
             page.mouse.move(tx, ty)
-            ms = page.evaluate(f"window.__drawnAfter({t})")
-            if ms >= 0:  # -1: nothing came back within 5 s (the pointer missed the gizmo)
-                lat.append(ms / 1e3)
-            ends.append((tx, ty))
+            ms, got = page.evaluate("([t, b]) => window.__changedAfter(t, b)", [t, probe])
+            if ms >= 0:  # -1: the block did not change within 5 s
+                drawn.append(ms / 1e3)
+            if got >= 0:
+                arrived.append(got / 1e3)
         page.mouse.up()
         time.sleep(1.0)
+        if shots is not None:
+            page.screenshot(path=str(shots))
         b.close()
     server = list(view.drag_seconds)
     out["updates_solved"] = len(server)
-    out["pointer_to_drawn"] = _pct(lat) if lat else None
-    out["moves_answered"] = f"{len(lat)} of {steps}"
+    out["pointer_to_pixels_changed"] = _pct(drawn) if drawn else None
+    out["pointer_to_pose_in_page"] = _pct(arrived) if arrived else None
+    out["moves_drawn"] = f"{len(drawn)} of {steps}"
     out["server_share"] = _pct(server) if server else None
     out["targets"] = len(doc.targets)
     view.server.stop()
@@ -323,6 +371,53 @@ def apply(frames: int) -> dict:
     }
 
 
+def first_apply(structure_warm: bool) -> dict:
+    """The first Apply of a new structure (the chest's rotation locked, the right hand
+    reached) on the built-in walker, after the start-up warm-up: the view's Apply with the
+    background compile of the structure (`structure_warm`) or without it; then a later
+    Apply of the same structure (another target). Timed from the click, compile included."""
+    # internal: the count of programs compiled in this process
+    from jaxik._cache import compilations
+    from jaxik.studio import serve
+
+    view = serve(port=_free_port(), out=tempfile.mkdtemp(), block=False, log=lambda s: None)
+    view.warmer.wait()  # the start-up warm-up: the walker's hand reach compiled
+    view.warmer.enabled = structure_warm
+    doc = view.doc
+    sk = doc.skeleton
+    t = time.perf_counter()
+    doc.set_lock("Spine2", kind="rotation")
+    doc.set_frame(80)
+    doc.select("RightHand")
+    hand = doc.display().positions[sk.index("RightHand")].astype(np.float64)
+    up = np.eye(3)[doc.up.axis] * doc.up.height
+    doc.set_target(tuple(hand + 0.15 * up))
+    live = time.perf_counter() - t
+    posing = 20.0  # what an animator spends looking at the pose before Apply
+    time.sleep(posing)
+    c, t = compilations(), time.perf_counter()
+    view.apply_clip()
+    first, first_compiles = time.perf_counter() - t, compilations() - c
+    message = doc.message
+    doc.set_frame(60)
+    hand = doc.display().positions[sk.index("RightHand")].astype(np.float64)
+    doc.set_target(tuple(hand + 0.1 * up))
+    c, t = compilations(), time.perf_counter()
+    view.apply_clip()
+    later, later_compiles = time.perf_counter() - t, compilations() - c
+    view.server.stop()
+    return {
+        "structure_warm": structure_warm,
+        "set_up_s (live IK of the new structure compiles)": live,
+        "posing_s": posing,
+        "first_apply_s": first,
+        "first_apply_compiles": first_compiles,
+        "later_apply_s": later,
+        "later_apply_compiles": later_compiles,
+        "message": message,
+    }
+
+
 def start(cache: Path, fresh: bool) -> dict:
     """Seconds from launch to the page served and the document loaded, and to ready."""
     port = _free_port()
@@ -382,7 +477,16 @@ def main() -> None:
     ap.add_argument("--screenshots", type=Path, help="write docs/studio.md's pictures here")
     ap.add_argument("--skip-apply", action="store_true")
     ap.add_argument("--steps", type=int, default=40, help="pointer moves per browser drag")
+    ap.add_argument("--probe-shot", type=Path, help="a screenshot after the first browser drag")
+    ap.add_argument(
+        "--first-apply",
+        choices=("warm", "cold"),
+        help="only the first Apply of a new structure, with or without its background compile",
+    )
     args = ap.parse_args()
+    if args.first_apply:
+        print(json.dumps(first_apply(args.first_apply == "warm"), indent=1))
+        return
     if not CMU.exists():
         raise SystemExit(f"needs {CMU} (the shared data folder)")
     if args.screenshots is not None:
@@ -408,7 +512,7 @@ def main() -> None:
         print(json.dumps(out["drag"], indent=1), flush=True)
     if not args.skip_browser:
         out["browser"] = [
-            browser((1400, 900), ("LeftFoot", "Head"), args.steps, True),
+            browser((1400, 900), ("LeftFoot", "Head"), args.steps, True, args.probe_shot),
             browser((900, 600), ("LeftFoot", "Head"), args.steps, False),
             browser((1400, 900), (), args.steps, True),
         ]

@@ -102,7 +102,11 @@ def test_edit_command_end_to_end(demo_dir, tmp_path, capsys):
     assert code == 0, captured.err
     assert "converged: True" in text
     # every constraint is in the table, the contacts are counted
-    assert "| Reach RightHand@75 | 75:76 |" in text and "| Pin LeftFoot@0:20 | 0:20 |" in text
+    assert "| Reach RightHand@75 | 75:76 |" in text
+    # the contacts, touching ranges of one bone a row
+    assert any(
+        line.startswith("| Pin LeftFoot") and "| 0:20 |" in line for line in text.splitlines()
+    )
     assert "frames the edit leaves exactly unchanged" in text
     contacts = [line for line in captured.err.splitlines() if line.startswith("--keep-contacts:")]
     assert len(contacts) == 1 and " contacts of " in contacts[0]

@@ -114,30 +114,84 @@ def test_gizmo_drags_go_through_the_view_to_the_document(tmp_path):
         view.server.stop()
 
 
-def test_the_floor_follows_the_walker_and_the_status_is_never_stale(tmp_path):
+UPLOAD_LIMIT = 2**20
+
+
+@pytest.fixture(scope="module")
+def quiet(tmp_path_factory):
+    """A studio on the walker without the background compile, its uploads limited to 1 MB,
+    for the tests that leave its document as it was (one server start for them)."""
+    from jaxik.studio import serve
+
+    out = tmp_path_factory.mktemp("studio")
+    view = serve(
+        port=_free_port(), out=out, warm_up=False, block=False, log=lambda s: None,
+        upload_limit=UPLOAD_LIMIT,
+    )  # fmt: skip
+    yield view
+    view.server.stop()
+
+
+def test_the_floor_follows_the_walker_and_the_status_is_never_stale(quiet):
     """The grid stays under the moving root at every frame (the camera of each tab moves
     with it when following is on, the default for a clip that travels); an apply that fails
     leaves no "applying" line behind."""
     import numpy as np
 
     import jaxik
-    from jaxik.studio import StudioError, serve
+    from jaxik.studio import StudioError
 
-    view = serve(port=_free_port(), out=tmp_path, warm_up=False, block=False, log=lambda s: None)
+    view = quiet
+    doc = view.doc
+    up = doc.up.axis
+    root = np.asarray(jaxik.fk(doc.skeleton, doc.motion.pose).positions)[:, 0]
+    assert view.scene.follow == (
+        np.ptp(np.delete(root, up, axis=1), axis=0).max() > 0.5 * doc.up.height
+    )
+    for f in (0, 40, 80):
+        doc.set_frame(f)
+        grid = np.asarray(view.scene.grid.position)
+        assert grid[up] == pytest.approx(doc.up.floor, abs=1e-6)
+        np.testing.assert_allclose(np.delete(grid, up), np.delete(root[f], up), atol=1e-5)
+    with pytest.raises(StudioError, match="no IK targets"):
+        view.apply_clip()
+    assert "applying" not in doc.message
+
+
+def test_a_refused_upload_keeps_none_of_its_parts(quiet):
+    """An upload over the limit, refused from its declared size: its parts, as they keep
+    arriving, are dropped, so the server holds no buffer of them (measured by tracemalloc
+    against the bytes sent; the same measure sees parts that are kept)."""
+    import asyncio
+    import gc
+    import tracemalloc
+
+    view = quiet
+    gui = view.server.gui
+    iface = gui._websock_interface  # viser's message handlers: what a browser's upload hits
+    messages = viser._messages
+    button = view.open._impl.uuid  # the "Open a character" upload button
+    part, parts = 256 * 2**10, 24  # 6 MB in all, six times the limit
+    start = messages.FileTransferStartUpload(button, "t1", "big.bvh", "", parts, part * parts)
+
+    def send(message):
+        asyncio.run(iface._handle_incoming_message(0, message))
+
+    gc.collect()
+    tracemalloc.start()
     try:
-        doc = view.doc
-        up = doc.up.axis
-        root = np.asarray(jaxik.fk(doc.skeleton, doc.motion.pose).positions)[:, 0]
-        assert view.scene.follow == (
-            np.ptp(np.delete(root, up, axis=1), axis=0).max() > 0.5 * doc.up.height
-        )
-        for f in (0, 40, 80):
-            doc.set_frame(f)
-            grid = np.asarray(view.scene.grid.position)
-            assert grid[up] == pytest.approx(doc.up.floor, abs=1e-6)
-            np.testing.assert_allclose(np.delete(grid, up), np.delete(root[f], up), atol=1e-5)
-        with pytest.raises(StudioError, match="no IK targets"):
-            view.apply_clip()
-        assert "applying" not in doc.message
+        before = tracemalloc.get_traced_memory()[0]
+        send(start)
+        for k in range(parts):
+            send(messages.FileTransferPart(button, "t1", k, bytes(part)))
+        gc.collect()
+        held = tracemalloc.get_traced_memory()[0] - before
+        kept = [bytes(part) for _ in range(parts)]  # the measure sees a kept buffer
+        seen = tracemalloc.get_traced_memory()[0] - before
     finally:
-        view.server.stop()
+        tracemalloc.stop()
+    assert "uploads are limited to 1 MB" in view.error
+    assert "t1" not in gui._current_file_upload_states
+    assert seen >= part * parts > 0 and len(kept) == parts
+    assert held < 0.05 * part * parts, f"{held / 2**20:.2f} MB still held"
+    assert part * parts > 4 * UPLOAD_LIMIT

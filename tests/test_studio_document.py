@@ -472,14 +472,18 @@ def test_live_ik_over_applied_layers(applied):
     assert doc.state()["undo"] == n and doc.layers == (layer,)
 
 
-def test_an_unreachable_target_is_applied_as_far_as_it_goes(walker):
+def test_an_unreachable_target_is_applied_as_far_as_it_goes(walker, applied):
+    """The `applied` fixture's structure (its locks, bone, frame and timing), so the live
+    solve and the edit it compiled serve here; only the target is 5 m to the side."""
     doc = Document(walker)
+    for bone in LOCKS:
+        doc.set_lock(bone, kind="rotation")
     doc.set_frame(30)
-    doc.set_target((5.0, 1.0, 0.0), "RightHand")  # 5 m to the side
+    doc.set_target((5.0, 1.0, 0.0), "LeftHand", window=2, ease=0.2)
     shown = doc.display()
-    assert [g[0] for g in shown.gaps] == ["RightHand"] and shown.gaps[0][3] > 3.0
+    assert [g[0] for g in shown.gaps] == ["LeftHand"] and shown.gaps[0][3] > 3.0
     doc.apply()
-    assert "RightHand@30 out of reach by" in doc.message, doc.message
+    assert "LeftHand@30 out of reach by" in doc.message, doc.message
     after = positions(doc.skeleton, doc.motion.frame(30))
     np.testing.assert_allclose(after, shown.positions, atol=1e-3 * doc.up.height)
     root = doc.skeleton.index("Hips")
@@ -838,3 +842,48 @@ def test_cmu_euler_order_and_bvh_export(cmu_cut, tmp_path):
     key = motion.pose.rotations[10, sk.index("LeftArm")]
     x, y, z, w = Rotation.from_euler("ZYX", (25.0, -15.0, 40.0), degrees=True).as_quat()
     assert quat_gap(key, (w, x, y, z)) < 1e-5
+
+
+def test_the_constraint_table_groups_per_frame_holds_into_ranges():
+    """Apply holds a bone frame by frame: the table has one row per kind, bone and run of
+    touching frames, with the run's worst error and "yes" only if every frame holds. The
+    reference is the per-frame list itself, grouped here by a scan over frames."""
+    from jaxik.editing import ConstraintReport, EditReport, Pin, Reach
+
+    rng = np.random.default_rng(3)
+    tol = 1e-3
+    per_frame = []  # (kind, bone, frame, error)
+    for f in range(10, 20):  # a lock held at each frame the bump moved
+        per_frame.append(("Reach", "LeftFoot", f, float(rng.uniform(0, 2e-3))))
+    per_frame.append(("Reach", "LeftFoot", 40, 1e-4))  # apart: its own row
+    cons = []
+    for kind, bone, f, err in per_frame:
+        c = Reach(bone, f, (0.0, 0.0, 0.0)) if kind == "Reach" else Pin(bone, (f, f + 1))
+        cons.append(ConstraintReport(c.name, bone, (f, f + 1), err, err <= tol))
+    # the lock's path pinned around them, and a target of another bone
+    cons.append(ConstraintReport(Pin("LeftFoot", (0, 10)).name, "LeftFoot", (0, 10), 0.0, True))
+    cons.append(ConstraintReport(Pin("LeftFoot", (20, 60)).name, "LeftFoot", (20, 60), 0.0, True))
+    hand = Reach("RightHand", (13, 16), (1.0, 1.0, 1.0))
+    cons.insert(3, ConstraintReport(hand.name, "RightHand", (13, 16), 5e-4, True))
+    report = EditReport((), 0.0, tol, False, 0, 0.0, constraints=tuple(cons))
+    lines = report.constraint_table().splitlines()[2:]
+    rows = [[x.strip() for x in line.strip("|").split("|")] for line in lines]
+
+    expected = []
+    frames = np.array([f for _, _, f, _ in per_frame[:10]])
+    errs = np.array([e for *_, e in per_frame[:10]])
+    assert np.all(np.diff(frames) == 1)  # one run
+    held = "yes" if (errs <= tol).all() else "NO"
+    expected.append(["Reach LeftFoot (10 constraints)", "10:20", f"{errs.max():.3g}", held])
+    expected.insert(1, [hand.name, "13:16", "0.0005", "yes"])
+    expected.append(["Reach LeftFoot@40", "40:41", "0.0001", "yes"])
+    expected += [
+        ["Pin LeftFoot@0:10", "0:10", "0", "yes"],
+        ["Pin LeftFoot@20:60", "20:60", "0", "yes"],
+    ]
+    # rows in the order of each run's first constraint: the run of LeftFoot starts first
+    assert rows == [expected[0], expected[1], expected[2], expected[3], expected[4]], rows
+    assert held == "NO"  # some frame is over the tolerance: the row says so
+    # a table with no per-frame runs is as before: one row per constraint
+    single = EditReport((), 0.0, tol, True, 0, 0.0, constraints=(cons[-1], cons[3]))
+    assert len(single.constraint_table().splitlines()) == 4

@@ -20,7 +20,9 @@ from jaxik.studio import Document, StudioError
 from realclips import numpy_fk
 
 FRAMES, FPS = 60, 30.0
-TARGET_FRAME, KEY_FRAME = 30, 45
+# the target 8 frames from the clip's end: its ease of 0.5 s (15 frames) is shrunk to 8,
+# the case where a lock near the ends must still hold
+TARGET_FRAME, KEY_FRAME = 51, 20
 LOCKED = ("LeftFoot", "LeftHand")
 
 
@@ -54,8 +56,8 @@ def walker():
 @pytest.fixture(scope="module")
 def scene(walker):
     """The issue's session: the left foot and hand locked in the world, Spine keyed +25
-    degrees at frame 45, the right hand dragged at frame 30 (contacts on), previewed, then
-    applied."""
+    degrees at frame 20, the right hand dragged at frame 51 near the clip's end, whose ease
+    the edit shrinks (contacts on), previewed, then applied."""
     doc = Document(walker)
     sk = doc.skeleton
     for bone in LOCKED:
@@ -87,6 +89,7 @@ def test_apply_gives_the_frame_the_drag_showed(scene):
     pos, _ = world(doc.skeleton, doc.motion_below(len(doc.layers) - 1).frame(TARGET_FRAME))
     assert np.linalg.norm(after.positions - pos, axis=-1).max() > 0.05 * h
     assert layer.kind == "edit" and "every constraint holds" in doc.message
+    assert "shrunk to 8 frames" in doc.message  # the near-end case
 
 
 def test_locked_bones_hold_in_the_world_over_the_whole_clip(scene):

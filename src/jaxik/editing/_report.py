@@ -115,13 +115,14 @@ class EditReport:
         return "\n".join(rows)
 
     def constraint_table(self) -> str:
-        """Every constraint with its final error and whether it holds, as a markdown table."""
+        """Every constraint with its final error and whether it holds, as a markdown table.
+
+        Constraints of one kind on one bone whose frames touch or overlap (an edit that holds
+        a bone frame by frame, as the studio's Apply does) are one row: their frame range,
+        the worst error, and "yes" only if every one of them holds."""
         rows = ["| constraint | frames | max error | holds |", "|---|---|---:|---|"]
-        for c in self.constraints:
-            a, b = c.frames
-            rows.append(
-                f"| {c.name} | {a}:{b} | {c.max_error:.3g} | {'yes' if c.holds else 'NO'} |"
-            )
+        for name, (a, b), err, holds in _grouped(self.constraints):
+            rows.append(f"| {name} | {a}:{b} | {err:.3g} | {'yes' if holds else 'NO'} |")
         return "\n".join(rows)
 
     def summary(self) -> str:
@@ -147,6 +148,30 @@ class EditReport:
                 "failed: " + "; ".join(f"{c.name} (error {c.max_error:.3g})" for c in self.failed)
             )
         return "\n".join(lines)
+
+
+def _grouped(constraints: Sequence[ConstraintReport]) -> list[tuple]:
+    """`(name, frames, worst error, all hold)` per run of touching frame ranges of one kind
+    of constraint on one bone, in the order of each run's first constraint; a run of one
+    keeps its constraint's name, a longer one is named by its kind, bone and count."""
+    by: dict[tuple[str, str], list[tuple[int, ConstraintReport]]] = {}
+    for k, c in enumerate(constraints):
+        by.setdefault((c.name.split(" ", 1)[0], c.bone), []).append((k, c))
+    rows, nan = [], float("nan")
+    for (kind, bone), members in by.items():
+        members.sort(key=lambda m: m[1].frames)
+        run = [members[0]]
+        for m in [*members[1:], None]:
+            if m is not None and m[1].frames[0] <= max(c.frames[1] for _, c in run):
+                run.append(m)
+                continue
+            cs = [c for _, c in run]
+            name = cs[0].name if len(cs) == 1 else f"{kind} {bone} ({len(cs)} constraints)"
+            frames = (min(c.frames[0] for c in cs), max(c.frames[1] for c in cs))
+            worst = max((c.max_error for c in cs if c.max_error == c.max_error), default=nan)
+            rows.append((min(k for k, _ in run), name, frames, worst, all(c.holds for c in cs)))
+            run = [m]
+    return [r[1:] for r in sorted(rows, key=lambda r: r[0])]
 
 
 class UnreachableError(ValueError):

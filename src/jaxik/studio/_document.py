@@ -129,6 +129,17 @@ class Document:
         self.applied: Applied | None = None
         self.message = ""
 
+    def copy(self) -> Document:
+        """A document on the same character and state, without the history (the studio
+        compiles an apply on one in the background)."""
+        with self._lock:
+            new = object.__new__(Document)
+            new.__dict__.update(self.__dict__)  # the rig, the state, the frame
+            new._lock, new._listeners, new.history = threading.RLock(), [], History(1)
+            new._motions, new._contacts = dict(self._motions), dict(self._contacts)
+            new._preview, new.memo, new.pending = dict(self._preview), {}, {}
+        return new
+
     @property
     def animations(self) -> tuple[str, ...]:
         """The character's animations by name (the base motion is `animation`)."""

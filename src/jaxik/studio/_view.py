@@ -23,9 +23,9 @@ from .._atomic import atomic_write
 from .._cache import CompileNotice
 from ._document import Document
 from ._files import UPLOAD_LIMIT, export, read_upload
-from ._live import draw
 from ._model import StudioError
 from ._scene import Scene, timeline_strip
+from ._warm import Warmer
 
 __all__ = ["StudioView"]
 
@@ -59,6 +59,8 @@ class StudioView:
         self.state_file = None if state_file is None else Path(state_file)
         self.note = "starting"
         self.error = ""
+        self.compiling = ""  # what XLA compiles for the running apply, while it does
+        self.warmer = Warmer(doc, self._note)  # the background compiles
         self._playing = False
         self._drag_lock = threading.Lock()
         self._drag_next = None
@@ -341,6 +343,7 @@ class StudioView:
             doc.rotate(np.asarray(local))
         if end:
             doc.end_drag()
+            self.warmer.structure()
 
     def _follow(self, on: bool) -> None:
         self.scene.follow = bool(on)
@@ -421,19 +424,25 @@ class StudioView:
         """What the Apply button does: the document's apply, with the status line saying so
         while it runs and never left saying it after."""
         self.apply.disabled = True
+        if self.warmer.busy():
+            # it compiles what this apply runs: two compilations of one program on two cores
+            # take as long as one after the other, and the second one is wasted
+            self._say("applying the edit to the clip (waiting for the background compile)")
+            self.warmer.wait()
         self._say("applying the edit to the clip")
         done = False
         try:
-            with CompileNotice("the edit for this rig", say=self._say):
+            # the compile's ticks go to their own line: the document's message is the apply's
+            with CompileNotice("the edit for this rig", say=self._compile_line):
                 self.doc.apply()
-                said = self.doc.message
-            # the apply's own line last: what it made, not how long it compiled
-            self._say(said)
+            self._say(self.doc.message)
             done = True
         finally:
+            self.compiling = ""
             self.apply.disabled = not self.doc.targets
             if not done:  # the error says what happened; "applying" is over
                 self.doc.message = ""
+            self.show_status()
         self.ghost.value = True  # the result with the original as a ghost
 
     def _curves(self) -> None:
@@ -457,6 +466,10 @@ class StudioView:
         self.doc.message = text
         self.show_status()
 
+    def _compile_line(self, text: str) -> None:
+        self.compiling = text
+        self.show_status()
+
     # -- refresh --------------------------------------------------------------------------------
 
     def _changed(self, what: str) -> None:
@@ -467,6 +480,8 @@ class StudioView:
 
     def _refresh(self, what: str) -> None:
         doc = self.doc
+        if what == "edit" and doc.history.merge is None:  # not in the middle of a drag
+            self.warmer.structure()
         if what == "file":
             self.scene.build(doc, self._gizmo)
             self.scene.set_mode(self.mode.value == MODES[0])
@@ -625,6 +640,8 @@ class StudioView:
             f"frames at {doc.fps:.4g} fps; up {doc.up.describe()}",
             f"*{self.note}*",
         ]
+        if self.compiling:
+            lines.append(f"*{self.compiling}*")
         if self.error:
             lines.append(f"**Error:** {self.error}")
         elif doc.message:
@@ -635,38 +652,8 @@ class StudioView:
     # -- start-up -------------------------------------------------------------------------------
 
     def warm_up(self, apply: bool = True) -> threading.Thread:
-        """Compile in the background, with a note in the status panel: the drawing and the
-        live IK of a hand, then (with `apply`) an apply of a reach of that hand on a copy of
-        the document (another bone's first apply compiles its own)."""
-
-        def run():
-            doc = self.doc
-            t = time.perf_counter()
-            try:
-                self._note("compiling the live IK in the background...")
-                pose = doc.motion.frame(doc.frame)
-                draw(doc.skeleton, doc.meshes, pose)
-                hand = [e for e in doc.limb_ends if "hand" in e.lower() or "wrist" in e.lower()]
-                if hand:
-                    # a drag of the hand on a copy of the document (the live solve), then
-                    # an apply of it: the first real ones reuse their programs
-                    end = hand[-1]
-                    trial = Document(doc.character, doc.source, animation=doc.animation)
-                    trial.set_frame(doc.num_frames // 2)
-                    p = trial.display().positions[doc.skeleton.index(end)]
-                    trial.set_target(p + 0.01 * doc.up.height, end)
-                    trial.display()
-                    if apply and doc.num_frames > 1:
-                        self._note(f"live IK ready; compiling apply ({end}) in the background...")
-                        with CompileNotice(f"apply ({end}) in the background", say=self._note):
-                            trial.apply()
-                self._note(f"ready (compiled in {time.perf_counter() - t:.1f} s)")
-            except Exception as e:  # the studio still works: programs compile on first use
-                self._note(f"background compilation stopped: {e}")
-
-        thread = threading.Thread(target=run, daemon=True, name="jaxik-warm-up")
-        thread.start()
-        return thread
+        """Compile in the background (`Warmer.start_up`), with a note in the status panel."""
+        return self.warmer.start_up(apply)
 
     def _note(self, text: str) -> None:
         self.note = text
