@@ -76,6 +76,7 @@ if os.environ.get("JAXIK_TEST_COMPILATION_CACHE", "").lower() != "off":
         os.environ["JAXIK_TEST_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxik-test-jax-")
         _OWN_CACHE = True
     os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ["JAXIK_TEST_CACHE_DIR"]
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import jax  # noqa: E402  (after XLA_FLAGS)
 import numpy as np  # noqa: E402
@@ -84,7 +85,10 @@ import pytest  # noqa: E402
 jax.config.update("jax_enable_x64", not FLOAT32)
 if "JAX_COMPILATION_CACHE_DIR" in os.environ:
     jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
+    # every program, however small: the workers and the processes the tests start (commands,
+    # notebook kernels, batch workers) each compile the same eager ops and small programs,
+    # which the later ones then load (RESULTS.md, "Test suite")
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     if _OWN_CACHE:
         import atexit
         import shutil

@@ -405,3 +405,28 @@ def test_a_decision_from_values_says_so_under_jit(name, rig):
     with pytest.raises(ValueError, match="traced here|under jit|outside jax.jit") as err:
         eqx.filter_jit(f)(*args)
     assert words in str(err.value), str(err.value)
+
+
+def test_whole_body_hinges_are_the_same_traced_on_a_z_up_rig():
+    """The hinges a WholeBody derives from the rest pose when the skeleton is traced (its
+    offsets being fitted) equal the host's guess, on a rig standing along Z: the up axis is
+    decided by the same rule inside the graph."""
+    from jaxik.examples import humanoid
+    from jaxik.solvers import guess_limbs
+
+    # internal: the traced derivation and the chain lookup WholeBody uses
+    from jaxik.solvers._wholebody import _default_hinges, limb_chain
+
+    sk = humanoid("cmu")
+    turn = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # Y up -> Z up
+    zup = jaxik.Skeleton(sk.names, sk.parents, np.asarray(sk.offsets) @ turn.T)
+    assert zup.up_axis() == 2
+    limbs = guess_limbs(zup)
+    chains = {name: limb_chain(zup, chain) for name, chain in limbs.limbs().items()}
+
+    def traced(offsets):
+        return _default_hinges(jaxik.Skeleton(zup.names, zup.parents, offsets), chains)
+
+    got = jax.jit(traced)(jnp.asarray(zup.offsets))
+    for name in chains:
+        np.testing.assert_allclose(np.asarray(got[name]), limbs.hinge(name), atol=1e-12)

@@ -239,7 +239,8 @@ def keypoint_fitting():
             "the rig's bone lengths and its motion to them: IK gives the start (every frame "
             "solved with `solve_clip`, the template's lengths), then Adam (optax) runs on the "
             "keypoint error with gradients through `jaxik.fk` with respect to every bone length, "
-            "the root path and every rotation. `jaxik batch ik` (its Python entry, "
+            "the root path and every rotation; the legs' lengths are then fitted once more "
+            "with gradients through the closed-form limb IK. `jaxik batch ik` (its Python entry, "
             "`jaxik.batch.fit_clip`) fits the motion alone on the rig as it is: the comparison "
             "shows what fitting the lengths buys."
         ),
@@ -332,6 +333,61 @@ start_err = 1000 * np.abs(1.0 - true_scale)[seen] * lengths[seen]
 print(f"bone-length error: template median {np.median(start_err):.1f} mm, max {start_err.max():.1f} mm")
 print(f"bone-length error: fitted   median {np.median(err):.1f} mm, max {err.max():.1f} mm")
 assert err.max() < 0.25 * start_err.max()'''
+        ),
+        new_markdown_cell(
+            "## The legs' lengths by gradients through IK\n\n"
+            "The same lengths another way: for given thigh and shin lengths, the closed-form "
+            "limb solve (`solve_limb`) puts each foot exactly on its keypoint, and the knee "
+            "it gives is compared with the knee's keypoint. The gradient of that error with "
+            "respect to the lengths goes through the IK itself. The rest of the body is the "
+            "joint fit's; the legs start from the template's lengths."
+        ),
+        new_code_cell(
+            '''from jaxik.solvers import solve_limb
+
+legs = [("LeftUpLeg", "LeftLeg", "LeftFoot"), ("RightUpLeg", "RightLeg", "RightFoot")]
+knees = np.array([template.index(leg[1]) for leg in legs])
+feet = np.array([template.index(leg[2]) for leg in legs])
+leg_bones = np.concatenate([knees, feet])  # their offsets are the thigh and shin lengths
+base = np.asarray(skeleton.offsets).copy()
+base[leg_bones] = np.asarray(template.offsets)[leg_bones]
+
+def with_legs(log_leg):
+    factor = jnp.ones(nb).at[leg_bones].set(jnp.exp(log_leg))
+    return Skeleton(template.names, template.parents, jnp.asarray(base) * factor[:, None])
+
+def knee_error(log_leg):
+    sk = with_legs(log_leg)
+
+    def one(p, kp):
+        for leg, foot in zip(legs, feet):
+            p, _ = solve_limb(sk, p, leg, kp[foot])  # the foot on its keypoint, in closed form
+        return jnp.sum((fk(sk, p).positions[knees] - kp[knees]) ** 2)
+
+    return jnp.mean(jax.vmap(one)(pose, jnp.asarray(keypoints)))
+
+value_and_grad = jax.jit(jax.value_and_grad(knee_error))
+zero = jnp.zeros(len(leg_bones))
+_, g = value_and_grad(zero)
+h, e = 1e-6, np.eye(len(leg_bones))
+fd = np.array([(value_and_grad(zero + h * d)[0] - value_and_grad(zero - h * d)[0]) / (2 * h) for d in e])
+print(f"gradient through the IK against central differences: largest difference {np.abs(np.asarray(g) - fd).max():.1e} of {np.abs(fd).max():.1e}")
+assert np.allclose(g, fd, rtol=1e-5, atol=1e-9 * np.abs(fd).max())
+
+leg_optimiser = optax.adam(0.01)
+log_leg, leg_state = zero, leg_optimiser.init(zero)
+for _ in range(200):
+    value, g = value_and_grad(log_leg)
+    updates, leg_state = leg_optimiser.update(g, leg_state, log_leg)
+    log_leg = optax.apply_updates(log_leg, updates)
+true_len = lengths[leg_bones] * true_scale[leg_bones]
+for name, got in [
+    ("template", lengths[leg_bones]),
+    ("joint fit (FK gradients)", lengths[leg_bones] * scale[leg_bones]),
+    ("through the leg IK", lengths[leg_bones] * np.exp(np.asarray(log_leg))),
+]:
+    print(f"thigh and shin lengths, {name:25s} worst error {1000 * np.abs(got - true_len).max():5.1f} mm")
+assert np.abs(lengths[leg_bones] * np.exp(np.asarray(log_leg)) - true_len).max() < 0.5 * np.abs(lengths[leg_bones] - true_len).max()'''
         ),
         new_markdown_cell(
             "## Against `jaxik batch ik`\n\n"
