@@ -29,6 +29,7 @@ leg) rows the steady hinge changes.
 
 from __future__ import annotations
 
+import contextlib
 import platform
 import subprocess
 import sys
@@ -116,8 +117,18 @@ def _rise_row(sk, motion, r, before, ref) -> str:
     )
 
 
+@contextlib.contextmanager
+def _swapped(module, name: str, value):
+    """`module.name` set to `value` inside the block, and put back however it ends."""
+    keep = getattr(module, name)
+    setattr(module, name, value)
+    try:
+        yield
+    finally:
+        setattr(module, name, keep)
+
+
 def rise() -> None:
-    keep = _cleanup.LIFT
     for path in sorted(BVH.glob("*.bvh")):
         sk, motion = jaxik.load_bvh(path)
         if motion.num_frames < 3:
@@ -125,14 +136,12 @@ def rise() -> None:
         before = np.asarray(jax.jit(jaxik.fk)(sk, motion.pose).positions, np.float64)
         rows = {}
         try:
-            for name, value in (("low and slow", np.inf), ("until it rises", keep)):
-                _cleanup.LIFT = value
-                rows[name] = cleanup_clip(sk, motion)
+            for name, value in (("low and slow", np.inf), ("until it rises", _cleanup.LIFT)):
+                with _swapped(_cleanup, "LIFT", value):
+                    rows[name] = cleanup_clip(sk, motion)
         except ValueError as e:
             print(f"{path.name}: skipped ({e})")
             continue
-        finally:
-            _cleanup.LIFT = keep
         ref = rows["low and slow"].contacts
         for name, r in rows.items():
             print(f"{path.name} [{name}]: {_rise_row(sk, motion, r, before, ref)}")
@@ -150,14 +159,13 @@ def knees() -> None:
     for path in sorted(BVH.glob("*.bvh")):
         sk, motion = jaxik.load_bvh(path)
         for name, rule in (("own hinge", lambda h, *_: h), ("steady hinge", counted)):
-            _legs._steady, changed[0] = rule, 0
+            changed[0] = 0
             try:
-                r = cleanup_clip(sk, motion)
+                with _swapped(_legs, "_steady", rule):
+                    r = cleanup_clip(sk, motion)
             except ValueError as e:
                 print(f"{path.name}: skipped ({e})")
                 break
-            finally:
-                _legs._steady = steady
             if r.legs is None:
                 print(f"{path.name}: nothing held")
                 break
@@ -185,14 +193,12 @@ def main() -> None:
         sk, motion = jaxik.load_bvh(path)
         rows = {}
         for name, rule in (("averaged offset", _averaged_offset), ("own ground", own)):
-            _plants._toe_point = rule
             try:
-                r = cleanup_clip(sk, motion)
+                with _swapped(_plants, "_toe_point", rule):
+                    r = cleanup_clip(sk, motion)
             except ValueError as e:
                 print(f"{path.name}: skipped ({e})")
                 break
-            finally:
-                _plants._toe_point = own
             rows[name] = _figures(sk, motion, r)
         for name, f in rows.items():
             print(

@@ -10,6 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from ._concrete import traced
+
 # ---------------------------------------------------------------------------------------------
 # Basis, location, refinement
 
@@ -128,4 +130,4 @@ def collapse_levels(control_points):
 
 
 def is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+    return not traced(*xs)

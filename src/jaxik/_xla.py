@@ -55,7 +55,9 @@ def jit(fn, options: dict | None = None, **kwargs):
 
     @functools.wraps(fn)
     def call(*args, **kw):
-        if _traced(args, kw):  # inside a transformation: options are for top-level jits only
+        from ._concrete import traced  # lazily, as this module imports JAX
+
+        if traced(args, kw):  # inside a transformation: options are for top-level jits only
             return plain(*args, **kw)
         try:
             return chosen[0](*args, **kw)
@@ -66,12 +68,6 @@ def jit(fn, options: dict | None = None, **kwargs):
             return plain(*args, **kw)
 
     return call
-
-
-def _traced(*trees) -> bool:
-    import jax
-
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
 
 
 class _Static:

@@ -20,7 +20,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from . import _npquat
-from ._concrete import require_concrete
+from ._concrete import require_concrete, traced
 from ._skin_blocks import SkinBlocks, plan_blocks
 from .pose import Motion, Pose
 from .skeleton import Skeleton
@@ -67,10 +67,6 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     out = np.where(norm > 0, n / np.where(norm > 0, norm, 1.0), 0.0)
     out[norm[:, 0] == 0] = (0.0, 0.0, 1.0)
     return out
-
-
-def _traced(*xs) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
 def _vertex_normals_traced(vertices: Array, faces: Array) -> Array:
@@ -180,7 +176,7 @@ class Mesh(eqx.Module):
                 f"got {inverse_bind.shape}"
             )
         if normals is None:
-            if _traced(vertices, faces):
+            if traced(vertices, faces):
                 normals = _vertex_normals_traced(vertices, faces)
             else:
                 normals = vertex_normals(np.asarray(vertices), np.asarray(faces))
@@ -196,7 +192,7 @@ class Mesh(eqx.Module):
         if isinstance(blocks, str):
             if blocks != "auto":
                 raise ValueError(f"mesh {name!r}: blocks must be a SkinBlocks, 'auto' or None")
-            if _traced(influences, weights):
+            if traced(influences, weights):
                 # the layout is a plan made from the values: without them, a dense layout here
                 # and a blocked one eagerly would be two different meshes
                 raise ValueError(

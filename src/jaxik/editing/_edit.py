@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _npquat, quat
+from .. import _concrete, _npquat, quat
 from .._bspline_basis import refine_points
 from .._bspline_fits import default_rcond, evaluate_padded, fit_qi_grouped, weight_groups
 from .._xla import filter_jit
@@ -274,7 +274,7 @@ def _edit_rooted(
     cons, locked = plan.cons, plan.locked
     # a target being differentiated: the levels are decided on the primal's values and every
     # array the result is made of stays traced (device ops, not host ones)
-    traced = any(isinstance(x, jax.core.Tracer) for x in (cons.positions, cons.rotations))
+    traced = _concrete.traced(cons.positions, cons.rotations)
     host = host_value if traced else np.asarray
     # The Jacobian solvers take the locks as data (a mask), so a lock added or removed
     # compiles nothing. `WholeBody` takes them as structure: there a lock that moves nothing
@@ -433,7 +433,7 @@ def _edit_rooted(
 
 def _traced(c) -> bool:
     """Whether a constraint holds a value being differentiated."""
-    return any(isinstance(getattr(c, k, None), jax.core.Tracer) for k in ("position", "rotation"))
+    return _concrete.traced(getattr(c, "position", None), getattr(c, "rotation", None))
 
 
 def _anonymous(skeleton: Skeleton) -> Skeleton:

@@ -8,12 +8,11 @@ import warnings
 from typing import TYPE_CHECKING
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from .. import quat
+from .. import _concrete, quat
 from ..fk import fk
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
@@ -245,7 +244,7 @@ def plan_edit(
         root_w = np.r_[root_w, np.zeros(pad)]
     dtype = motion.pose.rotations.dtype
     positions, rotations = jnp.asarray(positions, dtype), jnp.asarray(rotations, dtype)
-    if any(isinstance(v, jax.core.Tracer) for pair in values for v in pair):
+    if _concrete.traced(values):
         positions, rotations = _traced_values(
             values, positions, rotations, (owner, coef), (rot_owner, rot_coef), base_rot
         )
@@ -290,7 +289,7 @@ def _traced_values(values, positions, rotations, pos_cells, rot_cells, base_rot)
     for (owner, coef), k, xs in ((pos_cells, 0, positions), (rot_cells, 1, rotations)):
         cells = np.nonzero(owner >= 0)
         used = sorted({int(i) for i in owner[cells]})
-        if not any(isinstance(values[i][k], jax.core.Tracer) for i in used):
+        if not _concrete.traced([values[i][k] for i in used]):
             continue
         stack = jnp.stack([jnp.asarray(values[i][k], dtype) for i in used])
         given = stack[np.searchsorted(used, owner[cells])]

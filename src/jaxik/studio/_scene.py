@@ -167,27 +167,23 @@ class Scene:
             visible=False,
         )
         mark = trimesh.creation.icosphere(subdivisions=1, radius=0.035 * h)
-        self.targets = scene.add_batched_meshes_simple(
-            "/targets",
-            np.asarray(mark.vertices, np.float32),
-            np.asarray(mark.faces, np.uint32),
-            batched_wxyzs=np.zeros((0, 4), np.float32),
-            batched_positions=np.zeros((0, 3), np.float32),
-            batched_colors=TARGET,
-            lod="off",
-        )
+
+        def marks(name, colour):  # a batch of target markers, none at first
+            return scene.add_batched_meshes_simple(
+                name,
+                np.asarray(mark.vertices, np.float32),
+                np.asarray(mark.faces, np.uint32),
+                batched_wxyzs=np.zeros((0, 4), np.float32),
+                batched_positions=np.zeros((0, 3), np.float32),
+                batched_colors=colour,
+                lod="off",
+            )
+
+        self.targets = marks("/targets", TARGET)
         self.gap_lines = scene.add_line_segments(
             "/gaps", np.zeros((1, 2, 3), np.float32), GAP, thickness=0.01 * h, visible=False
         )
-        self.gap_marks = scene.add_batched_meshes_simple(
-            "/gap_targets",
-            np.asarray(mark.vertices, np.float32),
-            np.asarray(mark.faces, np.uint32),
-            batched_wxyzs=np.zeros((0, 4), np.float32),
-            batched_positions=np.zeros((0, 3), np.float32),
-            batched_colors=GAP,
-            lod="off",
-        )
+        self.gap_marks = marks("/gap_targets", GAP)
         self.gap_label = scene.add_label("/gap_label", "", visible=False)
         self.nodes += [self.gap_lines, self.gap_marks, self.gap_label]
         self.gizmo = scene.add_transform_controls(
