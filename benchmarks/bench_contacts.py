@@ -2,7 +2,7 @@
 toe held at its own ground level against the rule it replaces (the foot's point plus the
 foot-to-toe offset averaged over the plant, heel rise included), in the same run.
 
-Run: `python -m benchmarks.bench_contacts [toes|rise|knees]` (default `toes`).
+Run: `python -m benchmarks.bench_contacts [toes|rise|knees|easeout]` (default `toes`).
 
 `toes`: per clip and rule: the toe contacts, how many of
 them sit more than 0.3 % of the standing height (0.5 cm on a 1.7 m figure) below the toe's own
@@ -25,6 +25,15 @@ largest acceleration the cleanup adds to a contact bone within an ease of a cont
 half a turn over the ease (`_legs._steady`) against the hinge of each frame's own (the rule
 it replaces): knee flips, the worst joint's speed against its bound, and how many (frame,
 leg) rows the steady hinge changes.
+
+`easeout`: the leg solve's ease out of a hold after its contact ends, the input's own motion
+from where the bone was held kept whole under a fading correction (`_legs._eased`), against
+the rule it replaces (that motion scaled by `1 - s^3`), on every shared clip with legs at its
+own rate and, where faster, resampled to 30 fps: the heel's rise (over the toe contacts of
+contacts that run on while low and slow, as `rise`), the skate after, the contact bones'
+horizontal travel over the ease after each contact's end (output and input), the largest
+acceleration the cleanup adds there and the output's own largest there (the input's beside
+it), penetration, knee flips and the legs' speed excess.
 """
 
 from __future__ import annotations
@@ -178,6 +187,81 @@ def knees() -> None:
             )
 
 
+def _old_eased(s, point, path, run, start=0):
+    t = np.arange(start, start + len(s))
+    anchor = np.asarray(path[np.clip(t, run[0], run[1] - 1)], np.float64)
+    here = np.asarray(path[start : start + len(s)], np.float64)
+    return s[:, None] * (point - anchor) + (s * s * s)[:, None] * (anchor - here)
+
+
+def _ease_row(sk, motion, r, before, ref) -> str:
+    up, h = r.up_axis, r.height
+    after = np.asarray(jax.jit(jaxik.fk)(sk, r.motion.pose).positions, np.float64)
+    names = {sk.index(c.bone) for c in ref}
+    rise_out = 0.0
+    for c in ref:
+        b, (a, stop) = sk.index(c.bone), c.frames
+        if sk.parents[b] in names:
+            rise_out = max(rise_out, np.ptp(after[a:stop, sk.parents[b], up]) / h)
+    ease = max(3, int(round(0.15 * motion.fps)))
+    n = motion.num_frames
+    travel = np.zeros(2)
+    near = np.zeros((len(sk.names), n), bool)
+    for c in r.contacts:
+        b, stop = sk.index(c.bone), c.frames[1]
+        near[b, max(0, stop - ease) : stop + ease] = True
+        e = min(n, stop + ease)
+        for k, pos in enumerate((after, before)):
+            step = np.diff(np.delete(pos[stop - 1 : e, b], up, -1), axis=0)
+            travel[k] += np.linalg.norm(step, axis=-1).sum() / h
+    acc = {}
+    for k, pos in (("added", after - before), ("out", after), ("in", before)):
+        a2 = np.linalg.norm(np.diff(pos, 2, axis=0), axis=-1)  # (frames - 2, bones)
+        acc[k] = float(np.max(a2.T[near[:, 1:-1]], initial=0.0)) / h
+    f = r.legs
+    return (
+        f"rise {rise_out:.4f} h, skate after {r.skate_after / h:.5f} h, ease-out travel "
+        f"{travel[0]:.4f} (input {travel[1]:.4f}) h, jump added {acc['added']:.4f}, out "
+        f"{acc['out']:.4f} (input {acc['in']:.4f}) h/frame^2, penetration "
+        f"{r.penetration:.4f} h, flips {0 if f is None else f.flips}, excess "
+        f"{0.0 if f is None else f.excess:.3f}, miss {r.miss:.1e}, unreachable {r.unreachable}"
+    )
+
+
+def easeout() -> None:
+    for path in sorted(BVH.glob("*.bvh")):
+        sk, clip = jaxik.load_bvh(path)
+        rates = [clip] + ([clip.resample(30.0)] if clip.fps > 30.5 else [])
+        for motion in rates:
+            if motion.num_frames < 3:
+                continue
+            label = f"{path.name} @{motion.fps:g}"
+            before = np.asarray(jax.jit(jaxik.fk)(sk, motion.pose).positions, np.float64)
+            try:
+                with _swapped(_cleanup, "LIFT", np.inf):
+                    ref = cleanup_clip(sk, motion).contacts
+                rows = {}
+                for name, rule in (("1 - s^3", _old_eased), ("kept", _legs._eased)):
+                    with _swapped(_legs, "_eased", rule):
+                        rows[name] = cleanup_clip(sk, motion)
+            except ValueError as e:
+                print(f"{label}: skipped ({e})")
+                break
+            h, up = rows["kept"].height, rows["kept"].up_axis
+            names = {sk.index(c.bone) for c in ref}
+            rise_in = max(
+                (
+                    np.ptp(before[c.frames[0] : c.frames[1], sk.parents[b], up]) / h
+                    for c in ref
+                    if sk.parents[b := sk.index(c.bone)] in names
+                ),
+                default=0.0,
+            )
+            print(f"{label}: heel rise in the input {rise_in:.4f} h")
+            for name, r in rows.items():
+                print(f"  [{name}] {_ease_row(sk, motion, r, before, ref)}")
+
+
 def main() -> None:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
@@ -186,8 +270,8 @@ def main() -> None:
     if not BVH.exists():
         raise SystemExit(f"{BVH} is absent: this benchmark needs the shared clips")
     what = sys.argv[1] if len(sys.argv) > 1 else "toes"
-    if what in ("rise", "knees"):
-        return rise() if what == "rise" else knees()
+    if what in ("rise", "knees", "easeout"):
+        return {"rise": rise, "knees": knees, "easeout": easeout}[what]()
     own = _plants._toe_point
     for path in sorted(BVH.glob("*.bvh")):
         sk, motion = jaxik.load_bvh(path)

@@ -1,7 +1,8 @@
 """Limbs that stay natural: the swivel figures of reaches and of `batch cleanup`'s leg solve on
 every shared BVH clip (and the built-in walker), before and after, in the same run.
 
-Run: `python -m benchmarks.bench_swivel [--baseline REF] [--sizes 0.1,0.2,0.3]`.
+Run: `python -m benchmarks.bench_swivel [--baseline REF] [--sizes 0.1,0.2,0.3] [--rates
+clip,30] [--clips NAME,...]`.
 
 Each clip gets reaches of the right hand at its middle frame, in front, to the side, above
 and across the body, by each size times the standing height (brought within 95 % of the arm's
@@ -16,7 +17,10 @@ edited frames; this process computes every figure with the working tree's
 against twice the input's plus what the target asks (`excess`, at most 1 when natural), the
 elbow's out-and-back phases against the hand's along the same direction, and the frames bent
 through straight where the input is not (every limb); per cleaned clip the knees' flips and
-speed. Prints the tables and totals; writes `benchmarks/out/swivel.json`.
+speed. Every clip runs at its own frame rate and, where faster, resampled to 30 fps
+(`--rates`; `Motion.resample`): a coarse rate puts a fold and unfold of the elbow into a
+frame or two. Clips are labelled `name@fps`. Prints the tables and totals; writes
+`benchmarks/out/swivel.json`.
 """
 
 from __future__ import annotations
@@ -55,6 +59,27 @@ def load(name: str):
         c = jaxik.default_character(150, 30.0)
         return c.skeleton, c.motion
     return jaxik.load_bvh(BVH / name)
+
+
+def runs(names, rates) -> list[tuple[str, str, float | None]]:
+    """`(label, clip, fps)` per clip and rate: `"clip"` its own (fps None), a number that
+    rate where the clip is faster (a clip at it or slower is run at its own rate once)."""
+    out = []
+    for name in names:
+        _, m = load(name)
+        seen = set()
+        for rate in rates:
+            fps = None if rate == "clip" or float(rate) >= m.fps - 0.5 else float(rate)
+            label = f"{name}@{m.fps if fps is None else fps:g}"
+            if label not in seen:
+                seen.add(label)
+                out.append((label, name, fps))
+    return out
+
+
+def load_at(name: str, fps):
+    sk, m = load(name)
+    return sk, (m if fps is None else m.resample(fps))
 
 
 def reach_targets(skeleton, motion, frame: int, sizes) -> dict[str, np.ndarray]:
@@ -97,7 +122,7 @@ def reach_targets(skeleton, motion, frame: int, sizes) -> dict[str, np.ndarray]:
     return out
 
 
-def worker(out: Path, variant: str, sizes) -> None:
+def worker(out: Path, variant: str, sizes, cases) -> None:
     """One run: every case's edited frames (and each clip's cleanup) into `out` (.npz)."""
     import jaxik
     from jaxik import batch
@@ -106,8 +131,8 @@ def worker(out: Path, variant: str, sizes) -> None:
 
     saved: dict[str, np.ndarray] = {}
     info: dict[str, dict] = {}
-    for name in clips():
-        sk, m = load(name)
+    for label, name, fps in cases:
+        sk, m = load_at(name, fps)
         frame = m.num_frames // 2
         hand = guess_limbs(sk).right_arm[-1]
         pins = detect_contacts(sk, m)
@@ -129,7 +154,7 @@ def worker(out: Path, variant: str, sizes) -> None:
             seconds = time.perf_counter() - t
             lo = min(a for a, _ in r.report.windows)
             hi = max(b for _, b in r.report.windows)
-            key = f"{name}|{case}"
+            key = f"{label}|{case}"
             saved[key + "|rot"] = np.asarray(r.motion.pose.rotations)[lo:hi]
             saved[key + "|root"] = np.asarray(r.motion.pose.root_position)[lo:hi]
             info[key] = {
@@ -142,7 +167,7 @@ def worker(out: Path, variant: str, sizes) -> None:
         if name != "builtin" and variant != "after+hinges":
             t = time.perf_counter()
             c = batch.cleanup_clip(sk, m)
-            key = f"{name}|cleanup"
+            key = f"{label}|cleanup"
             saved[key + "|rot"] = np.asarray(c.motion.pose.rotations)
             saved[key + "|root"] = np.asarray(c.motion.pose.root_position)
             info[key] = {
@@ -165,14 +190,14 @@ def baseline_src(ref: str, into: Path) -> Path:
     return into / "src"
 
 
-def run(variant: str, src: Path, out: Path, sizes) -> None:
+def run(variant: str, src: Path, out: Path, sizes, extra) -> None:
     env = {**os.environ, "PYTHONPATH": str(src)}
     cmd = [sys.executable, "-m", "benchmarks.bench_swivel", "--worker", str(out)]
-    cmd += ["--variant", variant, "--sizes", ",".join(f"{s:g}" for s in sizes)]
+    cmd += ["--variant", variant, "--sizes", ",".join(f"{s:g}" for s in sizes), *extra]
     subprocess.run(cmd, cwd=ROOT, env=env, check=True)
 
 
-def figures(results: dict[str, tuple], sizes) -> dict:
+def figures(results: dict[str, tuple], sizes, cases) -> dict:
     """Every variant's figures, computed here with the working tree's `limb_figures`."""
     import jaxik
 
@@ -182,8 +207,8 @@ def figures(results: dict[str, tuple], sizes) -> dict:
     from jaxik.solvers import guess_limbs
 
     table: dict[str, dict] = {}
-    for name in clips():
-        sk, m = load(name)
+    for name, clip_name, fps in cases:
+        sk, m = load_at(clip_name, fps)
         lm = guess_limbs(sk)
         arm = tuple(lm.right_arm)
         legs = [leg for leg in (lm.left_leg, lm.right_leg) if leg]
@@ -290,12 +315,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--baseline", default="HEAD", help="git ref of the `before` package")
     ap.add_argument("--sizes", default="0.1,0.2,0.3", help="reach sizes, in standing heights")
+    ap.add_argument("--rates", default="clip,30", help="frame rates: clip (its own), numbers")
+    ap.add_argument("--clips", default="", help="comma-separated clip names (default: all)")
     ap.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--variant", default="after", help=argparse.SUPPRESS)
     args = ap.parse_args()
     sizes = [float(s) for s in args.sizes.split(",")]
+    names = [n for n in clips() if not args.clips or n in args.clips.split(",")]
+    cases = runs(names, args.rates.split(","))
+    extra = ["--rates", args.rates, "--clips", ",".join(names)]
     if args.worker is not None:
-        worker(args.worker, args.variant, sizes)
+        worker(args.worker, args.variant, sizes, cases)
         return
     variants = ("before", "after", "after+hinges")
     results = {}
@@ -306,10 +336,10 @@ def main() -> None:
         t0 = time.perf_counter()
         for v in variants:
             out = tmp / f"{v.replace('+', '_')}.npz"
-            run(v, src[v], out, sizes)
+            run(v, src[v], out, sizes, extra)
             results[v] = (dict(np.load(out)), json.loads(out.with_suffix(".json").read_text()))
         seconds = time.perf_counter() - t0
-        table = figures(results, sizes)
+        table = figures(results, sizes, cases)
     totals = report(table, variants)
     ref = subprocess.run(
         ["git", "rev-parse", "--short", args.baseline], cwd=ROOT, capture_output=True, text=True

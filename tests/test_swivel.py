@@ -8,11 +8,11 @@ limb's swivel continuous and its bend on its side, and the figures that say so.
 - The figures (`limb_figures`) fail where they should: a knee mirrored through straight, an
   upper arm swung about its own axis, an elbow path that goes out and back twice.
 - Reaches of the hand in front, to the side, above and across the body at 0.1-0.3 of the
-  height, the feet pinned on their contacts, on the built-in walker, the CMU walk and the
-  Rokoko dance: the reaching arm turns no faster than twice the input's fastest plus what the
-  target asks (its angular rate as seen from the shoulder, and the bend's), and no limb is
-  bent through straight where the input's is not; held at one pose (the clip's middle frame,
-  still), the elbow's path is one bump.
+  height, the feet pinned on their contacts, on the CMU walk and the Rokoko dance: the
+  reaching arm turns no faster than twice the input's fastest plus what the target asks (its
+  angular rate as seen from the shoulder, and the bend's), and no limb is bent through
+  straight where the input's is not; held at one pose (the clip's middle frame, still), the
+  elbow's path is one bump.
 - The leg solve (`batch cleanup`): a walk whose knees are straight at heel strike, with the
   root to be lowered there, bends them the way they bend.
 """
@@ -249,13 +249,55 @@ def test_the_figures_see_an_upper_arm_swung_about_its_own_axis(walker):
     assert fig.speed > 2.0 * fig.speed_bound
 
 
+def test_the_demand_counts_the_upper_bones_turn_as_a_limb_folds(walker):
+    """The hand drawn along its own shoulder-to-hand line until the elbow is folded to within
+    0.3 rad of its shortest reach, then for one frame to within 0.02 rad, and back: no
+    swivel, only the distance changes. Near folded the upper arm turns about `l2 / (l1 - l2)`
+    times as fast as the elbow (a fold and unfold in a frame, as at a coarse frame rate), so
+    the bend's change (from positions, in numpy) falls short of what the target demands;
+    the demand counts the upper arm's turn in the plane, and the motion is within its
+    bound."""
+    sk, m, before = walker
+    arm = guess_limbs(sk).right_arm
+    u, k, e = (sk.index(b) for b in arm)
+    p = before.positions
+    l1 = np.linalg.norm(p[0, k] - p[0, u])
+    l2 = np.linalg.norm(p[0, e] - p[0, k])
+    assert l1 > l2  # the walker's forearm is the shorter link
+    frames = np.arange(60, 101)
+    d = p[frames, e] - p[frames, u]
+    length = np.linalg.norm(d, axis=-1)
+    # the elbow's unfolding from folded, delta (0 folded, pi straight): L^2 = l1^2 + l2^2 -
+    # 2 l1 l2 cos(delta)
+    own = np.arccos(np.clip((l1 * l1 + l2 * l2 - length**2) / (2 * l1 * l2), -1.0, 1.0))
+    x = np.clip(np.where(frames <= 85, (frames - 60) / 25, (100 - frames) / 13), 0, 1)
+    w = x**3 * (10 - 15 * x + 6 * x * x)
+    delta = np.where(frames == 86, 0.02, (1 - w) * own + w * 0.3)
+    reach = np.sqrt(l1 * l1 + l2 * l2 - 2 * l1 * l2 * np.cos(delta))
+    targets = p[frames, u] + d / length[:, None] * reach[:, None]
+    solve = jax.jit(jax.vmap(lambda q, t: solve_limb(sk, q, arm, t)))
+    new, ok = solve(m.pose[60:101], jnp.asarray(targets))
+    assert np.all(np.asarray(ok))
+    rot = np.array(m.pose.rotations, np.float64)
+    rot[frames] = np.asarray(new.rotations)
+    after = np_transforms(sk, Pose(m.pose.root_position, rot, m.pose.translations))
+    np.testing.assert_allclose(after.positions[frames, e], targets, atol=1e-6 * l1)
+    fig = limb_figures(sk, before, after, (55, 106), [arm]).limbs[0]
+    assert fig.speed <= fig.speed_bound, fig
+
+    def bend(world):
+        a = world.positions[55:106, k] - world.positions[55:106, u]
+        b = world.positions[55:106, e] - world.positions[55:106, k]
+        return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+
+    bend_only = np.abs(np.diff(bend(after) - bend(before))).max()
+    assert fig.speed > 2.0 * fig.speed_input + bend_only + 0.2, (fig, bend_only)
+
+
 # -- reaches ----------------------------------------------------------------------------------
 
 
 def _clip(name: str):
-    if name == "builtin":
-        c = default_character(150, 30.0)
-        return c.skeleton, c.motion
     return load_bvh(shared_file("bvh", name))
 
 
@@ -330,9 +372,9 @@ def _reaches(sk, m, solver, frame):
     return out
 
 
-@pytest.fixture(
-    scope="module", params=["builtin", "cmu_cgspeed_walk_crlf.bvh", "rokoko_jesse_dance.bvh"]
-)
+# the shared clips (a walk, a dance with a folded rest pose); the built-in walker's arm is
+# tested above on constructed motions, and its reaches are the editing tests'
+@pytest.fixture(scope="module", params=["cmu_cgspeed_walk_crlf.bvh", "rokoko_jesse_dance.bvh"])
 def reaches(request):
     """Every reach on the moving clip and on its middle frame held still (one solver, one
     clip length: one set of compiled programs per clip)."""

@@ -10,13 +10,18 @@ time:
   (`detect_contacts`' runs of that bone, joined across gaps shorter than the ease) at its
   plant's point `P` (`plant_pins`). A run `[a, b)` has the weight `s(t)`: 1 on it, falling to 0
   over `ease` frames either side with the quintic smoothstep `x^3 (10 - 15 x + 6 x^2)`, so it is
-  nonzero only on frames `edit` would change (`a - ease < t < b - 1 + ease`). The bone's
-  target is `p + s (P - anchor) + s^3 (anchor - p)`, `p` its input path and `anchor` the
-  path at the run's nearer end (inside the run, `P` itself). Easing in, the bone keeps its own
-  approach, shifted by the small offset `P - anchor`, and is drawn onto its end position only
-  late (`s^3`), so a landing foot is not pulled towards the ground early. At the run's ends the
-  target's velocity is zero, matching the hold (C1). Weights of runs closer than two eases add,
-  normalised where they pass 1.
+  nonzero only on frames `edit` would change (`a - ease < t < b - 1 + ease`). `p` is the
+  bone's input path and `anchor` the path at the run's nearer end (inside the run, the
+  target is `P` itself). Easing in, the target is `p + s (P - anchor) + s^3 (anchor - p)`: the
+  bone keeps its own approach, shifted by the small offset `P - anchor`, and is drawn onto its
+  end position only late (`s^3`), so a landing foot is not pulled towards the ground early,
+  and it arrives with zero velocity, matching the hold. Easing out, the target is `p + s (P -
+  anchor)`: the bone's own motion from where it was held, `p - anchor`, kept whole, carried
+  by a correction that fades to zero. A contact ends where its bone starts to rise, so that
+  motion is the heel's rise about a held toe, or a toe's push-off; scaled down near the
+  run's end (as a factor `1 - s^3` would), the rise would be flattened over the whole ease.
+  The target leaves the hold at the input's own speed there, which the input's foot has too.
+  Weights of runs closer than two eases add, normalised where they pass 1.
 - **Foot and toe together.** A bone not held follows the other rigidly: the foot turns about a
   held toe as the heel lifts, the toe rides on a held foot. Where both are held the foot turns
   (smallest arc) so its toe points at the toe's target, and the ankle's target moves onto the
@@ -26,6 +31,11 @@ time:
   thigh plus shin) lowers the root: the least lowering each frame needs, made a smooth curve
   that is at least the need (`root_drop`) and faded with the weights, so it is zero wherever
   no weight acts. A leg not held at such a frame is solved back onto its input foot position.
+  A knee the input bends a little past straight passes back through straight as it is asked
+  to bend further (`two_bone`), falling short of targets that ask for between once and 1.5
+  times its input bend; where the smoothed lowering puts a fully weighted row there, the
+  root is lowered on (the lowering recomputed, at most `BAND_PASSES` times) until that knee
+  bends the hinge's way by 1.5 times its input bend, where it meets the target again.
 - **The solve.** The rest of the body is the input's, so each leg's frame is independent: one
   vmapped closed form over every (frame, leg) row of the frames with a nonzero weight, in
   fixed chunks, so it compiles once per process whatever the rig. The knee's hinge is the
@@ -64,9 +74,23 @@ __all__ = [
     "plant_weights",
     "root_drop",
     "smoothstep",
+    "window_margin",
 ]
 
 CHUNK = 2048  # (frame, leg) rows per call: one compiled shape for every clip and rig
+# a knee passing back through straight may fall short of its target by this fraction of the
+# leg's length (thigh plus shin) before the root is lowered further for it: a tenth of a
+# millimetre on a metre's leg; on a leg half the standing height, a tenth of `batch
+# cleanup`'s tolerance
+BAND_SHORT = 1e-4
+BAND_PASSES = 4  # lowerings for such knees, each after the smoothing of the one before
+
+
+def window_margin(ease: int) -> int:
+    """Frames either side of a window of a clip that `hold_plants` reads for the window's
+    frames to be the whole clip's: two eases, and the spread of `root_drop` again for its
+    first lowering and each further one for a knee bent past straight (`BAND_PASSES`)."""
+    return 2 * ease + (BAND_PASSES + 1) * 4 * max(1, (ease - 1) // 4)
 
 
 def smoothstep(x: np.ndarray) -> np.ndarray:
@@ -176,13 +200,16 @@ class BoneColumns:
 
 def _eased(s: np.ndarray, point: np.ndarray, path: np.ndarray, run, start: int = 0) -> np.ndarray:
     """The displacement `(frames, 3)` at frames `start .. start + len(s)` taking `path` (the
-    whole clip's) onto `point` over `run` with weight `s`: `s (point - anchor) + s^3 (anchor -
-    path)`, `anchor` the path's own position at the run's nearer end (its own position inside
-    the run, where this is `point - path`)."""
+    whole clip's) onto `point` over `run` with weight `s`: `s (point - anchor)`, `anchor` the
+    path's own position at the run's nearer end (its own position inside the run, where this
+    is `point - path`), plus `s^3 (anchor - path)` before the run only (a landing bone drawn
+    onto its anchor late, arriving still); after the run the bone's own motion from its
+    anchor is kept whole (the module's docstring)."""
     t = np.arange(start, start + len(s))
     anchor = np.asarray(path[np.clip(t, run[0], run[1] - 1)], np.float64)
     here = np.asarray(path[start : start + len(s)], np.float64)
-    return s[:, None] * (point - anchor) + (s * s * s)[:, None] * (anchor - here)
+    land = np.where(t < run[0], s * s * s, 0.0)
+    return s[:, None] * (point - anchor) + land[:, None] * (anchor - here)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -400,6 +427,35 @@ def _steady(hinge: np.ndarray, a: np.ndarray, frames: np.ndarray, span: int) -> 
     return state
 
 
+def _band_reach(a, b_rot, fallback, agreement, to_target, drop, up) -> np.ndarray:
+    """Per row, NaN, or the distance from the hip that bends its knee the hinge's way by 1.5
+    times the input's bend past straight where the solve (`two_bone`, which such a knee
+    passes back through straight, continuously) falls short of the target `to_target` (from
+    the input's hip) with the hip lowered by `drop`, by more than `BAND_SHORT` of the leg:
+    rows whose input knee is bent the other way from the hinge (`_solve_hinges`) by less
+    than the guard `trust` gives, asked to bend to between once and 1.5 times that."""
+    from ..solvers._limb import SIDE_GUARD
+
+    hinge = _solve_hinges(a, b_rot, fallback, agreement)
+    guard = SIDE_GUARD + (np.radians(60.0) - SIDE_GUARD) * np.asarray(agreement) ** 8
+    a_h, b_h = np.sum(a * hinge, axis=-1), np.sum(b_rot * hinge, axis=-1)
+    a_p, b_p = a - a_h[:, None] * hinge, b_rot - b_h[:, None] * hinge
+    rr = 2.0 * np.linalg.norm(a_p, axis=-1) * np.linalg.norm(b_p, axis=-1)
+    base = np.sum(a * a, axis=-1) + np.sum(b_rot * b_rot, axis=-1) + 2.0 * a_h * b_h
+    beta0 = np.arctan2(np.sum(hinge * np.cross(a_p, b_p), axis=-1), np.sum(a_p * b_p, axis=-1))
+    back = (beta0 < 0) & (beta0 > -guard) & (rr > 0)
+    d = np.linalg.norm(to_target + drop[:, None] * up, axis=-1)
+    cos = (d * d - base) / np.where(rr > 0, rr, 1.0)
+    beta = np.arccos(np.clip(cos, -1.0, 1.0))
+    back0 = np.where(back, -beta0, 1.0)
+    m = np.clip(4.0 * (beta - back0) / back0 - 1.0, -1.0, 1.0)
+    reached = np.sqrt(np.maximum(base + rr * np.cos(m * beta), 0.0))
+    longest = np.linalg.norm(a, axis=-1) + np.linalg.norm(b_rot, axis=-1)
+    short = back & (np.abs(cos) <= 1.0) & (reached - d > BAND_SHORT * longest)
+    bent = np.sqrt(np.maximum(base + rr * np.cos(1.5 * back0), 0.0))
+    return np.where(short, bent, np.nan)
+
+
 def _drop_needed(hip, target, reach, up) -> np.ndarray:
     """Per frame, the least lowering `d >= 0` of the hip along `up` that brings `target`
     within `reach` (lowering as far as helps when no lowering is enough)."""
@@ -443,7 +499,9 @@ def hold_plants(
     clip of `frames` frames; then `paths` gives the contact bones' positions over the whole
     clip and `stats` the legs' `leg_stats` over it. A frame's result depends on the frames
     within `ease` of it, so the frames of a window farther than that from its ends (or at the
-    clip's ends) are what the whole clip gives, bit for bit.
+    clip's ends) are what the whole clip gives, bit for bit; each further lowering for a knee
+    bent past straight (the module's docstring) reaches as far again as `root_drop` spreads
+    (`window_margin` frames either side cover them all).
 
     **Reach.** A leg reaches `|a| + |b|` (thigh and shin lengths) straight. A target is
     treated as reachable within `c (|a| + |b|)`, `c` the straightest the input's leg ever is
@@ -530,26 +588,10 @@ def hold_plants(
         support |= total > 0
     if not support.any():
         return np.array(root, np.float64), out, support, np.zeros(n, np.int64)
-    need = np.zeros(n)
-    for (upper, lower, foot, target, _, _), st in zip(plan, stats, strict=True):
-        hip = positions[:, upper].astype(np.float64)
-        longest = np.linalg.norm(link(lower), axis=-1) + np.linalg.norm(link(foot), axis=-1)
-        own = np.linalg.norm(hip - positions[:, foot], axis=-1)
-        reach = np.maximum(st.straightest * longest, own)
-        need = np.maximum(need, np.where(support, _drop_needed(hip, target, reach, u), 0.0))
-    # smooth and at least the need inside the plants, then faded with the plants' own
-    # weights, so it is zero wherever no weight acts (frames there stay the input's); in the
-    # ease frames, where targets near the input's own path, a leg may fall short of its target
-    weight = np.minimum(1.0, sum(total for *_, total in plan))
-    drop = root_drop(need, ease) * weight
-    changed = support
-    new_root = np.array(root, np.float64) - drop[:, None] * u
-    f = np.flatnonzero(changed)
-    args = [[] for _ in range(10)]
+    f = np.flatnonzero(support)
     rest = rest_hinges(skeleton)
-    for (upper, lower, foot, target, goal, _), st, rest_h in zip(plan, stats, rest, strict=True):
-        par = parents[upper]
-        parent_rot = world_rot[f, par] if par >= 0 else np.tile(nq.IDENTITY, (len(f), 1))
+    hinges = []  # per leg: the fallback and agreement of its rows f, and its shin there
+    for (_, lower, foot, *_), st, rest_h in zip(plan, stats, rest, strict=True):
         a, b = link(lower), link(foot)
         mean = st.hinge()  # the clip's own; the rest pose's for a leg that never bends
         fallback = np.broadcast_to(mean if np.any(mean) else rest_h, (len(f), 3))
@@ -564,6 +606,49 @@ def hold_plants(
         if moved.any():
             fallback = np.where(moved[:, None], steady, fallback)
             agreement = np.where(moved, 1.0, agreement)
+        hinges.append((fallback, agreement, b_rot))
+    need = np.zeros(n)
+    for (upper, lower, foot, target, _, _), st in zip(plan, stats, strict=True):
+        hip = positions[:, upper].astype(np.float64)
+        longest = np.linalg.norm(link(lower), axis=-1) + np.linalg.norm(link(foot), axis=-1)
+        own = np.linalg.norm(hip - positions[:, foot], axis=-1)
+        reach = np.maximum(st.straightest * longest, own)
+        need = np.maximum(need, np.where(support, _drop_needed(hip, target, reach, u), 0.0))
+    # smooth and at least the need inside the plants, then faded with the plants' own
+    # weights, so it is zero wherever no weight acts (frames there stay the input's); in the
+    # ease frames, where targets near the input's own path, a leg may fall short of its target
+    weight = np.minimum(1.0, sum(total for *_, total in plan))
+    drop = root_drop(need, ease) * weight
+    # a knee the input bends a little past straight falls short where it is asked to bend
+    # to between once and 1.5 times that (it passes back through straight there): lowered
+    # by the smoothing into that band, such a row is lowered on until its knee bends the
+    # hinge's way by 1.5 times, once, where the whole lowering applies
+    full = weight[f] >= 1.0
+    for _ in range(BAND_PASSES):
+        extra = np.zeros(n)
+        for (upper, lower, _, target, *_), (fallback, agreement, b_rot) in zip(
+            plan, hinges, strict=True
+        ):
+            hip = positions[f, upper].astype(np.float64)
+            to = target[f] - hip
+            band = _band_reach(link(lower)[f], b_rot, fallback, agreement, to, drop[f], u)
+            rows = full & np.isfinite(band)
+            if rows.any():
+                g = f[rows]
+                extra[g] = np.maximum(extra[g], _drop_needed(hip[rows], target[g], band[rows], u))
+        if not np.any(extra > need):
+            break
+        need = np.maximum(need, extra)
+        drop = root_drop(need, ease) * weight
+    changed = support
+    new_root = np.array(root, np.float64) - drop[:, None] * u
+    args = [[] for _ in range(10)]
+    for (upper, lower, foot, target, goal, _), (fallback, agreement, _) in zip(
+        plan, hinges, strict=True
+    ):
+        par = parents[upper]
+        parent_rot = world_rot[f, par] if par >= 0 else np.tile(nq.IDENTITY, (len(f), 1))
+        a, b = link(lower), link(foot)
         hip = positions[f, upper] - drop[f, None] * u
         parts = (
             parent_rot,

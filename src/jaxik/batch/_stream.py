@@ -31,7 +31,15 @@ from ._cleanup import (
 )
 from ._engine import compilations
 from ._fk import UP_FRAMES, ChunkedFK, as_float32
-from ._legs import BoneColumns, Holds, hold_plants, leg_chains, leg_stats, leg_stream
+from ._legs import (
+    BoneColumns,
+    Holds,
+    hold_plants,
+    leg_chains,
+    leg_stats,
+    leg_stream,
+    window_margin,
+)
 
 __all__ = ["cleanup_stream"]
 
@@ -157,7 +165,7 @@ def cleanup_stream(
         r = edited(sk, None, after_pos, contacts, pins, before, up, edits)
         r = sunk(r, sk, positions, after_pos, contacts, up)
         return dataclasses.replace(r, legs=figures.figures())
-    margin = 2 * e
+    margin = window_margin(e)
     holds = Holds(sk, pins, contacts, n, e) if legs_method else None
     unreachable = 0
     before_compiles = compilations()

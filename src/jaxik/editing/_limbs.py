@@ -8,9 +8,14 @@ For each limb `(upper, lower, end)` (shoulder, elbow, wrist; hip, knee, ankle):
   input (`speed_input`). An edit that moves a limb has to turn it as fast as its target
   demands (`demand`): the angular rate, per frame, of the rotation that takes the input's
   upper-joint-to-end direction onto the edited one (in the upper bone's parent frame: the end
-  as seen from the shoulder or hip), plus the rate of change of the bend's change. A swivel
-  that swings (the plane of the limb turning about its own axis, which no target asks for)
-  shows as `speed` far above `2 speed_input + demand`.
+  as seen from the shoulder or hip), plus the rate of change of the bend's change or of the
+  change of the upper bone's angle from that direction, whichever is faster. Both follow from
+  the end's distance: the upper bone turns in the limb's plane by that angle's change (what
+  `two_bone` turns it by), slower than the bend near straight but faster near folded (a
+  forearm `l2` shorter than the upper arm `l1`, folded, turns the upper arm about `l2 / (l1 -
+  l2)` times as fast as the elbow unfolds), and at a coarse frame rate a fold and unfold fall
+  in a frame or two. A swivel that swings (the plane of the limb turning about its own axis,
+  which no target asks for) shows as `speed` far above `2 speed_input + demand`.
 - **Phases.** The middle joint's displacement from its input path, `d(t)`, is one bump under
   a reach: projected on its own direction of largest displacement it rises, then falls, once.
   `phases` counts the out-and-back phases of that projection (runs of frames beyond a quarter
@@ -175,33 +180,43 @@ def _speed(q: np.ndarray) -> np.ndarray:
     return _angle(nq.multiply(nq.conjugate(q[:-1]), q[1:]))
 
 
+def _between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The angle between vectors `u` and `v` (rows), in [0, pi]."""
+    return np.arctan2(np.linalg.norm(np.cross(u, v), axis=-1), np.sum(u * v, axis=-1))
+
+
 def _series(parent, rot_u, rot_m, pos_u, pos_m, pos_e, hinge):
     """Per frame of one limb of one motion, what its figures read: the upper and middle
     bones' local rotations, the end as seen from the upper joint (in the upper bone's
-    parent's frame, `parent` its world rotation) and the bend signed about `hinge`."""
+    parent's frame, `parent` its world rotation), the bend signed about `hinge` and the upper
+    bone's angle from the upper-joint-to-end direction."""
     up = nq.multiply(nq.conjugate(parent), rot_u)
     mid = nq.multiply(nq.conjugate(rot_u), rot_m)
     aim = nq.rotate(nq.conjugate(parent), _unit(pos_e - pos_u))
-    return up, mid, aim, _bend(rot_u, pos_m - pos_u, pos_e - pos_m, hinge)
+    bend = _bend(rot_u, pos_m - pos_u, pos_e - pos_m, hinge)
+    return up, mid, aim, bend, _between(pos_m - pos_u, pos_e - pos_u)
 
 
 def _pairs(before, after):
     """`(up, mid)` of the input and the edit, the turn taking the input's end direction onto
-    the edit's, and the change in how far the limb bends (the distance to the end decides
-    that, not which way), per frame, from two `_series`."""
-    (ub, mb, aim_b, bend_b), (ua, ma, aim_a, bend_a) = before, after
-    return ub, mb, ua, ma, nq.arc(aim_b, aim_a), np.abs(bend_a) - np.abs(bend_b)
+    the edit's, the change in how far the limb bends (the distance to the end decides that,
+    not which way) and the change in the upper bone's angle from the end direction, per
+    frame, from two `_series`."""
+    (ub, mb, aim_b, bend_b, off_b), (ua, ma, aim_a, bend_a, off_a) = before, after
+    change = np.abs(bend_a) - np.abs(bend_b)
+    return ub, mb, ua, ma, nq.arc(aim_b, aim_a), change, off_a - off_b
 
 
-def _rates(ub, mb, ua, ma, turn, change) -> tuple[float, float, float]:
+def _rates(ub, mb, ua, ma, turn, change, off) -> tuple[float, float, float]:
     """The limb's fastest turn of the edit and of the input, and what its target demands,
     over consecutive frames of `_pairs` (0 with fewer than two)."""
     if len(turn) < 2:
         return 0.0, 0.0, 0.0
+    in_plane = np.maximum(np.abs(np.diff(change)), np.abs(np.diff(off)))
     return (
         max(float(_speed(ua).max()), float(_speed(ma).max())),
         max(float(_speed(ub).max()), float(_speed(mb).max())),
-        float(np.max(_speed(turn) + np.abs(np.diff(change)))),
+        float(np.max(_speed(turn) + in_plane)),
     )
 
 
