@@ -114,19 +114,45 @@ class Pin:
     it blends in and out over `ease` frames like a `Reach`. Pins of neighbouring bones (ankle
     and toe) stay consistent with the default; fixed points must be chosen consistently by
     the caller, or they may be unreachable together.
+
+    A `position` of one point per frame, `(stop - start, 3)`, is a *path*: the bone is held
+    on it frame by frame, with its world `rotation` per frame `(stop - start, 4)` (wxyz) when
+    given, and nothing is blended (no `ease`): a frame next to the range is not pulled
+    towards the path, and a reach of the bone cannot ease into the range. Unlike a pin of the
+    input's own path, a given path does not also hold the limb end above a toe: pin that too.
+    A path is numbers, not a value being differentiated.
     """
 
     bone: str | int
     frames: tuple[int, int]
-    position: tuple[float, float, float] | None = None
+    position: tuple[float, float, float] | tuple[tuple[float, ...], ...] | None = None
     ease: float | None = None
+    rotation: tuple[tuple[float, ...], ...] | None = None
 
     def __post_init__(self):
         what = f"Pin({self.bone!r})"
         object.__setattr__(self, "frames", _frame_range(self.frames, what))
         object.__setattr__(self, "ease", ease_frames(self.ease, what))
-        if self.position is not None:
+        a, b = self.frames
+        if self.position is not None and np.ndim(self.position) == 2:
+            if self.ease is not None:
+                raise ValueError(f"{what}: a path is held frame by frame, with no ease")
+            object.__setattr__(self, "position", _path(self.position, b - a, 3, what))
+            if self.rotation is not None:
+                r = np.asarray(_path(self.rotation, b - a, 4, what + ".rotation"))
+                norm = np.linalg.norm(r, axis=-1, keepdims=True)
+                if norm.min() < 1e-8:
+                    raise ValueError(f"{what}.rotation has a zero quaternion")
+                object.__setattr__(self, "rotation", _path(r / norm, b - a, 4, what))
+        elif self.rotation is not None:
+            raise ValueError(f"{what}: a rotation is held only with a path of positions")
+        elif self.position is not None:
             object.__setattr__(self, "position", _vec(self.position, 3, f"{what}.position"))
+
+    @property
+    def path(self) -> bool:
+        """Whether the pin holds a path of its own (one point per frame)."""
+        return self.position is not None and np.ndim(self.position) == 2
 
     @property
     def name(self) -> str:
@@ -161,6 +187,18 @@ def _vec(x, n: int, what: str):
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{what} has a non-finite value: {a.tolist()}")
     return tuple(float(v) for v in a)
+
+
+def _path(x, frames: int, n: int, what: str) -> tuple:
+    """`(frames, n)` finite numbers as a tuple of tuples of floats (hashable, as a pin is)."""
+    if isinstance(x, jax.core.Tracer):
+        raise ValueError(f"{what}: a path is numbers, not a value being differentiated")
+    a = np.asarray(x, dtype=np.float64)
+    if a.shape != (frames, n):
+        raise ValueError(f"{what} needs {frames} rows of {n} numbers, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} has a non-finite value")
+    return tuple(tuple(float(v) for v in row) for row in a)
 
 
 def host_value(x) -> np.ndarray | None:

@@ -48,7 +48,8 @@ class Plan:
     support: np.ndarray  # (n,) bool: frames the edit may change
     hold: np.ndarray  # (F, P) bool: samples that are constraints (not ease)
     valid: np.ndarray  # (F,) bool: False on the rows that only pad F to its bucket
-    items: list  # (constraint, bone index, (a, b), ease or None for a pass-through pin)
+    items: list  # (constraint, bone index, (a, b), ease: None for a pin of the input's path,
+    # 0 for a pin of a path of its own)
     # `items` are the caller's constraints; the arrays also hold the limb ends they imply
     min_ease: float
 
@@ -132,7 +133,9 @@ def plan_edit(
             if a < 0 or b > n:
                 raise ValueError(f"{c.name}: frames {a}:{b} are outside the motion's 0:{n}")
             e = None
-            if c.position is not None:
+            if c.path:  # held frame by frame: no blend, a target of its own at every frame
+                e = 0.0
+            elif c.position is not None:
                 e = max(default_ease if c.ease is None else c.ease, _MIN_EASE)
                 e = _fit_ease(c, a, b, n, e) if keep_ends else e
             items.append((c, skeleton.index(c.bone), (a, b), e))
@@ -204,16 +207,25 @@ def plan_edit(
         on = s > strength[:, k]
         strength[on, k] = s[on]
         rotation = getattr(c, "rotation", None)
-        values.append((c.position, rotation))
-        target = _value(c.position, c)
+        path = e == 0.0  # one value per frame of the pin's own: nothing to blend, no tracer
+        if path:
+            row = frames[on] - a
+            target = np.asarray(c.position, np.float64)[row]
+        else:
+            values.append((c.position, rotation))
+            target = _value(c.position, c)
+            owner[on, k], coef[on, k] = len(values) - 1, s[on]
         positions[on, k] = (1 - s[on, None]) * world_pos[frames[on], b] + s[on, None] * target
-        owner[on, k], coef[on, k] = len(values) - 1, s[on]
         pw[on, k] = 1.0
         hold[on, k] = s[on] >= 1.0
         if b in rot_bones:
             r = rot_bones.index(b)
             if rotation is None:
                 rw[on, r] = 0.0  # this target leaves the bone's orientation free
+                rot_owner[on, r] = -1
+            elif path:
+                rotations[on, r] = np.asarray(rotation, np.float64)[row]
+                rw[on, r] = 1.0
                 rot_owner[on, r] = -1
             else:
                 value = _value(rotation, c)

@@ -58,6 +58,7 @@ TOL = 1e-3  # of the height: the edit's default tolerance
 MIN_EASE = 3.0  # frames: the edit's narrowest ease
 SHORT = 5.0  # a target further than this many tolerances from its bone is out of reach
 BISECTIONS = 7  # how finely "as far as it goes" is found (1/128 of the way)
+REFINE = 3  # solves from the last one at most, while they still halve what is left
 
 
 def target_ease(t: Target, fps: float, num_frames: int) -> float:
@@ -239,30 +240,50 @@ def solve_at(doc: Document, frame: int, pose0: Pose) -> FrameSolve | None:
     key = ("problem", tuple(pos_bones), tuple(rot_bones), tuple(locked), id(sk_r))
     template = _cached(doc, key, lambda: _template(sk_r, rf, pos_bones, rot_bones, locked))
 
-    def once(aims: dict[str, np.ndarray]):
-        def problem(root_goal, root_weight):
-            values = []
-            for bone in pos_bones:
-                on = bone in aims or bone in held
-                values += [aims.get(bone, pos0[sk.index(bone)]), 1.0 if on else 0.0]
-            for bone in rot_bones:
-                w = 1.0 if bone in held and bone not in aims else 0.0
-                values += [rot0[sk.index(bone)], w]
-            values += [root_goal, root_weight]
-            # the template's arrays replaced: no checks, no device copies per update
-            leaves = _leaves(template)
-            new = [
-                np.asarray(v, x.dtype).reshape(x.shape) for v, x in zip(values, leaves, strict=True)
-            ]
-            return eqx.tree_at(_leaves, template, new)
+    def problem(aims: dict[str, np.ndarray], root_goal, root_weight):
+        values = []
+        for bone in pos_bones:
+            on = bone in aims or bone in held
+            values += [aims.get(bone, pos0[sk.index(bone)]), 1.0 if on else 0.0]
+        for bone in rot_bones:
+            w = 1.0 if bone in held and bone not in aims else 0.0
+            values += [rot0[sk.index(bone)], w]
+        values += [root_goal, root_weight]
+        # the template's arrays replaced: no checks, no device copies per update
+        leaves = _leaves(template)
+        new = [np.asarray(v, x.dtype).reshape(x.shape) for v, x in zip(values, leaves, strict=True)]
+        return eqx.tree_at(_leaves, template, new)
 
-        sol = _solve(problem(root0, ROOT_WEIGHT), start, solver)
+    def solved(aims: dict[str, np.ndarray], pose: Pose) -> Pose:
+        """One solve from `pose`, the joints' pull and the root-stay pull towards it (as each
+        of the edit's levels pulls towards the current pose), the root no further than the
+        cap from where it started."""
+        here = np.asarray(pose.root_position, np.float64)
+        sol = _solve(problem(aims, here, ROOT_WEIGHT), pose, solver)
         root = np.asarray(sol.pose.root_position, np.float64)
         shift = float(np.linalg.norm(root - root0))
         if shift > cap:  # the root no further than the edit lets it go
             capped = root0 + (root - root0) * (cap / shift)
-            sol = _solve(problem(capped, 1e3), start, solver)
+            sol = _solve(problem(aims, capped, 1e3), pose, solver)
         return sol.pose
+
+    def once(aims: dict[str, np.ndarray]) -> Pose:
+        """The solve towards `aims`; where it comes close (within the out-of-reach bound)
+        but a held bone or an aim is still off by more than the tolerance, solved again from
+        its own result while that at least halves what is left. The pull towards the start
+        leaves a joint-space solver (LM) short of every target by a fraction of the way (a
+        locked head millimetres off its place, which Apply would then pin there); each solve
+        from the last divides what is left by that fraction, as the edit's levels, each
+        pulled towards the current pose, do. A solve that is not close is out of reach: the
+        search for how far the body goes takes it as it is."""
+        pose, worst = solved(aims, start), SHORT * tol / 0.5
+        for _ in range(REFINE):
+            _, reach, hold = errors(pose, aims)
+            now = max(hold, *reach.values())
+            if now <= tol or now > 0.5 * worst:
+                break
+            pose, worst = solved(aims, pose), now
+        return pose
 
     def errors(pose_r, aims):
         world = np.asarray(draw(sk_r, (), pose_r)[0], np.float64)
@@ -399,6 +420,17 @@ def bump_layers(doc: Document, below: Motion, poses: dict[int, Pose], timing: di
     return levels
 
 
+def _with_limb_ends(doc: Document, bones: list[str]) -> list[str]:
+    """`bones` and the limb end above each one below it (a toe's foot): the whole-body solve
+    places a toe only through its foot, so a toe's path held holds the foot's too."""
+    sk, out = doc.skeleton, set(bones)
+    for name in bones:
+        p = sk.parents[sk.index(name)]
+        if name not in doc.limb_ends and p >= 0 and sk.names[p] in doc.limb_ends:
+            out.add(sk.names[p])
+    return sorted(out)
+
+
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """`(start, stop)` of each run of True."""
     edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
@@ -428,8 +460,8 @@ def apply_targets(doc: Document, progress=None):
     timing = {}
     for f in frames:
         here = [t for t in doc.targets if t.frame == f]
-        # the bump ends 3 frames inside the ease: the holds that correct it there (each a
-        # reach with the narrowest ease) then stay inside the targets' own eases
+        # the bump ends 3 frames inside the ease: every frame it moves is one the edit may
+        # change, with frames to spare where the edit's corrections of it return to zero
         ease = max(target_ease(t, fps, n) for t in here) - MIN_EASE
         timing[f] = (max(t.window for t in here), ease)
     poses = {f: previews[f].pose for f in frames}
@@ -444,30 +476,32 @@ def apply_targets(doc: Document, progress=None):
     world = jax.jit(fk)(sk, before.pose)
     pos = np.asarray(world.positions, np.float64)
     rot = np.asarray(world.rotations, np.float64)
-    tol = TOL * doc.up.height
     cons: list = []
     for t in doc.targets:
         a, b = _held_range(t, n)
-        gap = previews[t.frame].gaps.get(t.bone, 0.0)
-        aim = t.position if gap <= SHORT * tol else previews[t.frame].achieved[t.bone]
+        # where the preview put the bone (the target, or as far as it goes): every bone is
+        # pinned there at the target frame, so an aim even a little off it is a conflict
+        aim = previews[t.frame].achieved[t.bone]
         ease = None if t.ease is None else t.ease * fps
         cons.append(Reach(t.bone, (a, b), tuple(aim), ease=ease))
     for f in frames:  # every bone at a target frame as previewed
         cons += [Pin(sk.names[b], (f, f + 1)) for b in rf.bones]
     # the world locks and the contacts on the input's world path: where the bump moved the
-    # motion, a reach of the bone's input position and rotation at each frame; elsewhere a
+    # motion, a pin of that path (positions and rotations) given frame by frame, which blends
+    # into no other frame (a reach per frame would ease into its neighbours: a target frame's
+    # pose, the frames past the bump, pulled towards the next frame's position); elsewhere a
     # pin of the path, which the bump left as it was
     moved = _moved_frames(before, bumped)
+    held: dict[str, np.ndarray] = {}
     for g in moved:
-        if g in frames:
+        if g in frames:  # every bone pinned there, at the preview (which holds these)
             continue
-        for bone in held_bones(doc, g):
-            i = sk.index(bone)
-            if min(g, n - 1 - g) < MIN_EASE:
-                cons.append(Pin(bone, (g, g + 1)))
-            else:
-                q = tuple(rot[g, i])
-                cons.append(Reach(bone, g, tuple(pos[g, i]), rotation=q, ease=MIN_EASE))
+        for bone in _with_limb_ends(doc, held_bones(doc, g)):
+            held.setdefault(bone, np.zeros(n, bool))[g] = True
+    for bone, mask in sorted(held.items()):
+        i = sk.index(bone)
+        for a, b in _runs(mask):
+            cons.append(Pin(bone, (a, b), pos[a:b, i], rotation=rot[a:b, i]))
     paths = [Pin(bone, (0, n)) for bone in sorted(doc.locks)]
     if doc.keep_contacts:
         reaches = [t.reach(n, fps) for t in doc.targets]
