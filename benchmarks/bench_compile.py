@@ -6,9 +6,11 @@ Each entry point runs in its own subprocess three times: with the cache off
 (`JAXIK_COMPILATION_CACHE=off`, the baseline: what every process paid before jaxik kept
 programs), then with an empty cache folder (cold: compiles and writes) and again with the
 same folder (warm). Each run reports its wall time from just before the entry point's first
-call (imports and file reading excluded; they are the same in all three) and the XLA
-compilations it did (`jaxik.batch.compilations`: programs loaded from the cache do not
-count).
+call (imports and file reading excluded; they are the same in all three), the user-CPU
+seconds over the same span (on a shared machine the steadier figure), the XLA compilations it
+did (`jaxik.batch.compilations`: programs loaded from the cache do not count) and the programs
+JAX traced (a program loaded from JAX's cache is traced and lowered first; the edit's own
+programs, which jaxik keeps as executables, are not).
 
 Entry points: `fk` (jitted FK of the clip), `lm` (one `jaxik.solve` with Levenberg-Marquardt:
 a hand reach with the root held), `wholebody` (the same with `WholeBody`), `edit`
@@ -36,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CMU = ROOT.parent / "shared" / "data" / "bvh" / "cmu_01_01.bvh"
 
 _SETUP = """
-import json, sys, time, tempfile
+import json, resource, sys, time, tempfile
 import numpy as np
 import jax
 import jaxik
@@ -54,7 +56,13 @@ n = motion.num_frames
 world = np.asarray(jaxik.fk_serial(skeleton, motion.frame(n // 2)).positions)
 hand = skeleton.index("RightHand")
 lift = 0.1 * skeleton.height() * np.eye(3)[skeleton.up_axis()]
+traced = []
+jax.monitoring.register_scalar_listener(
+    lambda event, value, **kw: traced.append(kw.get("fun_name"))
+    if event == "/jax/core/compile/jaxpr_trace_duration" else None
+)
 c0 = compilations()
+u0 = resource.getrusage(resource.RUSAGE_SELF).ru_utime
 t0 = time.perf_counter()
 """
 
@@ -105,7 +113,10 @@ doc.apply()
 
 _REPORT = """
 seconds = time.perf_counter() - t0
-print(json.dumps({"seconds": seconds, "compiled": compilations() - c0}))
+user = resource.getrusage(resource.RUSAGE_SELF).ru_utime - u0
+print(json.dumps(
+    {"seconds": seconds, "user": user, "compiled": compilations() - c0, "traced": len(traced)}
+))
 """
 
 
@@ -149,7 +160,8 @@ def main() -> None:
         f"jax {jax.__version__}, {os.cpu_count()} CPUs, {platform.machine()}, commit {commit}"
         + (" with uncommitted changes" if dirty.stdout.strip() else "")
     )
-    print(f"{'entry point':<12} {'cache off (baseline)':>22} {'cold cache':>18} {'warm cache':>18}")
+    print(f"load {os.getloadavg()[0]:.2f}; each cell: wall s, user-CPU s, compilations, traces")
+    print(f"{'entry point':<12} {'cache off (baseline)':>30} {'cold cache':>30} {'warm cache':>30}")
     results = {}
     for name in names:
         with tempfile.TemporaryDirectory(prefix="jaxik-bench-cache-") as home:
@@ -159,8 +171,11 @@ def main() -> None:
                 "warm": _run(name, args.frames, Path(home)),
             }
         results[name] = row
-        cells = [f"{row[k]['seconds']:7.2f} s {row[k]['compiled']:4d} comp" for k in row]
-        print(f"{name:<12} {cells[0]:>22} {cells[1]:>18} {cells[2]:>18}", flush=True)
+        cells = [
+            f"{r['seconds']:6.2f} s {r['user']:6.2f} u {r['compiled']:3d} c {r['traced']:3d} t"
+            for r in row.values()
+        ]
+        print(f"{name:<12} {cells[0]:>30} {cells[1]:>30} {cells[2]:>30}", flush=True)
     out = ROOT / "benchmarks" / "out"
     out.mkdir(exist_ok=True)
     (out / "compile.json").write_text(json.dumps(results, indent=1))

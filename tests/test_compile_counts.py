@@ -232,6 +232,57 @@ def test_the_users_folder_and_off_are_respected(tmp_path):
     assert not (tmp_path / "home").exists()
 
 
+_EDIT = textwrap.dedent(
+    """
+    import collections, json
+    import jax
+    import numpy as np
+    import jaxik
+    from jaxik.batch import compilations
+    walk = jaxik.default_character(60, 30.0)
+    sk, m = walk.skeleton, walk.motion
+    pins = jaxik.detect_contacts(sk, m)
+    hand = np.asarray(jaxik.fk_serial(sk, m.frame(30)).positions)[sk.index("RightHand")]
+    traced = collections.Counter()
+    def listen(event, value, **kwargs):
+        if event == "/jax/core/compile/jaxpr_trace_duration":
+            traced[kwargs.get("fun_name")] += 1
+    jax.monitoring.register_scalar_listener(listen)
+    before = compilations()
+    result = jaxik.edit(sk, m, [jaxik.Reach("RightHand", 30, hand + [0.0, 0.2, 0.2]), *pins])
+    assert result.report.converged
+    print(json.dumps({"traced": traced, "compiled": compilations() - before}))
+    """
+)
+
+# the edit's programs (FK, the errors, the IK, the fit, the apply at the solved frames and at
+# every frame), which jaxik keeps as executables beside JAX's cache
+_KEPT = {"fk": 1, "constraint_errors": 1, "_solve_frames": 1, "_fit_level": 1, "_apply_curve": 2}
+
+
+def test_a_warm_process_runs_the_first_edit_without_tracing_its_programs(tmp_path):
+    """The first edit of a process traces each of its programs once; a second process loads
+    every one of them from the cache without tracing it (tracing and lowering the whole-body
+    IK took longer than JAX's cache takes to load it). What a warm process still traces are
+    the host set-up's small eager operations, each one JAX op, none of the edit's programs."""
+    cold = json.loads(_fresh(tmp_path, _EDIT)[-1])
+    assert {k: cold["traced"].get(k, 0) for k in _KEPT} == _KEPT, cold
+    eager = set(cold["traced"]) - set(_KEPT)
+    warm = json.loads(_fresh(tmp_path, _EDIT)[-1])
+    assert not set(warm["traced"]) & set(_KEPT), warm
+    assert set(warm["traced"]) <= eager, (warm, eager)
+    # the kept programs compiled nothing (loaded as they were kept)
+    assert warm["compiled"] <= cold["compiled"] - sum(_KEPT.values()), (warm, cold)
+    # a damaged entry is dropped and its program traced again (JAX's cache still has it)
+    kept = list((tmp_path / "home" / "jaxik" / "jax").glob("*-program"))
+    # and the FK of `detect_contacts` (at the clip's frames, before the count starts)
+    assert len(kept) == sum(_KEPT.values()) + 1
+    for path in kept:
+        path.write_bytes(b"z" + path.read_bytes()[1:200])
+    again = json.loads(_fresh(tmp_path, _EDIT)[-1])
+    assert {k: again["traced"].get(k, 0) for k in _KEPT} == _KEPT, again
+
+
 # -- the notice ----------------------------------------------------------------------------------
 
 

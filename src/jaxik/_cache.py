@@ -17,6 +17,13 @@ writes nothing), in the library, notebooks, the command line and the studio alik
 The folder is private to the user (JAX runs what it finds there). `jaxik cache info` and
 `jaxik cache clear` report and empty it.
 
+JAX's cache keeps XLA's output, but a process still traces and lowers every program to find
+its key: for the edit's whole-body IK that is seconds of Python, more than loading the
+program takes. So jaxik keeps its own programs (`jaxik._xla.filter_jit`) in the same folder
+too, as executables keyed on what decides them without tracing (`program_key`: the
+function, jaxik's source, the versions, the backend, the arguments' static part and array
+shapes), and a warm process loads them without tracing (`load_program`, `save_program`).
+
 `CompileNotice` says "compiling ... (first time; cached for next time)" with the elapsed time
 while XLA works, from JAX's own monitoring events: on a terminal one ticking line, elsewhere a
 line when it starts and one when it ends. Programs loaded from the cache take a moment and
@@ -26,10 +33,15 @@ say nothing.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 import os
+import pickle
+import re
 import sys
 import threading
 import time
+import zlib
 from pathlib import Path
 
 __all__ = [
@@ -39,9 +51,15 @@ __all__ = [
     "clear",
     "compile_seconds",
     "default_folder",
+    "drop_program",
     "enable",
     "install",
+    "keeps_programs",
+    "load_program",
     "min_compile_seconds",
+    "program_key",
+    "retrievals",
+    "save_program",
     "status",
 ]
 
@@ -50,6 +68,10 @@ __all__ = [
 MIN_COMPILE_SECONDS = 0.1
 _OFF = ("off", "0", "no", "false")
 _ENTRY = "-cache"  # JAX's LRU cache names an entry `<key>-cache` (and its `<key>-atime`)
+# jaxik's own programs: a suffix of their own, so JAX's cache (its eviction included) never
+# reads them as its entries
+_PROGRAM = "-program"
+_PROGRAM_FORMAT = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,7 +86,7 @@ class CacheStatus:
         """The cached programs in the folder."""
         if self.folder is None or not self.folder.is_dir():
             return []
-        return sorted(self.folder.glob(f"*{_ENTRY}"))
+        return sorted([*self.folder.glob(f"*{_ENTRY}"), *self.folder.glob(f"*{_PROGRAM}")])
 
     def size(self) -> int:
         """Bytes the folder's entries take (programs and their access times)."""
@@ -161,11 +183,188 @@ def clear() -> tuple[int, int]:
         return 0, 0
     count = size = 0
     for p in st.folder.glob("*-*"):
-        if p.is_file() and (p.name.endswith(_ENTRY) or p.name.endswith("-atime")):
-            count += p.name.endswith(_ENTRY)
+        if p.is_file() and p.name.endswith((_ENTRY, "-atime", _PROGRAM)):
+            count += p.name.endswith((_ENTRY, _PROGRAM))
             size += p.stat().st_size
             p.unlink(missing_ok=True)
     return count, size
+
+
+# -- jaxik's programs, kept without tracing ---------------------------------------------------
+
+
+@functools.cache
+def _environment() -> str:
+    """What decides a traced program besides its arguments: jaxik's source (every module, as
+    any may be traced), the versions of the libraries that trace and compile it, the backend
+    and its devices, and XLA's flags."""
+    import importlib.metadata as md
+
+    import jax
+
+    digest = hashlib.sha256()
+    root = Path(__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    versions = []
+    for dist in ("jax", "jaxlib", "equinox", "lineax", "optimistix", "numpy"):
+        try:
+            versions.append(f"{dist}={md.version(dist)}")
+        except md.PackageNotFoundError:
+            versions.append(f"{dist}=none")
+    devices = jax.devices()
+    return "|".join(
+        [
+            digest.hexdigest(),
+            *versions,
+            sys.version,
+            devices[0].platform,
+            devices[0].client.platform_version,
+            devices[0].device_kind,
+            str(len(devices)),
+            os.environ.get("XLA_FLAGS", ""),
+        ]
+    )
+
+
+def program_key(name: str, parts: tuple) -> str | None:
+    """The file name under which program `name` (a module-level function's qualified name)
+    with `parts` (its arguments' static part, array tree and shapes, options; `repr`-able)
+    is kept, or None where `parts` has no stable text (an object known by its address, as a
+    function is, would never be found again). Numbers are written in full, so that two
+    static arrays that print alike never share a program."""
+    import jax
+    import numpy as np
+
+    with np.printoptions(threshold=sys.maxsize, floatmode="unique"):
+        text = repr(parts)
+    if " at 0x" in text or " object at " in text:
+        return None
+    config = (
+        jax.config.jax_enable_x64,
+        jax.config.jax_default_matmul_precision,
+        jax.config.jax_numpy_dtype_promotion,
+    )
+    full = f"{_PROGRAM_FORMAT}|{name}|{_environment()}|{config!r}|{text}"
+    short = re.sub(r"[^A-Za-z0-9_]", "_", name.rsplit(".", 1)[-1])[:40]
+    return f"jaxik_{short}-{hashlib.sha256(full.encode()).hexdigest()}{_PROGRAM}"
+
+
+def _program_folder() -> Path | None:
+    st = enable()
+    return st.folder if st.on and st.folder is not None else None
+
+
+def keeps_programs() -> bool:
+    """Whether programs are kept in this process (the cache on, on the CPU): where not, a
+    program's key and its custom calls are not worth reading."""
+    return _program_folder() is not None and _platform() == "cpu"
+
+
+def load_program(key: str):
+    """`(compiled, output tree)` kept under `key`, or None (not kept, the cache off, or an
+    entry this jaxlib cannot load, which is removed)."""
+    folder = _program_folder()
+    if folder is None:
+        return None
+    path = folder / key
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    try:
+        import jax
+        from jax.experimental import serialize_executable
+
+        entry = pickle.loads(_decompress(data))
+        if entry["targets"] and not _LAPACK_READY:
+            _ready_lapack()
+        compiled = serialize_executable.deserialize_and_load(
+            entry["payload"], entry["in_tree"], entry["out_tree"]
+        )
+        return compiled, jax.tree_util.tree_structure(entry["template"])
+    except Exception:  # another jaxlib's, or a damaged file: compile again
+        path.unlink(missing_ok=True)
+        return None
+
+
+def drop_program(key: str) -> None:
+    """Remove the program kept under `key` (one that loaded but does not run)."""
+    folder = _program_folder()
+    if folder is not None:
+        (folder / key).unlink(missing_ok=True)
+
+
+# Custom calls a kept program may make. jaxlib sets up its LAPACK kernels when it lowers the
+# first program that calls one, so a program loaded without lowering would call into nothing
+# (a crash, not an error): `_ready_lapack` lowers one first. A program calling anything else
+# is not kept.
+_SAFE_TARGETS = re.compile(r"lapack_\w+|Sharding|SPMDFullToShardShape|SPMDShardToFullShape")
+_LAPACK_READY: list = []
+
+
+def _ready_lapack() -> None:
+    import jax
+    import jax.numpy as jnp
+
+    try:  # what JAX's lowering of a LAPACK call runs first
+        from jax._src.lib import lapack
+
+        lapack._lapack.initialize()
+    except Exception:  # another jaxlib: lower one (tenths of a second, once)
+        jax.jit(jnp.linalg.cholesky).lower(jax.ShapeDtypeStruct((2, 2), jnp.float32))
+    _LAPACK_READY.append(True)
+
+
+def _compress(data: bytes) -> bytes:
+    try:
+        import zstandard
+    except ImportError:
+        return b"z" + zlib.compress(data, 1)
+    return b"s" + zstandard.ZstdCompressor(level=3).compress(data)
+
+
+def _decompress(data: bytes) -> bytes:
+    if data[:1] == b"z":
+        return zlib.decompress(data[1:])
+    import zstandard
+
+    return zstandard.ZstdDecompressor().decompress(data[1:])
+
+
+def save_program(key: str, compiled, out_tree, targets) -> bool:
+    """Keep `compiled` (a `jax.stages.Compiled` over flat arrays) with the tree its flat
+    outputs make; `targets` are the custom calls its program makes. False where it is not
+    kept: the cache off, a custom call not known to be safe to load, a program JAX cannot
+    serialise, a folder that cannot be written."""
+    folder = _program_folder()
+    if folder is None or _platform() != "cpu":
+        return False
+    if not all(_SAFE_TARGETS.fullmatch(t) for t in targets):
+        return False
+    try:
+        import jax
+        import numpy as np
+        from jax.experimental import serialize_executable
+
+        from ._atomic import atomic_write
+
+        payload, in_tree, flat_tree = serialize_executable.serialize(compiled)
+        template = jax.tree_util.tree_unflatten(out_tree, [np.zeros(())] * out_tree.num_leaves)
+        entry = {"payload": payload, "in_tree": in_tree, "out_tree": flat_tree}
+        entry.update(template=template, targets=sorted(targets))
+        atomic_write(folder / key, _compress(pickle.dumps(entry)), "a compiled program")
+        return True
+    except Exception:  # kept or not, the program runs
+        return False
+
+
+def _platform() -> str:
+    """The default backend's platform (`cpu`, `gpu`, ...): programs are kept on the CPU only,
+    where every custom call they make is known."""
+    import jax
+
+    return jax.default_backend()
 
 
 # -- compile events --------------------------------------------------------------------------
@@ -189,6 +388,7 @@ class _Events:
         self.opened = 0.0
         self.busy = 0.0
         self.compiled = 0
+        self.retrieved = 0
         self.installed = False
         self.decided = False  # whether the first compile has enabled the cache
 
@@ -214,6 +414,7 @@ class _Events:
         with self.lock:
             if event == _RETRIEVED:
                 self.compiled -= 1
+                self.retrieved += 1
             elif event == _BACKEND and self.open > 0:
                 self.compiled += 1
                 self.open -= 1
@@ -241,6 +442,12 @@ def compilations() -> int:
     """Programs XLA compiled in this process since `install` (cache loads do not count)."""
     install()
     return _EVENTS.compiled
+
+
+def retrievals() -> int:
+    """Programs loaded from JAX's persistent cache in this process since `install`."""
+    install()
+    return _EVENTS.retrieved
 
 
 def compile_seconds() -> float:

@@ -13,6 +13,9 @@ The option is passed per program (`jax.jit(compiler_options=...)`), not through 
 so a user's own programs are untouched, and a jaxlib that lacks it only raises a
 `JaxRuntimeError` at the first compile (an unknown flag in `XLA_FLAGS` aborts the process), on
 which the program compiles without it.
+
+`filter_jit` (the edit's programs) also keeps each program as an executable in the persistent
+cache, which a later process loads without tracing it (`jaxik._cache`).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from __future__ import annotations
 import functools
 import os
 
-__all__ = ["jit", "filter_jit", "cpu_options", "CPU_OPTIONS"]
+__all__ = ["jit", "filter_jit", "cpu_options", "device_array", "CPU_OPTIONS"]
 
 CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
@@ -35,6 +38,16 @@ def cpu_options() -> dict | None:
     if jax.default_backend() != "cpu" or "xla_cpu_use_fusion_emitters" in flags:
         return None
     return dict(CPU_OPTIONS)
+
+
+def device_array(x, dtype):
+    """`x` (numpy, or a number) as a device array of `dtype`, converted on the host:
+    `jnp.asarray(x, dtype)` of a numpy array is an eager op, a program of its own per shape,
+    compiled again in every process."""
+    import jax
+    import numpy as np
+
+    return jax.device_put(np.asarray(x, dtype))
 
 
 def _unknown_option(e: Exception) -> bool:
@@ -87,10 +100,15 @@ class _Static:
         return isinstance(other, _Static) and self.key == other.key
 
 
-def filter_jit(fn, options: dict | None = None):
+def filter_jit(fn, options: dict | None = None, *, keep: bool = True):
     """`equinox.filter_jit(fn)` compiled with `options` as `jit` does: every array in the
     arguments is traced, everything else (ints, floats, modules' static fields) is static.
-    The result must be a pytree of arrays."""
+    The result must be a pytree of arrays.
+
+    With `keep` (for a module-level jaxik function that closes over nothing) each program is kept
+    in the persistent cache as an executable (`jaxik._cache.save_program`): a later process
+    loads it without tracing or lowering, which for the edit's IK take longer than loading.
+    Calls under a transformation (`grad`, `vmap`, an outer `jit`) trace as usual."""
     import equinox as eqx
 
     def inner(dynamic, static):
@@ -100,12 +118,131 @@ def filter_jit(fn, options: dict | None = None):
     inner.__name__ = inner.__qualname__ = fn.__name__  # the name JAX's logs give the program
 
     compiled = []  # made at the first call: choosing the options starts JAX's backend
+    # a key holds jaxik's source, not a closure's cells or another package's code
+    module = getattr(fn, "__module__", None) or ""
+    keep = keep and not getattr(fn, "__closure__", None) and module.split(".")[0] == "jaxik"
+    programs: dict = {}  # this process's: (static part, array tree, shapes) -> _Program
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
+        import jax
+
+        from ._concrete import traced
+
+        dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
+        if keep and not jax.config.jax_disable_jit and not traced(dynamic):
+            leaves, tree = jax.tree_util.tree_flatten(dynamic)
+            shapes = tuple(
+                (x.shape, str(x.dtype), bool(getattr(x, "weak_type", False))) for x in leaves
+            )
+            wanted = (_Static(static), tree, shapes, jax.config.jax_enable_x64)
+            program = programs.get(wanted)
+            if program is None:
+                program = programs[wanted] = _Program.make(fn, options, wanted, leaves)
+            out = program(leaves)
+            if out is not _NOT_RUN:
+                return out
         if not compiled:
             compiled.append(jit(inner, options, static_argnums=1))
-        dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
         return compiled[0](dynamic, _Static(static))
 
     return call
+
+
+_NOT_RUN = object()
+
+
+class _Program:
+    """One program of a kept `filter_jit`: a compiled executable over the flat arrays, and the
+    tree its outputs make; loaded from the persistent cache where it is there, else traced,
+    compiled and kept."""
+
+    def __init__(self, compiled, out_tree, loaded: str | None = None):
+        self.compiled, self.out_tree = compiled, out_tree
+        self.loaded = loaded  # the key it was loaded from, until its first run succeeds
+
+    @classmethod
+    def make(cls, fn, options, wanted, leaves) -> _Program:
+        from . import _cache
+
+        static, tree, shapes, _ = wanted
+        name = f"{fn.__module__}.{fn.__qualname__}"
+        key = None
+        if _cache.keeps_programs():
+            key = _cache.program_key(name, (static.key, tree, shapes, options or cpu_options()))
+        loaded = None if key is None else _cache.load_program(key)
+        if loaded is not None:
+            return cls(*loaded, key)
+        loads = _cache.retrievals()
+        compiled, out_tree, targets = _compile_flat(fn, options, static.tree, tree, leaves, key)
+        # an executable JAX loaded from its own cache serialises without its code (it would
+        # load and then fail to run), so only one that XLA compiled in this process is kept
+        if key is not None and _cache.retrievals() == loads:
+            _cache.save_program(key, compiled, out_tree, targets)
+        return cls(compiled, out_tree)
+
+    def __call__(self, leaves):
+        import jax
+
+        if self.compiled is None:
+            return _NOT_RUN
+        try:
+            outs = self.compiled(*leaves)
+            if self.loaded is not None:
+                # a loaded program's first run is waited for: an executable that lacks its
+                # code fails as it starts, and is then dropped and traced again
+                jax.block_until_ready(outs)
+        except (TypeError, ValueError):  # arrays this executable does not take (a sharding)
+            return _NOT_RUN
+        except jax.errors.JaxRuntimeError as e:
+            if self.loaded is None or "not found" not in str(e):
+                raise
+            from . import _cache
+
+            _cache.drop_program(self.loaded)
+            self.compiled = self.loaded = None
+            return _NOT_RUN
+        self.loaded = None
+        return jax.tree_util.tree_unflatten(self.out_tree, outs)
+
+
+def _compile_flat(fn, options, static_tree, tree, leaves, key):
+    """`fn` traced and compiled over the flat array leaves of its arguments (with `options`
+    where this jaxlib knows them), the tree of its outputs and the custom calls its program
+    makes (read only where it is to be kept, under `key`)."""
+    import equinox as eqx
+    import jax
+
+    out_tree = []
+
+    def flat(*xs):
+        args, kwargs = eqx.combine(jax.tree_util.tree_unflatten(tree, xs), static_tree)
+        outs, treedef = jax.tree_util.tree_flatten(fn(*args, **kwargs))
+        out_tree.append(treedef)
+        return outs
+
+    flat.__name__ = flat.__qualname__ = fn.__name__
+    options = cpu_options() if options is None else options
+    lowered = jax.jit(flat).lower(*leaves)
+    try:
+        compiled = lowered.compile(options) if options else lowered.compile()
+    except Exception as e:  # JaxRuntimeError: a jaxlib without the options
+        if not options or not _unknown_option(e):
+            raise
+        compiled = lowered.compile()
+    targets = _custom_calls(lowered.compiler_ir("stablehlo").operation) if key else set()
+    return compiled, out_tree[-1], targets
+
+
+def _custom_calls(op) -> set[str]:
+    """The targets of the custom calls in a StableHLO module (a walk: printing it as text
+    takes several times longer)."""
+    found = set()
+    for region in op.regions:
+        for block in region.blocks:
+            for inner in block.operations:
+                inner = inner.operation
+                if inner.name == "stablehlo.custom_call":
+                    found.add(str(inner.attributes["call_target_name"]).strip('"'))
+                found |= _custom_calls(inner)
+    return found

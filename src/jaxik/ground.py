@@ -18,11 +18,12 @@ compensating in the motion (the same animation) gives the same answer.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
 from ._concrete import require_concrete
-from .pose import Motion
+from .pose import Motion, Pose
 from .rootframe import moving_root
 from .skeleton import Skeleton, rig_key
 
@@ -81,10 +82,6 @@ def parse_axis(value) -> int:
 
 
 def _positions(skeleton: Skeleton, motion: Motion, given: np.ndarray | None) -> np.ndarray:
-    import jax
-
-    from .fk import fk
-
     n = motion.num_frames
     idx = np.unique(np.linspace(0, n - 1, min(n, _MAX_FRAMES)).round().astype(int))
     if given is not None:
@@ -95,8 +92,31 @@ def _positions(skeleton: Skeleton, motion: Motion, given: np.ndarray | None) -> 
                 f"({n}, {skeleton.num_bones}, 3)"
             )
         return given[idx].astype(np.float64)
-    pose = motion.pose[idx]
-    return np.asarray(jax.jit(fk)(skeleton, pose).positions, dtype=np.float64)
+    # gathered on the host (an eager gather is a few programs per clip length) and run by a
+    # kept program (a new `jax.jit(fk)` traces FK again in every process)
+    p = motion.pose
+    rows = [_rows(x, idx) for x in (p.root_position, p.rotations, p.translations)]
+    return np.asarray(_kept_fk()(skeleton, Pose(*rows)).positions, dtype=np.float64)
+
+
+def _rows(x, idx: np.ndarray) -> np.ndarray | None:
+    """Rows `idx` of `x` on the host: an array in memory is read as it is, anything else (a
+    streamed clip's columns) is indexed first, so only those rows are ever read."""
+    import jax
+
+    if x is None:
+        return None
+    if isinstance(x, (np.ndarray, jax.Array)):
+        return np.asarray(x)[idx]
+    return np.asarray(x[idx])
+
+
+@functools.cache
+def _kept_fk():
+    from ._xla import filter_jit
+    from .fk import fk
+
+    return filter_jit(fk)
 
 
 # `_feet_and_head` per rig (its names, parents and rest pose): a library's clips of one rig

@@ -13,6 +13,7 @@ import numpy as np
 from jaxtyping import Array
 
 from .. import _concrete, quat
+from .._xla import device_array
 from ..fk import fk
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
@@ -255,7 +256,8 @@ def plan_edit(
         )
         root_w = np.r_[root_w, np.zeros(pad)]
     dtype = motion.pose.rotations.dtype
-    positions, rotations = jnp.asarray(positions, dtype), jnp.asarray(rotations, dtype)
+    # converted on the host: `jnp.asarray(x, dtype)` of a numpy array compiles a program
+    positions, rotations = device_array(positions, dtype), device_array(rotations, dtype)
     if _concrete.traced(values):
         positions, rotations = _traced_values(
             values, positions, rotations, (owner, coef), (rot_owner, rot_coef), base_rot
@@ -263,13 +265,14 @@ def plan_edit(
     cons = Constraints(
         pos_bones,
         positions,
-        jnp.asarray(pw, dtype),
+        device_array(pw, dtype),
         rot_bones,
         rotations,
-        jnp.asarray(rw, dtype),
-        jnp.asarray(root_w, dtype),
+        device_array(rw, dtype),
+        device_array(root_w, dtype),
     )
-    eases = [e for *_, e in items if e is not None]
+    # a path's values change at every frame: the coarsest level is then one a frame wide
+    eases = [_MIN_EASE if e == 0 else e for *_, e in items if e is not None]
     return Plan(
         cons=cons,
         frames=frames,
