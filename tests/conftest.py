@@ -161,27 +161,34 @@ def random_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
     return q
 
 
-# Files that take longest (mostly XLA compilation) run first, so that with `pytest -n 2
-# --dist loadfile` (make test) the two workers finish together instead of one waiting on a
-# heavy file handed out last. Only the order changes; every test still runs.
+# Files that take longest (mostly XLA compilation; the browser's and the notebooks' kernels
+# in processes of their own) run first, so that with `pytest -n 3 --dist loadfile
+# --no-loadscope-reorder` (make test) the workers finish together instead of one running a
+# heavy file handed out last. xdist orders files by their number of tests unless told not
+# to. Only the order changes; every test still runs.
 _HEAVY_FIRST = (
-    "test_studio_browser.py",
-    "test_implicit_modes.py",
     "test_swivel.py",
-    "test_studio_document.py",
-    "test_batch_cleanup.py",
-    "test_studio_wysiwyg.py",
-    "test_batch_faults.py",
-    "test_editing_real.py",
-    "test_editing_real_more.py",
     "test_notebooks.py",
+    "test_implicit_modes.py",
+    "test_studio_browser.py",
+    "test_batch_cleanup.py",
     "test_solvers_core.py",
-    "test_cli_edit.py",
     "test_editing.py",
+    "test_editing_real_more.py",
+    "test_editing_real.py",
+    "test_batch_faults.py",
+    "test_bspline.py",
     "test_solvers_limb.py",
     "test_solvers_cmu.py",
-    "test_bspline.py",
-    "test_gltf.py",
+    "test_batch.py",
+    "test_bvh_faithful.py",
+    "test_fk.py",
+    "test_studio_document.py",
+    "test_user_messages.py",
+    "test_batch_ik.py",
+    "test_compile_counts.py",
+    "test_moving_root.py",
+    "test_cli_edit.py",
 )
 
 

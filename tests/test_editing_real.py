@@ -1,6 +1,6 @@
-"""A mid-clip reach on real clips (CMU through cgspeed, Rokoko's folded rest pose, over
-the whole clip and its first 150 frames) and on the built-in walk with its rest pose laid on
-the floor: the reach holds, frames a second away are bit-identical, the root stays smooth; and
+"""A mid-clip reach on real clips (CMU through cgspeed, Rokoko's folded rest pose; the short
+clip is test_editing_real_more's) and on the built-in walk with its rest pose laid on the
+floor: the reach holds, frames a second away are bit-identical, the root stays smooth; and
 a reach of the built-in walk held over a range with its ease."""
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ from realclips import (  # the two tests run here on this module's `case` fixtur
 CASES = [
     ("cmu_cgspeed_walk_crlf.bvh", None),
     ("rokoko_jesse_dance.bvh", None),
-    ("rokoko_jesse_dance.bvh", 150),
 ]
 
 

@@ -113,7 +113,10 @@ def page(studio):
             executable_path=CHROMIUM,
             args=["--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--no-sandbox"],
         )
-        page = browser.new_page(viewport={"width": 1280, "height": 860})
+        # SwiftShader draws every frame on the CPU, about half a core at 1280x860: the
+        # tests draw at half resolution (the same layout), the README's picture at full
+        scale = 1.0 if os.environ.get("JAXIK_UPDATE_SCREENSHOT") else 0.5
+        page = browser.new_page(viewport={"width": 1280, "height": 860}, device_scale_factor=scale)
         page.goto(studio.url)
         yield page
         browser.close()

@@ -42,7 +42,7 @@ from jaxik.solvers._wholebody import clip_hinges, mean_hinge
 from realclips import np_transforms
 
 WAYS = ("front", "side", "above", "across")
-SIZES = (0.1, 0.2, 0.3)
+SIZES = (0.1, 0.3)  # the range's ends; 0.2 is the default edit's case below
 IDENT = jnp.asarray([1.0, 0.0, 0.0, 0.0])
 
 
@@ -322,7 +322,7 @@ def _held(motion: Motion, frame: int) -> Motion:
     return Motion(Pose(rep(p.root_position), rep(p.rotations), rep(p.translations)), motion.fps)
 
 
-def _targets(sk, m, frame):
+def _targets(sk, m, frame, sizes=SIZES):
     """The right hand's reach targets at `frame`: each way, each size times the height,
     brought within 95 % of the arm's length from the shoulder."""
     up = estimate_up(sk, m)
@@ -340,7 +340,7 @@ def _targets(sk, m, frame):
     arm = np.linalg.norm(pos[hand] - pos[elbow]) + np.linalg.norm(pos[elbow] - pos[shoulder])
     out = {}
     for way in WAYS:
-        for size in SIZES:
+        for size in sizes:
             t = pos[hand] + size * up.height * ways[way]
             away = t - pos[shoulder]
             if np.linalg.norm(away) > 0.95 * arm:
@@ -422,7 +422,7 @@ def test_the_default_edit_bends_no_elbow_through_straight_on_the_dance():
     bends back the way the input bends."""
     sk, m, frame = _middle(*_clip("rokoko_jesse_dance.bvh"))  # the programs of `reaches`
     hand = guess_limbs(sk).right_arm[-1]
-    target = _targets(sk, m, frame)[("across", 0.2)]
+    target = _targets(sk, m, frame, (0.2,))[("across", 0.2)]
     r = edit(sk, m, [Reach(hand, frame, tuple(target)), *detect_contacts(sk, m)])
     assert r.report.limb_flips == 0, r.report.summary()
 
