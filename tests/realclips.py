@@ -59,6 +59,12 @@ def np_transforms(skeleton, pose) -> Transforms:
     return Transforms(*numpy_fk(skeleton.parents, skeleton.offsets, *arrays))
 
 
+def quat_gap(a, b) -> np.ndarray:
+    """Distance between unit quaternions up to sign (q and -q are one rotation)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return np.minimum(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1))
+
+
 def np_fk(skeleton, motion) -> np.ndarray:
     """World positions `(frames, bones, 3)` bone by bone in plain numpy (not jaxik's FK)."""
     return np_transforms(skeleton, motion.pose).positions

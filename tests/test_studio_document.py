@@ -22,7 +22,7 @@ import jaxik
 from conftest import shared_file
 from jaxik.examples import walk_cycle
 from jaxik.studio import Document, StudioError, Target, export, read_upload, safe_name
-from realclips import numpy_fk
+from realclips import numpy_fk, quat_gap
 
 FRAMES, FPS = 60, 30.0
 LOCKS = ("LeftForeArm", "Spine2")  # the elbow on the reaching arm, and the chest
@@ -34,12 +34,6 @@ def positions(skeleton, pose) -> np.ndarray:
     return numpy_fk(
         skeleton.parents, skeleton.offsets, pose.root_position, pose.rotations, pose.translations
     )[1]
-
-
-def quat_gap(a, b) -> np.ndarray:
-    """Distance between unit quaternions up to sign (q and -q are one rotation)."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return np.minimum(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1))
 
 
 def axis_angle(axis, degrees) -> np.ndarray:

@@ -21,22 +21,15 @@ from conftest import shared_file
 from jaxik.editing import Pin, Reach, default_solver
 from jaxik.solvers import LevenbergMarquardt
 from jaxik.studio import Document
-from realclips import numpy_fk
+from realclips import np_transforms, quat_gap
 
 WINDOW = 8  # frames either side of the target frame held
 
 
 def world(skeleton, pose):
     """World positions and rotations (float64) of a pose or a clip."""
-    rot, pos = numpy_fk(
-        skeleton.parents, skeleton.offsets, pose.root_position, pose.rotations, pose.translations
-    )
-    return pos, rot
-
-
-def quat_gap(a, b):
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return np.minimum(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1))
+    t = np_transforms(skeleton, pose)
+    return t.positions, t.rotations
 
 
 def session(doc: Document, locks, frame: int, move, **timing):

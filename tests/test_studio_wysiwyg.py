@@ -17,7 +17,7 @@ import pytest
 import jaxik
 from conftest import shared_file
 from jaxik.studio import Document, StudioError
-from realclips import numpy_fk
+from realclips import numpy_fk, quat_gap
 
 FRAMES, FPS = 60, 30.0
 # the target 8 frames from the clip's end: its ease of 0.5 s (15 frames) is shrunk to 8,
@@ -41,11 +41,6 @@ def turn(q, axis, degrees):
     r = np.concatenate([[np.cos(h)], np.sin(h) * a])
     w1, v1, w2, v2 = q[0], np.asarray(q[1:]), r[0], r[1:]
     return np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
-
-
-def quat_gap(a, b):
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return np.minimum(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1))
 
 
 @pytest.fixture(scope="module")
