@@ -471,6 +471,67 @@ def test_the_lock_refuses_a_live_run_and_takes_over_a_dead_ones(library, tmp_pat
     assert any("taking over" in n for n in s.notes)
 
 
+def test_another_hosts_lock_is_kept_while_renewed_and_taken_over_once_stale(library, tmp_path):
+    """A lock from another host is judged by how long ago its time stamp was renewed, by the
+    folder's clock: refused while fresh (and when stamped in the future, another clock's),
+    taken over, with a note, once unrenewed for ten minutes."""
+    lib = tmp_path / "lib"
+    lib.mkdir()
+    (lib / "c00.bvh").write_bytes((library / "c00.bvh").read_bytes())
+    out = tmp_path / "out"
+    out.mkdir()
+    lock = out / "jaxik-batch.lock"
+    lock.write_text(json.dumps({"pid": 12345, "host": "another-host"}))
+    with pytest.raises(batch.LockError, match="renewed 0 s ago; taken over once not renewed"):
+        batch.run(batch.FK(), lib, out)
+    now = time.time()
+    os.utime(lock, (now + 3600, now + 3600))
+    with pytest.raises(batch.LockError, match="pid 12345 on host another-host"):
+        batch.run(batch.FK(), lib, out)
+    os.utime(lock, (now - 700, now - 700))
+    notes: list[str] = []
+    s = batch.run(batch.FK(), lib, out, log=notes.append)
+    assert s.ok and s.done == 1 and not lock.exists()
+    taken = [n for n in notes if "taking over" in n]
+    assert len(taken) == 1 and "pid 12345 on another-host, not renewed for 70" in taken[0]
+    assert not list(out.glob(".jaxik-clock.*"))  # the clock's probe file is gone
+
+
+def test_a_held_lock_is_renewed_and_a_run_whose_lock_was_taken_stops(tmp_path):
+    """The holder renews its lock's time stamp; when another run has taken the lock over (this
+    one was suspended past the stale time), it says so and stops as on SIGTERM."""
+    # internal: the lock with a renewal period of tenths of a second, as no run waits minutes
+    from jaxik.batch._control import OutputLock
+
+    lock = OutputLock(tmp_path, renew=0.05).acquire("fk")
+    try:
+        os.utime(lock.path, (0, 0))
+        deadline = time.time() + 10
+        while lock.path.stat().st_mtime < 1 and time.time() < deadline:
+            time.sleep(0.02)
+        assert lock.path.stat().st_mtime > time.time() - 60
+    finally:
+        lock.release()
+    assert not lock.path.exists() and lock._renewer is None
+    holder = textwrap.dedent(
+        f"""
+        import time
+        from jaxik.batch._control import OutputLock
+        OutputLock({str(tmp_path)!r}, renew=0.05).acquire("fk", lambda m: print(m, flush=True))
+        print("held", flush=True)
+        time.sleep(60)
+        """
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", holder], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    assert proc.stdout.readline().strip() == "held"
+    (tmp_path / "jaxik-batch.lock").write_text(json.dumps({"pid": 777, "host": "another-host"}))
+    said, _ = proc.communicate(timeout=30)
+    assert proc.returncode == -signal.SIGTERM
+    assert "lock was taken over (by pid 777 on host another-host)" in said and "stopping" in said
+
+
 def test_a_process_killed_while_the_cgroup_counted_an_oom_kill_is_said_to_be_out_of_memory(
     monkeypatch,
 ):

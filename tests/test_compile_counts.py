@@ -283,6 +283,49 @@ def test_a_warm_process_runs_the_first_edit_without_tracing_its_programs(tmp_pat
     assert {k: again["traced"].get(k, 0) for k in _KEPT} == _KEPT, again
 
 
+_BATCH_FK = textwrap.dedent(
+    """
+    import collections, json, sys
+    from pathlib import Path
+    import jax
+    import jaxik
+    from jaxik import batch
+    lib, out = Path(sys.argv[1]), Path(sys.argv[2])
+    if not lib.exists():
+        lib.mkdir()
+        for n in (40, 90):
+            walk = jaxik.default_character(n, 30.0)
+            jaxik.save_bvh(lib / f"walk{n}.bvh", walk.skeleton, walk.motion)
+    traced = collections.Counter()
+    def listen(event, value, **kwargs):
+        if event == "/jax/core/compile/jaxpr_trace_duration":
+            traced[kwargs.get("fun_name")] += 1
+    jax.monitoring.register_scalar_listener(listen)
+    s = batch.run(batch.FK(), lib, out, log=lambda m: None)
+    assert s.ok and s.done == 2, s.text()
+    print(json.dumps({"traced": traced}))
+    """
+)
+
+
+def test_a_warm_batch_fk_loads_its_fk_program_without_tracing_it(tmp_path):
+    """`batch fk`'s FK program is kept as an executable: a second process runs a library
+    without tracing it, where a library of short clips spent most of a rig's first call
+    tracing and lowering; both processes write the same positions."""
+    lib = tmp_path / "lib"
+    runs = []
+    for k in range(2):
+        code = _BATCH_FK.replace("sys.argv[1]", repr(str(lib))).replace(
+            "sys.argv[2]", repr(str(tmp_path / f"out{k}"))
+        )
+        runs.append(json.loads(_fresh(tmp_path, code)[-1])["traced"])
+    assert runs[0].get("_rows_fk") == 1, runs[0]
+    assert "_rows_fk" not in runs[1], runs[1]
+    for name in ("walk40.bvh.npz", "walk90.bvh.npz"):
+        a, b = (np.load(tmp_path / f"out{k}" / name)["positions"] for k in range(2))
+        assert a.shape[0] in (40, 90) and np.array_equal(a, b)
+
+
 # -- the notice ----------------------------------------------------------------------------------
 
 

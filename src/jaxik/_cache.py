@@ -256,9 +256,15 @@ def _program_folder() -> Path | None:
 
 
 def keeps_programs() -> bool:
-    """Whether programs are kept in this process (the cache on, on the CPU): where not, a
-    program's key and its custom calls are not worth reading."""
-    return _program_folder() is not None and _platform() == "cpu"
+    """Whether programs are kept in this process (the cache on, on the CPU, one process):
+    where not, a program's key and its custom calls are not worth reading. A process of a
+    `jax.distributed` run compiles as JAX does: with kept programs, one process of a
+    two-process `batch fk` stopped at its first FK call and never went on."""
+    import jax
+
+    if _program_folder() is None or _platform() != "cpu":
+        return False
+    return jax.process_count() == 1
 
 
 def load_program(key: str):

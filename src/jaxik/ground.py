@@ -176,10 +176,18 @@ def _from_limbs(pos: np.ndarray, feet: list[int], top: int | list[int]) -> np.nd
     return np.median(v[ok] / norm[ok, None], axis=0)
 
 
-def _from_floor(pos: np.ndarray) -> int | None:
-    """The axis along which the lowest bone stays at one level while the body has extent."""
-    low = pos.min(axis=1)
-    extent = np.median(np.ptp(pos, axis=1), axis=0)
+def _bounds(pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`(lowest, highest)` `(frames, 3)` of each frame's bones, per axis. Reduced over a
+    bones-first copy: numpy reduces the middle axis of `(frames, bones, 3)` a 3-wide row at a
+    time, which on a short clip cost more than the rest of the estimate."""
+    by_bone = np.ascontiguousarray(np.moveaxis(pos, 1, 0))
+    return by_bone.min(axis=0), by_bone.max(axis=0)
+
+
+def _from_floor(low: np.ndarray, high: np.ndarray) -> int | None:
+    """The axis along which the lowest bone stays at one level while the body has extent,
+    from each frame's `_bounds`."""
+    extent = np.median(high - low, axis=0)
     spread = np.percentile(low, 90, axis=0) - np.percentile(low, 10, axis=0)
     score = spread / np.maximum(extent, 1e-300)
     order = np.argsort(score)
@@ -233,6 +241,7 @@ def estimate_up(
     given = None if up_axis is None else parse_axis(up_axis)
     if motion is None or motion.num_frames == 0:
         pos = skeleton.rest_world_positions()[None]
+        bounds = None
         axis = skeleton.up_axis() if given is None else given
         source = "given" if given is not None else "from the rest pose"
         alignment = float("nan")
@@ -245,6 +254,7 @@ def estimate_up(
         trimmed = len(body) < skeleton.num_bones
         if trimmed:
             pos = pos[:, body]
+        bounds = _bounds(pos)
         if given is None:
             found = _feet_and_head(skeleton)
             if found is not None and trimmed:  # their columns among the body's
@@ -255,7 +265,7 @@ def estimate_up(
                 found = ([int(f) for f in feet], int(head), [int(h) for h in hips]) if ok else None
             cos = _from_limbs(pos, found[0], found[1]) if found else None
             legs = _from_limbs(pos, found[0], found[2]) if found else None
-            floor_axis = _from_floor(pos)
+            floor_axis = _from_floor(*bounds)
             # the floor outvotes the head where the head is still above the feet along it
             # (a quadruped's head leads its feet along the ground, but is higher than them)
             # and the clip is long enough for its floor to mean something (a step)
@@ -284,11 +294,11 @@ def estimate_up(
                 axis, source = floor_axis, "from the motion"
             else:
                 axis, source = 1, "BVH default, weak evidence"
-    along = pos[..., axis]
-    extent = np.ptp(along, axis=1)
+    low, high = bounds if bounds is not None else _bounds(pos)
+    extent = high[:, axis] - low[:, axis]
     height = float(np.percentile(extent, 95))
     if not np.isfinite(height) or height <= 0:
         # a flat or single-bone skeleton: its largest extent keeps thresholds meaningful
         height = float(np.ptp(pos.reshape(-1, 3), axis=0).max()) or 1.0
-    floor = float(np.percentile(along.min(axis=1), 5))
+    floor = float(np.percentile(low[:, axis], 5))
     return Up(int(axis), height, floor, source, alignment)

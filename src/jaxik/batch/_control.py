@@ -202,6 +202,14 @@ def exit_cause(exitcode: int | None, oom_before: int | None = None) -> str:
 # -- the output folder's lock ------------------------------------------------------------------
 
 
+# A held lock's file has its time stamp renewed this often; one from another host (whose
+# processes cannot be seen from here) that has not been renewed for `LOCK_STALE` seconds, by
+# the shared folder's own clock, is a run gone with its host. The margin is wide: a run
+# suspended for longer and then resumed finds its lock taken and stops.
+LOCK_RENEW = 15.0
+LOCK_STALE = 600.0
+
+
 class LockError(ValueError):
     """Another run holds the output folder's lock: the message names its pid and host."""
 
@@ -220,15 +228,27 @@ class OutputLock:
     """The lock of an output folder: a file `name` in it holding the owner's pid, host name,
     start time and command, created exclusively and removed when the run ends.
 
-    A lock left by a process that is gone from this host (killed) is taken over, with a
-    message through `log`; a live one, or one from another host (whose processes cannot be
-    seen from here), is a `LockError` naming the pid and host and the file to remove when
-    that run is known to be gone. The file is also `flock`ed while held, so two runs taking
-    over one stale lock at once cannot both win."""
+    While held, a thread renews the file's time stamp every `renew` seconds. A lock left by a
+    process that is gone from this host (killed) is taken over, with a message through `log`;
+    so is one from another host that has gone `stale` seconds without renewal (its host died
+    or lost the folder). A live one is a `LockError` naming the pid and host and the file to
+    remove when that run is known to be gone. The file is also `flock`ed while held, so two
+    runs taking over one stale lock at once cannot both win. A run whose lock was taken over
+    meanwhile (it was suspended past `stale`) says so and stops as on SIGTERM."""
 
-    def __init__(self, folder: Path, name: str = "jaxik-batch.lock"):
+    def __init__(
+        self,
+        folder: Path,
+        name: str = "jaxik-batch.lock",
+        *,
+        renew: float = LOCK_RENEW,
+        stale: float = LOCK_STALE,
+    ):
         self.path = Path(folder) / name
         self.fd: int | None = None
+        self.renew, self.stale = float(renew), float(stale)
+        self._stop_renewing: threading.Event | None = None
+        self._renewer: threading.Thread | None = None
 
     def acquire(self, what: str = "", log: Callable[[str], None] | None = None) -> OutputLock:
         try:
@@ -244,7 +264,7 @@ class OutputLock:
                         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 except OSError:
                     owner = self._owner(fd)
-                    raise LockError(self._refusal(owner)) from None
+                    raise LockError(self._refusal(owner, self._unrenewed(fd))) from None
                 if os.fstat(fd).st_ino != os.stat(self.path).st_ino:
                     os.close(fd)  # removed by its owner meanwhile: try the new file
                     continue
@@ -257,21 +277,81 @@ class OutputLock:
             owner = self._owner(fd)
             if owner:
                 pid, where = owner.get("pid"), owner.get("host")
-                if where != host or not isinstance(pid, int) or _alive(pid):
+                idle = self._unrenewed(fd) if where != host else None
+                if where != host and (idle is None or idle < self.stale):
                     os.close(fd)
-                    raise LockError(self._refusal(owner))
+                    raise LockError(self._refusal(owner, idle))
+                if where == host and (not isinstance(pid, int) or _alive(pid)):
+                    os.close(fd)
+                    raise LockError(self._refusal(owner, None))
+                why = "which is gone (a stopped run)"
+                if where != host:
+                    why = f"not renewed for {idle:.0f} s (a run gone with its host)"
                 if log is not None:
-                    log(
-                        f"{self.path}: taking over the lock of pid {pid} on {where}, which is "
-                        "gone (a stopped run)"
-                    )
+                    log(f"{self.path}: taking over the lock of pid {pid} on {where}, {why}")
             record = {"pid": os.getpid(), "host": host, "started": timestamp(), "job": what}
             os.ftruncate(fd, 0)
             os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
             os.fsync(fd)
             self.fd = fd
+            self._start_renewing(record, log)
             return self
         raise LockError(f"{self.path}: the lock file keeps changing; is another run starting?")
+
+    def _unrenewed(self, fd: int) -> float | None:
+        """Seconds since the lock file's time stamp was last renewed, by the folder's clock
+        (a file made there now: hosts sharing a folder need not agree on the time); None
+        where it cannot be told."""
+        import tempfile
+
+        try:
+            probe, name = tempfile.mkstemp(
+                prefix=".jaxik-clock.", suffix=".tmp", dir=self.path.parent
+            )
+        except OSError:
+            return None
+        try:
+            return os.fstat(probe).st_mtime - os.fstat(fd).st_mtime
+        except OSError:
+            return None
+        finally:
+            os.close(probe)
+            with contextlib.suppress(OSError):
+                os.unlink(name)
+
+    def _start_renewing(self, record: dict, log) -> None:
+        stop = threading.Event()
+
+        def renew() -> None:
+            while not stop.wait(self.renew):
+                fd = self.fd
+                if fd is None:
+                    return
+                try:
+                    ours = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+                    owner = self._owner(fd) if ours else {}
+                    if ours and (owner.get("pid"), owner.get("host")) == (
+                        record["pid"],
+                        record["host"],
+                    ):
+                        os.utime(fd if os.utime in os.supports_fd else self.path)
+                        continue
+                except OSError:
+                    owner = {}
+                if stop.is_set():
+                    return
+                if log is not None:
+                    log(
+                        f"{self.path}: this run's lock was taken over (by pid "
+                        f"{owner.get('pid', '?')} on host {owner.get('host', '?')}) while it "
+                        "was not renewed; stopping"
+                    )
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+
+        self._stop_renewing = stop
+        self._renewer = threading.Thread(target=renew, name="jaxik-lock-renew", daemon=True)
+        self._renewer.start()
 
     @staticmethod
     def _owner(fd: int) -> dict:
@@ -281,31 +361,50 @@ class OutputLock:
             return {}
         return data if isinstance(data, dict) else {}
 
-    def _refusal(self, owner: dict) -> str:
+    def _refusal(self, owner: dict, idle: float | None) -> str:
         pid, host = owner.get("pid", "?"), owner.get("host", "?")
         started = f", started {owner['started']}" if owner.get("started") else ""
+        renewed = ""
+        if idle is not None:
+            renewed = (
+                f", renewed {max(idle, 0.0):.0f} s ago; taken over once not renewed for "
+                f"{self.stale:.0f} s"
+            )
         return (
             f"the output folder {self.path.parent} is in use by another jaxik batch run "
-            f"(pid {pid} on host {host}{started}; lock file {self.path}); wait for it to end, "
-            "or remove the lock file if that run is gone"
+            f"(pid {pid} on host {host}{started}{renewed}; lock file {self.path}); wait for "
+            "it to end, or remove the lock file if that run is gone"
         )
 
     def clear_stale(self) -> bool:
-        """Remove the lock if it names a process gone from this host (a killed run's);
-        whether it did."""
+        """Remove the lock if it names a process gone from this host (a killed run's), or is
+        another host's not renewed for `stale` seconds; whether it did."""
         try:
             owner = json.loads(self.path.read_text() or "{}")
+            fd = os.open(self.path, os.O_RDONLY)
         except (OSError, ValueError):
             return False
+        try:
+            idle = self._unrenewed(fd)
+        finally:
+            os.close(fd)
         if not isinstance(owner, dict):
             return False
         pid = owner.get("pid")
-        if owner.get("host") != socket.gethostname() or not isinstance(pid, int) or _alive(pid):
+        if owner.get("host") != socket.gethostname():
+            if idle is None or idle < self.stale:
+                return False
+        elif not isinstance(pid, int) or _alive(pid):
             return False
         self.path.unlink(missing_ok=True)
         return True
 
     def release(self) -> None:
+        if self._stop_renewing is not None:
+            self._stop_renewing.set()
+            if self._renewer is not None and self._renewer is not threading.current_thread():
+                self._renewer.join()
+            self._stop_renewing = self._renewer = None
         if self.fd is None:
             return
         try:

@@ -47,16 +47,20 @@ WHOLE_BYTES = 8 << 20
 SCAN = 8192
 
 
-@functools.cache
-def _fk_program(rotations: bool):
-    from .. import _xla
+def _pose_fk(skeleton, pose, rotations: bool):
     from ..fk import fk
 
-    def run(skeleton, pose):
-        world = fk(skeleton, pose, chunk=SCAN)
-        return world if rotations else world.positions
+    world = fk(skeleton, pose, chunk=SCAN)
+    return world if rotations else world.positions
 
-    return _xla.jit(run)
+
+@functools.cache
+def _fk_program():
+    from .. import _xla
+
+    # kept as an executable (`_xla.filter_jit`): a later process loads it without tracing
+    # or lowering, which for a library of short clips is most of a rig's first call
+    return _xla.filter_jit(_pose_fk)
 
 
 def rows_pose(key: tuple, offsets, data):
@@ -95,16 +99,18 @@ def rows_pose(key: tuple, offsets, data):
     return Pose(jnp.stack(root, -1), rotations, translations)
 
 
-@functools.cache
-def _rows_program(rotations: bool):
-    from .. import _xla
+def _rows_fk(skeleton, data, key: tuple, rotations: bool):
     from ..fk import fk
 
-    def run(skeleton, data, key):
-        world = fk(skeleton, rows_pose(key, skeleton.offsets, data), chunk=SCAN)
-        return world if rotations else world.positions
+    world = fk(skeleton, rows_pose(key, skeleton.offsets, data), chunk=SCAN)
+    return world if rotations else world.positions
 
-    return _xla.jit(run, static_argnames="key")
+
+@functools.cache
+def _rows_program():
+    from .. import _xla
+
+    return _xla.filter_jit(_rows_fk)
 
 
 # id -> (skeleton, its float32 copy): `ChunkedFK`'s, kept with the skeleton so the id stays its
@@ -173,8 +179,8 @@ class ChunkedFK:
                 args = (self.skeleton, Pose(parts[1], parts[0], parts[2]))
             if not started:  # every call of a clip has the first one's shapes
                 leaves = tuple((x.shape, x.dtype) for x in jax.tree.leaves(args))
-                _SIGNATURES.add((jax.tree.structure(args), leaves, program, key))
-            world = program(*args) if key is None else program(*args, key=key)
+                _SIGNATURES.add((jax.tree.structure(args), leaves, program, key, self.full))
+            world = program(*args, self.full) if key is None else program(*args, key, self.full)
             started.append((world, b - a))
         return started
 
@@ -185,7 +191,7 @@ class ChunkedFK:
     def submit(self, rot, root, trans, rotations: bool):
         """Start FK of one chunk of pose arrays; `fetch` the result."""
         self._check(rotations)
-        return self._calls([rot, root, trans], _fk_program(self.full)), rotations
+        return self._calls([rot, root, trans], _fk_program()), rotations
 
     def submit_rows(self, data, layout, rotations: bool):
         """Start FK of one chunk of BVH rows `data (frames, channels)` laid out as `layout` (a
@@ -194,7 +200,7 @@ class ChunkedFK:
         if self.key is None:
             self.key = layout.key()
         data = np.asarray(data, np.float32)
-        return self._calls([data], _rows_program(self.full), key=self.key), rotations
+        return self._calls([data], _rows_program(), key=self.key), rotations
 
     def fetch(self, handle):
         """`(positions (frames, bones, 3), rotations (frames, bones, 4) or None)` of a chunk
