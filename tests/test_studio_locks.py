@@ -175,7 +175,12 @@ def test_a_path_pin_holds_its_frames_and_blends_into_no_other():
     # a path is held frame by frame: an ease, a wrong length or a lone rotation is refused
     with pytest.raises(ValueError, match="no ease"):
         Pin("LeftFoot", (a, b), path, ease=3.0)
-    with pytest.raises(ValueError, match="12 rows of 3"):
+    with pytest.raises(ValueError, match=r"12 rows of 3 .*, or 3 numbers \(one point\)"):
         Pin("LeftFoot", (a, b), path[:-1])
+    # one point in a row of its own, over several frames, is that point held (no path); over
+    # one frame it is a path of one row
+    point = Pin("LeftFoot", (a, b), path[:1])
+    assert not point.path and point.position == tuple(float(v) for v in path[0])
+    assert Pin("LeftFoot", (a, a + 1), path[:1]).path
     with pytest.raises(ValueError, match="only with a path"):
         Pin("LeftFoot", (a, b), rotation=rot[a:b, foot])

@@ -121,7 +121,8 @@ class Pin:
     given, and nothing is blended (no `ease`): a frame next to the range is not pulled
     towards the path, and a reach of the bone cannot ease into the range. Unlike a pin of the
     input's own path, a given path does not also hold the limb end above a toe: pin that too.
-    A path is numbers, not a value being differentiated.
+    A path is numbers, not a value being differentiated. One point as a row of its own,
+    `(1, 3)` (a slice `positions[f : f + 1]`), over several frames is that point, held.
     """
 
     bone: str | int
@@ -135,6 +136,10 @@ class Pin:
         object.__setattr__(self, "frames", _frame_range(self.frames, what))
         object.__setattr__(self, "ease", ease_frames(self.ease, what))
         a, b = self.frames
+        if b - a > 1 and np.shape(self.position) == (1, 3):
+            # one point in a row of its own (`positions[f : f + 1]`) over several frames is
+            # that point, held: a path of one row cannot cover them
+            object.__setattr__(self, "position", self.position[0])
         if self.position is not None and np.ndim(self.position) == 2:
             if self.ease is not None:
                 raise ValueError(f"{what}: a path is held frame by frame, with no ease")
@@ -196,7 +201,11 @@ def _path(x, frames: int, n: int, what: str) -> tuple:
         raise ValueError(f"{what}: a path is numbers, not a value being differentiated")
     a = np.asarray(x, dtype=np.float64)
     if a.shape != (frames, n):
-        raise ValueError(f"{what} needs {frames} rows of {n} numbers, got shape {a.shape}")
+        point = f", or {n} numbers (one point)" if n == 3 else ""
+        raise ValueError(
+            f"{what} needs {frames} rows of {n} numbers (one a frame, a path){point}, got "
+            f"shape {a.shape}"
+        )
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{what} has a non-finite value")
     return tuple(tuple(float(v) for v in row) for row in a)
