@@ -256,23 +256,30 @@ _EDIT = textwrap.dedent(
 )
 
 # the edit's programs (FK, the errors, the IK, the fit, the apply at the solved frames and at
-# every frame), which jaxik keeps as executables beside JAX's cache
-_KEPT = {"fk": 1, "constraint_errors": 1, "_solve_frames": 1, "_fit_level": 1, "_apply_curve": 2}
+# every frame, the gather of the solved frames, the fit's masks and the safeguard's scales),
+# which jaxik keeps as executables beside JAX's cache
+_KEPT = {
+    "fk": 1,
+    "constraint_errors": 1,
+    "_solve_frames": 1,
+    "_fit_level": 1,
+    "_apply_curve": 2,
+    "_take": 1,
+    "_times": 2,
+}
 
 
-def test_a_warm_process_runs_the_first_edit_without_tracing_its_programs(tmp_path):
+def test_a_warm_process_runs_the_first_edit_without_tracing_anything(tmp_path):
     """The first edit of a process traces each of its programs once; a second process loads
-    every one of them from the cache without tracing it (tracing and lowering the whole-body
-    IK took longer than JAX's cache takes to load it). What a warm process still traces are
-    the host set-up's small eager operations, each one JAX op, none of the edit's programs."""
+    every one of them from the cache and traces nothing at all (tracing and lowering the
+    whole-body IK took longer than JAX's cache takes to load it; the host's set-up puts its
+    numbers on the device without an eager op). Where the kept executables are lost while
+    JAX's own cache still has the programs (an upgrade of jaxik changes every key), the next
+    process compiles them afresh and keeps them, so the one after it traces nothing again."""
     cold = json.loads(_fresh(tmp_path, _EDIT)[-1])
     assert {k: cold["traced"].get(k, 0) for k in _KEPT} == _KEPT, cold
-    eager = set(cold["traced"]) - set(_KEPT)
     warm = json.loads(_fresh(tmp_path, _EDIT)[-1])
-    assert not set(warm["traced"]) & set(_KEPT), warm
-    assert set(warm["traced"]) <= eager, (warm, eager)
-    # the kept programs compiled nothing (loaded as they were kept)
-    assert warm["compiled"] <= cold["compiled"] - sum(_KEPT.values()), (warm, cold)
+    assert warm["traced"] == {} and warm["compiled"] == 0, warm
     # a damaged entry is dropped and its program traced again (JAX's cache still has it)
     kept = list((tmp_path / "home" / "jaxik" / "jax").glob("*-program"))
     # and the FK of `detect_contacts` (at the clip's frames, before the count starts)
@@ -281,6 +288,8 @@ def test_a_warm_process_runs_the_first_edit_without_tracing_its_programs(tmp_pat
         path.write_bytes(b"z" + path.read_bytes()[1:200])
     again = json.loads(_fresh(tmp_path, _EDIT)[-1])
     assert {k: again["traced"].get(k, 0) for k in _KEPT} == _KEPT, again
+    after = json.loads(_fresh(tmp_path, _EDIT)[-1])
+    assert after["traced"] == {} and after["compiled"] == 0, after
 
 
 _BATCH_FK = textwrap.dedent(

@@ -173,11 +173,10 @@ class _Program:
         loaded = None if key is None else _cache.load_program(key)
         if loaded is not None:
             return cls(*loaded, key)
-        loads = _cache.retrievals()
-        compiled, out_tree, targets = _compile_flat(fn, options, static.tree, tree, leaves, key)
-        # an executable JAX loaded from its own cache serialises without its code (it would
-        # load and then fail to run), so only one that XLA compiled in this process is kept
-        if key is not None and _cache.retrievals() == loads:
+        compiled, out_tree, targets, fresh = _compile_flat(
+            fn, options, static.tree, tree, leaves, key
+        )
+        if key is not None and fresh:
             _cache.save_program(key, compiled, out_tree, targets)
         return cls(compiled, out_tree)
 
@@ -206,12 +205,26 @@ class _Program:
         return jax.tree_util.tree_unflatten(self.out_tree, outs)
 
 
+# An XLA option at its default value: a compile that names it has another key in JAX's cache
+# and compiles the same program
+_FRESH_OPTION = {"xla_embed_ir_in_executable": False}
+
+
 def _compile_flat(fn, options, static_tree, tree, leaves, key):
     """`fn` traced and compiled over the flat array leaves of its arguments (with `options`
-    where this jaxlib knows them), the tree of its outputs and the custom calls its program
-    makes (read only where it is to be kept, under `key`)."""
+    where this jaxlib knows them): `(compiled, output tree, custom calls, fresh)`, the custom
+    calls read only where the program is to be kept (under `key`), `fresh` whether XLA
+    compiled it in this process.
+
+    An executable JAX loaded from its own cache serialises without its code (it would load
+    and then fail to run), so it cannot be kept. Where one is to be kept and JAX's cache had
+    it (jaxik changed since it was kept, as an upgrade does, while the program did not), it
+    is compiled once more, under `_FRESH_OPTION`: that compile is kept, and later processes
+    load it instead of tracing, lowering and loading from JAX's cache every time."""
     import equinox as eqx
     import jax
+
+    from . import _cache
 
     out_tree = []
 
@@ -224,14 +237,27 @@ def _compile_flat(fn, options, static_tree, tree, leaves, key):
     flat.__name__ = flat.__qualname__ = fn.__name__
     options = cpu_options() if options is None else options
     lowered = jax.jit(flat).lower(*leaves)
+    loads = _cache.retrievals()
     try:
         compiled = lowered.compile(options) if options else lowered.compile()
     except Exception as e:  # JaxRuntimeError: a jaxlib without the options
         if not options or not _unknown_option(e):
             raise
+        options = None
         compiled = lowered.compile()
+    fresh = _cache.retrievals() == loads
+    if key and not fresh:
+        loads = _cache.retrievals()
+        try:
+            again = lowered.compile({**(options or {}), **_FRESH_OPTION})
+        except Exception as e:  # a jaxlib without the option: the loaded one serves
+            if not _unknown_option(e):
+                raise
+        else:
+            if _cache.retrievals() == loads:
+                compiled, fresh = again, True
     targets = _custom_calls(lowered.compiler_ir("stablehlo").operation) if key else set()
-    return compiled, out_tree[-1], targets
+    return compiled, out_tree[-1], targets, fresh
 
 
 def _custom_calls(op) -> set[str]:

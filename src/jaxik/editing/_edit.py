@@ -17,7 +17,7 @@ import numpy as np
 from .. import _concrete, _npquat, quat
 from .._bspline_basis import refine_points
 from .._bspline_fits import default_rcond, evaluate_padded, fit_qi_grouped, weight_groups
-from .._xla import filter_jit
+from .._xla import device_array, filter_jit
 from ..bspline import (
     BSpline,
 )
@@ -255,7 +255,7 @@ def _edit_rooted(
         hinges = clip_hinges(skeleton, world_rot, world_pos, solver.limbs)
         dt = motion.pose.rotations.dtype
         limbs = _indexed(skeleton, solver.limbs)
-        solver = WholeBody(limbs, solver.solver, jnp.asarray(hinges, dt))
+        solver = WholeBody(limbs, solver.solver, _data(hinges, dt))
     ik_skeleton = anonymous if chosen else skeleton
     plan = plan_edit(
         skeleton,
@@ -305,17 +305,20 @@ def _edit_rooted(
         raise ValueError(f"max_levels must be at least 1, got {max_levels}")
 
     frames = plan.frames
-    ik_scale = jnp.asarray(ik_length_scale(skeleton), motion.pose.rotations.dtype)  # data
+    # the edit's numbers are put on the device as data (`_data`): converted by jnp, each
+    # would be a program of its own, compiled again in every process
+    ik_scale = _data(ik_length_scale(skeleton), motion.pose.rotations.dtype)
     dtype = motion.pose.rotations.dtype
-    pull = jnp.asarray(rest_weight, dtype)  # data: no recompile
-    cap = jnp.asarray(max_root_shift, dtype)
+    pull = _data(rest_weight, dtype)  # data: no recompile
+    cap = _data(max_root_shift, dtype)
     root_rows = np.asarray(motion.pose.root_position)
-    input_root = jnp.asarray(root_rows[frames], dtype) if len(frames) else None
-    hold = jnp.asarray(plan.hold, dtype)
-    times = jnp.asarray(frames, dtype)
+    input_root = _data(root_rows[frames], dtype) if len(frames) else None
+    hold = np.asarray(plan.hold, dtype)  # the errors are weighed on the host
+    times = _data(frames, dtype)
+    at = device_array(frames, np.int32)  # the solved frames' rows, gathered in a program
     t_end = float(n - 1)
-    last = jnp.asarray(t_end, dtype)  # data: clips of other lengths share the programs
-    all_frames = jnp.asarray(np.arange(len(padded.root_position)), dtype)
+    last = _data(t_end, dtype)  # data: clips of other lengths share the programs
+    all_frames = _data(np.arange(len(padded.root_position)), dtype)
     # the fit's buffer is padded too: one size for every clip length of a frame bucket (the
     # finest lattice is under twice the frames), rows past a level's cells are zero
     size = solve_bucket(max(finest, 2 * (len(padded.root_position) - 1)))
@@ -325,7 +328,7 @@ def _edit_rooted(
     reports: list[LevelReport] = []
     initial = 0.0
     if len(frames):
-        err = host(_errors(anonymous, current[frames], cons) * hold)
+        err = host(_errors(anonymous, _take(current, at), cons)) * hold
         initial = float(err.max())
         channel_weights = _channel_weights(skeleton, cons, locked) * plan.valid[:, None]
         columns, group = weight_groups(channel_weights, channel_weights.shape[1])
@@ -333,22 +336,22 @@ def _edit_rooted(
         # columns to a bucket, so edits of other frames or bones reuse one compiled fit
         spare = solve_bucket(columns.shape[1]) - columns.shape[1]
         columns = np.concatenate([columns, np.zeros((columns.shape[0], spare))], axis=1)
-        weights = jnp.asarray(columns, dtype)
+        weights = device_array(columns, dtype)
     converged = initial <= tol
     level = 0
     while not converged and level < max_levels:
         t0 = time.perf_counter()
         cells = min(base_cells * 2**level, finest)
-        sub = current[frames]
+        sub = _take(current, at)
         solved = _solve_frames(
             ik_skeleton, cons, sub, ik_locked, solver, ik_steps, pull, ik_scale, lock_mask
         )
         jax.block_until_ready(solved.rotations)
         t_ik = time.perf_counter() - t0
         m = np.int32(cells)
-        mask = jnp.asarray(cell_mask(plan.support, cells, size, dtype), dtype)
+        mask = device_array(cell_mask(plan.support, cells, size, dtype)[:, None], dtype)
         fit_args = (sub, solved, input_root, cap, times, weights, group)
-        cp = _fit_level(*fit_args, m, last, size) * mask[:, None]
+        cp = _times(_fit_level(*fit_args, m, last, size), mask)
         root_cells = max(base_cells, cells // ROOT_COARSER)
         if root_cells < cells:
             # The root is fitted on a lattice 4 times coarser (never coarser than the coarsest)
@@ -366,23 +369,23 @@ def _edit_rooted(
             else:
                 cp = np.array(cp)  # host: shapes change per level, so no eager op compiles
                 cp[: cells + 3, :3] = root
-                cp = jnp.asarray(cp)
+                cp = jax.device_put(cp)
         # Safeguard: a level may overshoot where constraints of different frames compete;
         # halve it until the worst error does not grow (or drop it), so levels never hurt.
         prev = reports[-1].max_error if reports else initial
         for scale in (1.0, 0.5, 0.25, 0.0):
-            trial = _apply_curve(sub, cp * scale, m, times, last)
-            err = host(_errors(anonymous, trial, cons) * hold)
+            trial = _apply_curve(sub, _times(cp, scale), m, times, last)
+            err = host(_errors(anonymous, trial, cons)) * hold
             if err.max() <= prev or scale == 0.0:
                 break
         if scale > 0.0:
-            cp = cp * scale
+            cp = _times(cp, scale)
             # sliced on the host and put on the device as it is (no program per level size)
             kept = cp[: cells + 3] if traced else jax.device_put(np.asarray(cp)[: cells + 3])
             levels.append(BSpline(kept, 0.0, t_end))
             current = _apply_curve(current, cp, m, all_frames, last)
         else:
-            err = host(_errors(anonymous, sub, cons) * hold)
+            err = host(_errors(anonymous, sub, cons)) * hold
         rep = LevelReport(
             level,
             cells,
@@ -641,3 +644,21 @@ def _solve_frames(
 # faster with them (benchmarks/RESULTS.md, "Start-up")
 _errors = filter_jit(constraint_errors)
 _fk = filter_jit(fk)
+
+
+def _data(x, dtype):
+    """A number or numpy array as device data of `dtype`; a value being differentiated stays
+    the traced array it is."""
+    return jnp.asarray(x, dtype) if _concrete.traced(x) else device_array(x, dtype)
+
+
+@filter_jit
+def _take(pose: Pose, rows) -> Pose:
+    """Frames `rows` of a pose: kept, so a later process gathers without tracing."""
+    return pose[rows]
+
+
+@filter_jit
+def _times(x, w):
+    """`x * w` (a weight per row, or a number), kept as `_take` is."""
+    return x * w
