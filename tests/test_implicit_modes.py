@@ -216,8 +216,13 @@ def whole_body():
     limbs = LimbMap("hips", ("chest",), left_leg=names[2:5], right_arm=names[5:8])
     rng = np.random.default_rng(2)
     v = jnp.asarray(rng.normal(size=(sk.num_bones, 3)) * 0.15)
-    pose0 = jaxik.Pose(jnp.zeros(3), quat.multiply(sk.rest_rotations, quat.exp(v)))
-    at = jaxik.fk(sk, pose0).positions
+
+    @jax.jit  # one small program: eagerly, FK compiles each of its ~70 operations on its own
+    def start(v):
+        pose0 = jaxik.Pose(jnp.zeros(3), quat.multiply(sk.rest_rotations, quat.exp(v)))
+        return pose0, jaxik.fk(sk, pose0).positions
+
+    pose0, at = start(v)
     bones = ("foot", "hand", "head")
     goal = jnp.stack([at[sk.index(b)] for b in bones]) + jnp.asarray(
         rng.normal(size=(3, 3)) * 0.01 * sk.height()

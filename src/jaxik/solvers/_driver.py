@@ -12,7 +12,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ..pose import Motion, Pose
 from ..quat import safe_norm
-from ._param import AbstractParam, FullBody, norm
+from ._param import AbstractParam, norm
 from ._problem import OrientationTarget, PositionTarget, Problem
 from ._results import RESULTS
 from ._solvers import AbstractIKSolver, AbstractIKState, LevenbergMarquardt
@@ -145,25 +145,30 @@ def _solve_x(inputs, max_steps, history):
     return _run(solver.parameterise(problem, pose0), solver, max_steps, history)
 
 
-def _objective_grad(inputs, x):
-    """`grad_x f = J^T r + lam x`, the exact gradient of the objective at `x`.
+def _second_derivatives(diff, nondiff, x):
+    """At `x`: the objective's Hessian `H` in `x`, its mixed derivatives `C` in the inputs
+    `diff` and `x` (a tree like `diff`, each leaf with a trailing axis of `n`, so that `dF` is
+    `C` contracted with the inputs' tangent), the residual Jacobian `J` and the rest weight.
 
-    From the solver's closed-form Jacobian where it has one (cheaper to differentiate again
-    than reverse mode through FK), else by reverse mode (one pass, where a Jacobian by
-    `jacfwd` would take one per parameter, and its derivatives as many again)."""
-    problem, pose0, solver = inputs
-    param = solver.parameterise(problem, pose0)
-    if isinstance(param, FullBody) and param.jacobian_mode() == "geometric":
-        r, J, _ = param.linearise(x)
-        return param.gradient(r, J, x)
-    return jax.grad(param.objective)(x)
+    One forward pass per parameter over one reverse pass for the gradient in `x` and the
+    inputs together. `C` is then a value like `H`, and the tangent depends on the inputs'
+    tangent through that contraction only, which reverse mode transposes as cheaply; a
+    forward pass along the inputs' tangent instead would be a second program as large as
+    this one, and its transpose a third (measured: half the whole-body solve's compile time
+    in both modes). The residual rows ride along: their tangents are the columns of `J`."""
 
+    def objective(x, d):
+        problem, pose0, solver = eqx.combine(d, nondiff)
+        param = solver.parameterise(problem, pose0)
+        r = param.residual_rows(x)
+        return param.cost(r, x), (r, param.rest_weight)
 
-def _jacobian(inputs, x):
-    """The residual Jacobian at `x` and the rest weight."""
-    problem, pose0, solver = inputs
-    param = solver.parameterise(problem, pose0)
-    return param.linearise(x)[1], param.rest_weight
+    def parts(x):
+        grads, (r, lam) = jax.grad(objective, argnums=(0, 1), has_aux=True)(x, diff)
+        return (grads, r), lam
+
+    ((hess, cross), J), lam = jax.jacfwd(parts, has_aux=True)(x)
+    return hess, cross, J, lam
 
 
 def _is_none(x) -> bool:
@@ -183,25 +188,23 @@ def _solve_x_jvp(primals, tangents):
     nondiff, diff = eqx.partition(inputs, no_tangent, is_leaf=_is_none)
     if not jtu.tree_leaves(diff):
         return out, t_out
-
-    def along(d):
-        return _objective_grad(eqx.combine(d, nondiff), x_star)
-
-    _, d_grad = jax.jvp(along, (diff,), (t_inputs,))
-    t_x = _implicit_tangent(inputs, x_star, d_grad)
+    hess, cross, J, lam = _second_derivatives(diff, nondiff, x_star)
+    d_grad = sum(
+        jnp.tensordot(t, c, axes=t.ndim)
+        for t, c in zip(jtu.tree_leaves(t_inputs), jtu.tree_leaves(cross), strict=True)
+    )
+    t_x = _implicit_tangent(hess, J, lam, d_grad)
     return out, (t_x, *t_out[1:])
 
 
-def _implicit_tangent(inputs, x_star, d_grad):
+def _implicit_tangent(hess, J, lam, d_grad):
     """`dx = -(P H P + s (I - P))^-1 P d_grad` (see above), solved by lineax."""
-    hess = jax.jacfwd(lambda x: _objective_grad(inputs, x))(x_star)
-    J, lam = _jacobian(inputs, x_star)
     hess = 0.5 * (hess + hess.T)
-    n = x_star.shape[0]
-    eye = jnp.eye(n, dtype=x_star.dtype)
+    n = hess.shape[0]
+    eye = jnp.eye(n, dtype=hess.dtype)
     row_space = jnp.linalg.pinv(J) @ J
     proj = jnp.where(lam > 0, eye, row_space)
-    scale = jnp.maximum(jnp.trace(hess) / n, jnp.finfo(x_star.dtype).tiny)
+    scale = jnp.maximum(jnp.trace(hess) / n, jnp.finfo(hess.dtype).tiny)
     system = proj @ hess @ proj + scale * (eye - proj)
     operator = lx.MatrixLinearOperator(0.5 * (system + system.T), lx.symmetric_tag)
     return -lx.linear_solve(operator, proj @ d_grad, lx.SVD()).value
