@@ -452,23 +452,36 @@ def test_streaming_memory_is_the_chunk_plus_a_few_numbers_a_frame(tmp_path):
 
 
 @pytest.mark.slow
-def test_streamed_window_edits_hold_back_a_window_not_the_clip(tmp_path):
-    """With `method="edit"` a streamed clip keeps its chunk, one window of input and of
-    output held back for the cross-fade, and a few numbers a frame: numpy's peak grows by
-    under a kilobyte a frame (about 390 bytes measured; 6.3 KB for the clip loaded whole)."""
+def test_streamed_window_edits_hold_back_a_window_not_the_clip(tmp_path, monkeypatch):
+    """With `method="edit"` a streamed clip keeps its chunks, one window of input and of
+    output held back for the cross-fade, and a few numbers a frame: past the first windows
+    (which fill the input's second pass, the writer's reading of its source and the held
+    chunks), numpy's peak grows by under a kilobyte a frame (6.3 KB for the clip loaded
+    whole). Each window's edit is replaced by a cheap one: what an edit holds is the window's,
+    whatever the clip's length, and the real edits of thousands of frames would take a minute
+    here. A first clip pays the one-time allocations; the two measured ones are long past the
+    fill, so their difference is what grows with the clip."""
     import tracemalloc
 
+    # internal: the window edit stubbed, to measure the streaming around it in seconds
+    from jaxik.batch._cleanup import WindowEdits
+
+    def solve(self, s, stop, pose):
+        root = np.asarray(pose.root_position) + np.float32(1e-3)
+        return root, np.array(pose.rotations)
+
+    monkeypatch.setattr(WindowEdits, "solve", solve)
     sk, m = load_bvh(CMU)
-    job = batch.Cleanup(chunk=256, method="edit", window=WINDOW)
+    job = batch.Cleanup(chunk=128, method="edit", window=WINDOW)
     peaks = {}
-    for frames in (600, 1800):
+    for frames in (600, 2000, 6000):
         clip = _tiled_clip(tmp_path / f"lib{frames}", sk, m, frames)
         tracemalloc.start()
         job.run_clip(job.load(clip), clip, tmp_path / f"out{frames}")
         peaks[frames] = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-    per_frame = (peaks[1800] - peaks[600]) / 1200
-    assert per_frame < 1000, (per_frame, peaks)
+    per_frame = (peaks[6000] - peaks[2000]) / 4000
+    assert 0 < per_frame < 1000, (per_frame, peaks)
 
 
 @pytest.fixture(scope="module")

@@ -67,10 +67,11 @@ def cleanup_stream(
     chunk by chunk, the FK of every frame gives the contact bones' paths (and `UP_FRAMES`
     spread frames, for the up axis) and each leg's `leg_stats`; from those the contacts and
     pins follow as in `cleanup_clip`. Then each chunk is solved (`hold_plants`) in a window
-    reaching two eases past it on either side (a frame's solve depends only on the frames
-    within an ease of it), written with its legs and root replaced, and its FK kept for the
-    skate after. With `method="edit"` the windows are edited as soon as their frames are
-    read, and the frames before the next window's start, final then, are written.
+    reaching `window_margin` frames past it on either side (two eases, and the spread of the
+    root's lowering for each of its passes: a frame's solve reads no frame farther away),
+    written with its legs and root replaced, and its FK kept for the skate after. With
+    `method="edit"` the windows are edited as soon as their frames are read, and the frames
+    before the next window's start, final then, are written.
 
     **Returns:** a `CleanupResult` whose `motion` is None (it is in the file).
     """
