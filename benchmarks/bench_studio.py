@@ -221,12 +221,22 @@ def browser(
         def shown(a):  # how far a tenth of the height along world axis `a` moves on screen
             return np.linalg.norm(_screen(client.camera, hand + np.eye(3)[a] * 0.1 * h, box) - at)
 
-        side = max((a for a in range(3) if a != doc.up.axis), key=shown)
+        # the sideways arrow (drawn on its axis' positive side) that points away from the
+        # body on screen: with the mesh drawn, a grip on an arrow across the chest lands on
+        # the mesh, whose click selects a bone instead of dragging
+        pos = doc.display().positions
+        out_of_body = at - np.asarray(_screen(client.camera, pos[sk.index("Spine")], box))
+
+        def away(a):
+            d = np.asarray(_screen(client.camera, hand + np.eye(3)[a] * 0.1 * h, box)) - at
+            return float(np.dot(d, out_of_body)) / max(np.linalg.norm(out_of_body), 1e-9)
+
+        sideways = [a for a in range(3) if a != doc.up.axis]
+        side = max(sideways, key=away if max(map(away, sideways)) > 5 else shown)
         axis = np.eye(3)[side]
         grip = hand + axis * 0.25 * h * 0.8  # on the gizmo's arrow
         x, y = _screen(client.camera, grip, box)
         far = _screen(client.camera, grip + axis * 0.15 * h, box)
-        pos = doc.display().positions
         arm = 0.5 * (pos[sk.index("RightArm")] + pos[sk.index("RightForeArm")])
         ax, ay = _screen(client.camera, arm, box)
         probe = [float(ax) - 20, float(ay) - 20, 40.0, 40.0]  # page pixels: the upper arm

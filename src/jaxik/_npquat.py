@@ -30,6 +30,18 @@ def conjugate(q: np.ndarray) -> np.ndarray:
     return np.asarray(q, np.float64) * np.array([1.0, -1.0, -1.0, -1.0])
 
 
+def difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`jaxik.quat.difference` in float64 numpy: `v = ln(a^-1 b)` on the shortest arc, so
+    that `a exp(v) == b`."""
+    r = multiply(conjugate(a), b)
+    r = np.where(r[..., :1] < 0, -r, r)
+    w, u = r[..., :1], r[..., 1:]
+    s = np.linalg.norm(u, axis=-1, keepdims=True)
+    # atan2(s, w) / s, and its limit 1 / w (w is 1 there) for a rotation of (next to) nothing
+    ratio = np.where(s > 1e-12, np.arctan2(s, w) / np.where(s > 1e-12, s, 1.0), 1.0)
+    return ratio * u
+
+
 def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors `v (..., 3)` by unit quaternions `q (..., 4)`."""
     q, v = np.asarray(q, np.float64), np.asarray(v, np.float64)

@@ -15,6 +15,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .. import quat
 from .._bspline_fits import check_method
+from .._xla import device_array, filter_jit
 from ..bspline import (
     BSpline,
     Method,
@@ -41,6 +42,23 @@ def displace(pose: Pose, root: Array, rot: Array) -> Pose:
         quat.multiply(pose.rotations, quat.exp(rot)),
         pose.translations,
     )
+
+
+@filter_jit
+def _add_level(pose: Pose, level: BSpline, frames, scale, bone: int) -> Pose:
+    """`pose` with one level's displacement at `frames` added (to bone `bone`'s translation
+    where it is not 0, else to the root). One kept program: eagerly, the evaluation and the
+    exponential map were a few dozen programs of one op each, compiled in every process."""
+    root, rot = (scale * x for x in evaluate_displacement(level, frames))
+    root = root.astype(pose.root_position.dtype)
+    rot = rot.astype(pose.rotations.dtype)
+    if bone:
+        return Pose(
+            pose.root_position,
+            quat.multiply(pose.rotations, quat.exp(rot)),
+            pose.translations.at[:, bone].add(root),
+        )
+    return displace(pose, root, rot)
 
 
 class DisplacementLayer(eqx.Module):
@@ -99,17 +117,12 @@ class DisplacementLayer(eqx.Module):
                 pose.rotations,
                 jnp.broadcast_to(off, (*pose.rotations.shape[:-1], 3)),
             )
-        for root, rot in self.displacement(np.arange(motion.num_frames)):
-            root = root.astype(pose.root_position.dtype)
-            rot = rot.astype(pose.rotations.dtype)
-            if bone:
-                pose = Pose(
-                    pose.root_position,
-                    quat.multiply(pose.rotations, quat.exp(rot)),
-                    pose.translations.at[:, bone].add(root),
-                )
-            else:
-                pose = displace(pose, root, rot)
+        frames = np.clip(np.arange(motion.num_frames), 0, self.num_frames - 1)
+        dt = self.levels[0].control_points.dtype
+        # data, not constants: a layer's weight changed in the studio compiles nothing
+        at, scale = device_array(frames, dt), device_array(self.scale, dt)
+        for level in self.levels:
+            pose = _add_level(pose, level, at, scale, bone)
         return Motion(pose, motion.fps)
 
     def scaled(self, factor: float) -> DisplacementLayer:

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import equinox as eqx
 import numpy as np
 
+from .._xla import filter_jit
 from ..editing import Keyframes, Pin, Reach
 from ..fk import fk_pose
 from ..io import rotation_axes
@@ -19,7 +19,7 @@ from ..skinning import skin
 __all__ = ["draw", "keys_from_motion", "pins_clear_of", "rotation_order"]
 
 
-@eqx.filter_jit
+@filter_jit
 def draw(skeleton: Skeleton, meshes, pose: Pose):
     """World positions and rotations of one pose, and each mesh skinned to it (one program)."""
     world = fk_pose(skeleton, pose)

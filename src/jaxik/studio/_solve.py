@@ -22,11 +22,11 @@ import warnings
 from typing import TYPE_CHECKING
 
 import equinox as eqx
-import jax
 import numpy as np
 
-from .. import quat
+from .. import _npquat
 from .. import solvers as ik
+from .._xla import filter_jit
 from ..bspline import BSpline
 from ..editing import DisplacementLayer, Lock, Pin, Reach, default_solver
 from ..editing._plan import ik_length_scale
@@ -162,9 +162,14 @@ def _solver(doc: Document):
     return default_solver(rf.skeleton, cons)
 
 
-@eqx.filter_jit
-def _solve(problem, pose0, solver):
+def _live_solve(problem, pose0, solver):
     return ik.solve(problem, pose0, solver, max_steps=IK_STEPS)
+
+
+# kept as executables (`jaxik._xla.filter_jit`): a studio started again loads the live IK and
+# the Apply's FK without tracing them (the whole-body IK took seconds to trace and lower)
+_solve = filter_jit(_live_solve)
+_fk = filter_jit(fk)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -381,11 +386,8 @@ def _displacement(doc: Document, have: Pose, want: Pose) -> np.ndarray:
             return off[rf.bone] if p.translations is None else np.asarray(p.translations)[rf.bone]
 
         root = np.asarray(tr(want), np.float64) - tr(have)
-    rot = np.asarray(
-        quat.difference(
-            np.asarray(have.rotations, np.float64), np.asarray(want.rotations, np.float64)
-        )
-    )
+    # on the host, in float64: one frame's numbers, where jnp ran a dozen eager ops
+    rot = _npquat.difference(np.asarray(have.rotations), np.asarray(want.rotations))
     return np.concatenate([root, rot.reshape(-1)])
 
 
@@ -473,7 +475,7 @@ def apply_targets(doc: Document, progress=None):
         if levels
         else before
     )
-    world = jax.jit(fk)(sk, before.pose)
+    world = _fk(sk, before.pose)
     pos = np.asarray(world.positions, np.float64)
     rot = np.asarray(world.rotations, np.float64)
     cons: list = []
