@@ -280,14 +280,20 @@ def test_a_warm_process_runs_the_first_edit_without_tracing_anything(tmp_path):
     assert {k: cold["traced"].get(k, 0) for k in _KEPT} == _KEPT, cold
     warm = json.loads(_fresh(tmp_path, _EDIT)[-1])
     assert warm["traced"] == {} and warm["compiled"] == 0, warm
-    # a damaged entry is dropped and its program traced again (JAX's cache still has it)
+    # a damaged entry is dropped and its program traced again (JAX's cache still has it); the
+    # small programs' entries are damaged, so the compile that keeps them again is short
     kept = list((tmp_path / "home" / "jaxik" / "jax").glob("*-program"))
     # and the FK of `detect_contacts` (at the clip's frames, before the count starts)
     assert len(kept) == sum(_KEPT.values()) + 1
-    for path in kept:
+    small = ("fk", "constraint_errors", "_take", "_times")
+    damaged = [p for p in kept if p.name.split("-")[0] in {f"jaxik_{n}" for n in small}]
+    assert len(damaged) == sum(_KEPT[n] for n in small) + 1
+    for path in damaged:
         path.write_bytes(b"z" + path.read_bytes()[1:200])
     again = json.loads(_fresh(tmp_path, _EDIT)[-1])
-    assert {k: again["traced"].get(k, 0) for k in _KEPT} == _KEPT, again
+    assert {k: again["traced"].get(k, 0) for k in _KEPT} == {
+        k: v if k in small else 0 for k, v in _KEPT.items()
+    }, again
     after = json.loads(_fresh(tmp_path, _EDIT)[-1])
     assert after["traced"] == {} and after["compiled"] == 0, after
 

@@ -374,12 +374,12 @@ def _edit_rooted(
         # halve it until the worst error does not grow (or drop it), so levels never hurt.
         prev = reports[-1].max_error if reports else initial
         for scale in (1.0, 0.5, 0.25, 0.0):
-            trial = _apply_curve(sub, _times(cp, scale), m, times, last)
+            trial = _apply_curve(sub, _times(cp, _data(scale, dtype)), m, times, last)
             err = host(_errors(anonymous, trial, cons)) * hold
             if err.max() <= prev or scale == 0.0:
                 break
         if scale > 0.0:
-            cp = _times(cp, scale)
+            cp = _times(cp, _data(scale, dtype))
             # sliced on the host and put on the device as it is (no program per level size)
             kept = cp[: cells + 3] if traced else jax.device_put(np.asarray(cp)[: cells + 3])
             levels.append(BSpline(kept, 0.0, t_end))
@@ -660,5 +660,6 @@ def _take(pose: Pose, rows) -> Pose:
 
 @filter_jit
 def _times(x, w):
-    """`x * w` (a weight per row, or a number), kept as `_take` is."""
+    """`x * w` (a weight per row, or a number as data: one program for every value), kept as
+    `_take` is."""
     return x * w
