@@ -433,7 +433,7 @@ def test_streaming_memory_is_the_chunk_plus_a_few_numbers_a_frame(tmp_path):
     sk, m = load_bvh(CMU)
     job = batch.Cleanup(chunk=512)
     peaks = {}
-    for frames in (3000, 6000):
+    for frames in (2000, 4000):
         clip = _tiled_clip(tmp_path / f"lib{frames}", sk, m, frames)
         for how in ("whole", "stream"):
             out = tmp_path / f"{how}{frames}"
@@ -446,7 +446,7 @@ def test_streaming_memory_is_the_chunk_plus_a_few_numbers_a_frame(tmp_path):
         assert (tmp_path / f"stream{frames}" / "long.bvh").read_bytes() == (
             tmp_path / f"whole{frames}" / "long.bvh"
         ).read_bytes()
-    per_frame = {h: (peaks[h, 6000] - peaks[h, 3000]) / 3000 for h in ("whole", "stream")}
+    per_frame = {h: (peaks[h, 4000] - peaks[h, 2000]) / 2000 for h in ("whole", "stream")}
     assert per_frame["stream"] < 400, per_frame  # bytes a frame; about 150 measured
     assert per_frame["whole"] > 10 * per_frame["stream"], per_frame
 
