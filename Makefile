@@ -26,11 +26,12 @@ demo: $(STAMP)
 # a subprocess leaves its core to another. The heaviest files go first (tests/conftest.py),
 # in that order: xdist would otherwise order files by their number of tests. On the 2-core machine: 10.6 min serial, 6.7 min
 # with 2 workers, 5.8 min with 3. --durations lists the slowest tests in the CI log.
-# Then the float32 set, as users run jaxik (float32, XLA's default flags), in a process of
-# its own: x64 and the XLA flags are process-wide (tests/conftest.py).
+# Then the float32 set, as users run jaxik (float32, XLA's default flags), in processes of
+# its own: x64 and the XLA flags are process-wide (tests/conftest.py). Its tests are spread
+# over two workers (the cores are free by then): 52 s against 66 s in one.
 test: $(TEST_STAMP)
 	$(BIN)/python -m pytest -n 3 --dist loadfile --no-loadscope-reorder --durations=15
-	JAXIK_TEST_FLOAT32=1 $(BIN)/python -m pytest -q tests/test_float32.py
+	JAXIK_TEST_FLOAT32=1 $(BIN)/python -m pytest -q -n 2 --dist load tests/test_float32.py
 
 bench: $(TEST_STAMP)
 	$(BIN)/python -m benchmarks.bench_fk
