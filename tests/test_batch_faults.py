@@ -446,13 +446,18 @@ def test_file_names_that_are_not_utf8_are_escaped_and_never_end_the_run(library,
     assert "caf\\xe9.bvh: run" in capsys.readouterr().out
 
 
-def test_the_lock_refuses_a_live_run_and_takes_over_a_dead_ones(library, tmp_path):
+def _one_clip_and_its_lock(library, tmp_path):
+    """A library of one clip, its output folder, and where that folder's lock file goes."""
     lib = tmp_path / "lib"
     lib.mkdir()
     (lib / "c00.bvh").write_bytes((library / "c00.bvh").read_bytes())
     out = tmp_path / "out"
     out.mkdir()
-    lock = out / "jaxik-batch.lock"
+    return lib, out, out / "jaxik-batch.lock"
+
+
+def test_the_lock_refuses_a_live_run_and_takes_over_a_dead_ones(library, tmp_path):
+    lib, out, lock = _one_clip_and_its_lock(library, tmp_path)
     here = socket.gethostname()
     lock.write_text(json.dumps({"pid": os.getpid(), "host": here}))
     with pytest.raises(batch.LockError, match=f"pid {os.getpid()} on host {here}"):
@@ -475,12 +480,7 @@ def test_another_hosts_lock_is_kept_while_renewed_and_taken_over_once_stale(libr
     """A lock from another host is judged by how long ago its time stamp was renewed, by the
     folder's clock: refused while fresh (and when stamped in the future, another clock's),
     taken over, with a note, once unrenewed for ten minutes."""
-    lib = tmp_path / "lib"
-    lib.mkdir()
-    (lib / "c00.bvh").write_bytes((library / "c00.bvh").read_bytes())
-    out = tmp_path / "out"
-    out.mkdir()
-    lock = out / "jaxik-batch.lock"
+    lib, out, lock = _one_clip_and_its_lock(library, tmp_path)
     lock.write_text(json.dumps({"pid": 12345, "host": "another-host"}))
     with pytest.raises(batch.LockError, match="renewed 0 s ago; taken over once not renewed"):
         batch.run(batch.FK(), lib, out)
