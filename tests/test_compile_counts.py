@@ -255,11 +255,11 @@ _EDIT = textwrap.dedent(
     """
 )
 
-# the edit's programs (FK, the errors, the IK, the fit, the apply at the solved frames and at
+# the edit's programs (the errors, the IK, the fit, the apply at the solved frames and at
 # every frame, the gather of the solved frames, the fit's masks and the safeguard's scales),
-# which jaxik keeps as executables beside JAX's cache
+# which jaxik keeps as executables beside JAX's cache; its FK of the clip is the program
+# `detect_contacts` ran on the same padded frames before the count starts, so it traces none
 _KEPT = {
-    "fk": 1,
     "constraint_errors": 1,
     "_solve_frames": 1,
     "_fit_level": 1,
@@ -283,11 +283,11 @@ def test_a_warm_process_runs_the_first_edit_without_tracing_anything(tmp_path):
     # a damaged entry is dropped and its program traced again (JAX's cache still has it); the
     # small programs' entries are damaged, so the compile that keeps them again is short
     kept = list((tmp_path / "home" / "jaxik" / "jax").glob("*-program"))
-    # and the FK of `detect_contacts` (at the clip's frames, before the count starts)
+    # and the FK that `detect_contacts` and the edit share
     assert len(kept) == sum(_KEPT.values()) + 1
     small = ("fk", "constraint_errors", "_take", "_times")
     damaged = [p for p in kept if p.name.split("-")[0] in {f"jaxik_{n}" for n in small}]
-    assert len(damaged) == sum(_KEPT[n] for n in small) + 1
+    assert len(damaged) == sum(_KEPT.get(n, 0) for n in small) + 1
     for path in damaged:
         path.write_bytes(b"z" + path.read_bytes()[1:200])
     again = json.loads(_fresh(tmp_path, _EDIT)[-1])

@@ -29,7 +29,13 @@ from jaxik.solvers import (
 
 # runs to full convergence: the implicit function theorem needs a stationary point
 EXACT = LevenbergMarquardt(rtol=1e-14, atol=1e-14, ftol=0.0, rest_rtol=0.0)
-EPS = 1e-4  # finite-difference step: the solves converge to ~1e-14, so the error is ~EPS^2
+# Finite-difference step. With a rest term a solve converges linearly and stops about 1e-9
+# short of its compromise, where the last digits XLA's fusion decides: a difference reads that
+# as noise of about 1e-9 / step (measured: up to 2e-5 of the derivative at a step of 1e-4,
+# 1.5e-5 at 1e-3). Richardson's extrapolation of steps 5e-3 and 2.5e-3 (`_central`) has an
+# error of order step^4 (the whole body's, with its closed-form limbs, 1.5e-6 relative; 3e-5
+# at 1e-2) and keeps the noise near 1e-6.
+EPS = 5e-3
 REST = 0.05
 
 
@@ -39,10 +45,15 @@ def _unit(rng, *shape):
 
 
 def _central(f, args, tangents, eps=EPS):
-    """Central difference of `f` along `tangents` (a tuple matching `args`)."""
-    plus = f(*(a + eps * t for a, t in zip(args, tangents, strict=True)))
-    minus = f(*(a - eps * t for a, t in zip(args, tangents, strict=True)))
-    return (plus - minus) / (2 * eps)
+    """Central difference of `f` along `tangents` (a tuple matching `args`), Richardson's
+    extrapolation of steps `eps` and `eps / 2`: `(4 D(eps / 2) - D(eps)) / 3`."""
+
+    def difference(h):
+        plus = f(*(a + h * t for a, t in zip(args, tangents, strict=True)))
+        minus = f(*(a - h * t for a, t in zip(args, tangents, strict=True)))
+        return (plus - minus) / (2 * h)
+
+    return (4.0 * difference(eps / 2) - difference(eps)) / 3.0
 
 
 def _same_in_reverse(f, x, t, jvp, seed=0):
@@ -253,12 +264,8 @@ def test_whole_body_in_both_modes(whole_body):
         return y, lin(t), ct
 
     _, jvp, ct = both(goal, t, u)
-    # the differences take the primal from the same program (no second compilation); the
-    # solve converges to ~1e-13 here, so a small step keeps their own error (~eps^2 times
-    # the third derivative, 5e-5 relative at eps=1e-3) far below the tolerance
-    eps = 1e-5
-    central = (both(goal + eps * t, t, u)[0] - both(goal - eps * t, t, u)[0]) / (2 * eps)
-    _close(jvp, central, 1e-5)
+    # the differences take the primal from the same program (no second compilation)
+    _close(jvp, _central(lambda a: both(a, t, u)[0], (goal,), (t,)), 1e-5)
     lhs, rhs = float(jnp.vdot(u, jvp)), float(jnp.vdot(ct, t))
     assert abs(lhs) > 1e-4 and abs(lhs - rhs) <= 1e-8 * (1.0 + abs(lhs))
 

@@ -46,6 +46,49 @@ def test_multiply_and_rotate_match_scipy(a, b, v):
     np.testing.assert_allclose(quat.rotate(ab, v), quat.rotate(a, quat.rotate(b, v)), atol=1e-9)
 
 
+def test_product_and_rotation_are_their_polynomials_for_any_quaternion(rng):
+    """Not only unit ones, compact or fused: the Hamilton product written out, and `v + 2 w
+    (u x v) + 2 u x (u x v)`, in numpy, with the batch axes broadcast."""
+    a, b = rng.normal(size=(5, 1, 4)) * 2.0, rng.normal(size=(1, 6, 4))
+    v = rng.normal(size=(6, 3))
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    ham = np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+    for multiply in (quat.multiply, quat.multiply_fused):
+        np.testing.assert_allclose(multiply(a, b), ham, rtol=1e-13, atol=1e-13)
+    w, u = a[..., :1], a[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    for rotate in (quat.rotate, quat.rotate_fused):
+        np.testing.assert_allclose(rotate(a, v), v + w * t + np.cross(u, t), atol=1e-12)
+    q = unit(rng.normal(size=4))
+    np.testing.assert_allclose(quat.to_matrix(q), sp(q).as_matrix(), atol=1e-14)
+
+
+def _ops(fn, *args) -> int:
+    return jax.jit(fn).lower(*args).as_text().count("= stablehlo.")
+
+
+def test_a_product_and_a_rotation_are_a_few_operations_under_jvp_too():
+    """Solver programs differentiate thousands of these, and XLA's compile time follows the
+    operation count: spelt out per component they were 49 and 35 operations, 130 and 85 under
+    `jax.jvp`."""
+    q, v = jnp.ones((7, 4)), jnp.ones((7, 3))
+
+    def jvp(f):
+        return lambda x, y, dx, dy: jax.jvp(f, (x, y), (dx, dy))
+
+    assert _ops(quat.multiply, q, q) <= 12 and _ops(jvp(quat.multiply), q, q, q, q) <= 25
+    assert _ops(quat.rotate, q, v) <= 16 and _ops(jvp(quat.rotate), q, v, q, v) <= 40
+
+
 @SETTINGS
 @given(quats)
 def test_conjugate_inverse_normalize(q):

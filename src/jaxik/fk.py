@@ -372,8 +372,10 @@ def compose_pose(
         prev_r, prev_p = carry
         q_l, o_l, parent = xs
         pr = prev_r[parent]
-        r = quat.multiply(pr, q_l)
-        p = prev_p[parent] + quat.rotate(pr, o_l)
+        # fused: a scan's body runs once a level, and matrix products there made the solvers'
+        # differentiated FK twice as slow (benchmarks/RESULTS.md, "Compact quaternion ops")
+        r = quat.multiply_fused(pr, q_l)
+        p = prev_p[parent] + quat.rotate_fused(pr, o_l)
         return (r, p), (r, p)
 
     if idx.shape[0] == 1:
@@ -423,3 +425,60 @@ def fk_matrices(skeleton: Skeleton, pose: Pose) -> Float[Array, "*batch bones 4 
 def world_positions(skeleton: Skeleton, pose: Pose) -> Float[Array, "*batch bones 3"]:
     """World positions of every bone (shorthand for `fk(...).positions`)."""
     return fk(skeleton, pose).positions
+
+
+# -- one FK program for every clip of a rig (jaxik's own callers; not part of the API) ----------
+
+
+def frame_bucket(count: int) -> int:
+    """What a count of frames is padded to: 8, then 1.25, 1.5, 1.75 or 2 times a power of two
+    (at most a quarter more), so that clips and windows of other lengths share a program."""
+    if count <= 8:
+        return 8
+    k = 2 ** (int(count - 1).bit_length() - 1)
+    return next(int(k * step) for step in (1.25, 1.5, 1.75, 2.0) if count <= int(k * step))
+
+
+def indexed(skeleton: Skeleton) -> Skeleton:
+    """The skeleton with its bones named by index and no channel names: a program that sees
+    bones by index only is then shared by rigs that differ only in their names."""
+    names = tuple(str(i) for i in range(skeleton.num_bones))
+    return Skeleton(
+        names, skeleton.parents, skeleton.offsets, skeleton.rest_rotations, skeleton.end_sites
+    )
+
+
+@functools.cache
+def _kept():
+    from ._xla import filter_jit
+
+    return filter_jit(fk)
+
+
+def kept_fk(skeleton: Skeleton, pose: Pose) -> Transforms:
+    """`fk` by one program per skeleton and shapes, kept in jaxik's persistent cache, so a later
+    process runs it without tracing; one function for every caller in jaxik (the up axis, the
+    contacts, the edit, the studio), so a process compiles each shape once."""
+    return _kept()(skeleton, pose)
+
+
+def clip_fk(skeleton: Skeleton, pose: Pose) -> Transforms:
+    """World transforms of a clip `(frames, bones, ...)` as float64 numpy arrays, by
+    `kept_fk` of the clip padded to `frame_bucket` frames (its last frame repeated, on the
+    host) on the `indexed` skeleton: clips of one rig of nearby lengths, and the rigs that
+    differ only in their names, share one program."""
+    n = pose.rotations.shape[0]
+
+    def pad(x):
+        if x is None:
+            return None
+        x = np.asarray(x)
+        extra = frame_bucket(n) - n
+        # device_put: `jnp.asarray` of a numpy array compiles a copy per shape
+        return jax.device_put(np.concatenate([x, np.repeat(x[-1:], extra, axis=0)]))
+
+    padded = Pose(pad(pose.root_position), pad(pose.rotations), pad(pose.translations))
+    world = kept_fk(indexed(skeleton), padded)
+    return Transforms(
+        np.asarray(world.rotations, np.float64)[:n], np.asarray(world.positions, np.float64)[:n]
+    )

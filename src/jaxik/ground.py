@@ -18,11 +18,11 @@ compensating in the motion (the same animation) gives the same answer.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import numpy as np
 
 from ._concrete import require_concrete
+from .fk import clip_fk
 from .pose import Motion, Pose
 from .rootframe import moving_root
 from .skeleton import Skeleton, rig_key
@@ -96,7 +96,7 @@ def _positions(skeleton: Skeleton, motion: Motion, given: np.ndarray | None) -> 
     # kept program (a new `jax.jit(fk)` traces FK again in every process)
     p = motion.pose
     rows = [_rows(x, idx) for x in (p.root_position, p.rotations, p.translations)]
-    return np.asarray(_kept_fk()(skeleton, Pose(*rows)).positions, dtype=np.float64)
+    return clip_fk(skeleton, Pose(*rows)).positions
 
 
 def _rows(x, idx: np.ndarray) -> np.ndarray | None:
@@ -109,14 +109,6 @@ def _rows(x, idx: np.ndarray) -> np.ndarray | None:
     if isinstance(x, (np.ndarray, jax.Array)):
         return np.asarray(x)[idx]
     return np.asarray(x[idx])
-
-
-@functools.cache
-def _kept_fk():
-    from ._xla import filter_jit
-    from .fk import fk
-
-    return filter_jit(fk)
 
 
 # `_feet_and_head` per rig (its names, parents and rest pose): a library's clips of one rig

@@ -16,11 +16,15 @@ divisions switch to Taylor branches below a dtype-dependent threshold.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
+from jax import lax
 from jaxtyping import Array, ArrayLike, Float
 
 __all__ = [
     "identity",
     "multiply",
+    "multiply_fused",
+    "rotate_fused",
     "conjugate",
     "inverse",
     "normalize",
@@ -65,13 +69,78 @@ def identity(shape: tuple[int, ...] = (), dtype=None) -> Float[Array, "*shape 4"
     return q.at[..., 0].set(1.0)
 
 
+def _bilinear(a: Array, b: Array, table: np.ndarray) -> Array:
+    """`sum_ij a_i b_j table[i j, k]` over the last axes (broadcasting the others): one outer
+    product and one small matrix product. Spelt out per component, a quaternion product is
+    some forty operations, and twice that under `jax.jvp`; the whole-body solver's program held
+    thousands of them, and XLA's compile time follows the operation count (benchmarks/
+    RESULTS.md, "Compact quaternion ops"). Full precision on every backend (a GPU would round
+    a float32 matrix product to TF32 by default)."""
+    outer = a[..., :, None] * b[..., None, :]
+    flat = outer.reshape(outer.shape[:-2] + (a.shape[-1] * b.shape[-1],))
+    return jnp.matmul(flat, table.astype(flat.dtype), precision=lax.Precision.HIGHEST)
+
+
+def _product_table() -> np.ndarray:
+    """The Hamilton product's coefficients: `(a b)_k = sum_ij a_i b_j T[4 i + j, k]`."""
+    t = np.zeros((4, 4, 4))
+    # per component k, its terms (i, j, sign): w = aw bw - ax bx - ay by - az bz and so on
+    rows = {
+        0: [(0, 0, 1), (1, 1, -1), (2, 2, -1), (3, 3, -1)],
+        1: [(0, 1, 1), (1, 0, 1), (2, 3, 1), (3, 2, -1)],
+        2: [(0, 2, 1), (1, 3, -1), (2, 0, 1), (3, 1, 1)],
+        3: [(0, 3, 1), (1, 2, 1), (2, 1, -1), (3, 0, 1)],
+    }
+    for k, terms in rows.items():
+        for i, j, sign in terms:
+            t[i, j, k] = sign
+    return t.reshape(16, 4)
+
+
+def _matrix_table() -> np.ndarray:
+    """`R - I` of a unit quaternion as `sum_ij q_i q_j D[4 i + j, 3 r + c]` (the matrix of
+    `to_matrix`, entry by entry)."""
+    d = np.zeros((4, 4, 3, 3))
+    w, x, y, z = range(4)
+    entries = {
+        (0, 0): [(y, y, -2), (z, z, -2)],
+        (0, 1): [(x, y, 2), (w, z, -2)],
+        (0, 2): [(x, z, 2), (w, y, 2)],
+        (1, 0): [(x, y, 2), (w, z, 2)],
+        (1, 1): [(x, x, -2), (z, z, -2)],
+        (1, 2): [(y, z, 2), (w, x, -2)],
+        (2, 0): [(x, z, 2), (w, y, -2)],
+        (2, 1): [(y, z, 2), (w, x, 2)],
+        (2, 2): [(x, x, -2), (y, y, -2)],
+    }
+    for (r, c), terms in entries.items():
+        for i, j, coef in terms:
+            d[i, j, r, c] = coef
+    return d.reshape(16, 9)
+
+
+_PRODUCT = _product_table()
+_MATRIX = _matrix_table()
+
+
 def multiply(
     a: Float[ArrayLike, "*batch 4"], b: Float[ArrayLike, "*batch 4"]
 ) -> Float[Array, "*batch 4"]:
     """Hamilton product `a b` (apply `b` first, then `a`)."""
     a, b = _float(a), _float(b)
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return _bilinear(a, b, _PRODUCT)
+
+
+def multiply_fused(
+    a: Float[ArrayLike, "*batch 4"], b: Float[ArrayLike, "*batch 4"]
+) -> Float[Array, "*batch 4"]:
+    """`multiply` spelt out component by component: XLA fuses it with the operations around it,
+    where `multiply`'s matrix product is a call of its own. For a hot loop's body (FK's
+    levels, a solver's parameters): more operations to compile, less time to run
+    (benchmarks/RESULTS.md, "Compact quaternion ops"). The same values, to rounding."""
+    a, b = _float(a), _float(b)
+    aw, ax, ay, az = (a[..., k] for k in range(4))
+    bw, bx, by, bz = (b[..., k] for k in range(4))
     return jnp.stack(
         [
             aw * bw - ax * bx - ay * by - az * bz,
@@ -81,6 +150,16 @@ def multiply(
         ],
         axis=-1,
     )
+
+
+def rotate_fused(
+    q: Float[ArrayLike, "*batch 4"], v: Float[ArrayLike, "*batch 3"]
+) -> Float[Array, "*batch 3"]:
+    """`rotate` spelt out component by component (see `multiply_fused`)."""
+    q, v = _float(q), _float(v)
+    w, u = q[..., :1], q[..., 1:]
+    t = 2.0 * jnp.cross(u, v)
+    return v + w * t + jnp.cross(u, t)
 
 
 def conjugate(q: Float[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
@@ -110,26 +189,28 @@ def canonical(q: Float[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     return jnp.where(q[..., :1] < 0, -q, q)
 
 
+def _minus_identity(q: Array) -> Array:
+    """`to_matrix(q) - I`, `(*batch, 3, 3)`."""
+    m = _bilinear(q, q, _MATRIX)
+    return m.reshape(m.shape[:-1] + (3, 3))
+
+
 def rotate(
     q: Float[ArrayLike, "*batch 4"], v: Float[ArrayLike, "*batch 3"]
 ) -> Float[Array, "*batch 3"]:
-    """Rotate vectors `v` by unit quaternions `q`."""
+    """Rotate vectors `v` by unit quaternions `q`: `v + (R(q) - I) v`, as compact as
+    `multiply` (the same polynomial as `v + 2 w (u x v) + 2 u x (u x v)`). The matrix
+    applies by a matrix product: summing its rows made the solvers run slower (benchmarks/
+    RESULTS.md, "Compact quaternion ops")."""
     q, v = _float(q), _float(v)
-    w, u = q[..., :1], q[..., 1:]
-    t = 2.0 * jnp.cross(u, v)
-    return v + w * t + jnp.cross(u, t)
+    m = _minus_identity(q)
+    return v + jnp.matmul(m, v[..., None], precision=lax.Precision.HIGHEST)[..., 0]
 
 
 def to_matrix(q: Float[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 3 3"]:
     """Rotation matrices of unit quaternions."""
     q = _float(q)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+    return _minus_identity(q) + jnp.eye(3, dtype=q.dtype)
 
 
 def from_matrix(m: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 4"]:

@@ -11,8 +11,7 @@ import jax
 import numpy as np
 
 from .._concrete import require_concrete
-from .._xla import filter_jit
-from ..fk import fk
+from ..fk import clip_fk
 from ..pose import Motion
 from ..skeleton import Skeleton
 
@@ -301,7 +300,7 @@ def detect_contacts(
     if n == 0:
         return []
     if positions is None:
-        positions = _fk(skeleton, motion.pose).positions
+        positions = clip_fk(skeleton, motion.pose).positions
     # some bones' columns only (a streamed clip's, `batch.cleanup`) are indexed as they are
     pos = (positions if hasattr(positions, "columns") else np.asarray(positions))[:, idx]
     if pos.shape[0] != n:
@@ -341,7 +340,3 @@ def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
     padded = np.concatenate([[False], mask, [False]])
     edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
     return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
-
-
-# kept in the persistent cache: a later process runs it without tracing FK again
-_fk = filter_jit(fk)

@@ -21,7 +21,7 @@ from .._xla import device_array, filter_jit
 from ..bspline import (
     BSpline,
 )
-from ..fk import fk
+from ..fk import indexed, kept_fk
 from ..pose import Motion, Pose
 from ..rootframe import RootFrame, constraint_bones, moving_root
 from ..skeleton import Skeleton
@@ -227,8 +227,8 @@ def _edit_rooted(
     # The programs see bones by index only, so rigs that differ only in their bone names (a
     # prefix, another naming scheme) share them; the IK too unless the caller's solver names
     # bones.
-    anonymous = _anonymous(skeleton)
-    world = _fk(anonymous, padded)
+    anonymous = indexed(skeleton)
+    world = kept_fk(anonymous, padded)
     world_pos = np.asarray(world.positions, np.float64)[:n]
     world_rot = np.asarray(world.rotations, np.float64)[:n]
     up = estimate_up(skeleton, motion, up_axis, positions=world_pos)
@@ -408,7 +408,7 @@ def _edit_rooted(
             )
         )
     layer = DisplacementLayer(tuple(levels), skeleton.names, n, motion.fps)
-    after = _fk(anonymous, current) if current is not padded else world
+    after = kept_fk(anonymous, current) if current is not padded else world
     edited = Motion(_cut(current, n, traced), motion.fps) if current is not padded else motion
     before_world = (np.asarray(world.rotations)[:n], np.asarray(world.positions)[:n])
     after_world = (host(after.rotations)[:n], host(after.positions)[:n])
@@ -437,14 +437,6 @@ def _edit_rooted(
 def _traced(c) -> bool:
     """Whether a constraint holds a value being differentiated."""
     return _concrete.traced(getattr(c, "position", None), getattr(c, "rotation", None))
-
-
-def _anonymous(skeleton: Skeleton) -> Skeleton:
-    """The skeleton with its bones named by index and no channel names."""
-    names = tuple(str(i) for i in range(skeleton.num_bones))
-    return Skeleton(
-        names, skeleton.parents, skeleton.offsets, skeleton.rest_rotations, skeleton.end_sites
-    )
 
 
 def _indexed(skeleton: Skeleton, limbs: LimbMap) -> LimbMap:
@@ -618,6 +610,9 @@ def _solve_frames(
     """
     from .. import solvers as ik
 
+    # the first bone's world position is the root position (no FK of the clip to find it)
+    dt = jnp.result_type(sub.rotations.dtype, sub.root_position.dtype, skeleton.offsets.dtype)
+    root = sub.root_position.astype(dt)
     targets = (
         [
             ik.PositionTarget(b, cons.positions[:, k], weight=cons.pos_weights[:, k])
@@ -627,7 +622,7 @@ def _solve_frames(
             ik.OrientationTarget(b, cons.rotations[:, k], weight=cons.rot_weights[:, k])
             for k, b in enumerate(cons.rot_bones)
         ]
-        + [ik.PositionTarget(0, fk(skeleton, sub).positions[:, 0], weight=cons.root_weights)]
+        + [ik.PositionTarget(0, root, weight=cons.root_weights)]
     )
     problem = ik.Problem(
         skeleton,
@@ -643,7 +638,6 @@ def _solve_frames(
 # XLA:CPU's classic emitters (`jaxik._xla`): the whole-body IK compiles in less time and runs
 # faster with them (benchmarks/RESULTS.md, "Start-up")
 _errors = filter_jit(constraint_errors)
-_fk = filter_jit(fk)
 
 
 def _data(x, dtype):

@@ -14,7 +14,7 @@ from jaxtyping import Array
 
 from .. import _concrete, quat
 from .._xla import device_array
-from ..fk import fk
+from ..fk import fk, frame_bucket
 from ..pose import Motion, Pose
 from ..skeleton import Skeleton
 from ._constraints import Lock, Pin, Reach, host_value
@@ -68,14 +68,10 @@ def _ease_weight(f: np.ndarray, a: int, b: int, e: float) -> np.ndarray:
 
 
 def solve_bucket(count: int) -> int:
-    """What a count is padded to: 8, then 1.25, 1.5, 1.75 or 2 times a power of two. The
-    solved frames (IK rows) and the fit's weight patterns are padded so, so that edits whose
-    windows or constraints differ a little share one compiled IK and fit (at most a quarter
-    more rows)."""
-    if count <= 8:
-        return 8
-    k = 2 ** (int(count - 1).bit_length() - 1)
-    return next(int(k * step) for step in (1.25, 1.5, 1.75, 2.0) if count <= int(k * step))
+    """What a count is padded to (`frame_bucket`). The solved frames (IK rows) and the fit's
+    weight patterns are padded so, so that edits whose windows or constraints differ a little
+    share one compiled IK and fit (at most a quarter more rows)."""
+    return frame_bucket(count)
 
 
 # How much coarser than a level's lattice the root's displacement is fitted.

@@ -286,7 +286,7 @@ class FullBody(AbstractParam):
         keep = self._keep()
         if keep is not None:  # exp(0) is the identity exactly: a locked bone is bit-identical
             v = v * keep[:, None]
-        return quat.multiply(q0, quat.exp(v))
+        return quat.multiply_fused(q0, quat.exp(v))  # every free bone, once a step
 
     def _moving_root_shift(self, t: Array, base: Pose) -> Array:
         """The moving root's local translation change for a world shift `scale * t`: its

@@ -30,7 +30,7 @@ from .._xla import filter_jit
 from ..bspline import BSpline
 from ..editing import DisplacementLayer, Lock, Pin, Reach, default_solver
 from ..editing._plan import ik_length_scale
-from ..fk import fk
+from ..fk import clip_fk
 from ..pose import Motion, Pose
 from ._live import draw, pins_clear_of
 
@@ -169,7 +169,6 @@ def _live_solve(problem, pose0, solver):
 # kept as executables (`jaxik._xla.filter_jit`): a studio started again loads the live IK and
 # the Apply's FK without tracing them (the whole-body IK took seconds to trace and lower)
 _solve = filter_jit(_live_solve)
-_fk = filter_jit(fk)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -475,9 +474,8 @@ def apply_targets(doc: Document, progress=None):
         if levels
         else before
     )
-    world = _fk(sk, before.pose)
-    pos = np.asarray(world.positions, np.float64)
-    rot = np.asarray(world.rotations, np.float64)
+    world = clip_fk(sk, before.pose)
+    pos, rot = world.positions, world.rotations
     cons: list = []
     for t in doc.targets:
         a, b = _held_range(t, n)
