@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from conftest import random_quaternions
-from jaxik.fk import fk, fk_matrices, fk_serial
+from jaxik.fk import clip_fk, fk, fk_matrices, fk_serial, frame_bucket
 from jaxik.pose import Pose
 from jaxik.skeleton import Skeleton
 from realclips import numpy_fk
@@ -75,6 +75,29 @@ def test_fk_with_animated_translations(tree):
     np.testing.assert_allclose(
         fk_serial(tree, Pose(root, q, tr)).positions, out.positions, atol=1e-12
     )
+
+
+def test_clip_fk_pads_to_a_bucket_and_cuts_back(tree):
+    """The clip's frames padded to their bucket, run on the skeleton named by index, and cut
+    back: the matrices' positions and rotations of the clip itself, with animated
+    translations; a rig that differs only in its names reads the same numbers."""
+    rng = np.random.default_rng(4)
+    n = tree.num_bones
+    frames = 37
+    assert frame_bucket(frames) == 40 and frame_bucket(40) == 40 and frame_bucket(3) == 8
+    q = random_quaternions(rng, frames * n).reshape(frames, n, 4)
+    root, tr = rng.normal(size=(frames, 3)), rng.normal(size=(frames, n, 3))
+    ref = numpy_matrix_fk(tree.parents, None, root, q, tr)
+    rot, pos = clip_fk(tree, Pose(root, q, tr))
+    assert rot.shape == (frames, n, 4) and pos.shape == (frames, n, 3)
+    np.testing.assert_allclose(pos, ref[..., :3, 3], atol=1e-10)
+    mats = Rotation.from_quat(np.roll(rot.reshape(-1, 4), -1, axis=-1)).as_matrix()
+    np.testing.assert_allclose(mats.reshape(frames, n, 3, 3), ref[..., :3, :3], atol=1e-10)
+    renamed = Skeleton([f"other{i}" for i in range(n)], tree.parents, tree.offsets)
+    none, again = clip_fk(renamed, Pose(root, q, tr), rotations=False)
+    assert none is None and np.array_equal(again, pos)
+    with pytest.raises(ValueError, match="at least one frame"):
+        clip_fk(tree, Pose(root[:0], q[:0], tr[:0]))
 
 
 def test_fk_float32_jit_vmap(tree):

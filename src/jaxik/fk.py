@@ -462,12 +462,18 @@ def kept_fk(skeleton: Skeleton, pose: Pose) -> Transforms:
     return _kept()(skeleton, pose)
 
 
-def clip_fk(skeleton: Skeleton, pose: Pose) -> Transforms:
-    """World transforms of a clip `(frames, bones, ...)` as float64 numpy arrays, by
-    `kept_fk` of the clip padded to `frame_bucket` frames (its last frame repeated, on the
-    host) on the `indexed` skeleton: clips of one rig of nearby lengths, and the rigs that
-    differ only in their names, share one program."""
+def clip_fk(
+    skeleton: Skeleton, pose: Pose, *, rotations: bool = True
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """World rotations (`None` unless `rotations`) and positions of a clip `(frames, bones,
+    ...)` as numpy arrays of the program's dtype, by `kept_fk` of the clip padded to
+    `frame_bucket` frames (its last frame repeated, on the host) on the `indexed` skeleton:
+    clips of one rig of nearby lengths, and the rigs that differ only in their names, share
+    one program. Only what is asked for is copied to the host (a long take's rotations are
+    tens of megabytes)."""
     n = pose.rotations.shape[0]
+    if n == 0:
+        raise ValueError("clip_fk needs a clip of at least one frame")
 
     def pad(x):
         if x is None:
@@ -479,6 +485,5 @@ def clip_fk(skeleton: Skeleton, pose: Pose) -> Transforms:
 
     padded = Pose(pad(pose.root_position), pad(pose.rotations), pad(pose.translations))
     world = kept_fk(indexed(skeleton), padded)
-    return Transforms(
-        np.asarray(world.rotations, np.float64)[:n], np.asarray(world.positions, np.float64)[:n]
-    )
+    rot = np.asarray(world.rotations)[:n] if rotations else None
+    return rot, np.asarray(world.positions)[:n]

@@ -96,7 +96,7 @@ def _positions(skeleton: Skeleton, motion: Motion, given: np.ndarray | None) -> 
     # kept program (a new `jax.jit(fk)` traces FK again in every process)
     p = motion.pose
     rows = [_rows(x, idx) for x in (p.root_position, p.rotations, p.translations)]
-    return clip_fk(skeleton, Pose(*rows)).positions
+    return np.asarray(clip_fk(skeleton, Pose(*rows), rotations=False)[1], np.float64)
 
 
 def _rows(x, idx: np.ndarray) -> np.ndarray | None:

@@ -300,7 +300,7 @@ def detect_contacts(
     if n == 0:
         return []
     if positions is None:
-        positions = clip_fk(skeleton, motion.pose).positions
+        positions = clip_fk(skeleton, motion.pose, rotations=False)[1]
     # some bones' columns only (a streamed clip's, `batch.cleanup`) are indexed as they are
     pos = (positions if hasattr(positions, "columns") else np.asarray(positions))[:, idx]
     if pos.shape[0] != n:

@@ -474,8 +474,7 @@ def apply_targets(doc: Document, progress=None):
         if levels
         else before
     )
-    world = clip_fk(sk, before.pose)
-    pos, rot = world.positions, world.rotations
+    rot, pos = (np.asarray(x, np.float64) for x in clip_fk(sk, before.pose))
     cons: list = []
     for t in doc.targets:
         a, b = _held_range(t, n)
