@@ -27,7 +27,7 @@ from jaxik.solvers import (
     solve_clip,
 )
 
-# runs to full convergence: the implicit function theorem needs a stationary point
+# runs until the dtype stops it: the implicit function theorem needs a stationary point
 EXACT = LevenbergMarquardt(rtol=1e-14, atol=1e-14, ftol=0.0, rest_rtol=0.0)
 # Finite-difference step. With a rest term a solve converges linearly and stops about 1e-9
 # short of its compromise, where the last digits XLA's fusion decides: a difference reads that
