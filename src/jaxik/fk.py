@@ -1,6 +1,7 @@
 """Forward kinematics, every form in one place: level-parallel over a clip (`fk`), a scan over
 levels for deep trees, a single pose for solvers (`fk_pose`, `compose_pose`), and a serial
-reference (`fk_serial`); plus the planar quaternion ops that skinning shares.
+reference (`fk_serial`); the planar quaternion ops it runs on, which skinning shares, are
+`quat.planar_multiply` and `quat.planar_rotate`.
 
 World transform of bone i: `R_i = R_parent(i) q_i`, `P_i = P_parent(i) + R_parent(i) offset_i`;
 the root takes `P_0 = root_position`, `R_0 = q_0`.
@@ -37,6 +38,7 @@ from jaxtyping import Array, Float
 
 from . import quat
 from .pose import Pose
+from .quat import planar_multiply, planar_rotate
 from .skeleton import Skeleton, tree_levels
 
 __all__ = [
@@ -106,32 +108,6 @@ def _depth_plan(parents: tuple[int, ...]) -> _DepthPlan:
         plan.append((slice(start, start + len(level)), par))
         start += len(level)
     return _DepthPlan(_as_index(order), _as_index(np.argsort(order)), tuple(plan))
-
-
-def planar_multiply(a, b):
-    """Hamilton product of quaternions given as component planes `(w, x, y, z)`."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
-
-
-def planar_rotate(q, v):
-    """Rotate vectors given as planes `(x, y, z)` by quaternion planes `(w, x, y, z)`."""
-    w, x, y, z = q
-    vx, vy, vz = v
-    tx = 2.0 * (y * vz - z * vy)
-    ty = 2.0 * (z * vx - x * vz)
-    tz = 2.0 * (x * vy - y * vx)
-    return (
-        vx + w * tx + (y * tz - z * ty),
-        vy + w * ty + (z * tx - x * tz),
-        vz + w * tz + (x * ty - y * tx),
-    )
 
 
 # Frames per chunk: about this many bone-frames (2,000 frames of 31 bones, 1 MB of float32
@@ -439,6 +415,19 @@ def frame_bucket(count: int) -> int:
     return next(int(k * step) for step in (1.25, 1.5, 1.75, 2.0) if count <= int(k * step))
 
 
+def pad_frames(pose: Pose, rows: int) -> Pose:
+    """`pose` with its last frame repeated up to `rows` frames, on the host (no program)."""
+
+    def pad(x):
+        if x is None:
+            return None
+        x = np.asarray(x)
+        # device_put: `jnp.asarray` of a numpy array compiles a copy per shape
+        return jax.device_put(np.concatenate([x, np.repeat(x[-1:], rows - len(x), axis=0)]))
+
+    return Pose(pad(pose.root_position), pad(pose.rotations), pad(pose.translations))
+
+
 def indexed(skeleton: Skeleton) -> Skeleton:
     """The skeleton with its bones named by index and no channel names: a program that sees
     bones by index only is then shared by rigs that differ only in their names."""
@@ -474,16 +463,6 @@ def clip_fk(
     n = pose.rotations.shape[0]
     if n == 0:
         raise ValueError("clip_fk needs a clip of at least one frame")
-
-    def pad(x):
-        if x is None:
-            return None
-        x = np.asarray(x)
-        extra = frame_bucket(n) - n
-        # device_put: `jnp.asarray` of a numpy array compiles a copy per shape
-        return jax.device_put(np.concatenate([x, np.repeat(x[-1:], extra, axis=0)]))
-
-    padded = Pose(pad(pose.root_position), pad(pose.rotations), pad(pose.translations))
-    world = kept_fk(indexed(skeleton), padded)
+    world = kept_fk(indexed(skeleton), pad_frames(pose, frame_bucket(n)))
     rot = np.asarray(world.rotations)[:n] if rotations else None
     return rot, np.asarray(world.positions)[:n]

@@ -25,6 +25,8 @@ __all__ = [
     "multiply",
     "multiply_fused",
     "rotate_fused",
+    "planar_multiply",
+    "planar_rotate",
     "conjugate",
     "inverse",
     "normalize",
@@ -131,35 +133,49 @@ def multiply(
     return _bilinear(a, b, _PRODUCT)
 
 
+def planar_multiply(a, b):
+    """Hamilton product of quaternions given as component planes `(w, x, y, z)`."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+def planar_rotate(q, v):
+    """Rotate vectors given as planes `(x, y, z)` by quaternion planes `(w, x, y, z)`."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
+    return (
+        vx + w * tx + (y * tz - z * ty),
+        vy + w * ty + (z * tx - x * tz),
+        vz + w * tz + (x * ty - y * tx),
+    )
+
+
 def multiply_fused(
     a: Float[ArrayLike, "*batch 4"], b: Float[ArrayLike, "*batch 4"]
 ) -> Float[Array, "*batch 4"]:
-    """`multiply` spelt out component by component: XLA fuses it with the operations around it,
-    where `multiply`'s matrix product is a call of its own. For a hot loop's body (FK's
-    levels, a solver's parameters): more operations to compile, less time to run
-    (benchmarks/RESULTS.md, "Compact quaternion ops"). The same values, to rounding."""
+    """`multiply` spelt out component by component (`planar_multiply`): XLA fuses it with the
+    operations around it, where `multiply`'s matrix product is a call of its own. For a hot
+    loop's body (FK's levels, a solver's parameters): more operations to compile, less time to
+    run (benchmarks/RESULTS.md, "Compact quaternion ops"). The same values, to rounding."""
     a, b = _float(a), _float(b)
-    aw, ax, ay, az = (a[..., k] for k in range(4))
-    bw, bx, by, bz = (b[..., k] for k in range(4))
-    return jnp.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
+    return jnp.stack(planar_multiply(jnp.unstack(a, axis=-1), jnp.unstack(b, axis=-1)), -1)
 
 
 def rotate_fused(
     q: Float[ArrayLike, "*batch 4"], v: Float[ArrayLike, "*batch 3"]
 ) -> Float[Array, "*batch 3"]:
-    """`rotate` spelt out component by component (see `multiply_fused`)."""
+    """`rotate` spelt out component by component (`planar_rotate`; see `multiply_fused`)."""
     q, v = _float(q), _float(v)
-    w, u = q[..., :1], q[..., 1:]
-    t = 2.0 * jnp.cross(u, v)
-    return v + w * t + jnp.cross(u, t)
+    return jnp.stack(planar_rotate(jnp.unstack(q, axis=-1), jnp.unstack(v, axis=-1)), -1)
 
 
 def conjugate(q: Float[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:

@@ -35,9 +35,10 @@ from jaxtyping import Array, Float
 
 from . import quat
 from ._skin_blocks import SkinBlocks, plan_blocks
-from .fk import Transforms, fk, planar_multiply, planar_rotate
+from .fk import Transforms, fk
 from .mesh import Mesh
 from .pose import Motion, Pose
+from .quat import planar_multiply, planar_rotate
 from .skeleton import Skeleton
 
 __all__ = [

@@ -21,7 +21,7 @@ from .._xla import device_array, filter_jit
 from ..bspline import (
     BSpline,
 )
-from ..fk import indexed, kept_fk
+from ..fk import indexed, kept_fk, pad_frames
 from ..pose import Motion, Pose
 from ..rootframe import RootFrame, constraint_bones, moving_root
 from ..skeleton import Skeleton
@@ -223,7 +223,7 @@ def _edit_rooted(
     # Every program sees the clip padded to a bucket of frames (the last frame repeated), so
     # takes of other lengths run the programs compiled for the first; per-frame results are
     # those of the clip itself, and the padding is cut off on the host.
-    padded = _padded(motion.pose, solve_bucket(n))
+    padded = pad_frames(motion.pose, solve_bucket(n))
     # The programs see bones by index only, so rigs that differ only in their bone names (a
     # prefix, another naming scheme) share them; the IK too unless the caller's solver names
     # bones.
@@ -445,18 +445,6 @@ def _indexed(skeleton: Skeleton, limbs: LimbMap) -> LimbMap:
     spine = tuple(skeleton.index(b) for b in limbs.spine)
     hinges = {k: v for k, v in limbs.hinges}
     return LimbMap(skeleton.index(limbs.pelvis), spine, hinges=hinges, **chains)
-
-
-def _padded(pose: Pose, rows: int) -> Pose:
-    """`pose` with its last frame repeated up to `rows` frames (on the host: no program)."""
-
-    def pad(x):
-        x = np.asarray(x)
-        # device_put: jnp.asarray of a numpy array compiles a copy per shape
-        return jax.device_put(np.concatenate([x, np.repeat(x[-1:], rows - len(x), axis=0)]))
-
-    t = pose.translations
-    return Pose(pad(pose.root_position), pad(pose.rotations), None if t is None else pad(t))
 
 
 def _cut(pose: Pose, n: int, traced: bool = False) -> Pose:
